@@ -8,8 +8,8 @@
 #   make compile-matrix  C99/C11/C++11 with gcc and clang, -Werror, static TUs, link check
 #   make sanitize        the suite under ASan+UBSan;   make valgrind: under memcheck
 #   make bench           linear-algebra and objective timings, built-in vs OpenBLAS
-#   make fuzz-bvh, make fuzz-runtime   libFuzzer + ASan on the parsers (FUZZ_SECONDS=60);
-#                        the BVH corpus is seeded from $(DATA)/cmu/bvh when present
+#   make fuzz-bvh, fuzz-asf, fuzz-runtime   libFuzzer + ASan on the parsers (FUZZ_SECONDS=60);
+#                        corpora are seeded from $(DATA)/cmu when present
 #   make examples        build every example
 CC      ?= cc
 CXX     ?= c++
@@ -25,7 +25,7 @@ TEST_SRC := $(wildcard tests/test_*.c) tests/main.c tests/impl.c
 EXAMPLES := $(patsubst examples/%.c,$(BUILD)/%,$(wildcard examples/*.c))
 
 .PHONY: all test test-builtin test-openblas deps deps-openblas compile-matrix sanitize valgrind \
-        bench examples demo demo-topology demo-gplvm demo-oil fuzz-bvh fuzz-runtime clean
+        bench examples demo demo-topology demo-gplvm demo-oil fuzz-bvh fuzz-asf fuzz-runtime clean
 
 all: examples
 
@@ -107,6 +107,13 @@ fuzz-bvh: $(BUILD)/fuzz-bvh
 	@mkdir -p $(BUILD)/corpus-bvh
 	@if [ -d $(DATA)/cmu/bvh ]; then cp $(DATA)/cmu/bvh/*/*.bvh $(BUILD)/corpus-bvh/ 2>/dev/null || true; fi
 	./$(BUILD)/fuzz-bvh -max_total_time=$(FUZZ_SECONDS) -max_len=200000 $(BUILD)/corpus-bvh
+
+fuzz-asf: $(BUILD)/fuzz-asf
+	@mkdir -p $(BUILD)/corpus-asf
+	@if [ -d $(DATA)/cmu/asf-amc ]; then for d in $(DATA)/cmu/asf-amc/*/; do \
+	  for m in $$d*.amc; do { cat $$d*.asf; printf '\000'; head -c 30000 $$m; } \
+	    > $(BUILD)/corpus-asf/$$(basename $$m .amc); done; done; fi
+	./$(BUILD)/fuzz-asf -max_total_time=$(FUZZ_SECONDS) -max_len=200000 $(BUILD)/corpus-asf
 
 fuzz-runtime: $(BUILD)/fuzz-runtime $(BUILD)/gpdm_walk_run
 	@mkdir -p $(BUILD)/corpus-runtime

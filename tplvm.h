@@ -1,4 +1,4 @@
-/* tplvm.h - v0.4.0 - Gaussian-process latent variable models in one C header
+/* tplvm.h - v0.5.0 - Gaussian-process latent variable models in one C header
      licence: MIT, see end of file
 
    Topologically-constrained latent variable models of human motion (Urtasun, Fleet, Geiger,
@@ -22,7 +22,10 @@
                  phase estimation (Fourier, key frames), foot-contact detection
      >>models    GP-LVM, GPDM, LL prior, back-constraints: objective (Eqs. 1-3, 5, 9), fit
      >>infer     dynamics prediction, mixture of activities, simulation, missing data
-     >>io        runtime model: save/load (memory or file), per-frame step; BVH read/write
+     >>io        runtime model: save/load (memory or file), per-frame step
+     >>motion    skeleton + motion type; BVH read/write, ASF/AMC read, ASF to BVH; forward
+                 kinematics and its Jacobian; feature vectors (heading-invariant root,
+                 unwrapped angles, normalisation) and back
      >>impl-*    the implementation, in the same order
 
    CONFIG (macro, default, who must see it)
@@ -58,6 +61,8 @@
      tplvm_gplvm_destroy(model);
 
    HISTORY
+     0.5.0  ASF/AMC reader, forward kinematics with Jacobian, ASF to BVH, feature vectors;
+            one motion type (tplvm_motion) for every format.
      0.4.0  phase estimation and contact detection; BVH reader and writer; fuzz targets.
      0.3.0  LLE weight solver and the locally linear prior (LL-GPDM), back-constrained latent
             dimensions with kernel matrices (RBF on poses or phase, transition similarity).
@@ -69,9 +74,9 @@
 #define TPLVM_H_INCLUDED
 
 #define TPLVM_VERSION_MAJOR 0
-#define TPLVM_VERSION_MINOR 4
+#define TPLVM_VERSION_MINOR 5
 #define TPLVM_VERSION_PATCH 0
-#define TPLVM_VERSION_STRING "0.4.0"
+#define TPLVM_VERSION_STRING "0.5.0"
 
 #include <stddef.h>
 
@@ -106,6 +111,7 @@ typedef double tplvm_real;
   X(TPLVM_STOP_LINESEARCH, 4, "stopped: the line search could not decrease the objective (rounding near a minimum, or a wrong gradient)") \
   X(TPLVM_ALREADY_MINIMIZED, 5, "the starting point already satisfies the gradient test") \
   X(TPLVM_CANCELLED, 6, "cancelled by the progress callback") \
+  X(TPLVM_STOP_RESIDUAL, 7, "stopped: the constraint residual is still above the tolerance (best point kept)") \
   X(TPLVM_ERR_NULL_ARGUMENT, -1, "a required pointer argument is NULL") \
   X(TPLVM_ERR_OUT_OF_MEMORY, -2, "the allocator returned NULL") \
   X(TPLVM_ERR_INVALID_SIZE, -3, "a size argument is negative, zero or too large") \
@@ -147,13 +153,18 @@ typedef double tplvm_real;
   X(TPLVM_ERR_DUPLICATE_POINTS, -45, "a point coincides with its neighbours in the covariance's metric") \
   X(TPLVM_ERR_NOT_PERIODIC, -46, "the sequence has no periodic component to take a phase from") \
   X(TPLVM_ERR_INVALID_KEYFRAMES, -47, "key frames must be at least two, increasing, inside the sequence") \
-  X(TPLVM_ERR_PARSE, -48, "motion file: malformed (see the error's line and reason)")
+  X(TPLVM_ERR_PARSE, -48, "motion file: malformed (see the error's line and reason)") \
+  X(TPLVM_ERR_SKELETON_MISMATCH, -49, "the motions do not share one skeleton and channel layout") \
+  X(TPLVM_ERR_NO_SUCH_JOINT, -50, "a joint index or name is not in the skeleton") \
+  X(TPLVM_ERR_ROOT_CHANNELS, -51, "heading-invariant features need a root with 3 position and 3 distinct rotation channels") \
+  X(TPLVM_ERR_INVALID_CONSTRAINT, -52, "a constraint's frame, joint or target is out of range or not finite") \
+  X(TPLVM_ERR_INVALID_SKELETON, -53, "the skeleton is malformed (parent order, channel layout, axis or offsets)")
 
 typedef enum tplvm_result {
 #define TPLVM__ENUM(name, value, text) name = value,
   TPLVM__RESULTS(TPLVM__ENUM)
 #undef TPLVM__ENUM
-  TPLVM_RESULT_MIN = -49
+  TPLVM_RESULT_MIN = -54
 } tplvm_result;
 
 /* Text for a result code ("" with TPLVM_NO_STRINGS, "unknown result" for foreign values). */
@@ -727,60 +738,180 @@ TPLVM_DEF tplvm_result tplvm_runtime_pose(tplvm_runtime *rt, const tplvm_real *x
                                           tplvm_real *pose);
 
 /* ============================================================================================
-   >>io       BVH motion files (memory first; file wrappers unless TPLVM_NO_STDIO)
-   Hierarchy (ROOT/JOINT/End Site, OFFSET, CHANNELS in any order of X/Y/Z position and
-   rotation), then MOTION with Frames and Frame Time; LF or CRLF. Joints are stored depth
-   first, parents before children; the motion is n_frames x n_channels in the file's channel
-   order. Malformed input returns TPLVM_ERR_PARSE with the line and reason in *err; memory is
-   bounded by the input's size.
+   >>motion   skeletons and motion: BVH and ASF/AMC files, forward kinematics, features
+   One type holds a skeleton and its motion, whichever file it came from. Joints are stored
+   depth first, parents before children; the motion is n_frames x n_channels, each joint's
+   channels at first_channel in its own order. Angles are degrees, lengths the file's units.
+   Forward kinematics, for joint j with parent p (for the root R_p = I, p_p = 0):
+       R_j = R_p C_j E_j C_j^T          p_j = p_p + R_p (o_j + t_j)
+   o_j the offset from the parent at rest, t_j the joint's position channels (0 without them),
+   E_j the product of its rotation channels and C_j its axis frame: identity for BVH, the
+   ASF `axis` for ASF. BVH composes rotation channels in listed order (E = R1 R2 R3, the first
+   listed outermost); ASF applies the first listed dof first (rot_reversed: E = R3 R2 R1).
+   Malformed input returns TPLVM_ERR_PARSE with the line and reason in *err; memory is bounded
+   by the input's size. Functions given a motion check its skeleton first (parents before
+   children, channels laid out in joint order, finite offsets and axes; else
+   TPLVM_ERR_INVALID_SKELETON), so hand-made skeletons are safe to pass.
    ============================================================================================ */
 
-#define TPLVM_BVH_MAX_JOINTS 1024
-#define TPLVM_BVH_NAME 64
+#define TPLVM_MAX_JOINTS 1024
+#define TPLVM_JOINT_NAME 64
 
 typedef enum tplvm_channel {
   TPLVM_CH_XPOS, TPLVM_CH_YPOS, TPLVM_CH_ZPOS, TPLVM_CH_XROT, TPLVM_CH_YROT, TPLVM_CH_ZROT,
   TPLVM_CH_COUNT
 } tplvm_channel;
 
-typedef struct tplvm_bvh_joint {
-  char name[TPLVM_BVH_NAME];
+typedef struct tplvm_joint {
+  char name[TPLVM_JOINT_NAME];
   int parent;                /* -1 for the root */
-  double offset[3];
+  double offset[3];          /* o_j: from the parent joint, in the parent's rest frame */
   int n_channels;            /* 0..6 */
-  tplvm_channel channel[6];  /* in file order */
+  tplvm_channel channel[6];  /* in data order */
   int first_channel;         /* index of its first channel in a motion row */
-  int has_end;               /* 1: an End Site follows, at end_offset */
+  int rot_reversed;          /* 0: E = R1 R2 R3 in listed order (BVH); 1: E = R3 R2 R1 (ASF) */
+  double axis[9];            /* C_j, row-major; identity for BVH */
+  double limits[6][2];       /* ASF limits of each channel (min, max); 0 0 when none given */
+  int has_end;               /* 1: an End Site follows (BVH), or a leaf bone's tip (ASF) */
   double end_offset[3];
-} tplvm_bvh_joint;
+} tplvm_joint;
 
-typedef struct tplvm_bvh {
+typedef struct tplvm_motion {
   tplvm_context ctx;         /* the allocator that made it */
   int n_joints, n_channels, n_frames;
-  double frame_time;         /* seconds per frame */
-  tplvm_bvh_joint *joints;   /* n_joints */
+  double frame_time;         /* seconds per frame (ASF/AMC: 1/120 unless told otherwise) */
+  double length_unit;        /* ASF :units length (lengths are stored as in the file); 1 BVH */
+  tplvm_joint *joints;       /* n_joints */
   double *motion;            /* n_frames x n_channels */
-} tplvm_bvh;
+} tplvm_motion;
 
 typedef struct tplvm_parse_error {
   int line;                  /* 1-based line of the problem, 0 if none */
   const char *what;          /* a static description ("" with TPLVM_NO_STRINGS) */
 } tplvm_parse_error;
 
+TPLVM_DEF void tplvm_motion_destroy(tplvm_motion *motion);
+/* Index of the joint called name, or -1. */
+TPLVM_DEF int tplvm_motion_find_joint(const tplvm_motion *motion, const char *name);
+
 /* Parse len bytes of BVH text (need not be zero-terminated). err (optional) gets the line and
    reason of a TPLVM_ERR_PARSE. *out untouched on failure. */
 TPLVM_DEF tplvm_result tplvm_bvh_parse(const tplvm_context *ctx, const char *text, size_t len,
-                                       tplvm_bvh **out, tplvm_parse_error *err);
-/* Write standard BVH (tab-indented hierarchy, %.17g numbers so reading it back gives the same
-   motion). *size gets the bytes needed; buf NULL: size only. */
-TPLVM_DEF void tplvm_bvh_destroy(tplvm_bvh *bvh);
+                                       tplvm_motion **out, tplvm_parse_error *err);
+/* Acclaim skeleton (ASF): :units (length, angle deg or rad), :root (order, axis, position,
+   orientation), :bonedata (id, name, direction, length, axis with its order, dof, limits),
+   :hierarchy. The result has the skeleton and no frames; one joint per bone plus the root, in
+   depth-first order; a bone's joint sits at its start, so its offset is its parent bone's
+   direction x length; leaf bones get their tip as end site. Angles become degrees; limits
+   keep the file's values (+-HUGE_VAL for inf). Every bone needs name, direction and length
+   (axis defaults to 0 0 0 XYZ); bodymass and cofmass are skipped, other unknown keywords,
+   dof l, names of 64 characters or more and more than TPLVM_MAX_JOINTS - 1 bones are parse
+   errors. Translation dofs (tx ty tz) are applied in the parent's rest frame, not along the
+   bone's axis frame (CMU files have none). The result's motion buffer is allocated (empty). */
+TPLVM_DEF tplvm_result tplvm_asf_parse(const tplvm_context *ctx, const char *text, size_t len,
+                                       tplvm_motion **out, tplvm_parse_error *err);
+/* Acclaim motion (AMC) for the skeleton of an ASF: frames numbered from 1 in order, each
+   naming every bone with dof once, values in dof order. The result is a copy of the skeleton
+   with the frames (frame_time 1/120 s, CMU's rate). Values are degrees unless a :RADIANS
+   header says otherwise (whatever the ASF's unit); bones without dof may appear with no
+   values; names are case sensitive. A skeleton that is not one tplvm_asf_parse could make
+   returns TPLVM_ERR_INVALID_SIZE or TPLVM_ERR_NULL_ARGUMENT. */
+TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *skeleton, const char *text,
+                                       size_t len, tplvm_motion **out, tplvm_parse_error *err);
 #ifndef TPLVM_NO_STDIO /* the writer formats numbers with snprintf */
-TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_bvh *bvh, char *buf, size_t cap,
+/* Write standard BVH (tab-indented hierarchy, %.17g numbers so reading it back gives the same
+   motion). *size gets the bytes needed; buf NULL: size only. A motion whose joints have an
+   axis frame or reversed order (ASF) is refused with TPLVM_ERR_INVALID_OPTION: convert it
+   with tplvm_motion_to_bvh first. */
+TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *bvh, char *buf, size_t cap,
                                        size_t *size);
 TPLVM_DEF tplvm_result tplvm_bvh_load_file(const tplvm_context *ctx, const char *path,
-                                           tplvm_bvh **out, tplvm_parse_error *err);
-TPLVM_DEF tplvm_result tplvm_bvh_save_file(const tplvm_bvh *bvh, const char *path);
+                                           tplvm_motion **out, tplvm_parse_error *err);
+TPLVM_DEF tplvm_result tplvm_bvh_save_file(const tplvm_motion *bvh, const char *path);
+TPLVM_DEF tplvm_result tplvm_asf_load_file(const tplvm_context *ctx, const char *path,
+                                           tplvm_motion **out, tplvm_parse_error *err);
+TPLVM_DEF tplvm_result tplvm_amc_load_file(const tplvm_motion *skeleton, const char *path,
+                                           tplvm_motion **out, tplvm_parse_error *err);
 #endif
+
+/* A copy in BVH's conventions: joints with an axis frame or ASF order get their position
+   channels then Zrotation Yrotation Xrotation (E = Rz Ry Rx) with angles continuous along the
+   motion, giving the same world rotations and positions in every frame. */
+TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_motion *motion, tplvm_motion **out);
+
+/* Forward kinematics of one frame (n_channels values): world positions pos (n_joints x 3) and
+   rotations rot (n_joints x 9, row-major R_j). No allocation. */
+TPLVM_DEF tplvm_result tplvm_fk(const tplvm_motion *skeleton, const tplvm_real *frame,
+                                tplvm_real *pos, tplvm_real *rot);
+/* World position of joint j's end site (its tip) given pos and rot from tplvm_fk.
+   TPLVM_ERR_NO_SUCH_JOINT when j has none. */
+TPLVM_DEF tplvm_result tplvm_fk_end(const tplvm_motion *skeleton, const tplvm_real *pos,
+                                    const tplvm_real *rot, int j, tplvm_real *end);
+/* Jacobian of the world positions of n_sel joints (sel) with respect to the channels at a
+   frame, given that frame's pos and rot from tplvm_fk: J is (3 n_sel) x n_channels (ld ldj),
+   rows x, y, z of sel[0] first; per degree for rotation channels, per length unit for
+   position channels. No allocation. */
+TPLVM_DEF tplvm_result tplvm_fk_jacobian(const tplvm_motion *skeleton, const tplvm_real *frame,
+                                         const tplvm_real *pos, const tplvm_real *rot,
+                                         int n_sel, const int *sel, tplvm_real *jac,
+                                         size_t ldj);
+
+/* Feature vectors for learning (one per frame) and back to channels.
+   Heading-invariant (the default): the root's 3 position and 3 rotation channels become
+     [d_fwd, d_side, height, d_heading, tilt_1, tilt_2, tilt_3]
+   with R_root = R_up(heading) R_tilt (heading: the yaw of the root's forward axis, the axis
+   after `up` in x, y, z order), tilt_* the root's own rotation channels for R_tilt (the Euler
+   angles of C^T R_tilt C in the root's composition order; for BVH, R_tilt's angles in the
+   channel order), d_heading = heading_t - heading_t-1 wrapped to (-180, 180], and
+   (d_fwd, d_side) the horizontal root displacement since the previous frame, in the previous
+   frame's heading frame. The
+   first frame repeats the second's differences. Every other rotation channel is unwrapped
+   along each motion (no jumps of 360 degrees). Kept channels follow in channel order; dropped
+   ones come back as their training mean. Then, unless no_normalise, each feature has its
+   training mean subtracted and is divided by its standard deviation (1 for a constant one). */
+typedef enum tplvm_up_axis { TPLVM_UP_Y = 0, TPLVM_UP_Z, TPLVM_UP_X } tplvm_up_axis;
+
+typedef struct tplvm_features_desc {
+  tplvm_up_axis up;               /* default TPLVM_UP_Y (BVH, CMU ASF) */
+  int absolute_root;              /* 1: root channels kept as they are; default 0 */
+  const unsigned char *drop;      /* n_channels flags, 1: leave the channel out; NULL: keep all */
+  int no_normalise;               /* 1: features in channel units; default 0 */
+} tplvm_features_desc;
+
+typedef struct tplvm_features tplvm_features;
+
+/* Where the root is at a frame: horizontal position (the `up` component is ignored) and
+   heading in degrees. */
+typedef struct tplvm_root_state {
+  tplvm_real position[3];
+  tplvm_real heading;
+} tplvm_root_state;
+
+/* Build the mapping for n_motions motions of one skeleton (TPLVM_ERR_SKELETON_MISMATCH if
+   their joints or channels differ), computing the normalisation over all their frames. */
+TPLVM_DEF tplvm_result tplvm_features_create(const tplvm_context *ctx,
+                                             const tplvm_features_desc *desc, int n_motions,
+                                             const tplvm_motion *const *motions,
+                                             tplvm_features **out);
+TPLVM_DEF void tplvm_features_destroy(tplvm_features *f);
+/* Number of features per frame. */
+TPLVM_DEF int tplvm_features_dim(const tplvm_features *f);
+/* Mean and scale of each feature (dim entries each): feature = (raw - mean) / scale. */
+TPLVM_DEF tplvm_result tplvm_features_normalisation(const tplvm_features *f, tplvm_real *mean,
+                                                    tplvm_real *scale);
+/* Features of every frame of a motion (n_frames x dim, ld ldy). */
+TPLVM_DEF tplvm_result tplvm_features_encode(const tplvm_features *f, const tplvm_motion *m,
+                                             tplvm_real *y, size_t ldy);
+/* The root state of a motion at a frame, the start a decode needs to give the motion back.
+   TPLVM_ERR_ROOT_CHANNELS for absolute_root features. */
+TPLVM_DEF tplvm_result tplvm_features_root_state(const tplvm_features *f, const tplvm_motion *m,
+                                                 int frame, tplvm_root_state *state);
+/* Channels of T frames (T x n_channels, ld ldc) from their features, the root starting at
+   start (NULL: at the origin, heading 0). Root Euler angles are chosen continuous along the
+   sequence. No allocation. */
+TPLVM_DEF tplvm_result tplvm_features_decode(const tplvm_features *f, int T, const tplvm_real *y,
+                                             size_t ldy, const tplvm_root_state *start,
+                                             tplvm_real *channels, size_t ldc);
 
 #ifdef __cplusplus
 }
@@ -4755,79 +4886,122 @@ static double tplvm__gp_point(const tplvm_kernel *k, const tplvm__kplan *p, int 
   return kxx > 1e-300 ? kxx : 1e-300;
 }
 
+/* -ln p(y | x) of one frame under the pose GP (normalised units; NaN channels are missing),
+   with the model's lambda/2 |x|^2: returns it, adds its gradient in x to gx and, when gy is
+   not NULL, writes the gradient in each channel of y to gy (0 for missing ones). */
+static double tplvm__pose_nll(const tplvm__inf *in, tplvm__krow *row, const double *x,
+                              const double *yt, double *gx, double *gy) {
+  const tplvm_gplvm *m = in->m;
+  int n = m->n, d = m->d, q = m->q, j, c;
+  double s2, rr = 0.0, nobs = 0.0, gs2, f, sdp[64]; /* q <= 64: checked by callers */
+  const double *ks;
+  s2 = tplvm__gp_point(&m->kernel, &in->pplan, q, x, m->post_xt, n, m->post_l, row, in->v, in->u);
+  ks = tplvm__krow_root(&m->kernel, row);
+  for (j = 0; j < n; ++j) in->w[j] = 0.0;
+  for (c = 0; c < d; ++c) {
+    double mu = 0.0, r;
+    if (yt[c] != yt[c]) {
+      if (gy) gy[c] = 0.0;
+      continue;
+    }
+    for (j = 0; j < n; ++j) mu += ks[j] * m->post_alpha[(size_t)j * d + c];
+    r = yt[c] - mu;
+    if (gy) gy[c] = r / s2;
+    rr += r * r;
+    nobs += 1.0;
+    for (j = 0; j < n; ++j) in->w[j] -= r / s2 * m->post_alpha[(size_t)j * d + c];
+  }
+  f = 0.5 * rr / s2 + 0.5 * nobs * log(s2);
+  gs2 = -0.5 * rr / (s2 * s2) + 0.5 * nobs / s2;
+  for (j = 0; j < n; ++j) in->w[j] -= 2.0 * gs2 * in->u[j];
+  tplvm__kernel_cross_grad(&m->kernel, &in->pplan, q, x, m->post_xt, row, in->w, in->adj, in->ca,
+                           in->cb, in->dx);
+  tplvm__kernel_self_grad(&m->kernel, &in->pplan, q, x, sdp);
+  for (c = 0; c < q; ++c) gx[c] += in->dx[c] + gs2 * sdp[c] + m->lambda * x[c];
+  if (m->lambda > 0.0)
+    for (c = 0; c < q; ++c) f += 0.5 * m->lambda * x[c] * x[c];
+  return f;
+}
+
+/* -ln of the one-step densities of activity in->act along xs (T x q), sum_t |x_t+1 -
+   mu_a(x_t)|^2 / (2 s_a^2(x_t)) + Q/2 ln s_a^2(x_t); adds its gradient to g (T x q). */
+static double tplvm__dyn_nll(const tplvm__inf *in, tplvm__krow *row, const double *xs, int T,
+                             double *g) {
+  const tplvm_gplvm *m = in->m;
+  int a = in->act, off = m->act_off[a], na = m->act_off[a + 1] - off, q = m->q, i, t, j, c;
+  size_t loff = 0;
+  const double *xt = m->dpost_xt + (size_t)off * q, *za = m->dpost_a + (size_t)off * q;
+  double f = 0.0, sdp[64];
+  for (i = 0; i < a; ++i) {
+    size_t nb = (size_t)(m->act_off[i + 1] - m->act_off[i]);
+    loff += nb * nb;
+  }
+  for (t = 0; t + 1 < T; ++t) {
+    const double *x = xs + (size_t)t * q, *x1 = x + q, *ks;
+    double s2, ee = 0.0, gs2, e[64];
+    s2 = tplvm__gp_point(&m->dkern[a], &in->dplan, q, x, xt, na, m->dpost_l + loff, row, in->v,
+                         in->u);
+    ks = tplvm__krow_root(&m->dkern[a], row);
+    for (c = 0; c < q; ++c) {
+      double mu = m->diff ? x[c] : 0.0;
+      for (j = 0; j < na; ++j) mu += ks[j] * za[(size_t)j * q + c];
+      e[c] = x1[c] - mu;
+      ee += e[c] * e[c];
+    }
+    f += 0.5 * ee / s2 + 0.5 * q * log(s2);
+    gs2 = -0.5 * ee / (s2 * s2) + 0.5 * q / s2;
+    for (j = 0; j < na; ++j) {
+      double sacc = -2.0 * gs2 * in->u[j];
+      for (c = 0; c < q; ++c) sacc -= e[c] / s2 * za[(size_t)j * q + c];
+      in->w[j] = sacc;
+    }
+    tplvm__kernel_cross_grad(&m->dkern[a], &in->dplan, q, x, xt, row, in->w, in->adj, in->ca,
+                             in->cb, in->dx);
+    tplvm__kernel_self_grad(&m->dkern[a], &in->dplan, q, x, sdp);
+    for (c = 0; c < q; ++c) {
+      g[(size_t)t * q + c] += in->dx[c] + gs2 * sdp[c] - (m->diff ? e[c] / s2 : 0.0);
+      g[(size_t)(t + 1) * q + c] += e[c] / s2;
+    }
+  }
+  return f;
+}
+
+static void tplvm__inf_row(const tplvm__inf *in, tplvm__krow *row) {
+  int n = in->m->n;
+  row->val = in->row_val;
+  row->r2 = in->row_val + (size_t)TPLVM_KERNEL_MAX_NODES * n;
+  row->dot = row->r2 + n;
+}
+
+/* Scratch doubles of a tplvm__inf for model m (carve it with tplvm__inf_carve). */
+static size_t tplvm__inf_scratch(const tplvm_gplvm *m) {
+  return (3u * TPLVM_KERNEL_MAX_NODES + 10u) * (size_t)m->n + 2u * m->q + 64u;
+}
+
+static void tplvm__inf_carve(tplvm__inf *in, double *p) {
+  int n = in->m->n;
+  in->row_val = p; p += (TPLVM_KERNEL_MAX_NODES + 2u) * (size_t)n;
+  in->adj = p; p += (size_t)TPLVM_KERNEL_MAX_NODES * n;
+  in->ca = p; p += n;
+  in->cb = p; p += n;
+  in->v = p; p += n;
+  in->u = p; p += n;
+  in->w = p; p += n;
+  in->dx = p;
+}
+
 static tplvm_real tplvm__infer_eval(void *user, const tplvm_real *xs, tplvm_real *g, int nv) {
   tplvm__inf *in = (tplvm__inf *)user;
-  const tplvm_gplvm *m = in->m;
-  int n = m->n, d = m->d, q = m->q, t, j, c;
-  double f = 0.0, sdp[64]; /* q <= 64: tplvm_gplvm_infer checks it */
+  int q = in->m->q, d = in->m->d, t;
+  double f = 0.0;
   tplvm__krow row;
   (void)nv;
-  row.val = in->row_val;
-  row.r2 = in->row_val + (size_t)TPLVM_KERNEL_MAX_NODES * n;
-  row.dot = row.r2 + n;
+  tplvm__inf_row(in, &row);
   memset(g, 0, (size_t)in->T * q * sizeof(double));
-  for (t = 0; t < in->T; ++t) { /* the pose term */
-    const double *x = xs + (size_t)t * q, *yt = in->y + (size_t)t * d, *ks;
-    double s2, rr = 0.0, nobs = 0.0, gs2;
-    s2 = tplvm__gp_point(&m->kernel, &in->pplan, q, x, m->post_xt, n, m->post_l, &row, in->v,
-                         in->u);
-    ks = tplvm__krow_root(&m->kernel, &row);
-    for (j = 0; j < n; ++j) in->w[j] = 0.0;
-    for (c = 0; c < d; ++c) {
-      double mu = 0.0, r;
-      if (yt[c] != yt[c]) continue;
-      for (j = 0; j < n; ++j) mu += ks[j] * m->post_alpha[(size_t)j * d + c];
-      r = yt[c] - mu;
-      rr += r * r;
-      nobs += 1.0;
-      for (j = 0; j < n; ++j) in->w[j] -= r / s2 * m->post_alpha[(size_t)j * d + c];
-    }
-    f += 0.5 * rr / s2 + 0.5 * nobs * log(s2);
-    gs2 = -0.5 * rr / (s2 * s2) + 0.5 * nobs / s2;
-    for (j = 0; j < n; ++j) in->w[j] -= 2.0 * gs2 * in->u[j];
-    tplvm__kernel_cross_grad(&m->kernel, &in->pplan, q, x, m->post_xt, &row, in->w, in->adj,
-                             in->ca, in->cb, in->dx);
-    tplvm__kernel_self_grad(&m->kernel, &in->pplan, q, x, sdp);
-    for (c = 0; c < q; ++c) g[(size_t)t * q + c] += in->dx[c] + gs2 * sdp[c] + m->lambda * x[c];
-    if (m->lambda > 0.0)
-      for (c = 0; c < q; ++c) f += 0.5 * m->lambda * x[c] * x[c];
-  }
-  if (in->act >= 0) { /* the one-step dynamics term of the chosen activity */
-    int a = in->act, off = m->act_off[a], na = m->act_off[a + 1] - off, i;
-    size_t loff = 0;
-    const double *xt = m->dpost_xt + (size_t)off * q, *za = m->dpost_a + (size_t)off * q;
-    for (i = 0; i < a; ++i) {
-      size_t nb = (size_t)(m->act_off[i + 1] - m->act_off[i]);
-      loff += nb * nb;
-    }
-    for (t = 0; t + 1 < in->T; ++t) {
-      const double *x = xs + (size_t)t * q, *x1 = x + q, *ks;
-      double s2, ee = 0.0, gs2, e[64];
-      s2 = tplvm__gp_point(&m->dkern[a], &in->dplan, q, x, xt, na, m->dpost_l + loff, &row, in->v,
-                           in->u);
-      ks = tplvm__krow_root(&m->dkern[a], &row);
-      for (c = 0; c < q; ++c) {
-        double mu = m->diff ? x[c] : 0.0;
-        for (j = 0; j < na; ++j) mu += ks[j] * za[(size_t)j * q + c];
-        e[c] = x1[c] - mu;
-        ee += e[c] * e[c];
-      }
-      f += 0.5 * ee / s2 + 0.5 * q * log(s2);
-      gs2 = -0.5 * ee / (s2 * s2) + 0.5 * q / s2;
-      for (j = 0; j < na; ++j) {
-        double sacc = -2.0 * gs2 * in->u[j];
-        for (c = 0; c < q; ++c) sacc -= e[c] / s2 * za[(size_t)j * q + c];
-        in->w[j] = sacc;
-      }
-      tplvm__kernel_cross_grad(&m->dkern[a], &in->dplan, q, x, xt, &row, in->w, in->adj, in->ca,
-                               in->cb, in->dx);
-      tplvm__kernel_self_grad(&m->dkern[a], &in->dplan, q, x, sdp);
-      for (c = 0; c < q; ++c) {
-        g[(size_t)t * q + c] += in->dx[c] + gs2 * sdp[c] - (m->diff ? e[c] / s2 : 0.0);
-        g[(size_t)(t + 1) * q + c] += e[c] / s2;
-      }
-    }
-  }
+  for (t = 0; t < in->T; ++t)
+    f += tplvm__pose_nll(in, &row, xs + (size_t)t * q, in->y + (size_t)t * d, g + (size_t)t * q,
+                         NULL);
+  if (in->act >= 0) f += tplvm__dyn_nll(in, &row, xs, in->T, g);
   return f;
 }
 
@@ -4867,21 +5041,15 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *m, int T, const tplv
   nv = T * q;
   wbytes = tplvm_lbfgs_workspace_size(nv, prm.m);
   if (!wbytes || !tplvm__size_ok((size_t)T, (size_t)d + q, 2)) return TPLVM_ERR_INVALID_SIZE;
-  scr_n = (3u * TPLVM_KERNEL_MAX_NODES + 10u) * (size_t)n + 2u * q + 64u;
+  scr_n = tplvm__inf_scratch(m);
   blk = (double *)tplvm__alloc(&m->ctx, ((size_t)T * d + (size_t)nv + scr_n) * sizeof(double) +
                                             wbytes);
   if (!blk) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "infer: workspace");
   yn = blk;
   xs = yn + (size_t)T * d;
   p = xs + nv;
-  in.row_val = p; p += (TPLVM_KERNEL_MAX_NODES + 2u) * (size_t)n;
-  in.adj = p; p += (size_t)TPLVM_KERNEL_MAX_NODES * n;
-  in.ca = p; p += n;
-  in.cb = p; p += n;
-  in.v = p; p += n;
-  in.u = p; p += n;
-  in.w = p; p += n;
-  in.dx = p; p += 2u * q + 64u;
+  in.m = m;
+  tplvm__inf_carve(&in, p);
   work = xs + nv + scr_n;
   for (t = 0; t < T; ++t) /* normalise; start at the nearest training frame */
     for (c = 0; c < d; ++c) {
@@ -4915,9 +5083,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *m, int T, const tplv
   for (t = 0; t < T; ++t) memcpy(x + (size_t)t * ldx, xs + (size_t)t * q, (size_t)q * sizeof(double));
   if (y_full) {
     tplvm__krow row;
-    row.val = in.row_val;
-    row.r2 = in.row_val + (size_t)TPLVM_KERNEL_MAX_NODES * n;
-    row.dot = row.r2 + n;
+    tplvm__inf_row(&in, &row);
     for (t = 0; t < T; ++t) {
       const double *ks;
       tplvm__gp_point(&m->kernel, &in.pplan, q, xs + (size_t)t * q, m->post_xt, n, m->post_l,
@@ -5521,7 +5687,7 @@ static int tplvm__tok_number(const tplvm__tok *k, double *v) {
 typedef struct tplvm__bvhp {
   const tplvm_context *ctx;
   tplvm__tok k;
-  tplvm_bvh *b;
+  tplvm_motion *b;
   int cap;
   tplvm_parse_error err;
 } tplvm__bvhp;
@@ -5548,18 +5714,33 @@ static tplvm_result tplvm__bvh_offset(tplvm__bvhp *P, double *o) {
   return TPLVM_OK;
 }
 
+static void tplvm__joint_init(tplvm_joint *j, int parent) {
+  memset(j, 0, sizeof *j);
+  j->parent = parent;
+  j->axis[0] = j->axis[4] = j->axis[8] = 1.0;
+}
+
+/* A joint whose rotation is its channels' product alone, as BVH has it. */
+static int tplvm__joint_plain(const tplvm_joint *j) {
+  static const double id[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
+  int k;
+  for (k = 0; k < 9; ++k)
+    if (j->axis[k] != id[k]) return 0;
+  return !j->rot_reversed;
+}
+
 static tplvm_result tplvm__bvh_joint(tplvm__bvhp *P, int parent, int depth) {
   static const char *names[6] = {"Xposition", "Yposition", "Zposition",
                                  "Xrotation", "Yrotation", "Zrotation"};
-  tplvm_bvh *b = P->b;
-  tplvm_bvh_joint *j;
+  tplvm_motion *b = P->b;
+  tplvm_joint *j;
   int idx, c, t;
   tplvm_result r;
   if (depth > 256) return tplvm__bvh_fail(P, "hierarchy nested too deeply");
-  if (b->n_joints >= TPLVM_BVH_MAX_JOINTS) return tplvm__bvh_fail(P, "too many joints");
+  if (b->n_joints >= TPLVM_MAX_JOINTS) return tplvm__bvh_fail(P, "too many joints");
   if (b->n_joints == P->cap) { /* grow by doubling */
     int nc = P->cap ? 2 * P->cap : 32;
-    tplvm_bvh_joint *nj = (tplvm_bvh_joint *)tplvm__alloc(P->ctx, (size_t)nc * sizeof *nj);
+    tplvm_joint *nj = (tplvm_joint *)tplvm__alloc(P->ctx, (size_t)nc * sizeof *nj);
     if (!nj) return TPLVM_ERR_OUT_OF_MEMORY;
     if (b->joints) memcpy(nj, b->joints, (size_t)b->n_joints * sizeof *nj);
     tplvm__free(P->ctx, b->joints);
@@ -5568,10 +5749,10 @@ static tplvm_result tplvm__bvh_joint(tplvm__bvhp *P, int parent, int depth) {
   }
   idx = b->n_joints++;
   j = &b->joints[idx];
-  memset(j, 0, sizeof *j);
-  j->parent = parent;
+  tplvm__joint_init(j, parent);
+  j->first_channel = b->n_channels; /* where a CHANNELS line will put them, if any */
   if (!tplvm__bvh_want(P) || tplvm__tok_is(&P->k, "{")) return tplvm__bvh_fail(P, "joint name missing");
-  memcpy(j->name, P->k.t, P->k.n < TPLVM_BVH_NAME - 1 ? P->k.n : TPLVM_BVH_NAME - 1);
+  memcpy(j->name, P->k.t, P->k.n < TPLVM_JOINT_NAME - 1 ? P->k.n : TPLVM_JOINT_NAME - 1);
   if (!tplvm__bvh_want(P) || !tplvm__tok_is(&P->k, "{")) return tplvm__bvh_fail(P, "'{' expected after the joint name");
   for (;;) {
     if (!tplvm__bvh_want(P)) return tplvm__bvh_fail(P, "unexpected end inside a joint");
@@ -5584,6 +5765,8 @@ static tplvm_result tplvm__bvh_joint(tplvm__bvhp *P, int parent, int depth) {
       if (!tplvm__bvh_want(P) || !tplvm__tok_number(&P->k, &nv) || nv < 0 || nv > 6 ||
           nv != floor(nv))
         return tplvm__bvh_fail(P, "CHANNELS needs a count from 0 to 6");
+      if (j->n_channels || j->first_channel != b->n_channels)
+        return tplvm__bvh_fail(P, "CHANNELS must come once, before the joint's children");
       j->n_channels = (int)nv;
       j->first_channel = b->n_channels;
       for (c = 0; c < j->n_channels; ++c) {
@@ -5609,7 +5792,15 @@ static tplvm_result tplvm__bvh_joint(tplvm__bvhp *P, int parent, int depth) {
   }
 }
 
-TPLVM_DEF void tplvm_bvh_destroy(tplvm_bvh *b) {
+TPLVM_DEF int tplvm_motion_find_joint(const tplvm_motion *m, const char *name) {
+  int j;
+  if (!m || !name || !m->joints) return -1;
+  for (j = 0; j < m->n_joints; ++j)
+    if (strcmp(m->joints[j].name, name) == 0) return j;
+  return -1;
+}
+
+TPLVM_DEF void tplvm_motion_destroy(tplvm_motion *b) {
   tplvm_context ctx;
   if (!b) return;
   ctx = b->ctx;
@@ -5619,7 +5810,7 @@ TPLVM_DEF void tplvm_bvh_destroy(tplvm_bvh *b) {
 }
 
 TPLVM_DEF tplvm_result tplvm_bvh_parse(const tplvm_context *ctx, const char *text, size_t len,
-                                       tplvm_bvh **out, tplvm_parse_error *err) {
+                                       tplvm_motion **out, tplvm_parse_error *err) {
   tplvm__bvhp P;
   tplvm_result r;
   double nf, ft;
@@ -5630,10 +5821,11 @@ TPLVM_DEF tplvm_result tplvm_bvh_parse(const tplvm_context *ctx, const char *tex
   P.k.p = text;
   P.k.end = text + len;
   P.k.line = 1;
-  P.b = (tplvm_bvh *)tplvm__alloc(ctx, sizeof *P.b);
+  P.b = (tplvm_motion *)tplvm__alloc(ctx, sizeof *P.b);
   if (!P.b) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "bvh: object");
   memset(P.b, 0, sizeof *P.b);
   if (ctx) P.b->ctx = *ctx;
+  P.b->length_unit = 1.0;
   r = TPLVM_OK;
   if (!tplvm__tok_next(&P.k) || !tplvm__tok_is(&P.k, "HIERARCHY")) r = tplvm__bvh_fail(&P, "HIERARCHY expected");
   else if (!tplvm__tok_next(&P.k) || !tplvm__tok_is(&P.k, "ROOT")) r = tplvm__bvh_fail(&P, "ROOT expected");
@@ -5667,7 +5859,7 @@ TPLVM_DEF tplvm_result tplvm_bvh_parse(const tplvm_context *ctx, const char *tex
   }
   if (r < 0) {
     if (err) *err = P.err;
-    tplvm_bvh_destroy(P.b);
+    tplvm_motion_destroy(P.b);
     return TPLVM__FAIL(ctx, r, "bvh: parse");
   }
   if (err) { err->line = 0; err->what = ""; }
@@ -5698,10 +5890,10 @@ static void tplvm__sb_indent(tplvm__sb *sb, int depth) {
   for (i = 0; i < depth; ++i) tplvm__sb_put(sb, "\t");
 }
 
-static void tplvm__bvh_write_joint(const tplvm_bvh *b, int i, int depth, tplvm__sb *sb) {
+static void tplvm__bvh_write_joint(const tplvm_motion *b, int i, int depth, tplvm__sb *sb) {
   static const char *names[6] = {"Xposition", "Yposition", "Zposition",
                                  "Xrotation", "Yrotation", "Zrotation"};
-  const tplvm_bvh_joint *j = &b->joints[i];
+  const tplvm_joint *j = &b->joints[i];
   int c, k;
   char t[16];
   tplvm__sb_indent(sb, depth);
@@ -5739,11 +5931,13 @@ static void tplvm__bvh_write_joint(const tplvm_bvh *b, int i, int depth, tplvm__
   tplvm__sb_put(sb, "}\n");
 }
 
-TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_bvh *b, char *buf, size_t cap, size_t *size) {
+TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *b, char *buf, size_t cap, size_t *size) {
   tplvm__sb sb;
   char t[64];
   int f, c;
   if (!b || !size || !b->joints || b->n_joints < 1) return TPLVM_ERR_NULL_ARGUMENT;
+  for (f = 0; f < b->n_joints; ++f)
+    if (!tplvm__joint_plain(&b->joints[f])) return TPLVM_ERR_INVALID_OPTION;
   sb.buf = NULL;
   sb.cap = 0;
   sb.len = 0;
@@ -5773,7 +5967,7 @@ TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_bvh *b, char *buf, size_t cap
 }
 
 TPLVM_DEF tplvm_result tplvm_bvh_load_file(const tplvm_context *ctx, const char *path,
-                                           tplvm_bvh **out, tplvm_parse_error *err) {
+                                           tplvm_motion **out, tplvm_parse_error *err) {
   FILE *fp;
   long len;
   char *buf;
@@ -5801,7 +5995,7 @@ TPLVM_DEF tplvm_result tplvm_bvh_load_file(const tplvm_context *ctx, const char 
   return r;
 }
 
-TPLVM_DEF tplvm_result tplvm_bvh_save_file(const tplvm_bvh *b, const char *path) {
+TPLVM_DEF tplvm_result tplvm_bvh_save_file(const tplvm_motion *b, const char *path) {
   size_t size;
   char *buf;
   FILE *fp;
@@ -5823,6 +6017,1495 @@ TPLVM_DEF tplvm_result tplvm_bvh_save_file(const tplvm_bvh *b, const char *path)
   return r;
 }
 #endif
+
+/* ============================================================================================
+   >>impl-asf   Acclaim skeleton (ASF) and motion (AMC) readers
+   Both are line based: a keyword and its values share a line (ASF limits may continue on
+   lines that start with '('), lines end at LF with an optional CR, '#' starts a comment line.
+   Uses the tokenizer helpers of >>impl-bvh (tplvm__tok, tplvm__tok_is, tplvm__tok_number).
+   ============================================================================================ */
+
+#define TPLVM__ASF_SLOTS 2048 /* name index: a power of two, twice TPLVM_MAX_JOINTS */
+#define TPLVM__ASF_RAD2DEG (180.0 / 3.14159265358979323846)
+
+/* Reader over the input: the current line is k.p..k.end (no LF), its first token k.t, k.n. */
+typedef struct tplvm__asf_rd {
+  const char *p, *end; /* the unread input */
+  int line;            /* the next line's number (1 + the LFs passed) */
+  tplvm__tok k;
+} tplvm__asf_rd;
+
+static int tplvm__asf_space(char c) {
+  return c == ' ' || c == '\t' || c == '\r' || c == '\v' || c == '\f';
+}
+
+/* The next token of the current line; with paren, '(' and ')' are tokens of their own. */
+static int tplvm__asf_word(tplvm__tok *k, int paren) {
+  while (k->p < k->end && tplvm__asf_space(*k->p)) k->p++;
+  if (k->p >= k->end) return 0;
+  k->t = k->p;
+  if (paren && (*k->p == '(' || *k->p == ')')) {
+    k->p++;
+  } else {
+    while (k->p < k->end && !tplvm__asf_space(*k->p) &&
+           !(paren && (*k->p == '(' || *k->p == ')')))
+      k->p++;
+  }
+  k->n = (size_t)(k->p - k->t);
+  return 1;
+}
+
+/* The next line with a token that is not a '#' comment, its first token read. 0 at the end
+   of the input, k.tline then the end's line (as the BVH reader reports it). */
+static int tplvm__asf_line(tplvm__asf_rd *R) {
+  while (R->p < R->end) {
+    const char *s = R->p, *e = (const char *)memchr(s, '\n', (size_t)(R->end - s));
+    R->k.p = s;
+    R->k.end = e ? e : R->end;
+    R->k.line = R->k.tline = R->line;
+    R->p = e ? e + 1 : R->end;
+    if (e) R->line++;
+    if (tplvm__asf_word(&R->k, 0) && R->k.t[0] != '#') return 1;
+  }
+  R->k.p = R->k.end = R->k.t = R->end;
+  R->k.n = 0;
+  R->k.line = R->k.tline = R->line;
+  return 0;
+}
+
+static tplvm_result tplvm__asf_fail(tplvm_parse_error *e, int line, const char *what) {
+  e->line = line;
+#ifdef TPLVM_NO_STRINGS
+  (void)what;
+  e->what = "";
+#else
+  e->what = what;
+#endif
+  return TPLVM_ERR_PARSE;
+}
+
+/* token equals w ignoring ASCII case */
+static int tplvm__asf_is_ci(const tplvm__tok *k, const char *w) {
+  size_t i, n = strlen(w);
+  if (k->n != n) return 0;
+  for (i = 0; i < n; ++i) {
+    char a = k->t[i], b = w[i];
+    if (a >= 'A' && a <= 'Z') a = (char)(a - 'A' + 'a');
+    if (b >= 'A' && b <= 'Z') b = (char)(b - 'A' + 'a');
+    if (a != b) return 0;
+  }
+  return 1;
+}
+
+static uint32_t tplvm__asf_hash(const char *s, size_t n) { /* FNV-1a */
+  uint32_t h = 2166136261u;
+  size_t i;
+  for (i = 0; i < n; ++i) h = (h ^ (unsigned char)s[i]) * 16777619u;
+  return h;
+}
+
+/* Index of the name s[0..n) in the index slot (entry i + 1 for name i, at names + i stride;
+   0 empty), or -1 with *where the free slot it would take. */
+static int tplvm__asf_find(const int *slot, const char *names, size_t stride, const char *s,
+                           size_t n, int *where) {
+  uint32_t h = tplvm__asf_hash(s, n) & (TPLVM__ASF_SLOTS - 1);
+  for (; slot[h]; h = (h + 1) & (TPLVM__ASF_SLOTS - 1)) {
+    const char *nm = names + (size_t)(slot[h] - 1) * stride;
+    if (n < TPLVM_JOINT_NAME && memcmp(nm, s, n) == 0 && nm[n] == 0) return slot[h] - 1;
+  }
+  if (where) *where = (int)h;
+  return -1;
+}
+
+/* "tx" .. "rz" in any case as a tplvm_channel, else -1 */
+static int tplvm__asf_channel(const tplvm__tok *k) {
+  char a, b;
+  if (k->n != 2) return -1;
+  a = (char)(k->t[0] | 32);
+  b = (char)(k->t[1] | 32);
+  if ((a != 't' && a != 'r') || b < 'x' || b > 'z') return -1;
+  return (a == 't' ? (int)TPLVM_CH_XPOS : (int)TPLVM_CH_XROT) + (b - 'x');
+}
+
+/* An order such as "XYZ" (any case): ord[0] the axis applied first (0 x, 1 y, 2 z). */
+static int tplvm__asf_order(const tplvm__tok *k, int *ord) {
+  int i, seen = 0;
+  if (k->n != 3) return 0;
+  for (i = 0; i < 3; ++i) {
+    int a = (k->t[i] | 32) - 'x';
+    if (a < 0 || a > 2 || (seen & (1 << a))) return 0;
+    seen |= 1 << a;
+    ord[i] = a;
+  }
+  return 1;
+}
+
+/* sin and cos of an angle in degrees (rad: radians), exact at multiples of 90 degrees */
+static void tplvm__asf_sincos(double a, int rad, double *s, double *c) {
+  if (!rad) {
+    double rem = fmod(a, 360.0), r = rem < 0.0 ? rem + 360.0 : rem;
+    if (r == 0.0 || r == 90.0 || r == 180.0 || r == 270.0) {
+      int q = (int)(r / 90.0);
+      *s = q == 1 ? 1.0 : q == 3 ? -1.0 : 0.0;
+      *c = q == 0 ? 1.0 : q == 2 ? -1.0 : 0.0;
+      return;
+    }
+    a = rem / TPLVM__ASF_RAD2DEG;
+  }
+  *s = sin(a);
+  *c = cos(a);
+}
+
+/* C = R_ord[2] R_ord[1] R_ord[0] (row-major, column vectors), ang[] about x, y, z. */
+static void tplvm__asf_axis(const double *ang, const int *ord, int rad, double *m) {
+  int i, r, c, q;
+  memset(m, 0, 9 * sizeof(double));
+  m[0] = m[4] = m[8] = 1.0;
+  for (i = 0; i < 3; ++i) {
+    int a = ord[i], b = (a + 1) % 3, e = (a + 2) % 3;
+    double s, co, R[9], t[9];
+    tplvm__asf_sincos(ang[a], rad, &s, &co);
+    memset(R, 0, sizeof R);
+    R[a * 3 + a] = 1.0;
+    R[b * 3 + b] = co;
+    R[b * 3 + e] = -s;
+    R[e * 3 + b] = s;
+    R[e * 3 + e] = co;
+    for (r = 0; r < 3; ++r)
+      for (c = 0; c < 3; ++c) {
+        double v = 0.0;
+        for (q = 0; q < 3; ++q) v += R[r * 3 + q] * m[q * 3 + c];
+        t[r * 3 + c] = v;
+      }
+    memcpy(m, t, sizeof t);
+  }
+}
+
+/* ---- ASF ---------------------------------------------------------------------------------- */
+
+enum {
+  TPLVM__ASF_ID = 1, TPLVM__ASF_NAME = 2, TPLVM__ASF_DIR = 4, TPLVM__ASF_LEN = 8,
+  TPLVM__ASF_AXIS = 16, TPLVM__ASF_DOF = 32, TPLVM__ASF_LIM = 64, TPLVM__ASF_MASS = 128,
+  TPLVM__ASF_COF = 256, TPLVM__ASF_ORDER = 512, TPLVM__ASF_POS = 1024, TPLVM__ASF_ORIENT = 2048
+};
+
+typedef struct tplvm__asf_bone {
+  tplvm_joint j;      /* name, channels, limits (angles in the file's unit) */
+  double dir[3], len; /* joint to tip: dir * len */
+  double ang[3];      /* axis angles about x, y, z (the root: orientation), file unit */
+  int ord[3];         /* their order, ord[0] applied first */
+  int parent, child, last, next, out; /* the tree (-1: none); out: index in the result */
+  int n_limits, line, lim_line;       /* line: of the name, for errors about the bone */
+  unsigned seen;      /* keywords met */
+} tplvm__asf_bone;
+
+typedef struct tplvm__asfp {
+  const tplvm_context *ctx;
+  tplvm__asf_rd R;
+  tplvm__asf_bone *b; /* b[0] the root, then the bones in :bonedata order */
+  int nb, cap;
+  int *slot;          /* name index over b[].j.name */
+  int rad;            /* :units angle rad */
+  double unit, pos[3];
+  tplvm_parse_error err;
+} tplvm__asfp;
+
+#define TPLVM__ASF_FAIL(P, what) tplvm__asf_fail(&(P)->err, (P)->R.k.tline, (what))
+
+static int tplvm__asf_find_bone(const tplvm__asfp *P, const tplvm__tok *k, int *where) {
+  const char *names = (const char *)P->b + offsetof(tplvm__asf_bone, j) + offsetof(tplvm_joint, name);
+  return tplvm__asf_find(P->slot, names, sizeof(tplvm__asf_bone), k->t, k->n, where);
+}
+
+/* n numbers, then the end of the line */
+static tplvm_result tplvm__asf_nums(tplvm__asfp *P, double *v, int n, const char *what) {
+  int i;
+  for (i = 0; i < n; ++i)
+    if (!tplvm__asf_word(&P->R.k, 0) || !tplvm__tok_number(&P->R.k, &v[i]))
+      return TPLVM__ASF_FAIL(P, what);
+  if (tplvm__asf_word(&P->R.k, 0)) return TPLVM__ASF_FAIL(P, "unexpected text after the values");
+  return TPLVM_OK;
+}
+
+/* an axis order, then the end of the line */
+static tplvm_result tplvm__asf_ord(tplvm__asfp *P, int *ord, const char *what) {
+  if (!tplvm__asf_word(&P->R.k, 0) || !tplvm__asf_order(&P->R.k, ord))
+    return TPLVM__ASF_FAIL(P, what);
+  if (tplvm__asf_word(&P->R.k, 0)) return TPLVM__ASF_FAIL(P, "unexpected text after the values");
+  return TPLVM_OK;
+}
+
+/* the rest of the line: distinct channels (root order or bone dof) */
+static tplvm_result tplvm__asf_channels(tplvm__asfp *P, tplvm_joint *j) {
+  tplvm__tok *k = &P->R.k;
+  unsigned used = 0;
+  j->n_channels = 0;
+  while (tplvm__asf_word(k, 0)) {
+    int c = tplvm__asf_channel(k);
+    if (c < 0)
+      return TPLVM__ASF_FAIL(P, tplvm__asf_is_ci(k, "l")
+                                    ? "dof l (bone stretch) is not supported"
+                                    : "unknown channel (tx ty tz rx ry rz)");
+    if (used & (1u << c)) return TPLVM__ASF_FAIL(P, "a channel is listed twice");
+    used |= 1u << c;
+    j->channel[j->n_channels++] = (tplvm_channel)c;
+  }
+  if (!j->n_channels) return TPLVM__ASF_FAIL(P, "no channel listed");
+  return TPLVM_OK;
+}
+
+static int tplvm__asf_limit_value(const tplvm__tok *k, double *v) {
+  if (tplvm__asf_is_ci(k, "inf") || tplvm__asf_is_ci(k, "+inf")) {
+    *v = HUGE_VAL;
+    return 1;
+  }
+  if (tplvm__asf_is_ci(k, "-inf")) {
+    *v = -HUGE_VAL;
+    return 1;
+  }
+  return tplvm__tok_number(k, v);
+}
+
+/* limits (min max) ...: pairs on this line and on the following lines that start with '(' */
+static tplvm_result tplvm__asf_limits(tplvm__asfp *P, tplvm__asf_bone *bn) {
+  tplvm__tok *k = &P->R.k;
+  int n = 0, i;
+  bn->lim_line = k->tline;
+  for (;;) {
+    if (!tplvm__asf_word(k, 1)) {
+      tplvm__asf_rd save = P->R;
+      if (!tplvm__asf_line(&P->R) || P->R.k.t[0] != '(') {
+        P->R = save;
+        break;
+      }
+      k->p = k->t; /* read the line again with '(' split off */
+      continue;
+    }
+    if (!tplvm__tok_is(k, "(")) return TPLVM__ASF_FAIL(P, "limits: '(' expected");
+    if (n == 6) return TPLVM__ASF_FAIL(P, "limits: more pairs than channels");
+    for (i = 0; i < 2; ++i)
+      if (!tplvm__asf_word(k, 1) || !tplvm__asf_limit_value(k, &bn->j.limits[n][i]))
+        return TPLVM__ASF_FAIL(P, "limits: a number (or inf) expected");
+    if (!tplvm__asf_word(k, 1) || !tplvm__tok_is(k, ")"))
+      return TPLVM__ASF_FAIL(P, "limits: ')' expected");
+    n++;
+  }
+  if (!n) return TPLVM__ASF_FAIL(P, "limits: (min max) pairs expected");
+  bn->n_limits = n;
+  return TPLVM_OK;
+}
+
+static tplvm_result tplvm__asf_units(tplvm__asfp *P) {
+  tplvm__tok *k = &P->R.k;
+  double v;
+  if (tplvm__tok_is(k, "length")) {
+    tplvm_result r = tplvm__asf_nums(P, &v, 1, "length needs a number");
+    if (r < 0) return r;
+    if (!(v > 0.0)) return TPLVM__ASF_FAIL(P, "the length unit must be positive");
+    P->unit = v;
+  } else if (tplvm__tok_is(k, "angle")) {
+    if (!tplvm__asf_word(k, 0)) return TPLVM__ASF_FAIL(P, "angle needs deg or rad");
+    if (tplvm__asf_is_ci(k, "deg")) P->rad = 0;
+    else if (tplvm__asf_is_ci(k, "rad")) P->rad = 1;
+    else return TPLVM__ASF_FAIL(P, "angle needs deg or rad");
+    if (tplvm__asf_word(k, 0)) return TPLVM__ASF_FAIL(P, "unexpected text after the values");
+  } else if (tplvm__tok_is(k, "mass")) {
+    return tplvm__asf_nums(P, &v, 1, "mass needs a number");
+  } /* other units are not used */
+  return TPLVM_OK;
+}
+
+static tplvm_result tplvm__asf_root(tplvm__asfp *P) {
+  tplvm__tok *k = &P->R.k;
+  tplvm__asf_bone *rt = &P->b[0];
+  unsigned bit;
+  if (tplvm__tok_is(k, "order")) bit = TPLVM__ASF_ORDER;
+  else if (tplvm__tok_is(k, "axis")) bit = TPLVM__ASF_AXIS;
+  else if (tplvm__tok_is(k, "position")) bit = TPLVM__ASF_POS;
+  else if (tplvm__tok_is(k, "orientation")) bit = TPLVM__ASF_ORIENT;
+  else return TPLVM__ASF_FAIL(P, "unknown keyword in :root (order, axis, position, orientation)");
+  if (rt->seen & bit) return TPLVM__ASF_FAIL(P, "a keyword is given twice in :root");
+  rt->seen |= bit;
+  switch (bit) {
+    case TPLVM__ASF_ORDER: return tplvm__asf_channels(P, &rt->j);
+    case TPLVM__ASF_AXIS: return tplvm__asf_ord(P, rt->ord, "root axis needs an order such as XYZ");
+    case TPLVM__ASF_POS: return tplvm__asf_nums(P, P->pos, 3, "position needs three numbers");
+    default: return tplvm__asf_nums(P, rt->ang, 3, "orientation needs three numbers");
+  }
+}
+
+/* one line of :bonedata; *cur the bone being read (0: between bones) */
+static tplvm_result tplvm__asf_bone_line(tplvm__asfp *P, int *cur) {
+  static const char *const kw[9] = {"id", "name", "direction", "length", "axis", "dof",
+                                    "limits", "bodymass", "cofmass"};
+  tplvm__tok *k = &P->R.k;
+  tplvm__asf_bone *bn;
+  unsigned bit = 0;
+  int i, where = 0;
+  tplvm_result r;
+  if (!*cur) {
+    if (!tplvm__tok_is(k, "begin")) return TPLVM__ASF_FAIL(P, "'begin' expected in :bonedata");
+    if (tplvm__asf_word(k, 0)) return TPLVM__ASF_FAIL(P, "unexpected text after 'begin'");
+    if (P->nb >= TPLVM_MAX_JOINTS) return TPLVM__ASF_FAIL(P, "too many bones");
+    if (P->nb == P->cap) { /* grow by doubling, up to TPLVM_MAX_JOINTS */
+      int nc = 2 * P->cap < TPLVM_MAX_JOINTS ? 2 * P->cap : TPLVM_MAX_JOINTS;
+      tplvm__asf_bone *nbs = (tplvm__asf_bone *)tplvm__alloc(P->ctx, (size_t)nc * sizeof *nbs);
+      if (!nbs) return TPLVM_ERR_OUT_OF_MEMORY;
+      memcpy(nbs, P->b, (size_t)P->nb * sizeof *nbs);
+      tplvm__free(P->ctx, P->b);
+      P->b = nbs;
+      P->cap = nc;
+    }
+    bn = &P->b[P->nb];
+    memset(bn, 0, sizeof *bn);
+    tplvm__joint_init(&bn->j, -1);
+    bn->parent = bn->child = bn->last = bn->next = bn->out = -1;
+    bn->ord[0] = 0;
+    bn->ord[1] = 1;
+    bn->ord[2] = 2;
+    bn->line = k->tline;
+    *cur = P->nb++;
+    return TPLVM_OK;
+  }
+  bn = &P->b[*cur];
+  if (tplvm__tok_is(k, "end")) {
+    if (tplvm__asf_word(k, 0)) return TPLVM__ASF_FAIL(P, "unexpected text after 'end'");
+    if (!(bn->seen & TPLVM__ASF_NAME)) return TPLVM__ASF_FAIL(P, "a bone needs a name");
+    if (!(bn->seen & TPLVM__ASF_DIR)) return TPLVM__ASF_FAIL(P, "a bone needs a direction");
+    if (!(bn->seen & TPLVM__ASF_LEN)) return TPLVM__ASF_FAIL(P, "a bone needs a length");
+    if (bn->n_limits && bn->n_limits != bn->j.n_channels)
+      return tplvm__asf_fail(&P->err, bn->lim_line, "limits must give one (min max) pair per dof");
+    *cur = 0;
+    return TPLVM_OK;
+  }
+  if (tplvm__tok_is(k, "begin")) return TPLVM__ASF_FAIL(P, "'end' missing before 'begin'");
+  for (i = 0; i < 9; ++i)
+    if (tplvm__tok_is(k, kw[i])) bit = 1u << i;
+  if (!bit)
+    return TPLVM__ASF_FAIL(P, "unknown keyword in a bone (id, name, direction, length, axis, dof, limits)");
+  if (bn->seen & bit) return TPLVM__ASF_FAIL(P, "a keyword is given twice in one bone");
+  bn->seen |= bit;
+  switch (bit) {
+    case TPLVM__ASF_ID: {
+      double id;
+      return tplvm__asf_nums(P, &id, 1, "id needs a number");
+    }
+    case TPLVM__ASF_NAME:
+      if (!tplvm__asf_word(k, 0)) return TPLVM__ASF_FAIL(P, "name needs a name");
+      if (k->n >= TPLVM_JOINT_NAME) return TPLVM__ASF_FAIL(P, "a bone name is longer than 63 characters");
+      if (tplvm__asf_find_bone(P, k, &where) >= 0)
+        return TPLVM__ASF_FAIL(P, tplvm__tok_is(k, "root") ? "a bone may not be called root"
+                                                             : "two bones have one name");
+      memcpy(bn->j.name, k->t, k->n);
+      P->slot[where] = *cur + 1;
+      bn->line = k->tline;
+      if (tplvm__asf_word(k, 0)) return TPLVM__ASF_FAIL(P, "unexpected text after the name");
+      return TPLVM_OK;
+    case TPLVM__ASF_DIR: return tplvm__asf_nums(P, bn->dir, 3, "direction needs three numbers");
+    case TPLVM__ASF_LEN:
+      if ((r = tplvm__asf_nums(P, &bn->len, 1, "length needs a number")) < 0) return r;
+      if (bn->len < 0.0) return TPLVM__ASF_FAIL(P, "a bone length must not be negative");
+      return TPLVM_OK;
+    case TPLVM__ASF_AXIS:
+      for (i = 0; i < 3; ++i)
+        if (!tplvm__asf_word(k, 0) || !tplvm__tok_number(k, &bn->ang[i]))
+          return TPLVM__ASF_FAIL(P, "axis needs three angles and an order such as XYZ");
+      return tplvm__asf_ord(P, bn->ord, "axis needs three angles and an order such as XYZ");
+    case TPLVM__ASF_DOF: return tplvm__asf_channels(P, &bn->j);
+    case TPLVM__ASF_LIM: return tplvm__asf_limits(P, bn);
+    default: return TPLVM_OK; /* bodymass, cofmass: not used */
+  }
+}
+
+/* one line of :hierarchy; *h 1: 'begin' expected, 2: inside, 3: after 'end' */
+static tplvm_result tplvm__asf_hier_line(tplvm__asfp *P, int *h) {
+  tplvm__tok *k = &P->R.k;
+  int parent, child, a, n = 0;
+  if (*h == 3) return TPLVM__ASF_FAIL(P, "text after the hierarchy's 'end'");
+  if (*h == 1 || tplvm__tok_is(k, "end")) {
+    if (*h == 1 && !tplvm__tok_is(k, "begin")) return TPLVM__ASF_FAIL(P, "'begin' expected after :hierarchy");
+    if (tplvm__asf_word(k, 0)) return TPLVM__ASF_FAIL(P, "unexpected text after 'begin' or 'end'");
+    ++*h;
+    return TPLVM_OK;
+  }
+  if ((parent = tplvm__asf_find_bone(P, k, NULL)) < 0)
+    return TPLVM__ASF_FAIL(P, "the hierarchy names a bone that :bonedata lacks");
+  while (tplvm__asf_word(k, 0)) {
+    tplvm__asf_bone *c;
+    if ((child = tplvm__asf_find_bone(P, k, NULL)) < 0)
+      return TPLVM__ASF_FAIL(P, "the hierarchy names a bone that :bonedata lacks");
+    if (child == 0) return TPLVM__ASF_FAIL(P, "the root cannot be a child");
+    c = &P->b[child];
+    if (c->parent >= 0) return TPLVM__ASF_FAIL(P, "a bone has two parents");
+    for (a = parent; a >= 0; a = P->b[a].parent) /* no cycle so far: this ends */
+      if (a == child) return TPLVM__ASF_FAIL(P, "the hierarchy has a cycle");
+    c->parent = parent;
+    if (P->b[parent].last < 0) P->b[parent].child = child;
+    else P->b[P->b[parent].last].next = child;
+    P->b[parent].last = child;
+    n++;
+  }
+  if (!n) return TPLVM__ASF_FAIL(P, "a hierarchy line names a parent, then its children");
+  return TPLVM_OK;
+}
+
+enum { TPLVM__ASF_S_NONE, TPLVM__ASF_S_SKIP, TPLVM__ASF_S_UNITS, TPLVM__ASF_S_ROOT,
+       TPLVM__ASF_S_BONES, TPLVM__ASF_S_HIER };
+
+static tplvm_result tplvm__asf_run(tplvm__asfp *P) {
+  tplvm__tok *k = &P->R.k;
+  int sec = TPLVM__ASF_S_NONE, have_root = 0, have_bones = 0, hier = 0, cur = 0, i;
+  tplvm_result r = TPLVM_OK;
+  while (r == TPLVM_OK && tplvm__asf_line(&P->R)) {
+    if (k->t[0] == ':') {
+      if (cur) return TPLVM__ASF_FAIL(P, "a bone lacks its 'end'");
+      if (hier == 1) return TPLVM__ASF_FAIL(P, "'begin' expected after :hierarchy");
+      if (hier == 2) return TPLVM__ASF_FAIL(P, ":hierarchy lacks its 'end'");
+      if (tplvm__tok_is(k, ":units")) {
+        sec = TPLVM__ASF_S_UNITS;
+      } else if (tplvm__tok_is(k, ":root")) {
+        if (have_root) return TPLVM__ASF_FAIL(P, "a second :root");
+        have_root = 1;
+        sec = TPLVM__ASF_S_ROOT;
+      } else if (tplvm__tok_is(k, ":bonedata")) {
+        if (have_bones) return TPLVM__ASF_FAIL(P, "a second :bonedata");
+        have_bones = 1;
+        sec = TPLVM__ASF_S_BONES;
+      } else if (tplvm__tok_is(k, ":hierarchy")) {
+        if (hier) return TPLVM__ASF_FAIL(P, "a second :hierarchy");
+        if (!have_bones) return TPLVM__ASF_FAIL(P, ":hierarchy before :bonedata");
+        hier = 1;
+        sec = TPLVM__ASF_S_HIER;
+      } else { /* :version, :name, :documentation, :skin, ...: their lines are not used */
+        sec = TPLVM__ASF_S_SKIP;
+      }
+      continue;
+    }
+    switch (sec) {
+      case TPLVM__ASF_S_NONE:
+        return TPLVM__ASF_FAIL(P, "a section keyword (:version, :units, :root, ...) expected");
+      case TPLVM__ASF_S_SKIP: break;
+      case TPLVM__ASF_S_UNITS: r = tplvm__asf_units(P); break;
+      case TPLVM__ASF_S_ROOT: r = tplvm__asf_root(P); break;
+      case TPLVM__ASF_S_BONES: r = tplvm__asf_bone_line(P, &cur); break;
+      default: r = tplvm__asf_hier_line(P, &hier); break;
+    }
+  }
+  if (r < 0) return r;
+  if (cur) return TPLVM__ASF_FAIL(P, "a bone lacks its 'end'");
+  if (hier == 1) return TPLVM__ASF_FAIL(P, "'begin' expected after :hierarchy");
+  if (hier == 2) return TPLVM__ASF_FAIL(P, ":hierarchy lacks its 'end'");
+  if (!have_root) return TPLVM__ASF_FAIL(P, "no :root section");
+  if (!have_bones) return TPLVM__ASF_FAIL(P, "no :bonedata section");
+  if (P->nb > 1 && !hier) return TPLVM__ASF_FAIL(P, "no :hierarchy section");
+  for (i = 1; i < P->nb; ++i)
+    if (P->b[i].parent < 0)
+      return tplvm__asf_fail(&P->err, P->b[i].line, "a bone is not in the hierarchy");
+  return TPLVM_OK;
+}
+
+/* The result: joints depth first (children as the hierarchy lists them), no frames. */
+static tplvm_result tplvm__asf_build(tplvm__asfp *P, tplvm_motion **out) {
+  tplvm_motion *m = (tplvm_motion *)tplvm__alloc(P->ctx, sizeof *m);
+  int i = 0, n = 0, nch = 0, c;
+  if (!m) return TPLVM_ERR_OUT_OF_MEMORY;
+  memset(m, 0, sizeof *m);
+  if (P->ctx) m->ctx = *P->ctx;
+  m->joints = (tplvm_joint *)tplvm__alloc(P->ctx, (size_t)P->nb * sizeof(tplvm_joint));
+  m->motion = (double *)tplvm__alloc(P->ctx, sizeof(double));
+  if (!m->joints || !m->motion) {
+    tplvm_motion_destroy(m);
+    return TPLVM_ERR_OUT_OF_MEMORY;
+  }
+  m->motion[0] = 0.0;
+  m->frame_time = 1.0 / 120.0;
+  m->length_unit = P->unit;
+  for (;;) { /* pre-order walk over child and next links */
+    tplvm__asf_bone *bn = &P->b[i];
+    tplvm_joint *jt = &m->joints[n];
+    bn->out = n++;
+    *jt = bn->j;
+    jt->parent = bn->parent < 0 ? -1 : P->b[bn->parent].out;
+    for (c = 0; c < 3; ++c) {
+      if (i == 0) jt->offset[c] = P->pos[c];
+      else if (bn->parent == 0) jt->offset[c] = 0.0;
+      else jt->offset[c] = P->b[bn->parent].dir[c] * P->b[bn->parent].len;
+    }
+    tplvm__asf_axis(bn->ang, bn->ord, P->rad, jt->axis);
+    jt->rot_reversed = 1;
+    jt->first_channel = nch;
+    nch += jt->n_channels;
+    if (P->rad)
+      for (c = 0; c < jt->n_channels; ++c)
+        if (jt->channel[c] >= TPLVM_CH_XROT) {
+          jt->limits[c][0] *= TPLVM__ASF_RAD2DEG;
+          jt->limits[c][1] *= TPLVM__ASF_RAD2DEG;
+        }
+    if (i != 0 && bn->child < 0) {
+      jt->has_end = 1;
+      for (c = 0; c < 3; ++c) jt->end_offset[c] = bn->dir[c] * bn->len;
+    }
+    if (bn->child >= 0) {
+      i = bn->child;
+    } else {
+      while (i != 0 && P->b[i].next < 0) i = P->b[i].parent;
+      if (i == 0) break;
+      i = P->b[i].next;
+    }
+  }
+  m->n_joints = n;
+  m->n_channels = nch;
+  *out = m;
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_asf_parse(const tplvm_context *ctx, const char *text, size_t len,
+                                       tplvm_motion **out, tplvm_parse_error *err) {
+  tplvm__asfp P;
+  tplvm_motion *m = NULL;
+  tplvm_result r;
+  if (!text || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  memset(&P, 0, sizeof P);
+  P.ctx = ctx;
+  P.R.p = text;
+  P.R.end = text + len;
+  P.R.line = 1;
+  P.unit = 1.0;
+  P.err.what = "";
+  P.cap = 16;
+  P.slot = (int *)tplvm__alloc(ctx, TPLVM__ASF_SLOTS * sizeof(int));
+  P.b = (tplvm__asf_bone *)tplvm__alloc(ctx, (size_t)P.cap * sizeof(tplvm__asf_bone));
+  if (!P.slot || !P.b) {
+    r = TPLVM_ERR_OUT_OF_MEMORY;
+  } else {
+    tplvm__asf_bone *rt = &P.b[0];
+    int where = 0;
+    memset(P.slot, 0, TPLVM__ASF_SLOTS * sizeof(int));
+    memset(rt, 0, sizeof *rt);
+    tplvm__joint_init(&rt->j, -1);
+    memcpy(rt->j.name, "root", 5);
+    rt->parent = rt->child = rt->last = rt->next = rt->out = -1;
+    rt->ord[0] = 0;
+    rt->ord[1] = 1;
+    rt->ord[2] = 2;
+    P.nb = 1;
+    tplvm__asf_find(P.slot, rt->j.name, sizeof(tplvm__asf_bone), "root", 4, &where);
+    P.slot[where] = 1;
+    r = tplvm__asf_run(&P);
+    if (r == TPLVM_OK) r = tplvm__asf_build(&P, &m);
+  }
+  tplvm__free(ctx, P.slot);
+  tplvm__free(ctx, P.b);
+  if (r < 0) {
+    if (err) *err = P.err;
+    return TPLVM__FAIL(ctx, r, "asf: parse");
+  }
+  if (err) {
+    err->line = 0;
+    err->what = "";
+  }
+  *out = m;
+  return TPLVM_OK;
+}
+
+/* ---- AMC ---------------------------------------------------------------------------------- */
+
+typedef struct tplvm__amcp {
+  const tplvm_motion *s;
+  tplvm__asf_rd R;
+  int *slot, *stamp;  /* name index over s->joints; per joint the last frame naming it */
+  double *v;          /* fcap frames x n_channels */
+  size_t fcap, maxf;  /* maxf: more frames than the input can hold values for */
+  int nf, rad, need, got, fline; /* joints with channels, named so far in the current frame */
+  tplvm_parse_error err;
+} tplvm__amcp;
+
+#define TPLVM__AMC_FAIL(P, what) tplvm__asf_fail(&(P)->err, (P)->R.k.tline, (what))
+
+/* a line that is one unsigned integer alone: a frame number (*num -1 past nine digits) */
+static int tplvm__amc_frame_line(const tplvm__tok *k, long *num) {
+  tplvm__tok t = *k;
+  size_t i;
+  long v = 0;
+  for (i = 0; i < k->n; ++i) {
+    if (k->t[i] < '0' || k->t[i] > '9') return 0;
+    if (i < 9) v = v * 10 + (k->t[i] - '0');
+  }
+  if (tplvm__asf_word(&t, 0)) return 0;
+  *num = k->n > 9 ? -1 : v; /* -1: never the next frame's number */
+  return 1;
+}
+
+static tplvm_result tplvm__amc_frame(tplvm__amcp *P, long num) {
+  size_t nch = (size_t)P->s->n_channels;
+  if (P->nf && P->got < P->need)
+    return tplvm__asf_fail(&P->err, P->fline, "a frame lacks a bone that has dof");
+  if (num != (long)P->nf + 1) return TPLVM__AMC_FAIL(P, "frames must be numbered 1, 2, 3, ... in order");
+  if (nch && (size_t)P->nf >= P->fcap) { /* grow by doubling, bounded by the input */
+    size_t nc = P->fcap ? 2 * P->fcap : 16;
+    double *nv;
+    if (nc > P->maxf) nc = P->maxf;
+    if (nc < (size_t)P->nf + 1) nc = (size_t)P->nf + 1;
+    if (nc > (size_t)-1 / sizeof(double) / nch) return TPLVM_ERR_OUT_OF_MEMORY;
+    nv = (double *)tplvm__alloc(&P->s->ctx, nc * nch * sizeof(double));
+    if (!nv) return TPLVM_ERR_OUT_OF_MEMORY;
+    if (P->v) memcpy(nv, P->v, (size_t)P->nf * nch * sizeof(double));
+    tplvm__free(&P->s->ctx, P->v);
+    P->v = nv;
+    P->fcap = nc;
+  }
+  P->nf++;
+  P->got = 0;
+  P->fline = P->R.k.tline;
+  return TPLVM_OK;
+}
+
+static tplvm_result tplvm__amc_bone(tplvm__amcp *P) {
+  tplvm__tok *k = &P->R.k;
+  const tplvm_joint *jt;
+  double *row, x;
+  int j, c;
+  if (!P->nf) return TPLVM__AMC_FAIL(P, "bone values before the first frame number");
+  j = tplvm__asf_find(P->slot, (const char *)P->s->joints + offsetof(tplvm_joint, name),
+                      sizeof(tplvm_joint), k->t, k->n, NULL);
+  if (j < 0) return TPLVM__AMC_FAIL(P, "a bone the skeleton does not have");
+  if (P->stamp[j] == P->nf) return TPLVM__AMC_FAIL(P, "a bone is named twice in one frame");
+  P->stamp[j] = P->nf;
+  jt = &P->s->joints[j];
+  row = P->v ? P->v + (size_t)(P->nf - 1) * (size_t)P->s->n_channels + jt->first_channel : NULL;
+  for (c = 0; tplvm__asf_word(k, 0); ++c) {
+    if (c == jt->n_channels) return TPLVM__AMC_FAIL(P, "more values than the bone's dof");
+    if (!tplvm__tok_number(k, &x)) return TPLVM__AMC_FAIL(P, "a number expected");
+    if (P->rad && jt->channel[c] >= TPLVM_CH_XROT) {
+      x *= TPLVM__ASF_RAD2DEG;
+      if (!(fabs(x) <= DBL_MAX)) return TPLVM__AMC_FAIL(P, "an angle is too large");
+    }
+    row[c] = x;
+  }
+  if (c < jt->n_channels) return TPLVM__AMC_FAIL(P, "fewer values than the bone's dof");
+  if (jt->n_channels) P->got++;
+  return TPLVM_OK;
+}
+
+static tplvm_result tplvm__amc_run(tplvm__amcp *P) {
+  tplvm__tok *k = &P->R.k;
+  tplvm_result r = TPLVM_OK;
+  long num;
+  while (r == TPLVM_OK && tplvm__asf_line(&P->R)) {
+    if (k->t[0] == ':') {
+      if (P->nf) return TPLVM__AMC_FAIL(P, "a ':' keyword after the first frame");
+      if (tplvm__asf_is_ci(k, ":RADIANS")) P->rad = 1;
+      else if (tplvm__asf_is_ci(k, ":DEGREES")) P->rad = 0;
+      /* others (:FULLY-SPECIFIED, ...) are not used */
+    } else if (tplvm__amc_frame_line(k, &num)) {
+      r = tplvm__amc_frame(P, num);
+    } else {
+      r = tplvm__amc_bone(P);
+    }
+  }
+  if (r == TPLVM_OK && P->nf && P->got < P->need)
+    r = tplvm__asf_fail(&P->err, P->fline, "a frame lacks a bone that has dof");
+  return r;
+}
+
+TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *s, const char *text, size_t len,
+                                       tplvm_motion **out, tplvm_parse_error *err) {
+  tplvm__amcp P;
+  tplvm_motion *m = NULL;
+  tplvm_result r = TPLVM_OK;
+  const tplvm_context *ctx;
+  int j, c;
+  if (!s || !text || !out || !s->joints) return TPLVM_ERR_NULL_ARGUMENT;
+  ctx = &s->ctx;
+  if (s->n_joints < 1 || s->n_joints > TPLVM_MAX_JOINTS || s->n_channels < 0 ||
+      s->n_channels > 6 * TPLVM_MAX_JOINTS)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "amc: skeleton sizes");
+  for (j = 0; j < s->n_joints; ++j) { /* the channel layout must be sound to write into */
+    const tplvm_joint *jt = &s->joints[j];
+    if (jt->n_channels < 0 || jt->n_channels > 6 || jt->first_channel < 0 ||
+        jt->first_channel > s->n_channels - jt->n_channels ||
+        !memchr(jt->name, 0, TPLVM_JOINT_NAME))
+      return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "amc: skeleton channel layout");
+    for (c = 0; c < jt->n_channels; ++c)
+      if ((int)jt->channel[c] < 0 || (int)jt->channel[c] >= TPLVM_CH_COUNT)
+        return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "amc: skeleton channel layout");
+  }
+  memset(&P, 0, sizeof P);
+  P.s = s;
+  P.R.p = text;
+  P.R.end = text + len;
+  P.R.line = 1;
+  P.err.what = "";
+  P.maxf = s->n_channels ? (len / 2 + 1) / (size_t)s->n_channels + 1 : 0;
+  P.slot = (int *)tplvm__alloc(ctx, (TPLVM__ASF_SLOTS + (size_t)s->n_joints) * sizeof(int));
+  if (!P.slot) {
+    r = TPLVM_ERR_OUT_OF_MEMORY;
+  } else {
+    memset(P.slot, 0, (TPLVM__ASF_SLOTS + (size_t)s->n_joints) * sizeof(int));
+    P.stamp = P.slot + TPLVM__ASF_SLOTS;
+    for (j = 0; j < s->n_joints; ++j) { /* a repeated name refers to its first joint */
+      const char *nm = s->joints[j].name;
+      int where;
+      if (tplvm__asf_find(P.slot, (const char *)s->joints + offsetof(tplvm_joint, name),
+                          sizeof(tplvm_joint), nm, strlen(nm), &where) < 0)
+        P.slot[where] = j + 1;
+      if (s->joints[j].n_channels) P.need++;
+    }
+    r = tplvm__amc_run(&P);
+  }
+  if (r == TPLVM_OK) {
+    m = (tplvm_motion *)tplvm__alloc(ctx, sizeof *m);
+    if (!m) {
+      r = TPLVM_ERR_OUT_OF_MEMORY;
+    } else {
+      memset(m, 0, sizeof *m);
+      m->ctx = s->ctx;
+      m->joints = (tplvm_joint *)tplvm__alloc(ctx, (size_t)s->n_joints * sizeof(tplvm_joint));
+      if (P.v) {
+        m->motion = P.v;
+        P.v = NULL;
+      } else if ((m->motion = (double *)tplvm__alloc(ctx, sizeof(double))) != NULL) {
+        m->motion[0] = 0.0; /* no values: one zero, never NULL */
+      }
+      if (!m->joints || !m->motion) {
+        tplvm_motion_destroy(m);
+        m = NULL;
+        r = TPLVM_ERR_OUT_OF_MEMORY;
+      } else {
+        memcpy(m->joints, s->joints, (size_t)s->n_joints * sizeof(tplvm_joint));
+        m->n_joints = s->n_joints;
+        m->n_channels = s->n_channels;
+        m->n_frames = P.nf;
+        m->frame_time = 1.0 / 120.0;
+        m->length_unit = s->length_unit;
+      }
+    }
+  }
+  tplvm__free(ctx, P.slot);
+  tplvm__free(ctx, P.v);
+  if (r < 0) {
+    if (err) *err = P.err;
+    return TPLVM__FAIL(ctx, r, "amc: parse");
+  }
+  if (err) {
+    err->line = 0;
+    err->what = "";
+  }
+  *out = m;
+  return TPLVM_OK;
+}
+
+#ifndef TPLVM_NO_STDIO
+/* The whole file in a buffer from ctx (the caller frees it). */
+static tplvm_result tplvm__asf_read_file(const tplvm_context *ctx, const char *path, char **buf,
+                                         size_t *len) {
+  FILE *fp = fopen(path, "rb");
+  long n;
+  if (!fp) return TPLVM_ERR_IO;
+  if (fseek(fp, 0, SEEK_END) != 0 || (n = ftell(fp)) < 0 || fseek(fp, 0, SEEK_SET) != 0) {
+    fclose(fp);
+    return TPLVM_ERR_IO;
+  }
+  *buf = (char *)tplvm__alloc(ctx, (size_t)n + 1);
+  if (!*buf) {
+    fclose(fp);
+    return TPLVM_ERR_OUT_OF_MEMORY;
+  }
+  if (fread(*buf, 1, (size_t)n, fp) != (size_t)n) {
+    fclose(fp);
+    tplvm__free(ctx, *buf);
+    *buf = NULL;
+    return TPLVM_ERR_IO;
+  }
+  fclose(fp);
+  *len = (size_t)n;
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_asf_load_file(const tplvm_context *ctx, const char *path,
+                                           tplvm_motion **out, tplvm_parse_error *err) {
+  char *buf = NULL;
+  size_t len = 0;
+  tplvm_result r;
+  if (!path || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if ((r = tplvm__asf_read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, "asf: read file");
+  r = tplvm_asf_parse(ctx, buf, len, out, err);
+  tplvm__free(ctx, buf);
+  return r;
+}
+
+TPLVM_DEF tplvm_result tplvm_amc_load_file(const tplvm_motion *skeleton, const char *path,
+                                           tplvm_motion **out, tplvm_parse_error *err) {
+  char *buf = NULL;
+  size_t len = 0;
+  tplvm_result r;
+  if (!skeleton || !path || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if ((r = tplvm__asf_read_file(&skeleton->ctx, path, &buf, &len)) < 0)
+    return TPLVM__FAIL(&skeleton->ctx, r, "amc: read file");
+  r = tplvm_amc_parse(skeleton, buf, len, out, err);
+  tplvm__free(&skeleton->ctx, buf);
+  return r;
+}
+#endif
+
+/* ============================================================================================
+   >>impl-fk   rotations, forward kinematics, Euler angles, ASF to BVH conversion
+   ============================================================================================ */
+
+#define TPLVM__DEG (3.14159265358979323846 / 180.0)
+
+/* Elementary rotation about axis a (0 x, 1 y, 2 z) by deg degrees, column-vector convention. */
+static void tplvm__rot1(int a, double deg, double *r) {
+  double c = cos(deg * TPLVM__DEG), s = sin(deg * TPLVM__DEG);
+  int b = (a + 1) % 3, e = (a + 2) % 3;
+  memset(r, 0, 9 * sizeof(double));
+  r[a * 3 + a] = 1.0;
+  r[b * 3 + b] = c;
+  r[b * 3 + e] = -s;
+  r[e * 3 + b] = s;
+  r[e * 3 + e] = c;
+}
+
+static void tplvm__m3mul(const double *a, const double *b, double *c) { /* c = a b */
+  double t[9];
+  int i, j;
+  for (i = 0; i < 3; ++i)
+    for (j = 0; j < 3; ++j)
+      t[i * 3 + j] = a[i * 3] * b[j] + a[i * 3 + 1] * b[3 + j] + a[i * 3 + 2] * b[6 + j];
+  memcpy(c, t, sizeof t);
+}
+
+static void tplvm__m3mul_bt(const double *a, const double *b, double *c) { /* c = a b^T */
+  double t[9];
+  int i, j;
+  for (i = 0; i < 3; ++i)
+    for (j = 0; j < 3; ++j)
+      t[i * 3 + j] = a[i * 3] * b[j * 3] + a[i * 3 + 1] * b[j * 3 + 1] + a[i * 3 + 2] * b[j * 3 + 2];
+  memcpy(c, t, sizeof t);
+}
+
+static void tplvm__m3vec(const double *a, const double *v, double *w) { /* w = a v */
+  double t[3];
+  int i;
+  for (i = 0; i < 3; ++i) t[i] = a[i * 3] * v[0] + a[i * 3 + 1] * v[1] + a[i * 3 + 2] * v[2];
+  memcpy(w, t, sizeof t);
+}
+
+/* The joint's rotation channels in composition order: axes ax[] and data indices at[]
+   (E = R_ax[0] R_ax[1] ..., the first outermost). Returns their count. */
+static int tplvm__joint_rots(const tplvm_joint *j, int *ax, int *at) {
+  int c, n = 0;
+  for (c = 0; c < j->n_channels; ++c)
+    if (j->channel[c] >= TPLVM_CH_XROT) {
+      ax[n] = (int)j->channel[c] - TPLVM_CH_XROT;
+      at[n++] = j->first_channel + c;
+    }
+  if (j->rot_reversed)
+    for (c = 0; c < n / 2; ++c) {
+      int t = ax[c]; ax[c] = ax[n - 1 - c]; ax[n - 1 - c] = t;
+      t = at[c]; at[c] = at[n - 1 - c]; at[n - 1 - c] = t;
+    }
+  return n;
+}
+
+/* L = C E C^T, the joint's rotation relative to its parent, and t, its position channels. */
+static void tplvm__joint_local(const tplvm_joint *j, const double *frame, double *l, double *t) {
+  int ax[6], at[6], n, c;
+  double e[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1}, r[9];
+  n = tplvm__joint_rots(j, ax, at);
+  for (c = 0; c < n; ++c) {
+    tplvm__rot1(ax[c], frame[at[c]], r);
+    tplvm__m3mul(e, r, e);
+  }
+  tplvm__m3mul(j->axis, e, l);
+  tplvm__m3mul_bt(l, j->axis, l);
+  t[0] = t[1] = t[2] = 0.0;
+  for (c = 0; c < j->n_channels; ++c)
+    if (j->channel[c] <= TPLVM_CH_ZPOS) t[j->channel[c]] += frame[j->first_channel + c];
+}
+
+/* A skeleton every function here can walk: parents before children (so no cycles), each
+   joint's channels valid and inside the row, channels laid out in joint order, finite
+   offsets and axis frames. Motions made by the parsers always pass; hand-made ones are
+   checked because FK trusts these fields. */
+static tplvm_result tplvm__skel_check(const tplvm_motion *m) {
+  int j, c, next = 0;
+  if (!m || !m->joints) return TPLVM_ERR_NULL_ARGUMENT;
+  if (m->n_joints < 1 || m->n_joints > TPLVM_MAX_JOINTS || m->n_channels < 0 ||
+      m->n_channels > 6 * TPLVM_MAX_JOINTS)
+    return TPLVM_ERR_INVALID_SIZE;
+  for (j = 0; j < m->n_joints; ++j) {
+    const tplvm_joint *jt = &m->joints[j];
+    if ((j == 0) != (jt->parent == -1) || jt->parent >= j || jt->parent < -1 ||
+        jt->n_channels < 0 || jt->n_channels > 6 || jt->first_channel != next ||
+        (jt->rot_reversed != 0 && jt->rot_reversed != 1) || !tplvm__all_finite(jt->offset, 3) ||
+        !tplvm__all_finite(jt->axis, 9) || (jt->has_end && !tplvm__all_finite(jt->end_offset, 3)))
+      return TPLVM_ERR_INVALID_SKELETON;
+    for (c = 0; c < jt->n_channels; ++c)
+      if ((int)jt->channel[c] < 0 || (int)jt->channel[c] >= TPLVM_CH_COUNT) return TPLVM_ERR_INVALID_SKELETON;
+    next += jt->n_channels;
+  }
+  return next == m->n_channels ? TPLVM_OK : TPLVM_ERR_INVALID_SKELETON;
+}
+
+TPLVM_DEF tplvm_result tplvm_fk(const tplvm_motion *m, const tplvm_real *frame, tplvm_real *pos,
+                                tplvm_real *rot) {
+  int j, c;
+  tplvm_result r = tplvm__skel_check(m);
+  if (r < 0) return r;
+  if (!frame || !pos || !rot) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!tplvm__all_finite(frame, (size_t)m->n_channels)) return TPLVM_ERR_NOT_FINITE;
+  for (j = 0; j < m->n_joints; ++j) {
+    const tplvm_joint *jt = &m->joints[j];
+    double l[9], t[3], o[3];
+    tplvm__joint_local(jt, frame, l, t);
+    for (c = 0; c < 3; ++c) o[c] = jt->offset[c] + t[c];
+    if (jt->parent < 0) {
+      memcpy(rot + 9 * j, l, sizeof l);
+      memcpy(pos + 3 * j, o, sizeof o);
+    } else {
+      const double *rp = rot + 9 * jt->parent, *pp = pos + 3 * jt->parent;
+      tplvm__m3mul(rp, l, rot + 9 * j);
+      tplvm__m3vec(rp, o, pos + 3 * j);
+      for (c = 0; c < 3; ++c) pos[3 * j + c] += pp[c];
+    }
+  }
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_fk_end(const tplvm_motion *m, const tplvm_real *pos,
+                                    const tplvm_real *rot, int j, tplvm_real *end) {
+  int c;
+  tplvm_result r = tplvm__skel_check(m);
+  if (r < 0) return r;
+  if (!pos || !rot || !end) return TPLVM_ERR_NULL_ARGUMENT;
+  if (j < 0 || j >= m->n_joints || !m->joints[j].has_end) return TPLVM_ERR_NO_SUCH_JOINT;
+  tplvm__m3vec(rot + 9 * j, m->joints[j].end_offset, end);
+  for (c = 0; c < 3; ++c) end[c] += pos[3 * j + c];
+  return TPLVM_OK;
+}
+
+/* Columns of joint i's position Jacobian from the channels of its ancestor-or-self a: a
+   position channel moves it along R_parent e_axis; a rotation channel turns it about the world
+   axis w = R_parent C A_1 .. A_m-1 e_m through joint a's position (dp = w x (p_i - p_a)). */
+static void tplvm__fk_jac_joint(const tplvm_motion *m, const tplvm_real *frame,
+                                const tplvm_real *pos, const tplvm_real *rot, int a,
+                                const double *pi, double *jx, double *jy, double *jz) {
+  static const double id[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
+  const tplvm_joint *jt = &m->joints[a];
+  const double *rp = jt->parent < 0 ? id : rot + 9 * jt->parent;
+  double mm[9], w[3], d[3], r1[9];
+  int ax[6], at[6], n, c, k;
+  for (c = 0; c < jt->n_channels; ++c)
+    if (jt->channel[c] <= TPLVM_CH_ZPOS) {
+      k = jt->first_channel + c;
+      jx[k] += rp[0 * 3 + jt->channel[c]];
+      jy[k] += rp[1 * 3 + jt->channel[c]];
+      jz[k] += rp[2 * 3 + jt->channel[c]];
+    }
+  n = tplvm__joint_rots(jt, ax, at);
+  if (!n) return;
+  for (c = 0; c < 3; ++c) d[c] = pi[c] - pos[3 * a + c];
+  tplvm__m3mul(rp, jt->axis, mm);
+  for (c = 0; c < n; ++c) {
+    w[0] = mm[0 * 3 + ax[c]];
+    w[1] = mm[1 * 3 + ax[c]];
+    w[2] = mm[2 * 3 + ax[c]];
+    k = at[c];
+    jx[k] += (w[1] * d[2] - w[2] * d[1]) * TPLVM__DEG;
+    jy[k] += (w[2] * d[0] - w[0] * d[2]) * TPLVM__DEG;
+    jz[k] += (w[0] * d[1] - w[1] * d[0]) * TPLVM__DEG;
+    tplvm__rot1(ax[c], frame[at[c]], r1);
+    tplvm__m3mul(mm, r1, mm);
+  }
+}
+
+TPLVM_DEF tplvm_result tplvm_fk_jacobian(const tplvm_motion *m, const tplvm_real *frame,
+                                         const tplvm_real *pos, const tplvm_real *rot,
+                                         int n_sel, const int *sel, tplvm_real *jac,
+                                         size_t ldj) {
+  int s, a, k;
+  tplvm_result r = tplvm__skel_check(m);
+  if (r < 0) return r;
+  if (!frame || !pos || !rot || !sel || !jac) return TPLVM_ERR_NULL_ARGUMENT;
+  if (n_sel < 1) return TPLVM_ERR_INVALID_SIZE;
+  if (ldj < (size_t)m->n_channels) return TPLVM_ERR_INVALID_STRIDE;
+  if (!tplvm__all_finite(frame, (size_t)m->n_channels) ||
+      !tplvm__all_finite(pos, 3u * m->n_joints) || !tplvm__all_finite(rot, 9u * m->n_joints))
+    return TPLVM_ERR_NOT_FINITE;
+  for (s = 0; s < n_sel; ++s)
+    if (sel[s] < 0 || sel[s] >= m->n_joints) return TPLVM_ERR_NO_SUCH_JOINT;
+  for (s = 0; s < n_sel; ++s) {
+    double *jx = jac + (size_t)(3 * s) * ldj, *jy = jx + ldj, *jz = jy + ldj;
+    for (k = 0; k < m->n_channels; ++k) jx[k] = jy[k] = jz[k] = 0.0;
+    for (a = sel[s]; a >= 0; a = m->joints[a].parent)
+      tplvm__fk_jac_joint(m, frame, pos, rot, a, pos + 3 * sel[s], jx, jy, jz);
+  }
+  return TPLVM_OK;
+}
+
+/* Euler angles (degrees) of R = R_ax[0](e0) R_ax[1](e1) R_ax[2](e2) for three distinct axes,
+   the solution nearest ref (when not NULL) among the two and their 360-degree shifts. */
+static void tplvm__euler(const double *r, const int *ax, const double *ref, double *e) {
+  int i = ax[0], j = ax[1], k = ax[2], s, b, c;
+  double sg = ((j - i + 3) % 3 == 1) ? 1.0 : -1.0, v = sg * r[i * 3 + k], sol[2][3], best = HUGE_VAL;
+  double cm = hypot(r[i * 3 + i], r[i * 3 + j]); /* |cos e1|, accurate near the lock */
+  b = 0;
+  sol[0][1] = atan2(v, cm) / TPLVM__DEG;
+  if (cm > 16.0 * DBL_EPSILON) {
+    sol[0][0] = atan2(-sg * r[j * 3 + k], r[k * 3 + k]) / TPLVM__DEG;
+    sol[0][2] = atan2(-sg * r[i * 3 + j], r[i * 3 + i]) / TPLVM__DEG;
+  } else { /* gimbal lock: only e0 +- e2 is defined; put it all in e0 */
+    sol[0][2] = 0.0;
+    sol[0][0] = atan2(sg * r[k * 3 + j], r[j * 3 + j]) / TPLVM__DEG;
+  }
+  sol[1][0] = sol[0][0] + 180.0;
+  sol[1][1] = 180.0 - sol[0][1];
+  sol[1][2] = sol[0][2] + 180.0;
+  for (s = 0; s < 2; ++s) {
+    double dist = 0.0;
+    for (c = 0; c < 3; ++c) {
+      double base = ref ? ref[c] : 0.0;
+      sol[s][c] -= 360.0 * floor((sol[s][c] - base) / 360.0 + 0.5);
+      dist += (sol[s][c] - base) * (sol[s][c] - base);
+    }
+    if (dist < best) { best = dist; b = s; }
+  }
+  if (!ref) b = 0;
+  memcpy(e, sol[b], 3 * sizeof(double));
+}
+
+TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_motion *m, tplvm_motion **out) {
+  static const int zyx[3] = {2, 1, 0};
+  tplvm_motion *b;
+  tplvm_result r = tplvm__skel_check(m);
+  int j, c, nc = 0, f;
+  if (r < 0) return r;
+  if (!out || (m->n_frames > 0 && !m->motion)) return TPLVM_ERR_NULL_ARGUMENT;
+  b = (tplvm_motion *)tplvm__alloc(&m->ctx, sizeof *b);
+  if (!b) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "to_bvh: object");
+  *b = *m;
+  b->motion = NULL;
+  b->joints = (tplvm_joint *)tplvm__alloc(&m->ctx, (size_t)m->n_joints * sizeof(tplvm_joint));
+  if (!b->joints) {
+    tplvm__free(&m->ctx, b);
+    return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "to_bvh: joints");
+  }
+  for (j = 0; j < m->n_joints; ++j) { /* position channels as they were, then Z Y X rotation */
+    const tplvm_joint *s = &m->joints[j];
+    tplvm_joint *d = &b->joints[j];
+    int k = 0, nrot = 0;
+    *d = *s;
+    if (!tplvm__joint_plain(s)) {
+      for (c = 0; c < s->n_channels; ++c) {
+        if (s->channel[c] <= TPLVM_CH_ZPOS) d->channel[k++] = s->channel[c];
+        else nrot++;
+      }
+      if (nrot)
+        for (c = 0; c < 3; ++c) d->channel[k++] = (tplvm_channel)(TPLVM_CH_XROT + zyx[c]);
+      d->n_channels = k;
+      memset(d->limits, 0, sizeof d->limits);
+      memset(d->axis, 0, sizeof d->axis);
+      d->axis[0] = d->axis[4] = d->axis[8] = 1.0;
+      d->rot_reversed = 0;
+    }
+    d->first_channel = nc;
+    nc += d->n_channels;
+  }
+  b->n_channels = nc;
+  b->motion = (double *)tplvm__alloc(&m->ctx, ((size_t)m->n_frames * nc + 1) * sizeof(double));
+  if (!b->motion) {
+    tplvm__free(&m->ctx, b->joints);
+    tplvm__free(&m->ctx, b);
+    return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "to_bvh: motion");
+  }
+  for (f = 0; f < m->n_frames; ++f) {
+    const double *src = m->motion + (size_t)f * m->n_channels;
+    double *dst = b->motion + (size_t)f * nc;
+    for (j = 0; j < m->n_joints; ++j) {
+      const tplvm_joint *s = &m->joints[j], *d = &b->joints[j];
+      double l[9], t[3];
+      int k = 0;
+      if (tplvm__joint_plain(s)) {
+        memcpy(dst + d->first_channel, src + s->first_channel, (size_t)s->n_channels * sizeof(double));
+        continue;
+      }
+      for (c = 0; c < s->n_channels; ++c)
+        if (s->channel[c] <= TPLVM_CH_ZPOS) dst[d->first_channel + k++] = src[s->first_channel + c];
+      if (k == d->n_channels) continue;
+      tplvm__joint_local(s, src, l, t);
+      tplvm__euler(l, zyx, f ? dst + d->first_channel + k - nc : NULL, dst + d->first_channel + k);
+    }
+  }
+  *out = b;
+  return TPLVM_OK;
+}
+
+/* ---- feature vectors ---- */
+
+struct tplvm_features {
+  tplvm_context ctx;
+  int n_joints, n_channels, dim, absolute, u;
+  unsigned long long frames_fp;  /* fingerprint of the joints' axis frames and orders */
+  int pos_at[3];                /* data index of the root's x, y, z position channels */
+  int rot_ax[3], rot_at[3];     /* the root's rotation channels in composition order */
+  double root_axis[9], root_offset[3];
+  int *parent;                  /* n_joints, to recognise the skeleton */
+  unsigned char *kind;          /* per channel: 0 dropped, 1 kept, 2 kept and unwrapped, 3 root */
+  unsigned char *ctype;         /* per channel: its tplvm_channel */
+  int *fidx;                    /* per channel: feature index of kinds 1 and 2 */
+  double *drop_value;           /* per channel: training mean, for dropped channels */
+  double *mean, *scale;         /* dim */
+};
+
+#define TPLVM__FEAT_ROOT 7 /* d_fwd, d_side, height, d_heading, tilt x3 */
+
+static double tplvm__wrap180(double a) { return a - 360.0 * ceil((a - 180.0) / 360.0); }
+
+/* FNV-1a over each joint's axis frame and rotation order: skeletons whose channels mean
+   different rotations must not share a mapping. */
+static unsigned long long tplvm__frames_fp(const tplvm_motion *m) {
+  unsigned long long h = 1469598103934665603ull;
+  int j;
+  size_t b;
+  for (j = 0; j < m->n_joints; ++j) {
+    const unsigned char *p = (const unsigned char *)m->joints[j].axis;
+    for (b = 0; b < sizeof m->joints[j].axis; ++b) h = (h ^ p[b]) * 1099511628211ull;
+    h = (h ^ (unsigned)m->joints[j].rot_reversed) * 1099511628211ull;
+  }
+  return h;
+}
+
+static tplvm_result tplvm__feat_match(const tplvm_features *f, const tplvm_motion *m) {
+  int j, c;
+  tplvm_result r = tplvm__skel_check(m);
+  if (r < 0) return r;
+  if (m->n_joints != f->n_joints || m->n_channels != f->n_channels || tplvm__frames_fp(m) != f->frames_fp)
+    return TPLVM_ERR_SKELETON_MISMATCH;
+  for (j = 0; j < m->n_joints; ++j) {
+    const tplvm_joint *jt = &m->joints[j];
+    if (jt->parent != f->parent[j] || jt->first_channel < 0 || jt->n_channels < 0 ||
+        jt->n_channels > 6 || jt->first_channel + jt->n_channels > m->n_channels)
+      return TPLVM_ERR_SKELETON_MISMATCH;
+    for (c = 0; c < jt->n_channels; ++c)
+      if (f->ctype[jt->first_channel + c] != (unsigned char)jt->channel[c])
+        return TPLVM_ERR_SKELETON_MISMATCH;
+  }
+  if (m->n_frames > 0 && !m->motion) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!tplvm__all_finite(m->motion, (size_t)m->n_frames * m->n_channels)) return TPLVM_ERR_NOT_FINITE;
+  return TPLVM_OK;
+}
+
+/* World rotation of the root at a frame, and its heading (degrees): the yaw of its forward
+   axis (the axis after up) about up. */
+static double tplvm__feat_heading(const tplvm_features *f, const tplvm_motion *m,
+                                  const double *fr, double *rroot) {
+  double t[3];
+  int fw = (f->u + 1) % 3, sd = (f->u + 2) % 3;
+  tplvm__joint_local(&m->joints[0], fr, rroot, t);
+  return atan2(rroot[sd * 3 + fw], rroot[fw * 3 + fw]) / TPLVM__DEG;
+}
+
+/* Raw (unnormalised) features of every frame of m into y. */
+static void tplvm__feat_raw(const tplvm_features *f, const tplvm_motion *m, double *y, size_t ldy) {
+  int t, c, fw = (f->u + 1) % 3, sd = (f->u + 2) % 3;
+  double hp = 0.0, pp[3] = {0, 0, 0};
+  for (t = 0; t < m->n_frames; ++t) {
+    const double *fr = m->motion + (size_t)t * m->n_channels;
+    double *row = y + (size_t)t * ldy;
+    if (!f->absolute) {
+      double rr[9], ru[9], et[9], p[3], h;
+      h = tplvm__feat_heading(f, m, fr, rr);
+      tplvm__rot1(f->u, -h, ru);
+      tplvm__m3mul(ru, rr, et);                /* R_tilt = R_up(-h) R_root */
+      tplvm__m3mul(et, f->root_axis, et);
+      { double ct[9]; int i, k; /* E_tilt = C^T R_tilt C */
+        for (i = 0; i < 3; ++i)
+          for (k = 0; k < 3; ++k)
+            ct[i * 3 + k] = f->root_axis[0 * 3 + i] * et[0 * 3 + k] + f->root_axis[1 * 3 + i] * et[1 * 3 + k] +
+                            f->root_axis[2 * 3 + i] * et[2 * 3 + k];
+        tplvm__euler(ct, f->rot_ax, t ? row - ldy + 4 : NULL, row + 4);
+      }
+      for (c = 0; c < 3; ++c) p[c] = f->root_offset[c] + fr[f->pos_at[c]];
+      if (t) {
+        double df = p[fw] - pp[fw], ds = p[sd] - pp[sd], ch = cos(hp * TPLVM__DEG),
+               sh = sin(hp * TPLVM__DEG);
+        row[0] = ch * df + sh * ds;
+        row[1] = -sh * df + ch * ds;
+        row[3] = tplvm__wrap180(h - hp);
+      }
+      row[2] = p[f->u];
+      hp = h;
+      memcpy(pp, p, sizeof p);
+    }
+    for (c = 0; c < f->n_channels; ++c) {
+      double v = fr[c];
+      int k = f->fidx[c];
+      if (f->kind[c] == 1) row[k] = v;
+      else if (f->kind[c] == 2)
+        row[k] = t ? v - 360.0 * floor((v - row[k - (ptrdiff_t)ldy]) / 360.0 + 0.5) : tplvm__wrap180(v);
+    }
+  }
+  if (!f->absolute && m->n_frames > 0) { /* the first frame repeats the second's differences */
+    double *r0 = y;
+    if (m->n_frames > 1) { r0[0] = y[ldy]; r0[1] = y[ldy + 1]; r0[3] = y[ldy + 3]; }
+    else r0[0] = r0[1] = r0[3] = 0.0;
+  }
+}
+
+TPLVM_DEF void tplvm_features_destroy(tplvm_features *f) {
+  tplvm_context ctx;
+  if (!f) return;
+  ctx = f->ctx;
+  tplvm__free(&ctx, f);
+}
+
+TPLVM_DEF tplvm_result tplvm_features_create(const tplvm_context *ctx,
+                                             const tplvm_features_desc *desc, int n_motions,
+                                             const tplvm_motion *const *motions,
+                                             tplvm_features **out) {
+  static const int upax[3] = {1, 2, 0};
+  tplvm_features tmp, *f;
+  const tplvm_motion *m0;
+  const tplvm_joint *root;
+  tplvm_result r;
+  int i, j, c, dim, npos = 0, nrot, maxf = 0;
+  size_t nc, bytes, total = 0;
+  double *buf, *s1, *s2, *cm;
+  unsigned char *mem;
+  if (!desc || !motions || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if (n_motions < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "features: n_motions");
+  if ((int)desc->up < 0 || (int)desc->up > 2 || (desc->absolute_root != 0 && desc->absolute_root != 1) ||
+      (desc->no_normalise != 0 && desc->no_normalise != 1))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "features: desc");
+  for (i = 0; i < n_motions; ++i)
+    if (!motions[i]) return TPLVM_ERR_NULL_ARGUMENT;
+  m0 = motions[0];
+  if ((r = tplvm__skel_check(m0)) < 0) return TPLVM__FAIL(ctx, r, "features: skeleton");
+  root = &m0->joints[0];
+  if (root->parent != -1) return TPLVM__FAIL(ctx, TPLVM_ERR_SKELETON_MISMATCH, "features: joint 0 is not the root");
+  memset(&tmp, 0, sizeof tmp);
+  tmp.absolute = desc->absolute_root;
+  tmp.u = upax[desc->up];
+  tmp.n_joints = m0->n_joints;
+  tmp.n_channels = m0->n_channels;
+  tmp.frames_fp = tplvm__frames_fp(m0);
+  if (!tmp.absolute) { /* the root needs x, y, z position and three distinct rotations */
+    int seen[6] = {0, 0, 0, 0, 0, 0};
+    for (c = 0; c < root->n_channels; ++c) {
+      if (seen[root->channel[c]]++) return TPLVM__FAIL(ctx, TPLVM_ERR_ROOT_CHANNELS, "features: repeated root channel");
+      if (root->channel[c] <= TPLVM_CH_ZPOS) { tmp.pos_at[root->channel[c]] = root->first_channel + c; npos++; }
+    }
+    nrot = tplvm__joint_rots(root, tmp.rot_ax, tmp.rot_at);
+    if (npos != 3 || nrot != 3) return TPLVM__FAIL(ctx, TPLVM_ERR_ROOT_CHANNELS, "features: root channels");
+    memcpy(tmp.root_axis, root->axis, sizeof tmp.root_axis);
+    memcpy(tmp.root_offset, root->offset, sizeof tmp.root_offset);
+  }
+  nc = (size_t)m0->n_channels;
+  bytes = sizeof *f + nc * (2 + sizeof(int) + sizeof(double)) + (size_t)m0->n_joints * sizeof(int) +
+          16 * sizeof(double);
+  dim = tmp.absolute ? 0 : TPLVM__FEAT_ROOT;
+  for (c = 0; c < (int)nc; ++c)
+    if (!(desc->drop && desc->drop[c]) || (!tmp.absolute && c >= root->first_channel &&
+                                           c < root->first_channel + root->n_channels)) dim++;
+  if (!tmp.absolute && desc->drop)
+    for (c = 0; c < root->n_channels; ++c)
+      if (desc->drop[root->first_channel + c])
+        return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "features: root channels cannot be dropped");
+  if (!tmp.absolute) dim -= root->n_channels;
+  if (dim < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "features: every channel dropped");
+  bytes += 2u * (size_t)dim * sizeof(double);
+  mem = (unsigned char *)tplvm__alloc(ctx, bytes);
+  if (!mem) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "features: object");
+  f = (tplvm_features *)mem;
+  *f = tmp;
+  if (ctx) f->ctx = *ctx; else memset(&f->ctx, 0, sizeof f->ctx);
+  f->dim = dim;
+  { /* doubles first for alignment, then ints, then bytes */
+    double *d = (double *)(mem + ((sizeof *f + 15) & ~(size_t)15));
+    f->mean = d; d += dim;
+    f->scale = d; d += dim;
+    f->drop_value = d; d += nc;
+    f->fidx = (int *)d;
+    f->parent = f->fidx + nc;
+    f->kind = (unsigned char *)(f->parent + m0->n_joints);
+    f->ctype = f->kind + nc;
+  }
+  for (j = 0; j < m0->n_joints; ++j) {
+    const tplvm_joint *jt = &m0->joints[j];
+    f->parent[j] = jt->parent;
+    for (c = 0; c < jt->n_channels && jt->first_channel + c < (int)nc; ++c)
+      f->ctype[jt->first_channel + c] = (unsigned char)jt->channel[c];
+  }
+  dim = f->absolute ? 0 : TPLVM__FEAT_ROOT;
+  for (c = 0; c < (int)nc; ++c) {
+    f->fidx[c] = -1;
+    if (!f->absolute && c >= root->first_channel && c < root->first_channel + root->n_channels) f->kind[c] = 3;
+    else if (desc->drop && desc->drop[c]) f->kind[c] = 0;
+    else {
+      f->kind[c] = f->ctype[c] >= TPLVM_CH_XROT ? 2 : 1;
+      f->fidx[c] = dim++;
+    }
+  }
+  r = TPLVM_OK;
+  for (i = 0; i < n_motions && r == TPLVM_OK; ++i) {
+    r = tplvm__feat_match(f, motions[i]);
+    if (motions[i]->n_frames > maxf) maxf = motions[i]->n_frames;
+    total += (size_t)(motions[i]->n_frames > 0 ? motions[i]->n_frames : 0);
+  }
+  if (r == TPLVM_OK && total < 1) r = TPLVM_ERR_INVALID_SIZE;
+  if (r < 0) {
+    tplvm__free(ctx, mem);
+    return TPLVM__FAIL(ctx, r, "features: motions");
+  }
+  buf = (double *)tplvm__alloc(ctx, ((size_t)maxf * f->dim + 2u * f->dim + nc) * sizeof(double));
+  if (!buf) {
+    tplvm__free(ctx, mem);
+    return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "features: scratch");
+  }
+  s1 = buf + (size_t)maxf * f->dim;
+  s2 = s1 + f->dim;
+  cm = s2 + f->dim;
+  memset(s1, 0, (2u * f->dim + nc) * sizeof(double));
+  for (i = 0; i < n_motions; ++i) { /* means first, then centred squares: no cancellation */
+    const tplvm_motion *m = motions[i];
+    size_t t;
+    tplvm__feat_raw(f, m, buf, (size_t)f->dim);
+    for (t = 0; t < (size_t)m->n_frames; ++t) {
+      for (c = 0; c < f->dim; ++c) s1[c] += buf[t * f->dim + c];
+      for (c = 0; c < (int)nc; ++c) cm[c] += m->motion[t * nc + c];
+    }
+  }
+  for (c = 0; c < f->dim; ++c) f->mean[c] = s1[c] / (double)total;
+  for (c = 0; c < (int)nc; ++c) f->drop_value[c] = cm[c] / (double)total;
+  for (i = 0; i < n_motions; ++i) {
+    const tplvm_motion *m = motions[i];
+    size_t t;
+    tplvm__feat_raw(f, m, buf, (size_t)f->dim);
+    for (t = 0; t < (size_t)m->n_frames; ++t)
+      for (c = 0; c < f->dim; ++c) {
+        double d = buf[t * f->dim + c] - f->mean[c];
+        s2[c] += d * d;
+      }
+  }
+  for (c = 0; c < f->dim; ++c) {
+    double sd = sqrt(s2[c] / (double)total);
+    f->scale[c] = sd > 1e-9 * (1.0 + fabs(f->mean[c])) ? sd : 1.0;
+    if (desc->no_normalise) { f->mean[c] = 0.0; f->scale[c] = 1.0; }
+  }
+  tplvm__free(ctx, buf);
+  *out = f;
+  return TPLVM_OK;
+}
+
+TPLVM_DEF int tplvm_features_dim(const tplvm_features *f) { return f ? f->dim : 0; }
+
+TPLVM_DEF tplvm_result tplvm_features_normalisation(const tplvm_features *f, tplvm_real *mean,
+                                                    tplvm_real *scale) {
+  if (!f || !mean || !scale) return TPLVM_ERR_NULL_ARGUMENT;
+  memcpy(mean, f->mean, (size_t)f->dim * sizeof(double));
+  memcpy(scale, f->scale, (size_t)f->dim * sizeof(double));
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_features_encode(const tplvm_features *f, const tplvm_motion *m,
+                                             tplvm_real *y, size_t ldy) {
+  tplvm_result r;
+  int t, c;
+  if (!f || !m || !y) return TPLVM_ERR_NULL_ARGUMENT;
+  if (ldy < (size_t)f->dim) return TPLVM_ERR_INVALID_STRIDE;
+  if ((r = tplvm__feat_match(f, m)) < 0) return r;
+  if (m->n_frames < 1) return TPLVM_ERR_INVALID_SIZE;
+  tplvm__feat_raw(f, m, y, ldy);
+  for (t = 0; t < m->n_frames; ++t)
+    for (c = 0; c < f->dim; ++c) y[(size_t)t * ldy + c] = (y[(size_t)t * ldy + c] - f->mean[c]) / f->scale[c];
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_features_root_state(const tplvm_features *f, const tplvm_motion *m,
+                                                 int frame, tplvm_root_state *s) {
+  tplvm_result r;
+  const double *fr;
+  double rr[9];
+  int c;
+  if (!f || !m || !s) return TPLVM_ERR_NULL_ARGUMENT;
+  if ((r = tplvm__feat_match(f, m)) < 0) return r;
+  if (f->absolute) return TPLVM_ERR_ROOT_CHANNELS;
+  if (frame < 0 || frame >= m->n_frames) return TPLVM_ERR_INVALID_SIZE;
+  fr = m->motion + (size_t)frame * m->n_channels;
+  for (c = 0; c < 3; ++c) s->position[c] = f->root_offset[c] + fr[f->pos_at[c]];
+  s->heading = tplvm__feat_heading(f, m, fr, rr);
+  return TPLVM_OK;
+}
+
+/* The root's world position p (3) and heading h along a decode: frame 0 from the start,
+   later frames from the previous one and this frame's raw differences. */
+static void tplvm__feat_root_step(const tplvm_features *f, int t, const double *raw,
+                                  const tplvm_root_state *start, double *p, double *h) {
+  int fw = (f->u + 1) % 3, sd = (f->u + 2) % 3;
+  if (t == 0) {
+    p[0] = start ? start->position[0] : 0.0;
+    p[1] = start ? start->position[1] : 0.0;
+    p[2] = start ? start->position[2] : 0.0;
+    *h = start ? start->heading : 0.0;
+  } else {
+    double ch = cos(*h * TPLVM__DEG), sh = sin(*h * TPLVM__DEG), pf = p[fw], ps = p[sd];
+    p[fw] = pf + ch * raw[0] - sh * raw[1];
+    p[sd] = ps + sh * raw[0] + ch * raw[1];
+    *h += raw[3];
+  }
+  p[f->u] = raw[2];
+}
+
+TPLVM_DEF tplvm_result tplvm_features_decode(const tplvm_features *f, int T, const tplvm_real *y,
+                                             size_t ldy, const tplvm_root_state *start,
+                                             tplvm_real *ch, size_t ldc) {
+  int t, c, k;
+  double p[3] = {0, 0, 0}, h = 0.0;
+  if (!f || !y || !ch) return TPLVM_ERR_NULL_ARGUMENT;
+  if (T < 1) return TPLVM_ERR_INVALID_SIZE;
+  if (ldy < (size_t)f->dim || ldc < (size_t)f->n_channels) return TPLVM_ERR_INVALID_STRIDE;
+  if ((start && (!tplvm__all_finite(start->position, 3) ||
+                                             !tplvm__all_finite(&start->heading, 1))))
+    return TPLVM_ERR_NOT_FINITE;
+  for (t = 0; t < T; ++t)
+    for (c = 0; c < f->dim; ++c)
+      if (!tplvm__all_finite(y + (size_t)t * ldy + c, 1)) return TPLVM_ERR_NOT_FINITE;
+  for (t = 0; t < T; ++t) {
+    const double *yr = y + (size_t)t * ldy;
+    double *out = ch + (size_t)t * ldc;
+    for (c = 0; c < f->n_channels; ++c) {
+      k = f->fidx[c];
+      if (f->kind[c] == 0) out[c] = f->drop_value[c];
+      else if (f->kind[c] != 3) out[c] = yr[k] * f->scale[k] + f->mean[k];
+    }
+    if (!f->absolute) {
+      double raw[TPLVM__FEAT_ROOT], et[9], ru[9], e[3], ref[3];
+      for (k = 0; k < TPLVM__FEAT_ROOT; ++k) raw[k] = yr[k] * f->scale[k] + f->mean[k];
+      tplvm__feat_root_step(f, t, raw, start, p, &h);
+      for (c = 0; c < 3; ++c) out[f->pos_at[c]] = p[c] - f->root_offset[c];
+      /* E_root = C^T R_up(h) C E_tilt */
+      tplvm__rot1(f->rot_ax[0], raw[4], et);
+      tplvm__rot1(f->rot_ax[1], raw[5], ru);
+      tplvm__m3mul(et, ru, et);
+      tplvm__rot1(f->rot_ax[2], raw[6], ru);
+      tplvm__m3mul(et, ru, et);
+      tplvm__m3mul(f->root_axis, et, et);
+      tplvm__rot1(f->u, h, ru);
+      tplvm__m3mul(ru, et, et);
+      { double ct[9]; int i, j2;
+        for (i = 0; i < 3; ++i)
+          for (j2 = 0; j2 < 3; ++j2)
+            ct[i * 3 + j2] = f->root_axis[0 * 3 + i] * et[0 * 3 + j2] + f->root_axis[1 * 3 + i] * et[1 * 3 + j2] +
+                             f->root_axis[2 * 3 + i] * et[2 * 3 + j2];
+        for (c = 0; c < 3; ++c) ref[c] = t ? out[f->rot_at[c] - (ptrdiff_t)ldc] : 0.0;
+        tplvm__euler(ct, f->rot_ax, t ? ref : NULL, e);
+      }
+      for (c = 0; c < 3; ++c) out[f->rot_at[c]] = e[c];
+    }
+  }
+  return TPLVM_OK;
+}
 
 #endif /* TPLVM_IMPLEMENTATION_INCLUDED */
 #endif /* TPLVM_IMPLEMENTATION */

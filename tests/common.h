@@ -87,4 +87,7 @@ int tplvm_test_lle(void);
 int tplvm_test_bc(void);
 int tplvm_test_phase(void);
 int tplvm_test_bvh(void);
+int tplvm_test_asf(void);
+int tplvm_test_fk(void);
+int tplvm_test_features(void);
 #endif

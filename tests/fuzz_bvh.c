@@ -7,7 +7,7 @@
 #include <stdlib.h>
 
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size) {
-  tplvm_bvh *b = NULL, *c = NULL;
+  tplvm_motion *b = NULL, *c = NULL;
   tplvm_parse_error e;
   char *copy = (char *)malloc(size ? size : 1); /* exactly sized: ASan sees any overread */
   size_t n;
@@ -19,10 +19,10 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size) {
       if (w && tplvm_bvh_write(b, w, n, &n) == TPLVM_OK &&
           tplvm_bvh_parse(NULL, w, n, &c, NULL) != TPLVM_OK)
         abort(); /* what the writer wrote must read back */
-      tplvm_bvh_destroy(c);
+      tplvm_motion_destroy(c);
       free(w);
     }
-    tplvm_bvh_destroy(b);
+    tplvm_motion_destroy(b);
   }
   free(copy);
   return 0;

@@ -14,6 +14,9 @@ int main(void) {
   failed += tplvm_test_bc();
   failed += tplvm_test_phase();
   failed += tplvm_test_bvh();
+  failed += tplvm_test_asf();
+  failed += tplvm_test_fk();
+  failed += tplvm_test_features();
   printf("tplvm: %d test group failure(s)\n", failed);
   return failed ? 1 : 0;
 }

@@ -26,7 +26,7 @@ static const char *SMALL =
     "-1 -2 -3 -4 -5 -6 -7 -8 -9.5e-1\n";
 
 static void test_small(void **state) {
-  tplvm_bvh *b = NULL;
+  tplvm_motion *b = NULL;
   tplvm_parse_error e;
   (void)state;
   assert_int_equal(tplvm_bvh_parse(NULL, SMALL, strlen(SMALL), &b, &e), TPLVM_OK);
@@ -45,13 +45,13 @@ static void test_small(void **state) {
   assert_int_equal(b->joints[1].has_end, 1);
   assert_true(b->joints[1].end_offset[2] == 0.1);
   assert_true(b->motion[8] == 9.0 && b->motion[17] == -0.95);
-  tplvm_bvh_destroy(b);
+  tplvm_motion_destroy(b);
 }
 
 static void test_crlf_and_roundtrip(void **state) {
   size_t n = strlen(SMALL), i, m = 0, sz, sz2;
   char *crlf = (char *)malloc(2 * n), *w, *w2;
-  tplvm_bvh *a = NULL, *b = NULL, *c = NULL;
+  tplvm_motion *a = NULL, *b = NULL, *c = NULL;
   (void)state;
   for (i = 0; i < n; ++i) {
     if (SMALL[i] == '\n') crlf[m++] = '\r';
@@ -60,7 +60,7 @@ static void test_crlf_and_roundtrip(void **state) {
   assert_int_equal(tplvm_bvh_parse(NULL, SMALL, n, &a, NULL), TPLVM_OK);
   assert_int_equal(tplvm_bvh_parse(NULL, crlf, m, &b, NULL), TPLVM_OK);
   assert_memory_equal(a->motion, b->motion, sizeof(double) * 18);
-  assert_memory_equal(a->joints, b->joints, sizeof(tplvm_bvh_joint) * 2);
+  assert_memory_equal(a->joints, b->joints, sizeof(tplvm_joint) * 2);
   assert_int_equal(tplvm_bvh_write(a, NULL, 0, &sz), TPLVM_OK);
   w = (char *)malloc(sz);
   assert_int_equal(tplvm_bvh_write(a, w, sz - 1, &sz2), TPLVM_ERR_BUFFER_TOO_SMALL);
@@ -68,13 +68,13 @@ static void test_crlf_and_roundtrip(void **state) {
   assert_int_equal(sz, sz2);
   assert_int_equal(tplvm_bvh_parse(NULL, w, sz, &c, NULL), TPLVM_OK);
   assert_memory_equal(a->motion, c->motion, sizeof(double) * 18);
-  assert_memory_equal(a->joints, c->joints, sizeof(tplvm_bvh_joint) * 2);
+  assert_memory_equal(a->joints, c->joints, sizeof(tplvm_joint) * 2);
   w2 = (char *)malloc(sz); /* writing what was read gives the same bytes */
   assert_int_equal(tplvm_bvh_write(c, w2, sz, &sz2), TPLVM_OK);
   assert_memory_equal(w, w2, sz);
-  tplvm_bvh_destroy(a);
-  tplvm_bvh_destroy(b);
-  tplvm_bvh_destroy(c);
+  tplvm_motion_destroy(a);
+  tplvm_motion_destroy(b);
+  tplvm_motion_destroy(c);
   free(crlf);
   free(w);
   free(w2);
@@ -84,7 +84,7 @@ static void test_crlf_and_roundtrip(void **state) {
 static void expect_error(const char *what, const char *with, int line) {
   char buf[2048];
   const char *p = strstr(SMALL, what);
-  tplvm_bvh *b = (tplvm_bvh *)(void *)buf; /* sentinel: must stay */
+  tplvm_motion *b = (tplvm_motion *)(void *)buf; /* sentinel: must stay */
   tplvm_parse_error e;
   size_t pre;
   assert_non_null(p);
@@ -95,7 +95,7 @@ static void expect_error(const char *what, const char *with, int line) {
   e.line = -1;
   assert_int_equal(tplvm_bvh_parse(NULL, buf, strlen(buf), &b, &e), TPLVM_ERR_PARSE);
   if (e.line != line) fail_msg("'%s' -> '%s': line %d (%s), expected %d", what, with, e.line, e.what, line);
-  assert_true(b == (tplvm_bvh *)(void *)buf);
+  assert_true(b == (tplvm_motion *)(void *)buf);
   assert_non_null(e.what);
 }
 
@@ -123,13 +123,13 @@ static void test_truncations(void **state) {
   (void)state;
   for (len = 0; len < n - 1; ++len) { /* every prefix short of the last value fails */
     char *cp = (char *)malloc(len ? len : 1);
-    tplvm_bvh *b = NULL;
+    tplvm_motion *b = NULL;
     tplvm_result r;
     memcpy(cp, SMALL, len);
     r = tplvm_bvh_parse(NULL, cp, len, &b, NULL);
     if (r == TPLVM_OK) { /* only when the cut falls inside the final value's digits */
       assert_true(len >= n - 7);
-      tplvm_bvh_destroy(b);
+      tplvm_motion_destroy(b);
     } else {
       assert_int_equal(r, TPLVM_ERR_PARSE);
       assert_null(b);
@@ -144,12 +144,12 @@ static void test_alloc_sweep(void **state) {
   (void)state;
   for (k = 1; k < 20; ++k) {
     tplvm_context c = test_context(&al, TPLVM_BACKEND_DEFAULT);
-    tplvm_bvh *b = NULL;
+    tplvm_motion *b = NULL;
     tplvm_result r;
     al.fail_at = k;
     r = tplvm_bvh_parse(&c, SMALL, strlen(SMALL), &b, NULL);
     if (r == TPLVM_OK) {
-      tplvm_bvh_destroy(b);
+      tplvm_motion_destroy(b);
       assert_int_equal(al.live, 0);
       return;
     }
@@ -173,7 +173,7 @@ static void test_cmu_files(void **state) {
   (void)state;
   for (i = 0; i < (int)(sizeof F / sizeof F[0]); ++i) {
     char path[1024];
-    tplvm_bvh *b = NULL, *c = NULL;
+    tplvm_motion *b = NULL, *c = NULL;
     tplvm_parse_error e;
     size_t sz;
     char *w;
@@ -194,8 +194,8 @@ static void test_cmu_files(void **state) {
     assert_int_equal(tplvm_bvh_write(b, w, sz, &sz), TPLVM_OK);
     assert_int_equal(tplvm_bvh_parse(NULL, w, sz, &c, NULL), TPLVM_OK);
     assert_memory_equal(b->motion, c->motion, sizeof(double) * b->n_frames * b->n_channels);
-    tplvm_bvh_destroy(b);
-    tplvm_bvh_destroy(c);
+    tplvm_motion_destroy(b);
+    tplvm_motion_destroy(c);
     free(w);
   }
   if (!found) {
