@@ -424,7 +424,15 @@ TPLVM_DEF tplvm_result tplvm_check_gradient(const tplvm_context *ctx, tplvm_eval
      EUCLIDEAN   (f_i - f_j) . (f_i - f_l) on features f (n x dim): the data Y (Eq. 4), or
                  cos(phase) (Eq. 7) or sin(phase) (Eq. 8) as one-column features
      TRANSITION  1 - delta_jl exp(-beta (t_j - t_l)^2), delta_jl = 1 when frames j and l are in
-                 the same transition set (Eq. 6)
+                 the same transition set (Eq. 6). Literal: it does not depend on i, so C_jj = 0
+                 for every transition frame j and SUM moves every point's neighbourhood (not
+                 only the transition frames') towards the transition frames.
+     TRANSITION_CENTRED  Eq. 6 read as a distance and centred at i like Eq. 4:
+                 kappa_ii - kappa_ij - kappa_il + kappa_jl, kappa_ab = exp(-beta (t_a - t_b)^2)
+                 when a and b are in the same set, else 0. C_jj(i) is then ~0 for i's set
+                 partners, 1 for a non-member neighbour of a transition frame i, and the term
+                 is 0 on the neighbourhoods of frames outside every set (their weights keep the
+                 other terms'). Same fields as TRANSITION.
    The K neighbours of i are the points with the smallest C_jj(i) (for EUCLIDEAN, the squared
    distance). The weights solve (C + r tr(C)/K I) w = 1 (by pivoted elimination, as a transition
    term need not keep C positive definite; when tr(C) <= 0, K max|C_jl| stands in for it) and
@@ -439,6 +447,7 @@ typedef enum tplvm_cov_type {
   TPLVM_COV_TRANSITION,
   TPLVM_COV_SUM,
   TPLVM_COV_PRODUCT,
+  TPLVM_COV_TRANSITION_CENTRED,
   TPLVM_COV_TYPE_COUNT
 } tplvm_cov_type;
 
@@ -3272,6 +3281,7 @@ static tplvm_result tplvm__cov_validate(int n, const tplvm_lle_cov *c) {
           if (!tplvm__all_finite(nd->f + (size_t)j * nd->ldf, (size_t)nd->dim)) return TPLVM_ERR_NOT_FINITE;
         break;
       case TPLVM_COV_TRANSITION:
+      case TPLVM_COV_TRANSITION_CENTRED:
         if (!nd->t || !nd->set || !(nd->beta > 0.0) || nd->beta > DBL_MAX)
           return TPLVM_ERR_INVALID_COVARIANCE;
         if (!tplvm__all_finite(nd->t, (size_t)n)) return TPLVM_ERR_NOT_FINITE;
@@ -3324,6 +3334,15 @@ static int tplvm__solve_small(int k, double *a, double *b, double tiny) {
   return 0;
 }
 
+/* Transition similarity of frames a and b: exp(-beta (t_a - t_b)^2) when both are in the
+   same transition set, else 0 (so 1 for a member with itself, 0 for a non-member). */
+static double tplvm__trans_kappa(const tplvm_cov_node *nd, int a, int b) {
+  double dt;
+  if (nd->set[a] < 0 || nd->set[a] != nd->set[b]) return 0.0;
+  dt = nd->t[a] - nd->t[b];
+  return exp(-nd->beta * dt * dt);
+}
+
 /* C_jl(i) of the covariance tree (val: node scratch). */
 static double tplvm__cov_eval(const tplvm_lle_cov *c, int i, int j, int l, double *val) {
   int t, e;
@@ -3341,6 +3360,10 @@ static double tplvm__cov_eval(const tplvm_lle_cov *c, int i, int j, int l, doubl
         double dt = nd->t[j] - nd->t[l];
         int same = nd->set[j] >= 0 && nd->set[j] == nd->set[l];
         val[t] = 1.0 - (same ? exp(-nd->beta * dt * dt) : 0.0);
+      } break;
+      case TPLVM_COV_TRANSITION_CENTRED: { /* Eq. 6 as a distance, centred at i like Eq. 4 */
+        val[t] = tplvm__trans_kappa(nd, i, i) - tplvm__trans_kappa(nd, i, j) -
+                 tplvm__trans_kappa(nd, i, l) + tplvm__trans_kappa(nd, j, l);
       } break;
       case TPLVM_COV_SUM: val[t] = val[nd->a] + val[nd->b]; break;
       case TPLVM_COV_PRODUCT: val[t] = val[nd->a] * val[nd->b]; break;

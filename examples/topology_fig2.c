@@ -12,10 +12,23 @@
      (d) back-constrained GPDM, an RBF mapping of the poses on every dimension
      (e) back-constrained GPDM with topology: RBFs on cos and on sin of the phase for
          dimensions 1 and 2 (the periodic mapping of Sec. 4.2), the poses for dimension 3
-     (f) as (e), each kernel added to the transition similarity (Eq. 9)
+     (f) as (e), the pose kernel added to the transition similarity (Eq. 9)
    The transition sets are the left-foot and the right-foot contacts of all four sequences;
    their "time" in Eqs. 6 and 9 is the gait phase in cycles, so contacts of a walk and a run
-   count as close in time. For each model the program prints the circular correlation between
+   count as close in time (shifted by a quarter cycle so that the seam of the cycle, where
+   the time jumps from 1 to 0, lies half-way between the contacts instead of on them).
+   Settings (see the report in the patch for what they change):
+     - the topology models (b, c, e, f) start from the phase circle, x = (cos, sin, the PCA
+       component least correlated with the phase); (a) and (d), which know no phase, from PCA;
+     - LL models: sigma^2 = 3e-6; the pose dimension's weights use the regulariser r = 1
+       (Eq. 4's C + r tr(C)/K I), which pulls its weights towards the neighbourhood mean; the
+       transition covariance is TPLVM_COV_TRANSITION_CENTRED (Eq. 6 as a distance between
+       frame i and its neighbours), added to the feature covariance with the features scaled
+       so that a transition frame's set partners come before any feature neighbour;
+     - BC models: RBF widths 0.05 on cos / sin (wide: x_1, x_2 stay close to affine in cos and
+       sin), 0.02 on the poses; Eq. 9 added, with weight 1 / (number of transition frames), to
+       the pose dimension (x_1, x_2 are functions of the phase: their contacts coincide anyway).
+   For each model the program prints the circular correlation between
    the latent angle (dimensions 1-2 around their centroid) and the phase, and the mean distance
    between contact points of the walks and of the runs (same foot) relative to the latent
    spread, and writes DIR/fig2_<model>.svg with the contacts coloured. */
@@ -36,8 +49,12 @@
 #define D GAIT_CHANNELS
 #define Q 3
 #define KNN 8
+#define LL_SIGMA2 3e-6
+#define LL_REG_POSE 1.0
+#define BC_WIDTH_PHASE 0.05
+#define BC_WIDTH_POSE 0.02
 
-static double y[N * D], phase[N], cphase[N], sphase[N], tcycle[N];
+static double xinit[N * Q], y[N * D], phase[N], cphase[N], sphase[N], tcycle[N];
 static int lcon[N], rcon[N], tset[N], act_of[N];
 
 static void make_data(void) {
@@ -60,7 +77,7 @@ static void make_data(void) {
   for (i = 0; i < N; ++i) {
     cphase[i] = cos(phase[i]);
     sphase[i] = sin(phase[i]);
-    tcycle[i] = phase[i] / GAIT_TWO_PI; /* the "time" of Eqs. 6 and 9: phase in cycles */
+    tcycle[i] = fmod(phase[i] / GAIT_TWO_PI + 0.25, 1.0); /* "time" of Eqs. 6, 9 (cycles) */
     tset[i] = lcon[i] ? 0 : (rcon[i] ? 1 : -1);
   }
 }
@@ -81,6 +98,42 @@ static double circ_corr(int n, const double *a, const double *b) {
   rm = sqrt(cm * cm + sm * sm) / n;
   rp = sqrt(cp * cp + sp * sp) / n;
   return rm > rp ? rm : rp;
+}
+
+/* Starting latent of the topology models: (cos phase, sin phase, c), c the principal component
+   (of the scaled data, unit variance) least correlated with cos and sin of the phase. */
+static int circle_start(void) {
+  tplvm_gplvm_desc pd;
+  tplvm_gplvm *pm;
+  double pca[N * Q], best = 1e300;
+  int i, c, pick = Q - 1;
+  memset(&pd, 0, sizeof pd);
+  pd.n = N;
+  pd.d = D;
+  pd.q = Q;
+  pd.y = y;
+  pd.scale_data = 1;
+  if (tplvm_gplvm_create(NULL, &pd, &pm) != TPLVM_OK) return 0;
+  tplvm_gplvm_latent(pm, pca, Q);
+  tplvm_gplvm_destroy(pm);
+  for (c = 0; c < Q; ++c) { /* squared correlations with cos and sin (PCA columns: mean 0) */
+    double sc = 0, ss = 0, sx = 0, cc = 0, s2 = 0, r;
+    for (i = 0; i < N; ++i) {
+      sx += pca[i * Q + c] * pca[i * Q + c];
+      sc += pca[i * Q + c] * cphase[i];
+      ss += pca[i * Q + c] * sphase[i];
+      cc += cphase[i] * cphase[i];
+      s2 += sphase[i] * sphase[i];
+    }
+    r = sc * sc / (sx * cc + 1e-300) + ss * ss / (sx * s2 + 1e-300);
+    if (r < best) { best = r; pick = c; }
+  }
+  for (i = 0; i < N; ++i) {
+    xinit[i * Q] = cphase[i];
+    xinit[i * Q + 1] = sphase[i];
+    xinit[i * Q + 2] = pca[i * Q + pick];
+  }
+  return 1;
 }
 
 typedef struct figures {
@@ -162,17 +215,37 @@ static int on_progress(void *user, const tplvm_lbfgs_progress *p) {
   return 0;
 }
 
-/* LLE weights for one dimension: the poses or a phase feature, optionally + transitions. */
-static int lle_dim(const double *feat, int dim, int with_trans, int *nbr, double *w) {
+/* LLE weights for one dimension: the poses or a phase feature, optionally + transitions. With
+   transitions the features are scaled by 1 / sqrt(2 m), m the largest squared feature distance
+   between two frames of one transition set, so that the centred transition covariance (1 for a
+   non-member neighbour of a transition frame, about 0 for its set partners) outweighs the
+   feature distances between set partners: each transition frame's neighbours are then its set
+   partners, the other activity's contacts included. */
+static int lle_dim(const double *feat, int dim, int with_trans, double reg, int *nbr, double *w) {
+  static double fs[N * D];
   tplvm_lle_cov cov;
+  double mx = 0.0, sc = 1.0;
+  int i, j, e;
+  if (with_trans) {
+    for (i = 0; i < N; ++i)
+      for (j = 0; j < i; ++j)
+        if (tset[i] >= 0 && tset[i] == tset[j]) {
+          double dd = 0.0;
+          for (e = 0; e < dim; ++e)
+            dd += (feat[i * dim + e] - feat[j * dim + e]) * (feat[i * dim + e] - feat[j * dim + e]);
+          if (dd > mx) mx = dd;
+        }
+    if (mx > 0.0) sc = 1.0 / sqrt(2.0 * mx);
+  }
+  for (i = 0; i < N * dim; ++i) fs[i] = feat[i] * sc;
   memset(&cov, 0, sizeof cov);
   cov.node[0].type = TPLVM_COV_EUCLIDEAN;
-  cov.node[0].f = feat;
+  cov.node[0].f = fs;
   cov.node[0].ldf = (size_t)dim;
   cov.node[0].dim = dim;
   cov.n_nodes = 1;
   if (with_trans) { /* Eq. 6 added to the pose/phase covariance (Sec. 4.3) */
-    cov.node[1].type = TPLVM_COV_TRANSITION;
+    cov.node[1].type = TPLVM_COV_TRANSITION_CENTRED;
     cov.node[1].t = tcycle;
     cov.node[1].set = tset;
     cov.node[1].beta = 50.0;
@@ -181,7 +254,7 @@ static int lle_dim(const double *feat, int dim, int with_trans, int *nbr, double
     cov.node[2].b = 1;
     cov.n_nodes = 3;
   }
-  return tplvm_lle_weights(NULL, N, &cov, KNN, -1.0, nbr, w) == TPLVM_OK;
+  return tplvm_lle_weights(NULL, N, &cov, KNN, reg, nbr, w) == TPLVM_OK;
 }
 
 /* Back-constraint kernel matrix: an RBF on the features, optionally + Eq. 9. */
@@ -234,6 +307,7 @@ int main(int argc, char **argv) {
     return 1;
   }
   make_data();
+  if (!circle_start()) return 1;
   for (c = 0; c < Q; ++c) {
     nbr[c] = (int *)malloc(sizeof(int) * N * KNN);
     w[c] = (double *)malloc(sizeof(double) * N * KNN);
@@ -256,8 +330,9 @@ int main(int argc, char **argv) {
     for (c = 0; c < Q; ++c) { /* per-dimension weights or mappings */
       const double *feat = (topo && c == 0) ? cphase : (topo && c == 1) ? sphase : y;
       int dim = (topo && c < 2) ? 1 : D;
-      if (ll && !lle_dim(feat, dim, trans, nbr[c], w[c])) return 1;
-      if (!ll && !bc_dim(feat, dim, dim == 1 ? 0.5 : 0.02, trans, bck[c])) return 1;
+      if (ll && !lle_dim(feat, dim, trans, dim == 1 ? -1.0 : LL_REG_POSE, nbr[c], w[c])) return 1;
+      if (!ll && !bc_dim(feat, dim, dim == 1 ? BC_WIDTH_PHASE : BC_WIDTH_POSE, trans && c == 2, bck[c]))
+        return 1;
       cnbr[c] = nbr[c];
       cw[c] = w[c];
       cbk[c] = bck[c];
@@ -273,11 +348,12 @@ int main(int argc, char **argv) {
     desc.dynamics.seq_activity = acts;
     desc.dynamics.n_activities = 2;
     desc.dynamics.balanced = 1;
+    if (topo) desc.x_init = xinit; /* the phase circle; (a) and (d) start from PCA */
     if (ll) {
       desc.ll_nbr = cnbr;
       desc.ll_w = cw;
       desc.ll_k = KNN;
-      desc.ll_sigma2 = 1e-3;
+      desc.ll_sigma2 = LL_SIGMA2;
     } else {
       desc.bc_k = cbk;
     }
