@@ -61,7 +61,8 @@
      tplvm_gplvm_destroy(model);
 
    HISTORY
-     0.5.0  ASF/AMC reader, forward kinematics with Jacobian, ASF to BVH, feature vectors;
+     0.5.0  learnable phase for back-constraints; centred transition covariance (Eq. 6);
+            ASF/AMC reader, forward kinematics with Jacobian, ASF to BVH, feature vectors;
             one motion type (tplvm_motion) for every format.
      0.4.0  phase estimation and contact detection; BVH reader and writer; fuzz targets.
      0.3.0  LLE weight solver and the locally linear prior (LL-GPDM), back-constrained latent
@@ -516,7 +517,8 @@ TPLVM_DEF tplvm_result tplvm_detect_contacts(int t, const tplvm_real *height, si
    Packed parameter vector, length N*Q + n_params (+ M * n_dyn_params) (+ n_bc): X row-major
    (x_11 .. x_1Q, x_21 ..), then the pose kernel's log hyperparameters in node order, then
    those of each activity's dynamics kernel (activity 0 first) unless they are fixed, then one
-   bias a_c0 per back-constrained dimension. For a back-constrained dimension c the entries
+   bias a_c0 per back-constrained dimension (then the n phases when the phase is learnt). For
+   a back-constrained dimension c the entries
    (i, c) of the first block hold a_ci instead of x_ic. The gradient is with respect to that
    vector (so with respect to ln theta for the hyperparameters, to a for the constraints).
    ============================================================================================ */
@@ -576,7 +578,20 @@ typedef struct tplvm_gplvm_desc {
      (else TPLVM_ERR_INVALID_LATENT_DIM); a matrix that is not symmetric is refused
      (TPLVM_ERR_INVALID_OPTION), as the gradient uses K_c = K_c^T. */
   const tplvm_real *const *bc_k;
+  /* Learnable phase (beyond the paper, whose footnote 4 leaves it open): bc_phase is an array
+     of q entries, TPLVM_PHASE_NONE, TPLVM_PHASE_COS or TPLVM_PHASE_SIN. A dimension marked
+     COS (SIN) is back-constrained, as in Sec. 4.2, by the RBF
+       k(i, m) = exp(-phase_gamma/2 (cos phi_i - cos phi_m)^2)     (sin for SIN)
+     of a per-frame phase phi that is optimised with the model: phase (n entries, radians) is
+     its start, and the packed vector gets n more entries at its end, phi_1 .. phi_n, after
+     the biases. Its bc_k entry must be NULL (TPLVM_ERR_INVALID_OPTION); phase_gamma > 0 and
+     finite (TPLVM_ERR_INVALID_HYPERPARAMETER). NULL: no learnable phase. */
+  const int *bc_phase;
+  const tplvm_real *phase;
+  tplvm_real phase_gamma;
 } tplvm_gplvm_desc;
+
+enum { TPLVM_PHASE_NONE = 0, TPLVM_PHASE_COS = 1, TPLVM_PHASE_SIN = 2 };
 /* Default kernel: theta1 = mean channel variance of the (centred/scaled) data, theta2 = 1
    (PCA latents have unit variance), theta3 = 100 / theta1 (noise 1% of the signal). */
 
@@ -3691,7 +3706,11 @@ struct tplvm_gplvm {
   double *bc_k;                          /* per back-constrained dimension, n x n, in order */
   int bc_slot[64];                       /* dimension c -> its slot in bc_k, -1: free */
   double *bc_x;                          /* n x q latent positions from the parameters */
-  double *u;                             /* packed parameters of the latent block + biases */
+  double *u;                             /* packed parameters of the latent block + biases
+                                            (+ the n phases when learnt) */
+  int n_ph;                              /* n with a learnable phase, else 0 */
+  unsigned char bc_phase[64];            /* dimension c -> TPLVM_PHASE_* of its kernel */
+  double ph_gamma;
 };
 
 /* Principal components of the centred n x d data y into x (n x q), each column scaled to unit
@@ -4017,6 +4036,51 @@ static void tplvm__bc_latent(const tplvm_gplvm *m, const double *u, const double
   }
 }
 
+/* Kernel matrices of the dimensions back-constrained by the learnt phase ph (n): the RBF on
+   cos or sin of the phase, into their bc_k slots. */
+static void tplvm__ph_kernels(tplvm_gplvm *m, const double *ph) {
+  int c, i, j, n = m->n;
+  for (c = 0; c < m->q; ++c) {
+    double *kc;
+    if (!m->bc_phase[c]) continue;
+    kc = m->bc_k + (size_t)m->bc_slot[c] * n * n;
+    for (i = 0; i < n; ++i) {
+      double fi = m->bc_phase[c] == TPLVM_PHASE_COS ? cos(ph[i]) : sin(ph[i]);
+      kc[(size_t)i * n + i] = 1.0;
+      for (j = 0; j < i; ++j) {
+        double fj = m->bc_phase[c] == TPLVM_PHASE_COS ? cos(ph[j]) : sin(ph[j]), e = fi - fj;
+        kc[(size_t)i * n + j] = kc[(size_t)j * n + i] = exp(-0.5 * m->ph_gamma * e * e);
+      }
+    }
+  }
+}
+
+/* dL/dphi into gph (n) from dL/dX in g (latent block) at packed p, the kernels being those
+   of p's phase: with f = cos or sin of phi and K_pm = exp(-gamma/2 (f_p - f_m)^2),
+   dL/df_p = -gamma [G_p sum_m a_m (f_p - f_m) K_pm + a_p sum_i G_i (f_p - f_i) K_pi]. */
+static void tplvm__ph_grad(const tplvm_gplvm *m, const double *p, const double *g, double *gph) {
+  int c, i, j, n = m->n, q = m->q;
+  const double *ph = p + (size_t)tplvm_gplvm_num_params(m) - m->n_ph;
+  for (i = 0; i < n; ++i) gph[i] = 0.0;
+  for (c = 0; c < q; ++c) {
+    const double *kc;
+    int cs;
+    if (!m->bc_phase[c]) continue;
+    kc = m->bc_k + (size_t)m->bc_slot[c] * n * n;
+    cs = m->bc_phase[c] == TPLVM_PHASE_COS;
+    for (i = 0; i < n; ++i) {
+      double fi = cs ? cos(ph[i]) : sin(ph[i]), dfi = cs ? -sin(ph[i]) : cos(ph[i]), s1 = 0.0,
+             s2 = 0.0;
+      for (j = 0; j < n; ++j) {
+        double fj = cs ? cos(ph[j]) : sin(ph[j]), kij = kc[(size_t)i * n + j] * (fi - fj);
+        s1 += p[(size_t)j * q + c] * kij;
+        s2 += g[(size_t)j * q + c] * kij;
+      }
+      gph[i] += -m->ph_gamma * (g[(size_t)i * q + c] * s1 + p[(size_t)i * q + c] * s2) * dfi;
+    }
+  }
+}
+
 /* Chain rule in place: g (latent block, n x q) holds dL/dX; back-constrained columns become
    dL/da_c = K_c dL/dx_c (K_c symmetric), gb[slot] = dL/da_c0 = sum_i dL/dx_ic. */
 static void tplvm__bc_chain(const tplvm_gplvm *m, double *g, double *gb, double *tmp) {
@@ -4200,7 +4264,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_
   tplvm_gplvm *m;
   tplvm_backend backend;
   tplvm_result r;
-  size_t ldy, n, d, q, ks, total;
+  size_t ldy, n, d, q, ks, total, nph;
   int i, j, dyn, nbc;
   double *p;
   if (!desc || !out || !desc->y) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "gplvm: desc");
@@ -4246,7 +4310,22 @@ TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_
               return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "bc: kernel matrix not symmetric");
         ++nbc;
       }
-    if (!nbc) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bc: no dimension");
+    if (!nbc && !desc->bc_phase) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bc: no dimension");
+  }
+  nph = 0;
+  if (desc->bc_phase) {
+    if (desc->q > 64) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_LATENT_DIM, "bc: q > 64");
+    for (i = 0; i < desc->q; ++i) {
+      if (desc->bc_phase[i] < TPLVM_PHASE_NONE || desc->bc_phase[i] > TPLVM_PHASE_SIN ||
+          (desc->bc_phase[i] && desc->bc_k && desc->bc_k[i]))
+        return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "bc: bc_phase entry");
+      if (desc->bc_phase[i]) { ++nbc; nph = n; }
+    }
+    if (!nph) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bc: bc_phase marks no dimension");
+    if (!desc->phase) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bc: phase");
+    if (!tplvm__all_finite(desc->phase, n)) return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "bc: phase");
+    if (!(desc->phase_gamma > 0.0) || desc->phase_gamma > DBL_MAX)
+      return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_HYPERPARAMETER, "bc: phase_gamma");
   }
 
   m = (tplvm_gplvm *)tplvm__alloc(ctx, sizeof *m);
@@ -4267,7 +4346,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_
   total += n * q + (size_t)TPLVM_KERNEL_MAX_PARAMS * (1 + TPLVM_MAX_ACTIVITIES) + 64; /* gbuf */
   total += n * q; /* post_xt */
   if (desc->ll_nbr) total += q * n * (size_t)desc->ll_k + n + q; /* ll_w, ll_r, flags */
-  if (nbc) total += (size_t)nbc * n * n + n * q + n * q + (size_t)nbc; /* bc_k, bc_x, u */
+  if (nbc) total += (size_t)nbc * n * n + n * q + n * q + (size_t)nbc + nph; /* bc_k, bc_x, u */
   if (dyn) {       /* mixture subsets */
     size_t nact = (size_t)(desc->dynamics.n_activities ? desc->dynamics.n_activities : 1);
     total += nact * (TPLVM__MIX_MAX * q + TPLVM__MIX_PACKED) + TPLVM__MIX_MAX * TPLVM__MIX_MAX;
@@ -4298,11 +4377,19 @@ TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_
     m->n_bc = nbc;
     m->bc_k = p; p += (size_t)nbc * n * n;
     m->bc_x = p; p += n * q;
-    m->u = p; p += n * q + (size_t)nbc;
+    m->u = p; p += n * q + (size_t)nbc + nph;
     for (i = 0; i < desc->q; ++i) {
-      m->bc_slot[i] = desc->bc_k[i] ? slot++ : -1;
-      if (desc->bc_k[i])
+      int fixed = desc->bc_k && desc->bc_k[i], ph = desc->bc_phase && desc->bc_phase[i];
+      m->bc_slot[i] = fixed || ph ? slot++ : -1;
+      m->bc_phase[i] = (unsigned char)(ph ? desc->bc_phase[i] : 0);
+      if (fixed)
         memcpy(m->bc_k + (size_t)m->bc_slot[i] * n * n, desc->bc_k[i], n * n * sizeof(double));
+    }
+    if (nph) {
+      m->n_ph = (int)nph;
+      m->ph_gamma = desc->phase_gamma;
+      memcpy(m->u + n * q + nbc, desc->phase, nph * sizeof(double));
+      tplvm__ph_kernels(m, m->u + n * q + nbc);
     }
   }
   if (desc->ll_nbr) {
@@ -4389,7 +4476,7 @@ TPLVM_DEF void tplvm_gplvm_destroy(tplvm_gplvm *m) {
 TPLVM_DEF int tplvm_gplvm_num_params(const tplvm_gplvm *m) {
   if (!m) return 0;
   return m->n * m->q + m->kernel.n_params + (m->fix_dyn ? 0 : m->n_act * m->n_dyn_params) +
-         m->n_bc;
+         m->n_bc + m->n_ph;
 }
 
 TPLVM_DEF tplvm_result tplvm_gplvm_get_params(const tplvm_gplvm *m, tplvm_real *p) {
@@ -4404,15 +4491,17 @@ TPLVM_DEF tplvm_result tplvm_gplvm_get_params(const tplvm_gplvm *m, tplvm_real *
     for (a = 0; a < m->n_act; ++a, p += m->n_dyn_params)
       memcpy(p, m->dkern[a].log_params, (size_t)m->n_dyn_params * sizeof(double));
   }
-  if (m->n_bc) memcpy(p, m->u + (size_t)m->n * m->q, (size_t)m->n_bc * sizeof(double));
+  if (m->n_bc) memcpy(p, m->u + (size_t)m->n * m->q, (size_t)(m->n_bc + m->n_ph) * sizeof(double));
   return TPLVM_OK;
 }
 
 /* The latent positions the packed vector p stands for: p itself, or with back-constraints
    the regression, computed into the model's bc_x. */
 static const double *tplvm__gplvm_latent_of(tplvm_gplvm *m, const double *p) {
+  size_t np = (size_t)tplvm_gplvm_num_params(m);
   if (!m->n_bc) return p;
-  tplvm__bc_latent(m, p, p + (size_t)tplvm_gplvm_num_params(m) - m->n_bc, m->bc_x);
+  if (m->n_ph) tplvm__ph_kernels(m, p + np - m->n_ph);
+  tplvm__bc_latent(m, p, p + np - m->n_bc - m->n_ph, m->bc_x);
   return m->bc_x;
 }
 
@@ -4455,8 +4544,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_set_params(tplvm_gplvm *m, const tplvm_real *
   memcpy(m->x, x, (size_t)m->n * m->q * sizeof(double));
   if (m->n_bc) {
     memcpy(m->u, p, (size_t)m->n * m->q * sizeof(double));
-    memcpy(m->u + (size_t)m->n * m->q, p + (size_t)tplvm_gplvm_num_params(m) - m->n_bc,
-           (size_t)m->n_bc * sizeof(double));
+    memcpy(m->u + (size_t)m->n * m->q, p + (size_t)tplvm_gplvm_num_params(m) - m->n_bc - m->n_ph,
+           (size_t)(m->n_bc + m->n_ph) * sizeof(double));
   }
   m->kernel = k;
   memcpy(m->dkern, dk, (size_t)m->n_act * sizeof(tplvm_kernel));
@@ -4525,8 +4614,10 @@ TPLVM_DEF tplvm_result tplvm_gplvm_objective(tplvm_gplvm *m, const tplvm_real *p
   if (m->ll_k) tplvm__ll_objective(m, x, &val, g);
   if (m->n_act && (r = tplvm__dyn_objective(m, x, dk, &val, g, g ? g + nq + k.n_params : NULL)) < 0)
     return r;
+  if (m->n_ph && g) /* through the kernels of the learnt phase, before g becomes dL/da */
+    tplvm__ph_grad(m, p, g, g + (size_t)tplvm_gplvm_num_params(m) - m->n_ph);
   if (m->n_bc && g) /* dL/da = K_c dL/dx_c, dL/da_c0 = sum_i dL/dx_ic */
-    tplvm__bc_chain(m, g, g + (size_t)tplvm_gplvm_num_params(m) - m->n_bc,
+    tplvm__bc_chain(m, g, g + (size_t)tplvm_gplvm_num_params(m) - m->n_bc - m->n_ph,
                     m->alpha /* free again: n of its n x d entries */);
   if (val != val || fabs(val) > DBL_MAX) return TPLVM_ERR_NOT_FINITE;
   if (grad) memcpy(grad, g, (size_t)tplvm_gplvm_num_params(m) * sizeof(double));
@@ -6768,7 +6859,7 @@ TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *s, const char *text, 
     P.stamp = P.slot + TPLVM__ASF_SLOTS;
     for (j = 0; j < s->n_joints; ++j) { /* a repeated name refers to its first joint */
       const char *nm = s->joints[j].name;
-      int where;
+      int where = 0;
       if (tplvm__asf_find(P.slot, (const char *)s->joints + offsetof(tplvm_joint, name),
                           sizeof(tplvm_joint), nm, strlen(nm), &where) < 0)
         P.slot[where] = j + 1;

@@ -275,11 +275,95 @@ static void test_topology_bad_inputs(void **state) {
   assert_int_equal(tplvm_transition_similarity(N, t, 2, s, sset, 1.0, k, N), TPLVM_OK);
 }
 
+/* The learnable phase (beyond the paper): model (e) with its cos/sin back-constraints on a
+   per-frame phase that is optimised with the model, started from the phase with noise
+   (0.5 rad). Learning it must bring the phase closer to the generator's; the latent angle's
+   correlation with the phase is printed beside that of model (e) on the noisy phase held
+   fixed (it need not improve: with the phase free, x = K(phi) a may bend the circle). Also the
+   gradient through the phase by finite differences, with dynamics and a free dimension. */
+static double circ_of(int n, const double *a, const double *b) {
+  double cm = 0, sm = 0;
+  int i;
+  for (i = 0; i < n; ++i) { cm += cos(a[i] - b[i]); sm += sin(a[i] - b[i]); }
+  return sqrt(cm * cm + sm * sm) / n;
+}
+
+static tplvm_real phase_eval(void *u, const tplvm_real *x, tplvm_real *g, int n) {
+  double f;
+  (void)n;
+  return tplvm_gplvm_objective((tplvm_gplvm *)u, x, &f, g) < 0 ? HUGE_VAL : f;
+}
+
+static void test_learnable_phase(void **state) {
+  static topo_data g;
+  static double noisy[TN], cn[TN], sn[TN], x0[TN * TQ], x[TN * TQ], k0[TN * TN], k1[TN * TN];
+  int lens[TS] = {TF, TF, TF, TF}, acts[TS] = {0, 0, 1, 1}, bcp[TQ] = {TPLVM_PHASE_COS, TPLVM_PHASE_SIN, 0};
+  int i, np, iters = test_quick() ? 40 : 200;
+  unsigned long long st = 12345;
+  double *p, circ_fixed, circ_learnt, ph_before, ph_after;
+  const double *bk[TQ];
+  tplvm_gplvm_desc d;
+  tplvm_gplvm *m;
+  tplvm_lbfgs_param prm;
+  tplvm_gradient_check gc;
+  (void)state;
+  topo_make(&g);
+  for (i = 0; i < TN; ++i) { /* Box-Muller noise, fixed seed */
+    double u1, u2;
+    st ^= st << 13; st ^= st >> 7; st ^= st << 17; u1 = ((st >> 11) + 0.5) / 9007199254740992.0;
+    st ^= st << 13; st ^= st >> 7; st ^= st << 17; u2 = ((st >> 11) + 0.5) / 9007199254740992.0;
+    noisy[i] = g.phase[i] + 0.5 * sqrt(-2.0 * log(u1)) * cos(6.283185307179586 * u2);
+    cn[i] = cos(noisy[i]); sn[i] = sin(noisy[i]);
+    x0[i * TQ] = cn[i]; x0[i * TQ + 1] = sn[i]; x0[i * TQ + 2] = g.x0[i * TQ + 2];
+  }
+  memset(&d, 0, sizeof d);
+  d.n = TN; d.d = TD; d.q = TQ; d.y = g.y; d.scale_data = 1; d.x_init = x0;
+  d.dynamics.n_sequences = TS; d.dynamics.seq_length = lens; d.dynamics.seq_activity = acts;
+  d.dynamics.n_activities = 2; d.dynamics.balanced = 1;
+  tplvm_lbfgs_param_init(&prm);
+  prm.max_iterations = iters;
+  /* (e) on the noisy phase, fixed */
+  topo_bc(&g, cn, 1, 0.05, 0, k0);
+  topo_bc(&g, sn, 1, 0.05, 0, k1);
+  bk[0] = k0; bk[1] = k1; bk[2] = NULL;
+  d.bc_k = bk;
+  assert_int_equal(tplvm_gplvm_create(NULL, &d, &m), TPLVM_OK);
+  assert_true(tplvm_gplvm_fit(m, &prm, NULL, NULL, NULL) > 0);
+  tplvm_gplvm_latent(m, x, TQ);
+  tplvm_gplvm_destroy(m);
+  circ_fixed = topo_measure(&g, x).circ;
+  /* the same with the phase learnt */
+  d.bc_k = NULL;
+  d.bc_phase = bcp; d.phase = noisy; d.phase_gamma = 0.05;
+  assert_int_equal(tplvm_gplvm_create(NULL, &d, &m), TPLVM_OK);
+  np = tplvm_gplvm_num_params(m);
+  p = (double *)malloc(sizeof(double) * np);
+  assert_non_null(p);
+  assert_int_equal(tplvm_gplvm_get_params(m, p), TPLVM_OK);
+  for (i = 0; i < np; ++i) p[i] += 0.01 * sin(1.3 * i); /* not a stationary point */
+  assert_int_equal(tplvm_check_gradient(NULL, phase_eval, m, np, p, 1e-6, 1e-8, &gc), TPLVM_OK);
+  printf("  learnable phase: gradient check max_error %.2g (%d parameters, %d phases)\n", gc.max_error, np, TN);
+  CHECK_LE(gc.max_error, 1e-6, "learnable phase: gradient");
+  assert_true(tplvm_gplvm_fit(m, &prm, NULL, NULL, NULL) > 0);
+  assert_int_equal(tplvm_gplvm_get_params(m, p), TPLVM_OK);
+  tplvm_gplvm_latent(m, x, TQ);
+  tplvm_gplvm_destroy(m);
+  circ_learnt = topo_measure(&g, x).circ;
+  ph_before = circ_of(TN, noisy, g.phase);
+  ph_after = circ_of(TN, p + np - TN, g.phase);
+  printf("  phase vs the generator's: start %.4f, learnt %.4f; latent angle vs phase: fixed noisy"
+         " phase %.4f, learnt %.4f\n", ph_before, ph_after, circ_fixed, circ_learnt);
+  free(p);
+  if (test_quick()) return;
+  CHECK_LE(ph_before + 0.03, ph_after, "the learnt phase is closer to the true one");
+}
+
 int tplvm_test_topology(void) {
   const struct CMUnitTest tests[] = {
     cmocka_unit_test(test_transition_neighbours),
     cmocka_unit_test(test_topology_bad_inputs),
     cmocka_unit_test(test_fig2_topology),
+    cmocka_unit_test(test_learnable_phase),
   };
   return cmocka_run_group_tests_name("topology", tests, NULL, NULL);
 }
