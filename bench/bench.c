@@ -1,5 +1,7 @@
 /* tplvm microbenchmarks: kernel matrix, kernel gradient contraction, Cholesky, SPD inverse and
-   the full GP-LVM objective + gradient, for N in {100, 250, 500, 1000, 2000}, D = 62, Q = 3.
+   the full GP-LVM objective + gradient, for N in {100, 250, 500, 1000, 2000}, D = 62, Q = 3;
+   the per-frame runtime step; forward kinematics of one frame with its analytic Jacobian
+   against central differences (n = joints), and decoding one frame of features.
    The built-in code (with and without SIMD micro-kernels) and OpenBLAS (1 thread and its
    default) run in the same process on the same inputs. Each line:
      bench case=<name> impl=<builtin|builtin-plainc|openblas> threads=<t> n=<N> ms=<median> gflops=<g or ->
@@ -13,6 +15,8 @@
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
+
+#include "../examples/gait.h"
 
 #ifndef TPLVM_USE_OPENBLAS
 #error "bench: build with -DTPLVM_USE_OPENBLAS (make bench does)"
@@ -221,6 +225,87 @@ int main(int argc, char **argv) {
     tplvm_runtime_destroy(rt);
     tplvm_gplvm_destroy(model);
     free(y);
+  }
+
+  /* forward kinematics on the procedural skeleton (18 joints, 34 channels, 60 frames) */
+  {
+    enum { NF = 60, NR = 2001 };
+    static double gch[NF * GAIT_CHANNELS], t[NR], y[NF * 64], ch[64];
+    gait_style st;
+    gait_params gp;
+    tplvm_motion *mo;
+    tplvm_features *fe;
+    tplvm_features_desc fd;
+    const tplvm_motion *ms[1];
+    size_t len;
+    char *txt;
+    int nj, nc, sel[64], r2, k, dim;
+    double pos[3 * 64], rot[9 * 64], p2[3 * 64], jac[3 * 64 * 64], t_an, t_fd;
+    gait_default_style(GAIT_WALK, 1.3, &st);
+    memset(&gp, 0, sizeof gp);
+    gp.fps = 30; gp.frames = NF; gp.seed = 1; gp.noise = 0.3;
+    gait_generate(&st, &gp, gch, NULL, NULL, NULL);
+    len = gait_to_bvh(gch, NF, 30.0, NULL, 0);
+    txt = (char *)malloc(len + 1);
+    if (!txt) return 1;
+    gait_to_bvh(gch, NF, 30.0, txt, len + 1);
+    if (tplvm_bvh_parse(NULL, txt, len, &mo, NULL) != TPLVM_OK) return 1;
+    free(txt);
+    nj = mo->n_joints;
+    nc = mo->n_channels;
+    for (k = 0; k < nj; ++k) sel[k] = k;
+    for (r2 = 0; r2 < NR; ++r2) {
+      double t0 = now_ms();
+      tplvm_fk(mo, mo->motion + (size_t)(r2 % NF) * nc, pos, rot);
+      t[r2] = now_ms() - t0;
+    }
+    qsort(t, NR, sizeof t[0], cmp_double);
+    emit("fk", "builtin", 1, nj, t[NR / 2], 0);
+    for (r2 = 0; r2 < NR; ++r2) {
+      const double *fr = mo->motion + (size_t)(r2 % NF) * nc;
+      double t0 = now_ms();
+      tplvm_fk(mo, fr, pos, rot);
+      tplvm_fk_jacobian(mo, fr, pos, rot, nj, sel, jac, (size_t)nc);
+      t[r2] = now_ms() - t0;
+    }
+    qsort(t, NR, sizeof t[0], cmp_double);
+    t_an = t[NR / 2];
+    emit("fk_jacobian", "builtin", 1, nj, t_an, 0);
+    for (r2 = 0; r2 < 201; ++r2) { /* the baseline: central differences, 2 FK per channel */
+      double fr[64], t0 = now_ms();
+      int c2, j2;
+      memcpy(fr, mo->motion + (size_t)(r2 % NF) * nc, sizeof(double) * nc);
+      for (c2 = 0; c2 < nc; ++c2) {
+        double o = fr[c2];
+        fr[c2] = o + 1e-4;
+        tplvm_fk(mo, fr, p2, rot);
+        fr[c2] = o - 1e-4;
+        tplvm_fk(mo, fr, pos, rot);
+        fr[c2] = o;
+        for (j2 = 0; j2 < 3 * nj; ++j2) jac[j2 * nc + c2] = (p2[j2] - pos[j2]) / 2e-4;
+      }
+      t[r2] = now_ms() - t0;
+    }
+    qsort(t, 201, sizeof t[0], cmp_double);
+    t_fd = t[100];
+    emit("fk_jacobian_fd", "builtin", 1, nj, t_fd, 0);
+    memset(&fd, 0, sizeof fd);
+    fd.up = TPLVM_UP_Z;
+    ms[0] = mo;
+    if (tplvm_features_create(NULL, &fd, 1, ms, &fe) != TPLVM_OK) return 1;
+    dim = tplvm_features_dim(fe);
+    tplvm_features_encode(fe, mo, y, (size_t)dim);
+    for (r2 = 0; r2 < NR; ++r2) {
+      double t0 = now_ms();
+      tplvm_features_decode(fe, 1, y + (size_t)(r2 % NF) * dim, (size_t)dim, NULL, ch, (size_t)nc);
+      t[r2] = now_ms() - t0;
+    }
+    qsort(t, NR, sizeof t[0], cmp_double);
+    emit("features_decode", "builtin", 1, nj, t[NR / 2], 0);
+    printf("# fk_jacobian analytic vs central differences: %.1fx faster (%d joints, %d channels)\n",
+           t_fd / t_an, nj, nc);
+    tplvm_features_destroy(fe);
+    tplvm_motion_destroy(mo);
   }
 
   printf("# ratios (same run)\n");

@@ -35,6 +35,7 @@
 
 #include <math.h>
 #include <stddef.h>
+#include <stdio.h>
 #include <string.h>
 
 #define GAIT_PI 3.14159265358979323846
@@ -589,6 +590,143 @@ static inline int gait_generate(const gait_style *s, const gait_params *p, doubl
                          floor((P - dphi - GAIT_RIGHT_STRIKE_PHASE) / GAIT_TWO_PI);
   }
   return 0;
+}
+
+/* ---- BVH export ---------------------------------------------------------------------------- */
+
+/* The skeleton of gait_joint_positions as BVH joints (z up, metres), and each frame's channels
+   in BVH order. Joints: Hips (Xposition Yposition Zposition Zrotation Yrotation Xrotation),
+   Spine, Neck, Head, then per side Shoulder, Elbow (arm) and Hip, Knee, Ankle, Heel, Toe (leg);
+   rotation channels listed outermost first, values with the signs gait_joint_positions uses,
+   so BVH forward kinematics gives the same joint positions. The root's x and y come from
+   summing dfwd and dlat from (x0, y0). */
+#define GAIT_BVH_CHANNELS 34
+
+typedef struct gait_i_sb { char *buf; size_t cap, len; } gait_i_sb;
+
+static inline void gait_i_put(gait_i_sb *b, const char *s) {
+  size_t n = strlen(s);
+  if (b->buf && b->len + n < b->cap) memcpy(b->buf + b->len, s, n);
+  b->len += n;
+  if (b->buf && b->len < b->cap) b->buf[b->len] = 0;
+}
+
+static inline void gait_i_joint(gait_i_sb *b, int depth, const char *kind, const char *name,
+                                double x, double y, double z, const char *channels) {
+  char t[256];
+  int i;
+  for (i = 0; i < depth; ++i) gait_i_put(b, "\t");
+  snprintf(t, sizeof t, "%s %s\n", kind, name);
+  gait_i_put(b, t);
+  for (i = 0; i < depth; ++i) gait_i_put(b, "\t");
+  gait_i_put(b, "{\n");
+  for (i = 0; i <= depth; ++i) gait_i_put(b, "\t");
+  snprintf(t, sizeof t, "OFFSET %.6f %.6f %.6f\n", x, y, z);
+  gait_i_put(b, t);
+  if (channels) {
+    for (i = 0; i <= depth; ++i) gait_i_put(b, "\t");
+    gait_i_put(b, "CHANNELS ");
+    gait_i_put(b, channels);
+    gait_i_put(b, "\n");
+  }
+}
+
+static inline void gait_i_close(gait_i_sb *b, int depth, int end, double x, double y, double z) {
+  char t[128];
+  int i;
+  if (end) {
+    for (i = 0; i <= depth; ++i) gait_i_put(b, "\t");
+    gait_i_put(b, "End Site\n");
+    for (i = 0; i <= depth; ++i) gait_i_put(b, "\t");
+    gait_i_put(b, "{\n");
+    for (i = 0; i <= depth + 1; ++i) gait_i_put(b, "\t");
+    snprintf(t, sizeof t, "OFFSET %.6f %.6f %.6f\n", x, y, z);
+    gait_i_put(b, t);
+    for (i = 0; i <= depth; ++i) gait_i_put(b, "\t");
+    gait_i_put(b, "}\n");
+  }
+  for (i = 0; i < depth; ++i) gait_i_put(b, "\t");
+  gait_i_put(b, "}\n");
+}
+
+/* One frame's BVH channels (GAIT_BVH_CHANNELS) from the gait channels, the root at (x, y). */
+static inline void gait_bvh_frame(const double *ch, double x, double y, double *out) {
+  int side, k = 0;
+  out[k++] = x; out[k++] = y; out[k++] = ch[GAIT_ROOT_HEIGHT];
+  out[k++] = ch[GAIT_ROOT_YAW]; out[k++] = ch[GAIT_ROOT_PITCH]; out[k++] = ch[GAIT_ROOT_ROLL];
+  out[k++] = ch[GAIT_SPINE_FLEX]; out[k++] = -ch[GAIT_SPINE_BEND]; out[k++] = ch[GAIT_SPINE_TWIST];
+  out[k++] = ch[GAIT_NECK_FLEX]; out[k++] = ch[GAIT_NECK_TWIST];
+  out[k++] = ch[GAIT_HEAD_FLEX];
+  for (side = 0; side < 2; ++side) { /* arms */
+    const double *c = ch + (side ? GAIT_RIGHT : GAIT_LEFT);
+    double m = side ? -1.0 : 1.0;
+    out[k++] = -c[GAIT_S_SHOULDER_FLEX]; out[k++] = m * c[GAIT_S_SHOULDER_ABD];
+    out[k++] = -m * c[GAIT_S_SHOULDER_ROT];
+    out[k++] = -c[GAIT_S_ELBOW_FLEX];
+  }
+  for (side = 0; side < 2; ++side) { /* legs */
+    const double *c = ch + (side ? GAIT_RIGHT : GAIT_LEFT);
+    double m = side ? -1.0 : 1.0;
+    out[k++] = -c[GAIT_S_HIP_FLEX]; out[k++] = m * c[GAIT_S_HIP_ABD]; out[k++] = -m * c[GAIT_S_HIP_ROT];
+    out[k++] = c[GAIT_S_KNEE_FLEX];
+    out[k++] = -c[GAIT_S_ANKLE_DORSI]; out[k++] = -m * c[GAIT_S_ANKLE_INV];
+    out[k++] = -c[GAIT_S_TOE_EXT];
+  }
+}
+
+/* BVH text of `frames` frames of gait channels at fps into buf (cap bytes, zero-terminated
+   when it fits); returns the length needed (excluding the terminator). */
+static inline size_t gait_to_bvh(const double *channels, int frames, double fps, char *buf,
+                                 size_t cap) {
+  static const char *R3 = "3 Yrotation Xrotation Zrotation";
+  gait_i_sb b;
+  char t[64];
+  double x = 0.0, y = 0.0, out[GAIT_BVH_CHANNELS];
+  int f, c, side;
+  b.buf = buf; b.cap = cap; b.len = 0;
+  if (buf && cap) buf[0] = 0;
+  gait_i_put(&b, "HIERARCHY\n");
+  gait_i_joint(&b, 0, "ROOT", "Hips", 0, 0, 0, "6 Xposition Yposition Zposition Zrotation Yrotation Xrotation");
+  gait_i_joint(&b, 1, "JOINT", "Spine", 0, 0, 0.10, R3);
+  gait_i_joint(&b, 2, "JOINT", "Neck", 0, 0, 0.42, "2 Yrotation Zrotation");
+  gait_i_joint(&b, 3, "JOINT", "Head", 0, 0, 0.12, "1 Yrotation");
+  gait_i_close(&b, 3, 1, 0, 0, 0.10);
+  gait_i_close(&b, 2, 0, 0, 0, 0);
+  for (side = 0; side < 2; ++side) {
+    double m = side ? -1.0 : 1.0;
+    gait_i_joint(&b, 2, "JOINT", side ? "RightShoulder" : "LeftShoulder", 0, m * 0.18, 0.36, R3);
+    gait_i_joint(&b, 3, "JOINT", side ? "RightElbow" : "LeftElbow", 0, 0, -0.29, "1 Yrotation");
+    gait_i_close(&b, 3, 1, 0, 0, -0.26);
+    gait_i_close(&b, 2, 0, 0, 0, 0);
+  }
+  gait_i_close(&b, 1, 0, 0, 0, 0);
+  for (side = 0; side < 2; ++side) {
+    double m = side ? -1.0 : 1.0;
+    gait_i_joint(&b, 1, "JOINT", side ? "RightHip" : "LeftHip", 0, m * 0.09, -0.06, R3);
+    gait_i_joint(&b, 2, "JOINT", side ? "RightKnee" : "LeftKnee", 0, 0, -0.44, "1 Yrotation");
+    gait_i_joint(&b, 3, "JOINT", side ? "RightAnkle" : "LeftAnkle", 0, 0, -0.43, "2 Yrotation Xrotation");
+    gait_i_joint(&b, 4, "JOINT", side ? "RightHeel" : "LeftHeel", -0.06, 0, -0.07, "0");
+    gait_i_close(&b, 4, 1, -0.02, 0, 0);
+    gait_i_joint(&b, 4, "JOINT", side ? "RightToe" : "LeftToe", 0.13, 0, -0.07, "1 Yrotation");
+    gait_i_close(&b, 4, 1, 0.06, 0, 0);
+    gait_i_close(&b, 3, 0, 0, 0, 0);
+    gait_i_close(&b, 2, 0, 0, 0, 0);
+    gait_i_close(&b, 1, 0, 0, 0, 0);
+  }
+  gait_i_close(&b, 0, 0, 0, 0, 0);
+  snprintf(t, sizeof t, "MOTION\nFrames: %d\nFrame Time: %.9f\n", frames, 1.0 / fps);
+  gait_i_put(&b, t);
+  for (f = 0; f < frames; ++f) {
+    const double *ch = channels + (size_t)f * GAIT_CHANNELS;
+    if (f) { x += ch[GAIT_ROOT_DFWD]; y += ch[GAIT_ROOT_DLAT]; }
+    gait_bvh_frame(ch, x, y, out);
+    for (c = 0; c < GAIT_BVH_CHANNELS; ++c) {
+      snprintf(t, sizeof t, c ? " %.9g" : "%.9g", out[c]);
+      gait_i_put(&b, t);
+    }
+    gait_i_put(&b, "\n");
+  }
+  return b.len;
 }
 
 #endif /* GAIT_H */

@@ -5,6 +5,7 @@
    ASF-like skeleton with axis frames and reversed order), the ASF-to-BVH conversion, argument
    errors and allocator failures. */
 #include "ref.h"
+#include "../examples/gait.h"
 
 /* ---- reference: explicit matrices, row-major, column-vector convention, degrees ---- */
 
@@ -854,6 +855,58 @@ static void test_errors(void **state) {
   assert_true(k < 20);
 }
 
+/* The procedural skeleton exported as BVH (examples/gait.h) against the generator's own
+   forward kinematics (a second, independent implementation with its own sign conventions):
+   every joint of every frame of a walk and a run, the root translation aside. */
+static void test_gait_bvh(void **state) {
+  static const char *names[GAIT_JOINTS] = {
+      "Hips", "Spine", "Neck", "Head", "LeftHip", "LeftKnee", "LeftAnkle", "LeftHeel", "LeftToe",
+      "*LeftToe", "LeftShoulder", "LeftElbow", "*LeftElbow", "RightHip", "RightKnee",
+      "RightAnkle", "RightHeel", "RightToe", "*RightToe", "RightShoulder", "RightElbow",
+      "*RightElbow"};
+  enum { NF = 90 };
+  static double ch[NF * GAIT_CHANNELS];
+  double worst = 0.0;
+  int a, f, j, c;
+  (void)state;
+  for (a = 0; a < 2; ++a) {
+    gait_style st;
+    gait_params gp;
+    tplvm_motion *m;
+    size_t len;
+    char *txt;
+    gait_default_style(a ? GAIT_RUN : GAIT_WALK, a ? 3.2 : 1.3, &st);
+    memset(&gp, 0, sizeof gp);
+    gp.fps = 30; gp.frames = NF; gp.seed = 5 + a; gp.noise = 1.0; gp.phase0 = 0.4;
+    assert_int_equal(gait_generate(&st, &gp, ch, NULL, NULL, NULL), 0);
+    len = gait_to_bvh(ch, NF, 30.0, NULL, 0);
+    txt = (char *)malloc(len + 1);
+    assert_non_null(txt);
+    assert_int_equal(gait_to_bvh(ch, NF, 30.0, txt, len + 1), len);
+    assert_int_equal(tplvm_bvh_parse(NULL, txt, len, &m, NULL), TPLVM_OK);
+    free(txt);
+    assert_int_equal(m->n_channels, GAIT_BVH_CHANNELS);
+    for (f = 0; f < NF; ++f) {
+      double xyz[3 * GAIT_JOINTS], pos[3 * 64], rot[9 * 64];
+      assert_int_equal(tplvm_fk(m, m->motion + (size_t)f * m->n_channels, pos, rot), TPLVM_OK);
+      gait_joint_positions(ch + (size_t)f * GAIT_CHANNELS, xyz);
+      for (j = 0; j < GAIT_JOINTS; ++j) {
+        double p[3];
+        int jj = tplvm_motion_find_joint(m, names[j][0] == '*' ? names[j] + 1 : names[j]);
+        assert_true(jj >= 0);
+        if (names[j][0] == '*') assert_int_equal(tplvm_fk_end(m, pos, rot, jj, p), TPLVM_OK);
+        else memcpy(p, pos + 3 * jj, sizeof p);
+        for (c = 0; c < 2; ++c) p[c] -= pos[c]; /* the generator keeps the root at x = y = 0 */
+        for (c = 0; c < 3; ++c) worst = fmax(worst, fabs(p[c] - xyz[3 * j + c]));
+      }
+    }
+    tplvm_motion_destroy(m);
+  }
+  printf("  gait BVH export vs the generator's FK: largest joint distance %.2g m (channels printed"
+         " with 9 digits)\n", worst);
+  CHECK_LE(worst, 1e-6, "gait BVH export");
+}
+
 int tplvm_test_fk(void) {
   const struct CMUnitTest tests[] = {
     cmocka_unit_test(test_known_poses),
@@ -863,6 +916,7 @@ int tplvm_test_fk(void) {
     cmocka_unit_test(test_to_bvh),
     cmocka_unit_test(test_to_bvh_gimbal),
     cmocka_unit_test(test_errors),
+    cmocka_unit_test(test_gait_bvh),
   };
   return cmocka_run_group_tests_name("fk", tests, NULL, NULL);
 }
