@@ -88,6 +88,7 @@ int tplvm_test_bc(void);
 int tplvm_test_phase(void);
 int tplvm_test_bvh(void);
 int tplvm_test_asf(void);
+int tplvm_test_crosscheck(void);
 int tplvm_test_topology(void);
 int tplvm_test_fk(void);
 int tplvm_test_features(void);

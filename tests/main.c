@@ -15,6 +15,7 @@ int main(void) {
   failed += tplvm_test_phase();
   failed += tplvm_test_bvh();
   failed += tplvm_test_asf();
+  failed += tplvm_test_crosscheck();
   failed += tplvm_test_topology();
   failed += tplvm_test_fk();
   failed += tplvm_test_features();
