@@ -1,7 +1,11 @@
 # tplvm: header-only library. Targets:
-#   make demo            the README's main example: a two-activity GPDM on procedural walks
-#                        and runs, simulated, saved as a runtime model and stepped
-#   make demo-topology   the six models of the paper's Fig. 2 (LL and back-constrained GPDMs)
+#   make demo            the README's main example: the six topology models of the paper's
+#                        Fig. 2 on procedural walks and runs, then walks animated from foot
+#                        contacts and trajectories (Figs. 5-6), written as BVH
+#   make demo-topology   the Fig. 2 part alone;  make demo-animate: the animation part alone
+#                        (demo-animate-cmu: trained on CMU walks and a jump from $(DATA))
+#   make demo-gpdm       a two-activity GPDM on procedural walks and runs, simulated, saved as
+#                        a runtime model and stepped (demo-gpdm-cmu: on CMU subject 35)
 #   make demo-gplvm      the 2-D GP-LVM example (make demo-oil: on the oil-flow data)
 #   make test            cmocka suite, built-in linear algebra and OpenBLAS legs (installs
 #                        libcmocka-dev and libopenblas-dev through apt-get when missing)
@@ -25,7 +29,8 @@ TEST_SRC := $(wildcard tests/test_*.c) tests/main.c tests/impl.c
 EXAMPLES := $(patsubst examples/%.c,$(BUILD)/%,$(wildcard examples/*.c))
 
 .PHONY: all test test-builtin test-openblas deps deps-openblas compile-matrix sanitize valgrind \
-        bench examples demo demo-topology demo-gplvm demo-oil fuzz-bvh fuzz-asf fuzz-runtime clean
+        bench examples demo demo-topology demo-animate demo-animate-cmu demo-gpdm demo-gpdm-cmu \
+        demo-gplvm demo-oil fuzz-bvh fuzz-asf fuzz-runtime clean
 
 all: examples
 
@@ -78,11 +83,24 @@ $(BUILD)/%: examples/%.c tplvm.h examples/gait.h | $(BUILD)
 
 examples: $(EXAMPLES)
 
-demo: $(BUILD)/gpdm_walk_run
-	./$(BUILD)/gpdm_walk_run --out $(OUT)
+demo: $(BUILD)/topology_fig2 $(BUILD)/animate_walk
+	./$(BUILD)/topology_fig2 --out $(OUT)
+	./$(BUILD)/animate_walk --out $(OUT)
 
 demo-topology: $(BUILD)/topology_fig2
 	./$(BUILD)/topology_fig2 --out $(OUT)
+
+demo-animate: $(BUILD)/animate_walk
+	./$(BUILD)/animate_walk --out $(OUT)
+
+demo-animate-cmu: $(BUILD)/animate_walk
+	./$(BUILD)/animate_walk --cmu $(DATA) --out $(OUT)
+
+demo-gpdm: $(BUILD)/gpdm_walk_run
+	./$(BUILD)/gpdm_walk_run --out $(OUT)
+
+demo-gpdm-cmu: $(BUILD)/gpdm_walk_run
+	./$(BUILD)/gpdm_walk_run --cmu $(DATA) --out $(OUT)
 
 demo-gplvm: $(BUILD)/gplvm_fit
 	./$(BUILD)/gplvm_fit --out $(OUT)

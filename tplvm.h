@@ -26,6 +26,7 @@
      >>motion    skeleton + motion type; BVH read/write, ASF/AMC read, ASF to BVH; forward
                  kinematics and its Jacobian; feature vectors (heading-invariant root,
                  unwrapped angles, normalisation) and back
+     >>animate   MAP animation from sparse joint-position constraints (Eqs. 10-12)
      >>impl-*    the implementation, in the same order
 
    CONFIG (macro, default, who must see it)
@@ -62,8 +63,8 @@
 
    HISTORY
      0.5.0  learnable phase for back-constraints; centred transition covariance (Eq. 6);
-            ASF/AMC reader, forward kinematics with Jacobian, ASF to BVH, feature vectors;
-            one motion type (tplvm_motion) for every format.
+            ASF/AMC reader, forward kinematics with Jacobian, ASF to BVH, feature vectors,
+            animation from constraints; one motion type (tplvm_motion) for every format.
      0.4.0  phase estimation and contact detection; BVH reader and writer; fuzz targets.
      0.3.0  LLE weight solver and the locally linear prior (LL-GPDM), back-constrained latent
             dimensions with kernel matrices (RBF on poses or phase, transition similarity).
@@ -936,6 +937,92 @@ TPLVM_DEF tplvm_result tplvm_features_root_state(const tplvm_features *f, const 
 TPLVM_DEF tplvm_result tplvm_features_decode(const tplvm_features *f, int T, const tplvm_real *y,
                                              size_t ldy, const tplvm_root_state *start,
                                              tplvm_real *channels, size_t ldc);
+
+/* ============================================================================================
+   >>animate  character animation from sparse constraints (paper Sec. 5.2, Eqs. 10-12)
+   Given a model with dynamics fitted on feature vectors (tplvm_features_encode) and joint
+   positions wanted at some frames, find the MAP sequence of T states (y_t, x_t) and the root's
+   start (horizontal position and heading), batch over the whole sequence:
+     min  L_pose + L_dyn + L_smooth   subject to  f(y_psi(k)) = u_k  for every constraint k
+     L_pose   = sum_t [ |z_t - mu(x_t)|^2 / (2 s^2(x_t)) + D/2 ln s^2(x_t) ]   (Eq. 11)
+     L_dyn    = sum_t [ |x_t+1 - mu_a(x_t)|^2 / (2 s_a^2(x_t)) + Q/2 ln s_a^2(x_t) ]
+     L_smooth = 1/sigma_s^2 sum_t sum_j (z_t+1,j - z_t,j)^2 / sigma_j^2
+   z_t the frame's features in the model's normalised units, mu and s^2 the pose GP's
+   prediction, mu_a and s_a^2 the one-step prediction of the chosen activity's dynamics,
+   sigma_j^2 the training variance of feature j, f the forward kinematics of the decoded
+   frame (root integrated from the start along the sequence). The constraints are enforced by
+   an augmented Lagrangian: rounds of L-BFGS on the objective + sum_k lambda_k.r_k +
+   mu/2 sum_k |r_k|^2, the multipliers updated and mu raised (x10 when the largest residual
+   has not fallen by 4; at most 1e10 / size^2, size the skeleton's reach) until every
+   residual |r_k| is at most the tolerance. The round with the smallest largest residual is returned.
+   Start (as in the paper): the model is simulated (mixture mean) for T frames from training
+   latent points; besides, every window of T consecutive training frames (poses and latent
+   points) is a candidate. Each is rigidly placed (heading and horizontal shift, in closed
+   form) to best fit the constraints, and the closest one starts the optimisation.
+   ============================================================================================ */
+
+typedef struct tplvm_constraint {
+  int frame;                 /* 0 .. T-1 */
+  int joint;                 /* joint index in the skeleton */
+  int end_site;              /* 1: the joint's end site (its tip) rather than the joint */
+  tplvm_real target[3];      /* world position, skeleton units */
+} tplvm_constraint;
+
+/* Zero-initialise, then set model, features, skeleton, T and the constraints. */
+typedef struct tplvm_animate_desc {
+  const tplvm_gplvm *model;        /* with dynamics, fitted on features of this mapping */
+  const tplvm_features *features;  /* heading-invariant (not absolute_root) */
+  const tplvm_motion *skeleton;    /* the skeleton the features were made for */
+  int T;                           /* frames to make, >= 2 */
+  int activity;                    /* whose dynamics give L_dyn; default 0 */
+  int n_constraints;               /* >= 1 */
+  const tplvm_constraint *constraints;
+  tplvm_real units_per_metre;      /* skeleton length units in a metre; 0 means 1 */
+  tplvm_real tolerance;            /* largest residual allowed, skeleton units; 0: 1 mm */
+  tplvm_real smooth_sigma2;        /* sigma_s^2 of L_smooth; 0 means 1 */
+  int max_rounds;                  /* augmented-Lagrangian rounds; 0 means 15 */
+  int max_starts;                  /* training points simulated from; 0: every one */
+  const tplvm_lbfgs_param *param;  /* each round's optimiser; NULL: defaults, 500 iterations */
+  tplvm_progress_fn progress;      /* optional, called by every round's optimiser; a nonzero
+                                      return stops the solve (TPLVM_CANCELLED) */
+  void *user;                      /* passed to progress */
+} tplvm_animate_desc;
+
+typedef struct tplvm_animate_report {
+  tplvm_real max_residual;         /* largest |f(y) - u| at the result, skeleton units */
+  tplvm_real l_pose, l_dyn, l_smooth; /* the objective's terms at the result */
+  int rounds, evaluations;
+  int start_frame;                 /* the training frame the chosen start begins at */
+  int start_window;                /* 1: the start is a window of training frames, 0: a
+                                      simulation */
+  tplvm_real start_residual;       /* its largest residual after the rigid placement */
+} tplvm_animate_report;
+
+/* Solve for the sequence: y (out, T x D features, ld ldy; decode with tplvm_features_decode
+   and *start), x (optional out, T x Q latent points), start (out, the root at frame 0),
+   report (optional). Returns TPLVM_OK when every residual is within the tolerance,
+   TPLVM_STOP_RESIDUAL when the rounds ran out first (the best round is returned all the
+   same), TPLVM_CANCELLED when progress asked to stop (likewise), or an error with the outputs untouched: TPLVM_ERR_NO_DYNAMICS,
+   TPLVM_ERR_INVALID_CONSTRAINT, TPLVM_ERR_SKELETON_MISMATCH (features of another skeleton, or
+   a dimension other than the model's), TPLVM_ERR_ROOT_CHANNELS (absolute-root features), ...
+   Allocates its workspace once. */
+TPLVM_DEF tplvm_result tplvm_animate(const tplvm_context *ctx, const tplvm_animate_desc *desc,
+                                     tplvm_real *y, size_t ldy, tplvm_real *x, size_t ldx,
+                                     tplvm_root_state *start, tplvm_animate_report *report);
+
+/* The objective tplvm_animate minimises, at packed v = [Y (T x D features, row-major), X
+   (T x Q), start (horizontal position along the axis after up, then the next, then heading in
+   degrees)]: L_pose + L_dyn + L_smooth + mu/2 sum_k |r_k|^2 (multipliers zero), its value in
+   *f and, when grad is not NULL, its gradient. For comparing terms and checking gradients;
+   allocates scratch from the model's allocator. */
+TPLVM_DEF tplvm_result tplvm_animate_objective(const tplvm_animate_desc *desc, const tplvm_real *v,
+                                               tplvm_real mu, tplvm_real *f, tplvm_real *grad);
+
+/* A motion with the skeleton of `skeleton` and T frames of channels (T x n_channels, ld ldc),
+   for writing with tplvm_bvh_write. */
+TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_motion *skeleton, int T,
+                                           const tplvm_real *channels, size_t ldc,
+                                           double frame_time, tplvm_motion **out);
 
 #ifdef __cplusplus
 }
@@ -7618,6 +7705,541 @@ TPLVM_DEF tplvm_result tplvm_features_decode(const tplvm_features *f, int T, con
       for (c = 0; c < 3; ++c) out[f->rot_at[c]] = e[c];
     }
   }
+  return TPLVM_OK;
+}
+
+/* ============================================================================================
+   >>impl-animate
+   ============================================================================================ */
+
+typedef struct tplvm__anim {
+  tplvm__inf in;              /* the pose and dynamics terms */
+  const tplvm_features *f;
+  const tplvm_motion *sk;
+  const tplvm_constraint *k;
+  const int *order;           /* constraints by frame */
+  int T, D, Q, nk;
+  double inv_s2s, mu;
+  double *var;                /* D: training variance of each normalised feature */
+  double *z, *gz;             /* D */
+  double *ph, *gph;           /* T x 4: root position and heading of each frame, their gradients */
+  double *q, *gq, *pos, *rot, *jac; /* local channels of a frame, FK, Jacobian rows (3 x nc) */
+  double *lam, *res;          /* nk x 3 multipliers and residuals */
+  double *gtmp;               /* a gradient's worth of scratch */
+  double lp, ld, ls;          /* the terms at the last evaluation */
+  int evals;
+  tplvm_progress_fn progress; /* the caller's, and its user pointer */
+  void *puser;
+} tplvm__anim;
+
+static int tplvm__anim_progress(void *user, const tplvm_lbfgs_progress *p) {
+  const tplvm__anim *A = (const tplvm__anim *)user;
+  return A->progress ? A->progress(A->puser, p) : 0;
+}
+
+/* Channels of frame t in the root's local frame (horizontal position 0, heading 0): the root
+   turned by its tilt only, at its height. */
+static void tplvm__anim_local(const tplvm_features *f, const double *yt, double *q) {
+  int c, fw = (f->u + 1) % 3, sd = (f->u + 2) % 3;
+  for (c = 0; c < f->n_channels; ++c) {
+    int k = f->fidx[c];
+    if (f->kind[c] == 0) q[c] = f->drop_value[c];
+    else if (f->kind[c] != 3) q[c] = yt[k] * f->scale[k] + f->mean[k];
+  }
+  q[f->pos_at[f->u]] = yt[2] * f->scale[2] + f->mean[2] - f->root_offset[f->u];
+  q[f->pos_at[fw]] = -f->root_offset[fw];
+  q[f->pos_at[sd]] = -f->root_offset[sd];
+  for (c = 0; c < 3; ++c) q[f->rot_at[c]] = yt[4 + c] * f->scale[4 + c] + f->mean[4 + c];
+}
+
+/* The constrained point of constraint c in the local frame (pos, rot of its frame). */
+static void tplvm__anim_point(const tplvm__anim *A, const tplvm_constraint *c, double *p) {
+  if (c->end_site) tplvm_fk_end(A->sk, A->pos, A->rot, c->joint, p);
+  else memcpy(p, A->pos + 3 * c->joint, 3 * sizeof(double));
+}
+
+/* World position p of a local point pl at frame t: P_t + R_up(h_t) pl. */
+static void tplvm__anim_world(const tplvm__anim *A, int t, const double *pl, double *p) {
+  double ru[9];
+  int c;
+  tplvm__rot1(A->f->u, A->ph[4 * t + 3], ru);
+  tplvm__m3vec(ru, pl, p);
+  for (c = 0; c < 3; ++c)
+    if (c != A->f->u) p[c] += A->ph[4 * t + c];
+}
+
+/* Root path of the sequence (A->ph) from the start s (P_fw, P_sd, heading). */
+static void tplvm__anim_path(tplvm__anim *A, const double *y, const double *s) {
+  const tplvm_features *f = A->f;
+  tplvm_root_state st;
+  double p[3], h = 0.0, raw[TPLVM__FEAT_ROOT];
+  int t, k, fw = (f->u + 1) % 3, sd = (f->u + 2) % 3;
+  memset(&st, 0, sizeof st);
+  st.position[fw] = s[0];
+  st.position[sd] = s[1];
+  st.heading = s[2];
+  for (t = 0; t < A->T; ++t) {
+    const double *yt = y + (size_t)t * A->D;
+    for (k = 0; k < TPLVM__FEAT_ROOT; ++k) raw[k] = yt[k] * f->scale[k] + f->mean[k];
+    tplvm__feat_root_step(f, t, raw, &st, p, &h);
+    memcpy(A->ph + 4 * t, p, sizeof p);
+    A->ph[4 * t + 3] = h;
+  }
+}
+
+/* The constraint terms: residuals into A->res, sum lambda.r + mu/2 |r|^2 returned; with g,
+   its gradient added (y block at g, start at gs). */
+static double tplvm__anim_constraints(tplvm__anim *A, const double *y, const double *s, double *g,
+                                      double *gs) {
+  const tplvm_features *f = A->f;
+  const tplvm_motion *sk = A->sk;
+  int i, c, t = -1, nc = sk->n_channels, fw = (f->u + 1) % 3, sd = (f->u + 2) % 3;
+  double val = 0.0;
+  tplvm__anim_path(A, y, s);
+  if (g) memset(A->gph, 0, (size_t)A->T * 4 * sizeof(double));
+  for (i = 0; i < A->nk; ++i) {
+    const tplvm_constraint *ck = &A->k[A->order[i]];
+    double pl[3], pw[3], gw[3], gl[3], ru[9], *r = A->res + 3 * A->order[i],
+                                               *lam = A->lam + 3 * A->order[i];
+    int a;
+    if (ck->frame != t) {
+      t = ck->frame;
+      tplvm__anim_local(f, y + (size_t)t * A->D, A->q);
+      tplvm_fk(sk, A->q, A->pos, A->rot);
+    }
+    tplvm__anim_point(A, ck, pl);
+    tplvm__anim_world(A, t, pl, pw);
+    for (c = 0; c < 3; ++c) {
+      r[c] = pw[c] - ck->target[c];
+      val += lam[c] * r[c] + 0.5 * A->mu * r[c] * r[c];
+      gw[c] = lam[c] + A->mu * r[c];
+    }
+    if (!g) continue;
+    A->gph[4 * t + fw] += gw[fw];
+    A->gph[4 * t + sd] += gw[sd];
+    { /* d/dh R_up(h) pl = e_up x (R_up pl), per degree */
+      double e[3] = {0, 0, 0}, d[3], v[3];
+      for (c = 0; c < 3; ++c) v[c] = pw[c] - (c == f->u ? 0.0 : A->ph[4 * t + c]);
+      e[f->u] = 1.0;
+      d[0] = e[1] * v[2] - e[2] * v[1];
+      d[1] = e[2] * v[0] - e[0] * v[2];
+      d[2] = e[0] * v[1] - e[1] * v[0];
+      A->gph[4 * t + 3] += (gw[0] * d[0] + gw[1] * d[1] + gw[2] * d[2]) * TPLVM__DEG;
+    }
+    tplvm__rot1(f->u, A->ph[4 * t + 3], ru);
+    for (c = 0; c < 3; ++c) gl[c] = ru[c] * gw[0] + ru[3 + c] * gw[1] + ru[6 + c] * gw[2];
+    memset(A->jac, 0, 3u * nc * sizeof(double));
+    for (a = ck->joint; a >= 0; a = sk->joints[a].parent)
+      tplvm__fk_jac_joint(sk, A->q, A->pos, A->rot, a, pl, A->jac, A->jac + nc, A->jac + 2 * nc);
+    for (c = 0; c < nc; ++c) A->gq[c] = gl[0] * A->jac[c] + gl[1] * A->jac[nc + c] + gl[2] * A->jac[2 * nc + c];
+    { /* channels back to the frame's features */
+      double *gt = g + (size_t)t * A->D;
+      for (c = 0; c < nc; ++c)
+        if (f->kind[c] == 1 || f->kind[c] == 2) gt[f->fidx[c]] += A->gq[c] * f->scale[f->fidx[c]];
+      gt[2] += A->gq[f->pos_at[f->u]] * f->scale[2];
+      for (c = 0; c < 3; ++c) gt[4 + c] += A->gq[f->rot_at[c]] * f->scale[4 + c];
+    }
+  }
+  if (!g) return val;
+  for (t = A->T - 1; t >= 1; --t) { /* back along the root path */
+    double *gt = g + (size_t)t * A->D, hp = A->ph[4 * (t - 1) + 3], ch = cos(hp * TPLVM__DEG),
+           sh = sin(hp * TPLVM__DEG), gf = A->gph[4 * t + fw], gsd = A->gph[4 * t + sd],
+           r0 = y[(size_t)t * A->D] * f->scale[0] + f->mean[0],
+           r1 = y[(size_t)t * A->D + 1] * f->scale[1] + f->mean[1];
+    gt[0] += (gf * ch + gsd * sh) * f->scale[0];
+    gt[1] += (-gf * sh + gsd * ch) * f->scale[1];
+    gt[3] += A->gph[4 * t + 3] * f->scale[3];
+    A->gph[4 * (t - 1) + 3] += A->gph[4 * t + 3] +
+                               (gf * (-sh * r0 - ch * r1) + gsd * (ch * r0 - sh * r1)) * TPLVM__DEG;
+    A->gph[4 * (t - 1) + fw] += gf;
+    A->gph[4 * (t - 1) + sd] += gsd;
+  }
+  gs[0] += A->gph[fw];
+  gs[1] += A->gph[sd];
+  gs[2] += A->gph[3];
+  return val;
+}
+
+/* The whole objective at v = [Y (T x D), X (T x Q), start (3)] (gradient into A->gtmp when
+   the optimiser asks for none: the terms compute it on the way). */
+static tplvm_real tplvm__anim_eval(void *user, const tplvm_real *v, tplvm_real *g, int nv) {
+  tplvm__anim *A = (tplvm__anim *)user;
+  const tplvm_gplvm *m = A->in.m;
+  const double *y = v, *xs = v + (size_t)A->T * A->D, *s = xs + (size_t)A->T * A->Q;
+  double *gy = g ? g : A->gtmp, *gx = gy + (size_t)A->T * A->D, *gs = gx + (size_t)A->T * A->Q;
+  double lp = 0.0, ld, ls = 0.0, lc;
+  tplvm__krow row;
+  int t, c;
+  tplvm__inf_row(&A->in, &row);
+  memset(gy, 0, (size_t)nv * sizeof(double));
+  for (t = 0; t < A->T; ++t) { /* L_pose */
+    const double *yt = y + (size_t)t * A->D;
+    for (c = 0; c < A->D; ++c) A->z[c] = (yt[c] - m->mean[c]) / m->scale[c];
+    lp += tplvm__pose_nll(&A->in, &row, xs + (size_t)t * A->Q, A->z, gx + (size_t)t * A->Q, A->gz);
+    for (c = 0; c < A->D; ++c) gy[(size_t)t * A->D + c] += A->gz[c] / m->scale[c];
+  }
+  ld = tplvm__dyn_nll(&A->in, &row, xs, A->T, gx); /* L_dyn */
+  for (t = 0; t + 1 < A->T; ++t) /* L_smooth */
+    for (c = 0; c < A->D; ++c) {
+      double dz = (y[(size_t)(t + 1) * A->D + c] - y[(size_t)t * A->D + c]) / m->scale[c],
+             w = A->inv_s2s / A->var[c];
+      ls += w * dz * dz;
+      gy[(size_t)(t + 1) * A->D + c] += 2.0 * w * dz / m->scale[c];
+      gy[(size_t)t * A->D + c] -= 2.0 * w * dz / m->scale[c];
+    }
+  lc = tplvm__anim_constraints(A, y, s, gy, gs);
+  A->lp = lp;
+  A->ld = ld;
+  A->ls = ls;
+  A->evals++;
+  return lp + ld + ls + lc;
+}
+
+static tplvm_result tplvm__anim_check(const tplvm_animate_desc *d) {
+  const tplvm_gplvm *m;
+  const tplvm_features *f;
+  int i;
+  tplvm_result r;
+  if (!d || !d->model || !d->features || !d->skeleton || !d->constraints) return TPLVM_ERR_NULL_ARGUMENT;
+  m = d->model;
+  f = d->features;
+  if (!m->n_act) return TPLVM_ERR_NO_DYNAMICS;
+  if (d->activity < 0 || d->activity >= m->n_act) return TPLVM_ERR_INVALID_ACTIVITY;
+  if (d->T < 2 || d->n_constraints < 1 || d->T > (1 << 24)) return TPLVM_ERR_INVALID_SIZE;
+  if (m->q > 64) return TPLVM_ERR_INVALID_LATENT_DIM;
+  if (f->absolute) return TPLVM_ERR_ROOT_CHANNELS;
+  if (f->dim != m->d) return TPLVM_ERR_SKELETON_MISMATCH;
+  if ((r = tplvm__skel_check(d->skeleton)) < 0) return r;
+  { /* the skeleton's layout must be the features' (its frames, if any, are not used) */
+    tplvm_motion sk = *d->skeleton;
+    sk.n_frames = 0;
+    if ((r = tplvm__feat_match(f, &sk)) < 0) return r;
+  }
+  if (!(d->units_per_metre >= 0.0) || !(d->tolerance >= 0.0) || !(d->smooth_sigma2 >= 0.0) ||
+      !tplvm__all_finite(&d->units_per_metre, 1) || !tplvm__all_finite(&d->tolerance, 1) ||
+      !tplvm__all_finite(&d->smooth_sigma2, 1) || d->max_rounds < 0 || d->max_starts < 0)
+    return TPLVM_ERR_INVALID_OPTION;
+  for (i = 0; i < d->n_constraints; ++i) {
+    const tplvm_constraint *c = &d->constraints[i];
+    if (c->frame < 0 || c->frame >= d->T || c->joint < 0 || c->joint >= d->skeleton->n_joints ||
+        (c->end_site != 0 && c->end_site != 1) ||
+        (c->end_site && !d->skeleton->joints[c->joint].has_end) ||
+        !tplvm__all_finite(c->target, 3))
+      return TPLVM_ERR_INVALID_CONSTRAINT;
+  }
+  return TPLVM_OK;
+}
+
+/* Doubles of workspace beyond the variables and the optimiser's. */
+static size_t tplvm__anim_doubles(const tplvm_animate_desc *d) {
+  const tplvm_gplvm *m = d->model;
+  size_t T = (size_t)d->T, D = (size_t)m->d, Q = (size_t)m->q, nc = (size_t)d->skeleton->n_channels,
+         nj = (size_t)d->skeleton->n_joints, nk = (size_t)d->n_constraints;
+  return tplvm__inf_scratch(m) + 3 * D + 8 * T + 5 * nc + 12 * nj + 6 * nk + nk +
+         (T * (D + Q) + 3) + T * (D + Q);
+}
+
+/* Carve the workspace and set the fixed parts of A. */
+static double *tplvm__anim_setup(tplvm__anim *A, const tplvm_animate_desc *d, double *p) {
+  const tplvm_gplvm *m = d->model;
+  int nc = d->skeleton->n_channels, nj = d->skeleton->n_joints, i, j, c;
+  int *order;
+  double vmean = 0.0;
+  memset(A, 0, sizeof *A);
+  A->in.m = m;
+  A->in.act = d->activity;
+  tplvm__inf_carve(&A->in, p);
+  tplvm__kernel_plan(&m->kernel, &A->in.pplan);
+  tplvm__kernel_plan(&m->dkern[d->activity], &A->in.dplan);
+  p += tplvm__inf_scratch(m);
+  A->f = d->features;
+  A->sk = d->skeleton;
+  A->k = d->constraints;
+  A->T = d->T;
+  A->D = m->d;
+  A->Q = m->q;
+  A->nk = d->n_constraints;
+  A->inv_s2s = 1.0 / (d->smooth_sigma2 > 0.0 ? d->smooth_sigma2 : 1.0);
+  A->var = p; p += A->D;
+  A->z = p; p += A->D;
+  A->gz = p; p += A->D;
+  A->ph = p; p += 4 * (size_t)A->T;
+  A->gph = p; p += 4 * (size_t)A->T;
+  A->q = p; p += nc;
+  A->gq = p; p += nc;
+  A->jac = p; p += 3 * (size_t)nc;
+  A->pos = p; p += 3 * (size_t)nj;
+  A->rot = p; p += 9 * (size_t)nj;
+  A->lam = p; p += 3 * (size_t)A->nk;
+  A->res = p; p += 3 * (size_t)A->nk;
+  order = (int *)p; p += A->nk; /* an int fits in a double's room */
+  A->gtmp = p; p += (size_t)A->T * (A->D + A->Q) + 3;
+  for (c = 0; c < A->D; ++c) { /* sigma_j^2 of L_smooth, floored at 1e-6 of the mean */
+    double s2 = 0.0;
+    for (i = 0; i < m->n; ++i) s2 += m->y[(size_t)i * A->D + c] * m->y[(size_t)i * A->D + c];
+    A->var[c] = s2 / m->n;
+    vmean += A->var[c] / A->D;
+  }
+  for (c = 0; c < A->D; ++c)
+    if (A->var[c] < 1e-6 * vmean || A->var[c] <= 0.0) A->var[c] = vmean > 0.0 ? 1e-6 * vmean : 1.0;
+  for (i = 0; i < A->nk; ++i) { /* insertion sort of the constraints by frame, stable */
+    int v = i;
+    for (j = i; j > 0 && A->k[order[j - 1]].frame > A->k[v].frame; --j) order[j] = order[j - 1];
+    order[j] = v;
+  }
+  A->order = order;
+  return p; /* the rest: T x Q and T x D for the start's search */
+}
+
+/* Score a candidate start (ys T x D features, xs T x Q): place it rigidly (heading and
+   horizontal shift, least squares in closed form) on the constraints; keep it in v when its
+   sum of squared residuals beats *best. */
+static int tplvm__anim_try(tplvm__anim *A, const double *ys, const double *xs, double *v,
+                           double *best, double *worst_out) {
+  const tplvm_features *f = A->f;
+  int k, fw = (f->u + 1) % 3, sd = (f->u + 2) % 3, c;
+  double ca[2] = {0, 0}, cb[2] = {0, 0}, sdot = 0.0, scr = 0.0, phi, cp, sp, tr[2], score = 0.0,
+         worst = 0.0, zero[3] = {0, 0, 0};
+  for (k = 0; k < A->nk; ++k) A->lam[3 * k] = A->lam[3 * k + 1] = A->lam[3 * k + 2] = 0.0;
+  A->mu = 0.0;
+  tplvm__anim_constraints(A, ys, zero, NULL, NULL); /* residuals at start 0: positions - u */
+  for (k = 0; k < A->nk; ++k) {
+    const double *u = A->k[k].target, *rk = A->res + 3 * k;
+    ca[0] += (rk[fw] + u[fw]) / A->nk; ca[1] += (rk[sd] + u[sd]) / A->nk;
+    cb[0] += u[fw] / A->nk; cb[1] += u[sd] / A->nk;
+  }
+  for (k = 0; k < A->nk; ++k) {
+    const double *u = A->k[k].target, *rk = A->res + 3 * k;
+    double a0 = rk[fw] + u[fw] - ca[0], a1 = rk[sd] + u[sd] - ca[1], b0 = u[fw] - cb[0],
+           b1 = u[sd] - cb[1];
+    sdot += a0 * b0 + a1 * b1;
+    scr += a0 * b1 - a1 * b0;
+  }
+  phi = (sdot == 0.0 && scr == 0.0) ? 0.0 : atan2(scr, sdot);
+  cp = cos(phi); sp = sin(phi);
+  tr[0] = cb[0] - (cp * ca[0] - sp * ca[1]);
+  tr[1] = cb[1] - (sp * ca[0] + cp * ca[1]);
+  for (k = 0; k < A->nk; ++k) {
+    const double *u = A->k[k].target, *rk = A->res + 3 * k;
+    double a0 = rk[fw] + u[fw], a1 = rk[sd] + u[sd], e0 = cp * a0 - sp * a1 + tr[0] - u[fw],
+           e1 = sp * a0 + cp * a1 + tr[1] - u[sd], e = e0 * e0 + e1 * e1 + rk[f->u] * rk[f->u];
+    score += e;
+    if (e > worst) worst = e;
+  }
+  if (!(score < *best)) return 0;
+  *best = score;
+  *worst_out = sqrt(worst);
+  memcpy(v, ys, (size_t)A->T * A->D * sizeof(double));
+  memcpy(v + (size_t)A->T * A->D, xs, (size_t)A->T * A->Q * sizeof(double));
+  c = A->T * (A->D + A->Q);
+  v[c] = tr[0];
+  v[c + 1] = tr[1];
+  v[c + 2] = phi / TPLVM__DEG;
+  return 1;
+}
+
+/* The start: simulations from training points (the paper's), and windows of T consecutive
+   training frames within a sequence; the candidate closest to the constraints wins. */
+static tplvm_result tplvm__anim_start(tplvm__anim *A, const tplvm_animate_desc *d, double *v,
+                                      double *xs, double *ys, int *best_frame, int *window,
+                                      double *best_res) {
+  const tplvm_gplvm *m = A->in.m;
+  int n = m->n, stride, i, s, t, c;
+  int starts = d->max_starts > 0 ? d->max_starts : n;
+  double best = HUGE_VAL;
+  tplvm_result r;
+  stride = (n + starts - 1) / starts;
+  for (i = 0; i < n; i += stride) {
+    if ((r = tplvm_gplvm_simulate(m, m->x + (size_t)i * m->q, A->T - 1, NULL, xs, NULL)) < 0) return r;
+    if ((r = tplvm_gplvm_predict(m, A->T, xs, (size_t)m->q, ys, (size_t)A->D, NULL, 0)) < 0) return r;
+    if (tplvm__anim_try(A, ys, xs, v, &best, best_res)) { *best_frame = i; *window = 0; }
+  }
+  for (s = 0; s < m->n_seq; ++s)
+    for (i = m->seq_start[s]; i + A->T <= m->seq_start[s] + m->seq_len[s]; ++i) {
+      for (t = 0; t < A->T; ++t)
+        for (c = 0; c < A->D; ++c)
+          ys[(size_t)t * A->D + c] = m->y[(size_t)(i + t) * A->D + c] * m->scale[c] + m->mean[c];
+      memcpy(xs, m->x + (size_t)i * m->q, (size_t)A->T * m->q * sizeof(double));
+      if (tplvm__anim_try(A, ys, xs, v, &best, best_res)) { *best_frame = i; *window = 1; }
+    }
+  return best < HUGE_VAL ? TPLVM_OK : TPLVM_ERR_NOT_FINITE;
+}
+
+static double tplvm__anim_maxres(const tplvm__anim *A) {
+  double w = 0.0;
+  int k;
+  for (k = 0; k < A->nk; ++k) {
+    const double *r = A->res + 3 * k;
+    double e = sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2]);
+    if (e > w) w = e;
+  }
+  return w;
+}
+
+/* Size of the skeleton at rest: the largest distance of a joint from the root. */
+static double tplvm__anim_size(const tplvm__anim *A) {
+  int j, c;
+  double s = 0.0;
+  memset(A->q, 0, (size_t)A->sk->n_channels * sizeof(double));
+  tplvm_fk(A->sk, A->q, A->pos, A->rot);
+  for (j = 0; j < A->sk->n_joints; ++j) {
+    double e = 0.0;
+    for (c = 0; c < 3; ++c) e += (A->pos[3 * j + c] - A->pos[c]) * (A->pos[3 * j + c] - A->pos[c]);
+    if (e > s) s = e;
+  }
+  return s > 0.0 ? sqrt(s) : 1.0;
+}
+
+TPLVM_DEF tplvm_result tplvm_animate(const tplvm_context *ctx, const tplvm_animate_desc *d,
+                                     tplvm_real *y, size_t ldy, tplvm_real *x, size_t ldx,
+                                     tplvm_root_state *start, tplvm_animate_report *report) {
+  tplvm__anim A;
+  tplvm_lbfgs_param prm;
+  tplvm_result r;
+  size_t nv, wbytes, nd;
+  double *blk, *v, *vb, *xs, *ys, tol, prev = HUGE_VAL, res = HUGE_VAL, bres = HUGE_VAL, size,
+         mu_max, bl[3] = {0, 0, 0};
+  int t, c, round, rounds, best_frame = 0, window = 0, fw, sd, brounds = 0;
+  double start_res = 0.0;
+  void *work;
+  tplvm_lbfgs_report lr;
+  if ((r = tplvm__anim_check(d)) < 0) return TPLVM__FAIL(ctx, r, "animate: desc");
+  if (!y || !start) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "animate: y or start");
+  if (ldy < (size_t)d->model->d || (x && ldx < (size_t)d->model->q))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "animate: leading dimension");
+  if (d->param) prm = *d->param;
+  else {
+    tplvm_lbfgs_param_init(&prm);
+    prm.max_iterations = 500;
+  }
+  if ((r = tplvm_lbfgs_param_validate(&prm)) < 0) return TPLVM__FAIL(ctx, r, "animate: param");
+  nv = (size_t)d->T * (d->model->d + d->model->q) + 3;
+  wbytes = tplvm_lbfgs_workspace_size((int)nv, prm.m);
+  nd = tplvm__anim_doubles(d);
+  if (!wbytes || !tplvm__size_ok(nd + nv, 1, sizeof(double)))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "animate: too large");
+  blk = (double *)tplvm__alloc(ctx, (nd + 2 * nv) * sizeof(double) + wbytes);
+  if (!blk) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "animate: workspace");
+  v = blk;
+  vb = blk + nv; /* the best round's variables */
+  xs = tplvm__anim_setup(&A, d, blk + 2 * nv);
+  ys = xs + (size_t)d->T * d->model->q;
+  work = ys + (size_t)d->T * d->model->d;
+  A.progress = d->progress;
+  A.puser = d->user;
+  r = tplvm__anim_start(&A, d, v, xs, ys, &best_frame, &window, &start_res);
+  memcpy(vb, v, nv * sizeof(double));
+  tol = d->tolerance > 0.0 ? d->tolerance : 1e-3 * (d->units_per_metre > 0.0 ? d->units_per_metre : 1.0);
+  rounds = d->max_rounds > 0 ? d->max_rounds : 15;
+  size = tplvm__anim_size(&A);
+  A.mu = 1e4 / (size * size);
+  mu_max = 1e10 / (size * size);
+  memset(A.lam, 0, 3u * A.nk * sizeof(double));
+  for (round = 0; r >= 0 && round < rounds; ++round) {
+    r = tplvm_lbfgs(ctx, (int)nv, v, NULL, tplvm__anim_eval,
+                    d->progress ? tplvm__anim_progress : NULL, &A, &prm, work, &lr);
+    if (r < 0) break;
+    tplvm__anim_eval(&A, v, A.gtmp, (int)nv);
+    res = tplvm__anim_maxres(&A);
+    if (res < bres) { /* keep the best round */
+      bres = res;
+      brounds = round + 1;
+      memcpy(vb, v, nv * sizeof(double));
+      bl[0] = A.lp; bl[1] = A.ld; bl[2] = A.ls;
+    }
+    if (r == TPLVM_CANCELLED || res <= tol) { ++round; break; }
+    for (c = 0; c < 3 * A.nk; ++c) A.lam[c] += A.mu * A.res[c];
+    /* capped: past it the penalty only makes the problem stiff (rounds cut short by their
+       iteration limit would otherwise raise it without end) */
+    if (res > 0.25 * prev && A.mu < mu_max) A.mu *= 10.0;
+    prev = res;
+  }
+  if (r < 0) {
+    tplvm__free(ctx, blk);
+    return TPLVM__FAIL(ctx, r, "animate");
+  }
+  for (t = 0; t < d->T; ++t) {
+    memcpy(y + (size_t)t * ldy, vb + (size_t)t * A.D, (size_t)A.D * sizeof(double));
+    if (x) memcpy(x + (size_t)t * ldx, vb + (size_t)d->T * A.D + (size_t)t * A.Q, (size_t)A.Q * sizeof(double));
+  }
+  v = vb;
+  res = bres;
+  (void)brounds;
+  fw = (A.f->u + 1) % 3;
+  sd = (A.f->u + 2) % 3;
+  memset(start, 0, sizeof *start);
+  c = d->T * (A.D + A.Q);
+  start->position[fw] = v[c];
+  start->position[sd] = v[c + 1];
+  start->heading = v[c + 2];
+  if (report) {
+    report->max_residual = res;
+    report->l_pose = bl[0];
+    report->l_dyn = bl[1];
+    report->l_smooth = bl[2];
+    report->rounds = round;
+    report->evaluations = A.evals;
+    report->start_frame = best_frame;
+    report->start_window = window;
+    report->start_residual = start_res;
+  }
+  tplvm__free(ctx, blk);
+  return res <= tol ? TPLVM_OK : (r == TPLVM_CANCELLED ? TPLVM_CANCELLED : TPLVM_STOP_RESIDUAL);
+}
+
+TPLVM_DEF tplvm_result tplvm_animate_objective(const tplvm_animate_desc *d, const tplvm_real *v,
+                                               tplvm_real mu, tplvm_real *f, tplvm_real *grad) {
+  tplvm__anim A;
+  tplvm_result r;
+  size_t nv, nd;
+  double *blk, val;
+  if ((r = tplvm__anim_check(d)) < 0) return r;
+  if (!v || !f) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!(mu >= 0.0) || !tplvm__all_finite(&mu, 1)) return TPLVM_ERR_INVALID_OPTION;
+  nv = (size_t)d->T * (d->model->d + d->model->q) + 3;
+  if (!tplvm__all_finite(v, nv)) return TPLVM_ERR_NOT_FINITE;
+  nd = tplvm__anim_doubles(d);
+  blk = (double *)tplvm__alloc(&d->model->ctx, (nd + nv) * sizeof(double));
+  if (!blk) return TPLVM_ERR_OUT_OF_MEMORY;
+  tplvm__anim_setup(&A, d, blk);
+  A.mu = mu;
+  memset(A.lam, 0, 3u * A.nk * sizeof(double));
+  val = tplvm__anim_eval(&A, v, grad ? grad : blk + nd, (int)nv);
+  tplvm__free(&d->model->ctx, blk);
+  *f = val;
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_motion *sk, int T, const tplvm_real *ch,
+                                           size_t ldc, double frame_time, tplvm_motion **out) {
+  tplvm_motion *b;
+  tplvm_result r = tplvm__skel_check(sk);
+  int t;
+  if (r < 0) return r;
+  if (!ch || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if (T < 1) return TPLVM_ERR_INVALID_SIZE;
+  if (ldc < (size_t)sk->n_channels) return TPLVM_ERR_INVALID_STRIDE;
+  if (!(frame_time > 0.0) || !tplvm__all_finite(&frame_time, 1)) return TPLVM_ERR_INVALID_OPTION;
+  for (t = 0; t < T; ++t)
+    if (!tplvm__all_finite(ch + (size_t)t * ldc, (size_t)sk->n_channels)) return TPLVM_ERR_NOT_FINITE;
+  if (!tplvm__size_ok((size_t)T, (size_t)sk->n_channels + 1, sizeof(double))) return TPLVM_ERR_INVALID_SIZE;
+  b = (tplvm_motion *)tplvm__alloc(&sk->ctx, sizeof *b);
+  if (!b) return TPLVM_ERR_OUT_OF_MEMORY;
+  *b = *sk;
+  b->n_frames = T;
+  b->frame_time = frame_time;
+  b->joints = (tplvm_joint *)tplvm__alloc(&sk->ctx, (size_t)sk->n_joints * sizeof(tplvm_joint));
+  b->motion = (double *)tplvm__alloc(&sk->ctx, ((size_t)T * sk->n_channels + 1) * sizeof(double));
+  if (!b->joints || !b->motion) {
+    tplvm__free(&sk->ctx, b->joints);
+    tplvm__free(&sk->ctx, b->motion);
+    tplvm__free(&sk->ctx, b);
+    return TPLVM_ERR_OUT_OF_MEMORY;
+  }
+  memcpy(b->joints, sk->joints, (size_t)sk->n_joints * sizeof(tplvm_joint));
+  for (t = 0; t < T; ++t)
+    memcpy(b->motion + (size_t)t * sk->n_channels, ch + (size_t)t * ldc, (size_t)sk->n_channels * sizeof(double));
+  *out = b;
   return TPLVM_OK;
 }
 

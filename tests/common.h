@@ -92,4 +92,5 @@ int tplvm_test_crosscheck(void);
 int tplvm_test_topology(void);
 int tplvm_test_fk(void);
 int tplvm_test_features(void);
+int tplvm_test_animate(void);
 #endif

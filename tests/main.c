@@ -19,6 +19,7 @@ int main(void) {
   failed += tplvm_test_topology();
   failed += tplvm_test_fk();
   failed += tplvm_test_features();
+  failed += tplvm_test_animate();
   printf("tplvm: %d test group failure(s)\n", failed);
   return failed ? 1 : 0;
 }

@@ -1,0 +1,590 @@
+/* animate_walk: character animation from constraints (paper Sec. 5.2, Eqs. 10-12, Figs. 5-6).
+   A GPDM learnt on walks gives the prior; tplvm_animate finds the whole sequence of poses,
+   latent points and the root's start that satisfies joint-position constraints at some frames
+   (the MAP of Eq. 12, batch over the sequence), and the result is written as BVH.
+
+     animate_walk [--out DIR] [--iters K] [--cmu DIR]
+
+   --iters K: L-BFGS iterations of each GPDM fit (default 200); each solve uses the library's
+   default rounds (at most 15) of 500 iterations.
+
+   Data: four walks (1.0, 1.25, 1.5, 1.75 m/s, 60 frames at 30 Hz each) from the procedural
+   gait generator (examples/gait.h), exported as BVH (Z up, metres) and read back with
+   tplvm_bvh_parse; heading-invariant features (tplvm_features_*), a balanced GPDM with Q = 3.
+   Each case takes the constraints from a held-out walk made here (other seed, phase and
+   speed or style than any training walk), turned and moved on the ground so that the start
+   search has to find where and which way to walk:
+     (a) contacts     a 1.2 m/s walk from its foot contacts only: heel and toe positions at
+                      each heel strike
+     (b) generalise   a walk in a style not in training (1.4 m/s, strides x1.25, knee lift
+                      x1.3, arm swing x0.7) from its foot contacts
+     (c) trajectory   a 1.35 m/s walk from its foot trajectories: both ankles at every frame
+   With --cmu DIR (e.g. ../shared/data) the same three cases on CMU motion capture (BVH,
+   cgspeed's Daz skeleton, 120 Hz taken at 30 Hz, centimetres, Y up): (a) subject 7's walks
+   07_01, 07_02 for training and the contacts of 07_03, (b) the contacts of subject 8's walk
+   08_01 on that model, (c) a forward jump from foot trajectories, trained on subject 13's
+   jumps 13_11, 13_13, 13_19 and animated from both feet of 13_32 at every frame.
+   For each case the program prints the residuals (computed here: the result decoded and its
+   forward kinematics measured against the targets), the objective's terms, the joint-angle
+   error against the held-out motion beside a nearest-neighbour baseline (the window of
+   consecutive training frames, placed rigidly on the ground, that best fits the same
+   constraints), and the time, and writes into DIR (default out):
+     animate_<case>.bvh         the animated motion
+     animate_<case>_truth.bvh   the held-out motion the constraints came from */
+#define TPLVM_IMPLEMENTATION
+#include "tplvm.h"
+#include "gait.h"
+
+#include <errno.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/stat.h>
+#include <time.h>
+
+#define Q 3
+#define MAXSEQ 4
+#define MAXJ 64
+#define PI 3.14159265358979323846
+
+static void log_stderr(tplvm_log_level level, tplvm_result code, const char *msg, int line,
+                       void *user) {
+  (void)user;
+  fprintf(stderr, "tplvm %s (%s, tplvm.h:%d): %s\n", level == TPLVM_LOG_ERROR ? "error" : "note",
+          tplvm_result_string(code), line, msg ? msg : "");
+}
+
+static double seconds(clock_t since) { return (double)(clock() - since) / CLOCKS_PER_SEC; }
+
+static int on_progress(void *user, const tplvm_lbfgs_progress *p) {
+  clock_t *start = (clock_t *)user;
+  if (p->iteration % 50 == 0 || p->iteration == 1)
+    printf("  fit iteration %4d  objective %12.4f  |grad| %10.3e  (%.1f s)\n", p->iteration, p->fx,
+           p->gnorm, seconds(*start));
+  return 0;
+}
+
+/* ---- motions ------------------------------------------------------------------------------ */
+
+/* A procedural walk as a BVH motion; lc, rc (optional) get the heel-strike flags. */
+static tplvm_motion *gait_motion(const gait_style *st, int frames, unsigned long long seed,
+                                 double phase0, int *lc, int *rc) {
+  gait_params gp;
+  double *ch = (double *)malloc(sizeof(double) * (size_t)frames * GAIT_CHANNELS);
+  size_t len;
+  char *buf = NULL;
+  tplvm_motion *m = NULL;
+  tplvm_parse_error err;
+  memset(&gp, 0, sizeof gp);
+  gp.fps = 30.0;
+  gp.frames = frames;
+  gp.seed = seed;
+  gp.noise = 0.3;
+  gp.phase0 = phase0;
+  if (ch && gait_generate(st, &gp, ch, NULL, lc, rc) == 0) {
+    len = gait_to_bvh(ch, frames, 30.0, NULL, 0);
+    buf = (char *)malloc(len + 1);
+    if (buf) {
+      gait_to_bvh(ch, frames, 30.0, buf, len + 1);
+      if (tplvm_bvh_parse(NULL, buf, len, &m, &err) != TPLVM_OK) {
+        fprintf(stderr, "animate_walk: gait BVH, line %d: %s\n", err.line, err.what);
+        m = NULL;
+      }
+    }
+  }
+  free(buf);
+  free(ch);
+  return m;
+}
+
+/* Turn a Z-up motion whose root rotation starts with Zrotation by `heading` degrees about the
+   vertical through the origin, then shift it by (dx, dy) on the ground. */
+static void place_z_up(tplvm_motion *m, double heading, double dx, double dy) {
+  double c = cos(heading * PI / 180.0), s = sin(heading * PI / 180.0);
+  int t;
+  for (t = 0; t < m->n_frames; ++t) {
+    double *f = m->motion + (size_t)t * m->n_channels, x = f[0], y = f[1];
+    f[0] = c * x - s * y + dx;
+    f[1] = s * x + c * y + dy;
+    f[3] += heading; /* the root's first (outermost) rotation channel is Zrotation */
+  }
+}
+
+/* A CMU BVH file's frames first, first + 4, ... (30 of its 120 Hz), count of them. */
+static tplvm_motion *cmu_motion(const char *dir, const char *name, int first, int count) {
+  char path[1024];
+  tplvm_motion *m = NULL;
+  tplvm_parse_error err;
+  int t, nc;
+  snprintf(path, sizeof path, "%s/cmu/bvh/%s.bvh", dir, name);
+  if (tplvm_bvh_load_file(NULL, path, &m, &err) != TPLVM_OK) {
+    fprintf(stderr, "animate_walk: cannot read %s (line %d: %s)\n", path, err.line, err.what ? err.what : "");
+    return NULL;
+  }
+  nc = m->n_channels;
+  if (first < 1) first = 1; /* frame 0 of the cgspeed files is a T-pose */
+  if (first + 4 * (count - 1) >= m->n_frames) count = (m->n_frames - 1 - first) / 4 + 1;
+  for (t = 0; t < count; ++t)
+    memmove(m->motion + (size_t)t * nc, m->motion + (size_t)(first + 4 * t) * nc, (size_t)nc * sizeof(double));
+  m->n_frames = count;
+  m->frame_time = 4.0 * m->frame_time;
+  return m;
+}
+
+/* The 120 Hz frame where the root is highest (a jump's apex). */
+static int cmu_apex(const char *dir, const char *name, int up) {
+  tplvm_motion *m = cmu_motion(dir, name, 1, 1 << 20);
+  int t, best = 0;
+  double h = -HUGE_VAL;
+  if (!m) return -1;
+  for (t = 0; t < m->n_frames; ++t)
+    if (m->motion[(size_t)t * m->n_channels + up] > h) {
+      h = m->motion[(size_t)t * m->n_channels + up];
+      best = t;
+    }
+  tplvm_motion_destroy(m);
+  return 1 + 4 * best;
+}
+
+/* World position of a constraint's point in one frame of channels. */
+static void point_of(const tplvm_motion *sk, const double *frame, const tplvm_constraint *k, double *p) {
+  double pos[3 * MAXJ], rot[9 * MAXJ];
+  tplvm_fk(sk, frame, pos, rot);
+  if (k->end_site) tplvm_fk_end(sk, pos, rot, k->joint, p);
+  else memcpy(p, pos + 3 * k->joint, 3 * sizeof(double));
+}
+
+static void add_constraint(const tplvm_motion *m, int t, int joint, int end_site,
+                           tplvm_constraint *k, int *n) {
+  memset(&k[*n], 0, sizeof k[*n]);
+  k[*n].frame = t;
+  k[*n].joint = joint;
+  k[*n].end_site = end_site;
+  point_of(m, m->motion + (size_t)t * m->n_channels, &k[*n], k[*n].target);
+  ++*n;
+}
+
+/* a - b folded into (-180, 180] */
+static double angle_diff(double a, double b) {
+  double d = fmod(a - b, 360.0);
+  if (d > 180.0) d -= 360.0;
+  if (d <= -180.0) d += 360.0;
+  return d;
+}
+
+/* RMS over the rotation channels of every joint but the root, degrees. */
+static double angle_rms(const tplvm_motion *sk, const double *a, const double *b, int T) {
+  double s = 0.0;
+  int t, j, c, n = 0;
+  for (t = 0; t < T; ++t)
+    for (j = 1; j < sk->n_joints; ++j)
+      for (c = 0; c < sk->joints[j].n_channels; ++c) {
+        int k = sk->joints[j].first_channel + c;
+        double e;
+        if (sk->joints[j].channel[c] < TPLVM_CH_XROT) continue;
+        e = angle_diff(a[(size_t)t * sk->n_channels + k], b[(size_t)t * sk->n_channels + k]);
+        s += e * e;
+        ++n;
+      }
+  return n ? sqrt(s / n) : 0.0;
+}
+
+/* ---- the model ---------------------------------------------------------------------------- */
+
+typedef struct trained {
+  int n_seq, n, d, up;
+  tplvm_motion *seq[MAXSEQ];
+  int len[MAXSEQ];
+  tplvm_features *fe;
+  tplvm_gplvm *model;
+  double unit; /* skeleton units per metre */
+} trained;
+
+static int train(trained *tr, const tplvm_context *ctx, int iters, const char *what) {
+  tplvm_features_desc fd;
+  tplvm_gplvm_desc gd;
+  tplvm_lbfgs_param prm;
+  tplvm_lbfgs_report rep;
+  tplvm_result r;
+  double *y;
+  int s, row = 0;
+  clock_t start = clock();
+  memset(&fd, 0, sizeof fd);
+  fd.up = tr->up == 2 ? TPLVM_UP_Z : TPLVM_UP_Y;
+  if ((r = tplvm_features_create(ctx, &fd, tr->n_seq, (const tplvm_motion *const *)tr->seq, &tr->fe)) != TPLVM_OK) {
+    fprintf(stderr, "animate_walk: features: %s\n", tplvm_result_string(r));
+    return 0;
+  }
+  tr->d = tplvm_features_dim(tr->fe);
+  tr->n = 0;
+  for (s = 0; s < tr->n_seq; ++s) tr->n += tr->len[s] = tr->seq[s]->n_frames;
+  y = (double *)malloc(sizeof(double) * (size_t)tr->n * tr->d);
+  if (!y) return 0;
+  for (s = 0; s < tr->n_seq; ++s) {
+    tplvm_features_encode(tr->fe, tr->seq[s], y + (size_t)row * tr->d, (size_t)tr->d);
+    row += tr->len[s];
+  }
+  memset(&gd, 0, sizeof gd);
+  gd.n = tr->n;
+  gd.d = tr->d;
+  gd.q = Q;
+  gd.y = y;
+  gd.dynamics.n_sequences = tr->n_seq;
+  gd.dynamics.seq_length = tr->len;
+  gd.dynamics.balanced = 1;
+  if ((r = tplvm_gplvm_create(ctx, &gd, &tr->model)) != TPLVM_OK) {
+    fprintf(stderr, "animate_walk: create: %s\n", tplvm_result_string(r));
+    free(y);
+    return 0;
+  }
+  free(y);
+  printf("fitting a balanced GPDM on %s: %d frames, %d features, Q = %d, at most %d iterations\n",
+         what, tr->n, tr->d, Q, iters);
+  tplvm_lbfgs_param_init(&prm);
+  prm.max_iterations = iters;
+  r = tplvm_gplvm_fit(tr->model, &prm, on_progress, &start, &rep);
+  if (r < 0) {
+    fprintf(stderr, "animate_walk: fit: %s\n", tplvm_result_string(r));
+    return 0;
+  }
+  printf("  done: %s after %d iterations (%.1f s)\n", tplvm_result_string(r), rep.iterations, seconds(start));
+  return 1;
+}
+
+static void untrain(trained *tr) {
+  int s;
+  for (s = 0; s < tr->n_seq; ++s) tplvm_motion_destroy(tr->seq[s]);
+  tplvm_features_destroy(tr->fe);
+  tplvm_gplvm_destroy(tr->model);
+  memset(tr, 0, sizeof *tr);
+}
+
+/* Nearest-neighbour baseline: every window of T consecutive frames of a training sequence,
+   placed by the least-squares turn about the vertical and shift on the ground that best fits
+   its constrained points to the targets; the window closest to them (sum of squares) wins and
+   its joint angles are the answer. Returns their RMS error against the truth in degrees,
+   *fit the window's RMS distance to the targets. */
+static double nn_baseline(const trained *tr, const tplvm_motion *truth, int T,
+                          const tplvm_constraint *k, int nk, double *fit, int *bs, int *bw) {
+  int fw = (tr->up + 1) % 3, sd = (tr->up + 2) % 3, s, w, i;
+  double best = HUGE_VAL, err = 0.0, (*P)[3] = (double (*)[3])malloc(sizeof(double) * 3 * (size_t)nk);
+  if (!P) return 0.0;
+  *bs = *bw = -1;
+  for (s = 0; s < tr->n_seq; ++s) {
+    const tplvm_motion *m = tr->seq[s];
+    for (w = 0; w + T <= m->n_frames; ++w) {
+      double ca[2] = {0, 0}, cb[2] = {0, 0}, sdot = 0.0, scr = 0.0, phi, cp, sp, t0, t1, sse = 0.0;
+      for (i = 0; i < nk; ++i) {
+        point_of(m, m->motion + (size_t)(w + k[i].frame) * m->n_channels, &k[i], P[i]);
+        ca[0] += P[i][fw] / nk; ca[1] += P[i][sd] / nk;
+        cb[0] += k[i].target[fw] / nk; cb[1] += k[i].target[sd] / nk;
+      }
+      for (i = 0; i < nk; ++i) {
+        double a0 = P[i][fw] - ca[0], a1 = P[i][sd] - ca[1], b0 = k[i].target[fw] - cb[0],
+               b1 = k[i].target[sd] - cb[1];
+        sdot += a0 * b0 + a1 * b1;
+        scr += a0 * b1 - a1 * b0;
+      }
+      phi = atan2(scr, sdot);
+      cp = cos(phi); sp = sin(phi);
+      t0 = cb[0] - (cp * ca[0] - sp * ca[1]);
+      t1 = cb[1] - (sp * ca[0] + cp * ca[1]);
+      for (i = 0; i < nk; ++i) {
+        double e0 = cp * P[i][fw] - sp * P[i][sd] + t0 - k[i].target[fw],
+               e1 = sp * P[i][fw] + cp * P[i][sd] + t1 - k[i].target[sd],
+               e2 = P[i][tr->up] - k[i].target[tr->up];
+        sse += e0 * e0 + e1 * e1 + e2 * e2;
+      }
+      if (sse < best) {
+        best = sse;
+        err = angle_rms(truth, m->motion + (size_t)w * m->n_channels, truth->motion, T);
+        *bs = s;
+        *bw = w;
+      }
+    }
+  }
+  free(P);
+  *fit = sqrt(best / nk);
+  return err;
+}
+
+/* ---- one case ------------------------------------------------------------------------------ */
+
+typedef struct result {
+  double res_max, res_mean, err, err_nn, time;
+} result;
+
+static int animate_case(const trained *tr, const char *name, const char *title,
+                        const tplvm_motion *truth, int T, const tplvm_constraint *k, int nk,
+                        const char *out, result *res) {
+  tplvm_animate_desc ad;
+  tplvm_animate_report rep;
+  tplvm_root_state start;
+  tplvm_result r;
+  tplvm_motion *made = NULL;
+  int nc = truth->n_channels, i, c, bs = -1, bw = -1;
+  double *y = (double *)malloc(sizeof(double) * (size_t)T * tr->d);
+  double *ch = (double *)malloc(sizeof(double) * (size_t)T * nc), fit = 0.0, mm = 1000.0 / tr->unit;
+  char path[1024];
+  clock_t t0;
+  if (!y || !ch) return 0;
+  printf("\n%s: %s\n  %d constraints over %d frames; solving (start search over every training "
+         "frame, then augmented-Lagrangian rounds of L-BFGS) ...\n", name, title, nk, T);
+  fflush(stdout);
+  memset(&ad, 0, sizeof ad);
+  ad.model = tr->model;
+  ad.features = tr->fe;
+  ad.skeleton = truth;
+  ad.T = T;
+  ad.n_constraints = nk;
+  ad.constraints = k;
+  ad.units_per_metre = tr->unit;
+  /* default starts: simulations from every training frame and every training window;
+     ad.param NULL: 500 L-BFGS iterations a round */
+  t0 = clock();
+  r = tplvm_animate(NULL, &ad, y, (size_t)tr->d, NULL, 0, &start, &rep);
+  res->time = seconds(t0);
+  if (r < 0) {
+    fprintf(stderr, "animate_walk: animate: %s\n", tplvm_result_string(r));
+    return 0;
+  }
+  tplvm_features_decode(tr->fe, T, y, (size_t)tr->d, &start, ch, (size_t)nc);
+  res->res_max = res->res_mean = 0.0;
+  for (i = 0; i < nk; ++i) { /* the residuals, measured on the decoded motion */
+    double p[3], e = 0.0;
+    point_of(truth, ch + (size_t)k[i].frame * nc, &k[i], p);
+    for (c = 0; c < 3; ++c) e += (p[c] - k[i].target[c]) * (p[c] - k[i].target[c]);
+    e = sqrt(e);
+    if (e > res->res_max) res->res_max = e;
+    res->res_mean += e / nk;
+  }
+  res->err = angle_rms(truth, ch, truth->motion, T);
+  res->err_nn = nn_baseline(tr, truth, T, k, nk, &fit, &bs, &bw);
+  printf("  %s in %d rounds, %d evaluations, %.1f s; start: training frame %d, %.1f mm from the "
+         "targets after placement\n", tplvm_result_string(r), rep.rounds, rep.evaluations,
+         res->time, rep.start_frame, rep.start_residual * mm);
+  printf("  residual max %.3f mm, mean %.3f mm (reported max %.3f mm)\n", res->res_max * mm,
+         res->res_mean * mm, rep.max_residual * mm);
+  printf("  objective terms: L_pose %.2f, L_dyn %.2f, L_smooth %.2f\n", rep.l_pose, rep.l_dyn, rep.l_smooth);
+  printf("  joint-angle RMS error against the held-out motion %.2f deg; nearest-neighbour window "
+         "(training sequence %d, frames %d-%d, %.1f mm RMS from the targets) %.2f deg\n",
+         res->err, bs + 1, bw, bw + T - 1, fit * mm, res->err_nn);
+  if (tplvm_motion_create(truth, T, ch, (size_t)nc, truth->frame_time, &made) == TPLVM_OK) {
+    snprintf(path, sizeof path, "%s/animate_%s.bvh", out, name);
+    if (tplvm_bvh_save_file(made, path) == TPLVM_OK) printf("  wrote %s\n", path);
+    tplvm_motion_destroy(made);
+  }
+  if (tplvm_motion_create(truth, T, truth->motion, (size_t)nc, truth->frame_time, &made) == TPLVM_OK) {
+    snprintf(path, sizeof path, "%s/animate_%s_truth.bvh", out, name);
+    if (tplvm_bvh_save_file(made, path) == TPLVM_OK) printf("  wrote %s\n", path);
+    tplvm_motion_destroy(made);
+  }
+  free(y);
+  free(ch);
+  return 1;
+}
+
+/* Heel and toe of the striking foot at each heel strike (flags lc, rc). */
+static int contacts_from_flags(const tplvm_motion *m, const int *lc, const int *rc, int T,
+                               tplvm_constraint *k) {
+  int n = 0, t;
+  int lh = tplvm_motion_find_joint(m, "LeftHeel"), lt = tplvm_motion_find_joint(m, "LeftToe"),
+      rh = tplvm_motion_find_joint(m, "RightHeel"), rt = tplvm_motion_find_joint(m, "RightToe");
+  for (t = 0; t < T; ++t) {
+    if (lc[t]) { add_constraint(m, t, lh, 0, k, &n); add_constraint(m, t, lt, 0, k, &n); }
+    if (rc[t]) { add_constraint(m, t, rh, 0, k, &n); add_constraint(m, t, rt, 0, k, &n); }
+  }
+  return n;
+}
+
+/* Contacts detected from the motion of each foot joint (motion capture has no contact flags,
+   and its floor height drifts along a take): the foot is planted while its joint moves less
+   than `still` length units a frame on the ground; at the first frame of each planted run of
+   three frames or more, the foot joint and its end site are constrained. */
+static int contacts_detected(const tplvm_motion *m, int up, const char *left, const char *right,
+                             double still, tplvm_constraint *k) {
+  int T = m->n_frames, side, t, n = 0, fw = (up + 1) % 3, sd = (up + 2) % 3;
+  double *p = (double *)malloc(sizeof(double) * 3 * (size_t)T);
+  if (!p) return 0;
+  for (side = 0; side < 2; ++side) {
+    int j = tplvm_motion_find_joint(m, side ? right : left), run = 0;
+    if (j < 0) continue;
+    for (t = 0; t < T; ++t) {
+      double pos[3 * MAXJ], rot[9 * MAXJ];
+      tplvm_fk(m, m->motion + (size_t)t * m->n_channels, pos, rot);
+      memcpy(p + 3 * t, pos + 3 * j, 3 * sizeof(double));
+    }
+    for (t = 0; t < T; ++t) {
+      int a = t ? t : 1; /* frame 0 takes frame 1's speed */
+      double v = hypot(p[3 * a + fw] - p[3 * (a - 1) + fw], p[3 * a + sd] - p[3 * (a - 1) + sd]);
+      run = v < still ? run + 1 : 0;
+      if (run == 3) {
+        add_constraint(m, t - 2, j, 0, k, &n);
+        if (m->joints[j].has_end) add_constraint(m, t - 2, j, 1, k, &n);
+      }
+    }
+  }
+  free(p);
+  return n;
+}
+
+/* ---- the procedural cases, the CMU cases ---------------------------------------------------- */
+
+static int run_procedural(const tplvm_context *ctx, int iters, const char *out, result *res) {
+  static const double speeds[4] = {1.0, 1.25, 1.5, 1.75};
+  trained tr;
+  gait_style st;
+  tplvm_constraint *k;
+  tplvm_motion *truth;
+  int s, T = 40, nk, t, *lc = (int *)calloc((size_t)T, sizeof(int)), *rc = (int *)calloc((size_t)T, sizeof(int));
+  memset(&tr, 0, sizeof tr);
+  tr.up = 2;
+  tr.unit = 1.0;
+  tr.n_seq = 4;
+  k = (tplvm_constraint *)malloc(sizeof(tplvm_constraint) * 4 * (size_t)T);
+  if (!lc || !rc || !k) return 0;
+  for (s = 0; s < 4; ++s) {
+    gait_default_style(GAIT_WALK, speeds[s], &st);
+    if (!(tr.seq[s] = gait_motion(&st, 60, 11 + s, 0.7 * s, NULL, NULL))) return 0;
+  }
+  printf("animate_walk: four procedural walks (%.2f, %.2f, %.2f, %.2f m/s), 60 frames at 30 Hz "
+         "each, as BVH: %d joints, %d channels\n", speeds[0], speeds[1], speeds[2], speeds[3],
+         tr.seq[0]->n_joints, tr.seq[0]->n_channels);
+  if (!train(&tr, ctx, iters, "the procedural walks")) return 0;
+
+  /* (a) contacts */
+  gait_default_style(GAIT_WALK, 1.2, &st);
+  if (!(truth = gait_motion(&st, T, 201, 1.0, lc, rc))) return 0;
+  place_z_up(truth, 35.0, 1.5, -0.8);
+  nk = contacts_from_flags(truth, lc, rc, T, k);
+  if (!animate_case(&tr, "contacts", "(a) a 1.2 m/s walk from its foot contacts (heel and toe "
+                    "at each heel strike)", truth, T, k, nk, out, &res[0])) return 0;
+  tplvm_motion_destroy(truth);
+
+  /* (b) a style not in training */
+  gait_default_style(GAIT_WALK, 1.4, &st);
+  st.stride_scale = 1.25;
+  st.knee_lift = 1.3;
+  st.arm_swing = 0.7;
+  if (!(truth = gait_motion(&st, T, 202, 2.5, lc, rc))) return 0;
+  place_z_up(truth, -60.0, -2.0, 3.0);
+  nk = contacts_from_flags(truth, lc, rc, T, k);
+  if (!animate_case(&tr, "generalise", "(b) a walk in a style not in training (1.4 m/s, strides "
+                    "x1.25, knee lift x1.3, arm swing x0.7) from its foot contacts", truth, T, k,
+                    nk, out, &res[1])) return 0;
+  tplvm_motion_destroy(truth);
+
+  /* (c) foot trajectories */
+  gait_default_style(GAIT_WALK, 1.35, &st);
+  if (!(truth = gait_motion(&st, T, 203, 4.0, NULL, NULL))) return 0;
+  place_z_up(truth, 150.0, 0.5, 0.5);
+  nk = 0;
+  for (t = 0; t < T; ++t) {
+    add_constraint(truth, t, tplvm_motion_find_joint(truth, "LeftAnkle"), 0, k, &nk);
+    add_constraint(truth, t, tplvm_motion_find_joint(truth, "RightAnkle"), 0, k, &nk);
+  }
+  if (!animate_case(&tr, "trajectory", "(c) a 1.35 m/s walk from its foot trajectories (both "
+                    "ankles at every frame)", truth, T, k, nk, out, &res[2])) return 0;
+  tplvm_motion_destroy(truth);
+  untrain(&tr);
+  free(k);
+  free(lc);
+  free(rc);
+  return 1;
+}
+
+static int run_cmu(const tplvm_context *ctx, const char *dir, int iters, const char *out, result *res) {
+  static const char *jumps[3] = {"13/13_11", "13/13_13", "13/13_19"};
+  trained tr;
+  tplvm_constraint *k;
+  tplvm_motion *truth;
+  int s, nk, t, T, lf, rf;
+  k = (tplvm_constraint *)malloc(sizeof(tplvm_constraint) * 400);
+  if (!k) return 0;
+  /* walks of subject 7 */
+  memset(&tr, 0, sizeof tr);
+  tr.up = 1;
+  tr.unit = 100.0;
+  tr.n_seq = 2;
+  if (!(tr.seq[0] = cmu_motion(dir, "07/07_01", 1, 60)) || !(tr.seq[1] = cmu_motion(dir, "07/07_02", 1, 60))) return 0;
+  printf("\nanimate_walk: CMU walks 07_01, 07_02 (subject 7), %d and %d frames at 30 Hz, %d "
+         "joints, %d channels\n", tr.seq[0]->n_frames, tr.seq[1]->n_frames, tr.seq[0]->n_joints,
+         tr.seq[0]->n_channels);
+  if (!train(&tr, ctx, iters, "CMU walks")) return 0;
+  if (!(truth = cmu_motion(dir, "07/07_03", 1, 40))) return 0;
+  nk = contacts_detected(truth, 1, "lFoot", "rFoot", 1.0, k);
+  if (!animate_case(&tr, "cmu_contacts", "(a) CMU walk 07_03 from its foot contacts (foot joint "
+                    "and toe at each strike)", truth, truth->n_frames, k, nk, out, &res[0])) return 0;
+  tplvm_motion_destroy(truth);
+  if (!(truth = cmu_motion(dir, "08/08_01", 1, 40))) return 0;
+  nk = contacts_detected(truth, 1, "lFoot", "rFoot", 1.0, k);
+  if (!animate_case(&tr, "cmu_generalise", "(b) CMU walk 08_01 of another subject from its foot "
+                    "contacts", truth, truth->n_frames, k, nk, out, &res[1])) return 0;
+  tplvm_motion_destroy(truth);
+  untrain(&tr);
+  /* forward jumps of subject 13: 60 frames around each apex */
+  memset(&tr, 0, sizeof tr);
+  tr.up = 1;
+  tr.unit = 100.0;
+  tr.n_seq = 3;
+  for (s = 0; s < 3; ++s) {
+    int apex = cmu_apex(dir, jumps[s], 1);
+    if (apex < 0 || !(tr.seq[s] = cmu_motion(dir, jumps[s], apex - 100, 60))) return 0;
+  }
+  printf("\nanimate_walk: CMU forward jumps 13_11, 13_13, 13_19 (subject 13), 60 frames around "
+         "each apex at 30 Hz\n");
+  if (!train(&tr, ctx, iters, "CMU jumps")) return 0;
+  {
+    int apex = cmu_apex(dir, "13/13_32", 1);
+    if (apex < 0 || !(truth = cmu_motion(dir, "13/13_32", apex - 100, 60))) return 0;
+  }
+  T = truth->n_frames;
+  lf = tplvm_motion_find_joint(truth, "lFoot");
+  rf = tplvm_motion_find_joint(truth, "rFoot");
+  nk = 0;
+  for (t = 0; t < T; ++t) {
+    add_constraint(truth, t, lf, 0, k, &nk);
+    add_constraint(truth, t, rf, 0, k, &nk);
+  }
+  if (!animate_case(&tr, "cmu_jump", "(c) CMU forward jump 13_32 from its foot trajectories "
+                    "(both foot joints at every frame)", truth, T, k, nk, out, &res[2])) return 0;
+  tplvm_motion_destroy(truth);
+  untrain(&tr);
+  free(k);
+  return 1;
+}
+
+int main(int argc, char **argv) {
+  static const char *names[2][3] = {{"(a) contacts", "(b) generalise", "(c) trajectory"},
+                                    {"(a) contacts, 07_03", "(b) subject 8, 08_01", "(c) jump, 13_32"}};
+  const char *out = "out", *cmu = NULL;
+  int iters = 200, i;
+  tplvm_context ctx;
+  result res[3];
+  clock_t start = clock();
+  for (i = 1; i < argc; ++i) {
+    if (!strcmp(argv[i], "--out") && i + 1 < argc) out = argv[++i];
+    else if (!strcmp(argv[i], "--iters") && i + 1 < argc) iters = atoi(argv[++i]);
+    else if (!strcmp(argv[i], "--cmu") && i + 1 < argc) cmu = argv[++i];
+    else {
+      fprintf(stderr, "usage: %s [--out DIR] [--iters K] [--cmu DIR]\n", argv[0]);
+      return 2;
+    }
+  }
+  if (iters < 1) iters = 1;
+  if (mkdir(out, 0777) != 0 && errno != EEXIST) {
+    fprintf(stderr, "animate_walk: cannot create %s\n", out);
+    return 1;
+  }
+  memset(&ctx, 0, sizeof ctx);
+  ctx.logger.func = log_stderr;
+  if (!(cmu ? run_cmu(&ctx, cmu, iters, out, res) : run_procedural(&ctx, iters, out, res))) return 1;
+  printf("\nsummary (%s data)           residual max / mean (mm)   joint angles: animate / "
+         "nearest neighbour (deg)   time (s)\n", cmu ? "CMU" : "procedural");
+  for (i = 0; i < 3; ++i)
+    printf("  %-28s %8.3f / %-8.3f             %6.2f / %-6.2f                          %5.1f\n",
+           names[cmu != NULL][i], res[i].res_max * (cmu ? 10.0 : 1000.0), res[i].res_mean * (cmu ? 10.0 : 1000.0),
+           res[i].err, res[i].err_nn, res[i].time);
+  printf("total %.1f s\n", seconds(start));
+  return 0;
+}
