@@ -1,6 +1,7 @@
-/* topology_fig2: the six models of the paper's Fig. 2 on two walks and two runs.
+/* topology_fig2: the six models of the paper's Fig. 2 on two walks and two runs, and a
+   seventh, the hybrid of Fig. 1(c), on three walks and three runs, simulated.
 
-     topology_fig2 [--out DIR] [--iters K]
+     topology_fig2 [--out DIR] [--iters K] [--g-no-transitions]
 
    Data: two walks and two runs from the procedural gait generator (examples/gait.h), with the
    phase of every frame and the foot-contact frames known. Each model is a GPDM with one
@@ -17,7 +18,7 @@
    their "time" in Eqs. 6 and 9 is the gait phase in cycles, so contacts of a walk and a run
    count as close in time (shifted by a quarter cycle so that the seam of the cycle, where
    the time jumps from 1 to 0, lies half-way between the contacts instead of on them).
-   Settings (see the report in the patch for what they change):
+   Settings (each moves the figures below; without them (b) and (c) reach 0.74 and 0.49):
      - the topology models (b, c, e, f) start from the phase circle, x = (cos, sin, the PCA
        component least correlated with the phase); (a) and (d), which know no phase, from PCA;
      - LL models: sigma^2 = 3e-6; the pose dimension's weights use the regulariser r = 1
@@ -28,6 +29,16 @@
      - BC models: RBF widths 0.05 on cos / sin (wide: x_1, x_2 stay close to affine in cos and
        sin), 0.02 on the poses; Eq. 9 added, with weight 1 / (number of transition frames), to
        the pose dimension (x_1, x_2 are functions of the phase: their contacts coincide anyway).
+   Then (g), the hybrid of Fig. 1(c), on more data (3 walks at 1.0, 1.3, 1.6 m/s and 3 runs at
+   2.8, 3.4, 4.0 m/s): back-constraints for the cylinder on dimensions 1-2 (RBFs on cos and on
+   sin of the phase, as in (e)) and the locally linear prior on dimension 3 (weights from the
+   poses plus TPLVM_COV_TRANSITION_CENTRED, as in (c); --g-no-transitions: the poses alone),
+   with the two-activity dynamics; ll_nbr and bc_k are per-dimension arrays, so the two are
+   combined by leaving NULL the entries of the dimensions each does not constrain. The fitted
+   model is simulated (tplvm_gplvm_simulate, mixture mean, G_STEPS steps) from a walk frame
+   and from a run frame; the mixture weights along the way, the activities visited and the
+   activity of the training frame nearest the final point are printed, and the trajectories
+   drawn on DIR/fig2_g_hybrid.svg.
    For each model the program prints the circular correlation between
    the latent angle (dimensions 1-2 around their centroid) and the phase, and the mean distance
    between contact points of the walks and of the runs (same foot) relative to the latent
@@ -43,9 +54,11 @@
 #include <sys/stat.h>
 #include <time.h>
 
-#define NSEQ 4
+#define NSEQ 4   /* the Fig. 2 set: 2 walks + 2 runs */
+#define NSEQ_G 6 /* model (g): 3 walks + 3 runs */
 #define FRAMES 60
-#define N (NSEQ * FRAMES)
+#define NMAX (NSEQ_G * FRAMES)
+#define G_STEPS 300 /* simulated steps of model (g) from each initial point */
 #define D GAIT_CHANNELS
 #define Q 3
 #define KNN 8
@@ -54,17 +67,22 @@
 #define BC_WIDTH_PHASE 0.05
 #define BC_WIDTH_POSE 0.02
 
-static double xinit[N * Q], y[N * D], phase[N], cphase[N], sphase[N], tcycle[N];
-static int lcon[N], rcon[N], tset[N], act_of[N];
+static double xinit[NMAX * Q], y[NMAX * D], phase[NMAX], cphase[NMAX], sphase[NMAX],
+    tcycle[NMAX];
+static int lcon[NMAX], rcon[NMAX], tset[NMAX], act_of[NMAX];
+static int N, nseq; /* frames and sequences of the current data set */
 
-static void make_data(void) {
-  double speeds[NSEQ] = {1.1, 1.5, 3.0, 3.8};
+/* nseq_ sequences of FRAMES frames, sequence s of activity acts[s] (0 walk, 1 run) at speed
+   speeds[s] (m/s). */
+static void make_data(int nseq_, const double *speeds, const int *acts) {
   int s, i;
-  for (s = 0; s < NSEQ; ++s) {
+  nseq = nseq_;
+  N = nseq * FRAMES;
+  for (s = 0; s < nseq; ++s) {
     gait_style st;
     gait_params gp;
     double *ph = phase + s * FRAMES;
-    gait_default_style(s < 2 ? GAIT_WALK : GAIT_RUN, speeds[s], &st);
+    gait_default_style(acts[s] ? GAIT_RUN : GAIT_WALK, speeds[s], &st);
     memset(&gp, 0, sizeof gp);
     gp.fps = 30.0;
     gp.frames = FRAMES;
@@ -72,7 +90,7 @@ static void make_data(void) {
     gp.seed = 7 + s;
     gp.noise = 0.5;
     gait_generate(&st, &gp, y + (size_t)s * FRAMES * D, ph, lcon + s * FRAMES, rcon + s * FRAMES);
-    for (i = 0; i < FRAMES; ++i) act_of[s * FRAMES + i] = s < 2 ? 0 : 1;
+    for (i = 0; i < FRAMES; ++i) act_of[s * FRAMES + i] = acts[s];
   }
   for (i = 0; i < N; ++i) {
     cphase[i] = cos(phase[i]);
@@ -105,7 +123,8 @@ static double circ_corr(int n, const double *a, const double *b) {
 static int circle_start(void) {
   tplvm_gplvm_desc pd;
   tplvm_gplvm *pm;
-  double pca[N * Q], best = 1e300;
+  static double pca[NMAX * Q];
+  double best = 1e300;
   int i, c, pick = Q - 1;
   memset(&pd, 0, sizeof pd);
   pd.n = N;
@@ -142,7 +161,7 @@ typedef struct figures {
 
 static figures measure(const double *x) {
   figures fg;
-  double c0 = 0, c1 = 0, c2 = 0, ang[N], sum = 0;
+  double c0 = 0, c1 = 0, c2 = 0, ang[NMAX], sum = 0;
   int i, j, cnt = 0;
   for (i = 0; i < N; ++i) {
     c0 += x[i * Q] / N;
@@ -169,10 +188,14 @@ static figures measure(const double *x) {
   return fg;
 }
 
-static int write_svg(const char *path, const char *title, const double *x) {
+/* x1-x2 plot: each sequence a polyline (walks blue, runs red), contacts as dots; ntraj
+   simulated trajectories (steps + 1 points each, Q per point) dashed, a square at the start. */
+static int write_svg(const char *path, const char *title, const double *x, int ntraj,
+                     const double *const *traj, int steps) {
+  static const char *tcol[2] = {"#6a3d9a", "#111111"};
   const double W = 520.0;
   double lo[2] = {1e300, 1e300}, hi[2] = {-1e300, -1e300};
-  int i, s, c;
+  int i, s, c, t;
   FILE *f = fopen(path, "w");
   if (!f) return 0;
   for (i = 0; i < N; ++i)
@@ -180,6 +203,12 @@ static int write_svg(const char *path, const char *title, const double *x) {
       if (x[i * Q + c] < lo[c]) lo[c] = x[i * Q + c];
       if (x[i * Q + c] > hi[c]) hi[c] = x[i * Q + c];
     }
+  for (t = 0; t < ntraj; ++t)
+    for (i = 0; i <= steps; ++i)
+      for (c = 0; c < 2; ++c) {
+        if (traj[t][i * Q + c] < lo[c]) lo[c] = traj[t][i * Q + c];
+        if (traj[t][i * Q + c] > hi[c]) hi[c] = traj[t][i * Q + c];
+      }
   for (c = 0; c < 2; ++c) {
     double pad = 0.08 * (hi[c] - lo[c]) + 1e-9;
     lo[c] -= pad;
@@ -187,11 +216,12 @@ static int write_svg(const char *path, const char *title, const double *x) {
   }
 #define PX(v) (((v) - lo[0]) / (hi[0] - lo[0]) * W)
 #define PY(v) ((hi[1] - (v)) / (hi[1] - lo[1]) * W)
-  fprintf(f, "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"%g\" height=\"%g\">\n", W, W + 36);
-  fprintf(f, "<rect width=\"%g\" height=\"%g\" fill=\"white\"/>\n", W, W + 36);
-  for (s = 0; s < NSEQ; ++s) {
+  fprintf(f, "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"%g\" height=\"%g\">\n", W,
+          W + (ntraj ? 52 : 36));
+  fprintf(f, "<rect width=\"%g\" height=\"%g\" fill=\"white\"/>\n", W, W + (ntraj ? 52 : 36));
+  for (s = 0; s < nseq; ++s) {
     fprintf(f, "<polyline fill=\"none\" stroke=\"%s\" stroke-width=\"1.2\" points=\"",
-            s < 2 ? "#1f77b4" : "#d62728");
+            act_of[s * FRAMES] == 0 ? "#1f77b4" : "#d62728");
     for (i = s * FRAMES; i < (s + 1) * FRAMES; ++i)
       fprintf(f, "%.1f,%.1f ", PX(x[i * Q]), PY(x[i * Q + 1]));
     fprintf(f, "\"/>\n");
@@ -200,8 +230,21 @@ static int write_svg(const char *path, const char *title, const double *x) {
     if (tset[i] >= 0)
       fprintf(f, "<circle cx=\"%.1f\" cy=\"%.1f\" r=\"5\" fill=\"%s\" stroke=\"black\"/>\n",
               PX(x[i * Q]), PY(x[i * Q + 1]), tset[i] == 0 ? "#2ca02c" : "#ff7f0e");
+  for (t = 0; t < ntraj; ++t) {
+    fprintf(f, "<polyline fill=\"none\" stroke=\"%s\" stroke-width=\"1.5\" "
+               "stroke-dasharray=\"4,3\" points=\"", tcol[t % 2]);
+    for (i = 0; i <= steps; ++i)
+      fprintf(f, "%.1f,%.1f ", PX(traj[t][i * Q]), PY(traj[t][i * Q + 1]));
+    fprintf(f, "\"/>\n");
+    fprintf(f, "<rect x=\"%.1f\" y=\"%.1f\" width=\"10\" height=\"10\" fill=\"%s\"/>\n",
+            PX(traj[t][0]) - 5, PY(traj[t][1]) - 5, tcol[t % 2]);
+  }
   fprintf(f, "<text x=\"6\" y=\"%g\" font-family=\"sans-serif\" font-size=\"12\">%s: latent x1, x2; "
              "walks blue, runs red; left contacts green, right orange</text>\n", W + 22, title);
+  if (ntraj)
+    fprintf(f, "<text x=\"6\" y=\"%g\" font-family=\"sans-serif\" font-size=\"12\">dashed: "
+               "simulated, mixture mean, %d steps, from a walk frame (purple), a run frame "
+               "(black)</text>\n", W + 40, steps);
   fprintf(f, "</svg>\n");
   fclose(f);
   return 1;
@@ -222,7 +265,7 @@ static int on_progress(void *user, const tplvm_lbfgs_progress *p) {
    feature distances between set partners: each transition frame's neighbours are then its set
    partners, the other activity's contacts included. */
 static int lle_dim(const double *feat, int dim, int with_trans, double reg, int *nbr, double *w) {
-  static double fs[N * D];
+  static double fs[NMAX * D];
   tplvm_lle_cov cov;
   double mx = 0.0, sc = 1.0;
   int i, j, e;
@@ -265,8 +308,8 @@ static int bc_dim(const double *feat, int dim, double inv_width, int with_trans,
   tplvm_kernel_add_rbf(&rbf, 1.0, inv_width, NULL);
   if (tplvm_kernel_matrix(NULL, &rbf, N, dim, feat, (size_t)dim, k, N) != TPLVM_OK) return 0;
   if (with_trans) {
-    double s[N], *kt = (double *)malloc(sizeof(double) * N * N);
-    int set[N];
+    double s[NMAX], *kt = (double *)malloc(sizeof(double) * N * N);
+    int set[NMAX];
     if (!kt) return 0;
     for (i = 0; i < N; ++i)
       if (tset[i] >= 0) {
@@ -280,25 +323,72 @@ static int bc_dim(const double *feat, int dim, double inv_width, int with_trans,
   return 1;
 }
 
+/* Model (g): simulate the fitted hybrid from frame x0i (its training latent point), print the
+   mixture weights every 25 steps, the activities visited (weight > 0.5 at some step), the
+   steps each activity dominated and the activity of the training frame nearest the final
+   point. xs: (G_STEPS + 1) x Q. */
+static int simulate_g(const tplvm_gplvm *model, const double *x, double spread, int x0i,
+                      const char *label, double *xs) {
+  static double wts[G_STEPS * 2];
+  int t, i, a, best = 0, dom[2] = {0, 0}, visit[2] = {0, 0}, first[2] = {-1, -1};
+  double bd = 1e300;
+  tplvm_result r = tplvm_gplvm_simulate(model, x + (size_t)x0i * Q, G_STEPS, NULL, xs, wts);
+  if (r < 0) {
+    fprintf(stderr, "topology_fig2: simulate: %s\n", tplvm_result_string(r));
+    return 0;
+  }
+  printf("  (g) simulated from %s (frame %d, x = %.3f %.3f %.3f), %d steps, mixture mean:\n",
+         label, x0i, x[x0i * Q], x[x0i * Q + 1], x[x0i * Q + 2], G_STEPS);
+  printf("    step   w_walk  w_run   x1      x2      x3\n");
+  for (t = 0; t < G_STEPS; ++t) {
+    for (a = 0; a < 2; ++a)
+      if (wts[t * 2 + a] > 0.5) {
+        visit[a] = 1;
+        ++dom[a];
+        if (first[a] < 0) first[a] = t;
+      }
+    if (t <= 10 || t % 25 == 0 || t == G_STEPS - 1)
+      printf("    %4d   %.3f   %.3f  %7.3f %7.3f %7.3f\n", t, wts[t * 2], wts[t * 2 + 1],
+             xs[t * Q], xs[t * Q + 1], xs[t * Q + 2]);
+  }
+  for (i = 0; i < N; ++i) {
+    double d0 = xs[G_STEPS * Q] - x[i * Q], d1 = xs[G_STEPS * Q + 1] - x[i * Q + 1],
+           d2 = xs[G_STEPS * Q + 2] - x[i * Q + 2], dd = d0 * d0 + d1 * d1 + d2 * d2;
+    if (dd < bd) { bd = dd; best = i; }
+  }
+  printf("    activities visited (w > 0.5 at some step):%s%s; walk dominant %d steps (first at "
+         "%d), run %d steps (first at %d)\n", visit[0] ? " walk" : "", visit[1] ? " run" : "",
+         dom[0], first[0], dom[1], first[1]);
+  printf("    final point %.3g %.3g %.3g: nearest training frame %d (%s, distance %.3g = %.3g of "
+         "the spread)\n", xs[G_STEPS * Q], xs[G_STEPS * Q + 1], xs[G_STEPS * Q + 2], best,
+         act_of[best] ? "run" : "walk", sqrt(bd), sqrt(bd) / spread);
+  return 1;
+}
+
 int main(int argc, char **argv) {
-  static const char *names[6] = {"a", "b", "c", "d", "e", "f"};
-  static const char *titles[6] = {"(a) LL-GPDM", "(b) LL-GPDM, topology",
+  static const char *names[7] = {"a", "b", "c", "d", "e", "f", "g_hybrid"};
+  static const char *titles[7] = {"(a) LL-GPDM", "(b) LL-GPDM, topology",
                                   "(c) LL-GPDM, topology and transitions",
                                   "(d) BC-GPDM, RBF mapping", "(e) BC-GPDM, topology",
-                                  "(f) BC-GPDM, topology and transitions"};
+                                  "(f) BC-GPDM, topology and transitions",
+                                  "(g) hybrid, 3 walks + 3 runs"};
+  static const double speeds[NSEQ] = {1.1, 1.5, 3.0, 3.8},
+                      speeds_g[NSEQ_G] = {1.0, 1.3, 1.6, 2.8, 3.4, 4.0};
+  static const int acts[NSEQ] = {0, 0, 1, 1}, acts_g[NSEQ_G] = {0, 0, 0, 1, 1, 1};
+  static double x[NMAX * Q], xs[2][(G_STEPS + 1) * Q];
   const char *out = "out";
-  int iters = 300, m_i, c, i, lens[NSEQ] = {FRAMES, FRAMES, FRAMES, FRAMES},
-      acts[NSEQ] = {0, 0, 1, 1};
+  int iters = 300, m_i, c, i, lens[NSEQ_G], g_trans = 1;
   int *nbr[Q];
-  double *w[Q], *bck[Q], x[N * Q];
-  figures fig[6];
+  double *w[Q], *bck[Q];
+  figures fig[7];
   clock_t start = clock();
   char path[1024];
   for (i = 1; i < argc; ++i) {
     if (!strcmp(argv[i], "--out") && i + 1 < argc) out = argv[++i];
     else if (!strcmp(argv[i], "--iters") && i + 1 < argc) iters = atoi(argv[++i]);
+    else if (!strcmp(argv[i], "--g-no-transitions")) g_trans = 0;
     else {
-      fprintf(stderr, "usage: %s [--out DIR] [--iters K]\n", argv[0]);
+      fprintf(stderr, "usage: %s [--out DIR] [--iters K] [--g-no-transitions]\n", argv[0]);
       return 2;
     }
   }
@@ -306,36 +396,53 @@ int main(int argc, char **argv) {
     fprintf(stderr, "topology_fig2: cannot create %s\n", out);
     return 1;
   }
-  make_data();
+  for (i = 0; i < NSEQ_G; ++i) lens[i] = FRAMES;
+  make_data(NSEQ, speeds, acts);
   if (!circle_start()) return 1;
   for (c = 0; c < Q; ++c) {
-    nbr[c] = (int *)malloc(sizeof(int) * N * KNN);
-    w[c] = (double *)malloc(sizeof(double) * N * KNN);
-    bck[c] = (double *)malloc(sizeof(double) * N * N);
+    nbr[c] = (int *)malloc(sizeof(int) * NMAX * KNN);
+    w[c] = (double *)malloc(sizeof(double) * NMAX * KNN);
+    bck[c] = (double *)malloc(sizeof(double) * NMAX * NMAX);
     if (!nbr[c] || !w[c] || !bck[c]) return 1;
   }
   printf("topology_fig2: 2 walks and 2 runs from the procedural gait generator, %d frames each, "
-         "%d channels; the six models of the paper's Fig. 2, GPDM with two activities, Q = %d\n",
+         "%d channels; the six models of the paper's Fig. 2, GPDM with two activities, Q = %d;\n"
+         "then (g), the hybrid of Fig. 1(c), on 3 walks and 3 runs, simulated\n",
          FRAMES, D, Q);
-  for (m_i = 0; m_i < 6; ++m_i) {
+  for (m_i = 0; m_i < 7; ++m_i) {
     tplvm_gplvm_desc desc;
     tplvm_gplvm *model;
     tplvm_lbfgs_param prm;
     tplvm_lbfgs_report rep;
     tplvm_result r;
-    int ll = m_i < 3, topo = m_i == 1 || m_i == 2 || m_i == 4 || m_i == 5,
-        trans = m_i == 2 || m_i == 5;
+    int hyb = m_i == 6, topo = m_i == 1 || m_i == 2 || m_i >= 4, trans = m_i == 2 || m_i == 5;
     const int *cnbr[Q];
     const double *cw[Q], *cbk[Q];
+    if (hyb) { /* (g): more data, its own phase-circle start */
+      make_data(NSEQ_G, speeds_g, acts_g);
+      if (!circle_start()) return 1;
+    }
     for (c = 0; c < Q; ++c) { /* per-dimension weights or mappings */
       const double *feat = (topo && c == 0) ? cphase : (topo && c == 1) ? sphase : y;
       int dim = (topo && c < 2) ? 1 : D;
-      if (ll && !lle_dim(feat, dim, trans, dim == 1 ? -1.0 : LL_REG_POSE, nbr[c], w[c])) return 1;
-      if (!ll && !bc_dim(feat, dim, dim == 1 ? BC_WIDTH_PHASE : BC_WIDTH_POSE, trans && c == 2, bck[c]))
-        return 1;
-      cnbr[c] = nbr[c];
-      cw[c] = w[c];
-      cbk[c] = bck[c];
+      /* (a-c) LL on every dimension; (d-f) BC on every dimension; (g) BC on cos / sin of the
+         phase for dimensions 1-2 as in (e), LL with weights from the poses plus the centred
+         transition covariance (as in (c)) on dimension 3 */
+      int ll = hyb ? c == 2 : m_i < 3, bc = hyb ? c < 2 : m_i >= 3 && m_i < 6;
+      cnbr[c] = NULL;
+      cw[c] = NULL;
+      cbk[c] = NULL;
+      if (ll) {
+        if (!lle_dim(feat, dim, trans || (hyb && g_trans), dim == 1 ? -1.0 : LL_REG_POSE, nbr[c], w[c]))
+          return 1;
+        cnbr[c] = nbr[c];
+        cw[c] = w[c];
+      }
+      if (bc) {
+        if (!bc_dim(feat, dim, dim == 1 ? BC_WIDTH_PHASE : BC_WIDTH_POSE, trans && c == 2, bck[c]))
+          return 1;
+        cbk[c] = bck[c];
+      }
     }
     memset(&desc, 0, sizeof desc);
     desc.n = N;
@@ -343,27 +450,27 @@ int main(int argc, char **argv) {
     desc.q = Q;
     desc.y = y;
     desc.scale_data = 1;
-    desc.dynamics.n_sequences = NSEQ;
+    desc.dynamics.n_sequences = nseq;
     desc.dynamics.seq_length = lens;
-    desc.dynamics.seq_activity = acts;
+    desc.dynamics.seq_activity = hyb ? acts_g : acts;
     desc.dynamics.n_activities = 2;
     desc.dynamics.balanced = 1;
     if (topo) desc.x_init = xinit; /* the phase circle; (a) and (d) start from PCA */
-    if (ll) {
+    if (cnbr[0] || cnbr[1] || cnbr[2]) {
       desc.ll_nbr = cnbr;
       desc.ll_w = cw;
       desc.ll_k = KNN;
       desc.ll_sigma2 = LL_SIGMA2;
-    } else {
-      desc.bc_k = cbk;
     }
+    if (cbk[0] || cbk[1] || cbk[2]) desc.bc_k = cbk;
     if ((r = tplvm_gplvm_create(NULL, &desc, &model)) != TPLVM_OK) {
       fprintf(stderr, "topology_fig2: model %s: %s\n", names[m_i], tplvm_result_string(r));
       return 1;
     }
     tplvm_lbfgs_param_init(&prm);
     prm.max_iterations = iters;
-    printf("  %s: fitting %d parameters\n", titles[m_i], tplvm_gplvm_num_params(model));
+    printf("  %s: fitting %d parameters (%d frames)\n", titles[m_i],
+           tplvm_gplvm_num_params(model), N);
     r = tplvm_gplvm_fit(model, &prm, on_progress, NULL, &rep);
     if (r < 0) {
       fprintf(stderr, "topology_fig2: fit %s: %s\n", names[m_i], tplvm_result_string(r));
@@ -371,15 +478,26 @@ int main(int argc, char **argv) {
     }
     tplvm_gplvm_latent(model, x, Q);
     fig[m_i] = measure(x);
-    snprintf(path, sizeof path, "%s/fig2_%s.svg", out, names[m_i]);
-    if (!write_svg(path, titles[m_i], x)) return 1;
     printf("    %s after %d iterations; circular correlation %.3f, walk-run contact distance "
-           "%.3f of the spread; wrote %s\n", tplvm_result_string(r), rep.iterations,
-           fig[m_i].circ, fig[m_i].trans, path);
+           "%.3f of the spread\n", tplvm_result_string(r), rep.iterations, fig[m_i].circ,
+           fig[m_i].trans);
+    snprintf(path, sizeof path, "%s/fig2_%s.svg", out, names[m_i]);
+    if (hyb) { /* from a walk frame (the middle walk's first) and a run frame (the middle run's) */
+      const double *tr[2];
+      if (!simulate_g(model, x, fig[m_i].spread, 1 * FRAMES, "a walk frame", xs[0]) ||
+          !simulate_g(model, x, fig[m_i].spread, 4 * FRAMES, "a run frame", xs[1]))
+        return 1;
+      tr[0] = xs[0];
+      tr[1] = xs[1];
+      if (!write_svg(path, titles[m_i], x, 2, tr, G_STEPS)) return 1;
+    } else if (!write_svg(path, titles[m_i], x, 0, NULL, 0)) {
+      return 1;
+    }
+    printf("    wrote %s\n", path);
     tplvm_gplvm_destroy(model);
   }
   printf("\nmodel                                      circular corr.  contact distance / spread\n");
-  for (m_i = 0; m_i < 6; ++m_i)
+  for (m_i = 0; m_i < 7; ++m_i)
     printf("%-42s %14.3f %14.3f\n", titles[m_i], fig[m_i].circ, fig[m_i].trans);
   printf("transitions shrink the walk-run contact distance by %.1fx (LL) and %.1fx (BC)\n",
          fig[1].trans / (fig[2].trans + 1e-300), fig[4].trans / (fig[5].trans + 1e-300));
