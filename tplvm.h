@@ -6220,6 +6220,64 @@ TPLVM_DEF tplvm_result tplvm_bvh_save_file(const tplvm_motion *b, const char *pa
 #endif
 
 /* ============================================================================================
+   >>impl-rot   3 x 3 rotations shared by the ASF reader and the kinematics
+   ============================================================================================ */
+
+#define TPLVM__DEG (3.14159265358979323846 / 180.0)
+
+/* sin and cos of an angle in degrees, exact at multiples of 90 degrees (so axis frames such
+   as ASF's "axis 0 0 90" and right-angle poses carry no rounding). */
+static void tplvm__sincos_deg(double a, double *s, double *c) {
+  double rem = fmod(a, 360.0), r = rem < 0.0 ? rem + 360.0 : rem;
+  if (r == 0.0 || r == 90.0 || r == 180.0 || r == 270.0) {
+    int q = (int)(r / 90.0);
+    *s = q == 1 ? 1.0 : q == 3 ? -1.0 : 0.0;
+    *c = q == 0 ? 1.0 : q == 2 ? -1.0 : 0.0;
+    return;
+  }
+  *s = sin(rem * TPLVM__DEG);
+  *c = cos(rem * TPLVM__DEG);
+}
+
+/* Elementary rotation about axis a (0 x, 1 y, 2 z) by deg degrees, column-vector convention. */
+static void tplvm__rot1(int a, double deg, double *r) {
+  double c, s;
+  int b = (a + 1) % 3, e = (a + 2) % 3;
+  tplvm__sincos_deg(deg, &s, &c);
+  memset(r, 0, 9 * sizeof(double));
+  r[a * 3 + a] = 1.0;
+  r[b * 3 + b] = c;
+  r[b * 3 + e] = -s;
+  r[e * 3 + b] = s;
+  r[e * 3 + e] = c;
+}
+
+static void tplvm__m3mul(const double *a, const double *b, double *c) { /* c = a b */
+  double t[9];
+  int i, j;
+  for (i = 0; i < 3; ++i)
+    for (j = 0; j < 3; ++j)
+      t[i * 3 + j] = a[i * 3] * b[j] + a[i * 3 + 1] * b[3 + j] + a[i * 3 + 2] * b[6 + j];
+  memcpy(c, t, sizeof t);
+}
+
+static void tplvm__m3mul_bt(const double *a, const double *b, double *c) { /* c = a b^T */
+  double t[9];
+  int i, j;
+  for (i = 0; i < 3; ++i)
+    for (j = 0; j < 3; ++j)
+      t[i * 3 + j] = a[i * 3] * b[j * 3] + a[i * 3 + 1] * b[j * 3 + 1] + a[i * 3 + 2] * b[j * 3 + 2];
+  memcpy(c, t, sizeof t);
+}
+
+static void tplvm__m3vec(const double *a, const double *v, double *w) { /* w = a v */
+  double t[3];
+  int i;
+  for (i = 0; i < 3; ++i) t[i] = a[i * 3] * v[0] + a[i * 3 + 1] * v[1] + a[i * 3 + 2] * v[2];
+  memcpy(w, t, sizeof t);
+}
+
+/* ============================================================================================
    >>impl-asf   Acclaim skeleton (ASF) and motion (AMC) readers
    Both are line based: a keyword and its values share a line (ASF limits may continue on
    lines that start with '('), lines end at LF with an optional CR, '#' starts a comment line.
@@ -6341,44 +6399,15 @@ static int tplvm__asf_order(const tplvm__tok *k, int *ord) {
   return 1;
 }
 
-/* sin and cos of an angle in degrees (rad: radians), exact at multiples of 90 degrees */
-static void tplvm__asf_sincos(double a, int rad, double *s, double *c) {
-  if (!rad) {
-    double rem = fmod(a, 360.0), r = rem < 0.0 ? rem + 360.0 : rem;
-    if (r == 0.0 || r == 90.0 || r == 180.0 || r == 270.0) {
-      int q = (int)(r / 90.0);
-      *s = q == 1 ? 1.0 : q == 3 ? -1.0 : 0.0;
-      *c = q == 0 ? 1.0 : q == 2 ? -1.0 : 0.0;
-      return;
-    }
-    a = rem / TPLVM__ASF_RAD2DEG;
-  }
-  *s = sin(a);
-  *c = cos(a);
-}
-
 /* C = R_ord[2] R_ord[1] R_ord[0] (row-major, column vectors), ang[] about x, y, z. */
 static void tplvm__asf_axis(const double *ang, const int *ord, int rad, double *m) {
-  int i, r, c, q;
+  int i;
   memset(m, 0, 9 * sizeof(double));
   m[0] = m[4] = m[8] = 1.0;
   for (i = 0; i < 3; ++i) {
-    int a = ord[i], b = (a + 1) % 3, e = (a + 2) % 3;
-    double s, co, R[9], t[9];
-    tplvm__asf_sincos(ang[a], rad, &s, &co);
-    memset(R, 0, sizeof R);
-    R[a * 3 + a] = 1.0;
-    R[b * 3 + b] = co;
-    R[b * 3 + e] = -s;
-    R[e * 3 + b] = s;
-    R[e * 3 + e] = co;
-    for (r = 0; r < 3; ++r)
-      for (c = 0; c < 3; ++c) {
-        double v = 0.0;
-        for (q = 0; q < 3; ++q) v += R[r * 3 + q] * m[q * 3 + c];
-        t[r * 3 + c] = v;
-      }
-    memcpy(m, t, sizeof t);
+    double r[9];
+    tplvm__rot1(ord[i], rad ? ang[ord[i]] * TPLVM__ASF_RAD2DEG : ang[ord[i]], r);
+    tplvm__m3mul(r, m, m);
   }
 }
 
@@ -7050,47 +7079,8 @@ TPLVM_DEF tplvm_result tplvm_amc_load_file(const tplvm_motion *skeleton, const c
 #endif
 
 /* ============================================================================================
-   >>impl-fk   rotations, forward kinematics, Euler angles, ASF to BVH conversion
+   >>impl-fk   forward kinematics, Euler angles, ASF to BVH conversion
    ============================================================================================ */
-
-#define TPLVM__DEG (3.14159265358979323846 / 180.0)
-
-/* Elementary rotation about axis a (0 x, 1 y, 2 z) by deg degrees, column-vector convention. */
-static void tplvm__rot1(int a, double deg, double *r) {
-  double c = cos(deg * TPLVM__DEG), s = sin(deg * TPLVM__DEG);
-  int b = (a + 1) % 3, e = (a + 2) % 3;
-  memset(r, 0, 9 * sizeof(double));
-  r[a * 3 + a] = 1.0;
-  r[b * 3 + b] = c;
-  r[b * 3 + e] = -s;
-  r[e * 3 + b] = s;
-  r[e * 3 + e] = c;
-}
-
-static void tplvm__m3mul(const double *a, const double *b, double *c) { /* c = a b */
-  double t[9];
-  int i, j;
-  for (i = 0; i < 3; ++i)
-    for (j = 0; j < 3; ++j)
-      t[i * 3 + j] = a[i * 3] * b[j] + a[i * 3 + 1] * b[3 + j] + a[i * 3 + 2] * b[6 + j];
-  memcpy(c, t, sizeof t);
-}
-
-static void tplvm__m3mul_bt(const double *a, const double *b, double *c) { /* c = a b^T */
-  double t[9];
-  int i, j;
-  for (i = 0; i < 3; ++i)
-    for (j = 0; j < 3; ++j)
-      t[i * 3 + j] = a[i * 3] * b[j * 3] + a[i * 3 + 1] * b[j * 3 + 1] + a[i * 3 + 2] * b[j * 3 + 2];
-  memcpy(c, t, sizeof t);
-}
-
-static void tplvm__m3vec(const double *a, const double *v, double *w) { /* w = a v */
-  double t[3];
-  int i;
-  for (i = 0; i < 3; ++i) t[i] = a[i * 3] * v[0] + a[i * 3 + 1] * v[1] + a[i * 3 + 2] * v[2];
-  memcpy(w, t, sizeof t);
-}
 
 /* The joint's rotation channels in composition order: axes ax[] and data indices at[]
    (E = R_ax[0] R_ax[1] ..., the first outermost). Returns their count. */
