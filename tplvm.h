@@ -5673,54 +5673,66 @@ TPLVM_DEF tplvm_result tplvm_runtime_load(const tplvm_context *ctx, const void *
 
 #ifndef TPLVM_NO_STDIO
 #include <stdio.h>
+/* The whole file in a buffer from ctx (one byte more than its length; the caller frees it).
+   TPLVM_ERR_IO or TPLVM_ERR_OUT_OF_MEMORY, *buf NULL then. Every *_load_file uses it. */
+static tplvm_result tplvm__read_file(const tplvm_context *ctx, const char *path, char **buf,
+                                     size_t *len) {
+  FILE *fp = fopen(path, "rb");
+  long n;
+  *buf = NULL;
+  if (!fp) return TPLVM_ERR_IO;
+  if (fseek(fp, 0, SEEK_END) != 0 || (n = ftell(fp)) < 0 || fseek(fp, 0, SEEK_SET) != 0) {
+    fclose(fp);
+    return TPLVM_ERR_IO;
+  }
+  *buf = (char *)tplvm__alloc(ctx, (size_t)n + 1);
+  if (!*buf) {
+    fclose(fp);
+    return TPLVM_ERR_OUT_OF_MEMORY;
+  }
+  if (fread(*buf, 1, (size_t)n, fp) != (size_t)n) {
+    fclose(fp);
+    tplvm__free(ctx, *buf);
+    *buf = NULL;
+    return TPLVM_ERR_IO;
+  }
+  fclose(fp);
+  *len = (size_t)n;
+  return TPLVM_OK;
+}
+
+/* Write size bytes to path: TPLVM_ERR_IO when it cannot be opened, written or closed. */
+static tplvm_result tplvm__write_file(const char *path, const void *buf, size_t size) {
+  tplvm_result r = TPLVM_OK;
+  FILE *fp = fopen(path, "wb");
+  if (!fp) return TPLVM_ERR_IO;
+  if (fwrite(buf, 1, size, fp) != size) r = TPLVM_ERR_IO;
+  if (fclose(fp) != 0) r = TPLVM_ERR_IO;
+  return r;
+}
+
 TPLVM_DEF tplvm_result tplvm_runtime_save_file(const tplvm_runtime *rt, const char *path) {
   size_t size;
   void *buf;
-  FILE *f;
   tplvm_result r;
   if (!rt || !path) return TPLVM_ERR_NULL_ARGUMENT;
   tplvm_runtime_save(rt, NULL, 0, &size);
   buf = tplvm__alloc(&rt->ctx, size);
   if (!buf) return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_OUT_OF_MEMORY, "runtime: save buffer");
   r = tplvm_runtime_save(rt, buf, size, &size);
-  if (r == TPLVM_OK) {
-    f = fopen(path, "wb");
-    if (!f) {
-      r = TPLVM_ERR_IO;
-    } else {
-      if (fwrite(buf, 1, size, f) != size) r = TPLVM_ERR_IO;
-      if (fclose(f) != 0) r = TPLVM_ERR_IO;
-    }
-  }
+  if (r == TPLVM_OK) r = tplvm__write_file(path, buf, size);
   tplvm__free(&rt->ctx, buf);
   return r;
 }
 
 TPLVM_DEF tplvm_result tplvm_runtime_load_file(const tplvm_context *ctx, const char *path,
                                                tplvm_runtime **out) {
-  FILE *f;
-  long len;
-  void *buf;
+  char *buf;
+  size_t len = 0;
   tplvm_result r;
   if (!path || !out) return TPLVM_ERR_NULL_ARGUMENT;
-  f = fopen(path, "rb");
-  if (!f) return TPLVM__FAIL(ctx, TPLVM_ERR_IO, "runtime: open");
-  if (fseek(f, 0, SEEK_END) != 0 || (len = ftell(f)) < 0 || fseek(f, 0, SEEK_SET) != 0) {
-    fclose(f);
-    return TPLVM__FAIL(ctx, TPLVM_ERR_IO, "runtime: size");
-  }
-  buf = tplvm__alloc(ctx, (size_t)len);
-  if (!buf) {
-    fclose(f);
-    return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "runtime: read buffer");
-  }
-  if (fread(buf, 1, (size_t)len, f) != (size_t)len) {
-    fclose(f);
-    tplvm__free(ctx, buf);
-    return TPLVM__FAIL(ctx, TPLVM_ERR_IO, "runtime: read");
-  }
-  fclose(f);
-  r = tplvm_runtime_load(ctx, buf, (size_t)len, out);
+  if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, "runtime: read file");
+  r = tplvm_runtime_load(ctx, buf, len, out);
   tplvm__free(ctx, buf);
   return r;
 }
@@ -6169,29 +6181,12 @@ TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *b, char *buf, size_t 
 
 TPLVM_DEF tplvm_result tplvm_bvh_load_file(const tplvm_context *ctx, const char *path,
                                            tplvm_motion **out, tplvm_parse_error *err) {
-  FILE *fp;
-  long len;
   char *buf;
+  size_t len = 0;
   tplvm_result r;
   if (!path || !out) return TPLVM_ERR_NULL_ARGUMENT;
-  fp = fopen(path, "rb");
-  if (!fp) return TPLVM__FAIL(ctx, TPLVM_ERR_IO, "bvh: open");
-  if (fseek(fp, 0, SEEK_END) != 0 || (len = ftell(fp)) < 0 || fseek(fp, 0, SEEK_SET) != 0) {
-    fclose(fp);
-    return TPLVM__FAIL(ctx, TPLVM_ERR_IO, "bvh: size");
-  }
-  buf = (char *)tplvm__alloc(ctx, (size_t)len + 1);
-  if (!buf) {
-    fclose(fp);
-    return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "bvh: read buffer");
-  }
-  if (fread(buf, 1, (size_t)len, fp) != (size_t)len) {
-    fclose(fp);
-    tplvm__free(ctx, buf);
-    return TPLVM__FAIL(ctx, TPLVM_ERR_IO, "bvh: read");
-  }
-  fclose(fp);
-  r = tplvm_bvh_parse(ctx, buf, (size_t)len, out, err);
+  if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, "bvh: read file");
+  r = tplvm_bvh_parse(ctx, buf, len, out, err);
   tplvm__free(ctx, buf);
   return r;
 }
@@ -6199,21 +6194,13 @@ TPLVM_DEF tplvm_result tplvm_bvh_load_file(const tplvm_context *ctx, const char 
 TPLVM_DEF tplvm_result tplvm_bvh_save_file(const tplvm_motion *b, const char *path) {
   size_t size;
   char *buf;
-  FILE *fp;
   tplvm_result r;
   if (!b || !path) return TPLVM_ERR_NULL_ARGUMENT;
   if ((r = tplvm_bvh_write(b, NULL, 0, &size)) < 0) return r;
   buf = (char *)tplvm__alloc(&b->ctx, size ? size : 1);
   if (!buf) return TPLVM_ERR_OUT_OF_MEMORY;
   r = tplvm_bvh_write(b, buf, size, &size);
-  if (r == TPLVM_OK) {
-    fp = fopen(path, "wb");
-    if (!fp) r = TPLVM_ERR_IO;
-    else {
-      if (fwrite(buf, 1, size, fp) != size) r = TPLVM_ERR_IO;
-      if (fclose(fp) != 0) r = TPLVM_ERR_IO;
-    }
-  }
+  if (r == TPLVM_OK) r = tplvm__write_file(path, buf, size);
   tplvm__free(&b->ctx, buf);
   return r;
 }
@@ -6267,6 +6254,14 @@ static void tplvm__m3mul_bt(const double *a, const double *b, double *c) { /* c 
   for (i = 0; i < 3; ++i)
     for (j = 0; j < 3; ++j)
       t[i * 3 + j] = a[i * 3] * b[j * 3] + a[i * 3 + 1] * b[j * 3 + 1] + a[i * 3 + 2] * b[j * 3 + 2];
+  memcpy(c, t, sizeof t);
+}
+
+static void tplvm__m3tmul(const double *a, const double *b, double *c) { /* c = a^T b */
+  double t[9];
+  int i, j;
+  for (i = 0; i < 3; ++i)
+    for (j = 0; j < 3; ++j) t[i * 3 + j] = a[i] * b[j] + a[3 + i] * b[3 + j] + a[6 + i] * b[6 + j];
   memcpy(c, t, sizeof t);
 }
 
@@ -7026,39 +7021,13 @@ TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *s, const char *text, 
 }
 
 #ifndef TPLVM_NO_STDIO
-/* The whole file in a buffer from ctx (the caller frees it). */
-static tplvm_result tplvm__asf_read_file(const tplvm_context *ctx, const char *path, char **buf,
-                                         size_t *len) {
-  FILE *fp = fopen(path, "rb");
-  long n;
-  if (!fp) return TPLVM_ERR_IO;
-  if (fseek(fp, 0, SEEK_END) != 0 || (n = ftell(fp)) < 0 || fseek(fp, 0, SEEK_SET) != 0) {
-    fclose(fp);
-    return TPLVM_ERR_IO;
-  }
-  *buf = (char *)tplvm__alloc(ctx, (size_t)n + 1);
-  if (!*buf) {
-    fclose(fp);
-    return TPLVM_ERR_OUT_OF_MEMORY;
-  }
-  if (fread(*buf, 1, (size_t)n, fp) != (size_t)n) {
-    fclose(fp);
-    tplvm__free(ctx, *buf);
-    *buf = NULL;
-    return TPLVM_ERR_IO;
-  }
-  fclose(fp);
-  *len = (size_t)n;
-  return TPLVM_OK;
-}
-
 TPLVM_DEF tplvm_result tplvm_asf_load_file(const tplvm_context *ctx, const char *path,
                                            tplvm_motion **out, tplvm_parse_error *err) {
   char *buf = NULL;
   size_t len = 0;
   tplvm_result r;
   if (!path || !out) return TPLVM_ERR_NULL_ARGUMENT;
-  if ((r = tplvm__asf_read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, "asf: read file");
+  if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, "asf: read file");
   r = tplvm_asf_parse(ctx, buf, len, out, err);
   tplvm__free(ctx, buf);
   return r;
@@ -7070,7 +7039,7 @@ TPLVM_DEF tplvm_result tplvm_amc_load_file(const tplvm_motion *skeleton, const c
   size_t len = 0;
   tplvm_result r;
   if (!skeleton || !path || !out) return TPLVM_ERR_NULL_ARGUMENT;
-  if ((r = tplvm__asf_read_file(&skeleton->ctx, path, &buf, &len)) < 0)
+  if ((r = tplvm__read_file(&skeleton->ctx, path, &buf, &len)) < 0)
     return TPLVM__FAIL(&skeleton->ctx, r, "amc: read file");
   r = tplvm_amc_parse(skeleton, buf, len, out, err);
   tplvm__free(&skeleton->ctx, buf);
@@ -7139,13 +7108,10 @@ static tplvm_result tplvm__skel_check(const tplvm_motion *m) {
   return next == m->n_channels ? TPLVM_OK : TPLVM_ERR_INVALID_SKELETON;
 }
 
-TPLVM_DEF tplvm_result tplvm_fk(const tplvm_motion *m, const tplvm_real *frame, tplvm_real *pos,
-                                tplvm_real *rot) {
+/* Forward kinematics of a checked skeleton (the public tplvm_fk validates, then calls this;
+   the animation objective calls it directly, its skeleton checked once). */
+static void tplvm__fk_run(const tplvm_motion *m, const double *frame, double *pos, double *rot) {
   int j, c;
-  tplvm_result r = tplvm__skel_check(m);
-  if (r < 0) return r;
-  if (!frame || !pos || !rot) return TPLVM_ERR_NULL_ARGUMENT;
-  if (!tplvm__all_finite(frame, (size_t)m->n_channels)) return TPLVM_ERR_NOT_FINITE;
   for (j = 0; j < m->n_joints; ++j) {
     const tplvm_joint *jt = &m->joints[j];
     double l[9], t[3], o[3];
@@ -7161,18 +7127,33 @@ TPLVM_DEF tplvm_result tplvm_fk(const tplvm_motion *m, const tplvm_real *frame, 
       for (c = 0; c < 3; ++c) pos[3 * j + c] += pp[c];
     }
   }
+}
+
+/* The end site of joint j (which has one) from tplvm__fk_run's pos and rot. */
+static void tplvm__fk_end_run(const tplvm_motion *m, const double *pos, const double *rot, int j,
+                              double *end) {
+  int c;
+  tplvm__m3vec(rot + 9 * j, m->joints[j].end_offset, end);
+  for (c = 0; c < 3; ++c) end[c] += pos[3 * j + c];
+}
+
+TPLVM_DEF tplvm_result tplvm_fk(const tplvm_motion *m, const tplvm_real *frame, tplvm_real *pos,
+                                tplvm_real *rot) {
+  tplvm_result r = tplvm__skel_check(m);
+  if (r < 0) return r;
+  if (!frame || !pos || !rot) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!tplvm__all_finite(frame, (size_t)m->n_channels)) return TPLVM_ERR_NOT_FINITE;
+  tplvm__fk_run(m, frame, pos, rot);
   return TPLVM_OK;
 }
 
 TPLVM_DEF tplvm_result tplvm_fk_end(const tplvm_motion *m, const tplvm_real *pos,
                                     const tplvm_real *rot, int j, tplvm_real *end) {
-  int c;
   tplvm_result r = tplvm__skel_check(m);
   if (r < 0) return r;
   if (!pos || !rot || !end) return TPLVM_ERR_NULL_ARGUMENT;
   if (j < 0 || j >= m->n_joints || !m->joints[j].has_end) return TPLVM_ERR_NO_SUCH_JOINT;
-  tplvm__m3vec(rot + 9 * j, m->joints[j].end_offset, end);
-  for (c = 0; c < 3; ++c) end[c] += pos[3 * j + c];
+  tplvm__fk_end_run(m, pos, rot, j, end);
   return TPLVM_OK;
 }
 
@@ -7409,14 +7390,9 @@ static void tplvm__feat_raw(const tplvm_features *f, const tplvm_motion *m, doub
       h = tplvm__feat_heading(f, m, fr, rr);
       tplvm__rot1(f->u, -h, ru);
       tplvm__m3mul(ru, rr, et);                /* R_tilt = R_up(-h) R_root */
-      tplvm__m3mul(et, f->root_axis, et);
-      { double ct[9]; int i, k; /* E_tilt = C^T R_tilt C */
-        for (i = 0; i < 3; ++i)
-          for (k = 0; k < 3; ++k)
-            ct[i * 3 + k] = f->root_axis[0 * 3 + i] * et[0 * 3 + k] + f->root_axis[1 * 3 + i] * et[1 * 3 + k] +
-                            f->root_axis[2 * 3 + i] * et[2 * 3 + k];
-        tplvm__euler(ct, f->rot_ax, t ? row - ldy + 4 : NULL, row + 4);
-      }
+      tplvm__m3mul(et, f->root_axis, et);      /* E_tilt = C^T R_tilt C */
+      tplvm__m3tmul(f->root_axis, et, et);
+      tplvm__euler(et, f->rot_ax, t ? row - ldy + 4 : NULL, row + 4);
       for (c = 0; c < 3; ++c) p[c] = f->root_offset[c] + fr[f->pos_at[c]];
       if (t) {
         double df = p[fw] - pp[fw], ds = p[sd] - pp[sd], ch = cos(hp * TPLVM__DEG),
@@ -7684,14 +7660,9 @@ TPLVM_DEF tplvm_result tplvm_features_decode(const tplvm_features *f, int T, con
       tplvm__m3mul(f->root_axis, et, et);
       tplvm__rot1(f->u, h, ru);
       tplvm__m3mul(ru, et, et);
-      { double ct[9]; int i, j2;
-        for (i = 0; i < 3; ++i)
-          for (j2 = 0; j2 < 3; ++j2)
-            ct[i * 3 + j2] = f->root_axis[0 * 3 + i] * et[0 * 3 + j2] + f->root_axis[1 * 3 + i] * et[1 * 3 + j2] +
-                             f->root_axis[2 * 3 + i] * et[2 * 3 + j2];
-        for (c = 0; c < 3; ++c) ref[c] = t ? out[f->rot_at[c] - (ptrdiff_t)ldc] : 0.0;
-        tplvm__euler(ct, f->rot_ax, t ? ref : NULL, e);
-      }
+      tplvm__m3tmul(f->root_axis, et, et);
+      for (c = 0; c < 3; ++c) ref[c] = t ? out[f->rot_at[c] - (ptrdiff_t)ldc] : 0.0;
+      tplvm__euler(et, f->rot_ax, t ? ref : NULL, e);
       for (c = 0; c < 3; ++c) out[f->rot_at[c]] = e[c];
     }
   }
@@ -7744,7 +7715,7 @@ static void tplvm__anim_local(const tplvm_features *f, const double *yt, double 
 
 /* The constrained point of constraint c in the local frame (pos, rot of its frame). */
 static void tplvm__anim_point(const tplvm__anim *A, const tplvm_constraint *c, double *p) {
-  if (c->end_site) tplvm_fk_end(A->sk, A->pos, A->rot, c->joint, p);
+  if (c->end_site) tplvm__fk_end_run(A->sk, A->pos, A->rot, c->joint, p);
   else memcpy(p, A->pos + 3 * c->joint, 3 * sizeof(double));
 }
 
@@ -7795,7 +7766,7 @@ static double tplvm__anim_constraints(tplvm__anim *A, const double *y, const dou
     if (ck->frame != t) {
       t = ck->frame;
       tplvm__anim_local(f, y + (size_t)t * A->D, A->q);
-      tplvm_fk(sk, A->q, A->pos, A->rot);
+      tplvm__fk_run(sk, A->q, A->pos, A->rot);
     }
     tplvm__anim_point(A, ck, pl);
     tplvm__anim_world(A, t, pl, pw);
@@ -8071,7 +8042,7 @@ static double tplvm__anim_size(const tplvm__anim *A) {
   int j, c;
   double s = 0.0;
   memset(A->q, 0, (size_t)A->sk->n_channels * sizeof(double));
-  tplvm_fk(A->sk, A->q, A->pos, A->rot);
+  tplvm__fk_run(A->sk, A->q, A->pos, A->rot);
   for (j = 0; j < A->sk->n_joints; ++j) {
     double e = 0.0;
     for (c = 0; c < 3; ++c) e += (A->pos[3 * j + c] - A->pos[c]) * (A->pos[3 * j + c] - A->pos[c]);
