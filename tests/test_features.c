@@ -8,43 +8,8 @@
 
 #define FT_PI 3.14159265358979323846
 
-/* ---- explicit rotation matrices (row-major, column vectors, degrees) ---- */
+/* ---- reference helpers (rotation matrices: ref.h, row-major, column vectors, degrees) ---- */
 
-static void ft_rot(int axis, double deg, double *r) { /* axis 0 x, 1 y, 2 z */
-  double c = cos(deg * FT_PI / 180.0), s = sin(deg * FT_PI / 180.0);
-  if (axis == 0) {
-    r[0] = 1; r[1] = 0; r[2] = 0; r[3] = 0; r[4] = c; r[5] = -s; r[6] = 0; r[7] = s; r[8] = c;
-  } else if (axis == 1) {
-    r[0] = c; r[1] = 0; r[2] = s; r[3] = 0; r[4] = 1; r[5] = 0; r[6] = -s; r[7] = 0; r[8] = c;
-  } else {
-    r[0] = c; r[1] = -s; r[2] = 0; r[3] = s; r[4] = c; r[5] = 0; r[6] = 0; r[7] = 0; r[8] = 1;
-  }
-}
-static void ft_mul(const double *a, const double *b, double *c) { /* c = a b (may alias) */
-  double t[9];
-  int i, j, k;
-  for (i = 0; i < 3; ++i)
-    for (j = 0; j < 3; ++j) {
-      t[i * 3 + j] = 0.0;
-      for (k = 0; k < 3; ++k) t[i * 3 + j] += a[i * 3 + k] * b[k * 3 + j];
-    }
-  memcpy(c, t, sizeof t);
-}
-static void ft_mulv(const double *a, const double *v, double *w) {
-  double t[3];
-  int i;
-  for (i = 0; i < 3; ++i) t[i] = a[i * 3] * v[0] + a[i * 3 + 1] * v[1] + a[i * 3 + 2] * v[2];
-  memcpy(w, t, sizeof t);
-}
-static void ft_transpose(const double *a, double *t) {
-  int i, j;
-  for (i = 0; i < 3; ++i)
-    for (j = 0; j < 3; ++j) t[j * 3 + i] = a[i * 3 + j];
-}
-static void ft_eye(double *r) {
-  memset(r, 0, 9 * sizeof(double));
-  r[0] = r[4] = r[8] = 1.0;
-}
 static double ft_maxdiff(const double *a, const double *b, int n) {
   double d = 0.0;
   int i;
@@ -64,11 +29,11 @@ static double wrap180(double a) { return ang_diff(a, 0.0); }
 /* R = R_ax0(e0) R_ax1(e1) R_ax2(e2) */
 static void euler_compose(const int *ax, const double *e, double *r) {
   double t[9];
-  ft_rot(ax[0], e[0], r);
-  ft_rot(ax[1], e[1], t);
-  ft_mul(r, t, r);
-  ft_rot(ax[2], e[2], t);
-  ft_mul(r, t, r);
+  ref_rot3(ax[0], e[0], r);
+  ref_rot3(ax[1], e[1], t);
+  ref_m3mul(r, t, r);
+  ref_rot3(ax[2], e[2], t);
+  ref_m3mul(r, t, r);
 }
 /* Tait-Bryan angles of R for three distinct axes (i, j, k): R[i][k] = s sin e1 with s = +1
    for a cyclic order, -1 otherwise; checked by composing them back. */
@@ -88,17 +53,17 @@ static void euler_of(const double *r, const int *ax, double *e) {
 static void joint_local(const tplvm_joint *jt, const double *fr, double *l) {
   double e[9], r[9], ct[9];
   int rc[6], n = 0, c;
-  ft_eye(e);
+  ref_m3eye(e);
   for (c = 0; c < jt->n_channels; ++c)
     if (jt->channel[c] >= TPLVM_CH_XROT) rc[n++] = c;
   for (c = 0; c < n; ++c) {
     int k = jt->rot_reversed ? rc[n - 1 - c] : rc[c];
-    ft_rot((int)jt->channel[k] - TPLVM_CH_XROT, fr[jt->first_channel + k], r);
-    ft_mul(e, r, e);
+    ref_rot3((int)jt->channel[k] - TPLVM_CH_XROT, fr[jt->first_channel + k], r);
+    ref_m3mul(e, r, e);
   }
-  ft_transpose(jt->axis, ct);
-  ft_mul(jt->axis, e, l);
-  ft_mul(l, ct, l);
+  ref_m3transpose(jt->axis, ct);
+  ref_m3mul(jt->axis, e, l);
+  ref_m3mul(l, ct, l);
 }
 
 /* ---- motions ---- */
@@ -161,7 +126,7 @@ static void add_joint(tplvm_motion *m, const char *name, int parent, const doubl
   for (c = 0; c < nch; ++c) jt->channel[c] = ch[c];
   jt->first_channel = m->n_channels;
   m->n_channels += nch;
-  ft_eye(jt->axis);
+  ref_m3eye(jt->axis);
 }
 
 enum { S_ROOT, S_SPINE, S_NECK, S_LLEG, S_KNEE, S_FOOT, S_RLEG, S_NJ = 7, S_NC = 22 };
@@ -212,9 +177,9 @@ static tplvm_motion *make_synth(int u, const int *rot, int n_frames, double h0, 
   assert_int_equal(m->joints[S_FOOT].first_channel, S_FOOTPOS_CH);
   if (asf) {
     double a[9], b[9];
-    ft_rot(0, 12, a); ft_rot(2, -30, b); ft_mul(a, b, m->joints[S_ROOT].axis);
+    ref_rot3(0, 12, a); ref_rot3(2, -30, b); ref_m3mul(a, b, m->joints[S_ROOT].axis);
     m->joints[S_ROOT].rot_reversed = 1;
-    ft_rot(1, 25, m->joints[S_SPINE].axis);
+    ref_rot3(1, 25, m->joints[S_SPINE].axis);
     m->joints[S_SPINE].rot_reversed = 1;
   }
   m->n_frames = n_frames;
@@ -225,14 +190,14 @@ static tplvm_motion *make_synth(int u, const int *rot, int n_frames, double h0, 
     double *fr = m->motion + (size_t)f * S_NC, t = f * 0.05, h = h0 + rate * f, r[9], a[9], e[3];
     double ct[9], p[3], step = 0.04 + 0.01 * sin(t);
     /* R_root = R_up(h) R_fw(tilt) R_sd(tilt), then into the root's channels */
-    ft_rot(u, h, r);
-    ft_rot(fw, 8.0 * sin(1.3 * t + ph[0]), a);
-    ft_mul(r, a, r);
-    ft_rot(sd, 6.0 * cos(0.7 * t + ph[1]), a);
-    ft_mul(r, a, r);
-    ft_transpose(m->joints[S_ROOT].axis, ct); /* E = C^T R C */
-    ft_mul(ct, r, a);
-    ft_mul(a, m->joints[S_ROOT].axis, a);
+    ref_rot3(u, h, r);
+    ref_rot3(fw, 8.0 * sin(1.3 * t + ph[0]), a);
+    ref_m3mul(r, a, r);
+    ref_rot3(sd, 6.0 * cos(0.7 * t + ph[1]), a);
+    ref_m3mul(r, a, r);
+    ref_m3transpose(m->joints[S_ROOT].axis, ct); /* E = C^T R C */
+    ref_m3mul(ct, r, a);
+    ref_m3mul(a, m->joints[S_ROOT].axis, a);
     euler_of(a, ax, e);
     if (m->joints[S_ROOT].rot_reversed)
       for (c = 0; c < 3; ++c) fr[3 + c] = e[2 - c];
@@ -261,8 +226,8 @@ static tplvm_motion *turn_motion(const tplvm_motion *m, int u, double deg, doubl
   const tplvm_joint *root = &m->joints[0];
   int f, k, rc[3], n = 0, ax[3], pos_at[3] = {-1, -1, -1};
   double ru[9], ct[9];
-  ft_rot(u, deg, ru);
-  ft_transpose(root->axis, ct);
+  ref_rot3(u, deg, ru);
+  ref_m3transpose(root->axis, ct);
   for (k = 0; k < root->n_channels; ++k) {
     if (root->channel[k] >= TPLVM_CH_XROT) rc[n++] = k;
     else pos_at[root->channel[k]] = root->first_channel + k;
@@ -276,13 +241,13 @@ static tplvm_motion *turn_motion(const tplvm_motion *m, int u, double deg, doubl
     const double *src = m->motion + (size_t)f * m->n_channels;
     double *dst = c->motion + (size_t)f * m->n_channels, l[9], e[3], p[3];
     joint_local(root, src, l);
-    ft_mul(ru, l, l);               /* R' = R_up(deg) R */
-    ft_mul(ct, l, l);               /* E' = C^T R' C */
-    ft_mul(l, root->axis, l);
+    ref_m3mul(ru, l, l);               /* R' = R_up(deg) R */
+    ref_m3mul(ct, l, l);               /* E' = C^T R' C */
+    ref_m3mul(l, root->axis, l);
     euler_of(l, ax, e);
     for (k = 0; k < 3; ++k) dst[root->first_channel + (root->rot_reversed ? rc[2 - k] : rc[k])] = e[k];
     for (k = 0; k < 3; ++k) p[k] = root->offset[k] + src[pos_at[k]];
-    ft_mulv(ru, p, p);              /* p' = R_up(deg) p + shift */
+    ref_m3vec(ru, p, p);              /* p' = R_up(deg) p + shift */
     p[(u + 1) % 3] += dfw;
     p[(u + 2) % 3] += dsd;
     for (k = 0; k < 3; ++k) dst[pos_at[k]] = p[k] - root->offset[k];
@@ -292,7 +257,7 @@ static tplvm_motion *turn_motion(const tplvm_motion *m, int u, double deg, doubl
     /* check: the turned root is R_up(deg) times the original one */
     assert_int_equal(tplvm_fk(m, m->motion, a, ra), TPLVM_OK);
     assert_int_equal(tplvm_fk(c, c->motion, b, rb), TPLVM_OK);
-    ft_mul(ru, ra, ra);
+    ref_m3mul(ru, ra, ra);
     CHECK_LE(ft_maxdiff(ra, rb, 9), 1e-12, "turned root rotation");
   }
   return c;
@@ -459,8 +424,8 @@ static void check_raw_definition(const tplvm_features *f, const tplvm_motion *m,
     joint_local(root, fr, r);
     fa[0] = r[fw]; fa[1] = r[3 + fw]; fa[2] = r[6 + fw]; /* the forward axis R e_fw */
     h = atan2(fa[sd], fa[fw]) * 180.0 / FT_PI;
-    ft_rot(u, -h, ru);
-    ft_mul(ru, r, tilt);
+    ref_rot3(u, -h, ru);
+    ref_m3mul(ru, r, tilt);
     euler_compose(ax, row + 4, et);
     worst = fmax(worst, ft_maxdiff(et, tilt, 9));
     for (c = 0; c < 3; ++c) p[c] = root->offset[c] + fr[c];

@@ -7,57 +7,12 @@
 #include "ref.h"
 #include "../examples/gait.h"
 
-/* ---- reference: explicit matrices, row-major, column-vector convention, degrees ---- */
+/* ---- reference: explicit matrices (ref.h), row-major, column-vector convention, degrees ---- */
 
 #define FK_PI 3.14159265358979323846
 
-static void fr_rx(double deg, double *r) {
-  double c = cos(deg * FK_PI / 180.0), s = sin(deg * FK_PI / 180.0);
-  r[0] = 1; r[1] = 0; r[2] = 0;
-  r[3] = 0; r[4] = c; r[5] = -s;
-  r[6] = 0; r[7] = s; r[8] = c;
-}
-static void fr_ry(double deg, double *r) {
-  double c = cos(deg * FK_PI / 180.0), s = sin(deg * FK_PI / 180.0);
-  r[0] = c;  r[1] = 0; r[2] = s;
-  r[3] = 0;  r[4] = 1; r[5] = 0;
-  r[6] = -s; r[7] = 0; r[8] = c;
-}
-static void fr_rz(double deg, double *r) {
-  double c = cos(deg * FK_PI / 180.0), s = sin(deg * FK_PI / 180.0);
-  r[0] = c; r[1] = -s; r[2] = 0;
-  r[3] = s; r[4] = c;  r[5] = 0;
-  r[6] = 0; r[7] = 0;  r[8] = 1;
-}
-static void fr_rot(tplvm_channel ch, double deg, double *r) {
-  if (ch == TPLVM_CH_XROT) fr_rx(deg, r);
-  else if (ch == TPLVM_CH_YROT) fr_ry(deg, r);
-  else fr_rz(deg, r);
-}
-static void fr_mul(const double *a, const double *b, double *c) { /* c = a b (may alias) */
-  double t[9];
-  int i, j, k;
-  for (i = 0; i < 3; ++i)
-    for (j = 0; j < 3; ++j) {
-      t[i * 3 + j] = 0.0;
-      for (k = 0; k < 3; ++k) t[i * 3 + j] += a[i * 3 + k] * b[k * 3 + j];
-    }
-  memcpy(c, t, sizeof t);
-}
-static void fr_mulv(const double *a, const double *v, double *w) {
-  double t[3];
-  int i;
-  for (i = 0; i < 3; ++i) t[i] = a[i * 3] * v[0] + a[i * 3 + 1] * v[1] + a[i * 3 + 2] * v[2];
-  memcpy(w, t, sizeof t);
-}
-static void fr_transpose(const double *a, double *t) {
-  int i, j;
-  for (i = 0; i < 3; ++i)
-    for (j = 0; j < 3; ++j) t[j * 3 + i] = a[i * 3 + j];
-}
-static void fr_eye(double *r) {
-  memset(r, 0, 9 * sizeof(double));
-  r[0] = r[4] = r[8] = 1.0;
+static void fr_rot(tplvm_channel ch, double deg, double *r) { /* a rotation channel's matrix */
+  ref_rot3((int)ch - TPLVM_CH_XROT, deg, r);
 }
 
 /* Reference FK from the documented convention. flip = 1 reverses BVH's composition order
@@ -69,17 +24,17 @@ static void ref_fk_order(const tplvm_motion *m, const double *frame, double *pos
     const tplvm_joint *jt = &m->joints[j];
     double e[9], r[9], ct[9], l[9], o[3], w[3];
     int rc[6], n = 0, rev = jt->rot_reversed ^ flip;
-    fr_eye(e);
+    ref_m3eye(e);
     for (c = 0; c < jt->n_channels; ++c)
       if (jt->channel[c] >= TPLVM_CH_XROT) rc[n++] = c;
     for (c = 0; c < n; ++c) { /* E = R1 R2 R3 (BVH) or R3 R2 R1 (ASF) */
       int k = rev ? rc[n - 1 - c] : rc[c];
       fr_rot(jt->channel[k], frame[jt->first_channel + k], r);
-      fr_mul(e, r, e);
+      ref_m3mul(e, r, e);
     }
-    fr_transpose(jt->axis, ct);
-    fr_mul(jt->axis, e, l);
-    fr_mul(l, ct, l);
+    ref_m3transpose(jt->axis, ct);
+    ref_m3mul(jt->axis, e, l);
+    ref_m3mul(l, ct, l);
     memcpy(o, jt->offset, sizeof o);
     for (c = 0; c < jt->n_channels; ++c)
       if (jt->channel[c] <= TPLVM_CH_ZPOS) o[jt->channel[c]] += frame[jt->first_channel + c];
@@ -87,8 +42,8 @@ static void ref_fk_order(const tplvm_motion *m, const double *frame, double *pos
       memcpy(rot + 9 * j, l, sizeof l);
       memcpy(pos + 3 * j, o, sizeof o);
     } else {
-      fr_mul(rot + 9 * jt->parent, l, rot + 9 * j);
-      fr_mulv(rot + 9 * jt->parent, o, w);
+      ref_m3mul(rot + 9 * jt->parent, l, rot + 9 * j);
+      ref_m3vec(rot + 9 * jt->parent, o, w);
       for (c = 0; c < 3; ++c) pos[3 * j + c] = pos[3 * jt->parent + c] + w[c];
     }
   }
@@ -212,7 +167,7 @@ static void test_known_poses(void **state) {
   const double *fr;
   int j;
   (void)state;
-  fr_eye(id);
+  ref_m3eye(id);
   assert_int_equal(tplvm_motion_find_joint(m, "d"), H_D);
   assert_int_equal(tplvm_motion_find_joint(m, "hip"), H_HIP);
   assert_int_equal(tplvm_motion_find_joint(m, "nope"), -1);
@@ -243,7 +198,7 @@ static void test_known_poses(void **state) {
   expect_vec(pos + 3 * H_C, 0.5, 1, 3, 1e-15, "root Z90 c");      /* (-1,.5,0) -> (-.5,-1,0) */
   for (j = 0; j < H_NJ; ++j) {
     double rz[9];
-    fr_rz(90, rz);
+    ref_rot3(2, 90, rz);
     assert_true(max_abs_diff(rot + 9 * j, rz, 9) < 1e-15);
   }
 
@@ -285,7 +240,7 @@ static void test_known_poses(void **state) {
       assert_int_equal(tplvm_fk_end(m, pos, rot, j, end), TPLVM_ERR_NO_SUCH_JOINT);
       continue;
     }
-    fr_mulv(rr + 9 * j, m->joints[j].end_offset, want);
+    ref_m3vec(rr + 9 * j, m->joints[j].end_offset, want);
     want[0] += rp[3 * j]; want[1] += rp[3 * j + 1]; want[2] += rp[3 * j + 2];
     assert_int_equal(tplvm_fk_end(m, pos, rot, j, end), TPLVM_OK);
     CHECK_LE(max_abs_diff(end, want, 3), 1e-13, m->joints[j].name);
@@ -380,9 +335,9 @@ static void test_bone_lengths(void **state) {
 
 static double orthonormal_error(const double *r) {
   double rt[9], p[9], id[9], det;
-  fr_eye(id);
-  fr_transpose(r, rt);
-  fr_mul(r, rt, p);
+  ref_m3eye(id);
+  ref_m3transpose(r, rt);
+  ref_m3mul(r, rt, p);
   det = r[0] * (r[4] * r[8] - r[5] * r[7]) - r[1] * (r[3] * r[8] - r[5] * r[6]) +
         r[2] * (r[3] * r[7] - r[4] * r[6]);
   return fmax(max_abs_diff(p, id, 9), fabs(det - 1.0));
@@ -417,11 +372,11 @@ enum { A_ROOT, A_FEMUR, A_TIBIA, A_FOOT, A_SPINE, A_HEAD, A_HAND, A_PLAIN, A_NJ 
 
 static void axis_of(double z, double y, double x, double *r) { /* Rz(z) Ry(y) Rx(x) */
   double a[9], b[9];
-  fr_rz(z, r);
-  fr_ry(y, a);
-  fr_rx(x, b);
-  fr_mul(r, a, r);
-  fr_mul(r, b, r);
+  ref_rot3(2, z, r);
+  ref_rot3(1, y, a);
+  ref_rot3(0, x, b);
+  ref_m3mul(r, a, r);
+  ref_m3mul(r, b, r);
 }
 
 static void set_joint(tplvm_joint *jt, const char *name, int parent, double ox, double oy,
@@ -436,7 +391,7 @@ static void set_joint(tplvm_joint *jt, const char *name, int parent, double ox, 
   for (c = 0; c < nch; ++c) jt->channel[c] = ch[c];
   jt->first_channel = *first;
   *first += nch;
-  fr_eye(jt->axis);
+  ref_m3eye(jt->axis);
 }
 
 /* The skeleton with frames n_frames of a smooth motion that goes through large angles (the
@@ -637,7 +592,7 @@ static void test_to_bvh(void **state) {
     for (j = 0; j < A_NJ; ++j) {
       const tplvm_joint *s = &a->joints[j], *d = &b->joints[j];
       double id[9];
-      fr_eye(id);
+      ref_m3eye(id);
       assert_string_equal(d->name, s->name);
       assert_int_equal(d->parent, s->parent);
       assert_memory_equal(d->offset, s->offset, sizeof d->offset);
