@@ -8060,10 +8060,9 @@ TPLVM_DEF tplvm_result tplvm_animate(const tplvm_context *ctx, const tplvm_anima
   size_t nv, wbytes, nd;
   double *blk, *v, *vb, *xs, *ys, tol, prev = HUGE_VAL, res = HUGE_VAL, bres = HUGE_VAL, size,
          mu_max, bl[3] = {0, 0, 0};
-  int t, c, round, rounds, best_frame = 0, window = 0, fw, sd, brounds = 0;
+  int t, c, round, rounds, best_frame = 0, window = 0, fw, sd;
   double start_res = 0.0;
   void *work;
-  tplvm_lbfgs_report lr;
   if ((r = tplvm__anim_check(d)) < 0) return TPLVM__FAIL(ctx, r, "animate: desc");
   if (!y || !start) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "animate: y or start");
   if (ldy < (size_t)d->model->d || (x && ldx < (size_t)d->model->q))
@@ -8098,13 +8097,12 @@ TPLVM_DEF tplvm_result tplvm_animate(const tplvm_context *ctx, const tplvm_anima
   memset(A.lam, 0, 3u * A.nk * sizeof(double));
   for (round = 0; r >= 0 && round < rounds; ++round) {
     r = tplvm_lbfgs(ctx, (int)nv, v, NULL, tplvm__anim_eval,
-                    d->progress ? tplvm__anim_progress : NULL, &A, &prm, work, &lr);
+                    d->progress ? tplvm__anim_progress : NULL, &A, &prm, work, NULL);
     if (r < 0) break;
     tplvm__anim_eval(&A, v, A.gtmp, (int)nv);
     res = tplvm__anim_maxres(&A);
     if (res < bres) { /* keep the best round */
       bres = res;
-      brounds = round + 1;
       memcpy(vb, v, nv * sizeof(double));
       bl[0] = A.lp; bl[1] = A.ld; bl[2] = A.ls;
     }
@@ -8125,7 +8123,6 @@ TPLVM_DEF tplvm_result tplvm_animate(const tplvm_context *ctx, const tplvm_anima
   }
   v = vb;
   res = bres;
-  (void)brounds;
   fw = (A.f->u + 1) % 3;
   sd = (A.f->u + 2) % 3;
   memset(start, 0, sizeof *start);
