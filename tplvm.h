@@ -5054,7 +5054,12 @@ typedef struct tplvm__inf {
   const tplvm_gplvm *m;
   int T, act;
   const double *y;    /* T x d normalised, NaN = missing */
-  double *row_val, *adj, *ca, *cb, *v, *u, *w, *dx; /* scratch for one row */
+  double *row_val, *adj, *ca, *cb, *v, *u, *dx; /* scratch for one row */
+  /* every frame at once: kernel rows (T x n), solves (n x T), weights (T x n), means then
+     their adjoints and the gradients in the targets (T x max(d, q) each), and per frame
+     k(x,x), s^2, dL/ds^2 */
+  double *bk, *bv, *bw, *bmu, *bgz, *bs2;
+  tplvm__la la;       /* the batch's products, with their own workspace: the model stays const */
   tplvm__kplan pplan, dplan;
 } tplvm__inf;
 
@@ -5066,105 +5071,24 @@ static double tplvm__gp_point(const tplvm_kernel *k, const tplvm__kplan *p, int 
                               double *v, double *u) {
   const double *ks;
   double kxx;
-  int r, i;
+  int r;
   row->m = m;
   row->diag = -1;
   tplvm__kernel_row(k, p, q, x, 1, xt, (size_t)m, row);
   ks = tplvm__krow_root(k, row);
   tplvm__kernel_diag(k, p, 1, q, x, (size_t)q, 1, &kxx);
-  for (r = 0; r < m; ++r) {
+  for (r = 0; r < m; ++r) { /* v = L^-1 k*, by rows of L */
     const double *lr = l + (size_t)r * m;
-    double sacc = ks[r];
-    for (i = 0; i < r; ++i) sacc -= lr[i] * v[i];
-    v[r] = sacc / lr[r];
+    v[r] = (ks[r] - tplvm__dot(r, lr, v)) / lr[r];
     kxx -= v[r] * v[r];
   }
-  for (r = m - 1; r >= 0; --r) { /* u = L^-T v */
-    double sacc = v[r];
-    for (i = r + 1; i < m; ++i) sacc -= l[(size_t)i * m + r] * u[i];
-    u[r] = sacc / l[(size_t)r * m + r];
+  memcpy(u, v, (size_t)m * sizeof(double));
+  for (r = m - 1; r >= 0; --r) { /* u = L^-T v, also by rows of L (row-major L^T is by columns) */
+    const double *lr = l + (size_t)r * m;
+    u[r] /= lr[r];
+    tplvm__axpy(r, -u[r], lr, u);
   }
   return kxx > 1e-300 ? kxx : 1e-300;
-}
-
-/* -ln p(y | x) of one frame under the pose GP (normalised units; NaN channels are missing),
-   with the model's lambda/2 |x|^2: returns it, adds its gradient in x to gx and, when gy is
-   not NULL, writes the gradient in each channel of y to gy (0 for missing ones). */
-static double tplvm__pose_nll(const tplvm__inf *in, tplvm__krow *row, const double *x,
-                              const double *yt, double *gx, double *gy) {
-  const tplvm_gplvm *m = in->m;
-  int n = m->n, d = m->d, q = m->q, j, c;
-  double s2, rr = 0.0, nobs = 0.0, gs2, f, sdp[64]; /* q <= 64: checked by callers */
-  const double *ks;
-  s2 = tplvm__gp_point(&m->kernel, &in->pplan, q, x, m->post_xt, n, m->post_l, row, in->v, in->u);
-  ks = tplvm__krow_root(&m->kernel, row);
-  for (j = 0; j < n; ++j) in->w[j] = 0.0;
-  for (c = 0; c < d; ++c) {
-    double mu = 0.0, r;
-    if (yt[c] != yt[c]) {
-      if (gy) gy[c] = 0.0;
-      continue;
-    }
-    for (j = 0; j < n; ++j) mu += ks[j] * m->post_alpha[(size_t)j * d + c];
-    r = yt[c] - mu;
-    if (gy) gy[c] = r / s2;
-    rr += r * r;
-    nobs += 1.0;
-    for (j = 0; j < n; ++j) in->w[j] -= r / s2 * m->post_alpha[(size_t)j * d + c];
-  }
-  f = 0.5 * rr / s2 + 0.5 * nobs * log(s2);
-  gs2 = -0.5 * rr / (s2 * s2) + 0.5 * nobs / s2;
-  for (j = 0; j < n; ++j) in->w[j] -= 2.0 * gs2 * in->u[j];
-  tplvm__kernel_cross_grad(&m->kernel, &in->pplan, q, x, m->post_xt, row, in->w, in->adj, in->ca,
-                           in->cb, in->dx);
-  tplvm__kernel_self_grad(&m->kernel, &in->pplan, q, x, sdp);
-  for (c = 0; c < q; ++c) gx[c] += in->dx[c] + gs2 * sdp[c] + m->lambda * x[c];
-  if (m->lambda > 0.0)
-    for (c = 0; c < q; ++c) f += 0.5 * m->lambda * x[c] * x[c];
-  return f;
-}
-
-/* -ln of the one-step densities of activity in->act along xs (T x q), sum_t |x_t+1 -
-   mu_a(x_t)|^2 / (2 s_a^2(x_t)) + Q/2 ln s_a^2(x_t); adds its gradient to g (T x q). */
-static double tplvm__dyn_nll(const tplvm__inf *in, tplvm__krow *row, const double *xs, int T,
-                             double *g) {
-  const tplvm_gplvm *m = in->m;
-  int a = in->act, off = m->act_off[a], na = m->act_off[a + 1] - off, q = m->q, i, t, j, c;
-  size_t loff = 0;
-  const double *xt = m->dpost_xt + (size_t)off * q, *za = m->dpost_a + (size_t)off * q;
-  double f = 0.0, sdp[64];
-  for (i = 0; i < a; ++i) {
-    size_t nb = (size_t)(m->act_off[i + 1] - m->act_off[i]);
-    loff += nb * nb;
-  }
-  for (t = 0; t + 1 < T; ++t) {
-    const double *x = xs + (size_t)t * q, *x1 = x + q, *ks;
-    double s2, ee = 0.0, gs2, e[64];
-    s2 = tplvm__gp_point(&m->dkern[a], &in->dplan, q, x, xt, na, m->dpost_l + loff, row, in->v,
-                         in->u);
-    ks = tplvm__krow_root(&m->dkern[a], row);
-    for (c = 0; c < q; ++c) {
-      double mu = m->diff ? x[c] : 0.0;
-      for (j = 0; j < na; ++j) mu += ks[j] * za[(size_t)j * q + c];
-      e[c] = x1[c] - mu;
-      ee += e[c] * e[c];
-    }
-    f += 0.5 * ee / s2 + 0.5 * q * log(s2);
-    gs2 = -0.5 * ee / (s2 * s2) + 0.5 * q / s2;
-    for (j = 0; j < na; ++j) {
-      double sacc = -2.0 * gs2 * in->u[j];
-      for (c = 0; c < q; ++c) sacc -= e[c] / s2 * za[(size_t)j * q + c];
-      in->w[j] = sacc;
-    }
-    tplvm__kernel_cross_grad(&m->dkern[a], &in->dplan, q, x, xt, row, in->w, in->adj, in->ca,
-                             in->cb, in->dx);
-    tplvm__kernel_self_grad(&m->dkern[a], &in->dplan, q, x, sdp);
-    for (c = 0; c < q; ++c) {
-      g[(size_t)t * q + c] += in->dx[c] + gs2 * sdp[c] - (m->diff ? e[c] / s2 : 0.0);
-      g[(size_t)(t + 1) * q + c] += e[c] / s2;
-    }
-  }
-  return f;
 }
 
 static void tplvm__inf_row(const tplvm__inf *in, tplvm__krow *row) {
@@ -5174,35 +5098,151 @@ static void tplvm__inf_row(const tplvm__inf *in, tplvm__krow *row) {
   row->dot = row->r2 + n;
 }
 
-/* Scratch doubles of a tplvm__inf for model m (carve it with tplvm__inf_carve). */
-static size_t tplvm__inf_scratch(const tplvm_gplvm *m) {
-  return (3u * TPLVM_KERNEL_MAX_NODES + 10u) * (size_t)m->n + 2u * m->q + 64u;
+/* Sum over frames t < T of -ln N(z_t | mu(x_t), s^2(x_t)) over the observed channels of z_t
+   (NaN: missing), for a GP with inputs xt (q x m, ld m), Cholesky factor l (m x m) and
+   weights wts = K^-1 Z (m x dw): mu(x) = k*^T wts (+ x when add_x, dw = q), s^2(x) = k(x,x)
+   - k*^T K^-1 k* (white noise included). The frames go through the solves and products
+   together, so L is read once per evaluation rather than once per frame. Adds the gradient
+   in each x_t to gx (T x q) and leaves the gradient in z_t in in->bgz (T x dw; 0 at missing
+   channels). */
+static double tplvm__gp_nll_batch(tplvm__inf *in, const tplvm_kernel *k, const tplvm__kplan *p,
+                                  const double *x, int T, const double *xt, int m, const double *l,
+                                  const double *wts, int dw, int add_x, const double *z,
+                                  double *gx) {
+  int q = in->m->q, t, j, c;
+  double f = 0.0, *kxx = in->bs2, *s2 = kxx + T, *gs2 = s2 + T, *gz = in->bgz, sdp[64];
+  tplvm__krow row;
+  tplvm__inf_row(in, &row);
+  row.m = m;
+  for (t = 0; t < T; ++t) {
+    row.diag = -1;
+    tplvm__kernel_row(k, p, q, x + (size_t)t * q, 1, xt, (size_t)m, &row);
+    memcpy(in->bk + (size_t)t * m, tplvm__krow_root(k, &row), (size_t)m * sizeof(double));
+    tplvm__kernel_diag(k, p, 1, q, x + (size_t)t * q, (size_t)q, 1, kxx + t);
+  }
+  for (j = 0; j < m; ++j) /* bv = K*^T, then L^-1 K*^T: s^2 = k(x,x) - its column norms */
+    for (t = 0; t < T; ++t) in->bv[(size_t)j * T + t] = in->bk[(size_t)t * m + j];
+  tplvm__la_trsm(&in->la, 0, m, T, l, (size_t)m, in->bv, (size_t)T);
+  memcpy(s2, kxx, (size_t)T * sizeof(double));
+  for (j = 0; j < m; ++j)
+    for (t = 0; t < T; ++t) s2[t] -= in->bv[(size_t)j * T + t] * in->bv[(size_t)j * T + t];
+  tplvm__la_trsm(&in->la, 1, m, T, l, (size_t)m, in->bv, (size_t)T); /* K^-1 K*^T */
+  tplvm__la_gemm(&in->la, 0, 0, T, dw, m, 1.0, in->bk, (size_t)m, wts, (size_t)dw, 0.0, in->bmu,
+                 (size_t)dw);
+  for (t = 0; t < T; ++t) {
+    const double *zt = z + (size_t)t * dw, *xq = x + (size_t)t * q;
+    double *mu = in->bmu + (size_t)t * dw, *gzt = gz + (size_t)t * dw, rr = 0.0, nobs = 0.0;
+    if (!(s2[t] > 1e-300)) s2[t] = 1e-300;
+    for (c = 0; c < dw; ++c) {
+      double r;
+      if (zt[c] != zt[c]) {
+        gzt[c] = mu[c] = 0.0;
+        continue;
+      }
+      r = zt[c] - mu[c] - (add_x ? xq[c] : 0.0);
+      rr += r * r;
+      nobs += 1.0;
+      gzt[c] = r / s2[t];
+      mu[c] = -gzt[c]; /* now dL/dmu */
+    }
+    f += 0.5 * rr / s2[t] + 0.5 * nobs * log(s2[t]);
+    gs2[t] = -0.5 * rr / (s2[t] * s2[t]) + 0.5 * nobs / s2[t];
+  }
+  /* dL/dk*_t = wts dL/dmu_t - 2 dL/ds^2_t K^-1 k*_t */
+  tplvm__la_gemm(&in->la, 0, 1, T, m, dw, 1.0, in->bmu, (size_t)dw, wts, (size_t)dw, 0.0, in->bw,
+                 (size_t)m);
+  for (j = 0; j < m; ++j)
+    for (t = 0; t < T; ++t) in->bw[(size_t)t * m + j] -= 2.0 * gs2[t] * in->bv[(size_t)j * T + t];
+  for (t = 0; t < T; ++t) {
+    const double *xq = x + (size_t)t * q;
+    row.diag = -1;
+    tplvm__kernel_row(k, p, q, xq, 1, xt, (size_t)m, &row);
+    tplvm__kernel_cross_grad(k, p, q, xq, xt, &row, in->bw + (size_t)t * m, in->adj, in->ca,
+                             in->cb, in->dx);
+    tplvm__kernel_self_grad(k, p, q, xq, sdp);
+    for (c = 0; c < q; ++c)
+      gx[(size_t)t * q + c] += in->dx[c] + gs2[t] * sdp[c] - (add_x ? gz[(size_t)t * dw + c] : 0.0);
+  }
+  return f;
 }
 
-static void tplvm__inf_carve(tplvm__inf *in, double *p) {
-  int n = in->m->n;
-  in->row_val = p; p += (TPLVM_KERNEL_MAX_NODES + 2u) * (size_t)n;
+/* -ln p(z_t | x_t) of T frames under the pose GP (normalised units; NaN channels are
+   missing), with the model's lambda/2 |x|^2: returns it, adds its gradient in x to gx (T x q)
+   and leaves the gradient in z in in->bgz (T x d). */
+static double tplvm__pose_nll(tplvm__inf *in, const double *xs, int T, const double *z, double *gx) {
+  const tplvm_gplvm *m = in->m;
+  int q = m->q, t, c;
+  double f = tplvm__gp_nll_batch(in, &m->kernel, &in->pplan, xs, T, m->post_xt, m->n, m->post_l,
+                                 m->post_alpha, m->d, 0, z, gx);
+  if (m->lambda > 0.0)
+    for (t = 0; t < T; ++t)
+      for (c = 0; c < q; ++c) {
+        double v = xs[(size_t)t * q + c];
+        f += 0.5 * m->lambda * v * v;
+        gx[(size_t)t * q + c] += m->lambda * v;
+      }
+  return f;
+}
+
+/* -ln of the one-step densities of activity in->act along xs (T x q), sum_t |x_t+1 -
+   mu_a(x_t)|^2 / (2 s_a^2(x_t)) + Q/2 ln s_a^2(x_t); adds its gradient to g (T x q). */
+static double tplvm__dyn_nll(tplvm__inf *in, const double *xs, int T, double *g) {
+  const tplvm_gplvm *m = in->m;
+  int a = in->act, off = m->act_off[a], na = m->act_off[a + 1] - off, q = m->q, i, t, c;
+  size_t loff = 0;
+  double f;
+  if (T < 2) return 0.0;
+  for (i = 0; i < a; ++i) {
+    size_t nb = (size_t)(m->act_off[i + 1] - m->act_off[i]);
+    loff += nb * nb;
+  }
+  f = tplvm__gp_nll_batch(in, &m->dkern[a], &in->dplan, xs, T - 1, m->dpost_xt + (size_t)off * q,
+                          na, m->dpost_l + loff, m->dpost_a + (size_t)off * q, q, m->diff, xs + q,
+                          g);
+  for (t = 0; t + 1 < T; ++t)
+    for (c = 0; c < q; ++c) g[(size_t)(t + 1) * q + c] += in->bgz[(size_t)t * q + c];
+  return f;
+}
+
+/* Scratch doubles of a tplvm__inf for model m and T frames (carve it with tplvm__inf_carve). */
+static size_t tplvm__inf_dim(const tplvm_gplvm *m, int T) {
+  return (size_t)TPLVM__MAX(TPLVM__MAX(m->n, T), TPLVM__MAX(m->d, m->q));
+}
+
+static size_t tplvm__inf_scratch(const tplvm_gplvm *m, int T) {
+  size_t n = (size_t)m->n, w = (size_t)TPLVM__MAX(m->d, m->q);
+  return (3u * TPLVM_KERNEL_MAX_NODES + 10u) * n + 2u * m->q + 64u + 3u * (size_t)T * n +
+         2u * (size_t)T * w + 3u * (size_t)T + tplvm__la_work_size((int)tplvm__inf_dim(m, T));
+}
+
+static void tplvm__inf_carve(tplvm__inf *in, double *p, int T) {
+  const tplvm_gplvm *m = in->m;
+  size_t n = (size_t)m->n, w = (size_t)TPLVM__MAX(m->d, m->q);
+  in->row_val = p; p += (TPLVM_KERNEL_MAX_NODES + 2u) * n;
   in->adj = p; p += (size_t)TPLVM_KERNEL_MAX_NODES * n;
   in->ca = p; p += n;
   in->cb = p; p += n;
   in->v = p; p += n;
   in->u = p; p += n;
-  in->w = p; p += n;
-  in->dx = p;
+  p += n;
+  in->dx = p; p += 2u * m->q + 64u;
+  in->bk = p; p += (size_t)T * n;
+  in->bv = p; p += (size_t)T * n;
+  in->bw = p; p += (size_t)T * n;
+  in->bmu = p; p += (size_t)T * w;
+  in->bgz = p; p += (size_t)T * w;
+  in->bs2 = p; p += 3u * (size_t)T;
+  in->la.backend = m->la.backend;
+  in->la.dim = (int)tplvm__inf_dim(m, T);
+  in->la.work = p;
 }
 
 static tplvm_real tplvm__infer_eval(void *user, const tplvm_real *xs, tplvm_real *g, int nv) {
   tplvm__inf *in = (tplvm__inf *)user;
-  int q = in->m->q, d = in->m->d, t;
-  double f = 0.0;
-  tplvm__krow row;
-  (void)nv;
-  tplvm__inf_row(in, &row);
-  memset(g, 0, (size_t)in->T * q * sizeof(double));
-  for (t = 0; t < in->T; ++t)
-    f += tplvm__pose_nll(in, &row, xs + (size_t)t * q, in->y + (size_t)t * d, g + (size_t)t * q,
-                         NULL);
-  if (in->act >= 0) f += tplvm__dyn_nll(in, &row, xs, in->T, g);
+  double f;
+  memset(g, 0, (size_t)nv * sizeof(double));
+  f = tplvm__pose_nll(in, xs, in->T, in->y, g);
+  if (in->act >= 0) f += tplvm__dyn_nll(in, xs, in->T, g);
   return f;
 }
 
@@ -5242,7 +5282,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *m, int T, const tplv
   nv = T * q;
   wbytes = tplvm_lbfgs_workspace_size(nv, prm.m);
   if (!wbytes || !tplvm__size_ok((size_t)T, (size_t)d + q, 2)) return TPLVM_ERR_INVALID_SIZE;
-  scr_n = tplvm__inf_scratch(m);
+  scr_n = tplvm__inf_scratch(m, T);
   blk = (double *)tplvm__alloc(&m->ctx, ((size_t)T * d + (size_t)nv + scr_n) * sizeof(double) +
                                             wbytes);
   if (!blk) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "infer: workspace");
@@ -5250,7 +5290,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *m, int T, const tplv
   xs = yn + (size_t)T * d;
   p = xs + nv;
   in.m = m;
-  tplvm__inf_carve(&in, p);
+  tplvm__inf_carve(&in, p, T);
   work = xs + nv + scr_n;
   for (t = 0; t < T; ++t) /* normalise; start at the nearest training frame */
     for (c = 0; c < d; ++c) {
@@ -7682,7 +7722,7 @@ typedef struct tplvm__anim {
   int T, D, Q, nk;
   double inv_s2s, mu;
   double *var;                /* D: training variance of each normalised feature */
-  double *z, *gz;             /* D */
+  double *z;                  /* T x D: the frames in the model's normalised units */
   double *ph, *gph;           /* T x 4: root position and heading of each frame, their gradients */
   double *q, *gq, *pos, *rot, *jac; /* local channels of a frame, FK, Jacobian rows (3 x nc) */
   double *lam, *res;          /* nk x 3 multipliers and residuals */
@@ -7828,18 +7868,18 @@ static tplvm_real tplvm__anim_eval(void *user, const tplvm_real *v, tplvm_real *
   const tplvm_gplvm *m = A->in.m;
   const double *y = v, *xs = v + (size_t)A->T * A->D, *s = xs + (size_t)A->T * A->Q;
   double *gy = g ? g : A->gtmp, *gx = gy + (size_t)A->T * A->D, *gs = gx + (size_t)A->T * A->Q;
-  double lp = 0.0, ld, ls = 0.0, lc;
-  tplvm__krow row;
+  double lp, ld, ls = 0.0, lc;
   int t, c;
-  tplvm__inf_row(&A->in, &row);
   memset(gy, 0, (size_t)nv * sizeof(double));
-  for (t = 0; t < A->T; ++t) { /* L_pose */
-    const double *yt = y + (size_t)t * A->D;
-    for (c = 0; c < A->D; ++c) A->z[c] = (yt[c] - m->mean[c]) / m->scale[c];
-    lp += tplvm__pose_nll(&A->in, &row, xs + (size_t)t * A->Q, A->z, gx + (size_t)t * A->Q, A->gz);
-    for (c = 0; c < A->D; ++c) gy[(size_t)t * A->D + c] += A->gz[c] / m->scale[c];
-  }
-  ld = tplvm__dyn_nll(&A->in, &row, xs, A->T, gx); /* L_dyn */
+  for (t = 0; t < A->T; ++t)
+    for (c = 0; c < A->D; ++c) {
+      size_t i = (size_t)t * A->D + c;
+      A->z[i] = (y[i] - m->mean[c]) / m->scale[c];
+    }
+  lp = tplvm__pose_nll(&A->in, xs, A->T, A->z, gx); /* L_pose */
+  for (t = 0; t < A->T; ++t)
+    for (c = 0; c < A->D; ++c) gy[(size_t)t * A->D + c] += A->in.bgz[(size_t)t * A->D + c] / m->scale[c];
+  ld = tplvm__dyn_nll(&A->in, xs, A->T, gx); /* L_dyn */
   for (t = 0; t + 1 < A->T; ++t) /* L_smooth */
     for (c = 0; c < A->D; ++c) {
       double dz = (y[(size_t)(t + 1) * A->D + c] - y[(size_t)t * A->D + c]) / m->scale[c],
@@ -7896,7 +7936,7 @@ static size_t tplvm__anim_doubles(const tplvm_animate_desc *d) {
   const tplvm_gplvm *m = d->model;
   size_t T = (size_t)d->T, D = (size_t)m->d, Q = (size_t)m->q, nc = (size_t)d->skeleton->n_channels,
          nj = (size_t)d->skeleton->n_joints, nk = (size_t)d->n_constraints;
-  return tplvm__inf_scratch(m) + 3 * D + 8 * T + 5 * nc + 12 * nj + 6 * nk + nk +
+  return tplvm__inf_scratch(m, d->T) + D + T * D + 8 * T + 5 * nc + 12 * nj + 6 * nk + nk +
          (T * (D + Q) + 3) + T * (D + Q);
 }
 
@@ -7909,10 +7949,10 @@ static double *tplvm__anim_setup(tplvm__anim *A, const tplvm_animate_desc *d, do
   memset(A, 0, sizeof *A);
   A->in.m = m;
   A->in.act = d->activity;
-  tplvm__inf_carve(&A->in, p);
+  tplvm__inf_carve(&A->in, p, d->T);
   tplvm__kernel_plan(&m->kernel, &A->in.pplan);
   tplvm__kernel_plan(&m->dkern[d->activity], &A->in.dplan);
-  p += tplvm__inf_scratch(m);
+  p += tplvm__inf_scratch(m, d->T);
   A->f = d->features;
   A->sk = d->skeleton;
   A->k = d->constraints;
@@ -7922,8 +7962,7 @@ static double *tplvm__anim_setup(tplvm__anim *A, const tplvm_animate_desc *d, do
   A->nk = d->n_constraints;
   A->inv_s2s = 1.0 / (d->smooth_sigma2 > 0.0 ? d->smooth_sigma2 : 1.0);
   A->var = p; p += A->D;
-  A->z = p; p += A->D;
-  A->gz = p; p += A->D;
+  A->z = p; p += (size_t)A->T * A->D;
   A->ph = p; p += 4 * (size_t)A->T;
   A->gph = p; p += 4 * (size_t)A->T;
   A->q = p; p += nc;

@@ -1,6 +1,7 @@
 /* tplvm microbenchmarks: kernel matrix, kernel gradient contraction, Cholesky, SPD inverse and
    the full GP-LVM objective + gradient, for N in {100, 250, 500, 1000, 2000}, D = 62, Q = 3;
-   the per-frame runtime step; forward kinematics of one frame with its analytic Jacobian
+   the per-frame runtime step; the pose term of inference for 40 frames together against one
+   frame at a time; forward kinematics of one frame with its analytic Jacobian
    against central differences (n = joints), and decoding one frame of features.
    The built-in code (with and without SIMD micro-kernels) and OpenBLAS (1 thread and its
    default) run in the same process on the same inputs. Each line:
@@ -72,6 +73,7 @@ int main(int argc, char **argv) {
   impl impls[4];
   int nimpl = 4, def_threads;
   unsigned long long seed = 42;
+  double infer_ratio = 0.0;
   if (argc > 1) {
     ns = 0;
     for (i = 1; i < argc && ns < 8; ++i) sizes[ns++] = atoi(argv[i]);
@@ -222,6 +224,47 @@ int main(int argc, char **argv) {
     }
     qsort(t, reps, sizeof t[0], cmp_double);
     emit("runtime_step", "builtin", 1, n, t[reps / 2], 0);
+    { /* infer_batch: the pose term of inference and animation (value and gradient in the
+         latent points) for T = 40 frames at once, against the frame-at-a-time path's
+         triangular solves alone (infer_frames: kernel row, L^-1 k*, L^-T of it per frame; its
+         means and gradients, which would add to it, are left out) */
+      enum { TB = 40 };
+      static double lat[TB * Q], zz[TB * D], gx[TB * Q], tb[201], tf[201];
+      tplvm__inf in;
+      double *scr, fsum = 0.0;
+      int fr, k2;
+      memset(&in, 0, sizeof in);
+      in.m = model;
+      scr = (double *)malloc(tplvm__inf_scratch(model, TB) * sizeof(double));
+      if (!scr) return 1;
+      tplvm__inf_carve(&in, scr, TB);
+      in.la.backend = TPLVM_BACKEND_BUILTIN;
+      tplvm__kernel_plan(&model->kernel, &in.pplan);
+      for (fr = 0; fr < TB * Q; ++fr) lat[fr] = 0.5 * (urand(&seed) - 0.5);
+      for (fr = 0; fr < TB * D; ++fr) zz[fr] = urand(&seed) - 0.5;
+      for (r = 0; r < 201; ++r) {
+        double t0 = now_ms();
+        memset(gx, 0, sizeof gx);
+        fsum += tplvm__pose_nll(&in, lat, TB, zz, gx);
+        tb[r] = now_ms() - t0;
+        t0 = now_ms();
+        memset(gx, 0, sizeof gx);
+        for (k2 = 0; k2 < TB; ++k2) {
+          tplvm__krow row;
+          tplvm__inf_row(&in, &row);
+          fsum += tplvm__gp_point(&model->kernel, &in.pplan, Q, lat + k2 * Q, model->post_xt, n,
+                                  model->post_l, &row, in.v, in.u);
+        }
+        tf[r] = now_ms() - t0;
+      }
+      qsort(tb, 201, sizeof tb[0], cmp_double);
+      qsort(tf, 201, sizeof tf[0], cmp_double);
+      emit("infer_batch", "builtin", 1, n, tb[100], 0);
+      emit("infer_frames", "builtin", 1, n, tf[100], 0);
+      infer_ratio = tf[100] / tb[100];
+      if (!(fsum == fsum)) return 1;
+      free(scr);
+    }
     tplvm_runtime_destroy(rt);
     tplvm_gplvm_destroy(model);
     free(y);
@@ -304,6 +347,8 @@ int main(int argc, char **argv) {
     emit("features_decode", "builtin", 1, nj, t[NR / 2], 0);
     printf("# fk_jacobian analytic vs central differences: %.1fx faster (%d joints, %d channels)\n",
            t_fd / t_an, nj, nc);
+    printf("# infer_batch (40 frames, value and gradient) vs infer_frames (their solves one "
+           "frame at a time): %.1fx faster (n = 500)\n", infer_ratio);
     tplvm_features_destroy(fe);
     tplvm_motion_destroy(mo);
   }
