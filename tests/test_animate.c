@@ -620,25 +620,26 @@ static void test_solve_contacts(void **state) {
    squares fit of its constrained points to the targets, as tplvm_animate places its starts),
    and the window whose placed points are closest to the targets (least sum of squares) is
    the answer. Its joint angles are taken as they are. Returns its sum of squared angle
-   errors against the truth; *count the number of angles, *fit its RMS constraint distance. */
-static double an_nn_baseline(const an_fixture *F, const tplvm_motion *truth, int T,
-                             const tplvm_constraint *k, int nk, int *count, double *fit,
-                             int *best_seq, int *best_win) {
+   errors against the truth; *count the number of angles, *fit its RMS constraint distance.
+   up: the vertical axis (0, 1, 2). */
+static double an_nn_baseline(tplvm_motion *const *train, int n_train, int up,
+                             const tplvm_motion *truth, int T, const tplvm_constraint *k, int nk,
+                             int *count, double *fit, int *best_seq, int *best_win) {
   double best = HUGE_VAL, best_sse = 0.0, (*P)[3] = (double (*)[3])malloc(sizeof(double) * 3 * (size_t)nk);
-  int s, w, i;
+  int s, w, i, h0 = (up + 1) % 3, h1 = (up + 2) % 3;
   assert_non_null(P);
   *count = 0;
-  for (s = 0; s < AN_NSEQ; ++s) {
-    const tplvm_motion *m = F->train[s];
+  for (s = 0; s < n_train; ++s) {
+    const tplvm_motion *m = train[s];
     for (w = 0; w + T <= m->n_frames; ++w) {
       double ca[2] = {0, 0}, cb[2] = {0, 0}, sdot = 0.0, scr = 0.0, phi, cp, sp, tx, ty, sse = 0.0;
       for (i = 0; i < nk; ++i) {
         an_point(m, m->motion + (size_t)(w + k[i].frame) * m->n_channels, &k[i], P[i]);
-        ca[0] += P[i][0] / nk; ca[1] += P[i][1] / nk;
-        cb[0] += k[i].target[0] / nk; cb[1] += k[i].target[1] / nk;
+        ca[0] += P[i][h0] / nk; ca[1] += P[i][h1] / nk;
+        cb[0] += k[i].target[h0] / nk; cb[1] += k[i].target[h1] / nk;
       }
       for (i = 0; i < nk; ++i) {
-        double a0 = P[i][0] - ca[0], a1 = P[i][1] - ca[1], b0 = k[i].target[0] - cb[0], b1 = k[i].target[1] - cb[1];
+        double a0 = P[i][h0] - ca[0], a1 = P[i][h1] - ca[1], b0 = k[i].target[h0] - cb[0], b1 = k[i].target[h1] - cb[1];
         sdot += a0 * b0 + a1 * b1;
         scr += a0 * b1 - a1 * b0;
       }
@@ -647,8 +648,8 @@ static double an_nn_baseline(const an_fixture *F, const tplvm_motion *truth, int
       tx = cb[0] - (cp * ca[0] - sp * ca[1]);
       ty = cb[1] - (sp * ca[0] + cp * ca[1]);
       for (i = 0; i < nk; ++i) {
-        double e0 = cp * P[i][0] - sp * P[i][1] + tx - k[i].target[0],
-               e1 = sp * P[i][0] + cp * P[i][1] + ty - k[i].target[1], e2 = P[i][2] - k[i].target[2];
+        double e0 = cp * P[i][h0] - sp * P[i][h1] + tx - k[i].target[h0],
+               e1 = sp * P[i][h0] + cp * P[i][h1] + ty - k[i].target[h1], e2 = P[i][up] - k[i].target[up];
         sse += e0 * e0 + e1 * e1 + e2 * e2;
       }
       if (sse < best) {
@@ -681,7 +682,7 @@ static void test_heldout_accuracy(void **state) {
     int ca, cb, bs = 0, bw = 0;
     assert_int_equal(tplvm_features_decode(F->fe, S->T, S->y[c], (size_t)F->d, &S->start[c], ch, (size_t)sk->n_channels), TPLVM_OK);
     ea = an_angle_sse(sk, ch, (size_t)sk->n_channels, sk->motion, (size_t)sk->n_channels, S->T, &ca);
-    eb = an_nn_baseline(F, sk, S->T, S->k[c], S->nk[c], &cb, &fit, &bs, &bw);
+    eb = an_nn_baseline(F->train, AN_NSEQ, 2, sk, S->T, S->k[c], S->nk[c], &cb, &fit, &bs, &bw);
     assert_int_equal(ca, cb);
     printf("  %s: joint-angle RMS error %.2f deg; nearest-neighbour window (walk %.1f m/s, "
            "frames %d-%d, placed %.1f mm RMS from the targets) %.2f deg\n", AN_CASE[c].name,
@@ -693,6 +694,140 @@ static void test_heldout_accuracy(void **state) {
   printf("  all held-out walks: animate %.2f deg, nearest neighbour %.2f deg (RMS)%s\n", sqrt(sa / na),
          sqrt(sb / nb), test_quick() ? " (quick run: one short walk, not compared)" : "");
   if (!test_quick()) assert_true(sqrt(sa / na) < sqrt(sb / nb));
+}
+
+/* ---- a held-out real walk: CMU subject 07 (ASF/AMC) ---------------------------------------- */
+
+/* frames from, from + 4, ... of a trial (120 Hz to 30 Hz), at most len of them (the whole
+   trial from `from` when len is 0). */
+static tplvm_motion *an_amc(const tplvm_motion *sk, const char *dir, const char *name, int from, int len) {
+  char path[1024 + 64];
+  tplvm_motion *m = NULL, *out = NULL;
+  tplvm_parse_error e;
+  double *ch;
+  int t, nc = sk->n_channels;
+  snprintf(path, sizeof path, "%s/%s.amc", dir, name);
+  if (tplvm_amc_load_file(sk, path, &m, &e) != TPLVM_OK) fail_msg("%s: line %d: %s", path, e.line, e.what);
+  if (len <= 0 || from + 4 * (len - 1) >= m->n_frames) len = (m->n_frames - 1 - from) / 4 + 1;
+  ch = an_dalloc((size_t)len * nc);
+  for (t = 0; t < len; ++t)
+    memcpy(ch + (size_t)t * nc, m->motion + (size_t)(from + 4 * t) * nc, (size_t)nc * sizeof(double));
+  assert_int_equal(tplvm_motion_create(m, len, ch, (size_t)nc, 4.0 / 120.0, &out), TPLVM_OK);
+  free(ch);
+  tplvm_motion_destroy(m);
+  return out;
+}
+
+/* The issue's real-data criterion: a GPDM on nine subject-07 walks (60 frames each at 30 Hz),
+   and the tenth (07_11, not in training) animated from its two foot joints' positions at every
+   fifth of 40 frames. Every residual within 1 mm (recomputed here), and the joint-angle error
+   of the result below that of the nearest-neighbour window placed on the same constraints
+   (an_nn_baseline), both printed. */
+static void test_heldout_real_walk(void **state) {
+  static const char *trials[9] = {"07_01", "07_02", "07_04-walk", "07_05-walk", "07_06-walk",
+                                  "07_07-walk", "07_08-walk", "07_09", "07_10"};
+  char dir[768], path[1024];
+  tplvm_motion *sk = NULL, *train[9], *truth;
+  tplvm_parse_error e;
+  tplvm_features *fe;
+  tplvm_features_desc fd;
+  tplvm_gplvm_desc gd;
+  tplvm_gplvm *g;
+  tplvm_lbfgs_param prm;
+  tplvm_animate_desc ad;
+  tplvm_animate_report rep;
+  tplvm_root_state st;
+  tplvm_constraint k[64];
+  int len[9], n = 0, s, t, D, T = 40, nk = 0, lf, rf, nc, ca, cb, bs = 0, bw = 0, i;
+  double *y, *ys, *ch, worst = 0.0, ea, eb, fit;
+  clock_t t0;
+  FILE *f;
+  (void)state;
+  snprintf(dir, sizeof dir, "%s/cmu/asf-amc/07", test_data_dir());
+  snprintf(path, sizeof path, "%s/07-walk.asf", dir);
+  f = fopen(path, "rb");
+  if (!f) {
+    printf("  %s not found; skipped (set TPLVM_DATA to the data folder)\n", path);
+    return;
+  }
+  fclose(f);
+  if (test_quick()) {
+    printf("  quick run: skipped (about 10 s of fitting and solving)\n");
+    return;
+  }
+  if (tplvm_asf_load_file(NULL, path, &sk, &e) != TPLVM_OK) fail_msg("%s: line %d: %s", path, e.line, e.what);
+  for (s = 0; s < 9; ++s) {
+    train[s] = an_amc(sk, dir, trials[s], 40, 60);
+    len[s] = train[s]->n_frames;
+    n += len[s];
+  }
+  truth = an_amc(sk, dir, "07_11", 40, T);
+  assert_int_equal(truth->n_frames, T);
+  nc = truth->n_channels;
+  memset(&fd, 0, sizeof fd); /* up Y */
+  assert_int_equal(tplvm_features_create(NULL, &fd, 9, (const tplvm_motion *const *)train, &fe), TPLVM_OK);
+  D = tplvm_features_dim(fe);
+  y = an_dalloc((size_t)n * D);
+  for (s = 0, i = 0; s < 9; i += len[s], ++s)
+    assert_int_equal(tplvm_features_encode(fe, train[s], y + (size_t)i * D, (size_t)D), TPLVM_OK);
+  memset(&gd, 0, sizeof gd);
+  gd.n = n; gd.d = D; gd.q = AN_Q; gd.y = y;
+  gd.dynamics.n_sequences = 9; gd.dynamics.seq_length = len; gd.dynamics.balanced = 1;
+  assert_int_equal(tplvm_gplvm_create(NULL, &gd, &g), TPLVM_OK);
+  tplvm_lbfgs_param_init(&prm);
+  prm.max_iterations = 300;
+  t0 = clock();
+  assert_true(tplvm_gplvm_fit(g, &prm, NULL, NULL, NULL) >= 0);
+  printf("  GPDM on 9 subject-07 walks: N = %d, D = %d features, Q = %d, %.1f s\n", n, D, AN_Q,
+         (double)(clock() - t0) / CLOCKS_PER_SEC);
+  lf = an_joint(sk, "lfoot");
+  rf = an_joint(sk, "rfoot");
+  memset(k, 0, sizeof k);
+  for (t = 0; t < T; t += 5) {
+    int j;
+    for (j = 0; j < 2; ++j, ++nk) {
+      k[nk].frame = t;
+      k[nk].joint = j ? rf : lf;
+      an_point(truth, truth->motion + (size_t)t * nc, &k[nk], k[nk].target);
+    }
+  }
+  memset(&ad, 0, sizeof ad);
+  ad.model = g; ad.features = fe; ad.skeleton = truth; ad.T = T;
+  ad.n_constraints = nk; ad.constraints = k;
+  ad.units_per_metre = 1.0 / 0.056444; /* the CMU ASF length unit: 1/0.45 inch */
+  ys = an_dalloc((size_t)T * D);
+  ch = an_dalloc((size_t)T * nc);
+  t0 = clock();
+  assert_int_equal(tplvm_animate(NULL, &ad, ys, (size_t)D, NULL, 0, &st, &rep), TPLVM_OK);
+  assert_int_equal(tplvm_features_decode(fe, T, ys, (size_t)D, &st, ch, (size_t)nc), TPLVM_OK);
+  for (i = 0; i < nk; ++i) { /* residuals from the decoded result */
+    double p[3], d2 = 0.0;
+    int c;
+    an_point(truth, ch + (size_t)k[i].frame * nc, &k[i], p);
+    for (c = 0; c < 3; ++c) d2 += (p[c] - k[i].target[c]) * (p[c] - k[i].target[c]);
+    if (sqrt(d2) > worst) worst = sqrt(d2);
+  }
+  ea = an_angle_sse(truth, ch, (size_t)nc, truth->motion, (size_t)nc, T, &ca);
+  eb = an_nn_baseline(train, 9, 1, truth, T, k, nk, &cb, &fit, &bs, &bw);
+  assert_int_equal(ca, cb);
+  printf("  07_11 from %d foot-joint positions over %d frames: residual max %.3f mm (reported "
+         "%.3f mm), %d rounds, %.1f s; start: %s at training frame %d, %.1f mm after placement\n",
+         nk, T, 1e3 * worst / ad.units_per_metre, 1e3 * rep.max_residual / ad.units_per_metre,
+         rep.rounds, (double)(clock() - t0) / CLOCKS_PER_SEC,
+         rep.start_window ? "window" : "simulation", rep.start_frame,
+         1e3 * rep.start_residual / ad.units_per_metre);
+  printf("  joint-angle RMS error: animate %.2f deg, nearest-neighbour window (%s frames %d-%d, "
+         "placed %.1f mm RMS from the targets) %.2f deg\n", sqrt(ea / ca), trials[bs], bw,
+         bw + T - 1, 1e3 * fit / ad.units_per_metre, sqrt(eb / cb));
+  CHECK_LE(worst, 1e-3 * ad.units_per_metre, "residual");
+  CHECK_LE(fabs(worst - rep.max_residual), 1e-9, "reported residual");
+  assert_true(sqrt(ea / ca) < sqrt(eb / cb));
+  free(ch); free(ys); free(y);
+  tplvm_gplvm_destroy(g);
+  tplvm_features_destroy(fe);
+  for (s = 0; s < 9; ++s) tplvm_motion_destroy(train[s]);
+  tplvm_motion_destroy(truth);
+  tplvm_motion_destroy(sk);
 }
 
 /* L_pose, L_dyn, L_smooth of the documented definition, computed here through the public
@@ -1153,6 +1288,7 @@ int tplvm_test_animate(void) {
     cmocka_unit_test(test_gradient_cmu),
     cmocka_unit_test(test_solve_contacts),
     cmocka_unit_test(test_heldout_accuracy),
+    cmocka_unit_test(test_heldout_real_walk),
     cmocka_unit_test(test_terms),
     cmocka_unit_test(test_motion_create),
     cmocka_unit_test(test_errors),
