@@ -23,14 +23,19 @@
    cgspeed's Daz skeleton, 120 Hz taken at 30 Hz, centimetres, Y up): (a) subject 7's walks
    07_01, 07_02 for training and the contacts of 07_03, (b) the contacts of subject 8's walk
    08_01 on that model, (c) a forward jump from foot trajectories, trained on subject 13's
-   jumps 13_11, 13_13, 13_19 and animated from both feet of 13_32 at every frame.
+   jumps 13_11, 13_13, 13_19 and animated from both feet of 13_32 at every frame; and
+     (d) held-out     subject 7 from ASF/AMC (07-walk.asf, units of 1/0.45 inch, Y up):
+                      nine walks 07_01, 07_02, 07_04 to 07_10 (60 frames each from 120 Hz
+                      frame 40) for training, 07_11 (40 frames) from both foot joints at every
+                      5th frame.
    For each case the program prints the residuals (computed here: the result decoded and its
    forward kinematics measured against the targets), the objective's terms, the joint-angle
    error against the held-out motion beside a nearest-neighbour baseline (the window of
    consecutive training frames, placed rigidly on the ground, that best fits the same
    constraints), and the time, and writes into DIR (default out):
      animate_<case>.bvh         the animated motion
-     animate_<case>_truth.bvh   the held-out motion the constraints came from */
+     animate_<case>_truth.bvh   the held-out motion the constraints came from
+   (ASF/AMC motions are written through tplvm_motion_to_bvh). */
 #define TPLVM_IMPLEMENTATION
 #include "tplvm.h"
 #include "gait.h"
@@ -43,7 +48,7 @@
 #include <time.h>
 
 #define Q 3
-#define MAXSEQ 4
+#define MAXSEQ 9
 #define MAXJ 64
 #define PI 3.14159265358979323846
 
@@ -110,19 +115,24 @@ static void place_z_up(tplvm_motion *m, double heading, double dx, double dy) {
   }
 }
 
-/* A CMU BVH file's frames first, first + 4, ... (30 of its 120 Hz), count of them. */
-static tplvm_motion *cmu_motion(const char *dir, const char *name, int first, int count) {
+/* Frames first, first + 4, ... (30 of their 120 Hz), count of them, of a CMU trial: the BVH
+   file DIR/cmu/bvh/NAME.bvh when asf is NULL, else DIR/cmu/asf-amc/NAME.amc of that ASF
+   skeleton. */
+static tplvm_motion *cmu_motion(const char *dir, const tplvm_motion *asf, const char *name,
+                                int first, int count) {
   char path[1024];
   tplvm_motion *m = NULL;
   tplvm_parse_error err;
+  tplvm_result r;
   int t, nc;
-  snprintf(path, sizeof path, "%s/cmu/bvh/%s.bvh", dir, name);
-  if (tplvm_bvh_load_file(NULL, path, &m, &err) != TPLVM_OK) {
+  snprintf(path, sizeof path, "%s/cmu/%s/%s.%s", dir, asf ? "asf-amc" : "bvh", name, asf ? "amc" : "bvh");
+  r = asf ? tplvm_amc_load_file(asf, path, &m, &err) : tplvm_bvh_load_file(NULL, path, &m, &err);
+  if (r != TPLVM_OK) {
     fprintf(stderr, "animate_walk: cannot read %s (line %d: %s)\n", path, err.line, err.what ? err.what : "");
     return NULL;
   }
   nc = m->n_channels;
-  if (first < 1) first = 1; /* frame 0 of the cgspeed files is a T-pose */
+  if (!asf && first < 1) first = 1; /* frame 0 of the cgspeed BVH files is a T-pose */
   if (first + 4 * (count - 1) >= m->n_frames) count = (m->n_frames - 1 - first) / 4 + 1;
   for (t = 0; t < count; ++t)
     memmove(m->motion + (size_t)t * nc, m->motion + (size_t)(first + 4 * t) * nc, (size_t)nc * sizeof(double));
@@ -133,7 +143,7 @@ static tplvm_motion *cmu_motion(const char *dir, const char *name, int first, in
 
 /* The 120 Hz frame where the root is highest (a jump's apex). */
 static int cmu_apex(const char *dir, const char *name, int up) {
-  tplvm_motion *m = cmu_motion(dir, name, 1, 1 << 20);
+  tplvm_motion *m = cmu_motion(dir, NULL, name, 1, 1 << 20);
   int t, best = 0;
   double h = -HUGE_VAL;
   if (!m) return -1;
@@ -311,8 +321,23 @@ static double nn_baseline(const trained *tr, const tplvm_motion *truth, int T,
 /* ---- one case ------------------------------------------------------------------------------ */
 
 typedef struct result {
-  double res_max, res_mean, err, err_nn, time;
+  double res_max, res_mean, err, err_nn, time; /* residuals in mm, errors in degrees */
 } result;
+
+/* T frames of channels on the skeleton sk written as BVH (an ASF skeleton converted first). */
+static void save_bvh(const tplvm_motion *sk, int T, const double *ch, const char *out,
+                     const char *name, const char *suffix) {
+  tplvm_motion *m = NULL, *b = NULL;
+  char path[1024];
+  snprintf(path, sizeof path, "%s/animate_%s%s.bvh", out, name, suffix);
+  if (tplvm_motion_create(sk, T, ch, (size_t)sk->n_channels, sk->frame_time, &m) == TPLVM_OK &&
+      tplvm_motion_to_bvh(m, &b) == TPLVM_OK && tplvm_bvh_save_file(b, path) == TPLVM_OK)
+    printf("  wrote %s\n", path);
+  else
+    fprintf(stderr, "animate_walk: cannot write %s\n", path);
+  tplvm_motion_destroy(b);
+  tplvm_motion_destroy(m);
+}
 
 static int animate_case(const trained *tr, const char *name, const char *title,
                         const tplvm_motion *truth, int T, const tplvm_constraint *k, int nk,
@@ -321,11 +346,9 @@ static int animate_case(const trained *tr, const char *name, const char *title,
   tplvm_animate_report rep;
   tplvm_root_state start;
   tplvm_result r;
-  tplvm_motion *made = NULL;
   int nc = truth->n_channels, i, c, bs = -1, bw = -1;
   double *y = (double *)malloc(sizeof(double) * (size_t)T * tr->d);
   double *ch = (double *)malloc(sizeof(double) * (size_t)T * nc), fit = 0.0, mm = 1000.0 / tr->unit;
-  char path[1024];
   clock_t t0;
   if (!y || !ch) return 0;
   printf("\n%s: %s\n  %d constraints over %d frames; solving (start search over every training "
@@ -354,7 +377,7 @@ static int animate_case(const trained *tr, const char *name, const char *title,
     double p[3], e = 0.0;
     point_of(truth, ch + (size_t)k[i].frame * nc, &k[i], p);
     for (c = 0; c < 3; ++c) e += (p[c] - k[i].target[c]) * (p[c] - k[i].target[c]);
-    e = sqrt(e);
+    e = sqrt(e) * mm;
     if (e > res->res_max) res->res_max = e;
     res->res_mean += e / nk;
   }
@@ -363,22 +386,14 @@ static int animate_case(const trained *tr, const char *name, const char *title,
   printf("  %s in %d rounds, %d evaluations, %.1f s; start: training frame %d, %.1f mm from the "
          "targets after placement\n", tplvm_result_string(r), rep.rounds, rep.evaluations,
          res->time, rep.start_frame, rep.start_residual * mm);
-  printf("  residual max %.3f mm, mean %.3f mm (reported max %.3f mm)\n", res->res_max * mm,
-         res->res_mean * mm, rep.max_residual * mm);
+  printf("  residual max %.3f mm, mean %.3f mm (reported max %.3f mm)\n", res->res_max,
+         res->res_mean, rep.max_residual * mm);
   printf("  objective terms: L_pose %.2f, L_dyn %.2f, L_smooth %.2f\n", rep.l_pose, rep.l_dyn, rep.l_smooth);
   printf("  joint-angle RMS error against the held-out motion %.2f deg; nearest-neighbour window "
          "(training sequence %d, frames %d-%d, %.1f mm RMS from the targets) %.2f deg\n",
          res->err, bs + 1, bw, bw + T - 1, fit * mm, res->err_nn);
-  if (tplvm_motion_create(truth, T, ch, (size_t)nc, truth->frame_time, &made) == TPLVM_OK) {
-    snprintf(path, sizeof path, "%s/animate_%s.bvh", out, name);
-    if (tplvm_bvh_save_file(made, path) == TPLVM_OK) printf("  wrote %s\n", path);
-    tplvm_motion_destroy(made);
-  }
-  if (tplvm_motion_create(truth, T, truth->motion, (size_t)nc, truth->frame_time, &made) == TPLVM_OK) {
-    snprintf(path, sizeof path, "%s/animate_%s_truth.bvh", out, name);
-    if (tplvm_bvh_save_file(made, path) == TPLVM_OK) printf("  wrote %s\n", path);
-    tplvm_motion_destroy(made);
-  }
+  save_bvh(truth, T, ch, out, name, "");
+  save_bvh(truth, T, truth->motion, out, name, "_truth");
   free(y);
   free(ch);
   return 1;
@@ -495,9 +510,14 @@ static int run_procedural(const tplvm_context *ctx, int iters, const char *out, 
 
 static int run_cmu(const tplvm_context *ctx, const char *dir, int iters, const char *out, result *res) {
   static const char *jumps[3] = {"13/13_11", "13/13_13", "13/13_19"};
+  static const char *walks[9] = {"07/07_01", "07/07_02", "07/07_04-walk", "07/07_05-walk",
+                                 "07/07_06-walk", "07/07_07-walk", "07/07_08-walk", "07/07_09",
+                                 "07/07_10"};
+  char path[1024];
   trained tr;
   tplvm_constraint *k;
-  tplvm_motion *truth;
+  tplvm_motion *truth, *asf = NULL;
+  tplvm_parse_error err;
   int s, nk, t, T, lf, rf;
   k = (tplvm_constraint *)malloc(sizeof(tplvm_constraint) * 400);
   if (!k) return 0;
@@ -506,17 +526,17 @@ static int run_cmu(const tplvm_context *ctx, const char *dir, int iters, const c
   tr.up = 1;
   tr.unit = 100.0;
   tr.n_seq = 2;
-  if (!(tr.seq[0] = cmu_motion(dir, "07/07_01", 1, 60)) || !(tr.seq[1] = cmu_motion(dir, "07/07_02", 1, 60))) return 0;
+  if (!(tr.seq[0] = cmu_motion(dir, NULL, "07/07_01", 1, 60)) || !(tr.seq[1] = cmu_motion(dir, NULL, "07/07_02", 1, 60))) return 0;
   printf("\nanimate_walk: CMU walks 07_01, 07_02 (subject 7), %d and %d frames at 30 Hz, %d "
          "joints, %d channels\n", tr.seq[0]->n_frames, tr.seq[1]->n_frames, tr.seq[0]->n_joints,
          tr.seq[0]->n_channels);
   if (!train(&tr, ctx, iters, "CMU walks")) return 0;
-  if (!(truth = cmu_motion(dir, "07/07_03", 1, 40))) return 0;
+  if (!(truth = cmu_motion(dir, NULL, "07/07_03", 1, 40))) return 0;
   nk = contacts_detected(truth, 1, "lFoot", "rFoot", 1.0, k);
   if (!animate_case(&tr, "cmu_contacts", "(a) CMU walk 07_03 from its foot contacts (foot joint "
                     "and toe at each strike)", truth, truth->n_frames, k, nk, out, &res[0])) return 0;
   tplvm_motion_destroy(truth);
-  if (!(truth = cmu_motion(dir, "08/08_01", 1, 40))) return 0;
+  if (!(truth = cmu_motion(dir, NULL, "08/08_01", 1, 40))) return 0;
   nk = contacts_detected(truth, 1, "lFoot", "rFoot", 1.0, k);
   if (!animate_case(&tr, "cmu_generalise", "(b) CMU walk 08_01 of another subject from its foot "
                     "contacts", truth, truth->n_frames, k, nk, out, &res[1])) return 0;
@@ -529,14 +549,14 @@ static int run_cmu(const tplvm_context *ctx, const char *dir, int iters, const c
   tr.n_seq = 3;
   for (s = 0; s < 3; ++s) {
     int apex = cmu_apex(dir, jumps[s], 1);
-    if (apex < 0 || !(tr.seq[s] = cmu_motion(dir, jumps[s], apex - 100, 60))) return 0;
+    if (apex < 0 || !(tr.seq[s] = cmu_motion(dir, NULL, jumps[s], apex - 100, 60))) return 0;
   }
   printf("\nanimate_walk: CMU forward jumps 13_11, 13_13, 13_19 (subject 13), 60 frames around "
          "each apex at 30 Hz\n");
   if (!train(&tr, ctx, iters, "CMU jumps")) return 0;
   {
     int apex = cmu_apex(dir, "13/13_32", 1);
-    if (apex < 0 || !(truth = cmu_motion(dir, "13/13_32", apex - 100, 60))) return 0;
+    if (apex < 0 || !(truth = cmu_motion(dir, NULL, "13/13_32", apex - 100, 60))) return 0;
   }
   T = truth->n_frames;
   lf = tplvm_motion_find_joint(truth, "lFoot");
@@ -550,17 +570,49 @@ static int run_cmu(const tplvm_context *ctx, const char *dir, int iters, const c
                     "(both foot joints at every frame)", truth, T, k, nk, out, &res[2])) return 0;
   tplvm_motion_destroy(truth);
   untrain(&tr);
+  /* (d) a held-out walk of subject 7 from the ASF/AMC files, on nine of the subject's walks:
+     trained on the two walks of case (a), the model does no better than the nearest-neighbour
+     window on a held-out walk; on nine it generalises, and beats it. */
+  snprintf(path, sizeof path, "%s/cmu/asf-amc/07/07-walk.asf", dir);
+  if (tplvm_asf_load_file(NULL, path, &asf, &err) != TPLVM_OK) {
+    fprintf(stderr, "animate_walk: cannot read %s (line %d: %s)\n", path, err.line, err.what ? err.what : "");
+    return 0;
+  }
+  memset(&tr, 0, sizeof tr);
+  tr.up = 1;
+  tr.unit = 1.0 / 0.056444; /* the CMU ASF length unit: 1/0.45 inch */
+  tr.n_seq = 9;
+  for (s = 0; s < 9; ++s)
+    if (!(tr.seq[s] = cmu_motion(dir, asf, walks[s], 40, 60))) return 0;
+  printf("\nanimate_walk: CMU walks 07_01, 07_02, 07_04 to 07_10 (subject 7, ASF/AMC), 60 frames "
+         "each at 30 Hz, %d joints, %d channels\n", tr.seq[0]->n_joints, tr.seq[0]->n_channels);
+  if (!train(&tr, ctx, iters, "nine CMU walks")) return 0;
+  if (!(truth = cmu_motion(dir, asf, "07/07_11", 40, 40))) return 0;
+  T = truth->n_frames;
+  lf = tplvm_motion_find_joint(truth, "lfoot");
+  rf = tplvm_motion_find_joint(truth, "rfoot");
+  nk = 0;
+  for (t = 0; t < T; t += 5) {
+    add_constraint(truth, t, lf, 0, k, &nk);
+    add_constraint(truth, t, rf, 0, k, &nk);
+  }
+  if (!animate_case(&tr, "cmu_heldout", "(d) CMU walk 07_11, held out, from both foot joints at "
+                    "every 5th frame", truth, T, k, nk, out, &res[3])) return 0;
+  tplvm_motion_destroy(truth);
+  untrain(&tr);
+  tplvm_motion_destroy(asf);
   free(k);
   return 1;
 }
 
 int main(int argc, char **argv) {
-  static const char *names[2][3] = {{"(a) contacts", "(b) generalise", "(c) trajectory"},
-                                    {"(a) contacts, 07_03", "(b) subject 8, 08_01", "(c) jump, 13_32"}};
+  static const char *names[2][4] = {{"(a) contacts", "(b) generalise", "(c) trajectory", NULL},
+                                    {"(a) contacts, 07_03", "(b) subject 8, 08_01", "(c) jump, 13_32",
+                                     "(d) held out, 07_11"}};
   const char *out = "out", *cmu = NULL;
   int iters = 200, i;
   tplvm_context ctx;
-  result res[3];
+  result res[4];
   clock_t start = clock();
   for (i = 1; i < argc; ++i) {
     if (!strcmp(argv[i], "--out") && i + 1 < argc) out = argv[++i];
@@ -581,10 +633,10 @@ int main(int argc, char **argv) {
   if (!(cmu ? run_cmu(&ctx, cmu, iters, out, res) : run_procedural(&ctx, iters, out, res))) return 1;
   printf("\nsummary (%s data)           residual max / mean (mm)   joint angles: animate / "
          "nearest neighbour (deg)   time (s)\n", cmu ? "CMU" : "procedural");
-  for (i = 0; i < 3; ++i)
+  for (i = 0; i < (cmu ? 4 : 3); ++i)
     printf("  %-28s %8.3f / %-8.3f             %6.2f / %-6.2f                          %5.1f\n",
-           names[cmu != NULL][i], res[i].res_max * (cmu ? 10.0 : 1000.0), res[i].res_mean * (cmu ? 10.0 : 1000.0),
-           res[i].err, res[i].err_nn, res[i].time);
+           names[cmu != NULL][i], res[i].res_max, res[i].res_mean, res[i].err, res[i].err_nn,
+           res[i].time);
   printf("total %.1f s\n", seconds(start));
   return 0;
 }
