@@ -1005,7 +1005,9 @@ typedef struct tplvm_animate_report {
    same), TPLVM_CANCELLED when progress asked to stop (likewise), or an error with the outputs untouched: TPLVM_ERR_NO_DYNAMICS,
    TPLVM_ERR_INVALID_CONSTRAINT, TPLVM_ERR_SKELETON_MISMATCH (features of another skeleton, or
    a dimension other than the model's), TPLVM_ERR_ROOT_CHANNELS (absolute-root features), ...
-   Allocates its workspace once. */
+   Allocates its workspace once, and for each simulated start the scratch of
+   tplvm_gplvm_simulate and tplvm_gplvm_predict: 1 + 2S allocations for S simulated starts
+   (max_starts, or every training point). */
 TPLVM_DEF tplvm_result tplvm_animate(const tplvm_context *ctx, const tplvm_animate_desc *desc,
                                      tplvm_real *y, size_t ldy, tplvm_real *x, size_t ldx,
                                      tplvm_root_state *start, tplvm_animate_report *report);

@@ -1206,7 +1206,7 @@ static void test_alloc_failures(void **state) {
   assert_true(r >= 0);
   calls = al.calls;
   assert_int_equal(al.live, base);
-  assert_true(calls >= 2);
+  assert_int_equal(calls, 1 + 2 * ad.max_starts); /* as documented: workspace, then per start */
   { /* the optional outputs left out: the same sequence */
     double *y2 = an_dalloc((size_t)T * D);
     tplvm_root_state st2;
