@@ -1,4 +1,4 @@
-/* tplvm.h - v0.5.0 - Gaussian-process latent variable models in one C header
+/* tplvm.h - v0.6.0 - Gaussian-process latent variable models in one C header
      licence: MIT, see end of file
 
    Topologically-constrained latent variable models of human motion (Urtasun, Fleet, Geiger,
@@ -62,6 +62,8 @@
      tplvm_gplvm_destroy(model);
 
    HISTORY
+     0.6.0  inference and animation evaluate all frames together (blocked solves); the
+            learnable phase takes its length (n_phase, TPLVM_ERR_PHASE_LENGTH).
      0.5.0  learnable phase for back-constraints; centred transition covariance (Eq. 6);
             ASF/AMC reader, forward kinematics with Jacobian, ASF to BVH, feature vectors,
             animation from constraints; one motion type (tplvm_motion) for every format.
@@ -76,9 +78,9 @@
 #define TPLVM_H_INCLUDED
 
 #define TPLVM_VERSION_MAJOR 0
-#define TPLVM_VERSION_MINOR 5
+#define TPLVM_VERSION_MINOR 6
 #define TPLVM_VERSION_PATCH 0
-#define TPLVM_VERSION_STRING "0.5.0"
+#define TPLVM_VERSION_STRING "0.6.0"
 
 #include <stddef.h>
 
@@ -160,13 +162,14 @@ typedef double tplvm_real;
   X(TPLVM_ERR_NO_SUCH_JOINT, -50, "a joint index or name is not in the skeleton") \
   X(TPLVM_ERR_ROOT_CHANNELS, -51, "heading-invariant features need a root with 3 position and 3 distinct rotation channels") \
   X(TPLVM_ERR_INVALID_CONSTRAINT, -52, "a constraint's frame, joint or target is out of range or not finite") \
-  X(TPLVM_ERR_INVALID_SKELETON, -53, "the skeleton is malformed (parent order, channel layout, axis or offsets)")
+  X(TPLVM_ERR_INVALID_SKELETON, -53, "the skeleton is malformed (parent order, channel layout, axis or offsets)") \
+  X(TPLVM_ERR_PHASE_LENGTH, -54, "the phase array's stated length is not the number of frames")
 
 typedef enum tplvm_result {
 #define TPLVM__ENUM(name, value, text) name = value,
   TPLVM__RESULTS(TPLVM__ENUM)
 #undef TPLVM__ENUM
-  TPLVM_RESULT_MIN = -54
+  TPLVM_RESULT_MIN = -55
 } tplvm_result;
 
 /* Text for a result code ("" with TPLVM_NO_STRINGS, "unknown result" for foreign values). */
@@ -586,9 +589,12 @@ typedef struct tplvm_gplvm_desc {
      of a per-frame phase phi that is optimised with the model: phase (n entries, radians) is
      its start, and the packed vector gets n more entries at its end, phi_1 .. phi_n, after
      the biases. Its bc_k entry must be NULL (TPLVM_ERR_INVALID_OPTION); phase_gamma > 0 and
-     finite (TPLVM_ERR_INVALID_HYPERPARAMETER). NULL: no learnable phase. */
+     finite (TPLVM_ERR_INVALID_HYPERPARAMETER); n_phase, the number of entries in phase, must
+     be n (TPLVM_ERR_PHASE_LENGTH otherwise, before phase is read). NULL: no learnable
+     phase. */
   const int *bc_phase;
   const tplvm_real *phase;
+  int n_phase;
   tplvm_real phase_gamma;
 } tplvm_gplvm_desc;
 
@@ -4412,6 +4418,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_
     }
     if (!nph) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bc: bc_phase marks no dimension");
     if (!desc->phase) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bc: phase");
+    if (desc->n_phase != desc->n) return TPLVM__FAIL(ctx, TPLVM_ERR_PHASE_LENGTH, "bc: n_phase != n");
     if (!tplvm__all_finite(desc->phase, n)) return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "bc: phase");
     if (!(desc->phase_gamma > 0.0) || desc->phase_gamma > DBL_MAX)
       return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_HYPERPARAMETER, "bc: phase_gamma");

@@ -4,7 +4,8 @@
    transitions (f). Checks the circular correlation between the latent angle and the gait phase
    and how much the transition terms shrink the distance between the walk and run contact
    points; plus the centred transition covariance (TPLVM_COV_TRANSITION_CENTRED) against the
-   literal one, and bad inputs of the phase/transition helpers. */
+   literal one, and bad inputs of the phase/transition helpers (a learnable phase of the wrong
+   stated length included). */
 #include "ref.h"
 #include "../examples/gait.h"
 
@@ -273,6 +274,25 @@ static void test_topology_bad_inputs(void **state) {
   /* an empty transition set list (n_trans = 0) for Eq. 9 */
   assert_int_equal(tplvm_transition_similarity(N, t, 0, s, sset, 1.0, k, N), TPLVM_ERR_INVALID_SIZE);
   assert_int_equal(tplvm_transition_similarity(N, t, 2, s, sset, 1.0, k, N), TPLVM_OK);
+  { /* a learnable phase whose stated length is not the number of frames */
+    double y[N * 4], ph[N + 1];
+    int bcp[3] = {TPLVM_PHASE_COS, TPLVM_PHASE_SIN, TPLVM_PHASE_NONE}, bad[3] = {N - 1, N + 1, 0}, b;
+    tplvm_gplvm_desc d;
+    tplvm_gplvm *m = NULL;
+    for (i = 0; i < N * 4; ++i) y[i] = sin(0.7 * i) + 0.1 * cos(1.9 * i);
+    for (i = 0; i <= N; ++i) ph[i] = 0.5 * i;
+    memset(&d, 0, sizeof d);
+    d.n = N; d.d = 4; d.q = 3; d.y = y;
+    d.bc_phase = bcp; d.phase = ph; d.phase_gamma = 1.0;
+    for (b = 0; b < 3; ++b) {
+      d.n_phase = bad[b];
+      assert_int_equal(tplvm_gplvm_create(NULL, &d, &m), TPLVM_ERR_PHASE_LENGTH);
+      assert_null(m);
+    }
+    d.n_phase = N;
+    assert_int_equal(tplvm_gplvm_create(NULL, &d, &m), TPLVM_OK);
+    tplvm_gplvm_destroy(m);
+  }
 }
 
 /* The learnable phase (beyond the paper): model (e) with its cos/sin back-constraints on a
@@ -334,7 +354,7 @@ static void test_learnable_phase(void **state) {
   circ_fixed = topo_measure(&g, x).circ;
   /* the same with the phase learnt */
   d.bc_k = NULL;
-  d.bc_phase = bcp; d.phase = noisy; d.phase_gamma = 0.05;
+  d.bc_phase = bcp; d.phase = noisy; d.n_phase = TN; d.phase_gamma = 0.05;
   assert_int_equal(tplvm_gplvm_create(NULL, &d, &m), TPLVM_OK);
   np = tplvm_gplvm_num_params(m);
   p = (double *)malloc(sizeof(double) * np);
