@@ -5213,14 +5213,15 @@ static double tplvm__dyn_nll(tplvm__inf *in, const double *xs, int T, double *g)
   return f;
 }
 
-/* Scratch doubles of a tplvm__inf for model m and T frames (carve it with tplvm__inf_carve). */
+/* The largest matrix dimension of the batch's products. */
 static size_t tplvm__inf_dim(const tplvm_gplvm *m, int T) {
   return (size_t)TPLVM__MAX(TPLVM__MAX(m->n, T), TPLVM__MAX(m->d, m->q));
 }
 
+/* Scratch doubles of a tplvm__inf for model m and T frames, as tplvm__inf_carve lays them out. */
 static size_t tplvm__inf_scratch(const tplvm_gplvm *m, int T) {
   size_t n = (size_t)m->n, w = (size_t)TPLVM__MAX(m->d, m->q);
-  return (3u * TPLVM_KERNEL_MAX_NODES + 10u) * n + 2u * m->q + 64u + 3u * (size_t)T * n +
+  return (2u * TPLVM_KERNEL_MAX_NODES + 6u) * n + 2u * m->q + 64u + 3u * (size_t)T * n +
          2u * (size_t)T * w + 3u * (size_t)T + tplvm__la_work_size((int)tplvm__inf_dim(m, T));
 }
 
@@ -5233,7 +5234,6 @@ static void tplvm__inf_carve(tplvm__inf *in, double *p, int T) {
   in->cb = p; p += n;
   in->v = p; p += n;
   in->u = p; p += n;
-  p += n;
   in->dx = p; p += 2u * m->q + 64u;
   in->bk = p; p += (size_t)T * n;
   in->bv = p; p += (size_t)T * n;
