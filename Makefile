@@ -2,7 +2,8 @@
 #   make demo            the README's main example: the six topology models of the paper's
 #                        Fig. 2 on procedural walks and runs, then walks animated from foot
 #                        contacts and trajectories (Figs. 5-6), written as BVH
-#   make demo-topology   the Fig. 2 part alone;  make demo-animate: the animation part alone
+#   make demo-topology   the Fig. 2 part alone (demo-topology-cmu: on CMU subject 35 from
+#                        $(DATA));  make demo-animate: the animation part alone
 #                        (demo-animate-cmu: trained on CMU walks and a jump from $(DATA))
 #   make demo-gpdm       a two-activity GPDM on procedural walks and runs, simulated, saved as
 #                        a runtime model and stepped (demo-gpdm-cmu: on CMU subject 35)
@@ -29,7 +30,7 @@ TEST_SRC := $(wildcard tests/test_*.c) tests/main.c tests/impl.c
 EXAMPLES := $(patsubst examples/%.c,$(BUILD)/%,$(wildcard examples/*.c))
 
 .PHONY: all test test-builtin test-openblas deps deps-openblas compile-matrix sanitize valgrind \
-        bench examples demo demo-topology demo-animate demo-animate-cmu demo-gpdm demo-gpdm-cmu \
+        bench examples demo demo-topology demo-topology-cmu demo-animate demo-animate-cmu demo-gpdm demo-gpdm-cmu \
         demo-gplvm demo-oil fuzz-bvh fuzz-asf fuzz-runtime clean
 
 all: examples
@@ -89,6 +90,9 @@ demo: $(BUILD)/topology_fig2 $(BUILD)/animate_walk
 
 demo-topology: $(BUILD)/topology_fig2
 	./$(BUILD)/topology_fig2 --out $(OUT)
+
+demo-topology-cmu: $(BUILD)/topology_fig2
+	./$(BUILD)/topology_fig2 --cmu $(DATA) --out $(OUT)
 
 demo-animate: $(BUILD)/animate_walk
 	./$(BUILD)/animate_walk --out $(OUT)

@@ -1,7 +1,7 @@
 /* topology_fig2: the six models of the paper's Fig. 2 on two walks and two runs, and a
    seventh, the hybrid of Fig. 1(c), on three walks and three runs, simulated.
 
-     topology_fig2 [--out DIR] [--iters K] [--g-no-transitions]
+     topology_fig2 [--out DIR] [--iters K] [--g-no-transitions] [--cmu DIR]
 
    Data: two walks and two runs from the procedural gait generator (examples/gait.h), with the
    phase of every frame and the foot-contact frames known. Each model is a GPDM with one
@@ -42,7 +42,25 @@
    For each model the program prints the circular correlation between
    the latent angle (dimensions 1-2 around their centroid) and the phase, and the mean distance
    between contact points of the walks and of the runs (same foot) relative to the latent
-   spread, and writes DIR/fig2_<model>.svg with the contacts coloured. */
+   spread, and writes DIR/fig2_<model>.svg with the contacts coloured.
+   --cmu DIR (the data folder, e.g. ../shared/data): the same seven models and settings on CMU
+   subject 35, Lawrence's 30 Hz set (DIR/cmu/lawrence-preprocessed/text, one lbls column per
+   sequence): for Fig. 2 walks 35_01, 35_02 and jogs 35_17, 35_19; for (g) walks 35_01..35_09
+   and the set's nine jogs (35_17, 35_19..35_26); the first 60 frames of each (jogs have 35-42).
+   The models see the 56 channels that vary (of 62; the clavicles' ry, rz and the fingers are
+   constant), the root's tx, tz and ry as per-frame differences. Strikes and phase come from
+   each whole sequence: every row is put into the channel layout of DIR/cmu/asf-amc/35/35.asf
+   by channel name, tplvm_fk gives the height (y up) of the ankles (joints lfoot, rfoot), and
+   tplvm_detect_contacts (level 0.3, half window 8 frames; a frame-0 flag, which only says the
+   take starts low, is dropped) the heel strikes that form the transition sets; the phase is
+   tplvm_phase_fourier's, turned so that the left strikes lie at phase 0 on average, as the
+   generator's do (its zero is the strongest channel's peak, which differs between takes:
+   unturned, (c)'s walk-jog contact distance is 1.60 of the spread instead of 0.37). The "time"
+   of Eqs. 6 and 9 is this phase in cycles, as above (frame indices instead: (c) 1.30). Each
+   transition set of (g) has about 32 frames, more than KNN = 8, so a strike's dimension-3
+   neighbours are mostly of its own activity (11 of 64 have one of the other) and (g)'s contact
+   distance stays near 1 (0.15 with 4 walks + 4 jogs). Prints each sequence's frames, Fourier
+   period and strikes, then the same lines and table; writes DIR/fig2_cmu_<model>.svg. */
 #define TPLVM_IMPLEMENTATION
 #include "tplvm.h"
 #include "gait.h"
@@ -57,9 +75,10 @@
 #define NSEQ 4   /* the Fig. 2 set: 2 walks + 2 runs */
 #define NSEQ_G 6 /* model (g): 3 walks + 3 runs */
 #define FRAMES 60
-#define NMAX (NSEQ_G * FRAMES)
+#define SEQ_MAX 32   /* sequences of a data set (CMU: up to Lawrence's 31) */
+#define NMAX 1024    /* frames of a data set */
+#define DMAX 62      /* channels (CMU; the generator has GAIT_CHANNELS) */
 #define G_STEPS 300 /* simulated steps of model (g) from each initial point */
-#define D GAIT_CHANNELS
 #define Q 3
 #define KNN 8
 #define LL_SIGMA2 3e-6
@@ -67,10 +86,24 @@
 #define BC_WIDTH_PHASE 0.05
 #define BC_WIDTH_POSE 0.02
 
-static double xinit[NMAX * Q], y[NMAX * D], phase[NMAX], cphase[NMAX], sphase[NMAX],
+static double xinit[NMAX * Q], y[NMAX * DMAX], phase[NMAX], cphase[NMAX], sphase[NMAX],
     tcycle[NMAX];
 static int lcon[NMAX], rcon[NMAX], tset[NMAX], act_of[NMAX];
-static int N, nseq; /* frames and sequences of the current data set */
+static int N, nseq, D; /* frames, sequences and channels of the current data set */
+static int lens[SEQ_MAX], first[SEQ_MAX], seq_act[SEQ_MAX]; /* per sequence */
+static const char *run_word = "run"; /* the second activity: procedural runs, CMU jogs */
+
+/* What both data sets share: cos and sin of the phase, the "time" of Eqs. 6 and 9, the
+   transition sets. */
+static void finish_data(void) {
+  int i;
+  for (i = 0; i < N; ++i) {
+    cphase[i] = cos(phase[i]);
+    sphase[i] = sin(phase[i]);
+    tcycle[i] = fmod(phase[i] / GAIT_TWO_PI + 0.25, 1.0); /* "time" of Eqs. 6, 9 (cycles) */
+    tset[i] = lcon[i] ? 0 : (rcon[i] ? 1 : -1);
+  }
+}
 
 /* nseq_ sequences of FRAMES frames, sequence s of activity acts[s] (0 walk, 1 run) at speed
    speeds[s] (m/s). */
@@ -78,6 +111,12 @@ static void make_data(int nseq_, const double *speeds, const int *acts) {
   int s, i;
   nseq = nseq_;
   N = nseq * FRAMES;
+  D = GAIT_CHANNELS;
+  for (s = 0; s < nseq; ++s) {
+    lens[s] = FRAMES;
+    first[s] = s * FRAMES;
+    seq_act[s] = acts[s];
+  }
   for (s = 0; s < nseq; ++s) {
     gait_style st;
     gait_params gp;
@@ -92,12 +131,193 @@ static void make_data(int nseq_, const double *speeds, const int *acts) {
     gait_generate(&st, &gp, y + (size_t)s * FRAMES * D, ph, lcon + s * FRAMES, rcon + s * FRAMES);
     for (i = 0; i < FRAMES; ++i) act_of[s * FRAMES + i] = acts[s];
   }
-  for (i = 0; i < N; ++i) {
-    cphase[i] = cos(phase[i]);
-    sphase[i] = sin(phase[i]);
-    tcycle[i] = fmod(phase[i] / GAIT_TWO_PI + 0.25, 1.0); /* "time" of Eqs. 6, 9 (cycles) */
-    tset[i] = lcon[i] ? 0 : (rcon[i] ? 1 : -1);
+  finish_data();
+}
+
+/* ---- CMU subject 35 (--cmu DIR) --------------------------------------------------------- */
+#define CMU_ROWS 2644 /* Lawrence's training rows (30 Hz) */
+#define CMU_SEQS 31   /* and sequences, the lbls columns */
+#define CMU_LEVEL 0.3 /* heel strike: the ankle comes down through 30% of its height range */
+#define CMU_HALF 8    /* at most one strike per foot per 8 frames (0.27 s) */
+#define CMU_G_WALKS 9   /* model (g): walks 35_01..35_09 and the set's 9 jogs, */
+#define CMU_G_FRAMES 60 /* the first 60 frames of each */
+
+static double cmu_y[CMU_ROWS * DMAX];
+static int cmu_start[CMU_SEQS], cmu_len[CMU_SEQS], cmu_col[DMAX], cmu_keep[DMAX], cmu_lfoot,
+    cmu_rfoot;
+static tplvm_motion *cmu_sk; /* the 35.asf skeleton */
+
+/* CMU trial of an lbls column: 35_01..35_17, 35_19..35_26, 35_28, 35_30..35_34 (the data
+   README's table; 35_18 and 35_29 are the test part, 35_27 is not in the set). */
+static int cmu_trial(int col) {
+  return col < 17 ? col + 1 : col < 25 ? col + 2 : col == 25 ? 28 : col + 4;
+}
+
+/* Whitespace-separated numbers; 0 when the file is missing or short. */
+static int read_numbers(const char *path, int count, double *out) {
+  FILE *f = fopen(path, "r");
+  int i;
+  if (!f) return 0;
+  for (i = 0; i < count; ++i)
+    if (fscanf(f, "%lf", &out[i]) != 1) {
+      fclose(f);
+      return 0;
+    }
+  fclose(f);
+  return 1;
+}
+
+/* Reads Y, lbls (each column one contiguous run of rows) and channel_names under
+   DIR/cmu/lawrence-preprocessed/text and the skeleton DIR/cmu/asf-amc/35/35.asf; maps every
+   column of Y onto the skeleton's channel of that name; keeps the channels that vary (the
+   clavicles' ry, rz and the fingers are constant, std < 1e-6 degrees: scaled to unit variance
+   they would be rounding noise). Sets D. */
+static int cmu_load(const char *dir) {
+  static double lb[CMU_ROWS * CMU_SEQS];
+  const char *sub = "cmu/lawrence-preprocessed/text";
+  char path[1024], name[128];
+  tplvm_parse_error err;
+  FILE *f;
+  int c, s, i;
+  snprintf(path, sizeof path, "%s/%s/Y.txt", dir, sub);
+  if (!read_numbers(path, CMU_ROWS * DMAX, cmu_y)) goto missing;
+  snprintf(path, sizeof path, "%s/%s/lbls.txt", dir, sub);
+  if (!read_numbers(path, CMU_ROWS * CMU_SEQS, lb)) goto missing;
+  for (s = 0; s < CMU_SEQS; ++s) {
+    cmu_start[s] = -1;
+    cmu_len[s] = 0;
+    for (i = 0; i < CMU_ROWS; ++i)
+      if (lb[i * CMU_SEQS + s] > 0.5) {
+        if (cmu_start[s] < 0) cmu_start[s] = i;
+        if (i != cmu_start[s] + cmu_len[s]++) {
+          fprintf(stderr, "topology_fig2: %s: column %d's rows are not contiguous\n", path, s + 1);
+          return 0;
+        }
+      }
   }
+  snprintf(path, sizeof path, "%s/cmu/asf-amc/35/35.asf", dir);
+  if (tplvm_asf_load_file(NULL, path, &cmu_sk, &err) != TPLVM_OK) {
+    fprintf(stderr, "topology_fig2: %s: line %d: %s\n", path, err.line, err.what);
+    return 0;
+  }
+  cmu_lfoot = tplvm_motion_find_joint(cmu_sk, "lfoot"); /* the ankles (a joint sits at its */
+  cmu_rfoot = tplvm_motion_find_joint(cmu_sk, "rfoot"); /* bone's start) */
+  snprintf(path, sizeof path, "%s/%s/channel_names.txt", dir, sub);
+  if (cmu_sk->n_channels != DMAX || cmu_lfoot < 0 || cmu_rfoot < 0 || !(f = fopen(path, "r")))
+    goto missing;
+  for (c = 0; c < DMAX; ++c) { /* "bone.rx": bone's XROT channel, "root.tx": XPOS */
+    char *dot;
+    int j, k = 0;
+    tplvm_channel ch;
+    if (fscanf(f, "%127s", name) != 1 || !(dot = strchr(name, '.'))) break;
+    *dot = 0;
+    if ((j = tplvm_motion_find_joint(cmu_sk, name)) < 0 || (dot[1] != 't' && dot[1] != 'r') ||
+        dot[2] < 'x' || dot[2] > 'z')
+      break;
+    ch = (tplvm_channel)((dot[1] == 't' ? TPLVM_CH_XPOS : TPLVM_CH_XROT) + (dot[2] - 'x'));
+    while (k < cmu_sk->joints[j].n_channels && cmu_sk->joints[j].channel[k] != ch) ++k;
+    if (k == cmu_sk->joints[j].n_channels) break;
+    cmu_col[c] = cmu_sk->joints[j].first_channel + k;
+  }
+  fclose(f);
+  if (c < DMAX) {
+    fprintf(stderr, "topology_fig2: %s: channel %d is not one of 35.asf's\n", path, c + 1);
+    return 0;
+  }
+  for (c = 0, D = 0; c < DMAX; ++c) {
+    double m = 0.0, v = 0.0;
+    for (i = 0; i < CMU_ROWS; ++i) m += cmu_y[i * DMAX + c] / CMU_ROWS;
+    for (i = 0; i < CMU_ROWS; ++i) v += (cmu_y[i * DMAX + c] - m) * (cmu_y[i * DMAX + c] - m);
+    if (v / CMU_ROWS > 1e-12) cmu_keep[D++] = c;
+  }
+  return 1;
+missing:
+  fprintf(stderr, "topology_fig2: cannot read the CMU subject-35 files under %s (%s)\n", dir, path);
+  return 0;
+}
+
+/* nseq_ lbls columns cols[s] of activity acts[s], the first maxf frames of each. Each whole
+   sequence gives: the ankle heights (each row put into 35.asf's channel layout, tplvm_fk, the
+   lfoot and rfoot joints' y) and from them the heel strikes (tplvm_detect_contacts; a
+   sequence's frame 0 only says that it starts low, and is no strike); the phase (Fourier, on
+   the model's channels), turned so that the left strikes lie at phase 0 on average (the
+   generator's convention). Then the first maxf frames are kept. Prints a line per sequence. */
+static int cmu_make(int nseq_, const int *cols, const int *acts, int maxf) {
+  static double full[200 * DMAX], ph[200], hl[200], hr[200];
+  double rc_c = 0.0, rc_s = 0.0;
+  int s, c, n_rc = 0;
+  nseq = nseq_;
+  N = 0;
+  for (s = 0; s < nseq; ++s) {
+    const double *rows = cmu_y + (size_t)cmu_start[cols[s]] * DMAX;
+    int n = cmu_len[cols[s]], m = n < maxf ? n : maxf, lc[200], rc[200], k, nl = 0, nr = 0;
+    double per, cm = 0.0, sm = 0.0, rot, frame[DMAX], pos[3 * 64], rm[9 * 64];
+    tplvm_result r;
+    if (n > 200 || N + m > NMAX || cmu_sk->n_joints > 64) return 0;
+    for (k = 0; k < n; ++k) {
+      for (c = 0; c < DMAX; ++c) frame[cmu_col[c]] = rows[k * DMAX + c];
+      if (tplvm_fk(cmu_sk, frame, pos, rm) != TPLVM_OK) return 0;
+      hl[k] = pos[3 * cmu_lfoot + 1]; /* Y up */
+      hr[k] = pos[3 * cmu_rfoot + 1];
+    }
+    if (tplvm_detect_contacts(n, hl, 1, CMU_LEVEL, CMU_HALF, lc, NULL) != TPLVM_OK ||
+        tplvm_detect_contacts(n, hr, 1, CMU_LEVEL, CMU_HALF, rc, NULL) != TPLVM_OK)
+      return 0;
+    lc[0] = rc[0] = 0;
+    /* the model's channels: ground-plane position (tx, tz) and heading (ry) as per-frame
+       differences (as gpdm_walk_run --cmu), so that where and which way the subject walks
+       does not matter; the first frame repeats the second's */
+    memcpy(full, rows, sizeof(double) * n * DMAX);
+    for (k = n - 1; k >= 1; --k) {
+      double dh = full[k * DMAX + 4] - full[(k - 1) * DMAX + 4];
+      full[k * DMAX] -= full[(k - 1) * DMAX];
+      full[k * DMAX + 2] -= full[(k - 1) * DMAX + 2];
+      full[k * DMAX + 4] = dh - 360.0 * floor((dh + 180.0) / 360.0);
+    }
+    full[0] = full[DMAX];
+    full[2] = full[DMAX + 2];
+    full[4] = full[DMAX + 4];
+    for (k = 0; k < n; ++k)
+      for (c = 0; c < D; ++c) full[k * D + c] = full[k * DMAX + cmu_keep[c]]; /* in place */
+    if ((r = tplvm_phase_fourier(n, D, full, (size_t)D, ph, &per)) != TPLVM_OK) {
+      fprintf(stderr, "topology_fig2: phase of 35_%02d: %s\n", cmu_trial(cols[s]),
+              tplvm_result_string(r));
+      return 0;
+    }
+    for (k = 0; k < n; ++k)
+      if (lc[k]) {
+        cm += cos(ph[k]);
+        sm += sin(ph[k]);
+      }
+    rot = cm != 0.0 || sm != 0.0 ? atan2(sm, cm) : 0.0;
+    for (k = 0; k < n; ++k) ph[k] = fmod(fmod(ph[k] - rot, GAIT_TWO_PI) + GAIT_TWO_PI, GAIT_TWO_PI);
+    memcpy(y + (size_t)N * D, full, sizeof(double) * m * D);
+    for (k = 0; k < m; ++k) {
+      phase[N + k] = ph[k];
+      lcon[N + k] = lc[k];
+      rcon[N + k] = rc[k];
+      act_of[N + k] = acts[s];
+      nl += lc[k];
+      nr += rc[k];
+      if (rc[k]) {
+        rc_c += cos(ph[k]);
+        rc_s += sin(ph[k]);
+        ++n_rc;
+      }
+    }
+    lens[s] = m;
+    first[s] = N;
+    seq_act[s] = acts[s];
+    N += m;
+    printf("    35_%02d (%s): %3d of %3d frames, Fourier period %.1f frames, %d left and %d right "
+           "heel strikes kept\n", cmu_trial(cols[s]), acts[s] ? "jog" : "walk", m, n, per, nl, nr);
+  }
+  if (n_rc)
+    printf("    right strikes at phase %.2f pi on average (resultant length %.2f; the left ones "
+           "are at 0 by construction)\n", fmod(atan2(rc_s, rc_c) / GAIT_PI + 2.0, 2.0),
+           sqrt(rc_c * rc_c + rc_s * rc_s) / n_rc);
+  finish_data();
+  return 1;
 }
 
 /* Circular correlation of two angle arrays as the mean resultant length of their difference
@@ -221,8 +441,8 @@ static int write_svg(const char *path, const char *title, const double *x, int n
   fprintf(f, "<rect width=\"%g\" height=\"%g\" fill=\"white\"/>\n", W, W + (ntraj ? 52 : 36));
   for (s = 0; s < nseq; ++s) {
     fprintf(f, "<polyline fill=\"none\" stroke=\"%s\" stroke-width=\"1.2\" points=\"",
-            act_of[s * FRAMES] == 0 ? "#1f77b4" : "#d62728");
-    for (i = s * FRAMES; i < (s + 1) * FRAMES; ++i)
+            seq_act[s] == 0 ? "#1f77b4" : "#d62728");
+    for (i = first[s]; i < first[s] + lens[s]; ++i)
       fprintf(f, "%.1f,%.1f ", PX(x[i * Q]), PY(x[i * Q + 1]));
     fprintf(f, "\"/>\n");
   }
@@ -240,11 +460,12 @@ static int write_svg(const char *path, const char *title, const double *x, int n
             PX(traj[t][0]) - 5, PY(traj[t][1]) - 5, tcol[t % 2]);
   }
   fprintf(f, "<text x=\"6\" y=\"%g\" font-family=\"sans-serif\" font-size=\"12\">%s: latent x1, x2; "
-             "walks blue, runs red; left contacts green, right orange</text>\n", W + 22, title);
+             "walks blue, %ss red; left contacts green, right orange</text>\n", W + 22, title,
+          run_word);
   if (ntraj)
     fprintf(f, "<text x=\"6\" y=\"%g\" font-family=\"sans-serif\" font-size=\"12\">dashed: "
-               "simulated, mixture mean, %d steps, from a walk frame (purple), a run frame "
-               "(black)</text>\n", W + 40, steps);
+               "simulated, mixture mean, %d steps, from a walk frame (purple), a %s frame "
+               "(black)</text>\n", W + 40, steps, run_word);
   fprintf(f, "</svg>\n");
   fclose(f);
   return 1;
@@ -265,7 +486,7 @@ static int on_progress(void *user, const tplvm_lbfgs_progress *p) {
    feature distances between set partners: each transition frame's neighbours are then its set
    partners, the other activity's contacts included. */
 static int lle_dim(const double *feat, int dim, int with_trans, double reg, int *nbr, double *w) {
-  static double fs[NMAX * D];
+  static double fs[NMAX * DMAX];
   tplvm_lle_cov cov;
   double mx = 0.0, sc = 1.0;
   int i, j, e;
@@ -330,7 +551,7 @@ static int bc_dim(const double *feat, int dim, double inv_width, int with_trans,
 static int simulate_g(const tplvm_gplvm *model, const double *x, double spread, int x0i,
                       const char *label, double *xs) {
   static double wts[G_STEPS * 2];
-  int t, i, a, best = 0, dom[2] = {0, 0}, visit[2] = {0, 0}, first[2] = {-1, -1};
+  int t, i, a, best = 0, dom[2] = {0, 0}, visit[2] = {0, 0}, first_[2] = {-1, -1};
   double bd = 1e300;
   tplvm_result r = tplvm_gplvm_simulate(model, x + (size_t)x0i * Q, G_STEPS, NULL, xs, wts);
   if (r < 0) {
@@ -339,13 +560,13 @@ static int simulate_g(const tplvm_gplvm *model, const double *x, double spread, 
   }
   printf("  (g) simulated from %s (frame %d, x = %.3f %.3f %.3f), %d steps, mixture mean:\n",
          label, x0i, x[x0i * Q], x[x0i * Q + 1], x[x0i * Q + 2], G_STEPS);
-  printf("    step   w_walk  w_run   x1      x2      x3\n");
+  printf("    step   w_walk  w_%s   x1      x2      x3\n", run_word);
   for (t = 0; t < G_STEPS; ++t) {
     for (a = 0; a < 2; ++a)
       if (wts[t * 2 + a] > 0.5) {
         visit[a] = 1;
         ++dom[a];
-        if (first[a] < 0) first[a] = t;
+        if (first_[a] < 0) first_[a] = t;
       }
     if (t <= 10 || t % 25 == 0 || t == G_STEPS - 1)
       printf("    %4d   %.3f   %.3f  %7.3f %7.3f %7.3f\n", t, wts[t * 2], wts[t * 2 + 1],
@@ -356,12 +577,12 @@ static int simulate_g(const tplvm_gplvm *model, const double *x, double spread, 
            d2 = xs[G_STEPS * Q + 2] - x[i * Q + 2], dd = d0 * d0 + d1 * d1 + d2 * d2;
     if (dd < bd) { bd = dd; best = i; }
   }
-  printf("    activities visited (w > 0.5 at some step):%s%s; walk dominant %d steps (first at "
-         "%d), run %d steps (first at %d)\n", visit[0] ? " walk" : "", visit[1] ? " run" : "",
-         dom[0], first[0], dom[1], first[1]);
+  printf("    activities visited (w > 0.5 at some step):%s%s%s; walk dominant %d steps (first "
+         "at %d), %s %d steps (first at %d)\n", visit[0] ? " walk" : "", visit[1] ? " " : "",
+         visit[1] ? run_word : "", dom[0], first_[0], run_word, dom[1], first_[1]);
   printf("    final point %.3g %.3g %.3g: nearest training frame %d (%s, distance %.3g = %.3g of "
          "the spread)\n", xs[G_STEPS * Q], xs[G_STEPS * Q + 1], xs[G_STEPS * Q + 2], best,
-         act_of[best] ? "run" : "walk", sqrt(bd), sqrt(bd) / spread);
+         act_of[best] ? run_word : "walk", sqrt(bd), sqrt(bd) / spread);
   return 1;
 }
 
@@ -375,9 +596,14 @@ int main(int argc, char **argv) {
   static const double speeds[NSEQ] = {1.1, 1.5, 3.0, 3.8},
                       speeds_g[NSEQ_G] = {1.0, 1.3, 1.6, 2.8, 3.4, 4.0};
   static const int acts[NSEQ] = {0, 0, 1, 1}, acts_g[NSEQ_G] = {0, 0, 0, 1, 1, 1};
+  /* --cmu: the Fig. 2 set is lbls columns 1, 2 (walks 35_01, 35_02) and 17, 18 (jogs 35_17,
+     35_19); (g) takes every jog (columns 17-25) and as many walks (columns 1-9) */
+  static const int cmu_cols[NSEQ] = {0, 1, 16, 17};
+  static int cmu_cols_g[SEQ_MAX], cmu_acts_g[SEQ_MAX];
   static double x[NMAX * Q], xs[2][(G_STEPS + 1) * Q];
-  const char *out = "out";
-  int iters = 300, m_i, c, i, lens[NSEQ_G], g_trans = 1;
+  static char title_g[64];
+  const char *out = "out", *cmu = NULL, *prefix = "";
+  int iters = 300, m_i, c, i, g_trans = 1, nseq_g = NSEQ_G, nwalk_g = 3;
   int *nbr[Q];
   double *w[Q], *bck[Q];
   figures fig[7];
@@ -387,8 +613,10 @@ int main(int argc, char **argv) {
     if (!strcmp(argv[i], "--out") && i + 1 < argc) out = argv[++i];
     else if (!strcmp(argv[i], "--iters") && i + 1 < argc) iters = atoi(argv[++i]);
     else if (!strcmp(argv[i], "--g-no-transitions")) g_trans = 0;
+    else if (!strcmp(argv[i], "--cmu") && i + 1 < argc) cmu = argv[++i];
     else {
-      fprintf(stderr, "usage: %s [--out DIR] [--iters K] [--g-no-transitions]\n", argv[0]);
+      fprintf(stderr, "usage: %s [--out DIR] [--iters K] [--g-no-transitions] [--cmu DIR]\n",
+              argv[0]);
       return 2;
     }
   }
@@ -396,8 +624,27 @@ int main(int argc, char **argv) {
     fprintf(stderr, "topology_fig2: cannot create %s\n", out);
     return 1;
   }
-  for (i = 0; i < NSEQ_G; ++i) lens[i] = FRAMES;
-  make_data(NSEQ, speeds, acts);
+  if (cmu) {
+    if (!cmu_load(cmu)) return 1;
+    run_word = "jog";
+    prefix = "cmu_";
+    nwalk_g = CMU_G_WALKS;
+    nseq_g = 2 * CMU_G_WALKS;
+    for (i = 0; i < nseq_g; ++i) {
+      cmu_cols_g[i] = i < nwalk_g ? i : 16 + i - nwalk_g;
+      cmu_acts_g[i] = i >= nwalk_g;
+    }
+    snprintf(title_g, sizeof title_g, "(g) hybrid, %d walks + %d jogs", nwalk_g,
+             nseq_g - nwalk_g);
+    titles[6] = title_g;
+    printf("topology_fig2: CMU subject 35 (Lawrence's 30 Hz set), walks 35_01, 35_02 and jogs "
+           "35_17, 35_19, at most %d frames each, %d of its 62 channels; the six models of the "
+           "paper's Fig. 2, GPDM with two activities, Q = %d;\nthen (g), the hybrid of Fig. "
+           "1(c), on %d walks and %d jogs, simulated\n", FRAMES, D, Q, nwalk_g, nseq_g - nwalk_g);
+    if (!cmu_make(NSEQ, cmu_cols, acts, FRAMES)) return 1;
+  } else {
+    make_data(NSEQ, speeds, acts);
+  }
   if (!circle_start()) return 1;
   for (c = 0; c < Q; ++c) {
     nbr[c] = (int *)malloc(sizeof(int) * NMAX * KNN);
@@ -405,10 +652,11 @@ int main(int argc, char **argv) {
     bck[c] = (double *)malloc(sizeof(double) * NMAX * NMAX);
     if (!nbr[c] || !w[c] || !bck[c]) return 1;
   }
-  printf("topology_fig2: 2 walks and 2 runs from the procedural gait generator, %d frames each, "
-         "%d channels; the six models of the paper's Fig. 2, GPDM with two activities, Q = %d;\n"
-         "then (g), the hybrid of Fig. 1(c), on 3 walks and 3 runs, simulated\n",
-         FRAMES, D, Q);
+  if (!cmu)
+    printf("topology_fig2: 2 walks and 2 runs from the procedural gait generator, %d frames "
+           "each, %d channels; the six models of the paper's Fig. 2, GPDM with two activities, "
+           "Q = %d;\nthen (g), the hybrid of Fig. 1(c), on 3 walks and 3 runs, simulated\n",
+           FRAMES, D, Q);
   for (m_i = 0; m_i < 7; ++m_i) {
     tplvm_gplvm_desc desc;
     tplvm_gplvm *model;
@@ -419,7 +667,12 @@ int main(int argc, char **argv) {
     const int *cnbr[Q];
     const double *cw[Q], *cbk[Q];
     if (hyb) { /* (g): more data, its own phase-circle start */
-      make_data(NSEQ_G, speeds_g, acts_g);
+      if (cmu) {
+        printf("  (g): data\n");
+        if (!cmu_make(nseq_g, cmu_cols_g, cmu_acts_g, CMU_G_FRAMES)) return 1;
+      } else {
+        make_data(NSEQ_G, speeds_g, acts_g);
+      }
       if (!circle_start()) return 1;
     }
     for (c = 0; c < Q; ++c) { /* per-dimension weights or mappings */
@@ -452,7 +705,7 @@ int main(int argc, char **argv) {
     desc.scale_data = 1;
     desc.dynamics.n_sequences = nseq;
     desc.dynamics.seq_length = lens;
-    desc.dynamics.seq_activity = hyb ? acts_g : acts;
+    desc.dynamics.seq_activity = seq_act;
     desc.dynamics.n_activities = 2;
     desc.dynamics.balanced = 1;
     if (topo) desc.x_init = xinit; /* the phase circle; (a) and (d) start from PCA */
@@ -478,14 +731,17 @@ int main(int argc, char **argv) {
     }
     tplvm_gplvm_latent(model, x, Q);
     fig[m_i] = measure(x);
-    printf("    %s after %d iterations; circular correlation %.3f, walk-run contact distance "
+    printf("    %s after %d iterations; circular correlation %.3f, walk-%s contact distance "
            "%.3f of the spread\n", tplvm_result_string(r), rep.iterations, fig[m_i].circ,
-           fig[m_i].trans);
-    snprintf(path, sizeof path, "%s/fig2_%s.svg", out, names[m_i]);
+           run_word, fig[m_i].trans);
+    snprintf(path, sizeof path, "%s/fig2_%s%s.svg", out, prefix, names[m_i]);
     if (hyb) { /* from a walk frame (the middle walk's first) and a run frame (the middle run's) */
       const double *tr[2];
-      if (!simulate_g(model, x, fig[m_i].spread, 1 * FRAMES, "a walk frame", xs[0]) ||
-          !simulate_g(model, x, fig[m_i].spread, 4 * FRAMES, "a run frame", xs[1]))
+      char lab[32];
+      snprintf(lab, sizeof lab, "a %s frame", run_word);
+      if (!simulate_g(model, x, fig[m_i].spread, first[nwalk_g / 2], "a walk frame", xs[0]) ||
+          !simulate_g(model, x, fig[m_i].spread, first[nwalk_g + (nseq_g - nwalk_g) / 2], lab,
+                      xs[1]))
         return 1;
       tr[0] = xs[0];
       tr[1] = xs[1];
@@ -499,13 +755,14 @@ int main(int argc, char **argv) {
   printf("\nmodel                                      circular corr.  contact distance / spread\n");
   for (m_i = 0; m_i < 7; ++m_i)
     printf("%-42s %14.3f %14.3f\n", titles[m_i], fig[m_i].circ, fig[m_i].trans);
-  printf("transitions shrink the walk-run contact distance by %.1fx (LL) and %.1fx (BC)\n",
-         fig[1].trans / (fig[2].trans + 1e-300), fig[4].trans / (fig[5].trans + 1e-300));
+  printf("transitions shrink the walk-%s contact distance by %.1fx (LL) and %.1fx (BC)\n",
+         run_word, fig[1].trans / (fig[2].trans + 1e-300), fig[4].trans / (fig[5].trans + 1e-300));
   printf("(%.1f s)\n", (double)(clock() - start) / CLOCKS_PER_SEC);
   for (c = 0; c < Q; ++c) {
     free(nbr[c]);
     free(w[c]);
     free(bck[c]);
   }
+  if (cmu_sk) tplvm_motion_destroy(cmu_sk);
   return 0;
 }
