@@ -1,12 +1,12 @@
 # tplvm: header-only library. Targets:
-#   make demo            the README's main example: the six topology models of the paper's
-#                        Fig. 2 on procedural walks and runs, then walks animated from foot
-#                        contacts and trajectories (Figs. 5-6), written as BVH
+#   make demo            the README's main example: the topology models of the paper's Fig. 2
+#                        on procedural walks and runs, walks animated from foot contacts and
+#                        trajectories (Figs. 5-6) written as BVH, then a GPDM saved as a
+#                        runtime model and stepped
 #   make demo-topology   the Fig. 2 part alone (demo-topology-cmu: on CMU subject 35 from
 #                        $(DATA));  make demo-animate: the animation part alone
 #                        (demo-animate-cmu: trained on CMU walks and a jump from $(DATA))
-#   make demo-gpdm       a two-activity GPDM on procedural walks and runs, simulated, saved as
-#                        a runtime model and stepped (demo-gpdm-cmu: on CMU subject 35)
+#   make demo-gpdm       the GPDM part alone (demo-gpdm-cmu: on CMU subject 35)
 #   make demo-gplvm      the 2-D GP-LVM example (make demo-oil: on the oil-flow data)
 #   make test            cmocka suite, built-in linear algebra and OpenBLAS legs (installs
 #                        libcmocka-dev and libopenblas-dev through apt-get when missing)
@@ -84,9 +84,10 @@ $(BUILD)/%: examples/%.c tplvm.h examples/gait.h | $(BUILD)
 
 examples: $(EXAMPLES)
 
-demo: $(BUILD)/topology_fig2 $(BUILD)/animate_walk
+demo: $(BUILD)/topology_fig2 $(BUILD)/animate_walk $(BUILD)/gpdm_walk_run
 	./$(BUILD)/topology_fig2 --out $(OUT)
 	./$(BUILD)/animate_walk --out $(OUT)
+	./$(BUILD)/gpdm_walk_run --out $(OUT)
 
 demo-topology: $(BUILD)/topology_fig2
 	./$(BUILD)/topology_fig2 --out $(OUT)
