@@ -2190,6 +2190,26 @@ static void tplvm__la_gemm(const tplvm__la *la, int ta, int tb, int m, int n, in
               la->backend == TPLVM_BACKEND_PLAINC);
 }
 
+/* a holds the Cholesky factor of A (lower triangle): A^-1 into a and c = A^-1 b (b n x m).
+   Only the lower triangle of A^-1 is promised: with OpenBLAS, dpotri and dsymm read and
+   write that triangle alone, which spares the transposing copy of n^2 entries. */
+static void tplvm__la_inverse_apply(const tplvm__la *la, int n, int m, double *a, size_t lda,
+                                    const double *b, size_t ldb, double *c, size_t ldc) {
+#ifdef TPLVM_USE_OPENBLAS
+  if (la->backend == TPLVM_BACKEND_OPENBLAS) {
+    int nn = n, ld = (int)lda, info = 0, i, j;
+    dpotri_("U", &nn, a, &ld, &info);
+    for (i = 0; i < n; ++i) /* as in tplvm__la_gemm: C is never read, whatever the build */
+      for (j = 0; j < m; ++j) c[(size_t)i * ldc + j] = 0.0;
+    cblas_dsymm(CblasRowMajor, CblasLeft, CblasLower, n, m, 1.0, a, (int)lda, b, (int)ldb, 0.0, c,
+                (int)ldc);
+    return;
+  }
+#endif
+  tplvm__la_inverse(la, n, a, lda);
+  tplvm__la_gemm(la, 0, 0, n, m, n, 1.0, a, lda, b, ldb, 0.0, c, ldc);
+}
+
 static void tplvm__la_syrk(const tplvm__la *la, int n, int k, double alpha, const double *a,
                            size_t lda, double beta, double *c, size_t ldc) {
 #ifdef TPLVM_USE_OPENBLAS
@@ -4671,9 +4691,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_objective(tplvm_gplvm *m, const tplvm_real *p
   if (tplvm__la_chol(&m->la, n, m->w, nn)) return TPLVM_ERR_NOT_PD;
   logdet = tplvm__logdet_factor(n, m->w, nn);
   if (g) { /* K^-1 is needed anyway: alpha = K^-1 Y by one product, tr = sum Y .* alpha */
-    tplvm__la_inverse(&m->la, n, m->w, nn);
-    tplvm__la_gemm(&m->la, 0, 0, n, d, n, 1.0, m->w, nn, m->y, (size_t)d, 0.0, m->alpha,
-                   (size_t)d);
+    tplvm__la_inverse_apply(&m->la, n, d, m->w, nn, m->y, (size_t)d, m->alpha, (size_t)d);
     for (i = 0; i < n * d; ++i) tr += m->y[i] * m->alpha[i];
   } else { /* tr(K^-1 Y Y^T) = |L^-1 Y|_F^2 */
     memcpy(m->alpha, m->y, nn * d * sizeof(double));
@@ -4694,12 +4712,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_objective(tplvm_gplvm *m, const tplvm_real *p
   }
   if (val != val || fabs(val) > DBL_MAX) return TPLVM_ERR_NOT_FINITE;
   if (g) {
-    /* dL/dK = 1/2 (D K^-1 - K^-1 Y Y^T K^-1), lower triangle */
-    for (i = 0; i < n; ++i) {
-      double *wi = m->w + (size_t)i * nn;
-      for (c = 0; c <= i; ++c) wi[c] *= 0.5 * d;
-    }
-    tplvm__la_syrk(&m->la, n, d, -0.5, m->alpha, (size_t)d, 1.0, m->w, nn);
+    /* dL/dK = 1/2 (D K^-1 - K^-1 Y Y^T K^-1), lower triangle, by one rank-d update */
+    tplvm__la_syrk(&m->la, n, d, -0.5, m->alpha, (size_t)d, 0.5 * d, m->w, nn);
     tplvm__kernel_grad_sym(&k, &plan, n, q, m->xt, m->w, nn, 1, m->dxt, g + nq, m->kscr);
     for (i = 0; i < n; ++i)
       for (c = 0; c < q; ++c)
