@@ -5077,7 +5077,7 @@ typedef struct tplvm__inf {
   const tplvm_gplvm *m;
   int T, act;
   const double *y;    /* T x d normalised, NaN = missing */
-  double *row_val, *adj, *ca, *cb, *v, *u, *dx; /* scratch for one row */
+  double *row_val, *adj, *ca, *cb, *dx; /* scratch for one row */
   /* every frame at once: kernel rows (T x n), solves (n x T), weights (T x n), means then
      their adjoints and the gradients in the targets (T x max(d, q) each), and per frame
      k(x,x), s^2, dL/ds^2 */
@@ -5085,34 +5085,6 @@ typedef struct tplvm__inf {
   tplvm__la la;       /* the batch's products, with their own workspace: the model stays const */
   tplvm__kplan pplan, dplan;
 } tplvm__inf;
-
-/* The kernel row k* of a GP with inputs xt (q x m) at x, left in row, with v = L^-1 k* and
-   u = K^-1 k* from the factor l (m x m); returns the predictive variance k(x,x) - |v|^2
-   (white noise included). Callers form the means from k* and their own weights. */
-static double tplvm__gp_point(const tplvm_kernel *k, const tplvm__kplan *p, int q, const double *x,
-                              const double *xt, int m, const double *l, tplvm__krow *row,
-                              double *v, double *u) {
-  const double *ks;
-  double kxx;
-  int r;
-  row->m = m;
-  row->diag = -1;
-  tplvm__kernel_row(k, p, q, x, 1, xt, (size_t)m, row);
-  ks = tplvm__krow_root(k, row);
-  tplvm__kernel_diag(k, p, 1, q, x, (size_t)q, 1, &kxx);
-  for (r = 0; r < m; ++r) { /* v = L^-1 k*, by rows of L */
-    const double *lr = l + (size_t)r * m;
-    v[r] = (ks[r] - tplvm__dot(r, lr, v)) / lr[r];
-    kxx -= v[r] * v[r];
-  }
-  memcpy(u, v, (size_t)m * sizeof(double));
-  for (r = m - 1; r >= 0; --r) { /* u = L^-T v, also by rows of L (row-major L^T is by columns) */
-    const double *lr = l + (size_t)r * m;
-    u[r] /= lr[r];
-    tplvm__axpy(r, -u[r], lr, u);
-  }
-  return kxx > 1e-300 ? kxx : 1e-300;
-}
 
 static void tplvm__inf_row(const tplvm__inf *in, tplvm__krow *row) {
   int n = in->m->n;
@@ -5128,12 +5100,12 @@ static void tplvm__inf_row(const tplvm__inf *in, tplvm__krow *row) {
    together, so L is read once per evaluation rather than once per frame. Adds the gradient
    in each x_t to gx (T x q) and leaves the gradient in z_t in in->bgz (T x dw; 0 at missing
    channels). */
-static double tplvm__gp_nll_batch(tplvm__inf *in, const tplvm_kernel *k, const tplvm__kplan *p,
-                                  const double *x, int T, const double *xt, int m, const double *l,
-                                  const double *wts, int dw, int add_x, const double *z,
-                                  double *gx) {
-  int q = in->m->q, t, j, c;
-  double f = 0.0, *kxx = in->bs2, *s2 = kxx + T, *gs2 = s2 + T, *gz = in->bgz, sdp[64];
+/* Kernel rows of T points x (T x q) against the inputs xt (q x m, ld m) into in->bk (T x m),
+   k(x,x) of each into kxx (optional), and the means K* wts (wts m x dw) into in->bmu (T x dw). */
+static void tplvm__gp_means(tplvm__inf *in, const tplvm_kernel *k, const tplvm__kplan *p,
+                            const double *x, int T, const double *xt, int m, const double *wts,
+                            int dw, double *kxx) {
+  int q = in->m->q, t;
   tplvm__krow row;
   tplvm__inf_row(in, &row);
   row.m = m;
@@ -5141,8 +5113,22 @@ static double tplvm__gp_nll_batch(tplvm__inf *in, const tplvm_kernel *k, const t
     row.diag = -1;
     tplvm__kernel_row(k, p, q, x + (size_t)t * q, 1, xt, (size_t)m, &row);
     memcpy(in->bk + (size_t)t * m, tplvm__krow_root(k, &row), (size_t)m * sizeof(double));
-    tplvm__kernel_diag(k, p, 1, q, x + (size_t)t * q, (size_t)q, 1, kxx + t);
+    if (kxx) tplvm__kernel_diag(k, p, 1, q, x + (size_t)t * q, (size_t)q, 1, kxx + t);
   }
+  tplvm__la_gemm(&in->la, 0, 0, T, dw, m, 1.0, in->bk, (size_t)m, wts, (size_t)dw, 0.0, in->bmu,
+                 (size_t)dw);
+}
+
+static double tplvm__gp_nll_batch(tplvm__inf *in, const tplvm_kernel *k, const tplvm__kplan *p,
+                                  const double *x, int T, const double *xt, int m, const double *l,
+                                  const double *wts, int dw, int add_x, const double *z,
+                                  double *gx) {
+  int q = in->m->q, t, j, c;
+  double f = 0.0, *kxx = in->bs2, *s2 = kxx + T, *gs2 = s2 + T, *gz = in->bgz, sdp[64];
+  tplvm__krow row;
+  tplvm__gp_means(in, k, p, x, T, xt, m, wts, dw, kxx);
+  tplvm__inf_row(in, &row);
+  row.m = m;
   for (j = 0; j < m; ++j) /* bv = K*^T, then L^-1 K*^T: s^2 = k(x,x) - its column norms */
     for (t = 0; t < T; ++t) in->bv[(size_t)j * T + t] = in->bk[(size_t)t * m + j];
   tplvm__la_trsm(&in->la, 0, m, T, l, (size_t)m, in->bv, (size_t)T);
@@ -5150,8 +5136,6 @@ static double tplvm__gp_nll_batch(tplvm__inf *in, const tplvm_kernel *k, const t
   for (j = 0; j < m; ++j)
     for (t = 0; t < T; ++t) s2[t] -= in->bv[(size_t)j * T + t] * in->bv[(size_t)j * T + t];
   tplvm__la_trsm(&in->la, 1, m, T, l, (size_t)m, in->bv, (size_t)T); /* K^-1 K*^T */
-  tplvm__la_gemm(&in->la, 0, 0, T, dw, m, 1.0, in->bk, (size_t)m, wts, (size_t)dw, 0.0, in->bmu,
-                 (size_t)dw);
   for (t = 0; t < T; ++t) {
     const double *zt = z + (size_t)t * dw, *xq = x + (size_t)t * q;
     double *mu = in->bmu + (size_t)t * dw, *gzt = gz + (size_t)t * dw, rr = 0.0, nobs = 0.0;
@@ -5235,7 +5219,7 @@ static size_t tplvm__inf_dim(const tplvm_gplvm *m, int T) {
 /* Scratch doubles of a tplvm__inf for model m and T frames, as tplvm__inf_carve lays them out. */
 static size_t tplvm__inf_scratch(const tplvm_gplvm *m, int T) {
   size_t n = (size_t)m->n, w = (size_t)TPLVM__MAX(m->d, m->q);
-  return (2u * TPLVM_KERNEL_MAX_NODES + 6u) * n + 2u * m->q + 64u + 3u * (size_t)T * n +
+  return (2u * TPLVM_KERNEL_MAX_NODES + 4u) * n + 2u * m->q + 64u + 3u * (size_t)T * n +
          2u * (size_t)T * w + 3u * (size_t)T + tplvm__la_work_size((int)tplvm__inf_dim(m, T));
 }
 
@@ -5246,8 +5230,6 @@ static void tplvm__inf_carve(tplvm__inf *in, double *p, int T) {
   in->adj = p; p += (size_t)TPLVM_KERNEL_MAX_NODES * n;
   in->ca = p; p += n;
   in->cb = p; p += n;
-  in->v = p; p += n;
-  in->u = p; p += n;
   in->dx = p; p += 2u * m->q + 64u;
   in->bk = p; p += (size_t)T * n;
   in->bv = p; p += (size_t)T * n;
@@ -5345,22 +5327,13 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *m, int T, const tplv
     return r;
   }
   for (t = 0; t < T; ++t) memcpy(x + (size_t)t * ldx, xs + (size_t)t * q, (size_t)q * sizeof(double));
-  if (y_full) {
-    tplvm__krow row;
-    tplvm__inf_row(&in, &row);
-    for (t = 0; t < T; ++t) {
-      const double *ks;
-      tplvm__gp_point(&m->kernel, &in.pplan, q, xs + (size_t)t * q, m->post_xt, n, m->post_l,
-                      &row, in.v, in.u);
-      ks = tplvm__krow_root(&m->kernel, &row);
+  if (y_full) { /* observed channels as given, missing ones the posterior mean at x */
+    tplvm__gp_means(&in, &m->kernel, &in.pplan, xs, T, m->post_xt, n, m->post_alpha, d, NULL);
+    for (t = 0; t < T; ++t)
       for (c = 0; c < d; ++c) {
-        double v = y[(size_t)t * ldy + c], mu = 0.0;
-        int j;
-        if (v == v) { y_full[(size_t)t * ldyf + c] = v; continue; }
-        for (j = 0; j < n; ++j) mu += ks[j] * m->post_alpha[(size_t)j * d + c];
-        y_full[(size_t)t * ldyf + c] = mu * m->scale[c] + m->mean[c];
+        double v = y[(size_t)t * ldy + c];
+        y_full[(size_t)t * ldyf + c] = v == v ? v : in.bmu[(size_t)t * d + c] * m->scale[c] + m->mean[c];
       }
-    }
   }
   tplvm__free(&m->ctx, blk);
   return r;

@@ -43,6 +43,32 @@ static double urand(unsigned long long *s) {
   return (double)(*s >> 11) * (1.0 / 9007199254740992.0);
 }
 
+/* infer_frames' unit of work, the per-frame path the batch replaced: the pose kernel row k* at
+   x, v = L^-1 k* and u = L^-T v by rows of L (dot products, then axpys); returns k(x,x) - |v|^2. */
+static double frame_solves(tplvm__inf *in, const double *x, double *v, double *u) {
+  const tplvm_gplvm *m = in->m;
+  const double *ks, *l = m->post_l;
+  double kxx;
+  int r, n = m->n;
+  tplvm__krow row;
+  tplvm__inf_row(in, &row);
+  row.m = n;
+  row.diag = -1;
+  tplvm__kernel_row(&m->kernel, &in->pplan, Q, x, 1, m->post_xt, (size_t)n, &row);
+  ks = tplvm__krow_root(&m->kernel, &row);
+  tplvm__kernel_diag(&m->kernel, &in->pplan, 1, Q, x, Q, 1, &kxx);
+  for (r = 0; r < n; ++r) {
+    v[r] = (ks[r] - tplvm__dot(r, l + (size_t)r * n, v)) / l[(size_t)r * n + r];
+    kxx -= v[r] * v[r];
+  }
+  memcpy(u, v, (size_t)n * sizeof(double));
+  for (r = n - 1; r >= 0; --r) {
+    u[r] /= l[(size_t)r * n + r];
+    tplvm__axpy(r, -u[r], l + (size_t)r * n, u);
+  }
+  return kxx;
+}
+
 /* repetitions: enough for about 0.4 s of work per case, between 3 and MAXREP */
 static int reps_for(double est_ms) {
   int r = (int)(400.0 / (est_ms > 1e-3 ? est_ms : 1e-3));
@@ -229,7 +255,7 @@ int main(int argc, char **argv) {
          triangular solves alone (infer_frames: kernel row, L^-1 k*, L^-T of it per frame; its
          means and gradients, which would add to it, are left out) */
       enum { TB = 40 };
-      static double lat[TB * Q], zz[TB * D], gx[TB * Q], tb[201], tf[201];
+      static double lat[TB * Q], zz[TB * D], gx[TB * Q], tb[201], tf[201], fv[500], fu[500];
       tplvm__inf in;
       double *scr, fsum = 0.0;
       int fr, k2;
@@ -249,12 +275,7 @@ int main(int argc, char **argv) {
         tb[r] = now_ms() - t0;
         t0 = now_ms();
         memset(gx, 0, sizeof gx);
-        for (k2 = 0; k2 < TB; ++k2) {
-          tplvm__krow row;
-          tplvm__inf_row(&in, &row);
-          fsum += tplvm__gp_point(&model->kernel, &in.pplan, Q, lat + k2 * Q, model->post_xt, n,
-                                  model->post_l, &row, in.v, in.u);
-        }
+        for (k2 = 0; k2 < TB; ++k2) fsum += frame_solves(&in, lat + k2 * Q, fv, fu);
         tf[r] = now_ms() - t0;
       }
       qsort(tb, 201, sizeof tb[0], cmp_double);
