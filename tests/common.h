@@ -69,6 +69,24 @@ static inline const char *test_data_dir(void) {
   const char *d = getenv("TPLVM_DATA");
   return d && *d ? d : "../shared/data";
 }
+/* The CMU BVH file DATA/cmu/bvh/<name>.bvh, or NULL with a message when the data folder does
+   not have it; a file that is there but does not parse fails the test. */
+static inline tplvm_motion *test_load_cmu_bvh(const char *name) {
+  char path[1024];
+  tplvm_motion *m = NULL;
+  tplvm_parse_error e;
+  FILE *f;
+  snprintf(path, sizeof path, "%s/cmu/bvh/%s.bvh", test_data_dir(), name);
+  f = fopen(path, "rb");
+  if (!f) {
+    printf("  %s not found; skipped (set TPLVM_DATA to the data folder)\n", path);
+    return NULL;
+  }
+  fclose(f);
+  if (tplvm_bvh_load_file(NULL, path, &m, &e) != TPLVM_OK)
+    fail_msg("%s: line %d: %s", path, e.line, e.what);
+  return m;
+}
 /* TPLVM_QUICK=1 (sanitizer and valgrind runs) shrinks the slow cases. */
 static inline int test_quick(void) {
   const char *q = getenv("TPLVM_QUICK");

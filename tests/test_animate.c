@@ -250,6 +250,30 @@ static double an_penalty_here(const tplvm_features *fe, const tplvm_motion *sk, 
   return s;
 }
 
+/* A GPDM (Q = AN_Q, balanced, one sequence per motion) on the features fe of n_seq motions,
+   fitted for `iterations`: returns the model and the fit's result; *y (out) the encoded
+   features, frames of all motions in order (the caller frees it). */
+static tplvm_gplvm *an_fit(const tplvm_features *fe, tplvm_motion *const *ms, int n_seq,
+                           int iterations, double **y, tplvm_result *fit) {
+  tplvm_gplvm_desc gd;
+  tplvm_gplvm *g = NULL;
+  tplvm_lbfgs_param prm;
+  int s, n = 0, D = tplvm_features_dim(fe), len[16];
+  assert_true(n_seq >= 1 && n_seq <= 16);
+  for (s = 0; s < n_seq; ++s) n += len[s] = ms[s]->n_frames;
+  *y = an_dalloc((size_t)n * D);
+  for (s = 0, n = 0; s < n_seq; n += len[s], ++s)
+    assert_int_equal(tplvm_features_encode(fe, ms[s], *y + (size_t)n * D, (size_t)D), TPLVM_OK);
+  memset(&gd, 0, sizeof gd);
+  gd.n = n; gd.d = D; gd.q = AN_Q; gd.y = *y;
+  gd.dynamics.n_sequences = n_seq; gd.dynamics.seq_length = len; gd.dynamics.balanced = 1;
+  assert_int_equal(tplvm_gplvm_create(NULL, &gd, &g), TPLVM_OK);
+  tplvm_lbfgs_param_init(&prm);
+  prm.max_iterations = iterations;
+  *fit = tplvm_gplvm_fit(g, &prm, NULL, NULL, NULL);
+  return g;
+}
+
 /* On one problem, at v: the gradient against fourth-order central differences (step 1e-3:
    the objective is large, ~1e3 to 1e5, so smaller steps are limited by rounding) for each mu,
    normwise error at most fd_tol; and for mu > 0 the penalty f(mu) - f(0) against mu/2 times
@@ -343,9 +367,8 @@ static void test_gradient_root_offset(void **state) {
   tplvm_motion *ms[2];
   tplvm_features *fe;
   tplvm_features_desc fd;
-  tplvm_gplvm_desc gd;
   tplvm_gplvm *m;
-  tplvm_lbfgs_param prm;
+  tplvm_result fit;
   tplvm_animate_desc ad;
   tplvm_constraint k[3];
   int s, len[2] = {30, 30}, D, T = 6, i, nv;
@@ -364,15 +387,8 @@ static void test_gradient_root_offset(void **state) {
   fd.up = TPLVM_UP_Z;
   assert_int_equal(tplvm_features_create(NULL, &fd, 2, (const tplvm_motion *const *)ms, &fe), TPLVM_OK);
   D = tplvm_features_dim(fe);
-  y = an_dalloc((size_t)60 * D);
-  for (s = 0; s < 2; ++s) assert_int_equal(tplvm_features_encode(fe, ms[s], y + (size_t)s * 30 * D, (size_t)D), TPLVM_OK);
-  memset(&gd, 0, sizeof gd);
-  gd.n = 60; gd.d = D; gd.q = AN_Q; gd.y = y;
-  gd.dynamics.n_sequences = 2; gd.dynamics.seq_length = len; gd.dynamics.balanced = 1;
-  assert_int_equal(tplvm_gplvm_create(NULL, &gd, &m), TPLVM_OK);
-  tplvm_lbfgs_param_init(&prm);
-  prm.max_iterations = 20;
-  assert_true(tplvm_gplvm_fit(m, &prm, NULL, NULL, NULL) > 0);
+  m = an_fit(fe, ms, 2, 20, &y, &fit);
+  assert_true(fit > 0);
   nv = T * (D + AN_Q) + 3;
   v = an_dalloc((size_t)nv);
   xl = an_dalloc((size_t)60 * AN_Q);
@@ -398,29 +414,18 @@ static void test_gradient_root_offset(void **state) {
 /* A CMU BVH walk (Y up, 43 joints, Z X Y joint orders, centimetre-like units), when present:
    every 4th frame (30 Hz), a model fitted briefly, the same checks. */
 static void test_gradient_cmu(void **state) {
-  char path[1024];
-  tplvm_motion *m = NULL, *sub;
-  tplvm_parse_error e;
+  tplvm_motion *m, *sub;
   tplvm_features *fe;
   tplvm_features_desc fd;
-  tplvm_gplvm_desc gd;
   tplvm_gplvm *g;
-  tplvm_lbfgs_param prm;
+  tplvm_result fit;
   tplvm_animate_desc ad;
   tplvm_constraint k[3];
-  int n = 40, len[1] = {40}, D, T = 4, i, nv, nc, end_a = -1, end_b = -1;
+  int n = 40, D, T = 4, i, nv, nc, end_a = -1, end_b = -1;
   double *y, *v, *xl;
   const double mus[2] = {0.0, 10.0};
-  FILE *f;
   (void)state;
-  snprintf(path, sizeof path, "%s/cmu/bvh/07/07_01.bvh", test_data_dir());
-  f = fopen(path, "rb");
-  if (!f) {
-    printf("  %s not found; skipped (set TPLVM_DATA to the data folder)\n", path);
-    return;
-  }
-  fclose(f);
-  if (tplvm_bvh_load_file(NULL, path, &m, &e) != TPLVM_OK) fail_msg("%s: line %d: %s", path, e.line, e.what);
+  if (!(m = test_load_cmu_bvh("07/07_01"))) return;
   nc = m->n_channels;
   assert_true(m->n_frames > 1 + 4 * n);
   /* frames 1, 5, 9, ... (frame 0 is cgspeed's T-pose) */
@@ -436,15 +441,8 @@ static void test_gradient_cmu(void **state) {
   memset(&fd, 0, sizeof fd); /* up Y */
   assert_int_equal(tplvm_features_create(NULL, &fd, 1, (const tplvm_motion *const *)&sub, &fe), TPLVM_OK);
   D = tplvm_features_dim(fe);
-  y = an_dalloc((size_t)n * D);
-  assert_int_equal(tplvm_features_encode(fe, sub, y, (size_t)D), TPLVM_OK);
-  memset(&gd, 0, sizeof gd);
-  gd.n = n; gd.d = D; gd.q = AN_Q; gd.y = y;
-  gd.dynamics.n_sequences = 1; gd.dynamics.seq_length = len; gd.dynamics.balanced = 1;
-  assert_int_equal(tplvm_gplvm_create(NULL, &gd, &g), TPLVM_OK);
-  tplvm_lbfgs_param_init(&prm);
-  prm.max_iterations = 15;
-  assert_true(tplvm_gplvm_fit(g, &prm, NULL, NULL, NULL) > 0);
+  g = an_fit(fe, &sub, 1, 15, &y, &fit);
+  assert_true(fit > 0);
   nv = T * (D + AN_Q) + 3;
   v = an_dalloc((size_t)nv);
   xl = an_dalloc((size_t)n * AN_Q);
@@ -731,14 +729,13 @@ static void test_heldout_real_walk(void **state) {
   tplvm_parse_error e;
   tplvm_features *fe;
   tplvm_features_desc fd;
-  tplvm_gplvm_desc gd;
   tplvm_gplvm *g;
-  tplvm_lbfgs_param prm;
+  tplvm_result fr;
   tplvm_animate_desc ad;
   tplvm_animate_report rep;
   tplvm_root_state st;
   tplvm_constraint k[64];
-  int len[9], n = 0, s, t, D, T = 40, nk = 0, lf, rf, nc, ca, cb, bs = 0, bw = 0, i;
+  int n = 0, s, t, D, T = 40, nk = 0, lf, rf, nc, ca, cb, bs = 0, bw = 0, i;
   double *y, *ys, *ch, worst = 0.0, ea, eb, fit;
   clock_t t0;
   FILE *f;
@@ -758,8 +755,7 @@ static void test_heldout_real_walk(void **state) {
   if (tplvm_asf_load_file(NULL, path, &sk, &e) != TPLVM_OK) fail_msg("%s: line %d: %s", path, e.line, e.what);
   for (s = 0; s < 9; ++s) {
     train[s] = an_amc(sk, dir, trials[s], 40, 60);
-    len[s] = train[s]->n_frames;
-    n += len[s];
+    n += train[s]->n_frames;
   }
   truth = an_amc(sk, dir, "07_11", 40, T);
   assert_int_equal(truth->n_frames, T);
@@ -767,17 +763,9 @@ static void test_heldout_real_walk(void **state) {
   memset(&fd, 0, sizeof fd); /* up Y */
   assert_int_equal(tplvm_features_create(NULL, &fd, 9, (const tplvm_motion *const *)train, &fe), TPLVM_OK);
   D = tplvm_features_dim(fe);
-  y = an_dalloc((size_t)n * D);
-  for (s = 0, i = 0; s < 9; i += len[s], ++s)
-    assert_int_equal(tplvm_features_encode(fe, train[s], y + (size_t)i * D, (size_t)D), TPLVM_OK);
-  memset(&gd, 0, sizeof gd);
-  gd.n = n; gd.d = D; gd.q = AN_Q; gd.y = y;
-  gd.dynamics.n_sequences = 9; gd.dynamics.seq_length = len; gd.dynamics.balanced = 1;
-  assert_int_equal(tplvm_gplvm_create(NULL, &gd, &g), TPLVM_OK);
-  tplvm_lbfgs_param_init(&prm);
-  prm.max_iterations = 300;
   t0 = clock();
-  assert_true(tplvm_gplvm_fit(g, &prm, NULL, NULL, NULL) >= 0);
+  g = an_fit(fe, train, 9, 300, &y, &fr);
+  assert_true(fr >= 0);
   printf("  GPDM on 9 subject-07 walks: N = %d, D = %d features, Q = %d, %.1f s\n", n, D, AN_Q,
          (double)(clock() - t0) / CLOCKS_PER_SEC);
   lf = an_joint(sk, "lfoot");

@@ -87,23 +87,6 @@ static tplvm_motion *copy_motion(const tplvm_motion *m) {
   return c;
 }
 
-static tplvm_motion *load_cmu(const char *name) {
-  char path[1024];
-  tplvm_motion *m = NULL;
-  tplvm_parse_error e;
-  FILE *f;
-  snprintf(path, sizeof path, "%s/cmu/bvh/%s.bvh", test_data_dir(), name);
-  f = fopen(path, "rb");
-  if (!f) {
-    printf("  %s not found; skipped (set TPLVM_DATA to the data folder)\n", path);
-    return NULL;
-  }
-  fclose(f);
-  if (tplvm_bvh_load_file(NULL, path, &m, &e) != TPLVM_OK)
-    fail_msg("%s: line %d: %s", path, e.line, e.what);
-  return m;
-}
-
 static double skel_size(const tplvm_motion *m) {
   double s = 0.0;
   int j;
@@ -362,7 +345,7 @@ static void test_roundtrip_cmu(void **state) {
   int i, n = 0, c;
   (void)state;
   for (i = 0; i < 3; ++i) {
-    tplvm_motion *m = load_cmu(names[i]);
+    tplvm_motion *m = test_load_cmu_bvh(names[i]);
     if (m) ms[n++] = m;
   }
   if (!n) skip();
@@ -611,7 +594,7 @@ static void test_heading_invariance(void **state) {
   m = make_synth(1, zxy, 100, 10.0, 2.5, 1, 13);
   heading_case(m, 1, "synthetic ASF-like root turned by 37 degrees");
   free_motion(m);
-  m = load_cmu("08/08_01");
+  m = test_load_cmu_bvh("08/08_01");
   if (!m) skip();
   c = copy_motion(m);
   tplvm_motion_destroy(m);
@@ -755,9 +738,9 @@ static void test_normalisation(void **state) {
   free_motion(ms[0]);
   free_motion(ms[1]);
   d.absolute_root = 0;
-  ms[0] = load_cmu("12/12_01");
+  ms[0] = test_load_cmu_bvh("12/12_01");
   if (ms[0]) ++n;
-  ms[n] = load_cmu("13/13_11");
+  ms[n] = test_load_cmu_bvh("13/13_11");
   if (ms[n]) ++n;
   if (!n) skip();
   norm_case(n, ms, &d, "CMU");

@@ -134,24 +134,6 @@ static tplvm_motion *load_hand(void) {
   return m;
 }
 
-/* The CMU file (NULL and a message when the data folder does not have it). */
-static tplvm_motion *load_cmu(const char *name) {
-  char path[1024];
-  tplvm_motion *m = NULL;
-  tplvm_parse_error e;
-  FILE *f;
-  snprintf(path, sizeof path, "%s/cmu/bvh/%s.bvh", test_data_dir(), name);
-  f = fopen(path, "rb");
-  if (!f) {
-    printf("  %s not found; skipped (set TPLVM_DATA to the data folder)\n", path);
-    return NULL;
-  }
-  fclose(f);
-  if (tplvm_bvh_load_file(NULL, path, &m, &e) != TPLVM_OK)
-    fail_msg("%s: line %d: %s", path, e.line, e.what);
-  return m;
-}
-
 static void expect_vec(const double *got, double x, double y, double z, double tol,
                        const char *what) {
   double want[3];
@@ -299,7 +281,7 @@ static double check_frame(const tplvm_motion *m, const double *fr, double *pos, 
 }
 
 static void test_bone_lengths(void **state) {
-  tplvm_motion *h = load_hand(), *m = load_cmu("02/02_01");
+  tplvm_motion *h = load_hand(), *m = test_load_cmu_bvh("02/02_01");
   double pos[3 * 64], rot[9 * 64], rp[3 * 64], rr[9 * 64], fr[H_NC], worst = 0.0, wref = 0.0;
   test_rng g = {0x1234567u};
   int f, k;
@@ -344,7 +326,7 @@ static double orthonormal_error(const double *r) {
 }
 
 static void test_orthonormal(void **state) {
-  tplvm_motion *h = load_hand(), *m = load_cmu("09/09_01");
+  tplvm_motion *h = load_hand(), *m = test_load_cmu_bvh("09/09_01");
   double pos[3 * 64], rot[9 * 64], fr[H_NC], worst = 0.0;
   test_rng g = {0xfeedbeefu};
   int f, j, k;
@@ -502,7 +484,7 @@ static double jacobian_error(const tplvm_motion *m, const double *frame, int n_s
 }
 
 static void test_jacobian(void **state) {
-  tplvm_motion *h = load_hand(), *a = make_asf_like(NULL, 40), *m = load_cmu("07/07_01");
+  tplvm_motion *h = load_hand(), *a = make_asf_like(NULL, 40), *m = test_load_cmu_bvh("07/07_01");
   int all[A_NJ], k, f;
   double fr[A_NC], worst = 0.0;
   test_rng g = {0xabcdefu};
