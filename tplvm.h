@@ -62,6 +62,8 @@
      tplvm_gplvm_destroy(model);
 
    HISTORY
+     0.7.0  transition gate for back-constraints (tplvm_transition_gate), so that transition
+            frames of different activities meet in a back-constrained latent space.
      0.6.0  inference and animation evaluate all frames together (blocked solves); the
             learnable phase takes its length (n_phase, TPLVM_ERR_PHASE_LENGTH).
      0.5.0  learnable phase for back-constraints; centred transition covariance (Eq. 6);
@@ -78,9 +80,9 @@
 #define TPLVM_H_INCLUDED
 
 #define TPLVM_VERSION_MAJOR 0
-#define TPLVM_VERSION_MINOR 6
+#define TPLVM_VERSION_MINOR 7
 #define TPLVM_VERSION_PATCH 0
-#define TPLVM_VERSION_STRING "0.6.0"
+#define TPLVM_VERSION_STRING "0.7.0"
 
 #include <stddef.h>
 
@@ -577,7 +579,8 @@ typedef struct tplvm_gplvm_desc {
      n x n symmetric matrices k_c (copied; NULL: a free dimension), for instance
      tplvm_kernel_matrix of an RBF on Y, or of an RBF on cos or on sin of the phase (the
      cylinder of Sec. 4.2), or tplvm_transition_similarity (Eq. 9), added or multiplied
-     element-wise (Sec. 4.3). The optimiser then works on a_c and a_c0 instead of x_c; they
+     element-wise (Sec. 4.3); for transitions, K_Y o tplvm_transition_gate + K_trans (see
+     there: K_Y + K_trans alone cannot move transition frames together). The optimiser then works on a_c and a_c0 instead of x_c; they
      start at the least-squares fit to the PCA (or x_init) column. NULL: none. Needs q <= 64
      (else TPLVM_ERR_INVALID_LATENT_DIM); a matrix that is not symmetric is refused
      (TPLVM_ERR_INVALID_OPTION), as the gradient uses K_c = K_c^T. */
@@ -644,6 +647,20 @@ TPLVM_DEF tplvm_result tplvm_transition_similarity(int n, const tplvm_real *t, i
                                                    const tplvm_real *s, const int *set,
                                                    tplvm_real gamma, tplvm_real *kmat,
                                                    size_t ldk);
+/* Transition gate (beyond the paper): G_ij = (1 - w_i)(1 - w_j), w_i = max_m
+   exp(-gamma/2 (t_i - s_m)^2) over the n_trans transition frames s, so G is 0 on the rows and
+   columns of the transition frames and near 1 away from them. Why: in a sum K_Y + K_trans
+   (Sec. 4.3) two frames i, j of one transition set have equal K_trans rows, so
+   x_i - x_j = (K_Y row i - K_Y row j) a whatever Eq. 9 adds; the transition term cannot bring
+   them together. With K = K_Y o G + K_trans (o: element-wise product) the pose part vanishes
+   at the transition frames, their latent positions come from K_trans alone, and the frames of
+   one set share a position whichever activity they belong to (up to the tails of the other
+   sets' RBFs, e^(-gamma/2 d^2) at distance d). G = v v^T, v = 1 - w, so
+   K_Y o G = diag(v) K_Y diag(v) stays positive semi-definite. gamma > 0 and finite (else
+   TPLVM_ERR_INVALID_HYPERPARAMETER); t, s finite (TPLVM_ERR_NOT_FINITE). G is n x n (ld ldg). */
+TPLVM_DEF tplvm_result tplvm_transition_gate(int n, const tplvm_real *t, int n_trans,
+                                             const tplvm_real *s, tplvm_real gamma,
+                                             tplvm_real *g, size_t ldg);
 
 /* Copy the N x Q latent positions / the kernel (log hyperparameters included) out. */
 TPLVM_DEF tplvm_result tplvm_gplvm_latent(const tplvm_gplvm *model, tplvm_real *x, size_t ldx);
@@ -4279,6 +4296,32 @@ TPLVM_DEF tplvm_result tplvm_transition_similarity(int n, const tplvm_real *t, i
       }
       kmat[(size_t)i * ldk + j] = kmat[(size_t)j * ldk + i] = sacc;
     }
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_transition_gate(int n, const tplvm_real *t, int n_trans,
+                                             const tplvm_real *s, tplvm_real gamma,
+                                             tplvm_real *g, size_t ldg) {
+  int i, j, m;
+  if (!t || !s || !g) return TPLVM_ERR_NULL_ARGUMENT;
+  if (n < 1 || n_trans < 1) return TPLVM_ERR_INVALID_SIZE;
+  if (ldg < (size_t)n) return TPLVM_ERR_INVALID_STRIDE;
+  if (!(gamma > 0.0) || gamma > DBL_MAX) return TPLVM_ERR_INVALID_HYPERPARAMETER;
+  if (!tplvm__all_finite(t, (size_t)n) || !tplvm__all_finite(s, (size_t)n_trans))
+    return TPLVM_ERR_NOT_FINITE;
+  for (i = 0; i < n; ++i) { /* v_i = 1 - w_i into the diagonal first, then the outer product */
+    double w = 0.0;
+    for (m = 0; m < n_trans; ++m) {
+      double d = t[i] - s[m], e = exp(-0.5 * gamma * d * d);
+      if (e > w) w = e;
+    }
+    g[(size_t)i * ldg + i] = 1.0 - w;
+  }
+  for (i = 0; i < n; ++i)
+    for (j = 0; j < i; ++j)
+      g[(size_t)i * ldg + j] = g[(size_t)j * ldg + i] =
+          g[(size_t)i * ldg + i] * g[(size_t)j * ldg + j];
+  for (i = 0; i < n; ++i) g[(size_t)i * ldg + i] *= g[(size_t)i * ldg + i];
   return TPLVM_OK;
 }
 

@@ -13,7 +13,8 @@
      (d) back-constrained GPDM, an RBF mapping of the poses on every dimension
      (e) back-constrained GPDM with topology: RBFs on cos and on sin of the phase for
          dimensions 1 and 2 (the periodic mapping of Sec. 4.2), the poses for dimension 3
-     (f) as (e), the pose kernel added to the transition similarity (Eq. 9)
+     (f) as (e), the pose kernel gated off at the contacts (tplvm_transition_gate) and added
+         to the transition similarity (Eq. 9)
    The transition sets are the left-foot and the right-foot contacts of all four sequences;
    their "time" in Eqs. 6 and 9 is the gait phase in cycles, so contacts of a walk and a run
    count as close in time (shifted by a quarter cycle so that the seam of the cycle, where
@@ -27,8 +28,11 @@
        frame i and its neighbours), added to the feature covariance with the features scaled
        so that a transition frame's set partners come before any feature neighbour;
      - BC models: RBF widths 0.05 on cos / sin (wide: x_1, x_2 stay close to affine in cos and
-       sin), 0.02 on the poses; Eq. 9 added, with weight 1 / (number of transition frames), to
-       the pose dimension (x_1, x_2 are functions of the phase: their contacts coincide anyway).
+       sin), 0.02 on the poses; for (f) the pose dimension's kernel is K_Y o G + K_trans / n_t
+       (G the gate, K_trans Eq. 9, both at width 200 in cycles^-2, n_t the number of
+       transition frames); x_1, x_2 are functions of the phase: their contacts coincide anyway.
+       Eq. 9 added to K_Y alone would leave the contacts where they are (1.0x): the rows of
+       K_trans at two contacts of one set are equal, so they cancel in x_i - x_j.
    Then (g), the hybrid of Fig. 1(c), on more data (3 walks at 1.0, 1.3, 1.6 m/s and 3 runs at
    2.8, 3.4, 4.0 m/s): back-constraints for the cylinder on dimensions 1-2 (RBFs on cos and on
    sin of the phase, as in (e)) and the locally linear prior on dimension 3 (weights from the
@@ -40,7 +44,9 @@
    activity of the training frame nearest the final point are printed, and the trajectories
    drawn on DIR/fig2_g_hybrid.svg.
    For each model the program prints the circular correlation between
-   the latent angle (dimensions 1-2 around their centroid) and the phase, and the mean distance
+   the latent angle (dimensions 1-2 around their centroid, each scaled by its standard
+   deviation: the eccentric angle of a loop that is an ellipse along the axes; the raw angle's
+   figure is printed beside it) and the phase, and the mean distance
    between contact points of the walks and of the runs (same foot) relative to the latent
    spread, and writes DIR/fig2_<model>.svg with the contacts coloured.
    --cmu DIR (the data folder, e.g. ../shared/data): the same seven models and settings on CMU
@@ -376,12 +382,12 @@ static int circle_start(void) {
 }
 
 typedef struct figures {
-  double circ, trans, spread;
+  double circ, circ_raw, trans, spread;
 } figures;
 
 static figures measure(const double *x) {
   figures fg;
-  double c0 = 0, c1 = 0, c2 = 0, ang[NMAX], sum = 0;
+  double c0 = 0, c1 = 0, c2 = 0, v0 = 0, v1 = 0, ang[NMAX], raw[NMAX], sum = 0;
   int i, j, cnt = 0;
   for (i = 0; i < N; ++i) {
     c0 += x[i * Q] / N;
@@ -392,10 +398,18 @@ static figures measure(const double *x) {
   for (i = 0; i < N; ++i) {
     double d0 = x[i * Q] - c0, d1 = x[i * Q + 1] - c1, d2 = x[i * Q + 2] - c2;
     fg.spread += (d0 * d0 + d1 * d1 + d2 * d2) / N;
-    ang[i] = atan2(d1, d0);
+    v0 += d0 * d0 / N;
+    v1 += d1 * d1 / N;
+  }
+  v0 = sqrt(v0) + 1e-300;
+  v1 = sqrt(v1) + 1e-300;
+  for (i = 0; i < N; ++i) {
+    ang[i] = atan2((x[i * Q + 1] - c1) / v1, (x[i * Q] - c0) / v0);
+    raw[i] = atan2(x[i * Q + 1] - c1, x[i * Q] - c0);
   }
   fg.spread = sqrt(fg.spread);
   fg.circ = fabs(circ_corr(N, ang, phase));
+  fg.circ_raw = fabs(circ_corr(N, raw, phase));
   for (i = 0; i < N; ++i) /* walk contacts against run contacts of the same foot */
     for (j = 0; j < N; ++j)
       if (tset[i] >= 0 && tset[i] == tset[j] && act_of[i] == 0 && act_of[j] == 1) {
@@ -521,7 +535,8 @@ static int lle_dim(const double *feat, int dim, int with_trans, double reg, int 
   return tplvm_lle_weights(NULL, N, &cov, KNN, reg, nbr, w) == TPLVM_OK;
 }
 
-/* Back-constraint kernel matrix: an RBF on the features, optionally + Eq. 9. */
+/* Back-constraint kernel matrix: an RBF on the features; with_trans: gated off at the
+   transition frames, + Eq. 9 / n_t. */
 static int bc_dim(const double *feat, int dim, double inv_width, int with_trans, double *k) {
   tplvm_kernel rbf;
   int i, nt = 0;
@@ -530,16 +545,25 @@ static int bc_dim(const double *feat, int dim, double inv_width, int with_trans,
   if (tplvm_kernel_matrix(NULL, &rbf, N, dim, feat, (size_t)dim, k, N) != TPLVM_OK) return 0;
   if (with_trans) {
     double s[NMAX], *kt = (double *)malloc(sizeof(double) * N * N);
-    int set[NMAX];
-    if (!kt) return 0;
+    double *gt = (double *)malloc(sizeof(double) * N * N);
+    int set[NMAX], ok;
+    if (!kt || !gt) {
+      free(kt);
+      free(gt);
+      return 0;
+    }
     for (i = 0; i < N; ++i)
       if (tset[i] >= 0) {
         s[nt] = tcycle[i];
         set[nt++] = tset[i];
       }
-    if (tplvm_transition_similarity(N, tcycle, nt, s, set, 200.0, kt, N) != TPLVM_OK) return 0;
-    for (i = 0; i < N * N; ++i) k[i] += kt[i] / nt; /* Sec. 4.3: kernels add */
+    ok = tplvm_transition_similarity(N, tcycle, nt, s, set, 200.0, kt, N) == TPLVM_OK &&
+         tplvm_transition_gate(N, tcycle, nt, s, 200.0, gt, N) == TPLVM_OK;
+    if (ok) /* Sec. 4.3: kernels multiply and add */
+      for (i = 0; i < N * N; ++i) k[i] = k[i] * gt[i] + kt[i] / nt;
     free(kt);
+    free(gt);
+    if (!ok) return 0;
   }
   return 1;
 }
@@ -731,9 +755,9 @@ int main(int argc, char **argv) {
     }
     tplvm_gplvm_latent(model, x, Q);
     fig[m_i] = measure(x);
-    printf("    %s after %d iterations; circular correlation %.3f, walk-%s contact distance "
-           "%.3f of the spread\n", tplvm_result_string(r), rep.iterations, fig[m_i].circ,
-           run_word, fig[m_i].trans);
+    printf("    %s after %d iterations; circular correlation %.3f (raw angle %.3f), walk-%s "
+           "contact distance %.3f of the spread\n", tplvm_result_string(r), rep.iterations,
+           fig[m_i].circ, fig[m_i].circ_raw, run_word, fig[m_i].trans);
     snprintf(path, sizeof path, "%s/fig2_%s%s.svg", out, prefix, names[m_i]);
     if (hyb) { /* from a walk frame (the middle walk's first) and a run frame (the middle run's) */
       const double *tr[2];
@@ -752,9 +776,10 @@ int main(int argc, char **argv) {
     printf("    wrote %s\n", path);
     tplvm_gplvm_destroy(model);
   }
-  printf("\nmodel                                      circular corr.  contact distance / spread\n");
+  printf("\nmodel                                      circular corr. (raw)  contact distance / spread\n");
   for (m_i = 0; m_i < 7; ++m_i)
-    printf("%-42s %14.3f %14.3f\n", titles[m_i], fig[m_i].circ, fig[m_i].trans);
+    printf("%-42s %14.3f (%.3f) %14.3f\n", titles[m_i], fig[m_i].circ, fig[m_i].circ_raw,
+           fig[m_i].trans);
   printf("transitions shrink the walk-%s contact distance by %.1fx (LL) and %.1fx (BC)\n",
          run_word, fig[1].trans / (fig[2].trans + 1e-300), fig[4].trans / (fig[5].trans + 1e-300));
   printf("(%.1f s)\n", (double)(clock() - start) / CLOCKS_PER_SEC);

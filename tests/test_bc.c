@@ -76,9 +76,10 @@ static void rbf_matrix(int n, int dim, const double *f, double gamma, double *k)
 
 enum { BN = 20, BD = 6, BK = 4 };
 static const int B_LEN[2] = {12, 8};
-enum { K_FREE, K_Y, K_Y2, K_COS, K_SIN, K_TR_Y, K_PROD, K_COUNT };
+enum { K_FREE, K_Y, K_Y2, K_COS, K_SIN, K_TR_Y, K_PROD, K_GATE, K_COUNT };
 static const char *K_NAMES[] = {"free", "rbf(Y)", "rbf(Y) wide", "rbf(cos)", "rbf(sin)",
-                                "transition + rbf(Y)", "rbf(Y) .* rbf(cos)"};
+                                "transition + rbf(Y)", "rbf(Y) .* rbf(cos)",
+                                "transition + rbf(Y) .* gate"};
 
 static struct bc_fixture {
   int ready;
@@ -111,7 +112,9 @@ static void fixture(void) {
   rbf_matrix(BN, 1, F.sph, 4.0, F.k[K_SIN]);
   assert_int_equal(tplvm_transition_similarity(BN, F.t, 4, s, set, 0.5, F.k[K_TR_Y], BN),
                    TPLVM_OK);
+  assert_int_equal(tplvm_transition_gate(BN, F.t, 4, s, 0.5, F.k[K_GATE], BN), TPLVM_OK);
   for (i = 0; i < BN * BN; ++i) {
+    F.k[K_GATE][i] = F.k[K_GATE][i] * F.k[K_Y][i] + F.k[K_TR_Y][i];
     F.k[K_TR_Y][i] += F.k[K_Y][i];
     F.k[K_PROD][i] = F.k[K_Y][i] * F.k[K_COS][i];
   }
@@ -366,6 +369,7 @@ static const bc_case EQ_CASES[] = {
   {"rbf(Y) both dims", 2, {K_Y, K_Y2, K_FREE}, 0, 0, 0, 0, 0.0, 0},
   {"transition + rbf(Y)", 3, {K_TR_Y, K_FREE, K_FREE}, 0, 0, 0, 0, 0.0, 0},
   {"product", 3, {K_PROD, K_SIN, K_FREE}, 0, 0, 0, 0, 0.0, 0},
+  {"cylinder, gated transition + rbf(Y), GPDM", 3, {K_COS, K_SIN, K_GATE}, 1, 0, 0, 0, 0.0, 1},
   {"cylinder, x prior", 3, {K_COS, K_SIN, K_FREE}, 0, 0, 0, 0, 0.7, 1},
   {"cylinder, LL prior on dim 2", 3, {K_COS, K_SIN, K_FREE}, 0, 1, 0, 0, 0.0, 0},
   {"cylinder, GPDM", 3, {K_COS, K_SIN, K_FREE}, 1, 0, 0, 0, 0.0, 1},
@@ -462,6 +466,75 @@ static void test_objective_equivalence(void **state) {
   printf("  objective at (a, a0) vs unconstrained at K a + a0: %d cases x %d backends, largest"
          " relative difference %.1e (objective), %.1e (chain-rule gradient)\n", N_EQ_CASES,
          NBACKENDS, wf, wg);
+}
+
+/* The gate of tplvm_transition_gate against its definition; K_Y o G + K_trans positive
+   semi-definite; two transition frames of one set get equal rows, so a back-constrained
+   dimension puts them at one latent position whatever its coefficients; errors. */
+static void test_transition_gate(void **state) {
+  enum { TN = 9, TS = 3, LD = TN + 2 };
+  static const double t[TN] = {0.0, 0.7, 1.5, 2.0, 3.1, 4.4, 5.0, 6.2, 8.0};
+  static const double s[TS] = {0.0, 3.1, 8.0}; /* frames 0, 4 and 8 */
+  static const int set[TS] = {0, 0, 1};
+  const double gamma = 4.0; /* set 1 is e^-48 away from set 0: rows 0 and 4 agree */
+  double g[TN * LD], kt[TN * TN], ky[TN * TN], ch[TN * TN], keep[TN * LD], tn[TN], sn[TS];
+  double worst = 0.0, md = 0.0, a[TN], x[TN];
+  int i, j, m;
+  (void)state;
+  for (i = 0; i < TN * LD; ++i) g[i] = -99.0;
+  assert_int_equal(tplvm_transition_gate(TN, t, TS, s, gamma, g, LD), TPLVM_OK);
+  for (i = 0; i < TN; ++i)
+    for (j = 0; j < TN; ++j) {
+      double wi = 0.0, wj = 0.0, e;
+      for (m = 0; m < TS; ++m) {
+        wi = fmax(wi, exp(-0.5 * gamma * (t[i] - s[m]) * (t[i] - s[m])));
+        wj = fmax(wj, exp(-0.5 * gamma * (t[j] - s[m]) * (t[j] - s[m])));
+      }
+      e = fabs(g[i * LD + j] - (1.0 - wi) * (1.0 - wj));
+      if (e > worst) worst = e;
+    }
+  CHECK_LE(worst, 1e-15, "gate vs (1 - w_i)(1 - w_j)");
+  for (i = 0; i < TN; ++i) {
+    for (j = TN; j < LD; ++j) assert_true(g[i * LD + j] == -99.0); /* padding untouched */
+    assert_true(g[0 * LD + i] == 0.0 && g[i * LD + 4] == 0.0); /* transition rows vanish */
+  }
+  rbf_matrix(TN, 1, t, 0.3, ky);
+  assert_int_equal(tplvm_transition_similarity(TN, t, TS, s, set, gamma, kt, TN), TPLVM_OK);
+  for (i = 0; i < TN; ++i)
+    for (j = 0; j < TN; ++j) ky[i * TN + j] = ky[i * TN + j] * g[i * LD + j] + kt[i * TN + j];
+  for (i = 0; i < TN; ++i) md += ky[i * TN + i] / TN;
+  for (i = 0; i < TN * TN; ++i) ch[i] = ky[i] + (i % (TN + 1) == 0 ? 1e-10 * md : 0.0);
+  assert_int_equal(ref_chol(TN, ch), 0);
+  /* frames 0 and 4 (set 0) map to one point for any a; others generally not */
+  for (i = 0; i < TN; ++i) a[i] = sin(1.7 * i + 0.3);
+  for (i = 0; i < TN; ++i) {
+    x[i] = 0.0;
+    for (j = 0; j < TN; ++j) x[i] += ky[i * TN + j] * a[j];
+  }
+  printf("  transition gate: definition to %.1e; gated + Eq. 9 PSD; set members at %.2e apart,"
+         " other frames %.2e\n", worst, fabs(x[0] - x[4]), fabs(x[0] - x[5]));
+  CHECK_LE(fabs(x[0] - x[4]), 1e-12 * (fabs(x[0]) + 1.0), "one set, one position");
+  CHECK_LE(1e-3, fabs(x[0] - x[5]), "a frame outside the set is elsewhere");
+  for (i = 0; i < TN * LD; ++i) keep[i] = g[i] = -7.0;
+  memcpy(tn, t, sizeof tn);
+  memcpy(sn, s, sizeof sn);
+#define EXPECT_TG(call, want) do { \
+    assert_int_equal((call), (want)); \
+    assert_memory_equal(g, keep, sizeof g); } while (0)
+  EXPECT_TG(tplvm_transition_gate(TN, NULL, TS, s, gamma, g, LD), TPLVM_ERR_NULL_ARGUMENT);
+  EXPECT_TG(tplvm_transition_gate(TN, t, TS, NULL, gamma, g, LD), TPLVM_ERR_NULL_ARGUMENT);
+  EXPECT_TG(tplvm_transition_gate(TN, t, TS, s, gamma, NULL, LD), TPLVM_ERR_NULL_ARGUMENT);
+  EXPECT_TG(tplvm_transition_gate(0, t, TS, s, gamma, g, LD), TPLVM_ERR_INVALID_SIZE);
+  EXPECT_TG(tplvm_transition_gate(TN, t, 0, s, gamma, g, LD), TPLVM_ERR_INVALID_SIZE);
+  EXPECT_TG(tplvm_transition_gate(TN, t, TS, s, 0.0, g, LD), TPLVM_ERR_INVALID_HYPERPARAMETER);
+  EXPECT_TG(tplvm_transition_gate(TN, t, TS, s, NAN, g, LD), TPLVM_ERR_INVALID_HYPERPARAMETER);
+  EXPECT_TG(tplvm_transition_gate(TN, t, TS, s, INFINITY, g, LD), TPLVM_ERR_INVALID_HYPERPARAMETER);
+  EXPECT_TG(tplvm_transition_gate(TN, t, TS, s, gamma, g, TN - 1), TPLVM_ERR_INVALID_STRIDE);
+  tn[3] = NAN;
+  EXPECT_TG(tplvm_transition_gate(TN, tn, TS, s, gamma, g, LD), TPLVM_ERR_NOT_FINITE);
+  sn[1] = -INFINITY;
+  EXPECT_TG(tplvm_transition_gate(TN, t, TS, sn, gamma, g, LD), TPLVM_ERR_NOT_FINITE);
+#undef EXPECT_TG
 }
 
 /* ---- 3. finite-difference gradients ------------------------------------------------------ */
@@ -890,6 +963,7 @@ int tplvm_test_bc(void) {
     cmocka_unit_test(test_objective_equivalence),
     cmocka_unit_test(test_gradient_fd),
     cmocka_unit_test(test_transition_similarity),
+    cmocka_unit_test(test_transition_gate),
     cmocka_unit_test(test_topology),
     cmocka_unit_test(test_errors),
     cmocka_unit_test(test_alloc_sweep),

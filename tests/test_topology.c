@@ -94,7 +94,8 @@ static void topo_lle(const topo_data *g, const double *feat, int dim, int trans,
   assert_int_equal(tplvm_lle_weights(NULL, TN, &cov, TK, reg, nbr, w), TPLVM_OK);
 }
 
-/* Back-constraint matrix: RBF on the features, + Eq. 9 / n_trans when trans. */
+/* Back-constraint matrix: RBF on the features; with trans, the RBF gated off at the
+   transition frames plus Eq. 9 / n_trans (tplvm_transition_gate explains why). */
 static void topo_bc(const topo_data *g, const double *feat, int dim, double width, int trans,
                     double *k) {
   tplvm_kernel rbf;
@@ -108,29 +109,48 @@ static void topo_bc(const topo_data *g, const double *feat, int dim, double widt
     if (g->set[i] >= 0) { s[nt] = g->t[i]; set[nt++] = g->set[i]; }
   {
     double *kt = (double *)malloc(sizeof(double) * TN * TN);
+    double *gt = (double *)malloc(sizeof(double) * TN * TN);
     assert_non_null(kt);
+    assert_non_null(gt);
     assert_int_equal(tplvm_transition_similarity(TN, g->t, nt, s, set, 200.0, kt, TN), TPLVM_OK);
-    for (i = 0; i < TN * TN; ++i) k[i] += kt[i] / nt;
+    assert_int_equal(tplvm_transition_gate(TN, g->t, nt, s, 200.0, gt, TN), TPLVM_OK);
+    for (i = 0; i < TN * TN; ++i) k[i] = k[i] * gt[i] + kt[i] / nt;
     free(kt);
+    free(gt);
   }
 }
 
-typedef struct topo_fig { double circ, contact; } topo_fig;
+/* circ: circular correlation of the phase with the latent angle of dims (0, 1), each
+   dimension scaled by its standard deviation (the eccentric angle when the loop is an ellipse
+   along the axes: a topological circle need not be round); circ_raw: with the raw angle. */
+typedef struct topo_fig { double circ, circ_raw, contact; } topo_fig;
 
-static topo_fig topo_measure(const topo_data *g, const double *x) {
-  topo_fig f;
-  double c[3] = {0, 0, 0}, spread = 0, cm = 0, sm = 0, cp = 0, sp = 0, sum = 0;
-  int i, j, e, cnt = 0;
-  for (i = 0; i < TN; ++i)
-    for (e = 0; e < 3; ++e) c[e] += x[i * TQ + e] / TN;
+static double topo_circ(const topo_data *g, const double *x, const double *c, const double *sd) {
+  double cm = 0, sm = 0, cp = 0, sp = 0, rm, rp;
+  int i;
   for (i = 0; i < TN; ++i) {
-    double a = atan2(x[i * TQ + 1] - c[1], x[i * TQ] - c[0]);
-    for (e = 0; e < 3; ++e) spread += (x[i * TQ + e] - c[e]) * (x[i * TQ + e] - c[e]) / TN;
+    double a = atan2((x[i * TQ + 1] - c[1]) / sd[1], (x[i * TQ] - c[0]) / sd[0]);
     cm += cos(a - g->phase[i]); sm += sin(a - g->phase[i]);
     cp += cos(a + g->phase[i]); sp += sin(a + g->phase[i]);
   }
-  f.circ = sqrt(cm * cm + sm * sm) / TN;
-  if (sqrt(cp * cp + sp * sp) / TN > f.circ) f.circ = sqrt(cp * cp + sp * sp) / TN;
+  rm = sqrt(cm * cm + sm * sm) / TN;
+  rp = sqrt(cp * cp + sp * sp) / TN;
+  return rm > rp ? rm : rp;
+}
+
+static topo_fig topo_measure(const topo_data *g, const double *x) {
+  topo_fig f;
+  double c[3] = {0, 0, 0}, v[3] = {0, 0, 0}, one[2] = {1, 1}, spread = 0, sum = 0;
+  int i, j, e, cnt = 0;
+  for (i = 0; i < TN; ++i)
+    for (e = 0; e < 3; ++e) c[e] += x[i * TQ + e] / TN;
+  for (i = 0; i < TN; ++i)
+    for (e = 0; e < 3; ++e) v[e] += (x[i * TQ + e] - c[e]) * (x[i * TQ + e] - c[e]) / TN;
+  spread = v[0] + v[1] + v[2];
+  v[0] = sqrt(v[0]);
+  v[1] = sqrt(v[1]);
+  f.circ = topo_circ(g, x, c, v);
+  f.circ_raw = topo_circ(g, x, c, one);
   for (i = 0; i < TN; ++i)
     for (j = 0; j < TN; ++j)
       if (g->set[i] >= 0 && g->set[i] == g->set[j] && !g->act[i] && g->act[j]) {
@@ -195,14 +215,15 @@ static void test_fig2_topology(void **state) {
   topo_make(&g);
   for (i = 0; i < 4; ++i) {
     f[i] = topo_fit(&g, i < 2, i % 2, iters);
-    printf("  %-31s circular corr %.4f, walk-run contact distance / spread %.3f\n", names[i],
-           f[i].circ, f[i].contact);
+    printf("  %-31s circular corr %.4f (raw angle %.4f), walk-run contact distance / spread"
+           " %.3f\n", names[i], f[i].circ, f[i].circ_raw, f[i].contact);
   }
-  printf("  transitions shrink the contact distance %.1fx (LL), %.1fx (BC; target 3x, not met:"
-         " additive Eq. 9 adds no proximity term)\n", f[0].contact / f[1].contact, f[2].contact / f[3].contact);
+  printf("  transitions shrink the contact distance %.1fx (LL), %.1fx (BC)\n",
+         f[0].contact / f[1].contact, f[2].contact / f[3].contact);
   if (test_quick()) return;
   for (i = 0; i < 4; ++i) CHECK_LE(0.99, f[i].circ, names[i]);
   CHECK_LE(3.0 * f[1].contact, f[0].contact, "LL: transitions shrink the contact distance 3x");
+  CHECK_LE(3.0 * f[3].contact, f[2].contact, "BC: transitions shrink the contact distance 3x");
 }
 
 /* The literal Eq. 6 (TPLVM_COV_TRANSITION) does not depend on the point i whose neighbours
