@@ -1192,14 +1192,13 @@ static double *tplvm__align64(void *p) {
   return (double *)u;
 }
 
-/* v = s exp(h in) over a vector (the RBF kernel's hot loop). With AVX-512: Cody-Waite
-   reduction k = round(x / ln2), r = x - k ln2 (two-part ln2), a degree-13 Taylor polynomial on
-   |r| <= ln2/2 and vscalefpd for the 2^k; relative error below 2 ulp, arguments below -708 give
-   0. Elsewhere libm's exp. Both are exact to rounding, so results agree across builds. */
-static void tplvm__exp_scaled(const double *TPLVM__RESTRICT in, double h, double s,
-                              double *TPLVM__RESTRICT v, int m) {
-  int j = 0;
+/* exp of eight doubles, for the RBF kernel's hot loops (AVX-512). Cody-Waite reduction
+   k = round(x / ln2), r = x - k ln2 (two-part ln2), a degree-13 Taylor polynomial on
+   |r| <= ln2/2 and vscalefpd for the 2^k; relative error below 2 ulp, arguments below -708
+   give 0. Elsewhere libm's exp is used; both are exact to rounding, so results agree across
+   builds. */
 #ifdef TPLVM__SIMD_AVX512
+TPLVM__INLINE __m512d tplvm__exp8(__m512d x) {
   const __m512d lo = _mm512_set1_pd(-708.0), hi = _mm512_set1_pd(708.0);
   const __m512d log2e = _mm512_set1_pd(1.4426950408889634);
   const __m512d ln2hi = _mm512_set1_pd(6.93147180369123816490e-01);
@@ -1207,35 +1206,41 @@ static void tplvm__exp_scaled(const double *TPLVM__RESTRICT in, double h, double
   static const double c[14] = {1.0, 1.0, 0.5, 1.0 / 6.0, 1.0 / 24.0, 1.0 / 120.0, 1.0 / 720.0,
                                1.0 / 5040.0, 1.0 / 40320.0, 1.0 / 362880.0, 1.0 / 3628800.0,
                                1.0 / 39916800.0, 1.0 / 479001600.0, 1.0 / 6227020800.0};
+  __mmask8 under = _mm512_cmp_pd_mask(x, lo, _CMP_LT_OQ);
+  __m512d xc = _mm512_mask_blend_pd(_mm512_cmp_pd_mask(x, hi, _CMP_GT_OQ), x, hi);
+  __m512d k, r, r2, r4, p01, p23, p45, p67, p89, pab, pcd, p;
+  xc = _mm512_mask_blend_pd(under, xc, lo); /* blends, not min/max (g++ 12 warnings) */
+  k = _mm512_mul_pd(xc, log2e); /* masked forms: the unmasked ones trip g++ 12 warnings */
+  k = _mm512_mask_roundscale_pd(k, (__mmask8)0xFF, k, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  r = _mm512_fnmadd_pd(k, ln2lo, _mm512_fnmadd_pd(k, ln2hi, xc));
+  /* Estrin's scheme: depth 5 instead of 13 dependent multiply-adds */
+  r2 = _mm512_mul_pd(r, r);
+  r4 = _mm512_mul_pd(r2, r2);
+  p01 = _mm512_fmadd_pd(_mm512_set1_pd(c[1]), r, _mm512_set1_pd(c[0]));
+  p23 = _mm512_fmadd_pd(_mm512_set1_pd(c[3]), r, _mm512_set1_pd(c[2]));
+  p45 = _mm512_fmadd_pd(_mm512_set1_pd(c[5]), r, _mm512_set1_pd(c[4]));
+  p67 = _mm512_fmadd_pd(_mm512_set1_pd(c[7]), r, _mm512_set1_pd(c[6]));
+  p89 = _mm512_fmadd_pd(_mm512_set1_pd(c[9]), r, _mm512_set1_pd(c[8]));
+  pab = _mm512_fmadd_pd(_mm512_set1_pd(c[11]), r, _mm512_set1_pd(c[10]));
+  pcd = _mm512_fmadd_pd(_mm512_set1_pd(c[13]), r, _mm512_set1_pd(c[12]));
+  p01 = _mm512_fmadd_pd(p23, r2, p01);
+  p45 = _mm512_fmadd_pd(p67, r2, p45);
+  p89 = _mm512_fmadd_pd(pab, r2, p89);
+  p01 = _mm512_fmadd_pd(p45, r4, p01);
+  p89 = _mm512_fmadd_pd(pcd, r4, p89);
+  p = _mm512_fmadd_pd(p89, _mm512_mul_pd(r4, r4), p01);
+  p = _mm512_mask_scalef_pd(p, (__mmask8)0xFF, p, k);
+  return _mm512_mask_mov_pd(p, under, _mm512_setzero_pd());
+}
+#endif
+
+/* v = s exp(h in) over a vector (the RBF kernel's hot loop); v may be in (element-wise). */
+static void tplvm__exp_scaled(const double *in, double h, double s, double *v, int m) {
+  int j = 0;
+#ifdef TPLVM__SIMD_AVX512
   const __m512d vh = _mm512_set1_pd(h), vs = _mm512_set1_pd(s);
-  for (; j + 8 <= m; j += 8) {
-    __m512d x = _mm512_mul_pd(vh, _mm512_loadu_pd(in + j));
-    __mmask8 under = _mm512_cmp_pd_mask(x, lo, _CMP_LT_OQ);
-    __m512d xc = _mm512_mask_blend_pd(_mm512_cmp_pd_mask(x, hi, _CMP_GT_OQ), x, hi);
-    __m512d k, r, r2, r4, p01, p23, p45, p67, p89, pab, pcd, p;
-    xc = _mm512_mask_blend_pd(under, xc, lo); /* blends, not min/max (g++ 12 warnings) */
-    k = _mm512_mul_pd(xc, log2e); /* masked forms: the unmasked ones trip g++ 12 warnings */
-    k = _mm512_mask_roundscale_pd(k, (__mmask8)0xFF, k, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-    r = _mm512_fnmadd_pd(k, ln2lo, _mm512_fnmadd_pd(k, ln2hi, xc));
-    /* Estrin's scheme: depth 5 instead of 13 dependent multiply-adds */
-    r2 = _mm512_mul_pd(r, r);
-    r4 = _mm512_mul_pd(r2, r2);
-    p01 = _mm512_fmadd_pd(_mm512_set1_pd(c[1]), r, _mm512_set1_pd(c[0]));
-    p23 = _mm512_fmadd_pd(_mm512_set1_pd(c[3]), r, _mm512_set1_pd(c[2]));
-    p45 = _mm512_fmadd_pd(_mm512_set1_pd(c[5]), r, _mm512_set1_pd(c[4]));
-    p67 = _mm512_fmadd_pd(_mm512_set1_pd(c[7]), r, _mm512_set1_pd(c[6]));
-    p89 = _mm512_fmadd_pd(_mm512_set1_pd(c[9]), r, _mm512_set1_pd(c[8]));
-    pab = _mm512_fmadd_pd(_mm512_set1_pd(c[11]), r, _mm512_set1_pd(c[10]));
-    pcd = _mm512_fmadd_pd(_mm512_set1_pd(c[13]), r, _mm512_set1_pd(c[12]));
-    p01 = _mm512_fmadd_pd(p23, r2, p01);
-    p45 = _mm512_fmadd_pd(p67, r2, p45);
-    p89 = _mm512_fmadd_pd(pab, r2, p89);
-    p01 = _mm512_fmadd_pd(p45, r4, p01);
-    p89 = _mm512_fmadd_pd(pcd, r4, p89);
-    p = _mm512_fmadd_pd(p89, _mm512_mul_pd(r4, r4), p01);
-    p = _mm512_mul_pd(vs, _mm512_mask_scalef_pd(p, (__mmask8)0xFF, p, k));
-    _mm512_storeu_pd(v + j, _mm512_mask_mov_pd(p, under, _mm512_setzero_pd()));
-  }
+  for (; j + 8 <= m; j += 8)
+    _mm512_storeu_pd(v + j, _mm512_mul_pd(vs, tplvm__exp8(_mm512_mul_pd(vh, _mm512_loadu_pd(in + j)))));
 #endif
   for (; j < m; ++j) v[j] = s * exp(h * in[j]);
 }
@@ -2569,15 +2574,31 @@ TPLVM_DEF tplvm_result tplvm_kernel_validate(const tplvm_kernel *k) {
 typedef struct tplvm__kplan {
   double theta[TPLVM_KERNEL_MAX_PARAMS];
   int has_r2, has_dot;
+  int rbfw, rbf_p, white_p; /* the kernel is RBF + WHITE: its parameters' first indices */
 } tplvm__kplan;
 
 static void tplvm__kernel_plan(const tplvm_kernel *k, tplvm__kplan *p) {
   int i;
   p->has_r2 = p->has_dot = 0;
+  p->rbfw = 0;
+  p->rbf_p = p->white_p = -1;
   for (i = 0; i < k->n_params; ++i) p->theta[i] = exp(k->log_params[i]);
   for (i = 0; i < k->n_nodes; ++i) {
     if (k->node[i].type == TPLVM_KERNEL_RBF) p->has_r2 = 1;
     if (k->node[i].type == TPLVM_KERNEL_LINEAR) p->has_dot = 1;
+  }
+  if (k->n_nodes == 3 && k->node[2].type == TPLVM_KERNEL_SUM) {
+    const tplvm_kernel_node *a = &k->node[k->node[2].a], *b = &k->node[k->node[2].b];
+    if (a->type == TPLVM_KERNEL_WHITE) {
+      const tplvm_kernel_node *t = a;
+      a = b;
+      b = t;
+    }
+    if (a->type == TPLVM_KERNEL_RBF && b->type == TPLVM_KERNEL_WHITE) {
+      p->rbfw = 1;
+      p->rbf_p = a->param;
+      p->white_p = b->param;
+    }
   }
 }
 
@@ -2706,6 +2727,21 @@ static void tplvm__krow_init(const tplvm_kernel *k, int n, double *scr, tplvm__k
   row->dot = row->r2 + n;
 }
 
+/* Row i of RBF + WHITE written straight into kmat (columns 0..i): squared distances, then
+   their exponentials in place, then the noise on the diagonal. */
+static void tplvm__rbfw_row(const tplvm__kplan *p, int n, int q, const double *xt, int i,
+                            double *TPLVM__RESTRICT kr) {
+  int j, c;
+  for (j = 0; j <= i; ++j) kr[j] = 0.0;
+  for (c = 0; c < q; ++c) {
+    const double *TPLVM__RESTRICT tc = xt + (size_t)c * n;
+    double xc = tc[i];
+    for (j = 0; j <= i; ++j) kr[j] += (xc - tc[j]) * (xc - tc[j]);
+  }
+  tplvm__exp_scaled(kr, -0.5 * p->theta[p->rbf_p + 1], p->theta[p->rbf_p], kr, i + 1);
+  kr[i] += 1.0 / p->theta[p->white_p];
+}
+
 /* Lower triangle of K(X,X) (and the mirror when full); xt is q x n. */
 static void tplvm__kernel_sym(const tplvm_kernel *k, const tplvm__kplan *p, int n, int q,
                               const double *xt, double *kmat, size_t ldk, int full,
@@ -2713,7 +2749,13 @@ static void tplvm__kernel_sym(const tplvm_kernel *k, const tplvm__kplan *p, int 
   int i, j;
   tplvm__krow row;
   tplvm__krow_init(k, n, scr, &row);
-  for (i = 0; i < n; ++i) {
+  for (i = 0; i < n && p->rbfw; ++i) {
+    double *kr = kmat + (size_t)i * ldk;
+    tplvm__rbfw_row(p, n, q, xt, i, kr);
+    if (full)
+      for (j = 0; j < i; ++j) kmat[(size_t)j * ldk + i] = kr[j];
+  }
+  for (i = 0; i < n && !p->rbfw; ++i) {
     const double *root;
     row.m = i + 1;
     row.diag = i;
@@ -2835,6 +2877,134 @@ static int tplvm__kernel_row_reverse(const tplvm_kernel *k, const tplvm__kplan *
   return has;
 }
 
+/* sum_j e_j with e_j = a_j (x - t_j), and d_j -= e_j, for j < m. Eight partial sums (lanes)
+   rather than one: an in-order sum cannot be vectorised, and its chain of dependent additions
+   held the whole gradient contraction to one addition per cycle latency. */
+static double tplvm__pair_contract(int m, const double *TPLVM__RESTRICT a, double x,
+                                   const double *TPLVM__RESTRICT t, double *TPLVM__RESTRICT d) {
+  double acc[8] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0};
+  int j = 0, u;
+  for (; j + 8 <= m; j += 8)
+    for (u = 0; u < 8; ++u) {
+      double e = a[j + u] * (x - t[j + u]);
+      acc[u] += e;
+      d[j + u] -= e;
+    }
+  for (u = 0; j < m; ++j, ++u) {
+    double e = a[j] * (x - t[j]);
+    acc[u] += e;
+    d[j] -= e;
+  }
+  return ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]));
+}
+
+/* The paper's kernel, RBF + WHITE, contracted in blocks of columns small enough for L1:
+   squared distances, their exponentials, then the weights' sums and the pair terms, with no
+   node rows or adjoint rows. Same contractions and conventions as tplvm__kernel_grad_sym. */
+#define TPLVM__RBFW_BLOCK 256
+static void tplvm__rbfw_grad_sym(const tplvm__kplan *p, int n, int q, const double *xt,
+                                 const double *g, size_t ldg, int lower_sym, double *dxt,
+                                 double *dtheta, double *scr) {
+  const double th1 = p->theta[p->rbf_p], th2 = p->theta[p->rbf_p + 1];
+  double *TPLVM__RESTRICT r2 = scr,
+         *TPLVM__RESTRICT wv = scr + (n < TPLVM__RBFW_BLOCK ? n : TPLVM__RBFW_BLOCK);
+  double s0[8] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0}, s1[8], sdiag = 0.0, t0, t1;
+  int i, j0, b, u, c;
+  memcpy(s1, s0, sizeof s1);
+  if (dxt) memset(dxt, 0, (size_t)q * n * sizeof(double));
+#ifdef TPLVM__SIMD_AVX512
+  if (lower_sym && dxt && q <= 4) { /* one pass over each row, everything in registers */
+    const __m512d vh = _mm512_set1_pd(-0.5 * th2), v1 = _mm512_set1_pd(th1);
+    const __m512d m2 = _mm512_set1_pd(-2.0 * th2), two = _mm512_set1_pd(2.0);
+    __m512d a0 = _mm512_setzero_pd(), a1 = a0;
+    double lane[8];
+    for (i = 0; i < n; ++i) {
+      const double *gi = g + (size_t)i * ldg;
+      __m512d xi[4], acc[4];
+      for (c = 0; c < q; ++c) {
+        xi[c] = _mm512_set1_pd(xt[(size_t)c * n + i]);
+        acc[c] = _mm512_setzero_pd();
+      }
+      for (j0 = 0; j0 < i; j0 += 8) {
+        __mmask8 mk = (__mmask8)(i - j0 >= 8 ? 0xFF : (1u << (i - j0)) - 1u);
+        __m512d d[4], r2 = _mm512_setzero_pd(), w, ca;
+        for (c = 0; c < q; ++c) {
+          d[c] = _mm512_sub_pd(xi[c], _mm512_maskz_loadu_pd(mk, xt + (size_t)c * n + j0));
+          r2 = _mm512_fmadd_pd(d[c], d[c], r2);
+        }
+        w = _mm512_mul_pd(_mm512_mul_pd(v1, tplvm__exp8(_mm512_mul_pd(vh, r2))),
+                          _mm512_maskz_loadu_pd(mk, gi + j0)); /* g_ij k_ij; 0 off the row */
+        a0 = _mm512_fmadd_pd(two, w, a0);
+        a1 = _mm512_fmadd_pd(_mm512_mul_pd(two, w), r2, a1);
+        ca = _mm512_mul_pd(m2, w);
+        for (c = 0; c < q; ++c) {
+          double *dc = dxt + (size_t)c * n + j0;
+          __m512d e = _mm512_mul_pd(ca, d[c]);
+          acc[c] = _mm512_add_pd(acc[c], e);
+          _mm512_mask_storeu_pd(dc, mk, _mm512_sub_pd(_mm512_maskz_loadu_pd(mk, dc), e));
+        }
+      }
+      for (c = 0; c < q; ++c) {
+        double sacc;
+        _mm512_storeu_pd(lane, acc[c]);
+        sacc = ((lane[0] + lane[4]) + (lane[2] + lane[6])) + ((lane[1] + lane[5]) + (lane[3] + lane[7]));
+        dxt[(size_t)c * n + i] += sacc;
+      }
+      sdiag += gi[i];
+    }
+    _mm512_storeu_pd(s0, a0);
+    _mm512_storeu_pd(s1, a1);
+    i = n; /* the blocked loop below has nothing left to do */
+  } else {
+    i = 0;
+  }
+#else
+  i = 0;
+#endif
+  for (; i < n; ++i) {
+    const double *gi = g + (size_t)i * ldg;
+    for (j0 = 0; j0 < i; j0 += TPLVM__RBFW_BLOCK) {
+      int nb = i - j0 < TPLVM__RBFW_BLOCK ? i - j0 : TPLVM__RBFW_BLOCK;
+      for (b = 0; b < nb; ++b) r2[b] = 0.0;
+      for (c = 0; c < q; ++c) {
+        const double *TPLVM__RESTRICT tc = xt + (size_t)c * n + j0;
+        double xc = xt[(size_t)c * n + i];
+        for (b = 0; b < nb; ++b) r2[b] += (xc - tc[b]) * (xc - tc[b]);
+      }
+      tplvm__exp_scaled(r2, -0.5 * th2, th1, wv, nb);
+      if (lower_sym) {
+        for (b = 0; b < nb; ++b) wv[b] *= 2.0 * gi[j0 + b];
+      } else {
+        for (b = 0; b < nb; ++b) wv[b] *= gi[j0 + b] + g[(size_t)(j0 + b) * ldg + i];
+      }
+      for (b = 0; b + 8 <= nb; b += 8) /* lanes: see tplvm__pair_contract */
+        for (u = 0; u < 8; ++u) {
+          s0[u] += wv[b + u];
+          s1[u] += wv[b + u] * r2[b + u];
+        }
+      for (u = 0; b < nb; ++b, ++u) {
+        s0[u] += wv[b];
+        s1[u] += wv[b] * r2[b];
+      }
+      if (!dxt) continue;
+      for (b = 0; b < nb; ++b) wv[b] *= -th2; /* d k_ij / d x_i = -theta2 (x_i - x_j) k_ij */
+      for (c = 0; c < q; ++c) {
+        double *TPLVM__RESTRICT dc = dxt + (size_t)c * n;
+        dc[i] += tplvm__pair_contract(nb, wv, xt[(size_t)c * n + i], xt + (size_t)c * n + j0,
+                                      dc + j0);
+      }
+    }
+    sdiag += gi[i];
+  }
+  if (!dtheta) return;
+  t0 = ((s0[0] + s0[4]) + (s0[2] + s0[6])) + ((s0[1] + s0[5]) + (s0[3] + s0[7]));
+  t1 = ((s1[0] + s1[4]) + (s1[2] + s1[6])) + ((s1[1] + s1[5]) + (s1[3] + s1[7]));
+  memset(dtheta, 0, 3 * sizeof(double));
+  dtheta[p->rbf_p] = t0 + th1 * sdiag;           /* d / d ln theta1: sum w k */
+  dtheta[p->rbf_p + 1] = -0.5 * th2 * t1;        /* d / d ln theta2 */
+  dtheta[p->white_p] = -sdiag / p->theta[p->white_p]; /* d (1/theta3) / d ln theta3 */
+}
+
 /* Gradient contractions for K(X,X) with weights from g: w_ij = g_ij + g_ji (j < i), g_ii.
    lower_sym: g is symmetric and only its lower triangle is read (w_ij = 2 g_ij).
    dxt (q x n, may be NULL) and dtheta (may be NULL) are overwritten. Rows j <= i only: the
@@ -2848,6 +3018,10 @@ static void tplvm__kernel_grad_sym(const tplvm_kernel *k, const tplvm__kplan *p,
   tplvm__krow_init(k, n, scr, &row);
   row.r2 = adj + (size_t)nn * n;
   row.dot = row.r2 + n;
+  if (p->rbfw) {
+    tplvm__rbfw_grad_sym(p, n, q, xt, g, ldg, lower_sym, dxt, dtheta, scr);
+    return;
+  }
   if (dxt) memset(dxt, 0, (size_t)q * n * sizeof(double));
   if (dtheta) memset(dtheta, 0, (size_t)k->n_params * sizeof(double));
   for (i = 0; i < n; ++i) {
@@ -2871,13 +3045,7 @@ static void tplvm__kernel_grad_sym(const tplvm_kernel *k, const tplvm__kplan *p,
       const double *TPLVM__RESTRICT tc = xt + (size_t)c * n;
       double *TPLVM__RESTRICT dc = dxt + (size_t)c * n;
       double xc = tc[i], sacc = 0.0;
-      if (has & 1) {
-        for (j = 0; j < i; ++j) {
-          double e = ca[j] * (xc - tc[j]);
-          sacc += e;
-          dc[j] -= e;
-        }
-      }
+      if (has & 1) sacc = tplvm__pair_contract(i, ca, xc, tc, dc);
       if (has & 2) {
         for (j = 0; j < i; ++j) {
           sacc += cb[j] * tc[j];

@@ -376,6 +376,100 @@ static void test_gradient_fd(void **state) {
       }
 }
 
+/* ---- the RBF + WHITE fast path against the general evaluator ----------------------------- */
+
+/* RBF + WHITE has its own loops (kernel matrix, gradient contraction, and the objective's
+   symmetric contraction, vectorised for q <= 4). (RBF * BIAS(1)) + WHITE is the same function
+   through the general node evaluator: matrices, contractions and GP-LVM gradients agree. */
+static void build_rbfw(int general, tplvm_kernel *k) {
+  int r, b, w, pr;
+  tplvm_kernel_init(k);
+  assert_int_equal(tplvm_kernel_add_rbf(k, 1.3, 0.8, &r), TPLVM_OK);
+  if (general) {
+    assert_int_equal(tplvm_kernel_add_bias(k, 1.0, &b), TPLVM_OK);
+    assert_int_equal(tplvm_kernel_add_product(k, r, b, &pr), TPLVM_OK);
+    r = pr;
+  }
+  assert_int_equal(tplvm_kernel_add_white(k, 30.0, &w), TPLVM_OK);
+  assert_int_equal(tplvm_kernel_add_sum(k, r, w, NULL), TPLVM_OK);
+}
+
+static void test_rbf_white_fast_path(void **state) {
+  static const int NS[] = {5, 37, 300}, QS[] = {1, 2, 3, 4, 6};
+  /* parameter maps: fast (ln t1, ln t2, ln t3) -> general (ln t1, ln t2, ln b, ln t3) */
+  static const int MAP[3] = {0, 1, 3};
+  tplvm_kernel kf, kg;
+  double worst_k = 0.0, worst_g = 0.0, worst_obj = 0.0;
+  int ni, qi, i, c;
+  (void)state;
+  build_rbfw(0, &kf);
+  build_rbfw(1, &kg);
+  for (ni = 0; ni < 3; ++ni)
+    for (qi = 0; qi < 5; ++qi) {
+      int n = NS[ni], q = QS[qi], d = q + 2;
+      test_rng r = {0x5eedull + (uint64_t)(n * 10 + q)};
+      double *x = (double *)malloc(sizeof(double) * n * q), *g = (double *)malloc(sizeof(double) * n * n);
+      double *k1 = (double *)malloc(sizeof(double) * n * n), *k2 = (double *)malloc(sizeof(double) * n * n);
+      double *dx1 = (double *)malloc(sizeof(double) * n * q), *dx2 = (double *)malloc(sizeof(double) * n * q);
+      double *y = (double *)malloc(sizeof(double) * n * d), dt1[4], dt2[4], e;
+      assert_true(x && g && k1 && k2 && dx1 && dx2 && y);
+      random_points(&r, n, q, x, (size_t)q);
+      for (i = 0; i < n * n; ++i) g[i] = test_normal(&r);
+      assert_int_equal(tplvm_kernel_matrix(NULL, &kf, n, q, x, (size_t)q, k1, (size_t)n), TPLVM_OK);
+      assert_int_equal(tplvm_kernel_matrix(NULL, &kg, n, q, x, (size_t)q, k2, (size_t)n), TPLVM_OK);
+      e = max_rel(n, n, k1, (size_t)n, k2, (size_t)n);
+      if (e > worst_k) worst_k = e;
+      assert_int_equal(tplvm_kernel_gradient(NULL, &kf, n, q, x, (size_t)q, g, (size_t)n, dx1,
+                                             (size_t)q, dt1), TPLVM_OK);
+      assert_int_equal(tplvm_kernel_gradient(NULL, &kg, n, q, x, (size_t)q, g, (size_t)n, dx2,
+                                             (size_t)q, dt2), TPLVM_OK);
+      e = max_rel(n, q, dx1, (size_t)q, dx2, (size_t)q);
+      for (c = 0; c < 3; ++c) {
+        double ec = fabs(dt1[c] - dt2[MAP[c]]) / (fabs(dt2[MAP[c]]) + 1e-300);
+        if (ec > e) e = ec;
+      }
+      if (e > worst_g) worst_g = e;
+      { /* the objective: its lower-triangle contraction */
+        tplvm_gplvm_desc desc;
+        tplvm_gplvm *m1, *m2;
+        int np1, np2;
+        double *p1, *p2, *gr1, *gr2, f1, f2;
+        for (i = 0; i < n * d; ++i) y[i] = test_normal(&r);
+        memset(&desc, 0, sizeof desc);
+        desc.n = n; desc.d = d; desc.q = q; desc.y = y; desc.x_init = x; desc.kernel = &kf;
+        assert_int_equal(tplvm_gplvm_create(NULL, &desc, &m1), TPLVM_OK);
+        desc.kernel = &kg;
+        assert_int_equal(tplvm_gplvm_create(NULL, &desc, &m2), TPLVM_OK);
+        np1 = tplvm_gplvm_num_params(m1);
+        np2 = tplvm_gplvm_num_params(m2);
+        assert_int_equal(np2, np1 + 1);
+        p1 = (double *)malloc(sizeof(double) * np1); gr1 = (double *)malloc(sizeof(double) * np1);
+        p2 = (double *)malloc(sizeof(double) * np2); gr2 = (double *)malloc(sizeof(double) * np2);
+        assert_true(p1 && p2 && gr1 && gr2);
+        assert_int_equal(tplvm_gplvm_get_params(m1, p1), TPLVM_OK);
+        assert_int_equal(tplvm_gplvm_get_params(m2, p2), TPLVM_OK);
+        assert_int_equal(tplvm_gplvm_objective(m1, p1, &f1, gr1), TPLVM_OK);
+        assert_int_equal(tplvm_gplvm_objective(m2, p2, &f2, gr2), TPLVM_OK);
+        e = fabs(f1 - f2) / fabs(f2);
+        e = e > max_rel(1, n * q, gr1, 1, gr2, 1) ? e : max_rel(1, n * q, gr1, 1, gr2, 1);
+        for (c = 0; c < 3; ++c) {
+          double ec = fabs(gr1[n * q + c] - gr2[n * q + MAP[c]]) / (fabs(gr2[n * q + MAP[c]]) + 1e-300);
+          if (ec > e) e = ec;
+        }
+        if (e > worst_obj) worst_obj = e;
+        if (!(e <= 1e-10)) fail_msg("objective n=%d q=%d: fast vs general %.3g", n, q, e);
+        tplvm_gplvm_destroy(m1);
+        tplvm_gplvm_destroy(m2);
+        free(p1); free(p2); free(gr1); free(gr2);
+      }
+      free(x); free(g); free(k1); free(k2); free(dx1); free(dx2); free(y);
+    }
+  printf("  RBF + WHITE fast path vs general evaluator (n 5-300, q 1-6): matrix %.1e, contraction"
+         " %.1e, GP-LVM value and gradient %.1e (relative)\n", worst_k, worst_g, worst_obj);
+  CHECK_LE(worst_k, 1e-14, "kernel matrix");
+  CHECK_LE(worst_g, 1e-11, "gradient contraction");
+}
+
 /* ---- internal exp ------------------------------------------------------------------------ */
 
 static void test_exp_accuracy(void **state) {
@@ -593,6 +687,7 @@ int tplvm_test_kernels(void) {
     cmocka_unit_test(test_cross_and_diag),
     cmocka_unit_test(test_closed_white_compositions),
     cmocka_unit_test(test_gradient_fd),
+    cmocka_unit_test(test_rbf_white_fast_path),
     cmocka_unit_test(test_exp_accuracy),
     cmocka_unit_test(test_builder_errors),
     cmocka_unit_test(test_validate_errors),
