@@ -1,7 +1,7 @@
 /* topology_fig2: the six models of the paper's Fig. 2 on two walks and two runs, and a
    seventh, the hybrid of Fig. 1(c), on three walks and three runs, simulated.
 
-     topology_fig2 [--out DIR] [--iters K] [--g-no-transitions] [--cmu DIR]
+     topology_fig2 [--out DIR] [--iters K] [--g-no-transitions] [--cmu DIR [--g-bvh]]
 
    Data: two walks and two runs from the procedural gait generator (examples/gait.h), with the
    phase of every frame and the foot-contact frames known. Each model is a GPDM with one
@@ -66,7 +66,18 @@
    transition set of (g) has about 32 frames, more than KNN = 8, so a strike's dimension-3
    neighbours are mostly of its own activity (11 of 64 have one of the other) and (g)'s contact
    distance stays near 1 (0.15 with 4 walks + 4 jogs). Prints each sequence's frames, Fourier
-   period and strikes, then the same lines and table; writes DIR/fig2_cmu_<model>.svg. */
+   period and strikes, then the same lines and table; writes DIR/fig2_cmu_<model>.svg.
+   --g-bvh (with --cmu): (g) on the CMU BVH set instead, every walk and run of its folder (10
+   walks of subjects 2, 7, 8 and 12, 11 runs of subjects 2 and 9; the paper's larger set was 9
+   walks and 10 runs by different subjects), 40 frames at 30 Hz from the middle of each take,
+   67 features (tplvm_features without eyes and fingers), strikes from the ankles' heights
+   above a local floor (bvh_make). With (c)'s settings the fit is poor for simulation: the
+   dynamics length scales fall to about 0.06 (inverse widths 250-370), and the mixture-mean
+   trajectories, though they pass between walking and running, jump about the latent space
+   instead of following the cylinder. Unbalanced dynamics give sane hyperparameters (inverse
+   width about 1) but trajectories that come to rest within 25 steps; fixed ones (Wang's
+   RBF(1, 1) + LINEAR(1) + WHITE(100)) keep each start in its own activity, with no
+   transition. */
 #define TPLVM_IMPLEMENTATION
 #include "tplvm.h"
 #include "gait.h"
@@ -83,7 +94,8 @@
 #define FRAMES 60
 #define SEQ_MAX 32   /* sequences of a data set (CMU: up to Lawrence's 31) */
 #define NMAX 1024    /* frames of a data set */
-#define DMAX 62      /* channels (CMU; the generator has GAIT_CHANNELS) */
+#define DMAX 72      /* features (CMU BVH 67; Lawrence's CMU set 62; the generator less) */
+#define LAW_D 62     /* channels of Lawrence's CMU set */
 #define G_STEPS 300 /* simulated steps of model (g) from each initial point */
 #define Q 3
 #define KNN 8
@@ -148,8 +160,8 @@ static void make_data(int nseq_, const double *speeds, const int *acts) {
 #define CMU_G_WALKS 9   /* model (g): walks 35_01..35_09 and the set's 9 jogs, */
 #define CMU_G_FRAMES 60 /* the first 60 frames of each */
 
-static double cmu_y[CMU_ROWS * DMAX];
-static int cmu_start[CMU_SEQS], cmu_len[CMU_SEQS], cmu_col[DMAX], cmu_keep[DMAX], cmu_lfoot,
+static double cmu_y[CMU_ROWS * LAW_D];
+static int cmu_start[CMU_SEQS], cmu_len[CMU_SEQS], cmu_col[LAW_D], cmu_keep[LAW_D], cmu_lfoot,
     cmu_rfoot;
 static tplvm_motion *cmu_sk; /* the 35.asf skeleton */
 
@@ -186,7 +198,7 @@ static int cmu_load(const char *dir) {
   FILE *f;
   int c, s, i;
   snprintf(path, sizeof path, "%s/%s/Y.txt", dir, sub);
-  if (!read_numbers(path, CMU_ROWS * DMAX, cmu_y)) goto missing;
+  if (!read_numbers(path, CMU_ROWS * LAW_D, cmu_y)) goto missing;
   snprintf(path, sizeof path, "%s/%s/lbls.txt", dir, sub);
   if (!read_numbers(path, CMU_ROWS * CMU_SEQS, lb)) goto missing;
   for (s = 0; s < CMU_SEQS; ++s) {
@@ -209,9 +221,9 @@ static int cmu_load(const char *dir) {
   cmu_lfoot = tplvm_motion_find_joint(cmu_sk, "lfoot"); /* the ankles (a joint sits at its */
   cmu_rfoot = tplvm_motion_find_joint(cmu_sk, "rfoot"); /* bone's start) */
   snprintf(path, sizeof path, "%s/%s/channel_names.txt", dir, sub);
-  if (cmu_sk->n_channels != DMAX || cmu_lfoot < 0 || cmu_rfoot < 0 || !(f = fopen(path, "r")))
+  if (cmu_sk->n_channels != LAW_D || cmu_lfoot < 0 || cmu_rfoot < 0 || !(f = fopen(path, "r")))
     goto missing;
-  for (c = 0; c < DMAX; ++c) { /* "bone.rx": bone's XROT channel, "root.tx": XPOS */
+  for (c = 0; c < LAW_D; ++c) { /* "bone.rx": bone's XROT channel, "root.tx": XPOS */
     char *dot;
     int j, k = 0;
     tplvm_channel ch;
@@ -226,20 +238,45 @@ static int cmu_load(const char *dir) {
     cmu_col[c] = cmu_sk->joints[j].first_channel + k;
   }
   fclose(f);
-  if (c < DMAX) {
+  if (c < LAW_D) {
     fprintf(stderr, "topology_fig2: %s: channel %d is not one of 35.asf's\n", path, c + 1);
     return 0;
   }
-  for (c = 0, D = 0; c < DMAX; ++c) {
+  for (c = 0, D = 0; c < LAW_D; ++c) {
     double m = 0.0, v = 0.0;
-    for (i = 0; i < CMU_ROWS; ++i) m += cmu_y[i * DMAX + c] / CMU_ROWS;
-    for (i = 0; i < CMU_ROWS; ++i) v += (cmu_y[i * DMAX + c] - m) * (cmu_y[i * DMAX + c] - m);
+    for (i = 0; i < CMU_ROWS; ++i) m += cmu_y[i * LAW_D + c] / CMU_ROWS;
+    for (i = 0; i < CMU_ROWS; ++i) v += (cmu_y[i * LAW_D + c] - m) * (cmu_y[i * LAW_D + c] - m);
     if (v / CMU_ROWS > 1e-12) cmu_keep[D++] = c;
   }
   return 1;
 missing:
   fprintf(stderr, "topology_fig2: cannot read the CMU subject-35 files under %s (%s)\n", dir, path);
   return 0;
+}
+
+/* Heel strikes and phase of one whole take, as both CMU paths use them: strikes from the
+   ankle heights hl, hr (tplvm_detect_contacts; the take's frame 0 only says that it starts
+   low, and is no strike), the phase by Fourier analysis of the n x D features f, turned so
+   that the left strikes lie at phase 0 on average (the generator's convention). */
+static tplvm_result strikes_and_phase(int n, const double *f, const double *hl,
+                                      const double *hr, int *lc, int *rc, double *ph,
+                                      double *per) {
+  double cm = 0.0, sm = 0.0, rot;
+  tplvm_result r;
+  int k;
+  if ((r = tplvm_detect_contacts(n, hl, 1, CMU_LEVEL, CMU_HALF, lc, NULL)) != TPLVM_OK ||
+      (r = tplvm_detect_contacts(n, hr, 1, CMU_LEVEL, CMU_HALF, rc, NULL)) != TPLVM_OK ||
+      (r = tplvm_phase_fourier(n, D, f, (size_t)D, ph, per)) != TPLVM_OK)
+    return r;
+  lc[0] = rc[0] = 0;
+  for (k = 0; k < n; ++k)
+    if (lc[k]) {
+      cm += cos(ph[k]);
+      sm += sin(ph[k]);
+    }
+  rot = cm != 0.0 || sm != 0.0 ? atan2(sm, cm) : 0.0;
+  for (k = 0; k < n; ++k) ph[k] = fmod(fmod(ph[k] - rot, GAIT_TWO_PI) + GAIT_TWO_PI, GAIT_TWO_PI);
+  return TPLVM_OK;
 }
 
 /* nseq_ lbls columns cols[s] of activity acts[s], the first maxf frames of each. Each whole
@@ -249,54 +286,42 @@ missing:
    the model's channels), turned so that the left strikes lie at phase 0 on average (the
    generator's convention). Then the first maxf frames are kept. Prints a line per sequence. */
 static int cmu_make(int nseq_, const int *cols, const int *acts, int maxf) {
-  static double full[200 * DMAX], ph[200], hl[200], hr[200];
+  static double full[200 * LAW_D], ph[200], hl[200], hr[200];
   double rc_c = 0.0, rc_s = 0.0;
   int s, c, n_rc = 0;
   nseq = nseq_;
   N = 0;
   for (s = 0; s < nseq; ++s) {
-    const double *rows = cmu_y + (size_t)cmu_start[cols[s]] * DMAX;
+    const double *rows = cmu_y + (size_t)cmu_start[cols[s]] * LAW_D;
     int n = cmu_len[cols[s]], m = n < maxf ? n : maxf, lc[200], rc[200], k, nl = 0, nr = 0;
-    double per, cm = 0.0, sm = 0.0, rot, frame[DMAX], pos[3 * 64], rm[9 * 64];
+    double per, frame[LAW_D], pos[3 * 64], rm[9 * 64];
     tplvm_result r;
     if (n > 200 || N + m > NMAX || cmu_sk->n_joints > 64) return 0;
     for (k = 0; k < n; ++k) {
-      for (c = 0; c < DMAX; ++c) frame[cmu_col[c]] = rows[k * DMAX + c];
+      for (c = 0; c < LAW_D; ++c) frame[cmu_col[c]] = rows[k * LAW_D + c];
       if (tplvm_fk(cmu_sk, frame, pos, rm) != TPLVM_OK) return 0;
       hl[k] = pos[3 * cmu_lfoot + 1]; /* Y up */
       hr[k] = pos[3 * cmu_rfoot + 1];
     }
-    if (tplvm_detect_contacts(n, hl, 1, CMU_LEVEL, CMU_HALF, lc, NULL) != TPLVM_OK ||
-        tplvm_detect_contacts(n, hr, 1, CMU_LEVEL, CMU_HALF, rc, NULL) != TPLVM_OK)
-      return 0;
-    lc[0] = rc[0] = 0;
     /* the model's channels: ground-plane position (tx, tz) and heading (ry) as per-frame
        differences (as gpdm_walk_run --cmu), so that where and which way the subject walks
        does not matter; the first frame repeats the second's */
-    memcpy(full, rows, sizeof(double) * n * DMAX);
+    memcpy(full, rows, sizeof(double) * n * LAW_D);
     for (k = n - 1; k >= 1; --k) {
-      double dh = full[k * DMAX + 4] - full[(k - 1) * DMAX + 4];
-      full[k * DMAX] -= full[(k - 1) * DMAX];
-      full[k * DMAX + 2] -= full[(k - 1) * DMAX + 2];
-      full[k * DMAX + 4] = dh - 360.0 * floor((dh + 180.0) / 360.0);
+      double dh = full[k * LAW_D + 4] - full[(k - 1) * LAW_D + 4];
+      full[k * LAW_D] -= full[(k - 1) * LAW_D];
+      full[k * LAW_D + 2] -= full[(k - 1) * LAW_D + 2];
+      full[k * LAW_D + 4] = dh - 360.0 * floor((dh + 180.0) / 360.0);
     }
-    full[0] = full[DMAX];
-    full[2] = full[DMAX + 2];
-    full[4] = full[DMAX + 4];
+    full[0] = full[LAW_D];
+    full[2] = full[LAW_D + 2];
+    full[4] = full[LAW_D + 4];
     for (k = 0; k < n; ++k)
-      for (c = 0; c < D; ++c) full[k * D + c] = full[k * DMAX + cmu_keep[c]]; /* in place */
-    if ((r = tplvm_phase_fourier(n, D, full, (size_t)D, ph, &per)) != TPLVM_OK) {
-      fprintf(stderr, "topology_fig2: phase of 35_%02d: %s\n", cmu_trial(cols[s]),
-              tplvm_result_string(r));
+      for (c = 0; c < D; ++c) full[k * D + c] = full[k * LAW_D + cmu_keep[c]]; /* in place */
+    if ((r = strikes_and_phase(n, full, hl, hr, lc, rc, ph, &per)) != TPLVM_OK) {
+      fprintf(stderr, "topology_fig2: 35_%02d: %s\n", cmu_trial(cols[s]), tplvm_result_string(r));
       return 0;
     }
-    for (k = 0; k < n; ++k)
-      if (lc[k]) {
-        cm += cos(ph[k]);
-        sm += sin(ph[k]);
-      }
-    rot = cm != 0.0 || sm != 0.0 ? atan2(sm, cm) : 0.0;
-    for (k = 0; k < n; ++k) ph[k] = fmod(fmod(ph[k] - rot, GAIT_TWO_PI) + GAIT_TWO_PI, GAIT_TWO_PI);
     memcpy(y + (size_t)N * D, full, sizeof(double) * m * D);
     for (k = 0; k < m; ++k) {
       phase[N + k] = ph[k];
@@ -324,6 +349,134 @@ static int cmu_make(int nseq_, const int *cols, const int *acts, int maxf) {
            sqrt(rc_c * rc_c + rc_s * rc_s) / n_rc);
   finish_data();
   return 1;
+}
+
+/* ---- the CMU BVH set (--cmu DIR, model (g)) ---------------------------------------------- */
+#define BVH_G_WALKS 10
+#define BVH_G_SEQS 21
+#define BVH_G_FRAMES 40 /* kept of each take (30 Hz), from its middle: 1-2 gait cycles */
+
+/* Walks of subjects 2, 7, 8 and 12 and runs of subjects 2 and 9: every walk and run of the
+   BVH folder (the paper's larger set: about one cycle of each of 9 walks and 10 runs by
+   different subjects). */
+static const char *const bvh_g_names[BVH_G_SEQS] = {
+    "02/02_01", "02/02_02", "07/07_01", "07/07_02", "07/07_03", "08/08_01", "08/08_02",
+    "08/08_03", "12/12_01", "12/12_02", "02/02_03", "09/09_01", "09/09_02", "09/09_03",
+    "09/09_04", "09/09_05", "09/09_06", "09/09_07", "09/09_08", "09/09_09", "09/09_10"};
+
+/* DIR/cmu/bvh/NAME.bvh at 30 Hz: frames 9, 13, 17, ... of the 120 Hz take (frame 0 of these
+   files is a T-pose, and the next few blend out of it). NULL, with a message, when it cannot
+   be read. */
+static tplvm_motion *bvh_take(const char *dir, const char *name) {
+  char path[1024];
+  tplvm_motion *m = NULL;
+  tplvm_parse_error err;
+  int t, nc;
+  snprintf(path, sizeof path, "%s/cmu/bvh/%s.bvh", dir, name);
+  if (tplvm_bvh_load_file(NULL, path, &m, &err) != TPLVM_OK) {
+    fprintf(stderr, "topology_fig2: cannot read %s (line %d: %s)\n", path, err.line,
+            err.what ? err.what : "");
+    return NULL;
+  }
+  nc = m->n_channels;
+  for (t = 0; 9 + 4 * t < m->n_frames; ++t)
+    memmove(m->motion + (size_t)t * nc, m->motion + (size_t)(9 + 4 * t) * nc,
+            (size_t)nc * sizeof(double));
+  m->n_frames = t;
+  m->frame_time *= 4.0;
+  return m;
+}
+
+/* Model (g)'s data from the BVH set: the features of tplvm_features (heading-invariant root,
+   normalised) without the eyes' and fingers' channels, D = 67; each whole take gives the ankle
+   heights (tplvm_fk, joints lFoot and rFoot, y up) above a local floor (the lower ankle's
+   lowest point within BVH_FLOOR frames: the floor of these takes drifts by several cm, more
+   than a walk lifts its planted foot), the heel strikes and the phase (strikes_and_phase);
+   then BVH_G_FRAMES frames from the middle of the take are kept. */
+#define BVH_FLOOR 15
+static int bvh_make(const char *dir) {
+  static double full[256 * DMAX], ph[256], hl[256], hr[256], fl[256], pos[3 * 64], rm[9 * 64];
+  static unsigned char drop[512];
+  tplvm_motion *mo[BVH_G_SEQS];
+  tplvm_features *fe = NULL;
+  tplvm_features_desc fd;
+  tplvm_result r;
+  int s, j, c, k, ok = 0, lf, rf, loaded = 0;
+  for (s = 0; s < BVH_G_SEQS; ++s, ++loaded)
+    if (!(mo[s] = bvh_take(dir, bvh_g_names[s]))) goto done;
+  lf = tplvm_motion_find_joint(mo[0], "lFoot");
+  rf = tplvm_motion_find_joint(mo[0], "rFoot");
+  if (lf < 0 || rf < 0 || mo[0]->n_joints > 64 || mo[0]->n_channels > 512) {
+    fprintf(stderr, "topology_fig2: the BVH skeleton has no lFoot / rFoot or is too large\n");
+    goto done;
+  }
+  memset(drop, 0, sizeof drop);
+  for (j = 0; j < mo[0]->n_joints; ++j) {
+    const char *nm = mo[0]->joints[j].name;
+    int d = strstr(nm, "Eye") || strstr(nm, "Thumb") || strstr(nm, "Index") ||
+            strstr(nm, "Mid") || strstr(nm, "Ring") || strstr(nm, "Pinky");
+    for (c = 0; c < mo[0]->joints[j].n_channels; ++c)
+      drop[mo[0]->joints[j].first_channel + c] = (unsigned char)d;
+  }
+  memset(&fd, 0, sizeof fd);
+  fd.drop = drop;
+  if ((r = tplvm_features_create(NULL, &fd, BVH_G_SEQS, (const tplvm_motion *const *)mo, &fe)) !=
+          TPLVM_OK ||
+      (D = tplvm_features_dim(fe)) > DMAX) {
+    fprintf(stderr, "topology_fig2: BVH features: %s\n", tplvm_result_string(r));
+    goto done;
+  }
+  nseq = BVH_G_SEQS;
+  N = 0;
+  for (s = 0; s < nseq; ++s) {
+    const tplvm_motion *m = mo[s];
+    int n = m->n_frames, keep = n < BVH_G_FRAMES ? n : BVH_G_FRAMES, at = (n - keep) / 2;
+    int lc[256], rc[256], nl = 0, nr = 0, act = s >= BVH_G_WALKS;
+    double per;
+    if (n > 256 || N + keep > NMAX) goto done;
+    for (k = 0; k < n; ++k) {
+      if (tplvm_fk(m, m->motion + (size_t)k * m->n_channels, pos, rm) != TPLVM_OK) goto done;
+      hl[k] = pos[3 * lf + 1];
+      hr[k] = pos[3 * rf + 1];
+    }
+    for (k = 0; k < n; ++k) { /* the floor under frame k, then the heights above it */
+      int a = k - BVH_FLOOR < 0 ? 0 : k - BVH_FLOOR, b = k + BVH_FLOOR >= n ? n - 1 : k + BVH_FLOOR;
+      double lo = HUGE_VAL;
+      for (j = a; j <= b; ++j) lo = fmin(lo, fmin(hl[j], hr[j]));
+      fl[k] = lo;
+    }
+    for (k = 0; k < n; ++k) {
+      hl[k] -= fl[k];
+      hr[k] -= fl[k];
+    }
+    if ((r = tplvm_features_encode(fe, m, full, (size_t)D)) != TPLVM_OK ||
+        (r = strikes_and_phase(n, full, hl, hr, lc, rc, ph, &per)) != TPLVM_OK) {
+      fprintf(stderr, "topology_fig2: %s: %s\n", bvh_g_names[s], tplvm_result_string(r));
+      goto done;
+    }
+    memcpy(y + (size_t)N * D, full + (size_t)at * D, sizeof(double) * keep * D);
+    for (k = 0; k < keep; ++k) {
+      phase[N + k] = ph[at + k];
+      lcon[N + k] = lc[at + k];
+      rcon[N + k] = rc[at + k];
+      act_of[N + k] = act;
+      nl += lc[at + k];
+      nr += rc[at + k];
+    }
+    lens[s] = keep;
+    first[s] = N;
+    seq_act[s] = act;
+    N += keep;
+    printf("    %s (%s): frames %d-%d of %d (30 Hz), Fourier period %.1f frames, %d left and %d "
+           "right heel strikes kept\n", bvh_g_names[s] + 3, act ? "run" : "walk", at,
+           at + keep - 1, n, per, nl, nr);
+  }
+  finish_data();
+  ok = 1;
+done:
+  if (fe) tplvm_features_destroy(fe);
+  for (s = 0; s < loaded; ++s) tplvm_motion_destroy(mo[s]);
+  return ok;
 }
 
 /* Circular correlation of two angle arrays as the mean resultant length of their difference
@@ -627,7 +780,7 @@ int main(int argc, char **argv) {
   static double x[NMAX * Q], xs[2][(G_STEPS + 1) * Q];
   static char title_g[64];
   const char *out = "out", *cmu = NULL, *prefix = "";
-  int iters = 300, m_i, c, i, g_trans = 1, nseq_g = NSEQ_G, nwalk_g = 3;
+  int iters = 300, m_i, c, i, g_trans = 1, nseq_g = NSEQ_G, nwalk_g = 3, g_lawrence = 1;
   int *nbr[Q];
   double *w[Q], *bck[Q];
   figures fig[7];
@@ -637,10 +790,11 @@ int main(int argc, char **argv) {
     if (!strcmp(argv[i], "--out") && i + 1 < argc) out = argv[++i];
     else if (!strcmp(argv[i], "--iters") && i + 1 < argc) iters = atoi(argv[++i]);
     else if (!strcmp(argv[i], "--g-no-transitions")) g_trans = 0;
+    else if (!strcmp(argv[i], "--g-bvh")) g_lawrence = 0;
     else if (!strcmp(argv[i], "--cmu") && i + 1 < argc) cmu = argv[++i];
     else {
-      fprintf(stderr, "usage: %s [--out DIR] [--iters K] [--g-no-transitions] [--cmu DIR]\n",
-              argv[0]);
+      fprintf(stderr, "usage: %s [--out DIR] [--iters K] [--g-no-transitions] [--cmu DIR "
+              "[--g-bvh]]\n", argv[0]);
       return 2;
     }
   }
@@ -652,19 +806,21 @@ int main(int argc, char **argv) {
     if (!cmu_load(cmu)) return 1;
     run_word = "jog";
     prefix = "cmu_";
-    nwalk_g = CMU_G_WALKS;
-    nseq_g = 2 * CMU_G_WALKS;
-    for (i = 0; i < nseq_g; ++i) {
+    nwalk_g = g_lawrence ? CMU_G_WALKS : BVH_G_WALKS;
+    nseq_g = g_lawrence ? 2 * CMU_G_WALKS : BVH_G_SEQS;
+    for (i = 0; i < nseq_g && g_lawrence; ++i) {
       cmu_cols_g[i] = i < nwalk_g ? i : 16 + i - nwalk_g;
       cmu_acts_g[i] = i >= nwalk_g;
     }
-    snprintf(title_g, sizeof title_g, "(g) hybrid, %d walks + %d jogs", nwalk_g,
-             nseq_g - nwalk_g);
+    snprintf(title_g, sizeof title_g, "(g) hybrid, %d walks + %d %ss%s", nwalk_g,
+             nseq_g - nwalk_g, g_lawrence ? "jog" : "run", g_lawrence ? "" : " (BVH)");
     titles[6] = title_g;
     printf("topology_fig2: CMU subject 35 (Lawrence's 30 Hz set), walks 35_01, 35_02 and jogs "
            "35_17, 35_19, at most %d frames each, %d of its 62 channels; the six models of the "
            "paper's Fig. 2, GPDM with two activities, Q = %d;\nthen (g), the hybrid of Fig. "
-           "1(c), on %d walks and %d jogs, simulated\n", FRAMES, D, Q, nwalk_g, nseq_g - nwalk_g);
+           "1(c), on %d walks and %d %ss (%s), simulated\n", FRAMES, D, Q, nwalk_g,
+           nseq_g - nwalk_g, g_lawrence ? "jog" : "run",
+           g_lawrence ? "Lawrence's set" : "the BVH set, subjects 2, 7, 8, 9 and 12");
     if (!cmu_make(NSEQ, cmu_cols, acts, FRAMES)) return 1;
   } else {
     make_data(NSEQ, speeds, acts);
@@ -693,7 +849,10 @@ int main(int argc, char **argv) {
     if (hyb) { /* (g): more data, its own phase-circle start */
       if (cmu) {
         printf("  (g): data\n");
-        if (!cmu_make(nseq_g, cmu_cols_g, cmu_acts_g, CMU_G_FRAMES)) return 1;
+        if (g_lawrence ? !cmu_make(nseq_g, cmu_cols_g, cmu_acts_g, CMU_G_FRAMES)
+                       : !bvh_make(cmu))
+          return 1;
+        if (!g_lawrence) run_word = "run";
       } else {
         make_data(NSEQ_G, speeds_g, acts_g);
       }
