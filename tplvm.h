@@ -580,8 +580,9 @@ typedef struct tplvm_gplvm_desc {
      tplvm_kernel_matrix of an RBF on Y, or of an RBF on cos or on sin of the phase (the
      cylinder of Sec. 4.2), or tplvm_transition_similarity (Eq. 9), added or multiplied
      element-wise (Sec. 4.3); for transitions, K_Y o tplvm_transition_gate + K_trans (see
-     there: K_Y + K_trans alone cannot move transition frames together). The optimiser then works on a_c and a_c0 instead of x_c; they
-     start at the least-squares fit to the PCA (or x_init) column. NULL: none. Needs q <= 64
+     there: K_Y + K_trans alone cannot move transition frames together). The optimiser then
+     works on a_c and a_c0 instead of x_c; they start at the least-squares fit to the PCA (or
+     x_init) column. NULL: none. Needs q <= 64
      (else TPLVM_ERR_INVALID_LATENT_DIM); a matrix that is not symmetric is refused
      (TPLVM_ERR_INVALID_OPTION), as the gradient uses K_c = K_c^T. */
   const tplvm_real *const *bc_k;

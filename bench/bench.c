@@ -93,6 +93,74 @@ typedef struct impl {
 /* results kept for the ratio summary: [impl][case][size] */
 enum { C_CHOL, C_INV, C_GRAD, C_COUNT };
 static double result[4][C_COUNT][8];
+static double paired[8][3]; /* per n: openblas-1t, openblas-default, builtin vs openblas-1t */
+
+/* The targets' ratios from interleaved pairs: each round times OpenBLAS's dpotrf + dpotri on
+   a copy of K at 1 thread, then one OpenBLAS objective and one built-in objective, then the
+   same two OpenBLAS steps at the default threads; the ratio of each round's pair, and its
+   median over the rounds. A slow spell of a shared machine then hits both sides of a ratio
+   instead of one case's whole block. */
+#define PAIR_ROUNDS 15
+static int cmp_double(const void *a, const void *b);
+static double now_ms(void);
+static int pair_ratios(int n, const double *k, double *a, const double *x, const double *y,
+                       int def_threads, double *out) {
+  double rr[3][PAIR_ROUNDS];
+  tplvm_gplvm *mb = NULL, *mo = NULL;
+  tplvm_context cb, co;
+  tplvm_gplvm_desc desc;
+  double *p = NULL, f;
+  int np, r, c, ok = 0;
+  memset(&cb, 0, sizeof cb);
+  cb.backend = TPLVM_BACKEND_BUILTIN;
+  co = cb;
+  co.backend = TPLVM_BACKEND_OPENBLAS;
+  memset(&desc, 0, sizeof desc);
+  desc.n = n; desc.d = D; desc.q = Q; desc.y = y; desc.x_init = x;
+  if (tplvm_gplvm_create(&cb, &desc, &mb) != TPLVM_OK || tplvm_gplvm_create(&co, &desc, &mo) != TPLVM_OK)
+    goto done;
+  np = tplvm_gplvm_num_params(mo);
+  if (!(p = (double *)malloc(sizeof(double) * np * 2))) goto done;
+  tplvm_gplvm_get_params(mo, p);
+  for (r = 0; r < PAIR_ROUNDS; ++r) {
+    double t0, tc1, to1, tb, tcd, tod;
+    openblas_set_num_threads(1);
+    memcpy(a, k, sizeof(double) * n * n);
+    t0 = now_ms();
+    tplvm_chol_factor(&co, n, a, n, NULL);
+    tplvm_chol_inverse(&co, n, a, n);
+    tc1 = now_ms() - t0;
+    t0 = now_ms();
+    tplvm_gplvm_objective(mo, p, &f, p + np);
+    to1 = now_ms() - t0;
+    t0 = now_ms();
+    tplvm_gplvm_objective(mb, p, &f, p + np);
+    tb = now_ms() - t0;
+    openblas_set_num_threads(def_threads);
+    memcpy(a, k, sizeof(double) * n * n);
+    t0 = now_ms();
+    tplvm_chol_factor(&co, n, a, n, NULL);
+    tplvm_chol_inverse(&co, n, a, n);
+    tcd = now_ms() - t0;
+    t0 = now_ms();
+    tplvm_gplvm_objective(mo, p, &f, p + np);
+    tod = now_ms() - t0;
+    rr[0][r] = to1 / tc1;
+    rr[1][r] = tod / tcd;
+    rr[2][r] = tb / to1;
+  }
+  for (c = 0; c < 3; ++c) {
+    qsort(rr[c], PAIR_ROUNDS, sizeof(double), cmp_double);
+    out[c] = rr[c][PAIR_ROUNDS / 2];
+  }
+  ok = 1;
+done:
+  openblas_set_num_threads(1);
+  free(p);
+  tplvm_gplvm_destroy(mb);
+  tplvm_gplvm_destroy(mo);
+  return ok;
+}
 
 int main(int argc, char **argv) {
   int sizes[8] = {100, 250, 500, 1000, 2000}, ns = 5, si, ii, i, j;
@@ -213,6 +281,7 @@ int main(int argc, char **argv) {
       free(p);
       tplvm_gplvm_destroy(model);
     }
+    if (n >= 500 && !pair_ratios(n, k, a, x, y, def_threads, paired[si])) return 1;
     free(x); free(y); free(k); free(a); free(l); free(g); free(dx);
   }
 
@@ -383,9 +452,12 @@ int main(int argc, char **argv) {
            "plainc %.2f\n", sizes[si], ob1c / result[0][C_CHOL][si], ob1c / result[1][C_CHOL][si],
            ob1i / result[0][C_INV][si], ob1i / result[1][C_INV][si]);
     printf("# n=%d gplvm_grad time / (openblas dpotrf+dpotri time): openblas-1t %.2f, "
-           "openblas-%dt %.2f, builtin vs openblas-1t %.2f\n", sizes[si],
+           "openblas-%dt %.2f, builtin objective / openblas-1t dpotrf+dpotri %.2f\n", sizes[si],
            result[2][C_GRAD][si] / (ob1c + ob1i), def_threads,
            result[3][C_GRAD][si] / (obdc + obdi), result[0][C_GRAD][si] / (ob1c + ob1i));
+    printf("# n=%d the same, median of %d interleaved pairs: openblas-1t %.2f, openblas-%dt %.2f, "
+           "builtin objective / openblas-1t objective %.2f\n", sizes[si], PAIR_ROUNDS,
+           paired[si][0], def_threads, paired[si][1], paired[si][2]);
   }
   return 0;
 }
