@@ -63,7 +63,8 @@
 
    HISTORY
      0.7.0  transition gate for back-constraints (tplvm_transition_gate), so that transition
-            frames of different activities meet in a back-constrained latent space.
+            frames of different activities meet in a back-constrained latent space; RBF + WHITE
+            kernel matrix and gradient contraction in dedicated, vectorised loops.
      0.6.0  inference and animation evaluate all frames together (blocked solves); the
             learnable phase takes its length (n_phase, TPLVM_ERR_PHASE_LENGTH).
      0.5.0  learnable phase for back-constraints; centred transition covariance (Eq. 6);
@@ -285,7 +286,9 @@ TPLVM_DEF tplvm_result tplvm_syrk_lower(const tplvm_context *ctx, int n, int k,
      BIAS    b                                 [ln b]
      LINEAR  s x.x'                            [ln s]
    WHITE is non-zero only between a point and itself: on the diagonal of K(X,X), never in the
-   cross kernel K(X,X*).
+   cross kernel K(X,X*). The paper's kernel, RBF + WHITE (in either order), has its own loops
+   for K(X,X) and the gradient contraction; any other tree goes through the general evaluator,
+   with the same results to rounding.
    ============================================================================================ */
 
 #define TPLVM_KERNEL_MAX_NODES 16
