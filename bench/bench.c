@@ -103,13 +103,28 @@ static double paired[8][3]; /* per n: openblas-1t, openblas-default, builtin vs 
 #define PAIR_ROUNDS 15
 static int cmp_double(const void *a, const void *b);
 static double now_ms(void);
+static double time_chol_inverse(const tplvm_context *co, int n, const double *k, double *a) {
+  double t0;
+  memcpy(a, k, sizeof(double) * n * n);
+  t0 = now_ms();
+  tplvm_chol_factor(co, n, a, n, NULL);
+  tplvm_chol_inverse(co, n, a, n);
+  return now_ms() - t0;
+}
+
+static double time_objective(tplvm_gplvm *m, double *p, int np) {
+  double f, t0 = now_ms();
+  tplvm_gplvm_objective(m, p, &f, p + np);
+  return now_ms() - t0;
+}
+
 static int pair_ratios(int n, const double *k, double *a, const double *x, const double *y,
                        int def_threads, double *out) {
   double rr[3][PAIR_ROUNDS];
   tplvm_gplvm *mb = NULL, *mo = NULL;
   tplvm_context cb, co;
   tplvm_gplvm_desc desc;
-  double *p = NULL, f;
+  double *p = NULL;
   int np, r, c, ok = 0;
   memset(&cb, 0, sizeof cb);
   cb.backend = TPLVM_BACKEND_BUILTIN;
@@ -123,28 +138,14 @@ static int pair_ratios(int n, const double *k, double *a, const double *x, const
   if (!(p = (double *)malloc(sizeof(double) * np * 2))) goto done;
   tplvm_gplvm_get_params(mo, p);
   for (r = 0; r < PAIR_ROUNDS; ++r) {
-    double t0, tc1, to1, tb, tcd, tod;
+    double tc1, to1, tb, tcd, tod;
     openblas_set_num_threads(1);
-    memcpy(a, k, sizeof(double) * n * n);
-    t0 = now_ms();
-    tplvm_chol_factor(&co, n, a, n, NULL);
-    tplvm_chol_inverse(&co, n, a, n);
-    tc1 = now_ms() - t0;
-    t0 = now_ms();
-    tplvm_gplvm_objective(mo, p, &f, p + np);
-    to1 = now_ms() - t0;
-    t0 = now_ms();
-    tplvm_gplvm_objective(mb, p, &f, p + np);
-    tb = now_ms() - t0;
+    tc1 = time_chol_inverse(&co, n, k, a);
+    to1 = time_objective(mo, p, np);
+    tb = time_objective(mb, p, np);
     openblas_set_num_threads(def_threads);
-    memcpy(a, k, sizeof(double) * n * n);
-    t0 = now_ms();
-    tplvm_chol_factor(&co, n, a, n, NULL);
-    tplvm_chol_inverse(&co, n, a, n);
-    tcd = now_ms() - t0;
-    t0 = now_ms();
-    tplvm_gplvm_objective(mo, p, &f, p + np);
-    tod = now_ms() - t0;
+    tcd = time_chol_inverse(&co, n, k, a);
+    tod = time_objective(mo, p, np);
     rr[0][r] = to1 / tc1;
     rr[1][r] = tod / tcd;
     rr[2][r] = tb / to1;
