@@ -433,9 +433,16 @@ static int bvh_make(const char *dir) {
     int n = m->n_frames, keep = n < BVH_G_FRAMES ? n : BVH_G_FRAMES, at = (n - keep) / 2;
     int lc[256], rc[256], nl = 0, nr = 0, act = s >= BVH_G_WALKS;
     double per;
-    if (n > 256 || N + keep > NMAX) goto done;
+    if (n > 256 || N + keep > NMAX) {
+      fprintf(stderr, "topology_fig2: %s: %d frames, more than this program holds\n",
+              bvh_g_names[s], n);
+      goto done;
+    }
     for (k = 0; k < n; ++k) {
-      if (tplvm_fk(m, m->motion + (size_t)k * m->n_channels, pos, rm) != TPLVM_OK) goto done;
+      if ((r = tplvm_fk(m, m->motion + (size_t)k * m->n_channels, pos, rm)) != TPLVM_OK) {
+        fprintf(stderr, "topology_fig2: %s: %s\n", bvh_g_names[s], tplvm_result_string(r));
+        goto done;
+      }
       hl[k] = pos[3 * lf + 1];
       hr[k] = pos[3 * rf + 1];
     }
