@@ -2752,14 +2752,17 @@ static void tplvm__kernel_sym(const tplvm_kernel *k, const tplvm__kplan *p, int 
                               double *scr) {
   int i, j;
   tplvm__krow row;
-  tplvm__krow_init(k, n, scr, &row);
-  for (i = 0; i < n && p->rbfw; ++i) {
-    double *kr = kmat + (size_t)i * ldk;
-    tplvm__rbfw_row(p, n, q, xt, i, kr);
-    if (full)
-      for (j = 0; j < i; ++j) kmat[(size_t)j * ldk + i] = kr[j];
+  if (p->rbfw) {
+    for (i = 0; i < n; ++i) {
+      double *kr = kmat + (size_t)i * ldk;
+      tplvm__rbfw_row(p, n, q, xt, i, kr);
+      if (full)
+        for (j = 0; j < i; ++j) kmat[(size_t)j * ldk + i] = kr[j];
+    }
+    return;
   }
-  for (i = 0; i < n && !p->rbfw; ++i) {
+  tplvm__krow_init(k, n, scr, &row);
+  for (i = 0; i < n; ++i) {
     const double *root;
     row.m = i + 1;
     row.diag = i;
@@ -2881,6 +2884,11 @@ static int tplvm__kernel_row_reverse(const tplvm_kernel *k, const tplvm__kplan *
   return has;
 }
 
+/* The eight partial sums (lanes) of the loops below, added in a fixed order. */
+static double tplvm__lanes_sum(const double *a) {
+  return ((a[0] + a[4]) + (a[2] + a[6])) + ((a[1] + a[5]) + (a[3] + a[7]));
+}
+
 /* sum_j e_j with e_j = a_j (x - t_j), and d_j -= e_j, for j < m. Eight partial sums (lanes)
    rather than one: an in-order sum cannot be vectorised, and its chain of dependent additions
    held the whole gradient contraction to one addition per cycle latency. */
@@ -2899,73 +2907,74 @@ static double tplvm__pair_contract(int m, const double *TPLVM__RESTRICT a, doubl
     acc[u] += e;
     d[j] -= e;
   }
-  return ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]));
+  return tplvm__lanes_sum(acc);
 }
 
-/* The paper's kernel, RBF + WHITE, contracted in blocks of columns small enough for L1:
-   squared distances, their exponentials, then the weights' sums and the pair terms, with no
-   node rows or adjoint rows. Same contractions and conventions as tplvm__kernel_grad_sym. */
+/* The paper's kernel, RBF + WHITE, without node rows or adjoint rows. Same contractions and
+   conventions as tplvm__kernel_grad_sym; the row loops leave the sums for dtheta in eight
+   lanes each, s0 = sum w_ij k_ij and s1 = sum w_ij k_ij r_ij^2 over j < i, and
+   sdiag = sum g_ii. */
 #define TPLVM__RBFW_BLOCK 256
-static void tplvm__rbfw_grad_sym(const tplvm__kplan *p, int n, int q, const double *xt,
-                                 const double *g, size_t ldg, int lower_sym, double *dxt,
-                                 double *dtheta, double *scr) {
+
+#ifdef TPLVM__SIMD_AVX512
+/* g symmetric (lower triangle read), dxt given, q <= 4: one pass over each row, everything in
+   registers. */
+static void tplvm__rbfw_rows_fused(const tplvm__kplan *p, int n, int q, const double *xt,
+                                   const double *g, size_t ldg, double *dxt, double *s0,
+                                   double *s1, double *sdiag) {
+  const double th2 = p->theta[p->rbf_p + 1];
+  const __m512d vh = _mm512_set1_pd(-0.5 * th2), v1 = _mm512_set1_pd(p->theta[p->rbf_p]);
+  const __m512d m2 = _mm512_set1_pd(-2.0 * th2), two = _mm512_set1_pd(2.0);
+  __m512d a0 = _mm512_setzero_pd(), a1 = a0;
+  double lane[8];
+  int i, j0, c;
+  for (i = 0; i < n; ++i) {
+    const double *gi = g + (size_t)i * ldg;
+    __m512d xi[4], acc[4];
+    for (c = 0; c < q; ++c) {
+      xi[c] = _mm512_set1_pd(xt[(size_t)c * n + i]);
+      acc[c] = _mm512_setzero_pd();
+    }
+    for (j0 = 0; j0 < i; j0 += 8) {
+      __mmask8 mk = (__mmask8)(i - j0 >= 8 ? 0xFF : (1u << (i - j0)) - 1u);
+      __m512d d[4], r2 = _mm512_setzero_pd(), w, ca;
+      for (c = 0; c < q; ++c) {
+        d[c] = _mm512_sub_pd(xi[c], _mm512_maskz_loadu_pd(mk, xt + (size_t)c * n + j0));
+        r2 = _mm512_fmadd_pd(d[c], d[c], r2);
+      }
+      w = _mm512_mul_pd(_mm512_mul_pd(v1, tplvm__exp8(_mm512_mul_pd(vh, r2))),
+                        _mm512_maskz_loadu_pd(mk, gi + j0)); /* g_ij k_ij; 0 off the row */
+      a0 = _mm512_fmadd_pd(two, w, a0);
+      a1 = _mm512_fmadd_pd(_mm512_mul_pd(two, w), r2, a1);
+      ca = _mm512_mul_pd(m2, w); /* d k_ij / d x_i = -theta2 (x_i - x_j) k_ij, times 2 g_ij */
+      for (c = 0; c < q; ++c) {
+        double *dc = dxt + (size_t)c * n + j0;
+        __m512d e = _mm512_mul_pd(ca, d[c]);
+        acc[c] = _mm512_add_pd(acc[c], e);
+        _mm512_mask_storeu_pd(dc, mk, _mm512_sub_pd(_mm512_maskz_loadu_pd(mk, dc), e));
+      }
+    }
+    for (c = 0; c < q; ++c) {
+      _mm512_storeu_pd(lane, acc[c]);
+      dxt[(size_t)c * n + i] += tplvm__lanes_sum(lane);
+    }
+    *sdiag += gi[i];
+  }
+  _mm512_storeu_pd(s0, a0);
+  _mm512_storeu_pd(s1, a1);
+}
+#endif
+
+/* Any g and q, dxt optional: blocks of columns small enough for L1 (squared distances, their
+   exponentials, then the weights' sums and the pair terms). scr: 2 min(n, BLOCK) doubles. */
+static void tplvm__rbfw_rows_blocked(const tplvm__kplan *p, int n, int q, const double *xt,
+                                     const double *g, size_t ldg, int lower_sym, double *dxt,
+                                     double *s0, double *s1, double *sdiag, double *scr) {
   const double th1 = p->theta[p->rbf_p], th2 = p->theta[p->rbf_p + 1];
   double *TPLVM__RESTRICT r2 = scr,
          *TPLVM__RESTRICT wv = scr + (n < TPLVM__RBFW_BLOCK ? n : TPLVM__RBFW_BLOCK);
-  double s0[8] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0}, s1[8], sdiag = 0.0, t0, t1;
   int i, j0, b, u, c;
-  memcpy(s1, s0, sizeof s1);
-  if (dxt) memset(dxt, 0, (size_t)q * n * sizeof(double));
-#ifdef TPLVM__SIMD_AVX512
-  if (lower_sym && dxt && q <= 4) { /* one pass over each row, everything in registers */
-    const __m512d vh = _mm512_set1_pd(-0.5 * th2), v1 = _mm512_set1_pd(th1);
-    const __m512d m2 = _mm512_set1_pd(-2.0 * th2), two = _mm512_set1_pd(2.0);
-    __m512d a0 = _mm512_setzero_pd(), a1 = a0;
-    double lane[8];
-    for (i = 0; i < n; ++i) {
-      const double *gi = g + (size_t)i * ldg;
-      __m512d xi[4], acc[4];
-      for (c = 0; c < q; ++c) {
-        xi[c] = _mm512_set1_pd(xt[(size_t)c * n + i]);
-        acc[c] = _mm512_setzero_pd();
-      }
-      for (j0 = 0; j0 < i; j0 += 8) {
-        __mmask8 mk = (__mmask8)(i - j0 >= 8 ? 0xFF : (1u << (i - j0)) - 1u);
-        __m512d d[4], r2 = _mm512_setzero_pd(), w, ca;
-        for (c = 0; c < q; ++c) {
-          d[c] = _mm512_sub_pd(xi[c], _mm512_maskz_loadu_pd(mk, xt + (size_t)c * n + j0));
-          r2 = _mm512_fmadd_pd(d[c], d[c], r2);
-        }
-        w = _mm512_mul_pd(_mm512_mul_pd(v1, tplvm__exp8(_mm512_mul_pd(vh, r2))),
-                          _mm512_maskz_loadu_pd(mk, gi + j0)); /* g_ij k_ij; 0 off the row */
-        a0 = _mm512_fmadd_pd(two, w, a0);
-        a1 = _mm512_fmadd_pd(_mm512_mul_pd(two, w), r2, a1);
-        ca = _mm512_mul_pd(m2, w);
-        for (c = 0; c < q; ++c) {
-          double *dc = dxt + (size_t)c * n + j0;
-          __m512d e = _mm512_mul_pd(ca, d[c]);
-          acc[c] = _mm512_add_pd(acc[c], e);
-          _mm512_mask_storeu_pd(dc, mk, _mm512_sub_pd(_mm512_maskz_loadu_pd(mk, dc), e));
-        }
-      }
-      for (c = 0; c < q; ++c) {
-        double sacc;
-        _mm512_storeu_pd(lane, acc[c]);
-        sacc = ((lane[0] + lane[4]) + (lane[2] + lane[6])) + ((lane[1] + lane[5]) + (lane[3] + lane[7]));
-        dxt[(size_t)c * n + i] += sacc;
-      }
-      sdiag += gi[i];
-    }
-    _mm512_storeu_pd(s0, a0);
-    _mm512_storeu_pd(s1, a1);
-    i = n; /* the blocked loop below has nothing left to do */
-  } else {
-    i = 0;
-  }
-#else
-  i = 0;
-#endif
-  for (; i < n; ++i) {
+  for (i = 0; i < n; ++i) {
     const double *gi = g + (size_t)i * ldg;
     for (j0 = 0; j0 < i; j0 += TPLVM__RBFW_BLOCK) {
       int nb = i - j0 < TPLVM__RBFW_BLOCK ? i - j0 : TPLVM__RBFW_BLOCK;
@@ -2998,15 +3007,28 @@ static void tplvm__rbfw_grad_sym(const tplvm__kplan *p, int n, int q, const doub
                                       dc + j0);
       }
     }
-    sdiag += gi[i];
+    *sdiag += gi[i];
   }
+}
+
+static void tplvm__rbfw_grad_sym(const tplvm__kplan *p, int n, int q, const double *xt,
+                                 const double *g, size_t ldg, int lower_sym, double *dxt,
+                                 double *dtheta, double *scr) {
+  const double th1 = p->theta[p->rbf_p], th2 = p->theta[p->rbf_p + 1];
+  double s0[8] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0}, s1[8], sdiag = 0.0;
+  memcpy(s1, s0, sizeof s1);
+  if (dxt) memset(dxt, 0, (size_t)q * n * sizeof(double));
+#ifdef TPLVM__SIMD_AVX512
+  if (lower_sym && dxt && q <= 4)
+    tplvm__rbfw_rows_fused(p, n, q, xt, g, ldg, dxt, s0, s1, &sdiag);
+  else
+#endif
+    tplvm__rbfw_rows_blocked(p, n, q, xt, g, ldg, lower_sym, dxt, s0, s1, &sdiag, scr);
   if (!dtheta) return;
-  t0 = ((s0[0] + s0[4]) + (s0[2] + s0[6])) + ((s0[1] + s0[5]) + (s0[3] + s0[7]));
-  t1 = ((s1[0] + s1[4]) + (s1[2] + s1[6])) + ((s1[1] + s1[5]) + (s1[3] + s1[7]));
   memset(dtheta, 0, 3 * sizeof(double));
-  dtheta[p->rbf_p] = t0 + th1 * sdiag;           /* d / d ln theta1: sum w k */
-  dtheta[p->rbf_p + 1] = -0.5 * th2 * t1;        /* d / d ln theta2 */
-  dtheta[p->white_p] = -sdiag / p->theta[p->white_p]; /* d (1/theta3) / d ln theta3 */
+  dtheta[p->rbf_p] = tplvm__lanes_sum(s0) + th1 * sdiag;    /* d / d ln theta1: sum w k */
+  dtheta[p->rbf_p + 1] = -0.5 * th2 * tplvm__lanes_sum(s1); /* d / d ln theta2 */
+  dtheta[p->white_p] = -sdiag / p->theta[p->white_p];       /* d (1/theta3) / d ln theta3 */
 }
 
 /* Gradient contractions for K(X,X) with weights from g: w_ij = g_ij + g_ji (j < i), g_ii.
