@@ -3,7 +3,8 @@
 #                        on procedural walks and runs, walks animated from foot contacts and
 #                        trajectories (Figs. 5-6) written as BVH, then a GPDM saved as a
 #                        runtime model and stepped
-#   make demo-topology   the Fig. 2 part alone (demo-topology-cmu: on CMU subject 35 from
+#   make demo-topology   the Fig. 2 part alone (demo-topology-cmu: on CMU subject 35, the
+#                        hybrid on the CMU BVH walks and runs, from
 #                        $(DATA));  make demo-animate: the animation part alone
 #                        (demo-animate-cmu: trained on CMU walks and a jump from $(DATA))
 #   make demo-gpdm       the GPDM part alone (demo-gpdm-cmu: on CMU subject 35)

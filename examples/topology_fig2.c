@@ -1,7 +1,7 @@
 /* topology_fig2: the six models of the paper's Fig. 2 on two walks and two runs, and a
    seventh, the hybrid of Fig. 1(c), on three walks and three runs, simulated.
 
-     topology_fig2 [--out DIR] [--iters K] [--g-no-transitions] [--cmu DIR [--g-bvh]]
+     topology_fig2 [--out DIR] [--iters K] [--g-no-transitions] [--cmu DIR [--g-lawrence]]
 
    Data: two walks and two runs from the procedural gait generator (examples/gait.h), with the
    phase of every frame and the foot-contact frames known. Each model is a GPDM with one
@@ -34,12 +34,16 @@
        Eq. 9 added to K_Y alone would leave the contacts where they are (1.0x): the rows of
        K_trans at two contacts of one set are equal, so they cancel in x_i - x_j.
    Then (g), the hybrid of Fig. 1(c), on more data (3 walks at 1.0, 1.3, 1.6 m/s and 3 runs at
-   2.8, 3.4, 4.0 m/s): back-constraints for the cylinder on dimensions 1-2 (RBFs on cos and on
-   sin of the phase, as in (e)) and the locally linear prior on dimension 3 (weights from the
-   poses plus TPLVM_COV_TRANSITION_CENTRED, as in (c); --g-no-transitions: the poses alone),
-   with the two-activity dynamics; ll_nbr and bc_k are per-dimension arrays, so the two are
-   combined by leaving NULL the entries of the dimensions each does not constrain. The fitted
-   model is simulated (tplvm_gplvm_simulate, mixture mean, G_STEPS steps) from a walk frame
+   2.8, 3.4, 4.0 m/s): back-constraints on every dimension as in (f), the cylinder on 1-2 and
+   the gated pose kernel plus Eq. 9 on 3 (--g-no-transitions: the pose RBF alone, as in (e)),
+   and the locally linear prior on dimension 3 with weights from the poses (smoothness and
+   style, Sec. 4.3), with the two-activity dynamics; ll_nbr and bc_k are per-dimension arrays
+   and a dimension may have both. Transitions through the locally linear weights instead (the
+   centred transition covariance on dimension 3, as in (c)) pin each contact to its set
+   partners: the contacts of walks at three speeds then share one point, x3 spikes there, and
+   the dynamics fitted to that (length scale 0.25) left the cycle within 4 steps; both
+   simulations settled at the origin. The gated back-constraint pulls over the gate's width
+   instead, and the fitted dynamics keep inverse widths near 1. The fitted model is simulated (tplvm_gplvm_simulate, mixture mean, G_STEPS steps) from a walk frame
    and from a run frame; the mixture weights along the way, the activities visited and the
    activity of the training frame nearest the final point are printed, and the trajectories
    drawn on DIR/fig2_g_hybrid.svg.
@@ -51,8 +55,8 @@
    spread, and writes DIR/fig2_<model>.svg with the contacts coloured.
    --cmu DIR (the data folder, e.g. ../shared/data): the same seven models and settings on CMU
    subject 35, Lawrence's 30 Hz set (DIR/cmu/lawrence-preprocessed/text, one lbls column per
-   sequence): for Fig. 2 walks 35_01, 35_02 and jogs 35_17, 35_19; for (g) walks 35_01..35_09
-   and the set's nine jogs (35_17, 35_19..35_26); the first 60 frames of each (jogs have 35-42).
+   sequence): for Fig. 2 walks 35_01, 35_02 and jogs 35_17, 35_19, the first 60 frames of
+   each; (g) comes from the CMU BVH set (below).
    The models see the 56 channels that vary (of 62; the clavicles' ry, rz and the fingers are
    constant), the root's tx, tz and ry as per-frame differences. Strikes and phase come from
    each whole sequence: every row is put into the channel layout of DIR/cmu/asf-amc/35/35.asf
@@ -62,22 +66,15 @@
    tplvm_phase_fourier's, turned so that the left strikes lie at phase 0 on average, as the
    generator's do (its zero is the strongest channel's peak, which differs between takes:
    unturned, (c)'s walk-jog contact distance is 1.60 of the spread instead of 0.37). The "time"
-   of Eqs. 6 and 9 is this phase in cycles, as above (frame indices instead: (c) 1.30). Each
-   transition set of (g) has about 32 frames, more than KNN = 8, so a strike's dimension-3
-   neighbours are mostly of its own activity (11 of 64 have one of the other) and (g)'s contact
-   distance stays near 1 (0.15 with 4 walks + 4 jogs). Prints each sequence's frames, Fourier
-   period and strikes, then the same lines and table; writes DIR/fig2_cmu_<model>.svg.
-   --g-bvh (with --cmu): (g) on the CMU BVH set instead, every walk and run of its folder (10
-   walks of subjects 2, 7, 8 and 12, 11 runs of subjects 2 and 9; the paper's larger set was 9
-   walks and 10 runs by different subjects), 40 frames at 30 Hz from the middle of each take,
-   67 features (tplvm_features without eyes and fingers), strikes from the ankles' heights
-   above a local floor (bvh_make). With (c)'s settings the fit is poor for simulation: the
-   dynamics length scales fall to about 0.06 (inverse widths 250-370), and the mixture-mean
-   trajectories, though they pass between walking and running, jump about the latent space
-   instead of following the cylinder. Unbalanced dynamics give sane hyperparameters (inverse
-   width about 1) but trajectories that come to rest within 25 steps; fixed ones (Wang's
-   RBF(1, 1) + LINEAR(1) + WHITE(100)) keep each start in its own activity, with no
-   transition. */
+   of Eqs. 6 and 9 is this phase in cycles, as above (frame indices instead: (c) 1.30).
+   (g) there is trained on every walk and run of the CMU BVH folder (10 walks of subjects 2, 7,
+   8 and 12, 11 runs of subjects 2 and 9; the paper's larger set was 9 walks and 10 runs by
+   different subjects), 40 frames at 30 Hz from the middle of each take, 67 features
+   (tplvm_features without eyes and fingers), strikes from the ankles' heights above a local
+   floor (bvh_make). --g-lawrence: (g) on Lawrence's walks 35_01..35_09 and the set's nine jogs
+   (35_17, 35_19..35_26) instead, the first 60 frames of each (jogs have 35-42). Prints each
+   sequence's frames, Fourier period and strikes, then the same lines and table; writes
+   DIR/fig2_cmu_<model>.svg. */
 #define TPLVM_IMPLEMENTATION
 #include "tplvm.h"
 #include "gait.h"
@@ -787,7 +784,7 @@ int main(int argc, char **argv) {
   static double x[NMAX * Q], xs[2][(G_STEPS + 1) * Q];
   static char title_g[64];
   const char *out = "out", *cmu = NULL, *prefix = "";
-  int iters = 300, m_i, c, i, g_trans = 1, nseq_g = NSEQ_G, nwalk_g = 3, g_lawrence = 1;
+  int iters = 300, m_i, c, i, g_trans = 1, nseq_g = NSEQ_G, nwalk_g = 3, g_lawrence = 0;
   int *nbr[Q];
   double *w[Q], *bck[Q];
   figures fig[7];
@@ -797,11 +794,11 @@ int main(int argc, char **argv) {
     if (!strcmp(argv[i], "--out") && i + 1 < argc) out = argv[++i];
     else if (!strcmp(argv[i], "--iters") && i + 1 < argc) iters = atoi(argv[++i]);
     else if (!strcmp(argv[i], "--g-no-transitions")) g_trans = 0;
-    else if (!strcmp(argv[i], "--g-bvh")) g_lawrence = 0;
+    else if (!strcmp(argv[i], "--g-lawrence")) g_lawrence = 1;
     else if (!strcmp(argv[i], "--cmu") && i + 1 < argc) cmu = argv[++i];
     else {
       fprintf(stderr, "usage: %s [--out DIR] [--iters K] [--g-no-transitions] [--cmu DIR "
-              "[--g-bvh]]\n", argv[0]);
+              "[--g-lawrence]]\n", argv[0]);
       return 2;
     }
   }
@@ -868,21 +865,22 @@ int main(int argc, char **argv) {
     for (c = 0; c < Q; ++c) { /* per-dimension weights or mappings */
       const double *feat = (topo && c == 0) ? cphase : (topo && c == 1) ? sphase : y;
       int dim = (topo && c < 2) ? 1 : D;
-      /* (a-c) LL on every dimension; (d-f) BC on every dimension; (g) BC on cos / sin of the
-         phase for dimensions 1-2 as in (e), LL with weights from the poses plus the centred
-         transition covariance (as in (c)) on dimension 3 */
-      int ll = hyb ? c == 2 : m_i < 3, bc = hyb ? c < 2 : m_i >= 3 && m_i < 6;
+      /* (a-c) LL on every dimension; (d-f) BC on every dimension; (g) BC on every dimension
+         as in (f) (or (e) with --g-no-transitions) and the LL prior with weights from the
+         poses on dimension 3 */
+      int ll = hyb ? c == 2 : m_i < 3, bc = hyb || (m_i >= 3 && m_i < 6);
       cnbr[c] = NULL;
       cw[c] = NULL;
       cbk[c] = NULL;
       if (ll) {
-        if (!lle_dim(feat, dim, trans || (hyb && g_trans), dim == 1 ? -1.0 : LL_REG_POSE, nbr[c], w[c]))
+        if (!lle_dim(feat, dim, trans, dim == 1 ? -1.0 : LL_REG_POSE, nbr[c], w[c]))
           return 1;
         cnbr[c] = nbr[c];
         cw[c] = w[c];
       }
       if (bc) {
-        if (!bc_dim(feat, dim, dim == 1 ? BC_WIDTH_PHASE : BC_WIDTH_POSE, trans && c == 2, bck[c]))
+        if (!bc_dim(feat, dim, dim == 1 ? BC_WIDTH_PHASE : BC_WIDTH_POSE,
+                    (trans || (hyb && g_trans)) && c == 2, bck[c]))
           return 1;
         cbk[c] = bck[c];
       }

@@ -3,7 +3,7 @@
    topology and transitions (c), back-constrained GPDM with topology (e), with topology and
    transitions (f). Checks the circular correlation between the latent angle and the gait phase
    and how much the transition terms shrink the distance between the walk and run contact
-   points; plus the centred transition covariance (TPLVM_COV_TRANSITION_CENTRED) against the
+   points; the hybrid of Fig. 1(c) simulated; plus the centred transition covariance (TPLVM_COV_TRANSITION_CENTRED) against the
    literal one, and bad inputs of the phase/transition helpers (a learnable phase of the wrong
    stated length included). */
 #include "ref.h"
@@ -226,6 +226,98 @@ static void test_fig2_topology(void **state) {
   CHECK_LE(3.0 * f[3].contact, f[2].contact, "BC: transitions shrink the contact distance 3x");
 }
 
+/* The hybrid of Fig. 1(c) as topology_fig2's (g): back-constraints on every dimension (the
+   cylinder, and the gated pose kernel plus Eq. 9 on dimension 3) and the locally linear prior
+   on dimension 3, with the two-activity dynamics. Simulated by the mixture mean from the first
+   frame of a walk and of a run, each trajectory must stay on the data (over its last 100
+   steps, the median distance to the nearest training frame within 0.1 of the latent spread)
+   and keep moving (its last 50 steps at least half the training frames' mean step), with its
+   activities printed. */
+static int cmp_dbl(const void *a, const void *b) {
+  double u = *(const double *)a, v = *(const double *)b;
+  return u < v ? -1 : u > v;
+}
+
+static void test_hybrid_simulation(void **state) {
+  enum { STEPS = 300 };
+  static topo_data g;
+  static int nbr[TN * TK];
+  static double w[TN * TK], xs[(STEPS + 1) * TQ], wts[STEPS * 2];
+  double *bk[TQ], x[TN * TQ], spread = 0.0, c[TQ] = {0, 0, 0}, train_step = 0.0;
+  const int *cn[TQ] = {NULL, NULL, nbr};
+  const double *cw[TQ] = {NULL, NULL, w}, *cb[TQ];
+  int lens[TS] = {TF, TF, TF, TF}, acts[TS] = {0, 0, 1, 1}, i, e, s0, n_step = 0;
+  tplvm_gplvm_desc d;
+  tplvm_gplvm *m;
+  tplvm_lbfgs_param prm;
+  (void)state;
+  topo_make(&g);
+  for (e = 0; e < TQ; ++e) {
+    bk[e] = (double *)malloc(sizeof(double) * TN * TN);
+    assert_non_null(bk[e]);
+    topo_bc(&g, e == 0 ? g.cph : e == 1 ? g.sph : g.y, e < 2 ? 1 : TD, e < 2 ? 0.05 : 0.02,
+            e == 2, bk[e]);
+    cb[e] = bk[e];
+  }
+  topo_lle(&g, g.y, TD, 0, 1.0, nbr, w);
+  memset(&d, 0, sizeof d);
+  d.n = TN; d.d = TD; d.q = TQ; d.y = g.y; d.scale_data = 1; d.x_init = g.x0;
+  d.dynamics.n_sequences = TS; d.dynamics.seq_length = lens; d.dynamics.seq_activity = acts;
+  d.dynamics.n_activities = 2; d.dynamics.balanced = 1;
+  d.ll_nbr = cn; d.ll_w = cw; d.ll_k = TK; d.ll_sigma2 = 3e-6;
+  d.bc_k = cb;
+  assert_int_equal(tplvm_gplvm_create(NULL, &d, &m), TPLVM_OK);
+  tplvm_lbfgs_param_init(&prm);
+  prm.max_iterations = test_quick() ? 60 : 300;
+  assert_true(tplvm_gplvm_fit(m, &prm, NULL, NULL, NULL) > 0);
+  tplvm_gplvm_latent(m, x, TQ);
+  for (i = 0; i < TN; ++i)
+    for (e = 0; e < TQ; ++e) c[e] += x[i * TQ + e] / TN;
+  for (i = 0; i < TN; ++i)
+    for (e = 0; e < TQ; ++e) spread += (x[i * TQ + e] - c[e]) * (x[i * TQ + e] - c[e]) / TN;
+  spread = sqrt(spread);
+  for (i = 0; i + 1 < TN; ++i)
+    if ((i + 1) % TF) {
+      double dd = 0.0;
+      for (e = 0; e < TQ; ++e) dd += (x[(i + 1) * TQ + e] - x[i * TQ + e]) * (x[(i + 1) * TQ + e] - x[i * TQ + e]);
+      train_step += sqrt(dd);
+      ++n_step;
+    }
+  train_step /= n_step;
+  for (s0 = 0; s0 < 2; ++s0) {
+    int start = s0 ? 2 * TF : 0, dom[2] = {0, 0}, t;
+    double off[100], best, last = 0.0;
+    assert_int_equal(tplvm_gplvm_simulate(m, x + start * TQ, STEPS, NULL, xs, wts), TPLVM_OK);
+    for (t = 0; t < STEPS; ++t) dom[wts[t * 2 + 1] > 0.5]++;
+    for (t = 0; t < 100; ++t) { /* distance of step STEPS - t to the training frames */
+      const double *xe = xs + (size_t)(STEPS - t) * TQ;
+      off[t] = HUGE_VAL;
+      for (i = 0; i < TN; ++i) {
+        double dd = 0.0;
+        for (e = 0; e < TQ; ++e) dd += (xe[e] - x[i * TQ + e]) * (xe[e] - x[i * TQ + e]);
+        if (dd < off[t]) off[t] = dd;
+      }
+      off[t] = sqrt(off[t]) / spread;
+    }
+    qsort(off, 100, sizeof off[0], cmp_dbl);
+    best = off[50];
+    for (t = STEPS - 50; t < STEPS; ++t) {
+      double dd = 0.0;
+      for (e = 0; e < TQ; ++e) dd += (xs[(t + 1) * TQ + e] - xs[t * TQ + e]) * (xs[(t + 1) * TQ + e] - xs[t * TQ + e]);
+      last += sqrt(dd) / 50.0;
+    }
+    printf("  hybrid simulated from a %s frame: walk %d steps, run %d; last 100 steps %.3f"
+           " (median; largest %.3f) of the spread from a training frame; last steps %.3f"
+           " (training %.3f)\n", s0 ? "run" : "walk", dom[0], dom[1], best, off[99], last,
+           train_step);
+    if (test_quick()) continue;
+    CHECK_LE(best, 0.1, "the trajectory ends on the data");
+    CHECK_LE(0.5 * train_step, last, "the trajectory keeps moving");
+  }
+  tplvm_gplvm_destroy(m);
+  for (e = 0; e < TQ; ++e) free(bk[e]);
+}
+
 /* The literal Eq. 6 (TPLVM_COV_TRANSITION) does not depend on the point i whose neighbours
    are sought: C_jj = 0 for every transition frame j, 1 for the others, so with SUM it moves
    every frame's neighbourhood towards the transition frames, however far they are. The centred
@@ -404,6 +496,7 @@ int tplvm_test_topology(void) {
     cmocka_unit_test(test_transition_neighbours),
     cmocka_unit_test(test_topology_bad_inputs),
     cmocka_unit_test(test_fig2_topology),
+    cmocka_unit_test(test_hybrid_simulation),
     cmocka_unit_test(test_learnable_phase),
   };
   return cmocka_run_group_tests_name("topology", tests, NULL, NULL);
