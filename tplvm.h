@@ -3039,15 +3039,18 @@ static void tplvm__kernel_grad_sym(const tplvm_kernel *k, const tplvm__kplan *p,
                                    const double *xt, const double *g, size_t ldg, int lower_sym,
                                    double *dxt, double *dtheta, double *scr) {
   int i, j, c, nn = k->n_nodes;
-  double *adj = scr + (size_t)nn * n, *ca = adj + (size_t)nn * n + 2u * (size_t)n, *cb = ca + n;
+  double *adj, *ca, *cb;
   tplvm__krow row;
-  tplvm__krow_init(k, n, scr, &row);
-  row.r2 = adj + (size_t)nn * n;
-  row.dot = row.r2 + n;
-  if (p->rbfw) {
+  if (p->rbfw) { /* the paper's kernel: its own loops, no node or adjoint rows */
     tplvm__rbfw_grad_sym(p, n, q, xt, g, ldg, lower_sym, dxt, dtheta, scr);
     return;
   }
+  adj = scr + (size_t)nn * n;
+  ca = adj + (size_t)nn * n + 2u * (size_t)n;
+  cb = ca + n;
+  tplvm__krow_init(k, n, scr, &row);
+  row.r2 = adj + (size_t)nn * n;
+  row.dot = row.r2 + n;
   if (dxt) memset(dxt, 0, (size_t)q * n * sizeof(double));
   if (dtheta) memset(dtheta, 0, (size_t)k->n_params * sizeof(double));
   for (i = 0; i < n; ++i) {

@@ -174,6 +174,19 @@ static void add_constraint(const tplvm_motion *m, int t, int joint, int end_site
   ++*n;
 }
 
+/* Both foot joints' positions (joints named lname, rname) at every step-th frame of truth, as
+   constraints into k; returns their number. */
+static int feet_constraints(const tplvm_motion *truth, const char *lname, const char *rname,
+                            int step, tplvm_constraint *k) {
+  int lf = tplvm_motion_find_joint(truth, lname), rf = tplvm_motion_find_joint(truth, rname);
+  int t, nk = 0;
+  for (t = 0; t < truth->n_frames; t += step) {
+    add_constraint(truth, t, lf, 0, k, &nk);
+    add_constraint(truth, t, rf, 0, k, &nk);
+  }
+  return nk;
+}
+
 /* a - b folded into (-180, 180] */
 static double angle_diff(double a, double b) {
   double d = fmod(a - b, 360.0);
@@ -518,7 +531,7 @@ static int run_cmu(const tplvm_context *ctx, const char *dir, int iters, const c
   tplvm_constraint *k;
   tplvm_motion *truth, *asf = NULL;
   tplvm_parse_error err;
-  int s, nk, t, T, lf, rf;
+  int s, nk, T;
   k = (tplvm_constraint *)malloc(sizeof(tplvm_constraint) * 400);
   if (!k) return 0;
   /* walks of subject 7 */
@@ -559,13 +572,7 @@ static int run_cmu(const tplvm_context *ctx, const char *dir, int iters, const c
     if (apex < 0 || !(truth = cmu_motion(dir, NULL, "13/13_32", apex - 100, 60))) return 0;
   }
   T = truth->n_frames;
-  lf = tplvm_motion_find_joint(truth, "lFoot");
-  rf = tplvm_motion_find_joint(truth, "rFoot");
-  nk = 0;
-  for (t = 0; t < T; ++t) {
-    add_constraint(truth, t, lf, 0, k, &nk);
-    add_constraint(truth, t, rf, 0, k, &nk);
-  }
+  nk = feet_constraints(truth, "lFoot", "rFoot", 1, k);
   if (!animate_case(&tr, "cmu_jump", "(c) CMU forward jump 13_32 from its foot trajectories "
                     "(both foot joints at every frame)", truth, T, k, nk, out, &res[2])) return 0;
   tplvm_motion_destroy(truth);
@@ -589,13 +596,7 @@ static int run_cmu(const tplvm_context *ctx, const char *dir, int iters, const c
   if (!train(&tr, ctx, iters, "nine CMU walks")) return 0;
   if (!(truth = cmu_motion(dir, asf, "07/07_11", 40, 40))) return 0;
   T = truth->n_frames;
-  lf = tplvm_motion_find_joint(truth, "lfoot");
-  rf = tplvm_motion_find_joint(truth, "rfoot");
-  nk = 0;
-  for (t = 0; t < T; t += 5) {
-    add_constraint(truth, t, lf, 0, k, &nk);
-    add_constraint(truth, t, rf, 0, k, &nk);
-  }
+  nk = feet_constraints(truth, "lfoot", "rfoot", 5, k);
   if (!animate_case(&tr, "cmu_heldout", "(d) CMU walk 07_11, held out, from both foot joints at "
                     "every 5th frame", truth, T, k, nk, out, &res[3])) return 0;
   tplvm_motion_destroy(truth);
