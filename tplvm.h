@@ -166,13 +166,17 @@ typedef double tplvm_real;
   X(TPLVM_ERR_ROOT_CHANNELS, -51, "heading-invariant features need a root with 3 position and 3 distinct rotation channels") \
   X(TPLVM_ERR_INVALID_CONSTRAINT, -52, "a constraint's frame, joint or target is out of range or not finite") \
   X(TPLVM_ERR_INVALID_SKELETON, -53, "the skeleton is malformed (parent order, channel layout, axis or offsets)") \
-  X(TPLVM_ERR_PHASE_LENGTH, -54, "the phase array's stated length is not the number of frames")
+  X(TPLVM_ERR_PHASE_LENGTH, -54, "the phase array's stated length is not the number of frames") \
+  X(TPLVM_ERR_JOINT_NAME, -55, "a joint name is empty or holds white space or braces, which BVH cannot carry") \
+  X(TPLVM_ERR_TOO_DEEP, -56, "the joint hierarchy is nested deeper than BVH readers take (256 levels)") \
+  X(TPLVM_ERR_REPEATED_AXIS, -57, "a joint repeats a rotation axis: portable BVH needs three distinct ones (convert with tplvm_motion_to_bvh)") \
+  X(TPLVM_ERR_UNKNOWN_UNIT, -58, "the motion's length unit is not known, so it cannot be converted to metres")
 
 typedef enum tplvm_result {
 #define TPLVM__ENUM(name, value, text) name = value,
   TPLVM__RESULTS(TPLVM__ENUM)
 #undef TPLVM__ENUM
-  TPLVM_RESULT_MIN = -55
+  TPLVM_RESULT_MIN = -59
 } tplvm_result;
 
 /* Text for a result code ("" with TPLVM_NO_STRINGS, "unknown result" for foreign values). */
@@ -833,6 +837,8 @@ typedef struct tplvm_motion {
   int n_joints, n_channels, n_frames;
   double frame_time;         /* seconds per frame (ASF/AMC: 1/120 unless told otherwise) */
   double length_unit;        /* ASF :units length (lengths are stored as in the file); 1 BVH */
+  double metres_per_unit;    /* metres in one length unit when known (ASF: 0.0254 / length,
+                                the CMU convention of inches over :units length), else 0 */
   tplvm_joint *joints;       /* n_joints */
   double *motion;            /* n_frames x n_channels */
 } tplvm_motion;
@@ -870,26 +876,52 @@ TPLVM_DEF tplvm_result tplvm_asf_parse(const tplvm_context *ctx, const char *tex
    returns TPLVM_ERR_INVALID_SIZE or TPLVM_ERR_NULL_ARGUMENT. */
 TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *skeleton, const char *text,
                                        size_t len, tplvm_motion **out, tplvm_parse_error *err);
+/* Channel layouts for the BVH writer. PORTABLE (the default, 0) is the form animation tools
+   import (Blender's importer among them): a CHANNELS line on every joint, the root with
+   Xposition Yposition Zposition and three rotations, every other joint three rotations
+   (preceded by three positions when it has any position channel). Missing channels are
+   written as 0: a joint's own rotations keep their order and the missing axes follow, so
+   E = R1 R2 R3 and forward kinematics are unchanged. A joint that repeats a rotation axis
+   cannot be padded (TPLVM_ERR_REPEATED_AXIS; tplvm_motion_to_bvh converts it).
+   OWN_CHANNELS writes the skeleton's channels as they are, which tools may refuse. */
+enum { TPLVM_BVH_PORTABLE = 0, TPLVM_BVH_OWN_CHANNELS = 1 };
+
 #ifndef TPLVM_NO_STDIO /* the writer formats numbers with snprintf */
-/* Write standard BVH (tab-indented hierarchy, %.17g numbers so reading it back gives the same
-   motion). *size gets the bytes needed; buf NULL: size only. A motion whose joints have an
-   axis frame or reversed order (ASF) is refused with TPLVM_ERR_INVALID_OPTION: convert it
-   with tplvm_motion_to_bvh first. */
-TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *bvh, char *buf, size_t cap,
-                                       size_t *size);
+/* Write BVH text (tab-indented hierarchy, %.17g numbers, so reading it back gives the same
+   motion, padded channels aside) with flags (TPLVM_BVH_*). Joints are written depth first
+   and frame values follow that order whatever the skeleton's storage order. *size gets the
+   bytes needed; buf NULL: size only; TPLVM_ERR_BUFFER_TOO_SMALL when cap < *size. Refused: a
+   motion whose joints have an axis frame or reversed order (ASF: TPLVM_ERR_INVALID_OPTION;
+   convert it with tplvm_motion_to_bvh first), a joint name BVH cannot carry
+   (TPLVM_ERR_JOINT_NAME), nesting deeper than 256 (TPLVM_ERR_TOO_DEEP). No allocation. */
+TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *bvh, unsigned flags, char *buf,
+                                       size_t cap, size_t *size);
 TPLVM_DEF tplvm_result tplvm_bvh_load_file(const tplvm_context *ctx, const char *path,
                                            tplvm_motion **out, tplvm_parse_error *err);
-TPLVM_DEF tplvm_result tplvm_bvh_save_file(const tplvm_motion *bvh, const char *path);
+TPLVM_DEF tplvm_result tplvm_bvh_save_file(const tplvm_motion *bvh, unsigned flags,
+                                           const char *path);
 TPLVM_DEF tplvm_result tplvm_asf_load_file(const tplvm_context *ctx, const char *path,
                                            tplvm_motion **out, tplvm_parse_error *err);
 TPLVM_DEF tplvm_result tplvm_amc_load_file(const tplvm_motion *skeleton, const char *path,
                                            tplvm_motion **out, tplvm_parse_error *err);
 #endif
 
-/* A copy in BVH's conventions: joints with an axis frame or ASF order get their position
-   channels then Zrotation Yrotation Xrotation (E = Rz Ry Rx) with angles continuous along the
-   motion, giving the same world rotations and positions in every frame. */
-TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_motion *motion, tplvm_motion **out);
+/* Length units of tplvm_motion_to_bvh: KEEP the motion's own, or METRES / CENTIMETRES (which
+   need metres_per_unit, else TPLVM_ERR_UNKNOWN_UNIT). */
+typedef enum tplvm_length_unit {
+  TPLVM_UNIT_KEEP = 0,
+  TPLVM_UNIT_METRES,
+  TPLVM_UNIT_CENTIMETRES,
+  TPLVM_UNIT_COUNT
+} tplvm_length_unit;
+
+/* A copy in BVH's conventions: joints with an axis frame, ASF order or a repeated rotation
+   axis get their position channels then Zrotation Yrotation Xrotation (E = Rz Ry Rx) with
+   angles continuous along the motion, giving the same world rotations and positions in every
+   frame. Offsets, end sites and position channels are scaled to unit; converted, the copy's
+   length_unit is 1 and its metres_per_unit says what that unit is (1 or 0.01). */
+TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_motion *motion, tplvm_length_unit unit,
+                                           tplvm_motion **out);
 
 /* Forward kinematics of one frame (n_channels values): world positions pos (n_joints x 3) and
    rotations rot (n_joints x 9, row-major R_j). No allocation. */
@@ -6356,6 +6388,76 @@ TPLVM_DEF tplvm_result tplvm_bvh_parse(const tplvm_context *ctx, const char *tex
   return TPLVM_OK;
 }
 
+static tplvm_result tplvm__skel_check(const tplvm_motion *m); /* in >>impl-fk */
+
+/* A joint's channels as written: type and source channel (-1: written as 0). Portable: the
+   position channels as three (when any, always at the root), then its rotations in their
+   order and the missing axes after them. Returns the count, or -1 for a repeated axis. */
+static int tplvm__bvh_layout(const tplvm_joint *j, unsigned flags, tplvm_channel *ch, int *src) {
+  int c, k = 0, pos[3] = {-1, -1, -1}, has_pos = j->parent < 0, seen[3] = {0, 0, 0};
+  if (flags & TPLVM_BVH_OWN_CHANNELS) {
+    for (c = 0; c < j->n_channels; ++c) {
+      ch[c] = j->channel[c];
+      src[c] = j->first_channel + c;
+    }
+    return j->n_channels;
+  }
+  for (c = 0; c < j->n_channels; ++c)
+    if (j->channel[c] <= TPLVM_CH_ZPOS) {
+      pos[j->channel[c]] = j->first_channel + c; /* a repeated position: the last one counts */
+      has_pos = 1;
+    }
+  if (has_pos)
+    for (c = 0; c < 3; ++c) {
+      ch[k] = (tplvm_channel)(TPLVM_CH_XPOS + c);
+      src[k++] = pos[c];
+    }
+  for (c = 0; c < j->n_channels; ++c)
+    if (j->channel[c] >= TPLVM_CH_XROT) {
+      int ax = (int)j->channel[c] - TPLVM_CH_XROT;
+      if (seen[ax]++) return -1;
+      ch[k] = j->channel[c];
+      src[k++] = j->first_channel + c;
+    }
+  for (c = 0; c < 3; ++c)
+    if (!seen[c]) {
+      ch[k] = (tplvm_channel)(TPLVM_CH_XROT + c);
+      src[k++] = -1;
+    }
+  return k;
+}
+
+/* A name the parser reads back as one token: non-empty, terminated, no blanks or braces. */
+static int tplvm__bvh_name_ok(const char *name) {
+  size_t i;
+  if (!name[0] || !memchr(name, 0, TPLVM_JOINT_NAME)) return 0;
+  for (i = 0; name[i]; ++i)
+    if (name[i] == ' ' || name[i] == '\t' || name[i] == '\r' || name[i] == '\n' ||
+        name[i] == '{' || name[i] == '}')
+      return 0;
+  return 1;
+}
+
+/* Depth-first order of the joints (children in index order) into order, each joint's depth
+   into depth; the parser's limit is 256 levels. */
+static tplvm_result tplvm__bvh_order(const tplvm_motion *b, int *order, int *depth) {
+  int n = 0, top = 0, j, k;
+  int *stack = depth + b->n_joints; /* n_joints more entries */
+  stack[top++] = 0;
+  depth[0] = 0;
+  while (top) {
+    j = stack[--top];
+    order[n++] = j;
+    if (depth[j] > 256) return TPLVM_ERR_TOO_DEEP;
+    for (k = b->n_joints - 1; k > j; --k) /* pushed in reverse: popped in index order */
+      if (b->joints[k].parent == j) {
+        depth[k] = depth[j] + 1;
+        stack[top++] = k;
+      }
+  }
+  return n == b->n_joints ? TPLVM_OK : TPLVM_ERR_INVALID_SKELETON;
+}
+
 #ifndef TPLVM_NO_STDIO
 typedef struct tplvm__sb {
   char *buf;
@@ -6379,68 +6481,99 @@ static void tplvm__sb_indent(tplvm__sb *sb, int depth) {
   for (i = 0; i < depth; ++i) tplvm__sb_put(sb, "\t");
 }
 
-static void tplvm__bvh_write_joint(const tplvm_motion *b, int i, int depth, tplvm__sb *sb) {
-  static const char *names[6] = {"Xposition", "Yposition", "Zposition",
-                                 "Xrotation", "Yrotation", "Zrotation"};
-  const tplvm_joint *j = &b->joints[i];
-  int c, k;
-  char t[16];
-  tplvm__sb_indent(sb, depth);
-  tplvm__sb_put(sb, j->parent < 0 ? "ROOT " : "JOINT ");
-  tplvm__sb_put(sb, j->name);
-  tplvm__sb_put(sb, "\n");
-  tplvm__sb_indent(sb, depth);
-  tplvm__sb_put(sb, "{\n");
-  tplvm__sb_indent(sb, depth + 1);
-  tplvm__sb_put(sb, "OFFSET");
-  for (c = 0; c < 3; ++c) { tplvm__sb_put(sb, " "); tplvm__sb_num(sb, j->offset[c]); }
-  tplvm__sb_put(sb, "\n");
-  if (j->n_channels || j->parent < 0) {
-    tplvm__sb_indent(sb, depth + 1);
-    snprintf(t, sizeof t, "CHANNELS %d", j->n_channels);
-    tplvm__sb_put(sb, t);
-    for (c = 0; c < j->n_channels; ++c) { tplvm__sb_put(sb, " "); tplvm__sb_put(sb, names[j->channel[c]]); }
-    tplvm__sb_put(sb, "\n");
-  }
-  for (k = i + 1; k < b->n_joints; ++k)
-    if (b->joints[k].parent == i) tplvm__bvh_write_joint(b, k, depth + 1, sb);
-  if (j->has_end) {
-    tplvm__sb_indent(sb, depth + 1);
-    tplvm__sb_put(sb, "End Site\n");
-    tplvm__sb_indent(sb, depth + 1);
-    tplvm__sb_put(sb, "{\n");
-    tplvm__sb_indent(sb, depth + 2);
-    tplvm__sb_put(sb, "OFFSET");
-    for (c = 0; c < 3; ++c) { tplvm__sb_put(sb, " "); tplvm__sb_num(sb, j->end_offset[c]); }
-    tplvm__sb_put(sb, "\n");
-    tplvm__sb_indent(sb, depth + 1);
-    tplvm__sb_put(sb, "}\n");
-  }
+static void tplvm__bvh_close(tplvm__sb *sb, int depth) {
   tplvm__sb_indent(sb, depth);
   tplvm__sb_put(sb, "}\n");
 }
 
-TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *b, char *buf, size_t cap, size_t *size) {
+static void tplvm__bvh_write_hierarchy(const tplvm_motion *b, unsigned flags, const int *order,
+                                       const int *depth, tplvm__sb *sb) {
+  static const char *names[6] = {"Xposition", "Yposition", "Zposition",
+                                 "Xrotation", "Yrotation", "Zrotation"};
+  int i, c, k, n;
+  char t[24];
+  tplvm_channel ch[6];
+  int src[6];
+  tplvm__sb_put(sb, "HIERARCHY\n");
+  for (i = 0; i < b->n_joints; ++i) {
+    const tplvm_joint *j = &b->joints[order[i]];
+    int d = depth[order[i]], next = i + 1 < b->n_joints ? depth[order[i + 1]] : 0;
+    tplvm__sb_indent(sb, d);
+    tplvm__sb_put(sb, j->parent < 0 ? "ROOT " : "JOINT ");
+    tplvm__sb_put(sb, j->name);
+    tplvm__sb_put(sb, "\n");
+    tplvm__sb_indent(sb, d);
+    tplvm__sb_put(sb, "{\n");
+    tplvm__sb_indent(sb, d + 1);
+    tplvm__sb_put(sb, "OFFSET");
+    for (c = 0; c < 3; ++c) { tplvm__sb_put(sb, " "); tplvm__sb_num(sb, j->offset[c]); }
+    tplvm__sb_put(sb, "\n");
+    n = tplvm__bvh_layout(j, flags, ch, src);
+    if (n > 0 || j->parent < 0 || !(flags & TPLVM_BVH_OWN_CHANNELS)) {
+      tplvm__sb_indent(sb, d + 1);
+      snprintf(t, sizeof t, "CHANNELS %d", n);
+      tplvm__sb_put(sb, t);
+      for (c = 0; c < n; ++c) { tplvm__sb_put(sb, " "); tplvm__sb_put(sb, names[ch[c]]); }
+      tplvm__sb_put(sb, "\n");
+    }
+    for (k = d; k >= next; --k) { /* the walk leaves joints: end sites, closing braces */
+      int a = order[i];
+      while (depth[a] > k) a = b->joints[a].parent;
+      if (b->joints[a].has_end) {
+        tplvm__sb_indent(sb, k + 1);
+        tplvm__sb_put(sb, "End Site\n");
+        tplvm__sb_indent(sb, k + 1);
+        tplvm__sb_put(sb, "{\n");
+        tplvm__sb_indent(sb, k + 2);
+        tplvm__sb_put(sb, "OFFSET");
+        for (c = 0; c < 3; ++c) {
+          tplvm__sb_put(sb, " ");
+          tplvm__sb_num(sb, b->joints[a].end_offset[c]);
+        }
+        tplvm__sb_put(sb, "\n");
+        tplvm__bvh_close(sb, k + 1);
+      }
+      tplvm__bvh_close(sb, k);
+    }
+  }
+}
+
+TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *b, unsigned flags, char *buf,
+                                       size_t cap, size_t *size) {
   tplvm__sb sb;
   char t[64];
-  int f, c;
-  if (!b || !size || !b->joints || b->n_joints < 1) return TPLVM_ERR_NULL_ARGUMENT;
-  for (f = 0; f < b->n_joints; ++f)
-    if (!tplvm__joint_plain(&b->joints[f])) return TPLVM_ERR_INVALID_OPTION;
+  int f, i, c, n, order[TPLVM_MAX_JOINTS], depth[2 * TPLVM_MAX_JOINTS];
+  tplvm_channel ch[6];
+  int src[6];
+  tplvm_result r;
+  if (!b || !size) return TPLVM_ERR_NULL_ARGUMENT;
+  if ((r = tplvm__skel_check(b)) < 0) return r;
+  if (flags > TPLVM_BVH_OWN_CHANNELS) return TPLVM_ERR_INVALID_OPTION;
+  if (b->n_frames > 0 && !b->motion) return TPLVM_ERR_NULL_ARGUMENT;
+  for (i = 0; i < b->n_joints; ++i) {
+    if (!tplvm__joint_plain(&b->joints[i])) return TPLVM_ERR_INVALID_OPTION;
+    if (!tplvm__bvh_name_ok(b->joints[i].name)) return TPLVM_ERR_JOINT_NAME;
+    if (tplvm__bvh_layout(&b->joints[i], flags, ch, src) < 0) return TPLVM_ERR_REPEATED_AXIS;
+  }
+  if ((r = tplvm__bvh_order(b, order, depth)) < 0) return r;
   sb.buf = NULL;
   sb.cap = 0;
   sb.len = 0;
   for (;;) { /* once to size, once to write */
-    tplvm__sb_put(&sb, "HIERARCHY\n");
-    tplvm__bvh_write_joint(b, 0, 0, &sb);
+    tplvm__bvh_write_hierarchy(b, flags, order, depth, &sb);
     snprintf(t, sizeof t, "MOTION\nFrames: %d\nFrame Time: ", b->n_frames);
     tplvm__sb_put(&sb, t);
     tplvm__sb_num(&sb, b->frame_time);
     tplvm__sb_put(&sb, "\n");
     for (f = 0; f < b->n_frames; ++f) {
-      for (c = 0; c < b->n_channels; ++c) {
-        if (c) tplvm__sb_put(&sb, " ");
-        tplvm__sb_num(&sb, b->motion[(size_t)f * b->n_channels + c]);
+      const double *row = b->motion + (size_t)f * b->n_channels;
+      int first = 1;
+      for (i = 0; i < b->n_joints; ++i) {
+        n = tplvm__bvh_layout(&b->joints[order[i]], flags, ch, src);
+        for (c = 0; c < n; ++c, first = 0) {
+          if (!first) tplvm__sb_put(&sb, " ");
+          tplvm__sb_num(&sb, src[c] < 0 ? 0.0 : row[src[c]]);
+        }
       }
       tplvm__sb_put(&sb, "\n");
     }
@@ -6467,15 +6600,16 @@ TPLVM_DEF tplvm_result tplvm_bvh_load_file(const tplvm_context *ctx, const char 
   return r;
 }
 
-TPLVM_DEF tplvm_result tplvm_bvh_save_file(const tplvm_motion *b, const char *path) {
+TPLVM_DEF tplvm_result tplvm_bvh_save_file(const tplvm_motion *b, unsigned flags,
+                                           const char *path) {
   size_t size;
   char *buf;
   tplvm_result r;
   if (!b || !path) return TPLVM_ERR_NULL_ARGUMENT;
-  if ((r = tplvm_bvh_write(b, NULL, 0, &size)) < 0) return r;
+  if ((r = tplvm_bvh_write(b, flags, NULL, 0, &size)) < 0) return r;
   buf = (char *)tplvm__alloc(&b->ctx, size ? size : 1);
   if (!buf) return TPLVM_ERR_OUT_OF_MEMORY;
-  r = tplvm_bvh_write(b, buf, size, &size);
+  r = tplvm_bvh_write(b, flags, buf, size, &size);
   if (r == TPLVM_OK) r = tplvm__write_file(path, buf, size);
   tplvm__free(&b->ctx, buf);
   return r;
@@ -7021,6 +7155,7 @@ static tplvm_result tplvm__asf_build(tplvm__asfp *P, tplvm_motion **out) {
   m->motion[0] = 0.0;
   m->frame_time = 1.0 / 120.0;
   m->length_unit = P->unit;
+  m->metres_per_unit = 0.0254 / P->unit;
   for (;;) { /* pre-order walk over child and next links */
     tplvm__asf_bone *bn = &P->b[i];
     tplvm_joint *jt = &m->joints[n];
@@ -7279,6 +7414,7 @@ TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *s, const char *text, 
         m->n_frames = P.nf;
         m->frame_time = 1.0 / 120.0;
         m->length_unit = s->length_unit;
+        m->metres_per_unit = s->metres_per_unit;
       }
     }
   }
@@ -7523,13 +7659,28 @@ static void tplvm__euler(const double *r, const int *ax, const double *ref, doub
   memcpy(e, sol[b], 3 * sizeof(double));
 }
 
-TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_motion *m, tplvm_motion **out) {
+/* A joint that BVH can hold as it is: no axis frame, BVH order, no rotation axis twice. */
+static int tplvm__joint_bvh_ready(const tplvm_joint *j) {
+  tplvm_channel ch[6];
+  int src[6];
+  return tplvm__joint_plain(j) && tplvm__bvh_layout(j, TPLVM_BVH_PORTABLE, ch, src) >= 0;
+}
+
+TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_motion *m, tplvm_length_unit unit,
+                                           tplvm_motion **out) {
   static const int zyx[3] = {2, 1, 0};
   tplvm_motion *b;
   tplvm_result r = tplvm__skel_check(m);
   int j, c, nc = 0, f;
+  double sc = 1.0;
   if (r < 0) return r;
   if (!out || (m->n_frames > 0 && !m->motion)) return TPLVM_ERR_NULL_ARGUMENT;
+  if ((int)unit < 0 || unit >= TPLVM_UNIT_COUNT) return TPLVM_ERR_INVALID_OPTION;
+  if (unit != TPLVM_UNIT_KEEP) {
+    if (!(m->metres_per_unit > 0.0) || !(m->metres_per_unit <= DBL_MAX))
+      return TPLVM__FAIL(&m->ctx, TPLVM_ERR_UNKNOWN_UNIT, "to_bvh: length unit");
+    sc = m->metres_per_unit * (unit == TPLVM_UNIT_CENTIMETRES ? 100.0 : 1.0);
+  }
   b = (tplvm_motion *)tplvm__alloc(&m->ctx, sizeof *b);
   if (!b) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "to_bvh: object");
   *b = *m;
@@ -7544,7 +7695,11 @@ TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_motion *m, tplvm_motion *
     tplvm_joint *d = &b->joints[j];
     int k = 0, nrot = 0;
     *d = *s;
-    if (!tplvm__joint_plain(s)) {
+    for (c = 0; c < 3; ++c) {
+      d->offset[c] *= sc;
+      d->end_offset[c] *= sc;
+    }
+    if (!tplvm__joint_bvh_ready(s)) {
       for (c = 0; c < s->n_channels; ++c) {
         if (s->channel[c] <= TPLVM_CH_ZPOS) d->channel[k++] = s->channel[c];
         else nrot++;
@@ -7574,16 +7729,22 @@ TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_motion *m, tplvm_motion *
       const tplvm_joint *s = &m->joints[j], *d = &b->joints[j];
       double l[9], t[3];
       int k = 0;
-      if (tplvm__joint_plain(s)) {
-        memcpy(dst + d->first_channel, src + s->first_channel, (size_t)s->n_channels * sizeof(double));
+      if (tplvm__joint_bvh_ready(s)) {
+        for (c = 0; c < s->n_channels; ++c)
+          dst[d->first_channel + c] =
+              src[s->first_channel + c] * (s->channel[c] <= TPLVM_CH_ZPOS ? sc : 1.0);
         continue;
       }
       for (c = 0; c < s->n_channels; ++c)
-        if (s->channel[c] <= TPLVM_CH_ZPOS) dst[d->first_channel + k++] = src[s->first_channel + c];
+        if (s->channel[c] <= TPLVM_CH_ZPOS) dst[d->first_channel + k++] = src[s->first_channel + c] * sc;
       if (k == d->n_channels) continue;
       tplvm__joint_local(s, src, l, t);
       tplvm__euler(l, zyx, f ? dst + d->first_channel + k - nc : NULL, dst + d->first_channel + k);
     }
+  }
+  if (unit != TPLVM_UNIT_KEEP) {
+    b->length_unit = 1.0;
+    b->metres_per_unit = unit == TPLVM_UNIT_METRES ? 1.0 : 0.01;
   }
   *out = b;
   return TPLVM_OK;

@@ -344,7 +344,7 @@ static void save_bvh(const tplvm_motion *sk, int T, const double *ch, const char
   char path[1024];
   snprintf(path, sizeof path, "%s/animate_%s%s.bvh", out, name, suffix);
   if (tplvm_motion_create(sk, T, ch, (size_t)sk->n_channels, sk->frame_time, &m) == TPLVM_OK &&
-      tplvm_motion_to_bvh(m, &b) == TPLVM_OK && tplvm_bvh_save_file(b, path) == TPLVM_OK)
+      tplvm_motion_to_bvh(m, TPLVM_UNIT_KEEP, &b) == TPLVM_OK && tplvm_bvh_save_file(b, TPLVM_BVH_PORTABLE, path) == TPLVM_OK)
     printf("  wrote %s\n", path);
   else
     fprintf(stderr, "animate_walk: cannot write %s\n", path);

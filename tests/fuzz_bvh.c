@@ -14,9 +14,9 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size) {
   if (!copy) return 0;
   memcpy(copy, data, size);
   if (tplvm_bvh_parse(NULL, copy, size, &b, &e) == TPLVM_OK) {
-    if (tplvm_bvh_write(b, NULL, 0, &n) == TPLVM_OK) {
+    if (tplvm_bvh_write(b, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &n) == TPLVM_OK) {
       char *w = (char *)malloc(n ? n : 1);
-      if (w && tplvm_bvh_write(b, w, n, &n) == TPLVM_OK &&
+      if (w && tplvm_bvh_write(b, TPLVM_BVH_OWN_CHANNELS, w, n, &n) == TPLVM_OK &&
           tplvm_bvh_parse(NULL, w, n, &c, NULL) != TPLVM_OK)
         abort(); /* what the writer wrote must read back */
       tplvm_motion_destroy(c);

@@ -81,4 +81,122 @@ static inline void ref_m3eye(double *r) {
   memset(r, 0, 9 * sizeof(double));
   r[0] = r[4] = r[8] = 1.0;
 }
+/* The rules animation tools' BVH importers hold a file to (Blender's among them): every ROOT
+   and JOINT has exactly one CHANNELS line, before its children; the root has Xposition
+   Yposition Zposition then three rotations; every other joint three rotations, or three
+   positions then three rotations; the rotations of a joint are three distinct axes; an End
+   Site holds an OFFSET only; the motion has frames x channels numbers. Checked on the text
+   alone, independently of the library's parser. Returns NULL when the text obeys them, else
+   what it broke. */
+static inline const char *ref_bvh_importer_rules(const char *text, size_t len) {
+  char tok[128];
+  size_t at = 0;
+  int depth = 0, in_joint[300], chan_seen[300], total = 0, frames = -1, nvals = 0, in_motion = 0;
+  int in_end = 0, njoints = 0;
+  memset(in_joint, 0, sizeof in_joint);
+  memset(chan_seen, 0, sizeof chan_seen);
+#define REF_NEXT()                                                                      \
+  do {                                                                                  \
+    size_t n_ = 0;                                                                      \
+    while (at < len && (text[at] == ' ' || text[at] == '\t' || text[at] == '\r' ||     \
+                        text[at] == '\n'))                                              \
+      ++at;                                                                             \
+    while (at < len && !(text[at] == ' ' || text[at] == '\t' || text[at] == '\r' ||    \
+                         text[at] == '\n') && n_ + 1 < sizeof tok)                      \
+      tok[n_++] = text[at++];                                                           \
+    tok[n_] = 0;                                                                        \
+  } while (0)
+  REF_NEXT();
+  if (strcmp(tok, "HIERARCHY")) return "HIERARCHY first";
+  for (;;) {
+    REF_NEXT();
+    if (!tok[0]) return "the file ends inside the hierarchy";
+    if (in_motion) break;
+    if (!strcmp(tok, "ROOT") || !strcmp(tok, "JOINT")) {
+      int root = tok[0] == 'R';
+      if (root != (depth == 0)) return "ROOT only at the top, JOINT only inside";
+      if (depth > 0 && !chan_seen[depth]) return "a joint's CHANNELS line must precede its children";
+      REF_NEXT(); /* the name */
+      if (!tok[0] || !strcmp(tok, "{")) return "a joint without a name";
+      REF_NEXT();
+      if (strcmp(tok, "{")) return "'{' after the joint name";
+      ++depth;
+      if (depth >= 300) return "nested too deeply";
+      in_joint[depth] = root ? 2 : 1;
+      chan_seen[depth] = 0;
+      ++njoints;
+    } else if (!strcmp(tok, "End")) {
+      REF_NEXT();
+      if (strcmp(tok, "Site")) return "End Site";
+      if (!chan_seen[depth]) return "a joint's CHANNELS line must precede its End Site";
+      REF_NEXT();
+      if (strcmp(tok, "{")) return "'{' after End Site";
+      REF_NEXT();
+      if (strcmp(tok, "OFFSET")) return "an End Site holds an OFFSET";
+      REF_NEXT(); REF_NEXT(); REF_NEXT();
+      REF_NEXT();
+      if (strcmp(tok, "}")) return "an End Site holds an OFFSET only";
+      (void)in_end;
+    } else if (!strcmp(tok, "OFFSET")) {
+      REF_NEXT(); REF_NEXT(); REF_NEXT();
+    } else if (!strcmp(tok, "CHANNELS")) {
+      int n, c, axes = 0, pos = 0;
+      if (depth < 1 || chan_seen[depth]) return "one CHANNELS line per joint";
+      chan_seen[depth] = 1;
+      REF_NEXT();
+      n = atoi(tok);
+      if (in_joint[depth] == 2 && n != 6) return "the root needs 6 channels";
+      if (in_joint[depth] == 1 && n != 3 && n != 6) return "a joint needs 3 (or 6) channels";
+      for (c = 0; c < n; ++c) {
+        REF_NEXT();
+        if (strlen(tok) != 9) return "unknown channel";
+        if (!strcmp(tok + 1, "position")) {
+          if (c >= n - 3 || tok[0] != "XYZ"[c]) return "positions come first, as X Y Z";
+          ++pos;
+        } else if (!strcmp(tok + 1, "rotation")) {
+          int bit = tok[0] == 'X' ? 1 : tok[0] == 'Y' ? 2 : tok[0] == 'Z' ? 4 : 0;
+          if (!bit || (axes & bit)) return "three distinct rotation axes";
+          axes |= bit;
+        } else {
+          return "unknown channel";
+        }
+      }
+      if (axes != 7 || pos != n - 3) return "three rotations (after three positions)";
+      total += n;
+    } else if (!strcmp(tok, "}")) {
+      if (depth < 1) return "unbalanced '}'";
+      if (!chan_seen[depth]) return "a joint without a CHANNELS line";
+      --depth;
+    } else if (!strcmp(tok, "MOTION")) {
+      if (depth) return "MOTION inside the hierarchy";
+      in_motion = 1;
+      REF_NEXT();
+      if (strcmp(tok, "Frames:")) return "Frames:";
+      REF_NEXT();
+      frames = atoi(tok);
+      REF_NEXT();
+      if (strcmp(tok, "Frame")) return "Frame Time:";
+      REF_NEXT();
+      if (strcmp(tok, "Time:")) return "Frame Time:";
+      REF_NEXT();
+      if (!(atof(tok) > 0.0)) return "a positive frame time";
+      break;
+    } else {
+      return "unexpected token in the hierarchy";
+    }
+  }
+  if (!njoints) return "no joints";
+  for (;;) {
+    char *e;
+    REF_NEXT();
+    if (!tok[0]) break;
+    (void)strtod(tok, &e);
+    if (*e) return "a number expected in the motion";
+    ++nvals;
+  }
+  if (nvals != frames * total) return "frames x channels numbers";
+#undef REF_NEXT
+  return NULL;
+}
+
 #endif

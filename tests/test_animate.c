@@ -922,10 +922,10 @@ static void test_motion_create(void **state) {
     assert_int_equal(m->joints[j].parent, sk->joints[j].parent);
   }
   for (j = 0; j < T; ++j) assert_memory_equal(m->motion + (size_t)j * nc, ch + (size_t)j * ldc, (size_t)nc * sizeof(double));
-  assert_int_equal(tplvm_bvh_write(m, NULL, 0, &size), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_write(m, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &size), TPLVM_OK);
   buf = (char *)malloc(size + 1);
   assert_non_null(buf);
-  assert_int_equal(tplvm_bvh_write(m, buf, size + 1, &size2), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_write(m, TPLVM_BVH_OWN_CHANNELS, buf, size + 1, &size2), TPLVM_OK);
   assert_true(size2 == size);
   assert_int_equal(tplvm_bvh_parse(NULL, buf, size, &back, &e), TPLVM_OK);
   assert_int_equal(back->n_frames, T);

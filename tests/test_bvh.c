@@ -2,6 +2,7 @@
    counts their README gives, a hand-made file checked field by field, write-read round trips,
    malformed inputs with their line numbers, every truncation, and allocator failures. */
 #include "common.h"
+#include "ref.h"
 
 static const char *SMALL =
     "HIERARCHY\n"
@@ -61,16 +62,16 @@ static void test_crlf_and_roundtrip(void **state) {
   assert_int_equal(tplvm_bvh_parse(NULL, crlf, m, &b, NULL), TPLVM_OK);
   assert_memory_equal(a->motion, b->motion, sizeof(double) * 18);
   assert_memory_equal(a->joints, b->joints, sizeof(tplvm_joint) * 2);
-  assert_int_equal(tplvm_bvh_write(a, NULL, 0, &sz), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_write(a, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &sz), TPLVM_OK);
   w = (char *)malloc(sz);
-  assert_int_equal(tplvm_bvh_write(a, w, sz - 1, &sz2), TPLVM_ERR_BUFFER_TOO_SMALL);
-  assert_int_equal(tplvm_bvh_write(a, w, sz, &sz2), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_write(a, TPLVM_BVH_OWN_CHANNELS, w, sz - 1, &sz2), TPLVM_ERR_BUFFER_TOO_SMALL);
+  assert_int_equal(tplvm_bvh_write(a, TPLVM_BVH_OWN_CHANNELS, w, sz, &sz2), TPLVM_OK);
   assert_int_equal(sz, sz2);
   assert_int_equal(tplvm_bvh_parse(NULL, w, sz, &c, NULL), TPLVM_OK);
   assert_memory_equal(a->motion, c->motion, sizeof(double) * 18);
   assert_memory_equal(a->joints, c->joints, sizeof(tplvm_joint) * 2);
   w2 = (char *)malloc(sz); /* writing what was read gives the same bytes */
-  assert_int_equal(tplvm_bvh_write(c, w2, sz, &sz2), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_write(c, TPLVM_BVH_OWN_CHANNELS, w2, sz, &sz2), TPLVM_OK);
   assert_memory_equal(w, w2, sz);
   tplvm_motion_destroy(a);
   tplvm_motion_destroy(b);
@@ -189,9 +190,9 @@ static void test_cmu_files(void **state) {
     assert_int_equal(b->n_joints, 43);
     assert_int_equal(b->n_channels, 132);
     assert_true(fabs(b->frame_time - 1.0 / 120.0) < 1e-6);
-    assert_int_equal(tplvm_bvh_write(b, NULL, 0, &sz), TPLVM_OK);
+    assert_int_equal(tplvm_bvh_write(b, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &sz), TPLVM_OK);
     w = (char *)malloc(sz);
-    assert_int_equal(tplvm_bvh_write(b, w, sz, &sz), TPLVM_OK);
+    assert_int_equal(tplvm_bvh_write(b, TPLVM_BVH_OWN_CHANNELS, w, sz, &sz), TPLVM_OK);
     assert_int_equal(tplvm_bvh_parse(NULL, w, sz, &c, NULL), TPLVM_OK);
     assert_memory_equal(b->motion, c->motion, sizeof(double) * b->n_frames * b->n_channels);
     tplvm_motion_destroy(b);
@@ -206,6 +207,174 @@ static void test_cmu_files(void **state) {
          found);
 }
 
+/* Joints with 0, 1 and 2 rotation channels, a lone position channel off the root, an end site
+   on a joint with children: what tools refuse unless the writer pads it. */
+static const char *SPARSE =
+    "HIERARCHY\n"
+    "ROOT hips\n{\n OFFSET 0 1 0\n CHANNELS 4 Yposition Zrotation Xrotation Yrotation\n"
+    " JOINT knee\n {\n  OFFSET 0.1 -0.5 0\n  CHANNELS 1 Xrotation\n"
+    "  JOINT ankle\n  {\n   OFFSET 0 -0.45 0.02\n   CHANNELS 2 Zrotation Yrotation\n"
+    "   JOINT toe\n   {\n    OFFSET 0 -0.05 0.12\n    End Site\n    {\n     OFFSET 0 0 0.05\n    }\n   }\n"
+    "  }\n }\n"
+    " JOINT neck\n {\n  OFFSET 0 0.6 0\n  CHANNELS 2 Yposition Xrotation\n"
+    "  JOINT head\n  {\n   OFFSET 0 0.1 0.01\n   CHANNELS 3 Yrotation Xrotation Zrotation\n"
+    "   End Site\n   {\n    OFFSET 0 0.2 0\n   }\n  }\n"
+    "  End Site\n  {\n   OFFSET 0.05 0 0\n  }\n }\n}\n"
+    "MOTION\nFrames: 3\nFrame Time: 0.04\n"
+    "1.0 10 20 30 15 -25 40 0.05 12 7 -8 9\n"
+    "1.1 -10 25 35 35 -20 45 -0.02 14 -7 8 -9\n"
+    "0.9 170 -95 185 -60 75 -140 0.1 -30 100 -120 60\n";
+
+/* largest distance between the world positions of same-named joints over every frame */
+static double fk_distance(const tplvm_motion *a, const tplvm_motion *b) {
+  double pa[3 * 16], ra[9 * 16], pb[3 * 16], rb[9 * 16], worst = 0.0;
+  int f, j, c;
+  assert_true(a->n_joints <= 16 && a->n_joints == b->n_joints && a->n_frames == b->n_frames);
+  for (f = 0; f < a->n_frames; ++f) {
+    assert_int_equal(tplvm_fk(a, a->motion + (size_t)f * a->n_channels, pa, ra), TPLVM_OK);
+    assert_int_equal(tplvm_fk(b, b->motion + (size_t)f * b->n_channels, pb, rb), TPLVM_OK);
+    for (j = 0; j < a->n_joints; ++j) {
+      int k = tplvm_motion_find_joint(b, a->joints[j].name);
+      double d = 0.0;
+      assert_true(k >= 0);
+      for (c = 0; c < 3; ++c) d += (pa[3 * j + c] - pb[3 * k + c]) * (pa[3 * j + c] - pb[3 * k + c]);
+      for (c = 0; c < 9; ++c) worst = fmax(worst, fabs(ra[9 * j + c] - rb[9 * k + c]));
+      worst = fmax(worst, sqrt(d));
+    }
+  }
+  return worst;
+}
+
+static char *write_bvh(const tplvm_motion *m, unsigned flags, size_t *n) {
+  char *w;
+  assert_int_equal(tplvm_bvh_write(m, flags, NULL, 0, n), TPLVM_OK);
+  w = (char *)malloc(*n);
+  assert_non_null(w);
+  assert_int_equal(tplvm_bvh_write(m, flags, w, *n, n), TPLVM_OK);
+  return w;
+}
+
+static void test_portable_writer(void **state) {
+  tplvm_motion *a = NULL, *b = NULL, *c = NULL;
+  size_t n, n2;
+  char *w, *own;
+  const char *why;
+  int j;
+  (void)state;
+  assert_int_equal(tplvm_bvh_parse(NULL, SPARSE, strlen(SPARSE), &a, NULL), TPLVM_OK);
+  assert_int_equal(a->n_channels, 12);
+  /* the skeleton's own layout breaks the importers' rules; the default does not */
+  own = write_bvh(a, TPLVM_BVH_OWN_CHANNELS, &n2);
+  assert_non_null(ref_bvh_importer_rules(own, n2));
+  w = write_bvh(a, TPLVM_BVH_PORTABLE, &n);
+  why = ref_bvh_importer_rules(w, n);
+  if (why) fail_msg("portable BVH breaks an importer rule: %s\n%.*s", why, (int)n, w);
+  assert_int_equal(tplvm_bvh_parse(NULL, w, n, &b, NULL), TPLVM_OK);
+  assert_int_equal(b->n_joints, a->n_joints);
+  assert_int_equal(b->n_channels, 6 + 3 * 4 + 6); /* neck keeps positions: 3 + 3 */
+  for (j = 1; j < b->n_joints; ++j) assert_true(b->joints[j].n_channels == 3 || b->joints[j].n_channels == 6);
+  CHECK_LE(fk_distance(a, b), 1e-12, "portable BVH: same world positions and rotations");
+  /* written again, the portable form is a fixed point */
+  assert_int_equal(tplvm_bvh_parse(NULL, own, n2, &c, NULL), TPLVM_OK);
+  assert_memory_equal(c->motion, a->motion, sizeof(double) * 36);
+  tplvm_motion_destroy(c);
+  free(own);
+  own = write_bvh(b, TPLVM_BVH_PORTABLE, &n2);
+  assert_true(n2 == n);
+  assert_memory_equal(own, w, n);
+  printf("  portable BVH: %d channels padded to %d, importer rules kept, FK unchanged (<= 1e-12)\n",
+         a->n_channels, b->n_channels);
+  free(own);
+  free(w);
+  tplvm_motion_destroy(b);
+  /* storage not depth first: root, A, B, A's child; frames must follow the written order */
+  {
+    tplvm_joint jt[4];
+    double mo[2 * 12];
+    tplvm_motion m;
+    const char *nm[4] = {"root", "a", "b", "a1"};
+    int par[4] = {-1, 0, 0, 1}, i;
+    memset(&m, 0, sizeof m);
+    memset(jt, 0, sizeof jt);
+    for (j = 0; j < 4; ++j) {
+      strcpy(jt[j].name, nm[j]);
+      jt[j].parent = par[j];
+      jt[j].offset[0] = 0.1 * j;
+      jt[j].offset[1] = j ? 0.3 : 1.0;
+      jt[j].axis[0] = jt[j].axis[4] = jt[j].axis[8] = 1.0;
+      jt[j].n_channels = 3;
+      jt[j].channel[0] = TPLVM_CH_ZROT; jt[j].channel[1] = TPLVM_CH_XROT; jt[j].channel[2] = TPLVM_CH_YROT;
+      jt[j].first_channel = 3 * j;
+    }
+    jt[3].has_end = jt[2].has_end = 1;
+    jt[3].end_offset[1] = 0.2;
+    for (i = 0; i < 24; ++i) mo[i] = 7.0 * sin(1.3 * i + 0.2) * (1 + i % 5);
+    m.joints = jt;
+    m.n_joints = 4;
+    m.n_channels = 12;
+    m.n_frames = 2;
+    m.frame_time = 0.1;
+    m.motion = mo;
+    m.length_unit = 1.0;
+    for (i = 0; i < 2; ++i) {
+      w = write_bvh(&m, i ? TPLVM_BVH_OWN_CHANNELS : TPLVM_BVH_PORTABLE, &n);
+      assert_int_equal(tplvm_bvh_parse(NULL, w, n, &b, NULL), TPLVM_OK);
+      assert_string_equal(b->joints[2].name, "a1"); /* read back depth first */
+      CHECK_LE(fk_distance(&m, b), 1e-12, "BVH of a skeleton stored breadth first");
+      tplvm_motion_destroy(b);
+      free(w);
+    }
+    /* refusals, each with its code */
+    jt[2].channel[2] = TPLVM_CH_ZROT; /* b: Z X Z */
+    assert_int_equal(tplvm_bvh_write(&m, TPLVM_BVH_PORTABLE, NULL, 0, &n), TPLVM_ERR_REPEATED_AXIS);
+    assert_int_equal(tplvm_bvh_write(&m, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &n), TPLVM_OK);
+    assert_int_equal(tplvm_motion_to_bvh(&m, TPLVM_UNIT_KEEP, &b), TPLVM_OK); /* converts it */
+    w = write_bvh(b, TPLVM_BVH_PORTABLE, &n);
+    assert_null(ref_bvh_importer_rules(w, n));
+    assert_int_equal(tplvm_bvh_parse(NULL, w, n, &c, NULL), TPLVM_OK);
+    CHECK_LE(fk_distance(&m, c), 1e-9, "repeated axis converted to Z Y X");
+    assert_int_equal(tplvm_motion_to_bvh(&m, TPLVM_UNIT_METRES, &c), TPLVM_ERR_UNKNOWN_UNIT);
+    tplvm_motion_destroy(c);
+    tplvm_motion_destroy(b);
+    free(w);
+    jt[2].channel[2] = TPLVM_CH_YROT;
+    assert_int_equal(tplvm_bvh_write(&m, 2u, NULL, 0, &n), TPLVM_ERR_INVALID_OPTION);
+    strcpy(jt[1].name, "two words");
+    assert_int_equal(tplvm_bvh_write(&m, 0, NULL, 0, &n), TPLVM_ERR_JOINT_NAME);
+    jt[1].name[0] = 0;
+    assert_int_equal(tplvm_bvh_write(&m, 0, NULL, 0, &n), TPLVM_ERR_JOINT_NAME);
+    strcpy(jt[1].name, "a{");
+    assert_int_equal(tplvm_bvh_write(&m, 0, NULL, 0, &n), TPLVM_ERR_JOINT_NAME);
+  }
+  /* a chain deeper than the reader takes is refused, one level less is written and read */
+  {
+    static tplvm_joint chain[300];
+    double zero[3 * 300] = {0};
+    tplvm_motion m;
+    for (j = 0; j < 300; ++j) {
+      memset(&chain[j], 0, sizeof chain[j]);
+      snprintf(chain[j].name, sizeof chain[j].name, "j%d", j);
+      chain[j].parent = j - 1;
+      chain[j].offset[1] = 0.01;
+      chain[j].axis[0] = chain[j].axis[4] = chain[j].axis[8] = 1.0;
+    }
+    memset(&m, 0, sizeof m);
+    m.joints = chain;
+    m.n_frames = 1;
+    m.frame_time = 0.1;
+    m.motion = zero;
+    m.n_joints = 258; /* depths 0 .. 257 */
+    assert_int_equal(tplvm_bvh_write(&m, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &n), TPLVM_ERR_TOO_DEEP);
+    m.n_joints = 257;
+    w = write_bvh(&m, TPLVM_BVH_OWN_CHANNELS, &n);
+    assert_int_equal(tplvm_bvh_parse(NULL, w, n, &b, NULL), TPLVM_OK);
+    assert_int_equal(b->n_joints, 257);
+    tplvm_motion_destroy(b);
+    free(w);
+  }
+  tplvm_motion_destroy(a);
+}
+
 int tplvm_test_bvh(void) {
   const struct CMUnitTest tests[] = {
     cmocka_unit_test(test_small),
@@ -214,6 +383,7 @@ int tplvm_test_bvh(void) {
     cmocka_unit_test(test_truncations),
     cmocka_unit_test(test_alloc_sweep),
     cmocka_unit_test(test_cmu_files),
+    cmocka_unit_test(test_portable_writer),
   };
   return cmocka_run_group_tests_name("bvh", tests, NULL, NULL);
 }

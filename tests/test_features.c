@@ -534,7 +534,7 @@ static void test_roundtrip_synthetic(void **state) {
   tplvm_features_destroy(f);
   {
     tplvm_motion *b = NULL;
-    assert_int_equal(tplvm_motion_to_bvh(ms[0], &b), TPLVM_OK); /* and its BVH conversion */
+    assert_int_equal(tplvm_motion_to_bvh(ms[0], TPLVM_UNIT_KEEP, &b), TPLVM_OK); /* and its BVH conversion */
     ms[1] = b;
     f = make_features(&d, 1, ms + 1);
     memset(&rep, 0, sizeof rep);

@@ -564,8 +564,8 @@ static void test_to_bvh(void **state) {
       CHECK_LE(max_abs_diff(p, rp, 3 * A_NJ) + max_abs_diff(r, rr, 9 * A_NJ), 1e-12, "ASF-like vs reference");
     }
   }
-  assert_int_equal(tplvm_bvh_write(a, NULL, 0, &sz), TPLVM_ERR_INVALID_OPTION);
-  assert_int_equal(tplvm_motion_to_bvh(a, &b), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_write(a, TPLVM_BVH_PORTABLE, NULL, 0, &sz), TPLVM_ERR_INVALID_OPTION);
+  assert_int_equal(tplvm_motion_to_bvh(a, TPLVM_UNIT_KEEP, &b), TPLVM_OK);
   /* layout: position channels as they were, then Z Y X; plain joints untouched */
   {
     static const int want_n[A_NJ] = {6, 3, 3, 3, 3, 3, 0, 2};
@@ -618,9 +618,10 @@ static void test_to_bvh(void **state) {
   printf("  to_bvh: poses to %.2g, largest step %.3g degrees, largest angle %.4g\n",
          fmax(wpos, wrot), jump, big);
   /* the converted motion is writable and reads back to the same poses */
-  assert_int_equal(tplvm_bvh_write(b, NULL, 0, &sz), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_write(b, TPLVM_BVH_PORTABLE, NULL, 0, &sz), TPLVM_OK);
   text = (char *)malloc(sz);
-  assert_int_equal(tplvm_bvh_write(b, text, sz, &sz), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_write(b, TPLVM_BVH_PORTABLE, text, sz, &sz), TPLVM_OK);
+  assert_null(ref_bvh_importer_rules(text, sz)); /* joints with 0 or 2 dof padded to three */
   assert_int_equal(tplvm_bvh_parse(NULL, text, sz, &c, NULL), TPLVM_OK);
   wpos = wrot = 0.0;
   compare_fk(a, c, &wpos, &wrot);
@@ -628,11 +629,37 @@ static void test_to_bvh(void **state) {
   free(text);
   tplvm_motion_destroy(c);
   c = NULL;
+  /* lengths in metres and centimetres: the same poses scaled, angles untouched */
+  {
+    double pa[3 * A_NJ], ra[9 * A_NJ], pm[3 * A_NJ], rm[9 * A_NJ], werr = 0.0;
+    tplvm_motion *mm = NULL, *cm = NULL;
+    int u;
+    a->metres_per_unit = 0.0254 / 0.45; /* CMU's :units length 0.45 */
+    for (u = 0; u < 2; ++u) {
+      double s = u ? 100.0 * a->metres_per_unit : a->metres_per_unit;
+      tplvm_motion **dst = u ? &cm : &mm;
+      assert_int_equal(tplvm_motion_to_bvh(a, u ? TPLVM_UNIT_CENTIMETRES : TPLVM_UNIT_METRES, dst), TPLVM_OK);
+      assert_true((*dst)->length_unit == 1.0 && (*dst)->metres_per_unit == (u ? 0.01 : 1.0));
+      for (f = 0; f < a->n_frames; f += 7) {
+        assert_int_equal(tplvm_fk(a, a->motion + (size_t)f * A_NC, pa, ra), TPLVM_OK);
+        assert_int_equal(tplvm_fk(*dst, (*dst)->motion + (size_t)f * (*dst)->n_channels, pm, rm), TPLVM_OK);
+        for (k = 0; k < 3 * A_NJ; ++k) werr = fmax(werr, fabs(pa[k] * s - pm[k]) / (skel_size(a) * s));
+        for (k = 0; k < 9 * A_NJ; ++k) werr = fmax(werr, fabs(ra[k] - rm[k]));
+      }
+    }
+    CHECK_LE(werr, 1e-9, "to_bvh in metres and centimetres: scaled poses");
+    assert_int_equal(tplvm_motion_to_bvh(a, (tplvm_length_unit)7, &c), TPLVM_ERR_INVALID_OPTION);
+    a->metres_per_unit = 0.0;
+    assert_int_equal(tplvm_motion_to_bvh(a, TPLVM_UNIT_METRES, &c), TPLVM_ERR_UNKNOWN_UNIT);
+    assert_null(c);
+    tplvm_motion_destroy(mm);
+    tplvm_motion_destroy(cm);
+  }
   /* a BVH motion converts to itself */
   tplvm_motion_destroy(b);
   {
     tplvm_motion *h = load_hand();
-    assert_int_equal(tplvm_motion_to_bvh(h, &c), TPLVM_OK);
+    assert_int_equal(tplvm_motion_to_bvh(h, TPLVM_UNIT_KEEP, &c), TPLVM_OK);
     assert_int_equal(c->n_channels, h->n_channels);
     assert_memory_equal(c->joints, h->joints, sizeof(tplvm_joint) * H_NJ);
     assert_memory_equal(c->motion, h->motion, sizeof(double) * H_NC * h->n_frames);
@@ -674,7 +701,7 @@ static void test_to_bvh_gimbal(void **state) {
     fr[3] = 30.0; fr[4] = y; fr[5] = -50.0;
     fr[6] = -20.0; fr[7] = -y; fr[8] = 70.0;
   }
-  assert_int_equal(tplvm_motion_to_bvh(a, &b), TPLVM_OK);
+  assert_int_equal(tplvm_motion_to_bvh(a, TPLVM_UNIT_KEEP, &b), TPLVM_OK);
   for (f = 0; f < nf; ++f) {
     double e;
     assert_int_equal(tplvm_fk(a, a->motion + f * nc, pa, ra), TPLVM_OK);
@@ -759,11 +786,11 @@ static void test_errors(void **state) {
   }
   /* tplvm_motion_to_bvh */
   out = (tplvm_motion *)(void *)&bad; /* sentinel */
-  assert_int_equal(tplvm_motion_to_bvh(NULL, &out), TPLVM_ERR_NULL_ARGUMENT);
-  assert_int_equal(tplvm_motion_to_bvh(m, NULL), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_motion_to_bvh(NULL, TPLVM_UNIT_KEEP, &out), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_motion_to_bvh(m, TPLVM_UNIT_KEEP, NULL), TPLVM_ERR_NULL_ARGUMENT);
   bad = *m;
   bad.motion = NULL;
-  assert_int_equal(tplvm_motion_to_bvh(&bad, &out), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_motion_to_bvh(&bad, TPLVM_UNIT_KEEP, &out), TPLVM_ERR_NULL_ARGUMENT);
   assert_true(out == (tplvm_motion *)(void *)&bad);
   tplvm_motion_destroy(m);
   /* allocator failures: every allocation in turn, no leak, *out untouched */
@@ -773,7 +800,7 @@ static void test_errors(void **state) {
     a = make_asf_like(&c, 12);
     al.fail_at = k;
     out = (tplvm_motion *)(void *)&bad;
-    r = tplvm_motion_to_bvh(a, &out);
+    r = tplvm_motion_to_bvh(a, TPLVM_UNIT_KEEP, &out);
     if (r == TPLVM_OK) {
       double wpos = 0.0, wrot = 0.0;
       assert_true(k > 1);
