@@ -12,6 +12,7 @@
 #   make test            cmocka suite, built-in linear algebra and OpenBLAS legs (installs
 #                        libcmocka-dev and libopenblas-dev through apt-get when missing)
 #   make compile-matrix  C99/C11/C++11 with gcc and clang, -Werror, static TUs, link check
+#   make check-blender   Blender's importer on the BVH we write ($(OUT), CMU ASF/AMC), vs tplvm_fk
 #   make sanitize        the suite under ASan+UBSan;   make valgrind: under memcheck
 #   make bench           linear-algebra and objective timings, built-in vs OpenBLAS
 #   make fuzz-bvh, fuzz-asf, fuzz-runtime   libFuzzer + ASan on the parsers (FUZZ_SECONDS=60);
@@ -32,7 +33,7 @@ EXAMPLES := $(patsubst examples/%.c,$(BUILD)/%,$(wildcard examples/*.c))
 
 .PHONY: all test test-builtin test-openblas deps deps-openblas compile-matrix sanitize valgrind \
         bench examples demo demo-topology demo-topology-cmu demo-animate demo-animate-cmu demo-gpdm demo-gpdm-cmu \
-        demo-gplvm demo-oil fuzz-bvh fuzz-asf fuzz-runtime clean
+        demo-gplvm demo-oil fuzz-bvh fuzz-asf fuzz-runtime check-blender clean
 
 all: examples
 
@@ -78,6 +79,9 @@ valgrind: deps | $(BUILD)
 # ---- compile matrix ----------------------------------------------------------------------
 compile-matrix: deps-openblas | $(BUILD)
 	@sh tests/compile_matrix.sh
+
+check-blender: $(if $(wildcard $(OUT)/*.bvh),,demo)
+	DATA=$(DATA) OUT=$(OUT) sh tests/blender/check_blender.sh
 
 # ---- examples, demo, bench ---------------------------------------------------------------
 $(BUILD)/%: examples/%.c tplvm.h examples/gait.h | $(BUILD)

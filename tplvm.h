@@ -167,7 +167,7 @@ typedef double tplvm_real;
   X(TPLVM_ERR_INVALID_CONSTRAINT, -52, "a constraint's frame, joint or target is out of range or not finite") \
   X(TPLVM_ERR_INVALID_SKELETON, -53, "the skeleton is malformed (parent order, channel layout, axis or offsets)") \
   X(TPLVM_ERR_PHASE_LENGTH, -54, "the phase array's stated length is not the number of frames") \
-  X(TPLVM_ERR_JOINT_NAME, -55, "a joint name is empty or holds white space or braces, which BVH cannot carry") \
+  X(TPLVM_ERR_JOINT_NAME, -55, "a joint name is empty or holds white space or braces (portable BVH: also quotes, backslashes or another joint's name)") \
   X(TPLVM_ERR_TOO_DEEP, -56, "the joint hierarchy is nested deeper than BVH readers take (256 levels)") \
   X(TPLVM_ERR_REPEATED_AXIS, -57, "a joint repeats a rotation axis: portable BVH needs three distinct ones (convert with tplvm_motion_to_bvh)") \
   X(TPLVM_ERR_UNKNOWN_UNIT, -58, "the motion's length unit is not known, so it cannot be converted to metres")
@@ -881,7 +881,9 @@ TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *skeleton, const char 
    Xposition Yposition Zposition and three rotations, every other joint three rotations
    (preceded by three positions when it has any position channel). Missing channels are
    written as 0: a joint's own rotations keep their order and the missing axes follow, so
-   E = R1 R2 R3 and forward kinematics are unchanged. A joint that repeats a rotation axis
+   E = R1 R2 R3 and forward kinematics are unchanged. Importers take position channels as
+   the whole local position, so a joint with them gets OFFSET 0 and positions o + t. Names
+   must be unique and free of quotes and backslashes (TPLVM_ERR_JOINT_NAME). A joint that repeats a rotation axis
    cannot be padded (TPLVM_ERR_REPEATED_AXIS; tplvm_motion_to_bvh converts it).
    OWN_CHANNELS writes the skeleton's channels as they are, which tools may refuse. */
 enum { TPLVM_BVH_PORTABLE = 0, TPLVM_BVH_OWN_CHANNELS = 1 };
@@ -6390,15 +6392,19 @@ TPLVM_DEF tplvm_result tplvm_bvh_parse(const tplvm_context *ctx, const char *tex
 
 static tplvm_result tplvm__skel_check(const tplvm_motion *m); /* in >>impl-fk */
 
-/* A joint's channels as written: type and source channel (-1: written as 0). Portable: the
-   position channels as three (when any, always at the root), then its rotations in their
-   order and the missing axes after them. Returns the count, or -1 for a repeated axis. */
-static int tplvm__bvh_layout(const tplvm_joint *j, unsigned flags, tplvm_channel *ch, int *src) {
+/* A joint's channels as written: type, source channel (-1: none) and a value added to it.
+   Portable: the position channels as three (when any, always at the root) carrying the
+   offset too, since importers take position channels as the whole local position and ignore
+   the OFFSET (written as 0 then); then its rotations in their order and the missing axes
+   after them. Returns the count, or -1 for a repeated axis. */
+static int tplvm__bvh_layout(const tplvm_joint *j, unsigned flags, tplvm_channel *ch, int *src,
+                             double *add) {
   int c, k = 0, pos[3] = {-1, -1, -1}, has_pos = j->parent < 0, seen[3] = {0, 0, 0};
   if (flags & TPLVM_BVH_OWN_CHANNELS) {
     for (c = 0; c < j->n_channels; ++c) {
       ch[c] = j->channel[c];
       src[c] = j->first_channel + c;
+      add[c] = 0.0;
     }
     return j->n_channels;
   }
@@ -6410,6 +6416,7 @@ static int tplvm__bvh_layout(const tplvm_joint *j, unsigned flags, tplvm_channel
   if (has_pos)
     for (c = 0; c < 3; ++c) {
       ch[k] = (tplvm_channel)(TPLVM_CH_XPOS + c);
+      add[k] = j->offset[c];
       src[k++] = pos[c];
     }
   for (c = 0; c < j->n_channels; ++c)
@@ -6417,23 +6424,28 @@ static int tplvm__bvh_layout(const tplvm_joint *j, unsigned flags, tplvm_channel
       int ax = (int)j->channel[c] - TPLVM_CH_XROT;
       if (seen[ax]++) return -1;
       ch[k] = j->channel[c];
+      add[k] = 0.0;
       src[k++] = j->first_channel + c;
     }
   for (c = 0; c < 3; ++c)
     if (!seen[c]) {
       ch[k] = (tplvm_channel)(TPLVM_CH_XROT + c);
+      add[k] = 0.0;
       src[k++] = -1;
     }
   return k;
 }
 
-/* A name the parser reads back as one token: non-empty, terminated, no blanks or braces. */
-static int tplvm__bvh_name_ok(const char *name) {
+/* A name the parser reads back as one token: non-empty, terminated, no blanks or braces.
+   Portable names also avoid quotes and backslashes, which importers build animation paths
+   from (pose.bones["name"]). */
+static int tplvm__bvh_name_ok(const char *name, unsigned flags) {
   size_t i;
   if (!name[0] || !memchr(name, 0, TPLVM_JOINT_NAME)) return 0;
   for (i = 0; name[i]; ++i)
     if (name[i] == ' ' || name[i] == '\t' || name[i] == '\r' || name[i] == '\n' ||
-        name[i] == '{' || name[i] == '}')
+        name[i] == '{' || name[i] == '}' ||
+        (!(flags & TPLVM_BVH_OWN_CHANNELS) && (name[i] == '"' || name[i] == '\\')))
       return 0;
   return 1;
 }
@@ -6494,6 +6506,7 @@ static void tplvm__bvh_write_hierarchy(const tplvm_motion *b, unsigned flags, co
   char t[24];
   tplvm_channel ch[6];
   int src[6];
+  double add[6];
   tplvm__sb_put(sb, "HIERARCHY\n");
   for (i = 0; i < b->n_joints; ++i) {
     const tplvm_joint *j = &b->joints[order[i]];
@@ -6505,10 +6518,13 @@ static void tplvm__bvh_write_hierarchy(const tplvm_motion *b, unsigned flags, co
     tplvm__sb_indent(sb, d);
     tplvm__sb_put(sb, "{\n");
     tplvm__sb_indent(sb, d + 1);
-    tplvm__sb_put(sb, "OFFSET");
-    for (c = 0; c < 3; ++c) { tplvm__sb_put(sb, " "); tplvm__sb_num(sb, j->offset[c]); }
+    n = tplvm__bvh_layout(j, flags, ch, src, add);
+    tplvm__sb_put(sb, "OFFSET"); /* 0 when position channels carry it (portable) */
+    for (c = 0; c < 3; ++c) {
+      tplvm__sb_put(sb, " ");
+      tplvm__sb_num(sb, n > 0 && ch[0] == TPLVM_CH_XPOS && !(flags & TPLVM_BVH_OWN_CHANNELS) ? 0.0 : j->offset[c]);
+    }
     tplvm__sb_put(sb, "\n");
-    n = tplvm__bvh_layout(j, flags, ch, src);
     if (n > 0 || j->parent < 0 || !(flags & TPLVM_BVH_OWN_CHANNELS)) {
       tplvm__sb_indent(sb, d + 1);
       snprintf(t, sizeof t, "CHANNELS %d", n);
@@ -6545,6 +6561,7 @@ TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *b, unsigned flags, ch
   int f, i, c, n, order[TPLVM_MAX_JOINTS], depth[2 * TPLVM_MAX_JOINTS];
   tplvm_channel ch[6];
   int src[6];
+  double add[6];
   tplvm_result r;
   if (!b || !size) return TPLVM_ERR_NULL_ARGUMENT;
   if ((r = tplvm__skel_check(b)) < 0) return r;
@@ -6552,8 +6569,11 @@ TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *b, unsigned flags, ch
   if (b->n_frames > 0 && !b->motion) return TPLVM_ERR_NULL_ARGUMENT;
   for (i = 0; i < b->n_joints; ++i) {
     if (!tplvm__joint_plain(&b->joints[i])) return TPLVM_ERR_INVALID_OPTION;
-    if (!tplvm__bvh_name_ok(b->joints[i].name)) return TPLVM_ERR_JOINT_NAME;
-    if (tplvm__bvh_layout(&b->joints[i], flags, ch, src) < 0) return TPLVM_ERR_REPEATED_AXIS;
+    if (!tplvm__bvh_name_ok(b->joints[i].name, flags)) return TPLVM_ERR_JOINT_NAME;
+    if (tplvm__bvh_layout(&b->joints[i], flags, ch, src, add) < 0) return TPLVM_ERR_REPEATED_AXIS;
+    if (!(flags & TPLVM_BVH_OWN_CHANNELS)) /* importers key joints by name */
+      for (c = 0; c < i; ++c)
+        if (!strcmp(b->joints[c].name, b->joints[i].name)) return TPLVM_ERR_JOINT_NAME;
   }
   if ((r = tplvm__bvh_order(b, order, depth)) < 0) return r;
   sb.buf = NULL;
@@ -6569,10 +6589,12 @@ TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *b, unsigned flags, ch
       const double *row = b->motion + (size_t)f * b->n_channels;
       int first = 1;
       for (i = 0; i < b->n_joints; ++i) {
-        n = tplvm__bvh_layout(&b->joints[order[i]], flags, ch, src);
+        n = tplvm__bvh_layout(&b->joints[order[i]], flags, ch, src, add);
         for (c = 0; c < n; ++c, first = 0) {
           if (!first) tplvm__sb_put(&sb, " ");
-          tplvm__sb_num(&sb, src[c] < 0 ? 0.0 : row[src[c]]);
+          double v = src[c] < 0 ? 0.0 : row[src[c]];
+          if (add[c] != 0.0) v += add[c]; /* (-0 + 0 would turn a stored -0 into +0) */
+          tplvm__sb_num(&sb, v);
         }
       }
       tplvm__sb_put(&sb, "\n");
@@ -7663,7 +7685,8 @@ static void tplvm__euler(const double *r, const int *ax, const double *ref, doub
 static int tplvm__joint_bvh_ready(const tplvm_joint *j) {
   tplvm_channel ch[6];
   int src[6];
-  return tplvm__joint_plain(j) && tplvm__bvh_layout(j, TPLVM_BVH_PORTABLE, ch, src) >= 0;
+  double add[6];
+  return tplvm__joint_plain(j) && tplvm__bvh_layout(j, TPLVM_BVH_PORTABLE, ch, src, add) >= 0;
 }
 
 TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_motion *m, tplvm_length_unit unit,

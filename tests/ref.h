@@ -85,14 +85,18 @@ static inline void ref_m3eye(double *r) {
    and JOINT has exactly one CHANNELS line, before its children; the root has Xposition
    Yposition Zposition then three rotations; every other joint three rotations, or three
    positions then three rotations; the rotations of a joint are three distinct axes; an End
-   Site holds an OFFSET only; the motion has frames x channels numbers. Checked on the text
+   Site holds an OFFSET only; a joint with position channels has OFFSET 0 0 0 (importers take
+   the channels as its whole local position); names are unique and hold no quote or
+   backslash (they become animation paths); the motion has frames x channels numbers. Checked on the text
    alone, independently of the library's parser. Returns NULL when the text obeys them, else
    what it broke. */
 static inline const char *ref_bvh_importer_rules(const char *text, size_t len) {
   char tok[128];
   size_t at = 0;
   int depth = 0, in_joint[300], chan_seen[300], total = 0, frames = -1, nvals = 0, in_motion = 0;
-  int in_end = 0, njoints = 0;
+  int in_end = 0, njoints = 0, i;
+  double off[300][3];
+  static char names[1024][64];
   memset(in_joint, 0, sizeof in_joint);
   memset(chan_seen, 0, sizeof chan_seen);
 #define REF_NEXT()                                                                      \
@@ -118,6 +122,10 @@ static inline const char *ref_bvh_importer_rules(const char *text, size_t len) {
       if (depth > 0 && !chan_seen[depth]) return "a joint's CHANNELS line must precede its children";
       REF_NEXT(); /* the name */
       if (!tok[0] || !strcmp(tok, "{")) return "a joint without a name";
+      if (strchr(tok, '"') || strchr(tok, '\\')) return "a quote or backslash in a name";
+      for (i = 0; i < njoints && i < 1024; ++i)
+        if (!strcmp(names[i], tok)) return "two joints with one name";
+      if (njoints < 1024) { strncpy(names[njoints], tok, sizeof names[0] - 1); names[njoints][sizeof names[0] - 1] = 0; }
       REF_NEXT();
       if (strcmp(tok, "{")) return "'{' after the joint name";
       ++depth;
@@ -138,7 +146,10 @@ static inline const char *ref_bvh_importer_rules(const char *text, size_t len) {
       if (strcmp(tok, "}")) return "an End Site holds an OFFSET only";
       (void)in_end;
     } else if (!strcmp(tok, "OFFSET")) {
-      REF_NEXT(); REF_NEXT(); REF_NEXT();
+      for (i = 0; i < 3; ++i) {
+        REF_NEXT();
+        off[depth][i] = atof(tok);
+      }
     } else if (!strcmp(tok, "CHANNELS")) {
       int n, c, axes = 0, pos = 0;
       if (depth < 1 || chan_seen[depth]) return "one CHANNELS line per joint";
@@ -162,6 +173,8 @@ static inline const char *ref_bvh_importer_rules(const char *text, size_t len) {
         }
       }
       if (axes != 7 || pos != n - 3) return "three rotations (after three positions)";
+      if (pos && (off[depth][0] != 0.0 || off[depth][1] != 0.0 || off[depth][2] != 0.0))
+        return "a joint with position channels needs OFFSET 0 0 0";
       total += n;
     } else if (!strcmp(tok, "}")) {
       if (depth < 1) return "unbalanced '}'";

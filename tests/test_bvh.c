@@ -345,6 +345,12 @@ static void test_portable_writer(void **state) {
     assert_int_equal(tplvm_bvh_write(&m, 0, NULL, 0, &n), TPLVM_ERR_JOINT_NAME);
     strcpy(jt[1].name, "a{");
     assert_int_equal(tplvm_bvh_write(&m, 0, NULL, 0, &n), TPLVM_ERR_JOINT_NAME);
+    strcpy(jt[1].name, "a\"");
+    assert_int_equal(tplvm_bvh_write(&m, TPLVM_BVH_PORTABLE, NULL, 0, &n), TPLVM_ERR_JOINT_NAME);
+    assert_int_equal(tplvm_bvh_write(&m, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &n), TPLVM_OK);
+    strcpy(jt[1].name, "b"); /* twice: importers key joints by name */
+    assert_int_equal(tplvm_bvh_write(&m, TPLVM_BVH_PORTABLE, NULL, 0, &n), TPLVM_ERR_JOINT_NAME);
+    assert_int_equal(tplvm_bvh_write(&m, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &n), TPLVM_OK);
   }
   /* a chain deeper than the reader takes is refused, one level less is written and read */
   {
