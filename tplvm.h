@@ -6436,6 +6436,7 @@ static int tplvm__bvh_layout(const tplvm_joint *j, unsigned flags, tplvm_channel
   return k;
 }
 
+#ifndef TPLVM_NO_STDIO
 /* A name the parser reads back as one token: non-empty, terminated, no blanks or braces.
    Portable names also avoid quotes and backslashes, which importers build animation paths
    from (pose.bones["name"]). */
@@ -6470,7 +6471,6 @@ static tplvm_result tplvm__bvh_order(const tplvm_motion *b, int *order, int *dep
   return n == b->n_joints ? TPLVM_OK : TPLVM_ERR_INVALID_SKELETON;
 }
 
-#ifndef TPLVM_NO_STDIO
 typedef struct tplvm__sb {
   char *buf;
   size_t cap, len;
