@@ -1,8 +1,8 @@
 # tplvm: header-only library. Targets:
 #   make demo            the README's main example: the topology models of the paper's Fig. 2
 #                        on procedural walks and runs, walks animated from foot contacts and
-#                        trajectories (Figs. 5-6) written as BVH, then a GPDM saved as a
-#                        runtime model and stepped
+#                        trajectories (Figs. 5-6) written as BVH, then a GPDM on a skeleton's
+#                        features saved as a model and a runtime model, and stepped
 #   make demo-topology   the Fig. 2 part alone (demo-topology-cmu: on CMU subject 35, the
 #                        hybrid on the CMU BVH walks and runs, from
 #                        $(DATA));  make demo-animate: the animation part alone
@@ -15,7 +15,8 @@
 #   make check-blender   Blender's importer on the BVH we write ($(OUT), CMU ASF/AMC), vs tplvm_fk
 #   make sanitize        the suite under ASan+UBSan;   make valgrind: under memcheck
 #   make bench           linear-algebra and objective timings, built-in vs OpenBLAS
-#   make fuzz-bvh, fuzz-asf, fuzz-runtime   libFuzzer + ASan on the parsers (FUZZ_SECONDS=60);
+#   make fuzz-bvh, fuzz-asf, fuzz-runtime, fuzz-model   libFuzzer + ASan on the loaders
+#                        (FUZZ_SECONDS=60);
 #                        corpora are seeded from $(DATA)/cmu when present
 #   make examples        build every example
 CC      ?= cc
@@ -33,7 +34,7 @@ EXAMPLES := $(patsubst examples/%.c,$(BUILD)/%,$(wildcard examples/*.c))
 
 .PHONY: all test test-builtin test-openblas deps deps-openblas compile-matrix sanitize valgrind \
         bench examples demo demo-topology demo-topology-cmu demo-animate demo-animate-cmu demo-gpdm demo-gpdm-cmu \
-        demo-gplvm demo-oil fuzz-bvh fuzz-asf fuzz-runtime check-blender clean
+        demo-gplvm demo-oil fuzz-bvh fuzz-asf fuzz-runtime fuzz-model check-blender clean
 
 all: examples
 
@@ -147,6 +148,11 @@ fuzz-runtime: $(BUILD)/fuzz-runtime $(BUILD)/gpdm_walk_run
 	@mkdir -p $(BUILD)/corpus-runtime
 	./$(BUILD)/gpdm_walk_run --out $(BUILD)/corpus-runtime --iters 5 --steps 2 >/dev/null
 	./$(BUILD)/fuzz-runtime -max_total_time=$(FUZZ_SECONDS) $(BUILD)/corpus-runtime
+
+fuzz-model: $(BUILD)/fuzz-model $(BUILD)/gpdm_walk_run
+	@mkdir -p $(BUILD)/corpus-model
+	./$(BUILD)/gpdm_walk_run --out $(BUILD)/corpus-model --iters 5 --steps 2 >/dev/null
+	./$(BUILD)/fuzz-model -max_total_time=$(FUZZ_SECONDS) $(BUILD)/corpus-model
 
 clean:
 	rm -rf $(BUILD) $(OUT)

@@ -1,4 +1,4 @@
-/* tplvm.h - v0.6.0 - Gaussian-process latent variable models in one C header
+/* tplvm.h - v0.8.0 - Gaussian-process latent variable models in one C header
      licence: MIT, see end of file
 
    Topologically-constrained latent variable models of human motion (Urtasun, Fleet, Geiger,
@@ -20,14 +20,23 @@
      >>optim     L-BFGS with a strong-Wolfe line search, finite-difference gradient checker
      >>priors    LLE weights with Euclidean, phase and transition covariances (Eqs. 4, 6-8),
                  phase estimation (Fourier, key frames), foot-contact detection
-     >>models    GP-LVM, GPDM, LL prior, back-constraints: objective (Eqs. 1-3, 5, 9), fit
+     >>models    GP-LVM, GPDM, LL prior, back-constraints: objective (Eqs. 1-3, 5, 9), fit,
+                 model files
      >>infer     dynamics prediction, mixture of activities, simulation, missing data
-     >>io        runtime model: save/load (memory or file), per-frame step
-     >>motion    skeleton + motion type; BVH read/write, ASF/AMC read, ASF to BVH; forward
-                 kinematics and its Jacobian; feature vectors (heading-invariant root,
-                 unwrapped angles, normalisation) and back
+     >>motion    skeleton + motion type; BVH read/write (portable for tools), ASF/AMC read,
+                 ASF to BVH; forward kinematics and its Jacobian; feature vectors
+                 (heading-invariant root, unwrapped angles, normalisation) and back, files
      >>animate   MAP animation from sparse joint-position constraints (Eqs. 10-12)
-     >>impl-*    the implementation, in the same order
+     >>runtime   what an engine loads: immutable runtime model (file), per-character states
+                 stepped every frame, pose features, joint channels and world positions
+     >>impl-*    the implementation, in the same order (binary files in >>impl-types)
+
+   FILES
+     Runtime models ("TPLVMRT"), models ("TPLVMMD") and feature mappings ("TPLVMFT") share
+     one container: little-endian, an 8-byte magic, a u32 version, tagged sections (u32 tag,
+     u64 length, body) and a u64 FNV-1a checksum of all bytes before it. Loaders check all of
+     it before they allocate, skip sections they do not know and give each failure a code.
+     Each format's sections are listed beside its save function. BVH is text (>>motion).
 
    CONFIG (macro, default, who must see it)
      TPLVM_IMPLEMENTATION    off          the one implementation file
@@ -49,7 +58,8 @@
      posteriors (to be minimised). Functions return tplvm_result: 0 is success, negative values
      are errors (outputs untouched), positive values are non-error outcomes (optimiser stops).
      No global mutable state: distinct objects may be used from distinct threads; one object is
-     not to be shared between threads without the caller's lock.
+     not to be shared between threads without the caller's lock, except a runtime model, which
+     any number of threads step at once, each character with its own tplvm_runtime_state.
 
    QUICK START
      tplvm_gplvm_desc desc;  tplvm_gplvm *model;  tplvm_lbfgs_report rep;
@@ -62,6 +72,14 @@
      tplvm_gplvm_destroy(model);
 
    HISTORY
+     0.8.0  BVH written in the portable form tools import (Blender checked by make
+            check-blender), TPLVM_BVH_OWN_CHANNELS for the skeleton's own; ASF to BVH in
+            metres or centimetres. Runtime file version 2: start states, feature mapping,
+            skeleton, frame time, activity names; the runtime is immutable and characters step
+            with states of their own (tplvm_runtime_state_*, tplvm_runtime_advance,
+            tplvm_runtime_state_fk); tplvm_runtime_step and _pose take a state. Model files
+            (tplvm_gplvm_save / _load) and feature files (tplvm_features_save / _load).
+            TPLVM_MAX_LATENT (64) checked wherever models are made.
      0.7.0  transition gate for back-constraints (tplvm_transition_gate), so that transition
             frames of different activities meet in a back-constrained latent space; RBF + WHITE
             kernel matrix and gradient contraction in dedicated, vectorised loops.
@@ -81,9 +99,9 @@
 #define TPLVM_H_INCLUDED
 
 #define TPLVM_VERSION_MAJOR 0
-#define TPLVM_VERSION_MINOR 7
+#define TPLVM_VERSION_MINOR 8
 #define TPLVM_VERSION_PATCH 0
-#define TPLVM_VERSION_STRING "0.7.0"
+#define TPLVM_VERSION_STRING "0.8.0"
 
 #include <stddef.h>
 
@@ -124,7 +142,7 @@ typedef double tplvm_real;
   X(TPLVM_ERR_INVALID_SIZE, -3, "a size argument is negative, zero or too large") \
   X(TPLVM_ERR_INVALID_STRIDE, -4, "a leading dimension is smaller than the number of columns") \
   X(TPLVM_ERR_TOO_FEW_POINTS, -5, "at least two data points are needed") \
-  X(TPLVM_ERR_INVALID_LATENT_DIM, -6, "the latent dimension must satisfy 1 <= Q <= D") \
+  X(TPLVM_ERR_INVALID_LATENT_DIM, -6, "the latent dimension must satisfy 1 <= Q <= D and Q <= TPLVM_MAX_LATENT (64)") \
   X(TPLVM_ERR_NOT_FINITE, -7, "the data or parameters contain NaN or Inf") \
   X(TPLVM_ERR_NOT_PD, -8, "the matrix is not positive definite") \
   X(TPLVM_ERR_INVALID_KERNEL, -9, "the kernel description is malformed") \
@@ -170,13 +188,15 @@ typedef double tplvm_real;
   X(TPLVM_ERR_JOINT_NAME, -55, "a joint name is empty or holds white space or braces (portable BVH: also quotes, backslashes or another joint's name)") \
   X(TPLVM_ERR_TOO_DEEP, -56, "the joint hierarchy is nested deeper than BVH readers take (256 levels)") \
   X(TPLVM_ERR_REPEATED_AXIS, -57, "a joint repeats a rotation axis: portable BVH needs three distinct ones (convert with tplvm_motion_to_bvh)") \
-  X(TPLVM_ERR_UNKNOWN_UNIT, -58, "the motion's length unit is not known, so it cannot be converted to metres")
+  X(TPLVM_ERR_UNKNOWN_UNIT, -58, "the motion's length unit is not known, so it cannot be converted to metres") \
+  X(TPLVM_ERR_NO_FEATURES, -59, "the runtime has no feature mapping (give one to tplvm_runtime_create)") \
+  X(TPLVM_ERR_NO_SKELETON, -60, "the runtime has no skeleton (give one to tplvm_runtime_create)")
 
 typedef enum tplvm_result {
 #define TPLVM__ENUM(name, value, text) name = value,
   TPLVM__RESULTS(TPLVM__ENUM)
 #undef TPLVM__ENUM
-  TPLVM_RESULT_MIN = -59
+  TPLVM_RESULT_MIN = -61
 } tplvm_result;
 
 /* Text for a result code ("" with TPLVM_NO_STRINGS, "unknown result" for foreign values). */
@@ -539,6 +559,9 @@ TPLVM_DEF tplvm_result tplvm_detect_contacts(int t, const tplvm_real *height, si
 typedef struct tplvm_gplvm tplvm_gplvm;
 
 #define TPLVM_MAX_ACTIVITIES 8
+/* The largest latent dimension Q any model or runtime takes (TPLVM_ERR_INVALID_LATENT_DIM
+   above it); it sizes the fixed per-dimension arrays. */
+#define TPLVM_MAX_LATENT 64
 
 /* Latent dynamics: the GPDM prior of paper Eq. 2 (footnote 3; Wang, Fleet & Hertzmann 2008)
    over several sequences and activities. Sequences are consecutive runs of rows of Y; pairs
@@ -589,8 +612,7 @@ typedef struct tplvm_gplvm_desc {
      element-wise (Sec. 4.3); for transitions, K_Y o tplvm_transition_gate + K_trans (see
      there: K_Y + K_trans alone cannot move transition frames together). The optimiser then
      works on a_c and a_c0 instead of x_c; they start at the least-squares fit to the PCA (or
-     x_init) column. NULL: none. Needs q <= 64
-     (else TPLVM_ERR_INVALID_LATENT_DIM); a matrix that is not symmetric is refused
+     x_init) column. NULL: none. A matrix that is not symmetric is refused
      (TPLVM_ERR_INVALID_OPTION), as the gradient uses K_c = K_c^T. */
   const tplvm_real *const *bc_k;
   /* Learnable phase (beyond the paper, whose footnote 4 leaves it open): bc_phase is an array
@@ -645,6 +667,27 @@ TPLVM_DEF tplvm_result tplvm_gplvm_objective(tplvm_gplvm *model, const tplvm_rea
 TPLVM_DEF tplvm_result tplvm_gplvm_fit(tplvm_gplvm *model, const tplvm_lbfgs_param *param,
                                        tplvm_progress_fn progress, void *user,
                                        tplvm_lbfgs_report *report);
+
+/* Save a model with everything it holds: the normalised data with its mean and scale, the
+   latent points (or back-constraint weights), the pose kernel, dynamics (sequences,
+   activities, kernels and options), the locally linear prior's neighbours and weights, the
+   back-constraint matrices and phases, and the objective's options. A file of one version,
+   sections and a checksum, as the runtime's (see >>runtime). *size gets the bytes needed; buf
+   NULL: size only. Allocates the packed parameter vector for the call. */
+TPLVM_DEF tplvm_result tplvm_gplvm_save(const tplvm_gplvm *model, void *buf, size_t cap,
+                                        size_t *size);
+/* Load a model saved by tplvm_gplvm_save: checked as strictly as a runtime file (codes
+   TPLVM_ERR_BAD_MAGIC, _TRUNCATED, _BAD_VERSION, _CHECKSUM, _CORRUPT, _OUT_OF_MEMORY), then
+   rebuilt through tplvm_gplvm_create, so every part passes the same checks as a new model.
+   With the same linear-algebra backend the loaded model's objective and gradient equal the
+   saved model's bit for bit, and a fit from it equals a fit from the saved model. */
+TPLVM_DEF tplvm_result tplvm_gplvm_load(const tplvm_context *ctx, const void *buf, size_t size,
+                                        tplvm_gplvm **out);
+#ifndef TPLVM_NO_STDIO
+TPLVM_DEF tplvm_result tplvm_gplvm_save_file(const tplvm_gplvm *model, const char *path);
+TPLVM_DEF tplvm_result tplvm_gplvm_load_file(const tplvm_context *ctx, const char *path,
+                                             tplvm_gplvm **out);
+#endif
 
 /* Transition similarity of paper Eq. 9 for back-constraints: K_ij = sum_m sum_l delta_ml
    k(t_i, s_m) k(t_j, s_l), k(t, s) = exp(-gamma/2 (t - s)^2), over the n_trans transition
@@ -749,49 +792,6 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *model, int T, const 
                                          const tplvm_lbfgs_param *param, tplvm_real *x,
                                          size_t ldx, tplvm_real *y_full, size_t ldyf,
                                          tplvm_lbfgs_report *report);
-
-/* ============================================================================================
-   >>io       runtime model: save, load, per-frame stepping
-   A runtime model is what an engine needs after training: the latent points, K^-1 Y of the
-   pose GP, and for each activity its dynamics inputs, K_a^-1 Z_a and the mixture subset (its
-   inputs and inverse Cholesky factor). It is saved to one versioned little-endian file:
-     "TPLVMRT\0", u32 version (1), u32 n, d, q, n_act, differences, the kernels, the activity
-     offsets, the arrays (f64), then a u64 FNV-1a checksum of every byte before it.
-   The loader checks magic, version, sizes, kernel structure, finite values and the checksum,
-   never reads out of bounds, and returns a specific code for each failure.
-   ============================================================================================ */
-
-typedef struct tplvm_runtime tplvm_runtime;
-
-/* Runtime model of a fitted model with dynamics (TPLVM_ERR_NO_DYNAMICS otherwise). */
-TPLVM_DEF tplvm_result tplvm_runtime_from_model(const tplvm_context *ctx,
-                                                const tplvm_gplvm *model, tplvm_runtime **out);
-TPLVM_DEF void tplvm_runtime_destroy(tplvm_runtime *rt);
-/* Serialise into buf (capacity cap bytes). *size gets the bytes needed; with buf NULL only the
-   size is computed; TPLVM_ERR_BUFFER_TOO_SMALL when cap < *size. */
-TPLVM_DEF tplvm_result tplvm_runtime_save(const tplvm_runtime *rt, void *buf, size_t cap,
-                                          size_t *size);
-/* Load from size bytes at buf; *out untouched on failure. */
-TPLVM_DEF tplvm_result tplvm_runtime_load(const tplvm_context *ctx, const void *buf, size_t size,
-                                          tplvm_runtime **out);
-#ifndef TPLVM_NO_STDIO
-TPLVM_DEF tplvm_result tplvm_runtime_save_file(const tplvm_runtime *rt, const char *path);
-TPLVM_DEF tplvm_result tplvm_runtime_load_file(const tplvm_context *ctx, const char *path,
-                                               tplvm_runtime **out);
-#endif
-/* Number of training points N; q, d, m (optional) get Q, D and the number of activities. */
-TPLVM_DEF int tplvm_runtime_dims(const tplvm_runtime *rt, int *q, int *d, int *m);
-
-/* One frame: x_next (Q) = sum_a w_a mu_a(x), the mixture mean of the activities' dynamics at x
-   (weights as tplvm_gplvm_mixture_weights); weights (optional, M); pose (optional, D, data
-   units) the pose GP's mean at x_next. No allocation; O(N (Q + D)) for the means and
-   O(M 64^2) for the weights. Not to be called on one runtime from two threads at once. */
-TPLVM_DEF tplvm_result tplvm_runtime_step(tplvm_runtime *rt, const tplvm_real *x,
-                                          tplvm_real *x_next, tplvm_real *weights,
-                                          tplvm_real *pose);
-/* The pose GP's mean at x (D, data units). No allocation. */
-TPLVM_DEF tplvm_result tplvm_runtime_pose(tplvm_runtime *rt, const tplvm_real *x,
-                                          tplvm_real *pose);
 
 /* ============================================================================================
    >>motion   skeletons and motion: BVH and ASF/AMC files, forward kinematics, features
@@ -985,6 +985,20 @@ TPLVM_DEF int tplvm_features_dim(const tplvm_features *f);
 /* Mean and scale of each feature (dim entries each): feature = (raw - mean) / scale. */
 TPLVM_DEF tplvm_result tplvm_features_normalisation(const tplvm_features *f, tplvm_real *mean,
                                                     tplvm_real *scale);
+/* Save the mapping (its channel layout, root description and normalisation; the skeleton's
+   joints are not kept: a runtime file can carry them) to a checksummed file of its own, and
+   load it back, checked like the other tplvm files (TPLVM_ERR_BAD_MAGIC, _TRUNCATED,
+   _BAD_VERSION, _CHECKSUM, _CORRUPT, _OUT_OF_MEMORY). A loaded mapping encodes and decodes
+   bit for bit as the saved one. *size gets the bytes needed; buf NULL: size only. */
+TPLVM_DEF tplvm_result tplvm_features_save(const tplvm_features *f, void *buf, size_t cap,
+                                           size_t *size);
+TPLVM_DEF tplvm_result tplvm_features_load(const tplvm_context *ctx, const void *buf,
+                                           size_t size, tplvm_features **out);
+#ifndef TPLVM_NO_STDIO
+TPLVM_DEF tplvm_result tplvm_features_save_file(const tplvm_features *f, const char *path);
+TPLVM_DEF tplvm_result tplvm_features_load_file(const tplvm_context *ctx, const char *path,
+                                                tplvm_features **out);
+#endif
 /* Features of every frame of a motion (n_frames x dim, ld ldy). */
 TPLVM_DEF tplvm_result tplvm_features_encode(const tplvm_features *f, const tplvm_motion *m,
                                              tplvm_real *y, size_t ldy);
@@ -1086,6 +1100,121 @@ TPLVM_DEF tplvm_result tplvm_animate_objective(const tplvm_animate_desc *desc, c
 TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_motion *skeleton, int T,
                                            const tplvm_real *channels, size_t ldc,
                                            double frame_time, tplvm_motion **out);
+
+/* ============================================================================================
+   >>runtime  what an engine loads: the fitted dynamics and pose GP, stepped every frame
+   A runtime model holds what stepping needs after training: the latent points, K^-1 Y of the
+   pose GP, each activity's dynamics inputs, K_a^-1 Z_a and its mixture subset, the start
+   states (the first latent point of every training sequence, each activity's mean) and,
+   optionally, what drives a skeleton from the file alone: the feature mapping, the skeleton,
+   the frame time and the activities' names. It is immutable once made: many characters step
+   on one runtime, from any number of threads at once, each with a small state of its own
+   (tplvm_runtime_state, in the caller's memory, O(N + D) doubles). Stepping allocates
+   nothing. Saved to one versioned, checksummed little-endian file (tplvm_runtime_save);
+   the loader checks magic, version, every size, range and value and the checksum, never reads
+   out of bounds, allocates nothing before the file is known to be sound (memory about twice
+   the file's size), and gives each failure its code. Files of version 1 (before start
+   states and skeletons) still load.
+   ============================================================================================ */
+
+#define TPLVM_NAME_MAX 32          /* bytes of an activity name, its terminating zero included */
+
+typedef struct tplvm_runtime tplvm_runtime;
+typedef struct tplvm_runtime_state tplvm_runtime_state;
+
+/* Optional parts of a runtime: zero-initialise, set what you have. */
+typedef struct tplvm_runtime_desc {
+  const tplvm_features *features;       /* the mapping the model's data came from (dim = D) */
+  const tplvm_motion *skeleton;         /* its skeleton (needs features); frames not kept */
+  tplvm_real frame_time;                /* seconds per frame; 0: the skeleton's, or unknown */
+  const char *const *activity_names;    /* M names shorter than TPLVM_NAME_MAX; NULL: none */
+} tplvm_runtime_desc;
+
+typedef struct tplvm_runtime_info {
+  int n, d, q, n_activities, n_sequences; /* training points, data and latent dims, starts */
+  int has_features, has_skeleton, n_joints, n_channels;
+  tplvm_real frame_time;
+  size_t state_bytes;                   /* tplvm_runtime_state_size */
+} tplvm_runtime_info;
+
+/* Runtime of a fitted model with dynamics (TPLVM_ERR_NO_DYNAMICS otherwise); desc may be NULL.
+   Errors: a skeleton without features (TPLVM_ERR_NO_FEATURES), features of another dimension
+   or a skeleton they do not describe (TPLVM_ERR_SKELETON_MISMATCH), a bad frame time or name
+   (TPLVM_ERR_INVALID_OPTION). Allocates the runtime and copies of features and skeleton. */
+TPLVM_DEF tplvm_result tplvm_runtime_create(const tplvm_context *ctx, const tplvm_gplvm *model,
+                                            const tplvm_runtime_desc *desc, tplvm_runtime **out);
+/* tplvm_runtime_create with no optional parts. */
+TPLVM_DEF tplvm_result tplvm_runtime_from_model(const tplvm_context *ctx,
+                                                const tplvm_gplvm *model, tplvm_runtime **out);
+TPLVM_DEF void tplvm_runtime_destroy(tplvm_runtime *rt);
+/* Serialise into buf (capacity cap bytes). *size gets the bytes needed; with buf NULL only the
+   size is computed; TPLVM_ERR_BUFFER_TOO_SMALL when cap < *size. No allocation. */
+TPLVM_DEF tplvm_result tplvm_runtime_save(const tplvm_runtime *rt, void *buf, size_t cap,
+                                          size_t *size);
+/* Load from size bytes at buf: TPLVM_ERR_BAD_MAGIC, _TRUNCATED, _BAD_VERSION, _CHECKSUM,
+   _CORRUPT (sizes or values out of range) or _OUT_OF_MEMORY; *out untouched on failure. */
+TPLVM_DEF tplvm_result tplvm_runtime_load(const tplvm_context *ctx, const void *buf, size_t size,
+                                          tplvm_runtime **out);
+#ifndef TPLVM_NO_STDIO
+TPLVM_DEF tplvm_result tplvm_runtime_save_file(const tplvm_runtime *rt, const char *path);
+TPLVM_DEF tplvm_result tplvm_runtime_load_file(const tplvm_context *ctx, const char *path,
+                                               tplvm_runtime **out);
+#endif
+/* Number of training points N; q, d, m (optional) get Q, D and the number of activities. */
+TPLVM_DEF int tplvm_runtime_dims(const tplvm_runtime *rt, int *q, int *d, int *m);
+TPLVM_DEF tplvm_result tplvm_runtime_query(const tplvm_runtime *rt, tplvm_runtime_info *info);
+/* The activity's name ("" when none was given), NULL for an index out of range. */
+TPLVM_DEF const char *tplvm_runtime_activity_name(const tplvm_runtime *rt, int activity);
+/* The runtime's own feature mapping and skeleton (NULL when it has none), for decoding and
+   for writing what characters did (tplvm_motion_create, tplvm_bvh_save_file). */
+TPLVM_DEF const tplvm_features *tplvm_runtime_features(const tplvm_runtime *rt);
+TPLVM_DEF const tplvm_motion *tplvm_runtime_skeleton(const tplvm_runtime *rt);
+/* A start latent point (Q) for an activity: the first point of its training sequence number
+   sequence (0, 1, ... in file order; TPLVM_ERR_INVALID_SEQUENCE past the last), or with
+   sequence -1 the mean of the activity's training points. */
+TPLVM_DEF tplvm_result tplvm_runtime_start_state(const tplvm_runtime *rt, int activity,
+                                                 int sequence, tplvm_real *x);
+
+/* Bytes of one character's state: O(N + D) doubles (the latent point, weights, the pose
+   features and channels of its frame, kernel-row scratch), plus 64 bytes of alignment. */
+TPLVM_DEF size_t tplvm_runtime_state_size(const tplvm_runtime *rt);
+/* Lay a state out in size bytes at mem (any alignment; TPLVM_ERR_BUFFER_TOO_SMALL below
+   tplvm_runtime_state_size). It starts at activity 0's mean, the root at the origin, frame
+   0 the pose there. No
+   allocation; the memory stays the caller's (no destroy). A state belongs to the runtime
+   it was made for (TPLVM_ERR_INVALID_OPTION with another). */
+TPLVM_DEF tplvm_result tplvm_runtime_state_init(const tplvm_runtime *rt, void *mem, size_t size,
+                                                tplvm_runtime_state **out);
+/* Restart a character at latent point x (Q) with its root at root (NULL: the origin, heading
+   0); its frame 0 is the pose there. */
+TPLVM_DEF tplvm_result tplvm_runtime_state_start(const tplvm_runtime *rt, tplvm_runtime_state *st,
+                                                 const tplvm_real *x, const tplvm_root_state *root);
+/* One frame: x <- sum_a w_a mu_a(x), the mixture mean of the activities' dynamics (weights as
+   tplvm_gplvm_mixture_weights), the pose GP's mean there and, with a feature mapping, its
+   joint channels with the root carried on from the previous frame. No allocation;
+   O(N (Q + D)) for the means and O(M 64^2) for the weights. TPLVM_ERR_NOT_FINITE (the state
+   unchanged) if the step leaves the finite numbers. */
+TPLVM_DEF tplvm_result tplvm_runtime_advance(const tplvm_runtime *rt, tplvm_runtime_state *st);
+/* The state's frame, each output optional: latent point (Q), the weights of the step that led
+   there (M; uniform after a start), pose features (D, the model's data units), joint channels
+   (n_channels; TPLVM_ERR_NO_FEATURES without a mapping) and the root. */
+TPLVM_DEF tplvm_result tplvm_runtime_state_frame(const tplvm_runtime *rt,
+                                                 const tplvm_runtime_state *st, tplvm_real *x,
+                                                 tplvm_real *weights, tplvm_real *features,
+                                                 tplvm_real *channels, tplvm_root_state *root);
+/* World positions (n_joints x 3) and rotations (n_joints x 9) of the state's frame
+   (TPLVM_ERR_NO_SKELETON without one). No allocation. */
+TPLVM_DEF tplvm_result tplvm_runtime_state_fk(const tplvm_runtime *rt,
+                                              const tplvm_runtime_state *st, tplvm_real *pos,
+                                              tplvm_real *rot);
+/* Stateless forms for callers that keep latent points themselves; st is scratch only.
+   step: x_next (Q) from x, weights (optional, M), pose (optional, D) at x_next. pose: the pose
+   GP's mean at x. No allocation. */
+TPLVM_DEF tplvm_result tplvm_runtime_step(const tplvm_runtime *rt, tplvm_runtime_state *st,
+                                          const tplvm_real *x, tplvm_real *x_next,
+                                          tplvm_real *weights, tplvm_real *pose);
+TPLVM_DEF tplvm_result tplvm_runtime_pose(const tplvm_runtime *rt, tplvm_runtime_state *st,
+                                          const tplvm_real *x, tplvm_real *pose);
 
 #ifdef __cplusplus
 }
@@ -1229,6 +1358,363 @@ static double *tplvm__align64(void *p) {
   u = (u + 63u) & ~(uintptr_t)63u;
   return (double *)u;
 }
+
+/* ---- binary files ----
+   Every tplvm file is little-endian: an 8-byte magic, a u32 version, sections, then a u64
+   FNV-1a checksum of every byte before it. A section is a u32 tag, a u64 length and that many
+   bytes. One layout function per section describes it for writing and for reading alike, so
+   the two cannot drift apart. Reading runs the layout twice: a dry pass that checks every
+   bound, range and value and skips the arrays (their destinations are NULL), so nothing is
+   allocated for a file that is not sound and what is allocated is bounded by its size; then,
+   once the object is allocated with the sizes read, a pass that stores. */
+typedef struct tplvm__io {
+  unsigned char *w;          /* writing: the output, NULL to count bytes only */
+  const unsigned char *r;    /* reading: the input */
+  size_t at, size;           /* position; bytes of input when reading */
+  int reading;
+  tplvm_result err;          /* reading: the first failure (TRUNCATED or CORRUPT) */
+} tplvm__io;
+
+static void tplvm__io_writer(tplvm__io *io, void *buf) {
+  memset(io, 0, sizeof *io);
+  io->w = (unsigned char *)buf;
+}
+static void tplvm__io_reader(tplvm__io *io, const void *buf, size_t size) {
+  memset(io, 0, sizeof *io);
+  io->r = (const unsigned char *)buf;
+  io->size = size;
+  io->reading = 1;
+}
+static int tplvm__io_bad(tplvm__io *io, tplvm_result code) {
+  if (io->err == TPLVM_OK) io->err = code;
+  return 0;
+}
+/* Reading: n more bytes are there (else TRUNCATED, and the position goes to the end). */
+static int tplvm__io_has(tplvm__io *io, size_t n) {
+  if (io->err != TPLVM_OK) return 0;
+  if (io->size - io->at < n) {
+    io->at = io->size;
+    return tplvm__io_bad(io, TPLVM_ERR_TRUNCATED);
+  }
+  return 1;
+}
+/* n raw bytes; reading into NULL skips them. */
+static void tplvm__io_bytes(tplvm__io *io, void *p, size_t n) {
+  if (io->reading) {
+    if (!tplvm__io_has(io, n)) return;
+    if (p) memcpy(p, io->r + io->at, n);
+  } else if (io->w && n) {
+    memcpy(io->w + io->at, p, n);
+  }
+  io->at += n;
+}
+static void tplvm__io_u64(tplvm__io *io, unsigned long long *v) {
+  unsigned char b[8];
+  int i;
+  if (!io->reading)
+    for (i = 0; i < 8; ++i) b[i] = (unsigned char)(*v >> (8 * i));
+  tplvm__io_bytes(io, b, 8);
+  if (io->reading) {
+    *v = 0;
+    if (io->err == TPLVM_OK)
+      for (i = 0; i < 8; ++i) *v |= (unsigned long long)b[i] << (8 * i);
+  }
+}
+static void tplvm__io_u32(tplvm__io *io, unsigned *v) {
+  unsigned char b[4];
+  int i;
+  if (!io->reading)
+    for (i = 0; i < 4; ++i) b[i] = (unsigned char)(*v >> (8 * i));
+  tplvm__io_bytes(io, b, 4);
+  if (io->reading) {
+    *v = 0;
+    if (io->err == TPLVM_OK)
+      for (i = 0; i < 4; ++i) *v |= (unsigned)b[i] << (8 * i);
+  }
+}
+/* An int stored as a signed 32-bit value; reading checks lo <= v <= hi (else CORRUPT). */
+static void tplvm__io_int(tplvm__io *io, int *v, int lo, int hi) {
+  unsigned u = (unsigned)*v;
+  long long s;
+  tplvm__io_u32(io, &u);
+  if (!io->reading) return;
+  s = u >= 0x80000000u ? (long long)u - 0x100000000ll : (long long)u;
+  *v = 0;
+  if (io->err != TPLVM_OK) return;
+  if (s < lo || s > hi) {
+    tplvm__io_bad(io, TPLVM_ERR_CORRUPT);
+    return;
+  }
+  *v = (int)s;
+}
+/* n ints, each checked as tplvm__io_int; reading into NULL checks and skips. */
+static void tplvm__io_ints(tplvm__io *io, int *v, size_t n, int lo, int hi) {
+  size_t i;
+  int t;
+  if (io->reading && (n > io->size / 4 || !tplvm__io_has(io, 4 * n))) {
+    tplvm__io_bad(io, TPLVM_ERR_TRUNCATED);
+    return;
+  }
+  for (i = 0; i < n; ++i) {
+    t = v ? v[i] : 0;
+    tplvm__io_int(io, &t, lo, hi);
+    if (v) v[i] = t;
+  }
+}
+/* n bytes each at most hi (a small enum or flag); reading into NULL checks and skips. */
+static void tplvm__io_small(tplvm__io *io, unsigned char *v, size_t n, unsigned hi) {
+  size_t i;
+  if (!io->reading) {
+    tplvm__io_bytes(io, v, n);
+    return;
+  }
+  if (!tplvm__io_has(io, n)) return;
+  for (i = 0; i < n; ++i)
+    if (io->r[io->at + i] > hi) {
+      tplvm__io_bad(io, TPLVM_ERR_CORRUPT);
+      return;
+    }
+  tplvm__io_bytes(io, v, n);
+}
+/* n doubles (bit patterns). Reading checks each is finite (with finite), or at least not NaN,
+   else CORRUPT; into NULL it checks and skips. */
+static void tplvm__io_f64s(tplvm__io *io, double *v, size_t n, int finite) {
+  size_t i;
+  if (io->reading && (n > io->size / 8 || !tplvm__io_has(io, 8 * n))) {
+    tplvm__io_bad(io, TPLVM_ERR_TRUNCATED);
+    return;
+  }
+  for (i = 0; i < n; ++i) {
+    unsigned long long b = 0;
+    double d = 0.0;
+    if (!io->reading) memcpy(&b, &v[i], 8);
+    tplvm__io_u64(io, &b);
+    if (!io->reading) continue;
+    memcpy(&d, &b, 8);
+    if (finite ? !(fabs(d) <= DBL_MAX) : d != d) {
+      tplvm__io_bad(io, TPLVM_ERR_CORRUPT);
+      return;
+    }
+    if (v) v[i] = d;
+  }
+}
+/* One double, always stored; reading checks lo <= v <= hi. */
+static void tplvm__io_real(tplvm__io *io, double *v, double lo, double hi) {
+  double t = *v;
+  tplvm__io_f64s(io, &t, 1, 1);
+  if (!io->reading) return;
+  *v = 0.0;
+  if (io->err == TPLVM_OK && !(t >= lo && t <= hi)) tplvm__io_bad(io, TPLVM_ERR_CORRUPT);
+  else if (io->err == TPLVM_OK) *v = t;
+}
+/* A string of fewer than cap bytes with no NUL: u32 length, then the bytes; always stored. */
+static void tplvm__io_str(tplvm__io *io, char *s, size_t cap) {
+  unsigned n = io->reading ? 0u : (unsigned)strlen(s);
+  tplvm__io_u32(io, &n);
+  if (io->reading) {
+    s[0] = 0;
+    if (io->err != TPLVM_OK) return;
+    if (n >= cap) {
+      tplvm__io_bad(io, TPLVM_ERR_CORRUPT);
+      return;
+    }
+  }
+  tplvm__io_bytes(io, s, n);
+  if (io->reading && io->err == TPLVM_OK) {
+    s[n] = 0;
+    if (strlen(s) != n) tplvm__io_bad(io, TPLVM_ERR_CORRUPT);
+  }
+}
+
+/* A kernel: node count, parameter count, each node (type, children, parameter; -1 as all ones)
+   and the log hyperparameters; reading validates the tree. */
+static void tplvm__io_kernel(tplvm__io *io, tplvm_kernel *k) {
+  int i;
+  if (io->reading) tplvm_kernel_init(k);
+  tplvm__io_int(io, &k->n_nodes, 1, TPLVM_KERNEL_MAX_NODES);
+  tplvm__io_int(io, &k->n_params, 0, TPLVM_KERNEL_MAX_PARAMS);
+  for (i = 0; i < k->n_nodes && io->err == TPLVM_OK; ++i) {
+    int t = (int)k->node[i].type;
+    tplvm__io_int(io, &t, 0, (int)TPLVM_KERNEL_TYPE_COUNT - 1);
+    k->node[i].type = (tplvm_kernel_type)t;
+    tplvm__io_int(io, &k->node[i].a, -1, TPLVM_KERNEL_MAX_NODES - 1);
+    tplvm__io_int(io, &k->node[i].b, -1, TPLVM_KERNEL_MAX_NODES - 1);
+    tplvm__io_int(io, &k->node[i].param, -1, TPLVM_KERNEL_MAX_PARAMS - 1);
+  }
+  tplvm__io_f64s(io, k->log_params, (size_t)k->n_params, 1);
+  if (io->reading && io->err == TPLVM_OK && tplvm_kernel_validate(k) != TPLVM_OK)
+    tplvm__io_bad(io, TPLVM_ERR_CORRUPT);
+}
+
+typedef void (*tplvm__io_body)(tplvm__io *io, void *obj);
+
+#define TPLVM__TAG(a, b, c, d) \
+  ((unsigned)(a) | ((unsigned)(b) << 8) | ((unsigned)(c) << 16) | ((unsigned)(d) << 24))
+
+/* Writing: a section of tag with the body, its length counted first. */
+static void tplvm__io_put_section(tplvm__io *io, unsigned tag, tplvm__io_body body, void *obj) {
+  tplvm__io count;
+  unsigned long long len;
+  tplvm__io_writer(&count, NULL);
+  body(&count, obj);
+  len = (unsigned long long)count.at;
+  tplvm__io_u32(io, &tag);
+  tplvm__io_u64(io, &len);
+  if (io->w) {
+    tplvm__io sub;
+    tplvm__io_writer(&sub, io->w + io->at);
+    body(&sub, obj);
+  }
+  io->at += (size_t)len;
+}
+
+/* Reading: the next section's tag and its bytes as a reader of their own. */
+static int tplvm__io_get_section(tplvm__io *io, unsigned *tag, tplvm__io *sub) {
+  unsigned long long len = 0;
+  tplvm__io_u32(io, tag);
+  tplvm__io_u64(io, &len);
+  if (io->err != TPLVM_OK) return 0;
+  if (len > (unsigned long long)(io->size - io->at)) return tplvm__io_bad(io, TPLVM_ERR_TRUNCATED);
+  tplvm__io_reader(sub, io->r + io->at, (size_t)len);
+  io->at += (size_t)len;
+  return 1;
+}
+
+/* A section body read in full (a dry pass when obj's arrays are NULL): it must use every byte. */
+static tplvm_result tplvm__io_run(tplvm__io *sub, tplvm__io_body body, void *obj) {
+  tplvm__io s = *sub;
+  body(&s, obj);
+  if (s.err == TPLVM_OK && s.at != s.size) s.err = TPLVM_ERR_CORRUPT;
+  return s.err;
+}
+
+static unsigned long long tplvm__fnv1a(const unsigned char *p, size_t n) {
+  unsigned long long h = 0xCBF29CE484222325ull;
+  size_t i;
+  for (i = 0; i < n; ++i) h = (h ^ p[i]) * 0x100000001B3ull;
+  return h;
+}
+
+/* Writing: the checksum of everything so far. */
+static void tplvm__io_put_checksum(tplvm__io *io) {
+  unsigned long long h = io->w ? tplvm__fnv1a(io->w, io->at) : 0;
+  tplvm__io_u64(io, &h);
+}
+
+/* Reading: magic, version in [1, max_version] into *version, checksum; the reader is left on
+   the first section with the checksum cut off. Codes: BAD_MAGIC, TRUNCATED, BAD_VERSION,
+   CHECKSUM (TRUNCATED instead when, from version sectioned_from on, a section runs past the
+   end: a file cut short). */
+static tplvm_result tplvm__io_open(tplvm__io *io, const void *buf, size_t size,
+                                   const unsigned char *magic, unsigned max_version,
+                                   unsigned sectioned_from, unsigned *version) {
+  unsigned long long stored = 0;
+  tplvm__io tail;
+  if (size < 8) return size && memcmp(buf, magic, size) ? TPLVM_ERR_BAD_MAGIC : TPLVM_ERR_TRUNCATED;
+  if (memcmp(buf, magic, 8)) return TPLVM_ERR_BAD_MAGIC;
+  tplvm__io_reader(io, buf, size);
+  io->at = 8;
+  tplvm__io_u32(io, version);
+  if (io->err != TPLVM_OK) return io->err;
+  if (*version < 1 || *version > max_version) return TPLVM_ERR_BAD_VERSION;
+  if (size < 20) return TPLVM_ERR_TRUNCATED;
+  tplvm__io_reader(&tail, buf, size);
+  tail.at = size - 8;
+  tplvm__io_u64(&tail, &stored);
+  if (stored != tplvm__fnv1a(io->r, size - 8)) { /* cut short, or changed? */
+    if (*version >= sectioned_from) { /* cut short when a section runs past the end */
+      tplvm__io walk, sec;
+      unsigned tag;
+      tplvm__io_reader(&walk, buf, size - 8); /* the sections must end where the sum starts */
+      walk.at = 12;
+      while (walk.at < walk.size && tplvm__io_get_section(&walk, &tag, &sec)) {}
+      if (walk.err == TPLVM_ERR_TRUNCATED) return TPLVM_ERR_TRUNCATED;
+    }
+    return TPLVM_ERR_CHECKSUM;
+  }
+  io->size = size - 8;
+  return TPLVM_OK;
+}
+
+/* Writing: magic and version. */
+static void tplvm__io_put_head(tplvm__io *io, const unsigned char *magic, unsigned version) {
+  tplvm__io_bytes(io, (void *)(uintptr_t)magic, 8);
+  tplvm__io_u32(io, &version);
+}
+
+/* Serialise with a writer function into buf (cap bytes): *size the bytes needed; buf NULL:
+   size only. */
+typedef void (*tplvm__io_file)(tplvm__io *io, const void *obj);
+static tplvm_result tplvm__io_save(tplvm__io_file fn, const void *obj, void *buf, size_t cap,
+                                   size_t *size) {
+  tplvm__io io;
+  tplvm__io_writer(&io, NULL);
+  fn(&io, obj);
+  *size = io.at;
+  if (!buf) return TPLVM_OK;
+  if (cap < io.at) return TPLVM_ERR_BUFFER_TOO_SMALL;
+  tplvm__io_writer(&io, buf);
+  fn(&io, obj);
+  return TPLVM_OK;
+}
+
+#ifndef TPLVM_NO_STDIO
+#include <stdio.h>
+/* The whole file in a buffer from ctx (one byte more than its length; the caller frees it).
+   TPLVM_ERR_IO or TPLVM_ERR_OUT_OF_MEMORY, *buf NULL then. Every *_load_file uses it. */
+static tplvm_result tplvm__read_file(const tplvm_context *ctx, const char *path, char **buf,
+                                     size_t *len) {
+  FILE *fp = fopen(path, "rb");
+  long n;
+  *buf = NULL;
+  if (!fp) return TPLVM_ERR_IO;
+  /* a directory opens and seeks on some systems, then says it is huge: read a byte first */
+  if ((fgetc(fp) == EOF && ferror(fp)) || fseek(fp, 0, SEEK_END) != 0 || (n = ftell(fp)) < 0 ||
+      fseek(fp, 0, SEEK_SET) != 0) {
+    fclose(fp);
+    return TPLVM_ERR_IO;
+  }
+  *buf = (char *)tplvm__alloc(ctx, (size_t)n + 1);
+  if (!*buf) {
+    fclose(fp);
+    return TPLVM_ERR_OUT_OF_MEMORY;
+  }
+  if (fread(*buf, 1, (size_t)n, fp) != (size_t)n) {
+    fclose(fp);
+    tplvm__free(ctx, *buf);
+    *buf = NULL;
+    return TPLVM_ERR_IO;
+  }
+  fclose(fp);
+  *len = (size_t)n;
+  return TPLVM_OK;
+}
+
+/* Write size bytes to path: TPLVM_ERR_IO when it cannot be opened, written or closed. */
+static tplvm_result tplvm__write_file(const char *path, const void *buf, size_t size) {
+  tplvm_result r = TPLVM_OK;
+  FILE *fp = fopen(path, "wb");
+  if (!fp) return TPLVM_ERR_IO;
+  if (fwrite(buf, 1, size, fp) != size) r = TPLVM_ERR_IO;
+  if (fclose(fp) != 0) r = TPLVM_ERR_IO;
+  return r;
+}
+
+/* Save through fn into a buffer from ctx, then to path. */
+static tplvm_result tplvm__io_save_file(const tplvm_context *ctx, tplvm__io_file fn,
+                                        const void *obj, const char *path) {
+  size_t size;
+  void *buf;
+  tplvm_result r;
+  tplvm__io_save(fn, obj, NULL, 0, &size);
+  buf = tplvm__alloc(ctx, size);
+  if (!buf) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "save: buffer");
+  r = tplvm__io_save(fn, obj, buf, size, &size);
+  if (r == TPLVM_OK) r = tplvm__write_file(path, buf, size);
+  tplvm__free(ctx, buf);
+  return r;
+}
+#endif
 
 /* exp of eight doubles, for the RBF kernel's hot loops (AVX-512). Cody-Waite reduction
    k = round(x / ln2), r = x - k ln2 (two-part ln2), a degree-13 Taylor polynomial on
@@ -4067,12 +4553,12 @@ struct tplvm_gplvm {
   /* back-constraints (n_bc == 0: none) */
   int n_bc;
   double *bc_k;                          /* per back-constrained dimension, n x n, in order */
-  int bc_slot[64];                       /* dimension c -> its slot in bc_k, -1: free */
+  int bc_slot[TPLVM_MAX_LATENT];         /* dimension c -> its slot in bc_k, -1: free */
   double *bc_x;                          /* n x q latent positions from the parameters */
   double *u;                             /* packed parameters of the latent block + biases
                                             (+ the n phases when learnt) */
   int n_ph;                              /* n with a learnable phase, else 0 */
-  unsigned char bc_phase[64];            /* dimension c -> TPLVM_PHASE_* of its kernel */
+  unsigned char bc_phase[TPLVM_MAX_LATENT]; /* dimension c -> TPLVM_PHASE_* of its kernel */
   double ph_gamma;
 };
 
@@ -4659,8 +5145,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_
   if (!desc || !out || !desc->y) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "gplvm: desc");
   if (desc->n < 2) return TPLVM__FAIL(ctx, TPLVM_ERR_TOO_FEW_POINTS, "gplvm: n < 2");
   if (desc->d < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "gplvm: d < 1");
-  if (desc->q < 1 || desc->q > desc->d)
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_LATENT_DIM, "gplvm: q must be in [1, d]");
+  if (desc->q < 1 || desc->q > desc->d || desc->q > TPLVM_MAX_LATENT)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_LATENT_DIM, "gplvm: q must be in [1, min(d, TPLVM_MAX_LATENT)]");
   ldy = desc->ldy ? desc->ldy : (size_t)desc->d;
   if (ldy < (size_t)desc->d) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "gplvm: ldy < d");
   if ((desc->scale_data != 0 && desc->scale_data != 1) ||
@@ -4684,7 +5170,6 @@ TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_
   dyn = desc->dynamics.n_sequences > 0;
   nbc = 0;
   if (desc->bc_k) {
-    if (desc->q > 64) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_LATENT_DIM, "bc: q > 64");
     for (i = 0; i < desc->q; ++i)
       if (desc->bc_k[i]) {
         const double *kc = desc->bc_k[i];
@@ -4703,7 +5188,6 @@ TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_
   }
   nph = 0;
   if (desc->bc_phase) {
-    if (desc->q > 64) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_LATENT_DIM, "bc: q > 64");
     for (i = 0; i < desc->q; ++i) {
       if (desc->bc_phase[i] < TPLVM_PHASE_NONE || desc->bc_phase[i] > TPLVM_PHASE_SIN ||
           (desc->bc_phase[i] && desc->bc_k && desc->bc_k[i]))
@@ -4822,7 +5306,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_
     }
     var /= desc->n;
     m->mean[j] = mu;
-    m->scale[j] = (m->scale_data && var > 0.0) ? sqrt(var) : 1.0;
+    /* a channel whose spread is rounding noise stays unscaled (as tplvm_features does) */
+    m->scale[j] = (m->scale_data && sqrt(var) > 1e-9 * (1.0 + fabs(mu))) ? sqrt(var) : 1.0;
     for (i = 0; i < desc->n; ++i)
       m->y[(size_t)i * d + j] = (desc->y[(size_t)i * ldy + j] - mu) / m->scale[j];
   }
@@ -5155,6 +5640,365 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
   return TPLVM_OK;
 }
 
+/* ---- model files ----
+     "TPLVMMD\0", u32 version (1), sections, u64 checksum
+     MODL  n, d, q, flags (scale_data, hyper prior, constants), lambda, the pose kernel, the
+           normalised data Y (n x d), its mean and scale, then the packed parameters
+     DYNM  sequences (length, activity), activities, differences, fixed, balanced, and every
+           activity's dynamics kernel
+     LLPR  K, 1/sigma^2, per latent dimension a flag, then its neighbours and weights
+     BCON  per latent dimension its kind (free, kernel matrix, cos or sin phase), the phase
+           gamma, then each kernel matrix (n x n)
+   Loading rebuilds the model through tplvm_gplvm_create (which checks every part again), puts
+   back the stored data, normalisation and kernels bit for bit, then the packed parameters. */
+#define TPLVM__MD_VERSION 1u
+static const unsigned char tplvm__md_magic[8] = {'T', 'P', 'L', 'V', 'M', 'M', 'D', 0};
+#define TPLVM__SEC_MODL TPLVM__TAG('M', 'O', 'D', 'L')
+#define TPLVM__SEC_DYNM TPLVM__TAG('D', 'Y', 'N', 'M')
+#define TPLVM__SEC_LLPR TPLVM__TAG('L', 'L', 'P', 'R')
+#define TPLVM__SEC_BCON TPLVM__TAG('B', 'C', 'O', 'N')
+
+/* What a model file holds, with its arrays in one block (reading) or in the model (writing). */
+typedef struct tplvm__mimg {
+  int n, d, q, scale_data, hyper_prior, constants, np;
+  double lambda;
+  tplvm_kernel kernel;
+  double *y, *mean, *scale, *params;
+  int n_seq, n_act, diff, fix_dyn, balanced;
+  int *seq_len, *seq_act;
+  tplvm_kernel dkern[TPLVM_MAX_ACTIVITIES];
+  int ll_k, n_ll;
+  double ll_inv_s2;
+  unsigned char ll_on[TPLVM_MAX_LATENT];
+  int *ll_nbr;
+  double *ll_w;               /* n_ll x n x ll_k, the dimensions with the prior in order */
+  int n_bcm;                  /* dimensions back-constrained by a kernel matrix */
+  unsigned char bc_kind[TPLVM_MAX_LATENT]; /* 0 free, 1 matrix, 1 + TPLVM_PHASE_COS/SIN */
+  double ph_gamma;
+  double *bc_k;               /* n_bcm x n x n */
+  double *block;
+} tplvm__mimg;
+
+static void tplvm__md_io_core(tplvm__io *io, void *obj) {
+  tplvm__mimg *g = (tplvm__mimg *)obj;
+  tplvm__io_int(io, &g->n, 2, 1 << 24);
+  tplvm__io_int(io, &g->d, 1, 1 << 20);
+  tplvm__io_int(io, &g->q, 1, TPLVM_MAX_LATENT);
+  tplvm__io_int(io, &g->scale_data, 0, 1);
+  tplvm__io_int(io, &g->hyper_prior, 0, 1);
+  tplvm__io_int(io, &g->constants, 0, 1);
+  tplvm__io_real(io, &g->lambda, 0.0, DBL_MAX);
+  tplvm__io_kernel(io, &g->kernel);
+  tplvm__io_int(io, &g->np, 1, 0x7FFFFFFF);
+  if (io->err != TPLVM_OK) return;
+  if (io->reading && (g->q > g->d || (size_t)g->np < (size_t)g->n * g->q)) {
+    tplvm__io_bad(io, TPLVM_ERR_CORRUPT);
+    return;
+  }
+  tplvm__io_f64s(io, g->y, (size_t)g->n * g->d, 1);
+  tplvm__io_f64s(io, g->mean, (size_t)g->d, 1);
+  tplvm__io_f64s(io, g->scale, (size_t)g->d, 1);
+  tplvm__io_f64s(io, g->params, (size_t)g->np, 1);
+}
+
+static void tplvm__md_io_dyn(tplvm__io *io, void *obj) {
+  tplvm__mimg *g = (tplvm__mimg *)obj;
+  int a;
+  tplvm__io_int(io, &g->n_seq, 1, g->n / 2);
+  tplvm__io_int(io, &g->n_act, 1, TPLVM_MAX_ACTIVITIES);
+  tplvm__io_int(io, &g->diff, 0, 1);
+  tplvm__io_int(io, &g->fix_dyn, 0, 1);
+  tplvm__io_int(io, &g->balanced, 0, 1);
+  if (io->err != TPLVM_OK) return;
+  tplvm__io_ints(io, g->seq_len, (size_t)g->n_seq, 2, g->n);
+  tplvm__io_ints(io, g->seq_act, (size_t)g->n_seq, 0, g->n_act - 1);
+  for (a = 0; a < g->n_act; ++a) tplvm__io_kernel(io, &g->dkern[a]);
+}
+
+static void tplvm__md_io_ll(tplvm__io *io, void *obj) {
+  tplvm__mimg *g = (tplvm__mimg *)obj;
+  int c;
+  tplvm__io_int(io, &g->ll_k, 1, g->n - 1);
+  tplvm__io_real(io, &g->ll_inv_s2, DBL_MIN, DBL_MAX);
+  tplvm__io_small(io, g->ll_on, (size_t)g->q, 1);
+  if (io->err != TPLVM_OK) return;
+  for (g->n_ll = 0, c = 0; c < g->q; ++c) g->n_ll += g->ll_on[c];
+  tplvm__io_ints(io, g->ll_nbr, (size_t)g->n_ll * g->n * g->ll_k, 0, g->n - 1);
+  tplvm__io_f64s(io, g->ll_w, (size_t)g->n_ll * g->n * g->ll_k, 1);
+}
+
+static void tplvm__md_io_bc(tplvm__io *io, void *obj) {
+  tplvm__mimg *g = (tplvm__mimg *)obj;
+  int c;
+  tplvm__io_small(io, g->bc_kind, (size_t)g->q, 1 + TPLVM_PHASE_SIN);
+  tplvm__io_real(io, &g->ph_gamma, 0.0, DBL_MAX);
+  if (io->err != TPLVM_OK) return;
+  for (g->n_bcm = 0, c = 0; c < g->q; ++c) g->n_bcm += g->bc_kind[c] == 1;
+  tplvm__io_f64s(io, g->bc_k, (size_t)g->n_bcm * g->n * g->n, 1);
+}
+
+/* The image of a model for writing: sizes and pointers into the model's own arrays (the
+   tables with holes, the LL rows of unused dimensions and the back-constraint slots, are
+   packed by the writer functions below). */
+static void tplvm__md_image(const tplvm_gplvm *m, tplvm__mimg *g, double *params) {
+  int c;
+  memset(g, 0, sizeof *g);
+  g->n = m->n; g->d = m->d; g->q = m->q;
+  g->scale_data = m->scale_data; g->hyper_prior = m->hyper_prior; g->constants = m->constants;
+  g->lambda = m->lambda;
+  g->kernel = m->kernel;
+  g->y = m->y; g->mean = m->mean; g->scale = m->scale;
+  g->np = tplvm_gplvm_num_params(m);
+  g->params = params;
+  if (m->n_act) {
+    g->n_seq = m->n_seq; g->n_act = m->n_act; g->diff = m->diff; g->fix_dyn = m->fix_dyn;
+    g->balanced = m->dyn_w != 1.0;
+    g->seq_len = m->seq_len; g->seq_act = m->seq_act;
+    memcpy(g->dkern, m->dkern, sizeof g->dkern);
+  }
+  if (m->ll_k) {
+    g->ll_k = m->ll_k;
+    g->ll_inv_s2 = m->ll_inv_s2;
+    for (c = 0; c < m->q; ++c) g->ll_on[c] = m->ll_on[c];
+  }
+  for (c = 0; c < m->q && m->n_bc; ++c)
+    g->bc_kind[c] = (unsigned char)(m->bc_slot[c] < 0 ? 0 : m->bc_phase[c] ? 1 + m->bc_phase[c] : 1);
+  g->ph_gamma = m->ph_gamma;
+}
+
+typedef struct tplvm__md_src {
+  const tplvm_gplvm *m;
+  tplvm__mimg g;
+} tplvm__md_src;
+
+/* The LL and BC sections from the model's tables: a dimension's rows where the file has them
+   one after another. */
+static void tplvm__md_put_ll(tplvm__io *io, void *obj) {
+  tplvm__md_src *s = (tplvm__md_src *)obj;
+  const tplvm_gplvm *m = s->m;
+  size_t nk = (size_t)m->n * m->ll_k;
+  int c;
+  tplvm__io_int(io, &s->g.ll_k, 1, m->n - 1);
+  tplvm__io_real(io, &s->g.ll_inv_s2, DBL_MIN, DBL_MAX);
+  tplvm__io_small(io, s->g.ll_on, (size_t)m->q, 1);
+  for (c = 0; c < m->q; ++c)
+    if (m->ll_on[c]) tplvm__io_ints(io, m->ll_nbr + c * nk, nk, 0, m->n - 1);
+  for (c = 0; c < m->q; ++c)
+    if (m->ll_on[c]) tplvm__io_f64s(io, m->ll_w + c * nk, nk, 1);
+}
+static void tplvm__md_put_bc(tplvm__io *io, void *obj) {
+  tplvm__md_src *s = (tplvm__md_src *)obj;
+  const tplvm_gplvm *m = s->m;
+  size_t nn = (size_t)m->n * m->n;
+  int c;
+  tplvm__io_small(io, s->g.bc_kind, (size_t)m->q, 1 + TPLVM_PHASE_SIN);
+  tplvm__io_real(io, &s->g.ph_gamma, 0.0, DBL_MAX);
+  for (c = 0; c < m->q; ++c)
+    if (s->g.bc_kind[c] == 1) tplvm__io_f64s(io, m->bc_k + (size_t)m->bc_slot[c] * nn, nn, 1);
+}
+static void tplvm__md_put_core(tplvm__io *io, void *obj) { tplvm__md_io_core(io, &((tplvm__md_src *)obj)->g); }
+static void tplvm__md_put_dyn(tplvm__io *io, void *obj) { tplvm__md_io_dyn(io, &((tplvm__md_src *)obj)->g); }
+
+static void tplvm__md_write(tplvm__io *io, const void *obj) {
+  tplvm__md_src *s = (tplvm__md_src *)(uintptr_t)obj;
+  tplvm__io_put_head(io, tplvm__md_magic, TPLVM__MD_VERSION);
+  tplvm__io_put_section(io, TPLVM__SEC_MODL, tplvm__md_put_core, s);
+  if (s->m->n_act) tplvm__io_put_section(io, TPLVM__SEC_DYNM, tplvm__md_put_dyn, s);
+  if (s->m->ll_k) tplvm__io_put_section(io, TPLVM__SEC_LLPR, tplvm__md_put_ll, s);
+  if (s->m->n_bc) tplvm__io_put_section(io, TPLVM__SEC_BCON, tplvm__md_put_bc, s);
+  tplvm__io_put_checksum(io);
+}
+
+/* The packed parameters for writing, from the model's allocator (freed by the caller). */
+static tplvm_result tplvm__md_source(const tplvm_gplvm *m, tplvm__md_src *s) {
+  double *p = (double *)tplvm__alloc(&m->ctx, (size_t)tplvm_gplvm_num_params(m) * sizeof(double));
+  if (!p) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "gplvm save: parameters");
+  tplvm_gplvm_get_params(m, p);
+  s->m = m;
+  tplvm__md_image(m, &s->g, p);
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_gplvm_save(const tplvm_gplvm *m, void *buf, size_t cap,
+                                        size_t *size) {
+  tplvm__md_src s;
+  tplvm_result r;
+  if (!m || !size) return TPLVM_ERR_NULL_ARGUMENT;
+  if ((r = tplvm__md_source(m, &s)) < 0) return r;
+  r = tplvm__io_save(tplvm__md_write, &s, buf, cap, size);
+  tplvm__free(&m->ctx, s.g.params);
+  return r < 0 ? TPLVM__FAIL(&m->ctx, r, "gplvm save: buffer") : r;
+}
+
+/* Arrays of an image whose sizes the dry pass read, in one block. */
+static tplvm_result tplvm__md_alloc(const tplvm_context *ctx, tplvm__mimg *g) {
+  size_t n = (size_t)g->n, d = (size_t)g->d, nk = (size_t)g->n_ll * n * g->ll_k;
+  size_t dbl = n * d + 2 * d + (size_t)g->np + nk + (size_t)g->n_bcm * n * n;
+  size_t ints = 2u * g->n_seq + nk;
+  double *p;
+  int *ip;
+  g->block = (double *)tplvm__alloc(ctx, (dbl + (ints + 1) / 2 + 1) * sizeof(double));
+  if (!g->block) return TPLVM_ERR_OUT_OF_MEMORY;
+  p = g->block;
+  g->y = p; p += n * d;
+  g->mean = p; p += d;
+  g->scale = p; p += d;
+  g->params = p; p += g->np;
+  g->ll_w = p; p += nk;
+  g->bc_k = p; p += (size_t)g->n_bcm * n * n;
+  ip = (int *)p;
+  g->seq_len = ip; ip += g->n_seq;
+  g->seq_act = ip; ip += g->n_seq;
+  g->ll_nbr = ip;
+  return TPLVM_OK;
+}
+
+/* The model an image describes: create it from a description built from the image, then put
+   back the stored data, normalisation, kernels and parameters. */
+static tplvm_result tplvm__md_build(const tplvm_context *ctx, const tplvm__mimg *g,
+                                    tplvm_gplvm **out) {
+  tplvm_gplvm_desc desc;
+  const int *nbr[TPLVM_MAX_LATENT];
+  const double *wts[TPLVM_MAX_LATENT], *bck[TPLVM_MAX_LATENT];
+  int phase[TPLVM_MAX_LATENT], c, a, k = 0, kb = 0, any_phase = 0;
+  size_t n = (size_t)g->n, nk = n * (size_t)g->ll_k;
+  tplvm_gplvm *m;
+  tplvm_result r;
+  double *xinit;
+  memset(&desc, 0, sizeof desc);
+  desc.n = g->n; desc.d = g->d; desc.q = g->q;
+  desc.y = g->y;
+  desc.kernel = &g->kernel;
+  desc.x_prior_precision = g->lambda;
+  desc.scale_data = 0; /* the stored data is normalised already; scale restored below */
+  desc.no_hyper_prior = !g->hyper_prior;
+  desc.include_constants = g->constants;
+  if (g->n_seq) {
+    for (a = 1; a < g->n_act; ++a) /* one structure for every activity (create's rule) */
+      if (g->dkern[a].n_nodes != g->dkern[0].n_nodes || g->dkern[a].n_params != g->dkern[0].n_params ||
+          memcmp(g->dkern[a].node, g->dkern[0].node, (size_t)g->dkern[0].n_nodes * sizeof(tplvm_kernel_node)))
+        return TPLVM_ERR_CORRUPT;
+    desc.dynamics.n_sequences = g->n_seq;
+    desc.dynamics.seq_length = g->seq_len;
+    desc.dynamics.seq_activity = g->seq_act;
+    desc.dynamics.n_activities = g->n_act;
+    desc.dynamics.kernel = &g->dkern[0];
+    desc.dynamics.differences = g->diff;
+    desc.dynamics.fix_hyperparameters = g->fix_dyn;
+    desc.dynamics.balanced = g->balanced;
+  }
+  if (g->ll_k) {
+    for (c = 0; c < g->q; ++c) {
+      nbr[c] = g->ll_on[c] ? g->ll_nbr + (size_t)k * nk : NULL;
+      wts[c] = g->ll_on[c] ? g->ll_w + (size_t)k * nk : NULL;
+      k += g->ll_on[c];
+    }
+    desc.ll_nbr = nbr;
+    desc.ll_w = wts;
+    desc.ll_k = g->ll_k;
+    desc.ll_sigma2 = 1.0 / g->ll_inv_s2;
+  }
+  for (c = 0; c < g->q; ++c) {
+    bck[c] = g->bc_kind[c] == 1 ? g->bc_k + (size_t)kb++ * n * n : NULL;
+    phase[c] = g->bc_kind[c] > 1 ? g->bc_kind[c] - 1 : TPLVM_PHASE_NONE;
+    any_phase |= phase[c];
+  }
+  if (kb) desc.bc_k = bck;
+  if (any_phase) { /* the phases are the packed vector's last n entries */
+    if ((size_t)g->np < n * (size_t)g->q + n) return TPLVM_ERR_CORRUPT;
+    desc.bc_phase = phase;
+    desc.phase = g->params + g->np - g->n;
+    desc.n_phase = g->n;
+    desc.phase_gamma = g->ph_gamma;
+  }
+  /* the latent positions the parameters stand for start the model (no PCA) */
+  xinit = (double *)tplvm__alloc(ctx, n * (size_t)g->q * sizeof(double));
+  if (!xinit) return TPLVM_ERR_OUT_OF_MEMORY;
+  memcpy(xinit, g->params, n * (size_t)g->q * sizeof(double));
+  desc.x_init = xinit;
+  r = tplvm_gplvm_create(ctx, &desc, &m);
+  tplvm__free(ctx, xinit);
+  if (r < 0) return r == TPLVM_ERR_OUT_OF_MEMORY ? r : TPLVM_ERR_CORRUPT;
+  if (tplvm_gplvm_num_params(m) != g->np) {
+    tplvm_gplvm_destroy(m);
+    return TPLVM_ERR_CORRUPT;
+  }
+  memcpy(m->y, g->y, n * (size_t)g->d * sizeof(double));
+  memcpy(m->mean, g->mean, (size_t)g->d * sizeof(double));
+  memcpy(m->scale, g->scale, (size_t)g->d * sizeof(double));
+  m->scale_data = g->scale_data;
+  if (g->ll_k) m->ll_inv_s2 = g->ll_inv_s2;
+  m->kernel = g->kernel;
+  for (a = 0; a < m->n_act; ++a) m->dkern[a] = g->dkern[a];
+  if ((r = tplvm_gplvm_set_params(m, g->params)) < 0) {
+    tplvm_gplvm_destroy(m);
+    return r == TPLVM_ERR_OUT_OF_MEMORY ? r : TPLVM_ERR_CORRUPT;
+  }
+  *out = m;
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_gplvm_load(const tplvm_context *ctx, const void *buf, size_t size,
+                                        tplvm_gplvm **out) {
+  static const unsigned tags[4] = {TPLVM__SEC_MODL, TPLVM__SEC_DYNM, TPLVM__SEC_LLPR,
+                                   TPLVM__SEC_BCON};
+  static const tplvm__io_body body[4] = {tplvm__md_io_core, tplvm__md_io_dyn, tplvm__md_io_ll,
+                                         tplvm__md_io_bc};
+  tplvm__io io, sec[4], cur;
+  tplvm__mimg g;
+  unsigned ver = 0, tag = 0;
+  int have[4] = {0, 0, 0, 0}, k, c;
+  tplvm_result r;
+  if (!buf || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if ((r = tplvm__io_open(&io, buf, size, tplvm__md_magic, TPLVM__MD_VERSION, 1, &ver)) < 0)
+    return TPLVM__FAIL(ctx, r, "gplvm load: header");
+  while (io.at < io.size) {
+    if (!tplvm__io_get_section(&io, &tag, &cur)) return TPLVM__FAIL(ctx, io.err, "gplvm load: section");
+    for (k = 0; k < 4 && tags[k] != tag; ++k) {}
+    if (k == 4) continue; /* a section this version does not know */
+    if (have[k] || (k > 0 && !have[0])) return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "gplvm load: section order");
+    have[k] = 1;
+    sec[k] = cur;
+  }
+  if (!have[0]) return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "gplvm load: no MODL section");
+  memset(&g, 0, sizeof g);
+  for (k = 0; k < 4; ++k) /* the dry pass */
+    if (have[k] && (r = tplvm__io_run(&sec[k], body[k], &g)) < 0)
+      return TPLVM__FAIL(ctx, r, "gplvm load: layout");
+  if ((r = tplvm__md_alloc(ctx, &g)) < 0) return TPLVM__FAIL(ctx, r, "gplvm load: arrays");
+  for (k = 0, r = TPLVM_OK; k < 4 && r == TPLVM_OK; ++k)
+    if (have[k]) r = tplvm__io_run(&sec[k], body[k], &g);
+  for (c = 0; c < g.d && r == TPLVM_OK; ++c)
+    if (!(g.scale[c] > 0.0)) r = TPLVM_ERR_CORRUPT;
+  if (r == TPLVM_OK) r = tplvm__md_build(ctx, &g, out);
+  tplvm__free(ctx, g.block);
+  return r < 0 ? TPLVM__FAIL(ctx, r, "gplvm load: model") : TPLVM_OK;
+}
+
+#ifndef TPLVM_NO_STDIO
+TPLVM_DEF tplvm_result tplvm_gplvm_save_file(const tplvm_gplvm *m, const char *path) {
+  tplvm__md_src s;
+  tplvm_result r;
+  if (!m || !path) return TPLVM_ERR_NULL_ARGUMENT;
+  if ((r = tplvm__md_source(m, &s)) < 0) return r;
+  r = tplvm__io_save_file(&m->ctx, tplvm__md_write, &s, path);
+  tplvm__free(&m->ctx, s.g.params);
+  return r;
+}
+
+TPLVM_DEF tplvm_result tplvm_gplvm_load_file(const tplvm_context *ctx, const char *path,
+                                             tplvm_gplvm **out) {
+  char *buf;
+  size_t len = 0;
+  tplvm_result r;
+  if (!path || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, "gplvm load: read file");
+  r = tplvm_gplvm_load(ctx, buf, len, out);
+  tplvm__free(ctx, buf);
+  return r;
+}
+#endif
+
 /* ============================================================================================
    >>impl-infer
    ============================================================================================ */
@@ -5243,7 +6087,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_dynamics_predict(const tplvm_gplvm *m, int ac
                                                     int count, const tplvm_real *x, size_t ldx,
                                                     tplvm_real *mean, size_t ldmean,
                                                     tplvm_real *var) {
-  double *scr, mu[64], *mp, vv;
+  double *scr, mu[TPLVM_MAX_LATENT], *mp, vv;
   int i, q;
   tplvm_result r;
   if ((r = tplvm__check_dyn(m)) < 0) return r;
@@ -5254,7 +6098,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_dynamics_predict(const tplvm_gplvm *m, int ac
   if (mean && ldmean < (size_t)q) return TPLVM_ERR_INVALID_STRIDE;
   scr = (double *)tplvm__alloc(&m->ctx, (tplvm__dyn_scratch(m) + (size_t)q) * sizeof(double));
   if (!scr) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "dynamics_predict: scratch");
-  mp = q <= 64 ? mu : scr + tplvm__dyn_scratch(m);
+  mp = mu;
   for (i = 0; i < count; ++i) {
     tplvm__dyn_predict_point(m, activity, x + (size_t)i * ldx, mp, &vv, scr);
     if (mean) memcpy(mean + (size_t)i * ldmean, mp, (size_t)q * sizeof(double));
@@ -5398,7 +6242,7 @@ static double tplvm__gp_nll_batch(tplvm__inf *in, const tplvm_kernel *k, const t
                                   const double *wts, int dw, int add_x, const double *z,
                                   double *gx) {
   int q = in->m->q, t, j, c;
-  double f = 0.0, *kxx = in->bs2, *s2 = kxx + T, *gs2 = s2 + T, *gz = in->bgz, sdp[64];
+  double f = 0.0, *kxx = in->bs2, *s2 = kxx + T, *gs2 = s2 + T, *gz = in->bgz, sdp[TPLVM_MAX_LATENT];
   tplvm__krow row;
   tplvm__gp_means(in, k, p, x, T, xt, m, wts, dw, kxx);
   tplvm__inf_row(in, &row);
@@ -5542,7 +6386,6 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *m, int T, const tplv
   if (T < 1) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_SIZE, "infer: T < 1");
   if (ldy < (size_t)d || ldx < (size_t)q || (y_full && ldyf < (size_t)d))
     return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_STRIDE, "infer: leading dimension");
-  if (q > 64) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_LATENT_DIM, "infer: Q > 64");
   if (activity >= 0 && !m->n_act) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NO_DYNAMICS, "infer");
   if (activity < -1 || activity >= (m->n_act ? m->n_act : 1))
     return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_ACTIVITY, "infer: activity");
@@ -5611,552 +6454,6 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *m, int T, const tplv
   }
   tplvm__free(&m->ctx, blk);
   return r;
-}
-
-/* ============================================================================================
-   >>impl-io
-   ============================================================================================ */
-
-struct tplvm_runtime {
-  tplvm_context ctx;
-  int n, d, q, n_act, diff;
-  tplvm_kernel kernel, dkern[TPLVM_MAX_ACTIVITIES];
-  int act_off[TPLVM_MAX_ACTIVITIES + 1];
-  int mix_n[TPLVM_MAX_ACTIVITIES];
-  double *block;
-  double *mean, *scale, *x, *alpha, *dxt, *da; /* saved */
-  double *mix_xt, *mix_linv;                   /* saved: the mixture subsets, as in the model */
-  double *xt, *dat, *scr;                      /* derived: X^T, (K_a^-1 Z_a)^T; scratch */
-  double *alpha_p;                             /* derived: K^-1 Y, rows padded to dp */
-  tplvm__kplan plan, dplan[TPLVM_MAX_ACTIVITIES]; /* derived: natural hyperparameters */
-  int dp;                                      /* D rounded up to a multiple of 8 */
-};
-
-#define TPLVM__RT_VERSION 1u
-static const unsigned char tplvm__rt_magic[8] = {'T', 'P', 'L', 'V', 'M', 'R', 'T', 0};
-
-/* A runtime with its arrays allocated for the given sizes. */
-static tplvm_runtime *tplvm__rt_alloc(const tplvm_context *ctx, int n, int d, int q, int n_act,
-                                      const int *act_off) {
-  tplvm_runtime *rt = (tplvm_runtime *)tplvm__alloc(ctx, sizeof *rt);
-  size_t np, total;
-  double *p;
-  if (!rt) return NULL;
-  memset(rt, 0, sizeof *rt);
-  if (ctx) rt->ctx = *ctx;
-  rt->n = n; rt->d = d; rt->q = q; rt->n_act = n_act;
-  rt->dp = (d + 7) / 8 * 8;
-  memcpy(rt->act_off, act_off, ((size_t)n_act + 1) * sizeof(int));
-  np = (size_t)act_off[n_act];
-  total = 2u * d + (size_t)n * q * 2 + (size_t)n * d + np * q * 2 +
-          (size_t)n_act * (TPLVM__MIX_MAX * (size_t)q + TPLVM__MIX_PACKED) +
-          (TPLVM_KERNEL_MAX_NODES + 4u) * (size_t)n + (size_t)rt->dp + np * q +
-          (size_t)n * rt->dp + 8u;
-  rt->block = (double *)tplvm__alloc(ctx, total * sizeof(double));
-  if (!rt->block) {
-    tplvm__free(ctx, rt);
-    return NULL;
-  }
-  p = rt->block;
-  rt->mean = p; p += d;
-  rt->scale = p; p += d;
-  rt->x = p; p += (size_t)n * q;
-  rt->alpha = p; p += (size_t)n * d;
-  rt->dxt = p; p += np * q;
-  rt->da = p; p += np * q;
-  rt->mix_xt = p; p += (size_t)n_act * TPLVM__MIX_MAX * q;
-  rt->mix_linv = p; p += (size_t)n_act * TPLVM__MIX_PACKED;
-  rt->xt = p; p += (size_t)n * q;
-  rt->dat = p; p += np * q;
-  rt->alpha_p = tplvm__align64(p); p += (size_t)n * rt->dp + 8u;
-  rt->scr = p;
-  return rt;
-}
-
-/* Arrays derived from the saved ones: X^T for the pose kernel row, each activity's K_a^-1 Z_a
-   transposed (q x n_a) so the mean is Q contiguous dot products, and K^-1 Y with rows padded
-   to whole vectors (zeros) so the pose reads it with aligned, unmasked loads. */
-static void tplvm__rt_derive(tplvm_runtime *rt) {
-  int a, j;
-  tplvm__kernel_plan(&rt->kernel, &rt->plan); /* the exp of the log hyperparameters, once */
-  for (a = 0; a < rt->n_act; ++a) tplvm__kernel_plan(&rt->dkern[a], &rt->dplan[a]);
-  for (j = 0; j < rt->n; ++j) {
-    double *r = rt->alpha_p + (size_t)j * rt->dp;
-    memcpy(r, rt->alpha + (size_t)j * rt->d, (size_t)rt->d * sizeof(double));
-    for (a = rt->d; a < rt->dp; ++a) r[a] = 0.0;
-  }
-  tplvm__transpose(rt->n, rt->q, rt->x, (size_t)rt->q, rt->xt, (size_t)rt->n);
-  for (a = 0; a < rt->n_act; ++a) {
-    size_t off = (size_t)rt->act_off[a] * rt->q;
-    int na = rt->act_off[a + 1] - rt->act_off[a];
-    tplvm__transpose(na, rt->q, rt->da + off, (size_t)rt->q, rt->dat + off, (size_t)na);
-  }
-}
-
-TPLVM_DEF void tplvm_runtime_destroy(tplvm_runtime *rt) {
-  tplvm_context ctx;
-  if (!rt) return;
-  ctx = rt->ctx;
-  tplvm__free(&ctx, rt->block);
-  tplvm__free(&ctx, rt);
-}
-
-TPLVM_DEF tplvm_result tplvm_runtime_from_model(const tplvm_context *ctx,
-                                                const tplvm_gplvm *m, tplvm_runtime **out) {
-  tplvm_runtime *rt;
-  int q;
-  size_t np;
-  if (!m || !out) return TPLVM_ERR_NULL_ARGUMENT;
-  if (!m->n_act) return TPLVM__FAIL(ctx, TPLVM_ERR_NO_DYNAMICS, "runtime: model has no dynamics");
-  q = m->q;
-  rt = tplvm__rt_alloc(ctx, m->n, m->d, q, m->n_act, m->act_off);
-  if (!rt) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "runtime: model");
-  np = (size_t)m->act_off[m->n_act];
-  rt->diff = m->diff;
-  rt->kernel = m->kernel;
-  memcpy(rt->dkern, m->dkern, sizeof rt->dkern);
-  memcpy(rt->mix_n, m->mix_n, sizeof rt->mix_n);
-  memcpy(rt->mean, m->mean, (size_t)m->d * sizeof(double));
-  memcpy(rt->scale, m->scale, (size_t)m->d * sizeof(double));
-  memcpy(rt->x, m->x, (size_t)m->n * q * sizeof(double));
-  memcpy(rt->alpha, m->post_alpha, (size_t)m->n * m->d * sizeof(double));
-  memcpy(rt->dxt, m->dpost_xt, np * q * sizeof(double));
-  memcpy(rt->da, m->dpost_a, np * q * sizeof(double));
-  memcpy(rt->mix_xt, m->mix_xt, (size_t)m->n_act * TPLVM__MIX_MAX * q * sizeof(double));
-  memcpy(rt->mix_linv, m->mix_linv, (size_t)m->n_act * TPLVM__MIX_PACKED * sizeof(double));
-  tplvm__rt_derive(rt);
-  *out = rt;
-  return TPLVM_OK;
-}
-
-/* ---- little-endian serialisation ---- */
-
-typedef struct tplvm__wr {
-  unsigned char *p;     /* NULL: count only */
-  size_t at;
-  unsigned long long h; /* FNV-1a of the bytes so far */
-} tplvm__wr;
-
-static void tplvm__wr_byte(tplvm__wr *w, unsigned char b) {
-  if (w->p) w->p[w->at] = b;
-  w->at++;
-  w->h = (w->h ^ b) * 0x100000001B3ull;
-}
-static void tplvm__wr_u32(tplvm__wr *w, unsigned v) {
-  int i;
-  for (i = 0; i < 4; ++i) tplvm__wr_byte(w, (unsigned char)(v >> (8 * i)));
-}
-static void tplvm__wr_u64(tplvm__wr *w, unsigned long long v) {
-  int i;
-  for (i = 0; i < 8; ++i) tplvm__wr_byte(w, (unsigned char)(v >> (8 * i)));
-}
-static void tplvm__wr_f64s(tplvm__wr *w, const double *v, size_t n) {
-  size_t i;
-  for (i = 0; i < n; ++i) {
-    unsigned long long b;
-    memcpy(&b, &v[i], 8);
-    tplvm__wr_u64(w, b);
-  }
-}
-static void tplvm__wr_kernel(tplvm__wr *w, const tplvm_kernel *k) {
-  int i;
-  tplvm__wr_u32(w, (unsigned)k->n_nodes);
-  tplvm__wr_u32(w, (unsigned)k->n_params);
-  for (i = 0; i < k->n_nodes; ++i) { /* -1 (no child, no parameter) is stored as 0xFFFFFFFF */
-    tplvm__wr_u32(w, (unsigned)k->node[i].type);
-    tplvm__wr_u32(w, (unsigned)k->node[i].a);
-    tplvm__wr_u32(w, (unsigned)k->node[i].b);
-    tplvm__wr_u32(w, (unsigned)k->node[i].param);
-  }
-  tplvm__wr_f64s(w, k->log_params, (size_t)k->n_params);
-}
-
-static void tplvm__rt_write(const tplvm_runtime *rt, tplvm__wr *w) {
-  int i, a;
-  size_t np = (size_t)rt->act_off[rt->n_act];
-  for (i = 0; i < 8; ++i) tplvm__wr_byte(w, tplvm__rt_magic[i]);
-  tplvm__wr_u32(w, TPLVM__RT_VERSION);
-  tplvm__wr_u32(w, (unsigned)rt->n);
-  tplvm__wr_u32(w, (unsigned)rt->d);
-  tplvm__wr_u32(w, (unsigned)rt->q);
-  tplvm__wr_u32(w, (unsigned)rt->n_act);
-  tplvm__wr_u32(w, (unsigned)rt->diff);
-  tplvm__wr_kernel(w, &rt->kernel);
-  for (a = 0; a < rt->n_act; ++a) tplvm__wr_kernel(w, &rt->dkern[a]);
-  for (a = 0; a <= rt->n_act; ++a) tplvm__wr_u32(w, (unsigned)rt->act_off[a]);
-  tplvm__wr_f64s(w, rt->mean, (size_t)rt->d);
-  tplvm__wr_f64s(w, rt->scale, (size_t)rt->d);
-  tplvm__wr_f64s(w, rt->x, (size_t)rt->n * rt->q);
-  tplvm__wr_f64s(w, rt->alpha, (size_t)rt->n * rt->d);
-  tplvm__wr_f64s(w, rt->dxt, np * rt->q);
-  tplvm__wr_f64s(w, rt->da, np * rt->q);
-  for (a = 0; a < rt->n_act; ++a) {
-    size_t sn = (size_t)rt->mix_n[a];
-    tplvm__wr_u32(w, (unsigned)sn);
-    tplvm__wr_f64s(w, rt->mix_xt + (size_t)a * TPLVM__MIX_MAX * rt->q, sn * rt->q);
-    tplvm__wr_f64s(w, rt->mix_linv + (size_t)a * TPLVM__MIX_PACKED, sn * (sn + 1) / 2);
-  }
-  tplvm__wr_u64(w, w->h);
-}
-
-TPLVM_DEF tplvm_result tplvm_runtime_save(const tplvm_runtime *rt, void *buf, size_t cap,
-                                          size_t *size) {
-  tplvm__wr w;
-  if (!rt || !size) return TPLVM_ERR_NULL_ARGUMENT;
-  w.p = NULL;
-  w.at = 0;
-  w.h = 0xCBF29CE484222325ull;
-  tplvm__rt_write(rt, &w);
-  *size = w.at;
-  if (!buf) return TPLVM_OK;
-  if (cap < w.at) return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_BUFFER_TOO_SMALL, "runtime: save buffer");
-  w.p = (unsigned char *)buf;
-  w.at = 0;
-  w.h = 0xCBF29CE484222325ull;
-  tplvm__rt_write(rt, &w);
-  return TPLVM_OK;
-}
-
-/* Reader: every access is bounds-checked; a short read sets the flag and yields zeros. */
-typedef struct tplvm__rd {
-  const unsigned char *p;
-  size_t at, size;
-  int short_read;
-} tplvm__rd;
-
-static int tplvm__rd_has(tplvm__rd *r, size_t n) {
-  if (r->at > r->size || r->size - r->at < n) {
-    r->short_read = 1;
-    r->at = r->size;
-    return 0;
-  }
-  return 1;
-}
-static unsigned tplvm__rd_u32(tplvm__rd *r) {
-  unsigned v = 0;
-  int i;
-  if (!tplvm__rd_has(r, 4)) return 0;
-  for (i = 0; i < 4; ++i) v |= (unsigned)r->p[r->at + i] << (8 * i);
-  r->at += 4;
-  return v;
-}
-static unsigned long long tplvm__rd_u64(tplvm__rd *r) {
-  unsigned long long v = 0;
-  int i;
-  if (!tplvm__rd_has(r, 8)) return 0;
-  for (i = 0; i < 8; ++i) v |= (unsigned long long)r->p[r->at + i] << (8 * i);
-  r->at += 8;
-  return v;
-}
-/* n doubles; returns 0 when one is not finite */
-static int tplvm__rd_f64s(tplvm__rd *r, double *v, size_t n) {
-  size_t i;
-  int ok = 1;
-  for (i = 0; i < n; ++i) {
-    unsigned long long b = tplvm__rd_u64(r);
-    memcpy(&v[i], &b, 8);
-    if (!(fabs(v[i]) <= DBL_MAX)) ok = 0;
-  }
-  return ok;
-}
-static tplvm_result tplvm__rd_kernel(tplvm__rd *r, tplvm_kernel *k) {
-  unsigned nn = tplvm__rd_u32(r), np = tplvm__rd_u32(r), i;
-  tplvm_kernel_init(k);
-  if (r->short_read) return TPLVM_ERR_TRUNCATED;
-  if (nn < 1 || nn > TPLVM_KERNEL_MAX_NODES || np > TPLVM_KERNEL_MAX_PARAMS) return TPLVM_ERR_CORRUPT;
-  k->n_nodes = (int)nn;
-  k->n_params = (int)np;
-  for (i = 0; i < nn; ++i) {
-    unsigned t = tplvm__rd_u32(r), a = tplvm__rd_u32(r), b = tplvm__rd_u32(r), p = tplvm__rd_u32(r);
-    if (r->short_read) return TPLVM_ERR_TRUNCATED;
-    if (t >= (unsigned)TPLVM_KERNEL_TYPE_COUNT) return TPLVM_ERR_CORRUPT;
-    k->node[i].type = (tplvm_kernel_type)t;
-    k->node[i].a = a == 0xFFFFFFFFu ? -1 : (int)(a & 0xFFFFu);
-    k->node[i].b = b == 0xFFFFFFFFu ? -1 : (int)(b & 0xFFFFu);
-    k->node[i].param = p == 0xFFFFFFFFu ? -1 : (int)(p & 0xFFFFu);
-    if ((a != 0xFFFFFFFFu && a > 0xFFFFu) || (b != 0xFFFFFFFFu && b > 0xFFFFu) ||
-        (p != 0xFFFFFFFFu && p > 0xFFFFu))
-      return TPLVM_ERR_CORRUPT;
-  }
-  if (!tplvm__rd_f64s(r, k->log_params, np)) return r->short_read ? TPLVM_ERR_TRUNCATED : TPLVM_ERR_CORRUPT;
-  if (r->short_read) return TPLVM_ERR_TRUNCATED;
-  return tplvm_kernel_validate(k) == TPLVM_OK ? TPLVM_OK : TPLVM_ERR_CORRUPT;
-}
-
-TPLVM_DEF tplvm_result tplvm_runtime_load(const tplvm_context *ctx, const void *buf, size_t size,
-                                          tplvm_runtime **out) {
-  tplvm__rd r;
-  tplvm_kernel kern, dk[TPLVM_MAX_ACTIVITIES];
-  tplvm_runtime *rt;
-  unsigned n, d, q, na, diff, ver;
-  int act_off[TPLVM_MAX_ACTIVITIES + 1], mix_n[TPLVM_MAX_ACTIVITIES], a, ok = 1;
-  unsigned long long h = 0xCBF29CE484222325ull, stored;
-  size_t i, np, need;
-  tplvm_result res;
-  if (!buf || !out) return TPLVM_ERR_NULL_ARGUMENT;
-  r.p = (const unsigned char *)buf;
-  r.at = 0;
-  r.size = size;
-  r.short_read = 0;
-  if (size < 8) {
-    res = size && memcmp(buf, tplvm__rt_magic, size) ? TPLVM_ERR_BAD_MAGIC : TPLVM_ERR_TRUNCATED;
-    return TPLVM__FAIL(ctx, res, "runtime: short file");
-  }
-  if (memcmp(buf, tplvm__rt_magic, 8)) return TPLVM__FAIL(ctx, TPLVM_ERR_BAD_MAGIC, "runtime: magic");
-  r.at = 8;
-  ver = tplvm__rd_u32(&r);
-  if (r.short_read) return TPLVM__FAIL(ctx, TPLVM_ERR_TRUNCATED, "runtime: header");
-  if (ver != TPLVM__RT_VERSION) return TPLVM__FAIL(ctx, TPLVM_ERR_BAD_VERSION, "runtime: version");
-  n = tplvm__rd_u32(&r); d = tplvm__rd_u32(&r); q = tplvm__rd_u32(&r);
-  na = tplvm__rd_u32(&r); diff = tplvm__rd_u32(&r);
-  if (r.short_read) return TPLVM__FAIL(ctx, TPLVM_ERR_TRUNCATED, "runtime: header");
-  if (n < 2 || n > (1u << 24) || d < 1 || d > (1u << 20) || q < 1 || q > 64 || q > d ||
-      na < 1 || na > TPLVM_MAX_ACTIVITIES || diff > 1)
-    return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "runtime: header sizes");
-  if ((res = tplvm__rd_kernel(&r, &kern)) < 0) return TPLVM__FAIL(ctx, res, "runtime: pose kernel");
-  for (a = 0; a < (int)na; ++a)
-    if ((res = tplvm__rd_kernel(&r, &dk[a])) < 0) return TPLVM__FAIL(ctx, res, "runtime: dynamics kernel");
-  for (a = 0; a <= (int)na; ++a) {
-    unsigned v = tplvm__rd_u32(&r);
-    act_off[a] = v > n ? -1 : (int)v;
-    if (act_off[a] < 0 || act_off[a] > (int)n - 1 || (a > 0 && act_off[a] < act_off[a - 1]) ||
-        (a == 0 && act_off[0] != 0))
-      ok = 0;
-  }
-  if (r.short_read) return TPLVM__FAIL(ctx, TPLVM_ERR_TRUNCATED, "runtime: offsets");
-  if (!ok) return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "runtime: activity offsets");
-  np = (size_t)act_off[na];
-  need = 2u * d + (size_t)n * q + (size_t)n * d + 2u * np * q; /* doubles before the subsets */
-  if ((size - r.at) / 8 < need) return TPLVM__FAIL(ctx, TPLVM_ERR_TRUNCATED, "runtime: arrays");
-  { /* walk the subset records for their sizes before anything is allocated */
-    tplvm__rd c = r;
-    c.at += need * 8;
-    for (a = 0; a < (int)na; ++a) {
-      unsigned sn = tplvm__rd_u32(&c);
-      size_t len;
-      if (c.short_read) return TPLVM__FAIL(ctx, TPLVM_ERR_TRUNCATED, "runtime: subsets");
-      if (sn > TPLVM__MIX_MAX || sn > (unsigned)(act_off[a + 1] - act_off[a]) ||
-          (sn == 0) != (act_off[a + 1] == act_off[a]))
-        return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "runtime: subset size");
-      mix_n[a] = (int)sn;
-      len = ((size_t)sn * q + (size_t)sn * (sn + 1) / 2) * 8;
-      if (c.size - c.at < len) return TPLVM__FAIL(ctx, TPLVM_ERR_TRUNCATED, "runtime: subsets");
-      c.at += len;
-    }
-    if (c.size - c.at < 8) return TPLVM__FAIL(ctx, TPLVM_ERR_TRUNCATED, "runtime: checksum");
-    if (c.size - c.at != 8) return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "runtime: trailing bytes");
-  }
-  for (i = 0; i < size - 8; ++i) h = (h ^ r.p[i]) * 0x100000001B3ull;
-  {
-    tplvm__rd c = r;
-    c.at = size - 8;
-    stored = tplvm__rd_u64(&c);
-  }
-  if (stored != h) return TPLVM__FAIL(ctx, TPLVM_ERR_CHECKSUM, "runtime: checksum");
-  rt = tplvm__rt_alloc(ctx, (int)n, (int)d, (int)q, (int)na, act_off);
-  if (!rt) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "runtime: load");
-  rt->diff = (int)diff;
-  rt->kernel = kern;
-  memcpy(rt->dkern, dk, (size_t)na * sizeof(tplvm_kernel));
-  ok &= tplvm__rd_f64s(&r, rt->mean, d);
-  ok &= tplvm__rd_f64s(&r, rt->scale, d);
-  ok &= tplvm__rd_f64s(&r, rt->x, (size_t)n * q);
-  ok &= tplvm__rd_f64s(&r, rt->alpha, (size_t)n * d);
-  ok &= tplvm__rd_f64s(&r, rt->dxt, np * q);
-  ok &= tplvm__rd_f64s(&r, rt->da, np * q);
-  for (a = 0; a < (int)na; ++a) {
-    size_t sn = (size_t)mix_n[a];
-    rt->mix_n[a] = mix_n[a];
-    (void)tplvm__rd_u32(&r);
-    ok &= tplvm__rd_f64s(&r, rt->mix_xt + (size_t)a * TPLVM__MIX_MAX * q, sn * q);
-    ok &= tplvm__rd_f64s(&r, rt->mix_linv + (size_t)a * TPLVM__MIX_PACKED, sn * (sn + 1) / 2);
-  }
-  for (i = 0; i < d && ok; ++i) ok = rt->scale[i] > 0.0;
-  if (!ok || r.short_read) {
-    tplvm_runtime_destroy(rt);
-    return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "runtime: values");
-  }
-  tplvm__rt_derive(rt);
-  *out = rt;
-  return TPLVM_OK;
-}
-
-#ifndef TPLVM_NO_STDIO
-#include <stdio.h>
-/* The whole file in a buffer from ctx (one byte more than its length; the caller frees it).
-   TPLVM_ERR_IO or TPLVM_ERR_OUT_OF_MEMORY, *buf NULL then. Every *_load_file uses it. */
-static tplvm_result tplvm__read_file(const tplvm_context *ctx, const char *path, char **buf,
-                                     size_t *len) {
-  FILE *fp = fopen(path, "rb");
-  long n;
-  *buf = NULL;
-  if (!fp) return TPLVM_ERR_IO;
-  if (fseek(fp, 0, SEEK_END) != 0 || (n = ftell(fp)) < 0 || fseek(fp, 0, SEEK_SET) != 0) {
-    fclose(fp);
-    return TPLVM_ERR_IO;
-  }
-  *buf = (char *)tplvm__alloc(ctx, (size_t)n + 1);
-  if (!*buf) {
-    fclose(fp);
-    return TPLVM_ERR_OUT_OF_MEMORY;
-  }
-  if (fread(*buf, 1, (size_t)n, fp) != (size_t)n) {
-    fclose(fp);
-    tplvm__free(ctx, *buf);
-    *buf = NULL;
-    return TPLVM_ERR_IO;
-  }
-  fclose(fp);
-  *len = (size_t)n;
-  return TPLVM_OK;
-}
-
-/* Write size bytes to path: TPLVM_ERR_IO when it cannot be opened, written or closed. */
-static tplvm_result tplvm__write_file(const char *path, const void *buf, size_t size) {
-  tplvm_result r = TPLVM_OK;
-  FILE *fp = fopen(path, "wb");
-  if (!fp) return TPLVM_ERR_IO;
-  if (fwrite(buf, 1, size, fp) != size) r = TPLVM_ERR_IO;
-  if (fclose(fp) != 0) r = TPLVM_ERR_IO;
-  return r;
-}
-
-TPLVM_DEF tplvm_result tplvm_runtime_save_file(const tplvm_runtime *rt, const char *path) {
-  size_t size;
-  void *buf;
-  tplvm_result r;
-  if (!rt || !path) return TPLVM_ERR_NULL_ARGUMENT;
-  tplvm_runtime_save(rt, NULL, 0, &size);
-  buf = tplvm__alloc(&rt->ctx, size);
-  if (!buf) return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_OUT_OF_MEMORY, "runtime: save buffer");
-  r = tplvm_runtime_save(rt, buf, size, &size);
-  if (r == TPLVM_OK) r = tplvm__write_file(path, buf, size);
-  tplvm__free(&rt->ctx, buf);
-  return r;
-}
-
-TPLVM_DEF tplvm_result tplvm_runtime_load_file(const tplvm_context *ctx, const char *path,
-                                               tplvm_runtime **out) {
-  char *buf;
-  size_t len = 0;
-  tplvm_result r;
-  if (!path || !out) return TPLVM_ERR_NULL_ARGUMENT;
-  if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, "runtime: read file");
-  r = tplvm_runtime_load(ctx, buf, len, out);
-  tplvm__free(ctx, buf);
-  return r;
-}
-#endif
-
-TPLVM_DEF int tplvm_runtime_dims(const tplvm_runtime *rt, int *q, int *d, int *m) {
-  if (!rt) return 0;
-  if (q) *q = rt->q;
-  if (d) *d = rt->d;
-  if (m) *m = rt->n_act;
-  return rt->n;
-}
-
-/* Pose mean at x into pose (data units): k*^T K^-1 Y, O(N D), the runtime's scratch. */
-static void tplvm__rt_pose(tplvm_runtime *rt, const double *x, double *pose) {
-  tplvm__krow row;
-  const double *ks;
-  int j, c, n = rt->n, d = rt->d;
-  tplvm__krow_init(&rt->kernel, n, rt->scr, &row);
-  row.m = n;
-  row.diag = -1;
-  tplvm__kernel_row(&rt->kernel, &rt->plan, rt->q, x, 1, rt->xt, (size_t)n, &row);
-  ks = tplvm__krow_root(&rt->kernel, &row);
-  {
-    double *TPLVM__RESTRICT acc = rt->scr + (TPLVM_KERNEL_MAX_NODES + 2u) * (size_t)n;
-    for (c = 0; c < d; ++c) acc[c] = 0.0;
-    j = 0;
-#ifdef TPLVM__SIMD_AVX512
-    if (d <= 64) { /* the weights stream once, accumulated in up to 8 registers of 8 */
-      __m512d a0 = _mm512_setzero_pd(), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0, a6 = a0,
-              a7 = a0;
-      const int nv = rt->dp / 8, dp = rt->dp;
-      const double *aj = rt->alpha_p;
-      for (; j < n; ++j, aj += dp) {
-        __m512d kj = _mm512_set1_pd(ks[j]);
-        a0 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj), a0);
-        if (nv > 1) a1 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj + 8), a1);
-        if (nv > 2) a2 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj + 16), a2);
-        if (nv > 3) a3 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj + 24), a3);
-        if (nv > 4) a4 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj + 32), a4);
-        if (nv > 5) a5 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj + 40), a5);
-        if (nv > 6) a6 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj + 48), a6);
-        if (nv > 7) a7 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj + 56), a7);
-      }
-      _mm512_storeu_pd(acc, a0); /* acc holds dp <= 64 entries */
-      if (nv > 1) _mm512_storeu_pd(acc + 8, a1);
-      if (nv > 2) _mm512_storeu_pd(acc + 16, a2);
-      if (nv > 3) _mm512_storeu_pd(acc + 24, a3);
-      if (nv > 4) _mm512_storeu_pd(acc + 32, a4);
-      if (nv > 5) _mm512_storeu_pd(acc + 40, a5);
-      if (nv > 6) _mm512_storeu_pd(acc + 48, a6);
-      if (nv > 7) _mm512_storeu_pd(acc + 56, a7);
-    }
-#endif
-    for (; j + 4 <= n; j += 4) { /* four rows per pass: one load/store of acc per 4 fma */
-      const double *TPLVM__RESTRICT r0 = rt->alpha_p + (size_t)j * rt->dp, *r1 = r0 + rt->dp,
-                                    *r2 = r1 + rt->dp, *r3 = r2 + rt->dp;
-      double k0 = ks[j], k1 = ks[j + 1], k2 = ks[j + 2], k3 = ks[j + 3];
-      for (c = 0; c < d; ++c) acc[c] += k0 * r0[c] + k1 * r1[c] + k2 * r2[c] + k3 * r3[c];
-    }
-    for (; j < n; ++j) {
-      const double *TPLVM__RESTRICT aj = rt->alpha_p + (size_t)j * rt->dp;
-      for (c = 0; c < d; ++c) acc[c] += ks[j] * aj[c];
-    }
-    for (c = 0; c < d; ++c) pose[c] = acc[c] * rt->scale[c] + rt->mean[c];
-  }
-}
-
-TPLVM_DEF tplvm_result tplvm_runtime_pose(tplvm_runtime *rt, const tplvm_real *x,
-                                          tplvm_real *pose) {
-  if (!rt || !x || !pose) return TPLVM_ERR_NULL_ARGUMENT;
-  if (!tplvm__all_finite(x, (size_t)rt->q)) return TPLVM_ERR_NOT_FINITE;
-  tplvm__rt_pose(rt, x, pose);
-  return TPLVM_OK;
-}
-
-TPLVM_DEF tplvm_result tplvm_runtime_step(tplvm_runtime *rt, const tplvm_real *x,
-                                          tplvm_real *x_next, tplvm_real *weights,
-                                          tplvm_real *pose) {
-  double mu[TPLVM_MAX_ACTIVITIES * 64], lw[TPLVM_MAX_ACTIVITIES];
-  int a, q, c;
-  if (!rt || !x || !x_next) return TPLVM_ERR_NULL_ARGUMENT;
-  q = rt->q;
-  if (!tplvm__all_finite(x, (size_t)q)) return TPLVM_ERR_NOT_FINITE;
-  for (a = 0; a < rt->n_act; ++a) {
-    int off = rt->act_off[a], na = rt->act_off[a + 1] - off;
-    const tplvm__kplan *plan = &rt->dplan[a];
-    const double *za = rt->dat + (size_t)off * q; /* q x n_a */
-    double *m = mu + (size_t)a * q, s2;
-    for (c = 0; c < q; ++c) m[c] = rt->diff ? x[c] : 0.0;
-    if (na > 0) { /* mean: k*^T K_a^-1 Z_a, O(n_a Q) */
-      tplvm__krow row;
-      const double *ks;
-      tplvm__krow_init(&rt->dkern[a], na, rt->scr, &row);
-      row.m = na;
-      row.diag = -1;
-      tplvm__kernel_row(&rt->dkern[a], plan, q, x, 1, rt->dxt + (size_t)off * q, (size_t)na,
-                        &row);
-      ks = tplvm__krow_root(&rt->dkern[a], &row);
-      for (c = 0; c < q; ++c) m[c] += tplvm__dot(na, ks, za + (size_t)c * na);
-    }
-    s2 = tplvm__sod_var(&rt->dkern[a], plan, q, x, rt->mix_xt + (size_t)a * TPLVM__MIX_MAX * q,
-                        rt->mix_n[a], rt->mix_linv + (size_t)a * TPLVM__MIX_PACKED, rt->scr);
-    lw[a] = -0.5 * q * log(6.283185307179586477 * s2);
-  }
-  tplvm__normalise_log_weights(rt->n_act, lw);
-  for (c = 0; c < q; ++c) {
-    double sacc = 0.0;
-    for (a = 0; a < rt->n_act; ++a) sacc += lw[a] * mu[(size_t)a * q + c];
-    x_next[c] = sacc;
-  }
-  if (weights) memcpy(weights, lw, (size_t)rt->n_act * sizeof(double));
-  if (pose) tplvm__rt_pose(rt, x_next, pose);
-  return TPLVM_OK;
 }
 
 /* ============================================================================================
@@ -6369,6 +6666,8 @@ TPLVM_DEF tplvm_result tplvm_bvh_parse(const tplvm_context *ctx, const char *tex
     P.b->frame_time = ft;
     total = (size_t)P.b->n_frames * (size_t)P.b->n_channels;
     if (P.b->n_channels && total / P.b->n_channels != (size_t)P.b->n_frames) r = tplvm__bvh_fail(&P, "too many frames");
+    else if (!P.b->n_channels && (size_t)P.b->n_frames > len) /* memory bounded by the input */
+      r = tplvm__bvh_fail(&P, "more frames than the file has bytes");
     else if (total > len / 2 + 1) r = tplvm__bvh_fail(&P, "fewer values than the frame count needs");
     else {
       P.b->motion = (double *)tplvm__alloc(ctx, (total ? total : 1) * sizeof(double));
@@ -8084,11 +8383,279 @@ static void tplvm__feat_root_step(const tplvm_features *f, int t, const double *
   p[f->u] = raw[2];
 }
 
+
+/* ---- saving and loading the mapping and skeletons ---- */
+
+/* The mapping's object with its arrays for tmp's sizes (n_joints, n_channels, dim); the
+   scalars of tmp are copied, the arrays left for the caller. */
+static tplvm_result tplvm__feat_alloc(const tplvm_context *ctx, const tplvm_features *tmp,
+                                      tplvm_features **out) {
+  size_t nc = (size_t)tmp->n_channels, nj = (size_t)tmp->n_joints, dim = (size_t)tmp->dim;
+  size_t bytes = ((sizeof(tplvm_features) + 15) & ~(size_t)15) +
+                 (2 * dim + nc) * sizeof(double) + (nc + nj) * sizeof(int) + 2 * nc + 16;
+  unsigned char *mem = (unsigned char *)tplvm__alloc(ctx, bytes);
+  tplvm_features *f = (tplvm_features *)mem;
+  double *d;
+  if (!mem) return TPLVM_ERR_OUT_OF_MEMORY;
+  memset(mem, 0, bytes);
+  *f = *tmp;
+  if (ctx) f->ctx = *ctx; else memset(&f->ctx, 0, sizeof f->ctx);
+  d = (double *)(mem + ((sizeof *f + 15) & ~(size_t)15)); /* doubles, ints, then bytes */
+  f->mean = d; d += dim;
+  f->scale = d; d += dim;
+  f->drop_value = d; d += nc;
+  f->fidx = (int *)d;
+  f->parent = f->fidx + nc;
+  f->kind = (unsigned char *)(f->parent + nj);
+  f->ctype = f->kind + nc;
+  *out = f;
+  return TPLVM_OK;
+}
+
+static tplvm_result tplvm__feat_copy(const tplvm_context *ctx, const tplvm_features *s,
+                                     tplvm_features **out) {
+  tplvm_features *f;
+  size_t nc = (size_t)s->n_channels;
+  tplvm_result r = tplvm__feat_alloc(ctx, s, &f);
+  if (r < 0) return r;
+  memcpy(f->mean, s->mean, (size_t)s->dim * sizeof(double));
+  memcpy(f->scale, s->scale, (size_t)s->dim * sizeof(double));
+  memcpy(f->drop_value, s->drop_value, nc * sizeof(double));
+  memcpy(f->fidx, s->fidx, nc * sizeof(int));
+  memcpy(f->parent, s->parent, (size_t)s->n_joints * sizeof(int));
+  memcpy(f->kind, s->kind, nc);
+  memcpy(f->ctype, s->ctype, nc);
+  *out = f;
+  return TPLVM_OK;
+}
+
+/* The mapping's layout: sizes and root description, then the arrays. */
+static void tplvm__feat_io(tplvm__io *io, tplvm_features *f) {
+  int c;
+  tplvm__io_int(io, &f->n_joints, 1, TPLVM_MAX_JOINTS);
+  tplvm__io_int(io, &f->n_channels, 0, 6 * TPLVM_MAX_JOINTS);
+  tplvm__io_int(io, &f->dim, 1, 6 * TPLVM_MAX_JOINTS + TPLVM__FEAT_ROOT);
+  tplvm__io_int(io, &f->absolute, 0, 1);
+  tplvm__io_int(io, &f->u, 0, 2);
+  tplvm__io_u64(io, &f->frames_fp);
+  if (io->err != TPLVM_OK) return;
+  for (c = 0; c < 3; ++c) {
+    tplvm__io_int(io, &f->pos_at[c], 0, f->n_channels > 0 ? f->n_channels - 1 : 0);
+    tplvm__io_int(io, &f->rot_ax[c], 0, 2);
+    tplvm__io_int(io, &f->rot_at[c], 0, f->n_channels > 0 ? f->n_channels - 1 : 0);
+  }
+  tplvm__io_f64s(io, f->root_axis, 9, 1);
+  tplvm__io_f64s(io, f->root_offset, 3, 1);
+  tplvm__io_ints(io, f->parent, (size_t)f->n_joints, -1, f->n_joints - 1);
+  tplvm__io_small(io, f->kind, (size_t)f->n_channels, 3);
+  tplvm__io_small(io, f->ctype, (size_t)f->n_channels, (unsigned)TPLVM_CH_COUNT - 1);
+  tplvm__io_ints(io, f->fidx, (size_t)f->n_channels, -1, f->dim - 1);
+  tplvm__io_f64s(io, f->drop_value, (size_t)f->n_channels, 1);
+  tplvm__io_f64s(io, f->mean, (size_t)f->dim, 1);
+  tplvm__io_f64s(io, f->scale, (size_t)f->dim, 1);
+}
+
+/* What decoding relies on, beyond the layout's ranges: a tree of joints, kept channels that
+   point at features after the root's, root channels only with a heading-invariant root, three
+   distinct root rotation axes, positive scales. */
+static tplvm_result tplvm__feat_check(const tplvm_features *f) {
+  int c, j, first = f->absolute ? 0 : TPLVM__FEAT_ROOT;
+  if (f->parent[0] != -1) return TPLVM_ERR_CORRUPT;
+  for (j = 1; j < f->n_joints; ++j)
+    if (f->parent[j] < 0 || f->parent[j] >= j) return TPLVM_ERR_CORRUPT;
+  if (f->n_channels < 1 && !f->absolute) return TPLVM_ERR_CORRUPT;
+  for (c = 0; c < f->n_channels; ++c) {
+    if ((f->kind[c] == 1 || f->kind[c] == 2) && (f->fidx[c] < first || f->fidx[c] >= f->dim))
+      return TPLVM_ERR_CORRUPT;
+    if (f->kind[c] == 3 && f->absolute) return TPLVM_ERR_CORRUPT;
+  }
+  if (!f->absolute) { /* kind 3 on exactly the root's six channels, which decoding writes */
+    int k, n3 = 0;
+    for (c = 0; c < f->n_channels; ++c) {
+      int root = 0;
+      for (k = 0; k < 3; ++k) root |= c == f->pos_at[k] || c == f->rot_at[k];
+      if ((f->kind[c] == 3) != root) return TPLVM_ERR_CORRUPT;
+      n3 += root;
+    }
+    if (n3 != 6) return TPLVM_ERR_CORRUPT;
+  }
+  if (!f->absolute && (f->dim < TPLVM__FEAT_ROOT || f->rot_ax[0] == f->rot_ax[1] ||
+                       f->rot_ax[1] == f->rot_ax[2] || f->rot_ax[0] == f->rot_ax[2]))
+    return TPLVM_ERR_CORRUPT;
+  for (c = 0; c < f->dim; ++c)
+    if (!(f->scale[c] > 0.0)) return TPLVM_ERR_CORRUPT;
+  return TPLVM_OK;
+}
+
+/* A skeleton's layout: sizes, frame time and units, then each joint. */
+static void tplvm__skel_io(tplvm__io *io, tplvm_motion *m) {
+  int j, c, nch;
+  tplvm_joint tmp;
+  tplvm__io_int(io, &m->n_joints, 1, TPLVM_MAX_JOINTS);
+  tplvm__io_int(io, &m->n_channels, 0, 6 * TPLVM_MAX_JOINTS);
+  tplvm__io_real(io, &m->frame_time, 0.0, 3600.0);
+  tplvm__io_real(io, &m->length_unit, 0.0, DBL_MAX);
+  tplvm__io_real(io, &m->metres_per_unit, 0.0, DBL_MAX);
+  for (j = 0; j < m->n_joints && io->err == TPLVM_OK; ++j) {
+    tplvm_joint *jt = m->joints ? &m->joints[j] : &tmp;
+    if (io->reading) memset(jt, 0, sizeof *jt);
+    tplvm__io_str(io, jt->name, TPLVM_JOINT_NAME);
+    tplvm__io_int(io, &jt->parent, -1, j - 1);
+    tplvm__io_f64s(io, jt->offset, 3, 1);
+    tplvm__io_int(io, &jt->n_channels, 0, 6);
+    nch = io->err == TPLVM_OK ? jt->n_channels : 0;
+    for (c = 0; c < nch; ++c) {
+      int t = (int)jt->channel[c];
+      tplvm__io_int(io, &t, 0, (int)TPLVM_CH_COUNT - 1);
+      jt->channel[c] = (tplvm_channel)t;
+    }
+    tplvm__io_int(io, &jt->first_channel, 0, 6 * TPLVM_MAX_JOINTS);
+    tplvm__io_int(io, &jt->rot_reversed, 0, 1);
+    tplvm__io_f64s(io, jt->axis, 9, 1);
+    tplvm__io_f64s(io, &jt->limits[0][0], 12, 0); /* ASF limits may be infinite */
+    tplvm__io_int(io, &jt->has_end, 0, 1);
+    tplvm__io_f64s(io, jt->end_offset, 3, 1);
+  }
+}
+
+/* A skeleton object (no frames) for tmp's joint count; the joints are left for the caller. */
+static tplvm_result tplvm__skel_alloc(const tplvm_context *ctx, const tplvm_motion *tmp,
+                                      tplvm_motion **out) {
+  tplvm_motion *m = (tplvm_motion *)tplvm__alloc(ctx, sizeof *m);
+  if (!m) return TPLVM_ERR_OUT_OF_MEMORY;
+  memset(m, 0, sizeof *m);
+  if (ctx) m->ctx = *ctx;
+  m->n_joints = tmp->n_joints;
+  m->n_channels = tmp->n_channels;
+  m->frame_time = tmp->frame_time;
+  m->length_unit = tmp->length_unit;
+  m->metres_per_unit = tmp->metres_per_unit;
+  m->joints = (tplvm_joint *)tplvm__alloc(ctx, (size_t)tmp->n_joints * sizeof(tplvm_joint));
+  m->motion = (double *)tplvm__alloc(ctx, sizeof(double));
+  if (!m->joints || !m->motion) {
+    tplvm_motion_destroy(m);
+    return TPLVM_ERR_OUT_OF_MEMORY;
+  }
+  memset(m->joints, 0, (size_t)tmp->n_joints * sizeof(tplvm_joint));
+  m->motion[0] = 0.0;
+  *out = m;
+  return TPLVM_OK;
+}
+
+static tplvm_result tplvm__skel_copy(const tplvm_context *ctx, const tplvm_motion *s,
+                                     tplvm_motion **out) {
+  tplvm_result r = tplvm__skel_alloc(ctx, s, out);
+  if (r < 0) return r;
+  memcpy((*out)->joints, s->joints, (size_t)s->n_joints * sizeof(tplvm_joint));
+  return TPLVM_OK;
+}
+
+/* Features file: "TPLVMFT\0", u32 version (1), FEAT, optional SKEL, checksum. */
+#define TPLVM__FT_VERSION 1u
+static const unsigned char tplvm__ft_magic[8] = {'T', 'P', 'L', 'V', 'M', 'F', 'T', 0};
+
+static void tplvm__feat_body(tplvm__io *io, void *obj) { tplvm__feat_io(io, (tplvm_features *)obj); }
+
+static void tplvm__feat_write(tplvm__io *io, const void *obj) {
+  tplvm__io_put_head(io, tplvm__ft_magic, TPLVM__FT_VERSION);
+  tplvm__io_put_section(io, TPLVM__TAG('F', 'E', 'A', 'T'), tplvm__feat_body, (void *)(uintptr_t)obj);
+  tplvm__io_put_checksum(io);
+}
+
+TPLVM_DEF tplvm_result tplvm_features_save(const tplvm_features *f, void *buf, size_t cap,
+                                           size_t *size) {
+  if (!f || !size) return TPLVM_ERR_NULL_ARGUMENT;
+  return tplvm__io_save(tplvm__feat_write, f, buf, cap, size);
+}
+
+TPLVM_DEF tplvm_result tplvm_features_load(const tplvm_context *ctx, const void *buf,
+                                           size_t size, tplvm_features **out) {
+  tplvm__io io, sec;
+  tplvm_features dry, *f = NULL;
+  unsigned ver = 0, tag = 0;
+  tplvm_result r;
+  if (!buf || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if ((r = tplvm__io_open(&io, buf, size, tplvm__ft_magic, TPLVM__FT_VERSION, 1, &ver)) < 0)
+    return TPLVM__FAIL(ctx, r, "features: header");
+  if (!tplvm__io_get_section(&io, &tag, &sec)) return TPLVM__FAIL(ctx, io.err, "features: section");
+  if (tag != TPLVM__TAG('F', 'E', 'A', 'T') || io.at != io.size)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "features: sections");
+  memset(&dry, 0, sizeof dry);
+  if ((r = tplvm__io_run(&sec, tplvm__feat_body, &dry)) < 0) return TPLVM__FAIL(ctx, r, "features: layout");
+  if ((r = tplvm__feat_alloc(ctx, &dry, &f)) < 0) return TPLVM__FAIL(ctx, r, "features: object");
+  r = tplvm__io_run(&sec, tplvm__feat_body, f);
+  if (r == TPLVM_OK) r = tplvm__feat_check(f);
+  if (r < 0) {
+    tplvm_features_destroy(f);
+    return TPLVM__FAIL(ctx, r, "features: values");
+  }
+  *out = f;
+  return TPLVM_OK;
+}
+
+#ifndef TPLVM_NO_STDIO
+TPLVM_DEF tplvm_result tplvm_features_save_file(const tplvm_features *f, const char *path) {
+  if (!f || !path) return TPLVM_ERR_NULL_ARGUMENT;
+  return tplvm__io_save_file(&f->ctx, tplvm__feat_write, f, path);
+}
+
+TPLVM_DEF tplvm_result tplvm_features_load_file(const tplvm_context *ctx, const char *path,
+                                                tplvm_features **out) {
+  char *buf;
+  size_t len = 0;
+  tplvm_result r;
+  if (!path || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, "features: read file");
+  r = tplvm_features_load(ctx, buf, len, out);
+  tplvm__free(ctx, buf);
+  return r;
+}
+#endif
+
+/* One frame of a decode: channels out from features y. With follow 0 the root is placed at
+   *root; else it moves from *root by the frame's differences and its Euler angles are chosen
+   nearest those in prev (the previous frame's channels, which may be out itself). *root gets
+   the frame's root. */
+static void tplvm__feat_decode_frame(const tplvm_features *f, int follow, const double *yr,
+                                     tplvm_root_state *root, double *out, const double *prev) {
+  int c, k;
+  double ref[3] = {0, 0, 0};
+  if (!f->absolute && follow)
+    for (c = 0; c < 3; ++c) ref[c] = prev[f->rot_at[c]]; /* before out is written */
+  for (c = 0; c < f->n_channels; ++c) {
+    k = f->fidx[c];
+    if (f->kind[c] == 0) out[c] = f->drop_value[c];
+    else if (f->kind[c] != 3) out[c] = yr[k] * f->scale[k] + f->mean[k];
+  }
+  if (!f->absolute) {
+    double raw[TPLVM__FEAT_ROOT], et[9], ru[9], e[3], p[3], h;
+    for (k = 0; k < TPLVM__FEAT_ROOT; ++k) raw[k] = yr[k] * f->scale[k] + f->mean[k];
+    memcpy(p, root->position, sizeof p);
+    h = root->heading;
+    tplvm__feat_root_step(f, follow, raw, root, p, &h);
+    for (c = 0; c < 3; ++c) out[f->pos_at[c]] = p[c] - f->root_offset[c];
+    /* E_root = C^T R_up(h) C E_tilt */
+    tplvm__rot1(f->rot_ax[0], raw[4], et);
+    tplvm__rot1(f->rot_ax[1], raw[5], ru);
+    tplvm__m3mul(et, ru, et);
+    tplvm__rot1(f->rot_ax[2], raw[6], ru);
+    tplvm__m3mul(et, ru, et);
+    tplvm__m3mul(f->root_axis, et, et);
+    tplvm__rot1(f->u, h, ru);
+    tplvm__m3mul(ru, et, et);
+    tplvm__m3tmul(f->root_axis, et, et);
+    tplvm__euler(et, f->rot_ax, follow ? ref : NULL, e);
+    for (c = 0; c < 3; ++c) out[f->rot_at[c]] = e[c];
+    memcpy(root->position, p, sizeof p);
+    root->heading = h;
+  }
+}
+
 TPLVM_DEF tplvm_result tplvm_features_decode(const tplvm_features *f, int T, const tplvm_real *y,
                                              size_t ldy, const tplvm_root_state *start,
                                              tplvm_real *ch, size_t ldc) {
-  int t, c, k;
-  double p[3] = {0, 0, 0}, h = 0.0;
+  int t, c;
+  tplvm_root_state rs;
   if (!f || !y || !ch) return TPLVM_ERR_NULL_ARGUMENT;
   if (T < 1) return TPLVM_ERR_INVALID_SIZE;
   if (ldy < (size_t)f->dim || ldc < (size_t)f->n_channels) return TPLVM_ERR_INVALID_STRIDE;
@@ -8098,34 +8665,11 @@ TPLVM_DEF tplvm_result tplvm_features_decode(const tplvm_features *f, int T, con
   for (t = 0; t < T; ++t)
     for (c = 0; c < f->dim; ++c)
       if (!tplvm__all_finite(y + (size_t)t * ldy + c, 1)) return TPLVM_ERR_NOT_FINITE;
-  for (t = 0; t < T; ++t) {
-    const double *yr = y + (size_t)t * ldy;
-    double *out = ch + (size_t)t * ldc;
-    for (c = 0; c < f->n_channels; ++c) {
-      k = f->fidx[c];
-      if (f->kind[c] == 0) out[c] = f->drop_value[c];
-      else if (f->kind[c] != 3) out[c] = yr[k] * f->scale[k] + f->mean[k];
-    }
-    if (!f->absolute) {
-      double raw[TPLVM__FEAT_ROOT], et[9], ru[9], e[3], ref[3];
-      for (k = 0; k < TPLVM__FEAT_ROOT; ++k) raw[k] = yr[k] * f->scale[k] + f->mean[k];
-      tplvm__feat_root_step(f, t, raw, start, p, &h);
-      for (c = 0; c < 3; ++c) out[f->pos_at[c]] = p[c] - f->root_offset[c];
-      /* E_root = C^T R_up(h) C E_tilt */
-      tplvm__rot1(f->rot_ax[0], raw[4], et);
-      tplvm__rot1(f->rot_ax[1], raw[5], ru);
-      tplvm__m3mul(et, ru, et);
-      tplvm__rot1(f->rot_ax[2], raw[6], ru);
-      tplvm__m3mul(et, ru, et);
-      tplvm__m3mul(f->root_axis, et, et);
-      tplvm__rot1(f->u, h, ru);
-      tplvm__m3mul(ru, et, et);
-      tplvm__m3tmul(f->root_axis, et, et);
-      for (c = 0; c < 3; ++c) ref[c] = t ? out[f->rot_at[c] - (ptrdiff_t)ldc] : 0.0;
-      tplvm__euler(et, f->rot_ax, t ? ref : NULL, e);
-      for (c = 0; c < 3; ++c) out[f->rot_at[c]] = e[c];
-    }
-  }
+  memset(&rs, 0, sizeof rs);
+  if (start) rs = *start;
+  for (t = 0; t < T; ++t)
+    tplvm__feat_decode_frame(f, t > 0, y + (size_t)t * ldy, &rs, ch + (size_t)t * ldc,
+                             t ? ch + (size_t)(t - 1) * ldc : NULL);
   return TPLVM_OK;
 }
 
@@ -8327,7 +8871,6 @@ static tplvm_result tplvm__anim_check(const tplvm_animate_desc *d) {
   if (!m->n_act) return TPLVM_ERR_NO_DYNAMICS;
   if (d->activity < 0 || d->activity >= m->n_act) return TPLVM_ERR_INVALID_ACTIVITY;
   if (d->T < 2 || d->n_constraints < 1 || d->T > (1 << 24)) return TPLVM_ERR_INVALID_SIZE;
-  if (m->q > 64) return TPLVM_ERR_INVALID_LATENT_DIM;
   if (f->absolute) return TPLVM_ERR_ROOT_CHANNELS;
   if (f->dim != m->d) return TPLVM_ERR_SKELETON_MISMATCH;
   if ((r = tplvm__skel_check(d->skeleton)) < 0) return r;
@@ -8657,6 +9200,731 @@ TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_motion *sk, int T, const 
   for (t = 0; t < T; ++t)
     memcpy(b->motion + (size_t)t * sk->n_channels, ch + (size_t)t * ldc, (size_t)sk->n_channels * sizeof(double));
   *out = b;
+  return TPLVM_OK;
+}
+
+/* ============================================================================================
+   >>impl-runtime
+   ============================================================================================ */
+
+struct tplvm_runtime {
+  tplvm_context ctx;
+  int n, d, q, n_act, diff;
+  tplvm_kernel kernel, dkern[TPLVM_MAX_ACTIVITIES];
+  int act_off[TPLVM_MAX_ACTIVITIES + 1];
+  int mix_n[TPLVM_MAX_ACTIVITIES];
+  double *block;
+  double *mean, *scale, *x, *dxt, *da;        /* saved */
+  double *mix_xt, *mix_linv;                   /* saved: the mixture subsets, as in the model */
+  double *xt, *dat;                            /* derived: X^T, (K_a^-1 Z_a)^T */
+  double *alpha_p;                             /* saved: K^-1 Y, rows padded to dp (zeros) */
+  tplvm__kplan plan, dplan[TPLVM_MAX_ACTIVITIES]; /* derived: natural hyperparameters */
+  int dp;                                      /* D rounded up to a multiple of 8 */
+  size_t scr;                                  /* derived: doubles of step scratch */
+  /* start states: the first latent point of each training sequence, each activity's mean */
+  int n_seq;
+  int *seq_act;                                /* n_seq */
+  double *seq_x0, *act_mean;                   /* n_seq x q, n_act x q */
+  /* optional: what an engine needs to drive a skeleton from the file alone */
+  double frame_time;                           /* seconds per frame, 0 when not known */
+  char names[TPLVM_MAX_ACTIVITIES][TPLVM_NAME_MAX];
+  tplvm_features *feat;                        /* feature mapping, NULL when none */
+  tplvm_motion *skel;                          /* skeleton (no frames), NULL when none */
+};
+
+struct tplvm_runtime_state {
+  const tplvm_runtime *rt;   /* the runtime it was laid out for */
+  int frame;                 /* frames since the start; -1 before one */
+  double root_p[3], root_h;  /* the root's world position and heading at this frame */
+  double *x, *w, *pose, *ch; /* latent point, weights, pose features, channels */
+  double *ch_next;           /* where an advance decodes, swapped with ch when it succeeds */
+  double *scr;               /* kernel rows and the pose accumulator */
+};
+
+/* File format, version 2:
+     "TPLVMRT\0", u32 version, sections, u64 checksum
+     CORE  (required, first) n, d, q, activities, differences, the pose kernel and each
+           activity's dynamics kernel, the activities' pair offsets, then (f64) the data mean
+           and scale, X, K^-1 Y, each activity's dynamics inputs and K_a^-1 Z_a, and per
+           activity its mixture subset (u32 size, inputs, packed rows of L^-1)
+     STRT  start states: u32 sequences, each one's activity and first latent point, then each
+           activity's mean latent point
+     META  frame time, each activity's name
+     FEAT  the feature mapping (as tplvm_features_save's FEAT section)
+     SKEL  the skeleton (as in tplvm_features_save's file)
+   Version 1 files are a CORE body alone between the version and the checksum; they load
+   without start sequences, each activity's mean taken as zero. Sections with other tags are
+   skipped (newer writers may add some). */
+#define TPLVM__RT_VERSION 2u
+static const unsigned char tplvm__rt_magic[8] = {'T', 'P', 'L', 'V', 'M', 'R', 'T', 0};
+#define TPLVM__SEC_CORE TPLVM__TAG('C', 'O', 'R', 'E')
+#define TPLVM__SEC_STRT TPLVM__TAG('S', 'T', 'R', 'T')
+#define TPLVM__SEC_META TPLVM__TAG('M', 'E', 'T', 'A')
+#define TPLVM__SEC_FEAT TPLVM__TAG('F', 'E', 'A', 'T')
+#define TPLVM__SEC_SKEL TPLVM__TAG('S', 'K', 'E', 'L')
+
+/* Doubles of scratch a step needs: kernel rows ((nodes + 2) x columns) for the pose GP, each
+   activity's dynamics and its mixture subset, and the padded pose accumulator. */
+static size_t tplvm__rt_scratch(const tplvm_runtime *rt) {
+  size_t s = (size_t)(rt->kernel.n_nodes + 2) * rt->n + (size_t)rt->dp + 8u, t;
+  int a;
+  for (a = 0; a < rt->n_act; ++a) {
+    int na = rt->act_off[a + 1] - rt->act_off[a];
+    int cols = na > TPLVM__MIX_MAX ? na : TPLVM__MIX_MAX;
+    t = (size_t)(rt->dkern[a].n_nodes + 2) * cols;
+    if (t > s) s = t;
+  }
+  return s;
+}
+
+/* Allocate the arrays for rt's sizes (n, d, q, n_act, act_off set). */
+static tplvm_result tplvm__rt_alloc(tplvm_runtime *rt) {
+  size_t np = (size_t)rt->act_off[rt->n_act], n = (size_t)rt->n, q = (size_t)rt->q, total;
+  double *p;
+  rt->dp = (rt->d + 7) / 8 * 8;
+  total = 2u * rt->d + n * q * 2 + np * q * 3 +
+          (size_t)rt->n_act * (TPLVM__MIX_MAX * q + TPLVM__MIX_PACKED) + n * rt->dp + 8u;
+  rt->block = (double *)tplvm__alloc(&rt->ctx, total * sizeof(double));
+  if (!rt->block) return TPLVM_ERR_OUT_OF_MEMORY;
+  p = rt->block;
+  rt->mean = p; p += rt->d;
+  rt->scale = p; p += rt->d;
+  rt->x = p; p += n * q;
+  rt->dxt = p; p += np * q;
+  rt->da = p; p += np * q;
+  rt->mix_xt = p; p += (size_t)rt->n_act * TPLVM__MIX_MAX * q;
+  rt->mix_linv = p; p += (size_t)rt->n_act * TPLVM__MIX_PACKED;
+  rt->xt = p; p += n * q;
+  rt->dat = p; p += np * q;
+  rt->alpha_p = tplvm__align64(p);
+  return TPLVM_OK;
+}
+
+/* Start-state arrays for n_seq sequences. */
+static tplvm_result tplvm__rt_alloc_starts(tplvm_runtime *rt) {
+  size_t nd = ((size_t)rt->n_seq + rt->n_act) * rt->q;
+  rt->seq_x0 = (double *)tplvm__alloc(&rt->ctx, (nd + (size_t)rt->n_seq) * sizeof(double));
+  if (!rt->seq_x0) return TPLVM_ERR_OUT_OF_MEMORY;
+  rt->act_mean = rt->seq_x0 + (size_t)rt->n_seq * rt->q;
+  rt->seq_act = (int *)(rt->act_mean + (size_t)rt->n_act * rt->q);
+  return TPLVM_OK;
+}
+
+/* Arrays derived from the saved ones: X^T for the pose kernel row, each activity's K_a^-1 Z_a
+   transposed (q x n_a) so the mean is Q contiguous dot products, and the padding of K^-1 Y's
+   rows (zeros), kept whole so the pose reads it with aligned, unmasked loads. */
+static void tplvm__rt_derive(tplvm_runtime *rt) {
+  int a, j;
+  tplvm__kernel_plan(&rt->kernel, &rt->plan); /* the exp of the log hyperparameters, once */
+  for (a = 0; a < rt->n_act; ++a) tplvm__kernel_plan(&rt->dkern[a], &rt->dplan[a]);
+  for (j = 0; j < rt->n; ++j) {
+    double *r = rt->alpha_p + (size_t)j * rt->dp;
+    for (a = rt->d; a < rt->dp; ++a) r[a] = 0.0;
+  }
+  tplvm__transpose(rt->n, rt->q, rt->x, (size_t)rt->q, rt->xt, (size_t)rt->n);
+  for (a = 0; a < rt->n_act; ++a) {
+    size_t off = (size_t)rt->act_off[a] * rt->q;
+    int na = rt->act_off[a + 1] - rt->act_off[a];
+    tplvm__transpose(na, rt->q, rt->da + off, (size_t)rt->q, rt->dat + off, (size_t)na);
+  }
+  rt->scr = tplvm__rt_scratch(rt);
+}
+
+TPLVM_DEF void tplvm_runtime_destroy(tplvm_runtime *rt) {
+  tplvm_context ctx;
+  if (!rt) return;
+  ctx = rt->ctx;
+  tplvm_features_destroy(rt->feat);
+  tplvm_motion_destroy(rt->skel);
+  tplvm__free(&ctx, rt->seq_x0);
+  tplvm__free(&ctx, rt->block);
+  tplvm__free(&ctx, rt);
+}
+
+/* Each activity's mean latent point over the frames of its sequences (zero without frames). */
+static void tplvm__rt_means(tplvm_runtime *rt, const tplvm_gplvm *m) {
+  int a, s, t, c, q = rt->q;
+  for (a = 0; a < rt->n_act; ++a) {
+    double *mu = rt->act_mean + (size_t)a * q;
+    int cnt = 0;
+    for (c = 0; c < q; ++c) mu[c] = 0.0;
+    for (s = 0; s < m->n_seq; ++s)
+      if (m->seq_act[s] == a)
+        for (t = 0; t < m->seq_len[s]; ++t, ++cnt)
+          for (c = 0; c < q; ++c) mu[c] += m->x[(size_t)(m->seq_start[s] + t) * q + c];
+    if (cnt)
+      for (c = 0; c < q; ++c) mu[c] /= cnt;
+  }
+}
+
+static int tplvm__name_ok(const char *s) {
+  return s && memchr(s, 0, TPLVM_NAME_MAX) != NULL;
+}
+
+TPLVM_DEF tplvm_result tplvm_runtime_create(const tplvm_context *ctx, const tplvm_gplvm *m,
+                                            const tplvm_runtime_desc *desc, tplvm_runtime **out) {
+  tplvm_runtime *rt;
+  tplvm_result r;
+  int q, a, s;
+  size_t np;
+  if (!m || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!m->n_act) return TPLVM__FAIL(ctx, TPLVM_ERR_NO_DYNAMICS, "runtime: model has no dynamics");
+  if (desc) {
+    if (desc->skeleton && !desc->features)
+      return TPLVM__FAIL(ctx, TPLVM_ERR_NO_FEATURES, "runtime: a skeleton needs its feature mapping");
+    if (desc->features && desc->features->dim != m->d)
+      return TPLVM__FAIL(ctx, TPLVM_ERR_SKELETON_MISMATCH, "runtime: features are not the model's data");
+    if (desc->skeleton && (r = tplvm__feat_match(desc->features, desc->skeleton)) < 0)
+      return TPLVM__FAIL(ctx, r, "runtime: skeleton and features");
+    if (!(desc->frame_time >= 0.0 && desc->frame_time <= 3600.0))
+      return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "runtime: frame_time");
+    if (desc->activity_names)
+      for (a = 0; a < m->n_act; ++a)
+        if (!tplvm__name_ok(desc->activity_names[a]))
+          return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "runtime: an activity name is NULL or too long");
+  }
+  q = m->q;
+  rt = (tplvm_runtime *)tplvm__alloc(ctx, sizeof *rt);
+  if (!rt) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "runtime: object");
+  memset(rt, 0, sizeof *rt);
+  if (ctx) rt->ctx = *ctx;
+  rt->n = m->n; rt->d = m->d; rt->q = q; rt->n_act = m->n_act; rt->diff = m->diff;
+  rt->n_seq = m->n_seq;
+  memcpy(rt->act_off, m->act_off, sizeof rt->act_off);
+  r = tplvm__rt_alloc(rt);
+  if (r == TPLVM_OK) r = tplvm__rt_alloc_starts(rt);
+  if (r == TPLVM_OK && desc && desc->features) r = tplvm__feat_copy(ctx, desc->features, &rt->feat);
+  if (r == TPLVM_OK && desc && desc->skeleton) r = tplvm__skel_copy(ctx, desc->skeleton, &rt->skel);
+  if (r < 0) {
+    tplvm_runtime_destroy(rt);
+    return TPLVM__FAIL(ctx, r, "runtime: model");
+  }
+  np = (size_t)m->act_off[m->n_act];
+  rt->kernel = m->kernel;
+  memcpy(rt->dkern, m->dkern, sizeof rt->dkern);
+  memcpy(rt->mix_n, m->mix_n, sizeof rt->mix_n);
+  memcpy(rt->mean, m->mean, (size_t)m->d * sizeof(double));
+  memcpy(rt->scale, m->scale, (size_t)m->d * sizeof(double));
+  memcpy(rt->x, m->x, (size_t)m->n * q * sizeof(double));
+  for (a = 0; a < m->n; ++a)
+    memcpy(rt->alpha_p + (size_t)a * rt->dp, m->post_alpha + (size_t)a * m->d, (size_t)m->d * sizeof(double));
+  memcpy(rt->dxt, m->dpost_xt, np * q * sizeof(double));
+  memcpy(rt->da, m->dpost_a, np * q * sizeof(double));
+  memcpy(rt->mix_xt, m->mix_xt, (size_t)m->n_act * TPLVM__MIX_MAX * q * sizeof(double));
+  memcpy(rt->mix_linv, m->mix_linv, (size_t)m->n_act * TPLVM__MIX_PACKED * sizeof(double));
+  for (s = 0; s < m->n_seq; ++s) {
+    rt->seq_act[s] = m->seq_act[s];
+    memcpy(rt->seq_x0 + (size_t)s * q, m->x + (size_t)m->seq_start[s] * q, (size_t)q * sizeof(double));
+  }
+  tplvm__rt_means(rt, m);
+  if (desc) {
+    rt->frame_time = desc->frame_time;
+    if (!rt->frame_time && desc->skeleton) rt->frame_time = desc->skeleton->frame_time;
+    if (desc->activity_names)
+      for (a = 0; a < m->n_act; ++a) strcpy(rt->names[a], desc->activity_names[a]);
+  }
+  tplvm__rt_derive(rt);
+  *out = rt;
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_runtime_from_model(const tplvm_context *ctx,
+                                                const tplvm_gplvm *m, tplvm_runtime **out) {
+  return tplvm_runtime_create(ctx, m, NULL, out);
+}
+
+/* ---- the file's sections ---- */
+
+static void tplvm__rt_io_core(tplvm__io *io, void *obj) {
+  tplvm_runtime *rt = (tplvm_runtime *)obj;
+  int a, sn;
+  size_t np;
+  tplvm__io_int(io, &rt->n, 2, 1 << 24);
+  tplvm__io_int(io, &rt->d, 1, 1 << 20);
+  tplvm__io_int(io, &rt->q, 1, TPLVM_MAX_LATENT);
+  tplvm__io_int(io, &rt->n_act, 1, TPLVM_MAX_ACTIVITIES);
+  tplvm__io_int(io, &rt->diff, 0, 1);
+  if (io->reading && io->err == TPLVM_OK && rt->q > rt->d) tplvm__io_bad(io, TPLVM_ERR_CORRUPT);
+  if (io->err != TPLVM_OK) return;
+  tplvm__io_kernel(io, &rt->kernel);
+  for (a = 0; a < rt->n_act; ++a) tplvm__io_kernel(io, &rt->dkern[a]);
+  tplvm__io_int(io, &rt->act_off[0], 0, 0);
+  for (a = 1; a <= rt->n_act && io->err == TPLVM_OK; ++a) /* pairs: at most n - 1 */
+    tplvm__io_int(io, &rt->act_off[a], rt->act_off[a - 1], rt->n - 1);
+  if (io->err != TPLVM_OK) return;
+  np = (size_t)rt->act_off[rt->n_act];
+  tplvm__io_f64s(io, rt->mean, (size_t)rt->d, 1);
+  tplvm__io_f64s(io, rt->scale, (size_t)rt->d, 1);
+  tplvm__io_f64s(io, rt->x, (size_t)rt->n * rt->q, 1);
+  for (a = 0; a < rt->n && io->err == TPLVM_OK; ++a) /* K^-1 Y, row by row without padding */
+    tplvm__io_f64s(io, rt->alpha_p ? rt->alpha_p + (size_t)a * rt->dp : NULL, (size_t)rt->d, 1);
+  tplvm__io_f64s(io, rt->dxt, np * rt->q, 1);
+  tplvm__io_f64s(io, rt->da, np * rt->q, 1);
+  for (a = 0; a < rt->n_act && io->err == TPLVM_OK; ++a) {
+    int na = rt->act_off[a + 1] - rt->act_off[a];
+    sn = rt->mix_n[a];
+    tplvm__io_int(io, &sn, na ? 1 : 0, na < TPLVM__MIX_MAX ? na : TPLVM__MIX_MAX);
+    rt->mix_n[a] = sn;
+    tplvm__io_f64s(io, rt->mix_xt ? rt->mix_xt + (size_t)a * TPLVM__MIX_MAX * rt->q : NULL,
+                   (size_t)sn * rt->q, 1);
+    tplvm__io_f64s(io, rt->mix_linv ? rt->mix_linv + (size_t)a * TPLVM__MIX_PACKED : NULL,
+                   (size_t)sn * (sn + 1) / 2, 1);
+  }
+}
+
+static void tplvm__rt_io_starts(tplvm__io *io, void *obj) {
+  tplvm_runtime *rt = (tplvm_runtime *)obj;
+  tplvm__io_int(io, &rt->n_seq, 0, rt->n / 2); /* 0: from a version-1 file */
+  if (io->err != TPLVM_OK) return;
+  tplvm__io_ints(io, rt->seq_act, (size_t)rt->n_seq, 0, rt->n_act - 1);
+  tplvm__io_f64s(io, rt->seq_x0, (size_t)rt->n_seq * rt->q, 1);
+  tplvm__io_f64s(io, rt->act_mean, (size_t)rt->n_act * rt->q, 1);
+}
+
+static void tplvm__rt_io_meta(tplvm__io *io, void *obj) {
+  tplvm_runtime *rt = (tplvm_runtime *)obj;
+  int a;
+  tplvm__io_real(io, &rt->frame_time, 0.0, 3600.0);
+  for (a = 0; a < rt->n_act; ++a) tplvm__io_str(io, rt->names[a], TPLVM_NAME_MAX);
+}
+
+static void tplvm__rt_io_feat(tplvm__io *io, void *obj) {
+  tplvm__feat_io(io, (tplvm_features *)obj);
+}
+static void tplvm__rt_io_skel(tplvm__io *io, void *obj) {
+  tplvm__skel_io(io, (tplvm_motion *)obj);
+}
+
+static void tplvm__rt_write(tplvm__io *io, const void *obj) {
+  tplvm_runtime *rt = (tplvm_runtime *)(uintptr_t)obj; /* the writer only reads it */
+  tplvm__io_put_head(io, tplvm__rt_magic, TPLVM__RT_VERSION);
+  tplvm__io_put_section(io, TPLVM__SEC_CORE, tplvm__rt_io_core, rt);
+  tplvm__io_put_section(io, TPLVM__SEC_STRT, tplvm__rt_io_starts, rt);
+  tplvm__io_put_section(io, TPLVM__SEC_META, tplvm__rt_io_meta, rt);
+  if (rt->feat) tplvm__io_put_section(io, TPLVM__SEC_FEAT, tplvm__rt_io_feat, rt->feat);
+  if (rt->skel) tplvm__io_put_section(io, TPLVM__SEC_SKEL, tplvm__rt_io_skel, rt->skel);
+  tplvm__io_put_checksum(io);
+}
+
+TPLVM_DEF tplvm_result tplvm_runtime_save(const tplvm_runtime *rt, void *buf, size_t cap,
+                                          size_t *size) {
+  tplvm_result r;
+  if (!rt || !size) return TPLVM_ERR_NULL_ARGUMENT;
+  r = tplvm__io_save(tplvm__rt_write, rt, buf, cap, size);
+  return r < 0 ? TPLVM__FAIL(&rt->ctx, r, "runtime: save buffer") : r;
+}
+
+/* Values the layout cannot check alone: positive scales, and each state inside the model. */
+static tplvm_result tplvm__rt_check(const tplvm_runtime *rt) {
+  int i;
+  for (i = 0; i < rt->d; ++i)
+    if (!(rt->scale[i] > 0.0)) return TPLVM_ERR_CORRUPT;
+  if (rt->skel && tplvm__feat_match(rt->feat, rt->skel) < 0) return TPLVM_ERR_CORRUPT;
+  if (rt->feat && rt->feat->dim != rt->d) return TPLVM_ERR_CORRUPT;
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_runtime_load(const tplvm_context *ctx, const void *buf, size_t size,
+                                          tplvm_runtime **out) {
+  tplvm__io io, core, sec[5];
+  tplvm_runtime dry, *rt;
+  tplvm_features fdry;
+  tplvm_motion sdry;
+  unsigned ver = 0, tag = 0;
+  int have[5] = {0, 0, 0, 0, 0}, k;
+  tplvm_result r;
+  static const unsigned tags[5] = {TPLVM__SEC_CORE, TPLVM__SEC_STRT, TPLVM__SEC_META,
+                                   TPLVM__SEC_FEAT, TPLVM__SEC_SKEL};
+  if (!buf || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if ((r = tplvm__io_open(&io, buf, size, tplvm__rt_magic, TPLVM__RT_VERSION, 2, &ver)) < 0)
+    return TPLVM__FAIL(ctx, r, "runtime: header");
+  if (ver == 1) { /* a CORE body alone */
+    tplvm__io_reader(&core, io.r + io.at, io.size - io.at);
+    have[0] = 1;
+    sec[0] = core;
+  } else {
+    while (io.at < io.size) {
+      if (!tplvm__io_get_section(&io, &tag, &core)) return TPLVM__FAIL(ctx, io.err, "runtime: section");
+      for (k = 0; k < 5 && tags[k] != tag; ++k) {}
+      if (k == 5) continue; /* a section this version does not know */
+      if (have[k] || (k > 0 && !have[0]) || (k == 0 && (have[1] || have[2] || have[3] || have[4])))
+        return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "runtime: section order");
+      have[k] = 1;
+      sec[k] = core;
+    }
+    if (!have[0]) return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "runtime: no CORE section");
+    if (have[4] && !have[3]) return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "runtime: skeleton without features");
+  }
+  /* the dry pass: every section checked before anything is allocated */
+  memset(&dry, 0, sizeof dry);
+  if ((r = tplvm__io_run(&sec[0], tplvm__rt_io_core, &dry)) < 0)
+    return TPLVM__FAIL(ctx, r, "runtime: core");
+  if (have[1] && (r = tplvm__io_run(&sec[1], tplvm__rt_io_starts, &dry)) < 0)
+    return TPLVM__FAIL(ctx, r, "runtime: start states");
+  if (have[2] && (r = tplvm__io_run(&sec[2], tplvm__rt_io_meta, &dry)) < 0)
+    return TPLVM__FAIL(ctx, r, "runtime: meta");
+  memset(&fdry, 0, sizeof fdry);
+  if (have[3] && (r = tplvm__io_run(&sec[3], tplvm__rt_io_feat, &fdry)) < 0)
+    return TPLVM__FAIL(ctx, r, "runtime: features");
+  memset(&sdry, 0, sizeof sdry);
+  if (have[4] && (r = tplvm__io_run(&sec[4], tplvm__rt_io_skel, &sdry)) < 0)
+    return TPLVM__FAIL(ctx, r, "runtime: skeleton");
+  /* allocate, then store */
+  rt = (tplvm_runtime *)tplvm__alloc(ctx, sizeof *rt);
+  if (!rt) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "runtime: load");
+  memset(rt, 0, sizeof *rt);
+  if (ctx) rt->ctx = *ctx;
+  rt->n = dry.n; rt->d = dry.d; rt->q = dry.q; rt->n_act = dry.n_act;
+  memcpy(rt->act_off, dry.act_off, sizeof rt->act_off);
+  rt->n_seq = have[1] ? dry.n_seq : 0;
+  r = tplvm__rt_alloc(rt);
+  if (r == TPLVM_OK) r = tplvm__rt_alloc_starts(rt);
+  if (r == TPLVM_OK && have[3]) r = tplvm__feat_alloc(ctx, &fdry, &rt->feat);
+  if (r == TPLVM_OK && have[4]) r = tplvm__skel_alloc(ctx, &sdry, &rt->skel);
+  if (r == TPLVM_OK) r = tplvm__io_run(&sec[0], tplvm__rt_io_core, rt);
+  if (r == TPLVM_OK && have[1]) r = tplvm__io_run(&sec[1], tplvm__rt_io_starts, rt);
+  if (r == TPLVM_OK && have[2]) r = tplvm__io_run(&sec[2], tplvm__rt_io_meta, rt);
+  if (r == TPLVM_OK && have[3]) r = tplvm__io_run(&sec[3], tplvm__rt_io_feat, rt->feat);
+  if (r == TPLVM_OK && have[4]) r = tplvm__io_run(&sec[4], tplvm__rt_io_skel, rt->skel);
+  if (r == TPLVM_OK && have[3]) r = tplvm__feat_check(rt->feat);
+  if (r == TPLVM_OK && have[4]) r = tplvm__skel_check(rt->skel) < 0 ? TPLVM_ERR_CORRUPT : TPLVM_OK;
+  if (r == TPLVM_OK) r = tplvm__rt_check(rt);
+  if (r < 0) {
+    tplvm_runtime_destroy(rt);
+    return TPLVM__FAIL(ctx, r, "runtime: load");
+  }
+  if (!have[1]) { /* version 1: no start states but the activity means of zero */
+    rt->n_seq = 0;
+    memset(rt->act_mean, 0, (size_t)rt->n_act * rt->q * sizeof(double));
+  }
+  tplvm__rt_derive(rt);
+  *out = rt;
+  return TPLVM_OK;
+}
+
+#ifndef TPLVM_NO_STDIO
+TPLVM_DEF tplvm_result tplvm_runtime_save_file(const tplvm_runtime *rt, const char *path) {
+  if (!rt || !path) return TPLVM_ERR_NULL_ARGUMENT;
+  return tplvm__io_save_file(&rt->ctx, tplvm__rt_write, rt, path);
+}
+
+TPLVM_DEF tplvm_result tplvm_runtime_load_file(const tplvm_context *ctx, const char *path,
+                                               tplvm_runtime **out) {
+  char *buf;
+  size_t len = 0;
+  tplvm_result r;
+  if (!path || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, "runtime: read file");
+  r = tplvm_runtime_load(ctx, buf, len, out);
+  tplvm__free(ctx, buf);
+  return r;
+}
+#endif
+
+TPLVM_DEF int tplvm_runtime_dims(const tplvm_runtime *rt, int *q, int *d, int *m) {
+  if (!rt) return 0;
+  if (q) *q = rt->q;
+  if (d) *d = rt->d;
+  if (m) *m = rt->n_act;
+  return rt->n;
+}
+
+TPLVM_DEF tplvm_result tplvm_runtime_query(const tplvm_runtime *rt, tplvm_runtime_info *info) {
+  if (!rt || !info) return TPLVM_ERR_NULL_ARGUMENT;
+  memset(info, 0, sizeof *info);
+  info->n = rt->n;
+  info->d = rt->d;
+  info->q = rt->q;
+  info->n_activities = rt->n_act;
+  info->n_sequences = rt->n_seq;
+  info->frame_time = rt->frame_time;
+  info->has_features = rt->feat != NULL;
+  info->has_skeleton = rt->skel != NULL;
+  info->n_joints = rt->skel ? rt->skel->n_joints : 0;
+  info->n_channels = rt->feat ? rt->feat->n_channels : 0;
+  info->state_bytes = tplvm_runtime_state_size(rt);
+  return TPLVM_OK;
+}
+
+TPLVM_DEF const char *tplvm_runtime_activity_name(const tplvm_runtime *rt, int activity) {
+  if (!rt || activity < 0 || activity >= rt->n_act) return NULL;
+  return rt->names[activity];
+}
+TPLVM_DEF const tplvm_features *tplvm_runtime_features(const tplvm_runtime *rt) {
+  return rt ? rt->feat : NULL;
+}
+TPLVM_DEF const tplvm_motion *tplvm_runtime_skeleton(const tplvm_runtime *rt) {
+  return rt ? rt->skel : NULL;
+}
+
+TPLVM_DEF tplvm_result tplvm_runtime_start_state(const tplvm_runtime *rt, int activity,
+                                                 int sequence, tplvm_real *x) {
+  int s, k = 0;
+  if (!rt || !x) return TPLVM_ERR_NULL_ARGUMENT;
+  if (activity < 0 || activity >= rt->n_act) return TPLVM_ERR_INVALID_ACTIVITY;
+  if (sequence < 0) {
+    memcpy(x, rt->act_mean + (size_t)activity * rt->q, (size_t)rt->q * sizeof(double));
+    return TPLVM_OK;
+  }
+  for (s = 0; s < rt->n_seq; ++s)
+    if (rt->seq_act[s] == activity && k++ == sequence) {
+      memcpy(x, rt->seq_x0 + (size_t)s * rt->q, (size_t)rt->q * sizeof(double));
+      return TPLVM_OK;
+    }
+  return TPLVM_ERR_INVALID_SEQUENCE;
+}
+
+/* ---- stepping ---- */
+
+/* Pose mean at x into pose (data units): k*^T K^-1 Y, O(N D), in scratch scr. */
+static void tplvm__rt_pose(const tplvm_runtime *rt, double *scr, const double *x, double *pose) {
+  tplvm__krow row;
+  const double *ks;
+  int j, c, n = rt->n, d = rt->d;
+  tplvm__krow_init(&rt->kernel, n, scr, &row);
+  row.m = n;
+  row.diag = -1;
+  tplvm__kernel_row(&rt->kernel, &rt->plan, rt->q, x, 1, rt->xt, (size_t)n, &row);
+  ks = tplvm__krow_root(&rt->kernel, &row);
+  {
+    double *TPLVM__RESTRICT acc = scr + (size_t)(rt->kernel.n_nodes + 2) * n;
+    for (c = 0; c < d; ++c) acc[c] = 0.0;
+    j = 0;
+#ifdef TPLVM__SIMD_AVX512
+    if (d <= 64) { /* the weights stream once, accumulated in up to 8 registers of 8 */
+      __m512d a0 = _mm512_setzero_pd(), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0, a6 = a0,
+              a7 = a0;
+      const int nv = rt->dp / 8, dp = rt->dp;
+      const double *aj = rt->alpha_p;
+      for (; j < n; ++j, aj += dp) {
+        __m512d kj = _mm512_set1_pd(ks[j]);
+        a0 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj), a0);
+        if (nv > 1) a1 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj + 8), a1);
+        if (nv > 2) a2 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj + 16), a2);
+        if (nv > 3) a3 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj + 24), a3);
+        if (nv > 4) a4 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj + 32), a4);
+        if (nv > 5) a5 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj + 40), a5);
+        if (nv > 6) a6 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj + 48), a6);
+        if (nv > 7) a7 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj + 56), a7);
+      }
+      _mm512_storeu_pd(acc, a0); /* acc holds dp <= 64 entries */
+      if (nv > 1) _mm512_storeu_pd(acc + 8, a1);
+      if (nv > 2) _mm512_storeu_pd(acc + 16, a2);
+      if (nv > 3) _mm512_storeu_pd(acc + 24, a3);
+      if (nv > 4) _mm512_storeu_pd(acc + 32, a4);
+      if (nv > 5) _mm512_storeu_pd(acc + 40, a5);
+      if (nv > 6) _mm512_storeu_pd(acc + 48, a6);
+      if (nv > 7) _mm512_storeu_pd(acc + 56, a7);
+    }
+#endif
+    for (; j + 4 <= n; j += 4) { /* four rows per pass: one load/store of acc per 4 fma */
+      const double *TPLVM__RESTRICT r0 = rt->alpha_p + (size_t)j * rt->dp, *r1 = r0 + rt->dp,
+                                    *r2 = r1 + rt->dp, *r3 = r2 + rt->dp;
+      double k0 = ks[j], k1 = ks[j + 1], k2 = ks[j + 2], k3 = ks[j + 3];
+      for (c = 0; c < d; ++c) acc[c] += k0 * r0[c] + k1 * r1[c] + k2 * r2[c] + k3 * r3[c];
+    }
+    for (; j < n; ++j) {
+      const double *TPLVM__RESTRICT aj = rt->alpha_p + (size_t)j * rt->dp;
+      for (c = 0; c < d; ++c) acc[c] += ks[j] * aj[c];
+    }
+    for (c = 0; c < d; ++c) pose[c] = acc[c] * rt->scale[c] + rt->mean[c];
+  }
+}
+
+/* x_next and the weights from x: each activity's dynamics mean and subset variance. */
+static void tplvm__rt_step(const tplvm_runtime *rt, double *scr, const double *x,
+                           double *x_next, double *lw) {
+  double mu[TPLVM_MAX_ACTIVITIES * TPLVM_MAX_LATENT];
+  int a, q = rt->q, c;
+  for (a = 0; a < rt->n_act; ++a) {
+    int off = rt->act_off[a], na = rt->act_off[a + 1] - off;
+    const tplvm__kplan *plan = &rt->dplan[a];
+    const double *za = rt->dat + (size_t)off * q; /* q x n_a */
+    double *m = mu + (size_t)a * q, s2;
+    for (c = 0; c < q; ++c) m[c] = rt->diff ? x[c] : 0.0;
+    if (na > 0) { /* mean: k*^T K_a^-1 Z_a, O(n_a Q) */
+      tplvm__krow row;
+      const double *ks;
+      tplvm__krow_init(&rt->dkern[a], na, scr, &row);
+      row.m = na;
+      row.diag = -1;
+      tplvm__kernel_row(&rt->dkern[a], plan, q, x, 1, rt->dxt + (size_t)off * q, (size_t)na,
+                        &row);
+      ks = tplvm__krow_root(&rt->dkern[a], &row);
+      for (c = 0; c < q; ++c) m[c] += tplvm__dot(na, ks, za + (size_t)c * na);
+    }
+    s2 = tplvm__sod_var(&rt->dkern[a], plan, q, x, rt->mix_xt + (size_t)a * TPLVM__MIX_MAX * q,
+                        rt->mix_n[a], rt->mix_linv + (size_t)a * TPLVM__MIX_PACKED, scr);
+    lw[a] = -0.5 * q * log(6.283185307179586477 * s2);
+  }
+  tplvm__normalise_log_weights(rt->n_act, lw);
+  for (c = 0; c < q; ++c) {
+    double sacc = 0.0;
+    for (a = 0; a < rt->n_act; ++a) sacc += lw[a] * mu[(size_t)a * q + c];
+    x_next[c] = sacc;
+  }
+}
+
+/* ---- per-character state ---- */
+
+/* Doubles after the header: x (q), weights (M), pose (dp), channels, scratch. */
+static size_t tplvm__rts_doubles(const tplvm_runtime *rt) {
+  return (size_t)rt->q + rt->n_act + (size_t)rt->dp +
+         (rt->feat ? 2u * (size_t)rt->feat->n_channels : 0u) + rt->scr;
+}
+
+TPLVM_DEF size_t tplvm_runtime_state_size(const tplvm_runtime *rt) {
+  if (!rt) return 0;
+  return ((sizeof(tplvm_runtime_state) + 63u) & ~(size_t)63u) + 64u +
+         tplvm__rts_doubles(rt) * sizeof(double);
+}
+
+/* Frame 0 of a character at latent point x with its root at root (NULL: the origin): the pose
+   there and its channels, checked finite before the state takes them; on failure the state
+   keeps its frame (when it had one: with restore). */
+static tplvm_result tplvm__rts_begin(const tplvm_runtime *rt, tplvm_runtime_state *st,
+                                     const double *x, const tplvm_root_state *root, int restore) {
+  tplvm_root_state rs;
+  int ok, a;
+  memset(&rs, 0, sizeof rs);
+  if (root) rs = *root;
+  tplvm__rt_pose(rt, st->scr, x, st->pose);
+  ok = tplvm__all_finite(st->pose, (size_t)rt->d);
+  if (ok && rt->feat) {
+    tplvm__feat_decode_frame(rt->feat, 0, st->pose, &rs, st->ch_next, st->ch_next);
+    ok = tplvm__all_finite(st->ch_next, (size_t)rt->feat->n_channels) &&
+         tplvm__all_finite(rs.position, 3) && tplvm__all_finite(&rs.heading, 1);
+  }
+  if (!ok) {
+    if (restore) tplvm__rt_pose(rt, st->scr, st->x, st->pose);
+    return TPLVM_ERR_NOT_FINITE;
+  }
+  if (rt->feat) {
+    double *t = st->ch;
+    st->ch = st->ch_next;
+    st->ch_next = t;
+  }
+  if (x != st->x) memcpy(st->x, x, (size_t)rt->q * sizeof(double));
+  for (a = 0; a < rt->n_act; ++a) st->w[a] = 1.0 / rt->n_act;
+  memcpy(st->root_p, rs.position, sizeof st->root_p);
+  st->root_h = rs.heading;
+  st->frame = 0;
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_runtime_state_init(const tplvm_runtime *rt, void *mem, size_t size,
+                                                tplvm_runtime_state **out) {
+  tplvm_runtime_state *st;
+  double *p;
+  tplvm_result r;
+  if (!rt || !mem || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if (size < tplvm_runtime_state_size(rt)) return TPLVM_ERR_BUFFER_TOO_SMALL;
+  st = (tplvm_runtime_state *)(void *)tplvm__align64(mem);
+  memset(st, 0, sizeof *st);
+  st->rt = rt;
+  p = tplvm__align64((unsigned char *)st + sizeof *st);
+  st->x = p; p += rt->q;
+  st->w = p; p += rt->n_act;
+  st->pose = p; p += rt->dp;
+  st->ch = p; p += rt->feat ? rt->feat->n_channels : 0;
+  st->ch_next = p; p += rt->feat ? rt->feat->n_channels : 0;
+  st->scr = p;
+  memcpy(st->x, rt->act_mean, (size_t)rt->q * sizeof(double)); /* activity 0's mean */
+  if ((r = tplvm__rts_begin(rt, st, st->x, NULL, 0)) < 0) return r;
+  *out = st;
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_runtime_state_start(const tplvm_runtime *rt, tplvm_runtime_state *st,
+                                                 const tplvm_real *x, const tplvm_root_state *root) {
+  if (!rt || !st || !x) return TPLVM_ERR_NULL_ARGUMENT;
+  if (st->rt != rt) return TPLVM_ERR_INVALID_OPTION;
+  if (!tplvm__all_finite(x, (size_t)rt->q) ||
+      (root && (!tplvm__all_finite(root->position, 3) || !tplvm__all_finite(&root->heading, 1))))
+    return TPLVM_ERR_NOT_FINITE;
+  return tplvm__rts_begin(rt, st, x, root, 1);
+}
+
+TPLVM_DEF tplvm_result tplvm_runtime_advance(const tplvm_runtime *rt, tplvm_runtime_state *st) {
+  double xn[TPLVM_MAX_LATENT], w[TPLVM_MAX_ACTIVITIES];
+  tplvm_root_state rs;
+  int ok;
+  if (!rt || !st) return TPLVM_ERR_NULL_ARGUMENT;
+  if (st->rt != rt) return TPLVM_ERR_INVALID_OPTION;
+  tplvm__rt_step(rt, st->scr, st->x, xn, w);
+  tplvm__rt_pose(rt, st->scr, xn, st->pose);
+  ok = tplvm__all_finite(xn, (size_t)rt->q) && tplvm__all_finite(st->pose, (size_t)rt->d);
+  memcpy(rs.position, st->root_p, sizeof st->root_p);
+  rs.heading = st->root_h;
+  if (ok && rt->feat) { /* into the spare channels, the root carried on from this frame */
+    tplvm__feat_decode_frame(rt->feat, 1, st->pose, &rs, st->ch_next, st->ch);
+    ok = tplvm__all_finite(st->ch_next, (size_t)rt->feat->n_channels) &&
+         tplvm__all_finite(rs.position, 3) && tplvm__all_finite(&rs.heading, 1);
+  }
+  if (!ok) { /* the state stays as it was */
+    tplvm__rt_pose(rt, st->scr, st->x, st->pose);
+    return TPLVM_ERR_NOT_FINITE;
+  }
+  if (rt->feat) {
+    double *t = st->ch;
+    st->ch = st->ch_next;
+    st->ch_next = t;
+    memcpy(st->root_p, rs.position, sizeof st->root_p);
+    st->root_h = rs.heading;
+  }
+  memcpy(st->x, xn, (size_t)rt->q * sizeof(double));
+  memcpy(st->w, w, (size_t)rt->n_act * sizeof(double));
+  st->frame++;
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_runtime_state_frame(const tplvm_runtime *rt,
+                                                 const tplvm_runtime_state *st, tplvm_real *x,
+                                                 tplvm_real *weights, tplvm_real *features,
+                                                 tplvm_real *channels, tplvm_root_state *root) {
+  if (!rt || !st) return TPLVM_ERR_NULL_ARGUMENT;
+  if (st->rt != rt) return TPLVM_ERR_INVALID_OPTION;
+  if (channels && !rt->feat) return TPLVM_ERR_NO_FEATURES;
+  if (x) memcpy(x, st->x, (size_t)rt->q * sizeof(double));
+  if (weights) memcpy(weights, st->w, (size_t)rt->n_act * sizeof(double));
+  if (features) memcpy(features, st->pose, (size_t)rt->d * sizeof(double));
+  if (channels) memcpy(channels, st->ch, (size_t)rt->feat->n_channels * sizeof(double));
+  if (root) {
+    memcpy(root->position, st->root_p, sizeof st->root_p);
+    root->heading = st->root_h;
+  }
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_runtime_state_fk(const tplvm_runtime *rt,
+                                              const tplvm_runtime_state *st, tplvm_real *pos,
+                                              tplvm_real *rot) {
+  if (!rt || !st || !pos || !rot) return TPLVM_ERR_NULL_ARGUMENT;
+  if (st->rt != rt) return TPLVM_ERR_INVALID_OPTION;
+  if (!rt->skel) return TPLVM_ERR_NO_SKELETON;
+  tplvm__fk_run(rt->skel, st->ch, pos, rot); /* the skeleton was checked at load */
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_runtime_pose(const tplvm_runtime *rt, tplvm_runtime_state *st,
+                                          const tplvm_real *x, tplvm_real *pose) {
+  if (!rt || !st || !x || !pose) return TPLVM_ERR_NULL_ARGUMENT;
+  if (st->rt != rt) return TPLVM_ERR_INVALID_OPTION;
+  if (!tplvm__all_finite(x, (size_t)rt->q)) return TPLVM_ERR_NOT_FINITE;
+  tplvm__rt_pose(rt, st->scr, x, pose);
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_runtime_step(const tplvm_runtime *rt, tplvm_runtime_state *st,
+                                          const tplvm_real *x, tplvm_real *x_next,
+                                          tplvm_real *weights, tplvm_real *pose) {
+  double lw[TPLVM_MAX_ACTIVITIES];
+  if (!rt || !st || !x || !x_next) return TPLVM_ERR_NULL_ARGUMENT;
+  if (st->rt != rt) return TPLVM_ERR_INVALID_OPTION;
+  if (!tplvm__all_finite(x, (size_t)rt->q)) return TPLVM_ERR_NOT_FINITE;
+  tplvm__rt_step(rt, st->scr, x, x_next, lw);
+  if (weights) memcpy(weights, lw, (size_t)rt->n_act * sizeof(double));
+  if (pose) tplvm__rt_pose(rt, st->scr, x_next, pose);
   return TPLVM_OK;
 }
 

@@ -1,8 +1,9 @@
 /* tplvm microbenchmarks: kernel matrix, kernel gradient contraction, Cholesky, SPD inverse and
    the full GP-LVM objective + gradient, for N in {100, 250, 500, 1000, 2000}, D = 62, Q = 3;
-   the per-frame runtime step; the pose term of inference for 40 frames together against one
-   frame at a time; forward kinematics of one frame with its analytic Jacobian
-   against central differences (n = joints), and decoding one frame of features.
+   the per-frame runtime step, for one character and for a crowd of 1000 characters on one
+   runtime; the pose term of inference for 40 frames together against one frame at a time;
+   forward kinematics of one frame with its analytic Jacobian against central differences
+   (n = joints), and decoding one frame of features.
    The built-in code (with and without SIMD micro-kernels) and OpenBLAS (1 thread and its
    default) run in the same process on the same inputs. Each line:
      bench case=<name> impl=<builtin|builtin-plainc|openblas> threads=<t> n=<N> ms=<median> gflops=<g or ->
@@ -312,14 +313,54 @@ int main(int argc, char **argv) {
       for (qd = 0; qd < Q; ++qd) x[qd] = lat[qd];
       free(lat);
     }
+    size_t sbytes = tplvm_runtime_state_size(rt);
+    void *smem = malloc(sbytes);
+    tplvm_runtime_state *st = NULL;
+    if (!smem || tplvm_runtime_state_init(rt, smem, sbytes, &st) != TPLVM_OK) return 1;
     for (r = 0; r < reps; ++r) {
       double t0 = now_ms();
-      tplvm_runtime_step(rt, x, xn, w, pose);
+      tplvm_runtime_step(rt, st, x, xn, w, pose);
       t[r] = now_ms() - t0;
       memcpy(x, xn, sizeof x);
     }
     qsort(t, reps, sizeof t[0], cmp_double);
     emit("runtime_step", "builtin", 1, n, t[reps / 2], 0);
+    { /* runtime_step_crowd: NC characters on this one runtime, each with its own state in one
+         block, started at different training points and advanced round-robin, as an engine's
+         frame loop does; the states (NC x state size) do not stay in cache between a
+         character's steps as the single character's does. Time per round, median over the
+         rounds, divided by NC: ms per character-step. */
+      enum { NC = 1000, ROUNDS = 41 };
+      static double tr[ROUNDS];
+      double *lat = (double *)malloc(sizeof(double) * n * Q), single = t[reps / 2], crowd;
+      size_t stride = (sbytes + 63u) & ~(size_t)63u;
+      unsigned char *blk = (unsigned char *)malloc(stride * NC);
+      tplvm_runtime_state **cs = (tplvm_runtime_state **)malloc(sizeof *cs * NC);
+      int ci, fails = 0;
+      if (!lat || !blk || !cs) return 1;
+      tplvm_gplvm_latent(model, lat, Q);
+      for (ci = 0; ci < NC; ++ci)
+        if (tplvm_runtime_state_init(rt, blk + (size_t)ci * stride, stride, &cs[ci]) != TPLVM_OK ||
+            tplvm_runtime_state_start(rt, cs[ci], lat + (size_t)(ci * 37 % n) * Q, NULL) != TPLVM_OK)
+          return 1;
+      for (ci = 0; ci < NC; ++ci) fails += tplvm_runtime_advance(rt, cs[ci]) != TPLVM_OK; /* warm */
+      for (r = 0; r < ROUNDS; ++r) {
+        double t0 = now_ms();
+        for (ci = 0; ci < NC; ++ci) fails += tplvm_runtime_advance(rt, cs[ci]) != TPLVM_OK;
+        tr[r] = now_ms() - t0;
+      }
+      if (fails) return 1;
+      qsort(tr, ROUNDS, sizeof tr[0], cmp_double);
+      crowd = tr[ROUNDS / 2] / NC;
+      emit("runtime_step_crowd", "builtin", 1, n, crowd, 0);
+      printf("# runtime_step_crowd: %d characters round-robin, %.3f us per character-step, "
+             "%lu bytes of state per character (%.1f MB in all), %.2fx the single character's "
+             "runtime_step (%.3f us)\n", NC, crowd * 1e3, (unsigned long)sbytes,
+             (double)stride * NC / 1048576.0, crowd / single, single * 1e3);
+      free(cs);
+      free(blk);
+      free(lat);
+    }
     { /* infer_batch: the pose term of inference and animation (value and gradient in the
          latent points) for T = 40 frames at once, against the frame-at-a-time path's
          triangular solves alone (infer_frames: kernel row, L^-1 k*, L^-T of it per frame; its
@@ -357,6 +398,7 @@ int main(int argc, char **argv) {
       free(scr);
     }
     tplvm_runtime_destroy(rt);
+    free(smem);
     tplvm_gplvm_destroy(model);
     free(y);
   }

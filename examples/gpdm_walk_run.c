@@ -1,22 +1,36 @@
 /* gpdm_walk_run: a GPDM with two activities (walking and running) in one latent space,
-   simulated from two starting points, then saved as a runtime model and stepped like an
-   engine would.
+   simulated from two starting points, then saved as a runtime model that drives a skeleton
+   from the file alone, as an engine would (examples/engine_crowd.c steps a crowd on it).
 
      gpdm_walk_run [--out DIR] [--iters K] [--steps T] [--cmu DIR]
 
-   Data: two walks and two runs from the procedural gait generator in examples/gait.h (made
-   here, so the example runs anywhere): 34 channels per frame (root height and per-frame
-   motion, joint angles in degrees), 30 frames per second. With --cmu DIR (e.g.
-   ../shared/data) it reads Lawrence's preprocessed CMU subject-35 set instead
-   (DIR/cmu/lawrence-preprocessed/text: walks 35_01, 35_02 and jogs 35_17, 35_19, 62 AMC
-   channels at 30 Hz; the root's ground-plane position and heading become per-frame
-   differences). A held-out walk (procedural at another speed, or 35_29) then has a third of
-   its channels removed and filled in by the model, against a nearest-neighbour baseline.
+   Data: two walks (1.1, 1.5 m/s) and two runs (3.0, 3.8 m/s) from the procedural gait
+   generator in examples/gait.h (made here, so the example runs anywhere), 75 frames each at
+   30 frames per second, exported as BVH (Z up, metres) and read back with tplvm_bvh_parse:
+   an 18-joint skeleton with 34 channels. A feature mapping (tplvm_features_*, heading-
+   invariant root: per-frame ground displacement and turn in the root's own frame, height,
+   tilt; joint angles; each feature normalised over the training frames) turns every frame
+   into 35 features, and the GPDM is fitted on those. A held-out walk (1.3 m/s, another seed
+   and phase) is encoded with the same mapping, loses every third feature column, and has
+   them filled in by the model, against a nearest-neighbour baseline; the error is given in
+   the columns' training standard deviations and, for the joint-angle columns among them, in
+   degrees. With --cmu DIR (e.g. ../shared/data) it reads Lawrence's preprocessed CMU
+   subject-35 set instead (DIR/cmu/lawrence-preprocessed/text: walks 35_01, 35_02 and jogs
+   35_17, 35_19, 62 AMC channels at 30 Hz; the root's ground-plane position and heading
+   become per-frame differences), which comes without a skeleton: the model is fitted on the
+   channels, the held-out walk 35_29 loses every third channel, and the runtime carries the
+   frame time and the activities' names but no skeleton.
    Writes, in DIR (default out):
      gpdm_latent.svg        latent trajectories of the four sequences over the pose variance
                             map, with the two simulated trajectories
-     gpdm_simulated.csv     the simulated poses (mean of the pose GP) with mixture weights
-     gpdm_runtime.tplvm     the runtime model an engine loads */
+     gpdm_simulated.csv     the simulated trajectories with their mixture weights and poses:
+                            the skeleton's channels decoded from the pose features (root from
+                            the origin, heading 0), or the CMU channels
+     gpdm_model.tplvm       the fitted model (tplvm_gplvm_save_file), loaded back and checked
+                            to give the same objective bit for bit
+     gpdm_runtime.tplvm     the runtime model an engine loads: dynamics, pose GP, start
+                            states, and (procedural) the feature mapping and the skeleton,
+                            with the frame time and the names "walk" and "run" */
 #define TPLVM_IMPLEMENTATION
 #include "tplvm.h"
 #include "gait.h"
@@ -53,6 +67,54 @@ static double dist2(const double *a, const double *b) {
   double s = 0.0;
   for (c = 0; c < Q; ++c) s += (a[c] - b[c]) * (a[c] - b[c]);
   return s;
+}
+
+/* A procedural gait as a BVH motion: generated channels, exported by gait_to_bvh and parsed,
+   so the model sees the skeleton a motion-capture file would give. */
+static tplvm_motion *gait_motion(gait_activity a, double speed, int frames, double phase0,
+                                 unsigned long long seed) {
+  gait_style st;
+  gait_params gp;
+  double *ch = (double *)malloc(sizeof(double) * (size_t)frames * GAIT_CHANNELS);
+  char *buf = NULL;
+  size_t len;
+  tplvm_motion *m = NULL;
+  tplvm_parse_error err;
+  gait_default_style(a, speed, &st);
+  memset(&gp, 0, sizeof gp);
+  gp.fps = 30.0;
+  gp.frames = frames;
+  gp.phase0 = phase0;
+  gp.seed = seed;
+  gp.noise = 0.5;
+  if (ch && gait_generate(&st, &gp, ch, NULL, NULL, NULL) == 0) {
+    len = gait_to_bvh(ch, frames, gp.fps, NULL, 0);
+    if ((buf = (char *)malloc(len + 1)) != NULL) {
+      gait_to_bvh(ch, frames, gp.fps, buf, len + 1);
+      if (tplvm_bvh_parse(NULL, buf, len, &m, &err) != TPLVM_OK) {
+        fprintf(stderr, "gpdm_walk_run: gait BVH, line %d: %s\n", err.line, err.what);
+        m = NULL;
+      }
+    }
+  }
+  free(buf);
+  free(ch);
+  return m;
+}
+
+/* "Joint_Channel" of a skeleton's channel c, for the CSV header. */
+static void channel_name(const tplvm_motion *sk, int c, char *name, size_t cap) {
+  static const char *const kind[TPLVM_CH_COUNT] = {"Xposition", "Yposition", "Zposition",
+                                                   "Xrotation", "Yrotation", "Zrotation"};
+  int j;
+  for (j = 0; j < sk->n_joints; ++j) {
+    const tplvm_joint *jt = &sk->joints[j];
+    if (c >= jt->first_channel && c < jt->first_channel + jt->n_channels) {
+      snprintf(name, cap, "%s_%s", jt->name, kind[jt->channel[c - jt->first_channel]]);
+      return;
+    }
+  }
+  snprintf(name, cap, "ch%d", c);
 }
 
 static const char *seq_colour[NSEQ] = {"#1f77b4", "#6baed6", "#d62728", "#fc9272"};
@@ -209,16 +271,21 @@ static int load_cmu35(const char *dir, double *y, int *lens, double *held, int *
 }
 
 int main(int argc, char **argv) {
+  static const char *const act_names[2] = {"walk", "run"};
   const char *out = "out", *cmu = NULL;
-  int iters = 300, steps = 120, i, s, c, n = 0, d, nwalk, held_len = 0;
+  int iters = 300, steps = 120, i, s, c, n = 0, d, nwalk, held_len = 0, nc = 0;
   int lens[NSEQ], act[NSEQ] = {0, 0, 1, 1};
   double speeds[NSEQ] = {1.1, 1.5, 3.0, 3.8};
-  double *y, *x, *sim, *wts, *pose, *held;
+  double *y, *x, *sim, *wts, *pose, *held, *chs = NULL;
+  double fmean[DMAX], fscale[DMAX];
+  tplvm_motion *seq[NSEQ] = {NULL, NULL, NULL, NULL}, *held_m = NULL;
+  tplvm_features *fe = NULL;
   tplvm_context ctx;
   tplvm_gplvm_desc desc;
-  tplvm_gplvm *model = NULL;
+  tplvm_gplvm *model = NULL, *model2 = NULL;
   tplvm_lbfgs_param prm;
   tplvm_lbfgs_report rep;
+  tplvm_runtime_desc rd;
   tplvm_runtime *rt = NULL, *rt2 = NULL;
   tplvm_result r;
   clock_t start;
@@ -242,6 +309,8 @@ int main(int argc, char **argv) {
   wts = (double *)malloc(sizeof(double) * 2 * steps * 2);
   pose = (double *)malloc(sizeof(double) * (steps + 1) * DMAX);
   if (!y || !held || !sim || !wts || !pose) return 1;
+  memset(&ctx, 0, sizeof ctx);
+  ctx.logger.func = log_stderr;
 
   if (cmu) {
     d = DMAX;
@@ -250,41 +319,46 @@ int main(int argc, char **argv) {
            "%d frames at 30 Hz), %d channels; held-out walk 35_29 (%d frames)\n", lens[0],
            lens[1], lens[2], lens[3], d, held_len);
   } else {
-    gait_style st;
-    gait_params gp;
-    d = GAIT_CHANNELS;
-    memset(&gp, 0, sizeof gp);
-    gp.fps = 30.0;
-    gp.noise = 0.5;
+    tplvm_features_desc fd;
     for (s = 0; s < NSEQ; ++s) {
-      gait_default_style(s < 2 ? GAIT_WALK : GAIT_RUN, speeds[s], &st);
-      gp.frames = lens[s] = FRAMES;
-      gp.phase0 = 0.7 * s;
-      gp.seed = 100 + s;
-      if (gait_generate(&st, &gp, y + (size_t)n * d, NULL, NULL, NULL) != 0) return 1;
-      n += FRAMES;
+      if (!(seq[s] = gait_motion(s < 2 ? GAIT_WALK : GAIT_RUN, speeds[s], FRAMES, 0.7 * s, 100 + s)))
+        return 1;
+      lens[s] = seq[s]->n_frames;
     }
-    gait_default_style(GAIT_WALK, 1.3, &st); /* held out: a walk at a speed not trained on */
-    gp.frames = held_len = 45;
-    gp.phase0 = 0.3;
-    gp.seed = 999;
-    if (gait_generate(&st, &gp, held, NULL, NULL, NULL) != 0) return 1;
+    /* held out: a walk at a speed not trained on, another seed and phase */
+    if (!(held_m = gait_motion(GAIT_WALK, 1.3, 45, 0.3, 999))) return 1;
+    held_len = held_m->n_frames;
+    nc = seq[0]->n_channels;
+    memset(&fd, 0, sizeof fd);
+    fd.up = TPLVM_UP_Z; /* gait.h's world: x forward, y left, z up */
+    if ((r = tplvm_features_create(&ctx, &fd, NSEQ, (const tplvm_motion *const *)seq, &fe)) != TPLVM_OK) {
+      fprintf(stderr, "gpdm_walk_run: features: %s\n", tplvm_result_string(r));
+      return 1;
+    }
+    d = tplvm_features_dim(fe);
+    if (d > DMAX) return 1;
+    tplvm_features_normalisation(fe, fmean, fscale);
+    for (s = 0; s < NSEQ; ++s) {
+      tplvm_features_encode(fe, seq[s], y + (size_t)n * d, (size_t)d);
+      n += lens[s];
+    }
+    tplvm_features_encode(fe, held_m, held, (size_t)d);
     printf("gpdm_walk_run: 2 walks (%.1f, %.1f m/s) and 2 runs (%.1f, %.1f m/s) from the "
-           "procedural gait generator, %d frames each, %d channels; held-out walk at 1.3 m/s\n",
-           speeds[0], speeds[1], speeds[2], speeds[3], FRAMES, d);
+           "procedural gait generator as BVH (%d joints, %d channels), %d frames each at 30 Hz;\n"
+           "  %d heading-invariant features per frame; held-out walk at 1.3 m/s (%d frames)\n",
+           speeds[0], speeds[1], speeds[2], speeds[3], seq[0]->n_joints, nc, FRAMES, d, held_len);
   }
   nwalk = lens[0] + lens[1];
   x = (double *)malloc(sizeof(double) * n * Q);
   if (!x) return 1;
 
-  memset(&ctx, 0, sizeof ctx);
-  ctx.logger.func = log_stderr;
   memset(&desc, 0, sizeof desc);
   desc.n = n;
   desc.d = d;
   desc.q = Q;
   desc.y = y;
-  desc.scale_data = 1; /* channels mix lengths and degrees */
+  /* CMU channels mix lengths and degrees; the features are normalised by their mapping */
+  desc.scale_data = cmu ? 1 : 0;
   desc.dynamics.n_sequences = NSEQ;
   desc.dynamics.seq_length = lens;
   desc.dynamics.seq_activity = act;
@@ -343,13 +417,19 @@ int main(int argc, char **argv) {
     }
   }
 
-  { /* missing data: a third of the held-out walk's channels removed, then filled in, frame by
-       frame and as one sequence under the walk dynamics, beside a nearest-neighbour baseline */
+  { /* missing data: every third column of the held-out walk (CMU channels, or features of
+       the procedural skeleton) removed, then filled in, frame by frame and as one sequence
+       under the walk dynamics, beside a nearest-neighbour baseline. Errors are in the
+       columns' training standard deviations (the model's scale for CMU channels; features
+       are in those units already). A joint-angle feature (index 7 on; the first 7 describe
+       the root) is (angle - mean) / scale of the mapping, so its error times that scale is
+       the error of the unwrapped angle in degrees. */
     double *yq = (double *)malloc(sizeof(double) * held_len * d);
     double *yf = (double *)malloc(sizeof(double) * held_len * d * 2);
     double *xq = (double *)malloc(sizeof(double) * held_len * Q);
-    double e[3] = {0.0, 0.0, 0.0}, mean[DMAX], scale[DMAX];
-    int t, mode, cnt = 0, its[2];
+    double e[3] = {0.0, 0.0, 0.0}, ea[3] = {0.0, 0.0, 0.0}, mean[DMAX], scale[DMAX];
+    int t, mode, cnt = 0, cnt_a = 0, its[2];
+    tplvm_result why[2];
     if (!yq || !yf || !xq) return 1;
     tplvm_gplvm_normalisation(model, mean, scale);
     for (t = 0; t < held_len * d; ++t) yq[t] = (t % d) % 3 == 1 ? NAN : held[t];
@@ -361,11 +441,12 @@ int main(int argc, char **argv) {
         return 1;
       }
       its[mode] = rep.iterations;
+      why[mode] = r;
     }
     for (t = 0; t < held_len; ++t) {
       int j, best = 0;
       double bd = 1e300;
-      for (j = 0; j < n; ++j) { /* the training frame nearest in the observed channels */
+      for (j = 0; j < n; ++j) { /* the training frame nearest in the observed columns */
         double dd = 0.0;
         for (c = 0; c < d; ++c)
           if (c % 3 != 1) {
@@ -375,20 +456,44 @@ int main(int argc, char **argv) {
         if (dd < bd) { bd = dd; best = j; }
       }
       for (c = 1; c < d; c += 3) {
-        double truth = held[t * d + c];
-        for (mode = 0; mode < 2; ++mode) {
-          double eg = (yf[(size_t)mode * held_len * d + t * d + c] - truth) / scale[c];
-          e[mode] += eg * eg;
+        double truth = held[t * d + c], eg[3];
+        for (mode = 0; mode < 2; ++mode) eg[mode] = yf[(size_t)mode * held_len * d + t * d + c] - truth;
+        eg[2] = y[best * d + c] - truth;
+        for (mode = 0; mode < 3; ++mode) {
+          e[mode] += eg[mode] * eg[mode] / (scale[c] * scale[c]);
+          if (!cmu && c >= 7) ea[mode] += eg[mode] * eg[mode] * fscale[c] * fscale[c];
         }
-        e[2] += (y[best * d + c] - truth) * (y[best * d + c] - truth) / (scale[c] * scale[c]);
         ++cnt;
+        if (!cmu && c >= 7) ++cnt_a;
       }
     }
-    printf("missing data: %d frames of the held-out walk with every third channel removed; RMS "
-           "error of the filled-in channels\n  (in channel standard deviations): frames "
+    printf("missing data: %d frames of the held-out walk with every third %s removed; RMS "
+           "error of the filled-in ones\n  (in training standard deviations): frames "
            "independently %.3f (%d iterations), one sequence under the walk dynamics %.3f (%d "
-           "iterations),\n  nearest training frame in the observed channels %.3f\n", held_len,
-           sqrt(e[0] / cnt), its[0], sqrt(e[1] / cnt), its[1], sqrt(e[2] / cnt));
+           "iterations%s),\n  nearest training frame in the observed %ss %.3f\n", held_len,
+           cmu ? "channel" : "feature column", sqrt(e[0] / cnt), its[0], sqrt(e[1] / cnt), its[1],
+           why[1] == TPLVM_STOP_MAX_ITERATIONS ? ", the limit" : "", cmu ? "channel" : "column",
+           sqrt(e[2] / cnt));
+    { /* why the sequence can do worse than the frames alone: the balanced GPDM's walk
+         dynamics are close to deterministic, so the sequence has to follow them from its
+         first frame at the training walks' cadence */
+      double *var = (double *)malloc(sizeof(double) * nwalk), sd = 0.0, step = 0.0;
+      int k = 0;
+      if (var && tplvm_gplvm_dynamics_predict(model, 0, nwalk, x, Q, NULL, 0, var) == TPLVM_OK) {
+        for (t = 0; t + 1 < nwalk; ++t)
+          if (t != lens[0] - 1) { /* pairs inside a sequence */
+            sd += sqrt(var[t]);
+            step += sqrt(dist2(x + t * Q, x + (t + 1) * Q));
+            ++k;
+          }
+        printf("  (the walk dynamics' one-step standard deviation is %.1e, against a mean "
+               "latent step of %.3f)\n", sd / k, step / k);
+      }
+      free(var);
+    }
+    if (cnt_a)
+      printf("  the %d joint-angle columns among them, in degrees: %.2f, %.2f, nearest frame %.2f\n",
+             cnt_a / held_len, sqrt(ea[0] / cnt_a), sqrt(ea[1] / cnt_a), sqrt(ea[2] / cnt_a));
     free(yq);
     free(yf);
     free(xq);
@@ -398,28 +503,44 @@ int main(int argc, char **argv) {
     fprintf(stderr, "gpdm_walk_run: cannot create %s\n", out);
     return 1;
   }
+  /* the skeleton's channels of each simulated frame: the pose features decoded, the root
+     integrated from the origin (kept for simulation 1 to check the runtime against) */
+  if (fe && !(chs = (double *)malloc(sizeof(double) * 2 * (steps + 1) * nc))) return 1;
   snprintf(path, sizeof path, "%s/gpdm_simulated.csv", out);
   f = fopen(path, "w");
   if (!f) return 1;
   fprintf(f, "simulation,step,x1,x2,x3,w_walk,w_run");
-  for (c = 0; c < d; ++c) {
-    if (cmu) fprintf(f, ",ch%d", c);
-    else fprintf(f, ",%s", gait_channel_name(c));
+  for (c = 0; c < (fe ? nc : d); ++c) {
+    char name[2 * TPLVM_JOINT_NAME];
+    if (fe) channel_name(seq[0], c, name, sizeof name);
+    else snprintf(name, sizeof name, "ch%d", c);
+    fprintf(f, ",%s", name);
   }
   fprintf(f, "\n");
   for (s = 0; s < 2; ++s) {
     const double *traj = sim + (size_t)s * (steps + 1) * Q, *w = wts + (size_t)s * steps * 2;
+    double *row = pose;
+    int cols = d;
     tplvm_gplvm_predict(model, steps + 1, traj, Q, pose, (size_t)d, NULL, 0);
+    if (fe) {
+      row = chs + (size_t)s * (steps + 1) * nc;
+      cols = nc;
+      if ((r = tplvm_features_decode(fe, steps + 1, pose, (size_t)d, NULL, row, (size_t)nc)) != TPLVM_OK) {
+        fprintf(stderr, "gpdm_walk_run: decode: %s\n", tplvm_result_string(r));
+        return 1;
+      }
+    }
     for (i = 0; i <= steps; ++i) {
       const double *wi = w + (size_t)(i < steps ? i : steps - 1) * 2;
       fprintf(f, "%d,%d,%.6g,%.6g,%.6g,%.4f,%.4f", s + 1, i, traj[i * Q], traj[i * Q + 1],
               traj[i * Q + 2], wi[0], wi[1]);
-      for (c = 0; c < d; ++c) fprintf(f, ",%.6g", pose[i * d + c]);
+      for (c = 0; c < cols; ++c) fprintf(f, ",%.6g", row[(size_t)i * cols + c]);
       fprintf(f, "\n");
     }
   }
   fclose(f);
-  printf("wrote %s (simulated poses and mixture weights)\n", path);
+  printf("wrote %s (simulated %s and mixture weights)\n", path,
+         fe ? "skeleton channels, decoded from the pose features," : "poses");
   snprintf(path, sizeof path, "%s/gpdm_latent.svg", out);
   if (!write_svg(path, model, x, n, lens, sim, steps)) {
     fprintf(stderr, "gpdm_walk_run: cannot write %s\n", path);
@@ -427,21 +548,59 @@ int main(int argc, char **argv) {
   }
   printf("wrote %s (latent trajectories over the variance map)\n", path);
 
+  { /* the fitted model to a file and back: the same objective and gradient, bit for bit */
+    int np = tplvm_gplvm_num_params(model);
+    double *p = (double *)malloc(sizeof(double) * 4 * (size_t)np), f1 = 0.0, f2 = 1.0;
+    snprintf(path, sizeof path, "%s/gpdm_model.tplvm", out);
+    if (!p || (r = tplvm_gplvm_save_file(model, path)) != TPLVM_OK ||
+        (r = tplvm_gplvm_load_file(&ctx, path, &model2)) != TPLVM_OK ||
+        tplvm_gplvm_num_params(model2) != np) {
+      fprintf(stderr, "gpdm_walk_run: model file: %s\n", p ? tplvm_result_string(r) : "memory");
+      return 1;
+    }
+    tplvm_gplvm_get_params(model, p);
+    tplvm_gplvm_get_params(model2, p + np);
+    if (tplvm_gplvm_objective(model, p, &f1, p + 2 * np) != TPLVM_OK ||
+        tplvm_gplvm_objective(model2, p + np, &f2, p + 3 * np) != TPLVM_OK) return 1;
+    printf("wrote %s; loaded back, its objective %.17g %s the saved model's %.17g (gradient, "
+           "%d entries: %s)\n", path, f2, memcmp(&f1, &f2, sizeof f1) ? "DIFFERS from" :
+           "equals bit for bit", f1, np, memcmp(p + 2 * np, p + 3 * np, sizeof(double) * np) ?
+           "DIFFERS" : "equal bit for bit");
+    free(p);
+    tplvm_gplvm_destroy(model2);
+  }
+
   /* the engine path: runtime model to a file, loaded back and stepped without allocation */
+  memset(&rd, 0, sizeof rd);
+  rd.features = fe; /* NULL for CMU: its channels come without a skeleton */
+  rd.skeleton = fe ? seq[0] : NULL;
+  rd.frame_time = 1.0 / 30.0;
+  rd.activity_names = act_names;
   snprintf(path, sizeof path, "%s/gpdm_runtime.tplvm", out);
-  if ((r = tplvm_runtime_from_model(&ctx, model, &rt)) != TPLVM_OK ||
+  if ((r = tplvm_runtime_create(&ctx, model, &rd, &rt)) != TPLVM_OK ||
       (r = tplvm_runtime_save_file(rt, path)) != TPLVM_OK ||
       (r = tplvm_runtime_load_file(&ctx, path, &rt2)) != TPLVM_OK) {
     fprintf(stderr, "gpdm_walk_run: runtime model: %s\n", tplvm_result_string(r));
     return 1;
   }
   {
-    double xr[Q], xn[Q], w[2], pr[DMAX], dev = 0.0;
+    double xr[Q], xn[Q], w[2], pr[DMAX], dev = 0.0, cdev = 0.0;
     clock_t t0;
     int k, reps = 20000;
+    size_t sbytes = tplvm_runtime_state_size(rt2);
+    void *smem = malloc(sbytes);
+    tplvm_runtime_state *st = NULL;
+    tplvm_runtime_info info;
+    const char *name0 = tplvm_runtime_activity_name(rt2, 0);
+    const char *name1 = tplvm_runtime_activity_name(rt2, 1);
+    if (!smem || tplvm_runtime_state_init(rt2, smem, sbytes, &st) != TPLVM_OK) {
+      fprintf(stderr, "gpdm_walk_run: runtime state\n");
+      return 1;
+    }
+    tplvm_runtime_query(rt2, &info);
     memcpy(xr, sim, sizeof xr);
     for (k = 0; k < steps; ++k) { /* the runtime reproduces the simulation step by step */
-      tplvm_runtime_step(rt2, xr, xn, w, pr);
+      tplvm_runtime_step(rt2, st, xr, xn, w, pr);
       memcpy(xr, xn, sizeof xr);
       for (c = 0; c < Q; ++c) {
         double e = fabs(xr[c] - sim[(k + 1) * Q + c]);
@@ -450,21 +609,49 @@ int main(int argc, char **argv) {
     }
     t0 = clock();
     for (k = 0; k < reps; ++k) {
-      tplvm_runtime_step(rt2, xr, xn, w, pr);
+      tplvm_runtime_step(rt2, st, xr, xn, w, pr);
       memcpy(xr, xn, sizeof xr);
     }
-    printf("wrote %s; loaded back, %d runtime steps match the simulation to %.1e; one step "
-           "(dynamics, weights, pose) takes %.1f us here\n", path, steps, dev,
-           (double)(clock() - t0) / CLOCKS_PER_SEC / reps * 1e6);
+    printf("wrote %s (%s, %s; %d start states, frame time %.4f s, %s)\n  loaded back, %d "
+           "runtime steps match the simulation to %.1e; one step (dynamics, weights, pose) "
+           "takes %.1f us here\n", path, name0 ? name0 : "", name1 ? name1 : "",
+           info.n_sequences, info.frame_time,
+           info.has_skeleton ? "with the feature mapping and the skeleton" : "no skeleton",
+           steps, dev, (double)(clock() - t0) / CLOCKS_PER_SEC / reps * 1e6);
+    if (info.has_skeleton) {
+      /* a character advanced from simulation 1's start: the runtime file alone gives the
+         channels the model's poses decode to with the mapping (root from the origin) */
+      double frame[DMAX * 2];
+      if (tplvm_runtime_state_start(rt2, st, sim, NULL) != TPLVM_OK) return 1;
+      for (k = 0; k <= steps; ++k) {
+        if (k && tplvm_runtime_advance(rt2, st) != TPLVM_OK) return 1;
+        tplvm_runtime_state_frame(rt2, st, NULL, NULL, NULL, frame, NULL);
+        for (c = 0; c < nc; ++c) {
+          double e = fabs(frame[c] - chs[(size_t)k * nc + c]);
+          if (e > cdev) cdev = e;
+        }
+      }
+      t0 = clock();
+      for (k = 0; k < reps; ++k) tplvm_runtime_advance(rt2, st);
+      printf("  a character state (%lu bytes) advanced %d frames from the same start gives the "
+             "decoded channels to %.1e;\n  one advance (step and the skeleton's %d channels) "
+             "takes %.1f us here\n", (unsigned long)sbytes, steps, cdev, info.n_channels,
+             (double)(clock() - t0) / CLOCKS_PER_SEC / reps * 1e6);
+    }
+    free(smem);
   }
   tplvm_runtime_destroy(rt);
   tplvm_runtime_destroy(rt2);
   tplvm_gplvm_destroy(model);
+  tplvm_features_destroy(fe);
+  for (s = 0; s < NSEQ; ++s) tplvm_motion_destroy(seq[s]);
+  tplvm_motion_destroy(held_m);
   free(y);
   free(held);
   free(x);
   free(sim);
   free(wts);
   free(pose);
+  free(chs);
   return 0;
 }

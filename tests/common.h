@@ -111,4 +111,5 @@ int tplvm_test_topology(void);
 int tplvm_test_fk(void);
 int tplvm_test_features(void);
 int tplvm_test_animate(void);
+int tplvm_test_modelfile(void);
 #endif

@@ -20,6 +20,7 @@ int main(void) {
   failed += tplvm_test_fk();
   failed += tplvm_test_features();
   failed += tplvm_test_animate();
+  failed += tplvm_test_modelfile();
   printf("tplvm: %d test group failure(s)\n", failed);
   return failed ? 1 : 0;
 }

@@ -125,7 +125,11 @@ static inline const char *ref_bvh_importer_rules(const char *text, size_t len) {
       if (strchr(tok, '"') || strchr(tok, '\\')) return "a quote or backslash in a name";
       for (i = 0; i < njoints && i < 1024; ++i)
         if (!strcmp(names[i], tok)) return "two joints with one name";
-      if (njoints < 1024) { strncpy(names[njoints], tok, sizeof names[0] - 1); names[njoints][sizeof names[0] - 1] = 0; }
+      if (njoints < 1024) {
+        size_t l_ = strlen(tok) < sizeof names[0] ? strlen(tok) : sizeof names[0] - 1;
+        memcpy(names[njoints], tok, l_);
+        names[njoints][l_] = 0;
+      }
       REF_NEXT();
       if (strcmp(tok, "{")) return "'{' after the joint name";
       ++depth;

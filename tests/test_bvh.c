@@ -254,6 +254,20 @@ static char *write_bvh(const tplvm_motion *m, unsigned flags, size_t *n) {
   return w;
 }
 
+/* No channels: the frame count is still bounded by the input (one byte a frame at least). */
+static void test_zero_channel_frames(void **state) {
+  const char *big = "HIERARCHY ROOT r { OFFSET 0 0 0 CHANNELS 0 } MOTION Frames: 1000000000 Frame Time: 0.1";
+  const char *ok = "HIERARCHY ROOT r { OFFSET 0 0 0 CHANNELS 0 } MOTION Frames: 3 Frame Time: 0.1\n\n\n";
+  tplvm_motion *m = NULL;
+  tplvm_parse_error e;
+  (void)state;
+  assert_int_equal(tplvm_bvh_parse(NULL, big, strlen(big), &m, &e), TPLVM_ERR_PARSE);
+  assert_null(m);
+  assert_int_equal(tplvm_bvh_parse(NULL, ok, strlen(ok), &m, &e), TPLVM_OK);
+  assert_int_equal(m->n_frames, 3);
+  tplvm_motion_destroy(m);
+}
+
 static void test_portable_writer(void **state) {
   tplvm_motion *a = NULL, *b = NULL, *c = NULL;
   size_t n, n2;
@@ -390,6 +404,7 @@ int tplvm_test_bvh(void) {
     cmocka_unit_test(test_alloc_sweep),
     cmocka_unit_test(test_cmu_files),
     cmocka_unit_test(test_portable_writer),
+    cmocka_unit_test(test_zero_channel_frames),
   };
   return cmocka_run_group_tests_name("bvh", tests, NULL, NULL);
 }
