@@ -2,7 +2,8 @@
 #   make demo            the README's main example: the topology models of the paper's Fig. 2
 #                        on procedural walks and runs, walks animated from foot contacts and
 #                        trajectories (Figs. 5-6) written as BVH, then a GPDM on a skeleton's
-#                        features saved as a model and a runtime model, and stepped
+#                        features saved as a runtime model, and a crowd stepped on that file
+#                        alone (engine_crowd: characters written as BVH)
 #   make demo-topology   the Fig. 2 part alone (demo-topology-cmu: on CMU subject 35, the
 #                        hybrid on the CMU BVH walks and runs, from
 #                        $(DATA));  make demo-animate: the animation part alone
@@ -90,10 +91,11 @@ $(BUILD)/%: examples/%.c tplvm.h examples/gait.h | $(BUILD)
 
 examples: $(EXAMPLES)
 
-demo: $(BUILD)/topology_fig2 $(BUILD)/animate_walk $(BUILD)/gpdm_walk_run
+demo: $(BUILD)/topology_fig2 $(BUILD)/animate_walk $(BUILD)/gpdm_walk_run $(BUILD)/engine_crowd
 	./$(BUILD)/topology_fig2 --out $(OUT)
 	./$(BUILD)/animate_walk --out $(OUT)
 	./$(BUILD)/gpdm_walk_run --out $(OUT)
+	./$(BUILD)/engine_crowd --out $(OUT)
 
 demo-topology: $(BUILD)/topology_fig2
 	./$(BUILD)/topology_fig2 --out $(OUT)

@@ -6,9 +6,13 @@
          FRAME NAME X Y Z                       (frame index from 0, %.17g)
        after one header line:
          # frames N joints J height H
-       H is max - min of the joints' Y in the rest pose (every channel 0): a size that does not
-       depend on the motion, so that the check's tolerance (a fraction of H) is the same for
-       every frame and take of one skeleton.
+       H is the rest pose's (every channel 0) largest extent along X, Y or Z, max - min of the
+       joints' coordinates: a size that does not depend on the motion, so that the check's
+       tolerance (a fraction of H) is the same for every frame and take of one skeleton, and
+       that is the standing skeleton's height whichever axis is up (BVH files do not say; the
+       extent along Y alone would be the shoulder width of a Z-up skeleton). Blender's single
+       precision error grows with the distance from the origin, so a take that ends hundreds
+       of heights away could exceed the tolerance on rounding alone.
 
      fk_dump asf2bvh SKEL.asf MOTION.amc OUT.bvh
        Converts an ASF/AMC take to BVH the way a user of the library would: load both, convert
@@ -66,12 +70,16 @@ static int positions(const char *path) {
   if ((r = tplvm_fk(m, zero, pos, rot)) < 0) {
     status = fail("forward kinematics of the rest pose of", path, r, NULL);
   } else {
-    lo = hi = pos[1];
-    for (j = 1; j < m->n_joints; ++j) {
-      if (pos[3 * j + 1] < lo) lo = pos[3 * j + 1];
-      if (pos[3 * j + 1] > hi) hi = pos[3 * j + 1];
+    double size = 0.0;
+    for (k = 0; k < 3; ++k) {
+      lo = hi = pos[k];
+      for (j = 1; j < m->n_joints; ++j) {
+        if (pos[3 * j + k] < lo) lo = pos[3 * j + k];
+        if (pos[3 * j + k] > hi) hi = pos[3 * j + k];
+      }
+      if (hi - lo > size) size = hi - lo;
     }
-    printf("# frames %d joints %d height %.17g\n", m->n_frames, m->n_joints, hi - lo);
+    printf("# frames %d joints %d height %.17g\n", m->n_frames, m->n_joints, size);
     frames[0] = 0;
     frames[1] = m->n_frames / 2;
     frames[2] = m->n_frames - 1;
