@@ -1109,7 +1109,7 @@ TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_motion *skeleton, int T,
    optionally, what drives a skeleton from the file alone: the feature mapping, the skeleton,
    the frame time and the activities' names. It is immutable once made: many characters step
    on one runtime, from any number of threads at once, each with a small state of its own
-   (tplvm_runtime_state, in the caller's memory, O(N + D) doubles). Stepping allocates
+   (tplvm_runtime_state, in the caller's memory: O(D) doubles, whatever N). Stepping allocates
    nothing. Saved to one versioned, checksummed little-endian file (tplvm_runtime_save);
    the loader checks magic, version, every size, range and value and the checksum, never reads
    out of bounds, allocates nothing before the file is known to be sound (memory about twice
@@ -1175,8 +1175,9 @@ TPLVM_DEF const tplvm_motion *tplvm_runtime_skeleton(const tplvm_runtime *rt);
 TPLVM_DEF tplvm_result tplvm_runtime_start_state(const tplvm_runtime *rt, int activity,
                                                  int sequence, tplvm_real *x);
 
-/* Bytes of one character's state: O(N + D) doubles (the latent point, weights, the pose
-   features and channels of its frame, kernel-row scratch), plus 64 bytes of alignment. */
+/* Bytes of one character's state: O(D) doubles, independent of N (the latent point, weights,
+   the pose features and two sets of channels, kernel rows for 64 columns at a time), plus
+   64 bytes of alignment. */
 TPLVM_DEF size_t tplvm_runtime_state_size(const tplvm_runtime *rt);
 /* Lay a state out in size bytes at mem (any alignment; TPLVM_ERR_BUFFER_TOO_SMALL below
    tplvm_runtime_state_size). It starts at activity 0's mean, the root at the origin, frame
@@ -9263,18 +9264,24 @@ static const unsigned char tplvm__rt_magic[8] = {'T', 'P', 'L', 'V', 'M', 'R', '
 #define TPLVM__SEC_FEAT TPLVM__TAG('F', 'E', 'A', 'T')
 #define TPLVM__SEC_SKEL TPLVM__TAG('S', 'K', 'E', 'L')
 
-/* Doubles of scratch a step needs: kernel rows ((nodes + 2) x columns) for the pose GP, each
-   activity's dynamics and its mixture subset, and the padded pose accumulator. */
+/* Kernel rows are evaluated this many columns at a time, so a character's scratch does not
+   grow with N: a crowd's states stay small and near the cache. */
+#define TPLVM__RT_BLOCK 64
+
+/* Doubles of scratch a step needs: kernel rows ((nodes + 2) x TPLVM__RT_BLOCK) for the pose
+   GP, each activity's dynamics and its mixture subset (at most TPLVM__MIX_MAX columns), and
+   the pose accumulator after them. */
 static size_t tplvm__rt_scratch(const tplvm_runtime *rt) {
-  size_t s = (size_t)(rt->kernel.n_nodes + 2) * rt->n + (size_t)rt->dp + 8u, t;
-  int a;
-  for (a = 0; a < rt->n_act; ++a) {
-    int na = rt->act_off[a + 1] - rt->act_off[a];
-    int cols = na > TPLVM__MIX_MAX ? na : TPLVM__MIX_MAX;
-    t = (size_t)(rt->dkern[a].n_nodes + 2) * cols;
-    if (t > s) s = t;
-  }
-  return s;
+  int a, nodes = rt->kernel.n_nodes;
+  for (a = 0; a < rt->n_act; ++a)
+    if (rt->dkern[a].n_nodes > nodes) nodes = rt->dkern[a].n_nodes;
+  return (size_t)(nodes + 2) * (TPLVM__RT_BLOCK > TPLVM__MIX_MAX ? TPLVM__RT_BLOCK : TPLVM__MIX_MAX) +
+         (size_t)rt->dp + 8u;
+}
+
+/* The pose accumulator's place in a step's scratch. */
+static double *tplvm__rt_acc(const tplvm_runtime *rt, double *scr) {
+  return scr + tplvm__rt_scratch(rt) - (size_t)rt->dp - 8u;
 }
 
 /* Allocate the arrays for rt's sizes (n, d, q, n_act, act_off set). */
@@ -9676,27 +9683,31 @@ TPLVM_DEF tplvm_result tplvm_runtime_start_state(const tplvm_runtime *rt, int ac
 
 /* ---- stepping ---- */
 
-/* Pose mean at x into pose (data units): k*^T K^-1 Y, O(N D), in scratch scr. */
+/* Pose mean at x into pose (data units): k*^T K^-1 Y, O(N D), in scratch scr; the kernel
+   row a block of columns at a time, the sum over rows in one order whatever the blocks. */
 static void tplvm__rt_pose(const tplvm_runtime *rt, double *scr, const double *x, double *pose) {
-  tplvm__krow row;
-  const double *ks;
-  int j, c, n = rt->n, d = rt->d;
-  tplvm__krow_init(&rt->kernel, n, scr, &row);
-  row.m = n;
-  row.diag = -1;
-  tplvm__kernel_row(&rt->kernel, &rt->plan, rt->q, x, 1, rt->xt, (size_t)n, &row);
-  ks = tplvm__krow_root(&rt->kernel, &row);
-  {
-    double *TPLVM__RESTRICT acc = scr + (size_t)(rt->kernel.n_nodes + 2) * n;
-    for (c = 0; c < d; ++c) acc[c] = 0.0;
+  int j0, j, c, n = rt->n, d = rt->d, dp = rt->dp;
+  double *TPLVM__RESTRICT acc = tplvm__rt_acc(rt, scr);
+#ifdef TPLVM__SIMD_AVX512
+  const int vec = d <= 64, nv = dp / 8; /* the weights stream once, summed in 8 registers */
+  __m512d a0 = _mm512_setzero_pd(), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0, a6 = a0,
+          a7 = a0;
+#endif
+  for (c = 0; c < d; ++c) acc[c] = 0.0;
+  for (j0 = 0; j0 < n; j0 += TPLVM__RT_BLOCK) {
+    int m = n - j0 < TPLVM__RT_BLOCK ? n - j0 : TPLVM__RT_BLOCK;
+    tplvm__krow row;
+    const double *ks;
+    tplvm__krow_init(&rt->kernel, m, scr, &row);
+    row.m = m;
+    row.diag = -1;
+    tplvm__kernel_row(&rt->kernel, &rt->plan, rt->q, x, 1, rt->xt + j0, (size_t)n, &row);
+    ks = tplvm__krow_root(&rt->kernel, &row);
     j = 0;
 #ifdef TPLVM__SIMD_AVX512
-    if (d <= 64) { /* the weights stream once, accumulated in up to 8 registers of 8 */
-      __m512d a0 = _mm512_setzero_pd(), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0, a6 = a0,
-              a7 = a0;
-      const int nv = rt->dp / 8, dp = rt->dp;
-      const double *aj = rt->alpha_p;
-      for (; j < n; ++j, aj += dp) {
+    if (vec) {
+      const double *aj = rt->alpha_p + (size_t)j0 * dp;
+      for (; j < m; ++j, aj += dp) {
         __m512d kj = _mm512_set1_pd(ks[j]);
         a0 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj), a0);
         if (nv > 1) a1 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj + 8), a1);
@@ -9707,51 +9718,57 @@ static void tplvm__rt_pose(const tplvm_runtime *rt, double *scr, const double *x
         if (nv > 6) a6 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj + 48), a6);
         if (nv > 7) a7 = _mm512_fmadd_pd(kj, _mm512_load_pd(aj + 56), a7);
       }
-      _mm512_storeu_pd(acc, a0); /* acc holds dp <= 64 entries */
-      if (nv > 1) _mm512_storeu_pd(acc + 8, a1);
-      if (nv > 2) _mm512_storeu_pd(acc + 16, a2);
-      if (nv > 3) _mm512_storeu_pd(acc + 24, a3);
-      if (nv > 4) _mm512_storeu_pd(acc + 32, a4);
-      if (nv > 5) _mm512_storeu_pd(acc + 40, a5);
-      if (nv > 6) _mm512_storeu_pd(acc + 48, a6);
-      if (nv > 7) _mm512_storeu_pd(acc + 56, a7);
+      continue;
     }
 #endif
-    for (; j + 4 <= n; j += 4) { /* four rows per pass: one load/store of acc per 4 fma */
-      const double *TPLVM__RESTRICT r0 = rt->alpha_p + (size_t)j * rt->dp, *r1 = r0 + rt->dp,
-                                    *r2 = r1 + rt->dp, *r3 = r2 + rt->dp;
+    for (; j + 4 <= m; j += 4) { /* four rows per pass: one load/store of acc per 4 fma */
+      const double *TPLVM__RESTRICT r0 = rt->alpha_p + (size_t)(j0 + j) * dp, *r1 = r0 + dp,
+                                    *r2 = r1 + dp, *r3 = r2 + dp;
       double k0 = ks[j], k1 = ks[j + 1], k2 = ks[j + 2], k3 = ks[j + 3];
       for (c = 0; c < d; ++c) acc[c] += k0 * r0[c] + k1 * r1[c] + k2 * r2[c] + k3 * r3[c];
     }
-    for (; j < n; ++j) {
-      const double *TPLVM__RESTRICT aj = rt->alpha_p + (size_t)j * rt->dp;
+    for (; j < m; ++j) {
+      const double *TPLVM__RESTRICT aj = rt->alpha_p + (size_t)(j0 + j) * dp;
       for (c = 0; c < d; ++c) acc[c] += ks[j] * aj[c];
     }
-    for (c = 0; c < d; ++c) pose[c] = acc[c] * rt->scale[c] + rt->mean[c];
   }
+#ifdef TPLVM__SIMD_AVX512
+  if (vec) {
+    _mm512_storeu_pd(acc, a0); /* acc holds dp <= 64 entries */
+    if (nv > 1) _mm512_storeu_pd(acc + 8, a1);
+    if (nv > 2) _mm512_storeu_pd(acc + 16, a2);
+    if (nv > 3) _mm512_storeu_pd(acc + 24, a3);
+    if (nv > 4) _mm512_storeu_pd(acc + 32, a4);
+    if (nv > 5) _mm512_storeu_pd(acc + 40, a5);
+    if (nv > 6) _mm512_storeu_pd(acc + 48, a6);
+    if (nv > 7) _mm512_storeu_pd(acc + 56, a7);
+  }
+#endif
+  for (c = 0; c < d; ++c) pose[c] = acc[c] * rt->scale[c] + rt->mean[c];
 }
 
 /* x_next and the weights from x: each activity's dynamics mean and subset variance. */
 static void tplvm__rt_step(const tplvm_runtime *rt, double *scr, const double *x,
                            double *x_next, double *lw) {
   double mu[TPLVM_MAX_ACTIVITIES * TPLVM_MAX_LATENT];
-  int a, q = rt->q, c;
+  int a, q = rt->q, c, j0;
   for (a = 0; a < rt->n_act; ++a) {
     int off = rt->act_off[a], na = rt->act_off[a + 1] - off;
     const tplvm__kplan *plan = &rt->dplan[a];
     const double *za = rt->dat + (size_t)off * q; /* q x n_a */
     double *m = mu + (size_t)a * q, s2;
     for (c = 0; c < q; ++c) m[c] = rt->diff ? x[c] : 0.0;
-    if (na > 0) { /* mean: k*^T K_a^-1 Z_a, O(n_a Q) */
+    for (j0 = 0; j0 < na; j0 += TPLVM__RT_BLOCK) { /* mean: k*^T K_a^-1 Z_a, O(n_a Q) */
+      int nb = na - j0 < TPLVM__RT_BLOCK ? na - j0 : TPLVM__RT_BLOCK;
       tplvm__krow row;
       const double *ks;
-      tplvm__krow_init(&rt->dkern[a], na, scr, &row);
-      row.m = na;
+      tplvm__krow_init(&rt->dkern[a], nb, scr, &row);
+      row.m = nb;
       row.diag = -1;
-      tplvm__kernel_row(&rt->dkern[a], plan, q, x, 1, rt->dxt + (size_t)off * q, (size_t)na,
-                        &row);
+      tplvm__kernel_row(&rt->dkern[a], plan, q, x, 1, rt->dxt + (size_t)off * q + j0,
+                        (size_t)na, &row);
       ks = tplvm__krow_root(&rt->dkern[a], &row);
-      for (c = 0; c < q; ++c) m[c] += tplvm__dot(na, ks, za + (size_t)c * na);
+      for (c = 0; c < q; ++c) m[c] += tplvm__dot(nb, ks, za + (size_t)c * na + j0);
     }
     s2 = tplvm__sod_var(&rt->dkern[a], plan, q, x, rt->mix_xt + (size_t)a * TPLVM__MIX_MAX * q,
                         rt->mix_n[a], rt->mix_linv + (size_t)a * TPLVM__MIX_PACKED, scr);
