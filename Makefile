@@ -15,6 +15,7 @@
 #   make compile-matrix  C99/C11/C++11 with gcc and clang, -Werror, static TUs, link check
 #   make check-blender   Blender's importer on the BVH we write ($(OUT), CMU ASF/AMC), vs tplvm_fk
 #   make sanitize        the suite under ASan+UBSan;   make valgrind: under memcheck
+#   make tsan            the runtime tests (threads stepping characters on one model) under TSan
 #   make bench           linear-algebra and objective timings, built-in vs OpenBLAS
 #   make fuzz-bvh, fuzz-asf, fuzz-runtime, fuzz-model   libFuzzer + ASan on the loaders
 #                        (FUZZ_SECONDS=60);
@@ -35,7 +36,7 @@ EXAMPLES := $(patsubst examples/%.c,$(BUILD)/%,$(wildcard examples/*.c))
 
 .PHONY: all test test-builtin test-openblas deps deps-openblas compile-matrix sanitize valgrind \
         bench examples demo demo-topology demo-topology-cmu demo-animate demo-animate-cmu demo-gpdm demo-gpdm-cmu \
-        demo-gplvm demo-oil fuzz-bvh fuzz-asf fuzz-runtime fuzz-model check-blender clean
+        demo-gplvm demo-oil fuzz-bvh fuzz-asf fuzz-runtime fuzz-model check-blender tsan clean
 
 all: examples
 
@@ -50,10 +51,10 @@ deps-openblas:
 
 # ---- tests -------------------------------------------------------------------------------
 $(BUILD)/tests-builtin: $(TEST_SRC) tests/common.h tests/ref.h tplvm.h | $(BUILD)
-	$(CC) -std=c99 $(WARN) $(CFLAGS) -I. $(TEST_SRC) -o $@ -lcmocka -lm
+	$(CC) -std=c99 $(WARN) $(CFLAGS) -I. $(TEST_SRC) -o $@ -lcmocka -lm -pthread
 
 $(BUILD)/tests-openblas: $(TEST_SRC) tests/common.h tests/ref.h tplvm.h | $(BUILD)
-	$(CC) -std=c99 $(WARN) $(CFLAGS) -DTPLVM_USE_OPENBLAS -I. $(TEST_SRC) -o $@ -lcmocka $(BLAS_LIBS) -lm
+	$(CC) -std=c99 $(WARN) $(CFLAGS) -DTPLVM_USE_OPENBLAS -I. $(TEST_SRC) -o $@ -lcmocka $(BLAS_LIBS) -lm -pthread
 
 test-builtin: deps $(BUILD)/tests-builtin
 	@echo "== test leg: built-in linear algebra =="
@@ -67,14 +68,20 @@ test: test-builtin test-openblas
 
 sanitize: deps deps-openblas | $(BUILD)
 	$(CC) -std=c99 $(WARN) -O1 -g -fsanitize=address,undefined -fno-sanitize-recover=all \
-	  -I. $(TEST_SRC) -o $(BUILD)/tests-asan -lcmocka -lm
+	  -I. $(TEST_SRC) -o $(BUILD)/tests-asan -lcmocka -lm -pthread
 	TPLVM_DATA=$(DATA) TPLVM_QUICK=1 ./$(BUILD)/tests-asan
 	$(CC) -std=c99 $(WARN) -O1 -g -fsanitize=address,undefined -fno-sanitize-recover=all \
-	  -DTPLVM_USE_OPENBLAS -I. $(TEST_SRC) -o $(BUILD)/tests-asan-blas -lcmocka $(BLAS_LIBS) -lm
+	  -DTPLVM_USE_OPENBLAS -I. $(TEST_SRC) -o $(BUILD)/tests-asan-blas -lcmocka $(BLAS_LIBS) -lm -pthread
 	TPLVM_DATA=$(DATA) TPLVM_QUICK=1 OPENBLAS_NUM_THREADS=1 ./$(BUILD)/tests-asan-blas
 
+tsan: deps | $(BUILD)
+	@sh tests/setup.sh fuzzer
+	clang -std=c99 $(WARN) -O1 -g -fsanitize=thread -I. -Itests tests/test_runtime.c tests/tsan_main.c \
+	  tests/impl.c -o $(BUILD)/tests-tsan -lcmocka -lm -pthread
+	TPLVM_DATA=$(DATA) TSAN_OPTIONS=halt_on_error=1 ./$(BUILD)/tests-tsan
+
 valgrind: deps | $(BUILD)
-	$(CC) -std=c99 $(WARN) -O1 -g -I. $(TEST_SRC) -o $(BUILD)/tests-vg -lcmocka -lm
+	$(CC) -std=c99 $(WARN) -O1 -g -I. $(TEST_SRC) -o $(BUILD)/tests-vg -lcmocka -lm -pthread
 	TPLVM_DATA=$(DATA) TPLVM_QUICK=1 valgrind --error-exitcode=1 --leak-check=full \
 	  --errors-for-leak-kinds=definite,indirect ./$(BUILD)/tests-vg
 
