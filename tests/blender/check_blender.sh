@@ -154,6 +154,17 @@ if [ -d "$DATA/cmu/asf-amc" ]; then
       fi
     done
   done
+  # one take in metres and in centimetres too (tplvm_motion_to_bvh's length units)
+  amc=$(first "$DATA"/cmu/asf-amc/*/*.amc)
+  if [ -n "$amc" ]; then
+    asf=$(first "$(dirname "$amc")"/*.asf)
+    for u in m cm; do
+      label="asf-amc/$(basename "$amc" .amc) in $u"
+      bvh="$WORK/$(basename "$amc" .amc)_$u.bvh"
+      if "$FK" asf2bvh "$asf" "$amc" "$bvh" "$u" 2>"$bvh.err"; then check "$label" "$bvh"
+      else report "$label" "- - - - FAIL (conversion: $(tail -n 1 "$bvh.err"))"; fi
+    done
+  fi
   control=$(first "$DATA"/cmu/bvh/*/*.bvh)
   if [ -n "$control" ]; then check "control:cmu-bvh/$(basename "$control" .bvh)" "$control"; fi
 else

@@ -14,7 +14,7 @@
        precision error grows with the distance from the origin, so a take that ends hundreds
        of heights away could exceed the tolerance on rounding alone.
 
-     fk_dump asf2bvh SKEL.asf MOTION.amc OUT.bvh
+     fk_dump asf2bvh SKEL.asf MOTION.amc OUT.bvh [keep|m|cm]
        Converts an ASF/AMC take to BVH the way a user of the library would: load both, convert
        with tplvm_motion_to_bvh, write with tplvm_bvh_save_file.
 
@@ -32,8 +32,8 @@ static tplvm_result save_bvh(const tplvm_motion *m, const char *path) {
   return tplvm_bvh_save_file(m, TPLVM_BVH_PORTABLE, path);
 }
 
-static tplvm_result to_bvh(const tplvm_motion *m, tplvm_motion **out) {
-  return tplvm_motion_to_bvh(m, TPLVM_UNIT_KEEP, out);
+static tplvm_result to_bvh(const tplvm_motion *m, tplvm_length_unit unit, tplvm_motion **out) {
+  return tplvm_motion_to_bvh(m, unit, out);
 }
 
 static int fail(const char *what, const char *path, tplvm_result r, const tplvm_parse_error *e) {
@@ -99,14 +99,14 @@ static int positions(const char *path) {
   return status;
 }
 
-static int asf2bvh(const char *asf, const char *amc, const char *out) {
+static int asf2bvh(const char *asf, const char *amc, const char *out, tplvm_length_unit unit) {
   tplvm_motion *s = NULL, *m = NULL, *b = NULL;
   tplvm_parse_error e;
   tplvm_result r;
   int status = 0;
   if ((r = tplvm_asf_load_file(NULL, asf, &s, &e)) < 0) return fail("cannot load", asf, r, &e);
   if ((r = tplvm_amc_load_file(s, amc, &m, &e)) < 0) status = fail("cannot load", amc, r, &e);
-  else if ((r = to_bvh(m, &b)) < 0) status = fail("cannot convert", amc, r, NULL);
+  else if ((r = to_bvh(m, unit, &b)) < 0) status = fail("cannot convert", amc, r, NULL);
   else if ((r = save_bvh(b, out)) < 0) status = fail("cannot write", out, r, NULL);
   tplvm_motion_destroy(b);
   tplvm_motion_destroy(m);
@@ -128,10 +128,15 @@ static int resave(const char *in, const char *out) {
 
 int main(int argc, char **argv) {
   if (argc == 3 && strcmp(argv[1], "positions") == 0) return positions(argv[2]);
-  if (argc == 5 && strcmp(argv[1], "asf2bvh") == 0) return asf2bvh(argv[2], argv[3], argv[4]);
+  if ((argc == 5 || argc == 6) && strcmp(argv[1], "asf2bvh") == 0) {
+    const char *u = argc == 6 ? argv[5] : "keep";
+    tplvm_length_unit unit = !strcmp(u, "m") ? TPLVM_UNIT_METRES
+                           : !strcmp(u, "cm") ? TPLVM_UNIT_CENTIMETRES : TPLVM_UNIT_KEEP;
+    return asf2bvh(argv[2], argv[3], argv[4], unit);
+  }
   if (argc == 4 && strcmp(argv[1], "resave") == 0) return resave(argv[2], argv[3]);
   fprintf(stderr, "usage: fk_dump positions FILE.bvh\n"
-                  "       fk_dump asf2bvh SKEL.asf MOTION.amc OUT.bvh\n"
+                  "       fk_dump asf2bvh SKEL.asf MOTION.amc OUT.bvh [keep|m|cm]\n"
                   "       fk_dump resave IN.bvh OUT.bvh\n");
   return 2;
 }
