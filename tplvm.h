@@ -1176,8 +1176,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_start_state(const tplvm_runtime *rt, int ac
                                                  int sequence, tplvm_real *x);
 
 /* Bytes of one character's state: O(D) doubles, independent of N (the latent point, weights,
-   the pose features and two sets of channels, kernel rows for 64 columns at a time), plus
-   64 bytes of alignment. */
+   the pose features and a spare row, two sets of channels, kernel rows for 64 columns at a
+   time), plus 64 bytes of alignment. */
 TPLVM_DEF size_t tplvm_runtime_state_size(const tplvm_runtime *rt);
 /* Lay a state out in size bytes at mem (any alignment; TPLVM_ERR_BUFFER_TOO_SMALL below
    tplvm_runtime_state_size). It starts at activity 0's mean, the root at the origin, frame
@@ -1208,9 +1208,10 @@ TPLVM_DEF tplvm_result tplvm_runtime_state_frame(const tplvm_runtime *rt,
 TPLVM_DEF tplvm_result tplvm_runtime_state_fk(const tplvm_runtime *rt,
                                               const tplvm_runtime_state *st, tplvm_real *pos,
                                               tplvm_real *rot);
-/* Stateless forms for callers that keep latent points themselves; st is scratch only.
-   step: x_next (Q) from x, weights (optional, M), pose (optional, D) at x_next. pose: the pose
-   GP's mean at x. No allocation. */
+/* Stateless forms for callers that keep latent points themselves; st is scratch only (its
+   frame is left alone). step: x_next (Q) from x, weights (optional, M), pose (optional, D) at
+   x_next. pose: the pose GP's mean at x. TPLVM_ERR_NOT_FINITE, outputs untouched, when a
+   result leaves the finite numbers. No allocation. */
 TPLVM_DEF tplvm_result tplvm_runtime_step(const tplvm_runtime *rt, tplvm_runtime_state *st,
                                           const tplvm_real *x, tplvm_real *x_next,
                                           tplvm_real *weights, tplvm_real *pose);
@@ -9239,6 +9240,7 @@ struct tplvm_runtime_state {
   double root_p[3], root_h;  /* the root's world position and heading at this frame */
   double *x, *w, *pose, *ch; /* latent point, weights, pose features, channels */
   double *ch_next;           /* where an advance decodes, swapped with ch when it succeeds */
+  double *spare;             /* dp: a stateless step's pose before it is known finite */
   double *scr;               /* kernel rows and the pose accumulator */
 };
 
@@ -9786,7 +9788,7 @@ static void tplvm__rt_step(const tplvm_runtime *rt, double *scr, const double *x
 
 /* Doubles after the header: x (q), weights (M), pose (dp), channels, scratch. */
 static size_t tplvm__rts_doubles(const tplvm_runtime *rt) {
-  return (size_t)rt->q + rt->n_act + (size_t)rt->dp +
+  return (size_t)rt->q + rt->n_act + 2u * (size_t)rt->dp +
          (rt->feat ? 2u * (size_t)rt->feat->n_channels : 0u) + rt->scr;
 }
 
@@ -9845,6 +9847,7 @@ TPLVM_DEF tplvm_result tplvm_runtime_state_init(const tplvm_runtime *rt, void *m
   st->pose = p; p += rt->dp;
   st->ch = p; p += rt->feat ? rt->feat->n_channels : 0;
   st->ch_next = p; p += rt->feat ? rt->feat->n_channels : 0;
+  st->spare = p; p += rt->dp;
   st->scr = p;
   memcpy(st->x, rt->act_mean, (size_t)rt->q * sizeof(double)); /* activity 0's mean */
   if ((r = tplvm__rts_begin(rt, st, st->x, NULL, 0)) < 0) return r;
@@ -9928,20 +9931,28 @@ TPLVM_DEF tplvm_result tplvm_runtime_pose(const tplvm_runtime *rt, tplvm_runtime
   if (!rt || !st || !x || !pose) return TPLVM_ERR_NULL_ARGUMENT;
   if (st->rt != rt) return TPLVM_ERR_INVALID_OPTION;
   if (!tplvm__all_finite(x, (size_t)rt->q)) return TPLVM_ERR_NOT_FINITE;
-  tplvm__rt_pose(rt, st->scr, x, pose);
+  tplvm__rt_pose(rt, st->scr, x, st->spare);
+  if (!tplvm__all_finite(st->spare, (size_t)rt->d)) return TPLVM_ERR_NOT_FINITE;
+  memcpy(pose, st->spare, (size_t)rt->d * sizeof(double));
   return TPLVM_OK;
 }
 
 TPLVM_DEF tplvm_result tplvm_runtime_step(const tplvm_runtime *rt, tplvm_runtime_state *st,
                                           const tplvm_real *x, tplvm_real *x_next,
                                           tplvm_real *weights, tplvm_real *pose) {
-  double lw[TPLVM_MAX_ACTIVITIES];
+  double lw[TPLVM_MAX_ACTIVITIES], xn[TPLVM_MAX_LATENT];
   if (!rt || !st || !x || !x_next) return TPLVM_ERR_NULL_ARGUMENT;
   if (st->rt != rt) return TPLVM_ERR_INVALID_OPTION;
   if (!tplvm__all_finite(x, (size_t)rt->q)) return TPLVM_ERR_NOT_FINITE;
-  tplvm__rt_step(rt, st->scr, x, x_next, lw);
+  tplvm__rt_step(rt, st->scr, x, xn, lw);
+  if (!tplvm__all_finite(xn, (size_t)rt->q)) return TPLVM_ERR_NOT_FINITE;
+  if (pose) { /* into the spare row first: outputs are written only when all are finite */
+    tplvm__rt_pose(rt, st->scr, xn, st->spare);
+    if (!tplvm__all_finite(st->spare, (size_t)rt->d)) return TPLVM_ERR_NOT_FINITE;
+    memcpy(pose, st->spare, (size_t)rt->d * sizeof(double));
+  }
+  memcpy(x_next, xn, (size_t)rt->q * sizeof(double));
   if (weights) memcpy(weights, lw, (size_t)rt->n_act * sizeof(double));
-  if (pose) tplvm__rt_pose(rt, st->scr, x_next, pose);
   return TPLVM_OK;
 }
 

@@ -2279,6 +2279,28 @@ static void test_states(void **state) {
     fails++;
   }
   assert_true(fails > 0);
+  { /* the stateless step from there: a code and its outputs untouched, never OK with Inf */
+    double xs[Q], ws[NACT], ps[D], xs0[Q], ws0[NACT], ps0[D];
+    int refused = 0;
+    fill(x, Q, DBL_MAX / 4);
+    for (k = 0; k < 10; ++k) {
+      fill(xs, Q, 7.0); fill(ws, NACT, 7.0); fill(ps, D, 7.0);
+      memcpy(xs0, xs, sizeof xs); memcpy(ws0, ws, sizeof ws); memcpy(ps0, ps, sizeof ps);
+      r = tplvm_runtime_step(F->rt, st, x, xs, ws, ps);
+      if (r == TPLVM_OK) {
+        assert_true(all_finite(xs, Q) && all_finite(ps, D));
+        memcpy(x, xs, sizeof xs);
+        continue;
+      }
+      assert_int_equal(r, TPLVM_ERR_NOT_FINITE);
+      assert_memory_equal(xs, xs0, sizeof xs);
+      assert_memory_equal(ws, ws0, sizeof ws);
+      assert_memory_equal(ps, ps0, sizeof ps);
+      refused++;
+      break;
+    }
+    assert_true(refused > 0);
+  }
   /* NULL arguments */
   assert_int_equal(tplvm_runtime_state_start(NULL, st, x0, NULL), TPLVM_ERR_NULL_ARGUMENT);
   assert_int_equal(tplvm_runtime_state_start(F->rt, NULL, x0, NULL), TPLVM_ERR_NULL_ARGUMENT);
