@@ -1702,6 +1702,20 @@ static tplvm_result tplvm__write_file(const char *path, const void *buf, size_t 
   return r;
 }
 
+/* Read path whole and hand it to a memory loader (fn gets out as it is). */
+typedef tplvm_result (*tplvm__io_loader)(const tplvm_context *ctx, const void *buf, size_t len,
+                                         void *out);
+static tplvm_result tplvm__io_load_file(const tplvm_context *ctx, const char *path,
+                                        tplvm__io_loader fn, void *out, const char *what) {
+  char *buf;
+  size_t len = 0;
+  tplvm_result r;
+  if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, what);
+  r = fn(ctx, buf, len, out);
+  tplvm__free(ctx, buf);
+  return r;
+}
+
 /* Save through fn into a buffer from ctx, then to path. */
 static tplvm_result tplvm__io_save_file(const tplvm_context *ctx, tplvm__io_file fn,
                                         const void *obj, const char *path) {
@@ -5988,16 +6002,15 @@ TPLVM_DEF tplvm_result tplvm_gplvm_save_file(const tplvm_gplvm *m, const char *p
   return r;
 }
 
+static tplvm_result tplvm__gplvm_load_any(const tplvm_context *ctx, const void *buf, size_t len,
+                                      void *out) {
+  return tplvm_gplvm_load(ctx, buf, len, (tplvm_gplvm **)out);
+}
+
 TPLVM_DEF tplvm_result tplvm_gplvm_load_file(const tplvm_context *ctx, const char *path,
                                              tplvm_gplvm **out) {
-  char *buf;
-  size_t len = 0;
-  tplvm_result r;
   if (!path || !out) return TPLVM_ERR_NULL_ARGUMENT;
-  if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, "gplvm load: read file");
-  r = tplvm_gplvm_load(ctx, buf, len, out);
-  tplvm__free(ctx, buf);
-  return r;
+  return tplvm__io_load_file(ctx, path, tplvm__gplvm_load_any, out, "gplvm load: read file");
 }
 #endif
 
@@ -8601,16 +8614,15 @@ TPLVM_DEF tplvm_result tplvm_features_save_file(const tplvm_features *f, const c
   return tplvm__io_save_file(&f->ctx, tplvm__feat_write, f, path);
 }
 
+static tplvm_result tplvm__features_load_any(const tplvm_context *ctx, const void *buf, size_t len,
+                                      void *out) {
+  return tplvm_features_load(ctx, buf, len, (tplvm_features **)out);
+}
+
 TPLVM_DEF tplvm_result tplvm_features_load_file(const tplvm_context *ctx, const char *path,
                                                 tplvm_features **out) {
-  char *buf;
-  size_t len = 0;
-  tplvm_result r;
   if (!path || !out) return TPLVM_ERR_NULL_ARGUMENT;
-  if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, "features: read file");
-  r = tplvm_features_load(ctx, buf, len, out);
-  tplvm__free(ctx, buf);
-  return r;
+  return tplvm__io_load_file(ctx, path, tplvm__features_load_any, out, "features: read file");
 }
 #endif
 
@@ -9617,16 +9629,15 @@ TPLVM_DEF tplvm_result tplvm_runtime_save_file(const tplvm_runtime *rt, const ch
   return tplvm__io_save_file(&rt->ctx, tplvm__rt_write, rt, path);
 }
 
+static tplvm_result tplvm__runtime_load_any(const tplvm_context *ctx, const void *buf, size_t len,
+                                      void *out) {
+  return tplvm_runtime_load(ctx, buf, len, (tplvm_runtime **)out);
+}
+
 TPLVM_DEF tplvm_result tplvm_runtime_load_file(const tplvm_context *ctx, const char *path,
                                                tplvm_runtime **out) {
-  char *buf;
-  size_t len = 0;
-  tplvm_result r;
   if (!path || !out) return TPLVM_ERR_NULL_ARGUMENT;
-  if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, "runtime: read file");
-  r = tplvm_runtime_load(ctx, buf, len, out);
-  tplvm__free(ctx, buf);
-  return r;
+  return tplvm__io_load_file(ctx, path, tplvm__runtime_load_any, out, "runtime: read file");
 }
 #endif
 
