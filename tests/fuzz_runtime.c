@@ -42,7 +42,15 @@ static void step_character(const tplvm_runtime *rt) {
   ch = f + info.d;
   pos = ch + info.n_channels;
   rot = pos + 3 * (size_t)info.n_joints;
-  if (tplvm_runtime_state_init(rt, mem, size, &st) != TPLVM_OK) abort();
+  { /* a start frame out of the finite numbers is refused: nothing to step then */
+    tplvm_result r0 = tplvm_runtime_state_init(rt, mem, size, &st);
+    if (r0 == TPLVM_ERR_NOT_FINITE) {
+      free(x);
+      free(mem);
+      return;
+    }
+    if (r0 != TPLVM_OK) abort();
+  }
   for (t = 0; t < 3; ++t) {
     tplvm_result r = tplvm_runtime_advance(rt, st);
     if (r == TPLVM_ERR_NOT_FINITE) continue;
