@@ -1361,6 +1361,29 @@ static double *tplvm__align64(void *p) {
   return (double *)u;
 }
 
+/* One list lays a block out: walked with base NULL it only counts the doubles (the size to
+   allocate), walked again with the block it hands out the arrays, so size and layout cannot
+   disagree. */
+typedef struct tplvm__carve {
+  double *base;
+  size_t at;
+} tplvm__carve;
+static double *tplvm__take(tplvm__carve *c, size_t n) {
+  double *p = c->base ? c->base + c->at : NULL;
+  c->at += n;
+  return p;
+}
+/* n doubles on a 64-byte boundary (8 doubles of slack counted) */
+static double *tplvm__take64(tplvm__carve *c, size_t n) {
+  double *p = c->base ? tplvm__align64(c->base + c->at) : NULL;
+  c->at += n + 8u;
+  return p;
+}
+/* n ints, in whole doubles */
+static int *tplvm__take_ints(tplvm__carve *c, size_t n) {
+  return (int *)(void *)tplvm__take(c, (n + 1) / 2);
+}
+
 /* ---- binary files ----
    Every tplvm file is little-endian: an 8-byte magic, a u32 version, sections, then a u64
    FNV-1a checksum of every byte before it. A section is a u32 tag, a u64 length and that many
@@ -1580,6 +1603,25 @@ static int tplvm__io_get_section(tplvm__io *io, unsigned *tag, tplvm__io *sub) {
   tplvm__io_reader(sub, io->r + io->at, (size_t)len);
   io->at += (size_t)len;
   return 1;
+}
+
+/* Reading: every section up to the end into sec[k] by its tag (tags[0..n), each at most once,
+   tags[0] required and first); sections of other tags are skipped. TRUNCATED or CORRUPT. */
+static tplvm_result tplvm__io_sections(tplvm__io *io, const unsigned *tags, int n, tplvm__io *sec,
+                                       int *have) {
+  tplvm__io cur;
+  unsigned tag = 0;
+  int k;
+  for (k = 0; k < n; ++k) have[k] = 0;
+  while (io->at < io->size) {
+    if (!tplvm__io_get_section(io, &tag, &cur)) return io->err;
+    for (k = 0; k < n && tags[k] != tag; ++k) {}
+    if (k == n) continue; /* a section this version does not know */
+    if (have[k] || (k > 0 && !have[0])) return TPLVM_ERR_CORRUPT;
+    have[k] = 1;
+    sec[k] = cur;
+  }
+  return have[0] ? TPLVM_OK : TPLVM_ERR_CORRUPT;
 }
 
 /* A section body read in full (a dry pass when obj's arrays are NULL): it must use every byte. */
@@ -5847,25 +5889,27 @@ TPLVM_DEF tplvm_result tplvm_gplvm_save(const tplvm_gplvm *m, void *buf, size_t 
 }
 
 /* Arrays of an image whose sizes the dry pass read, in one block. */
-static tplvm_result tplvm__md_alloc(const tplvm_context *ctx, tplvm__mimg *g) {
+static size_t tplvm__md_layout(tplvm__mimg *g, double *base) {
   size_t n = (size_t)g->n, d = (size_t)g->d, nk = (size_t)g->n_ll * n * g->ll_k;
-  size_t dbl = n * d + 2 * d + (size_t)g->np + nk + (size_t)g->n_bcm * n * n;
-  size_t ints = 2u * g->n_seq + nk;
-  double *p;
-  int *ip;
-  g->block = (double *)tplvm__alloc(ctx, (dbl + (ints + 1) / 2 + 1) * sizeof(double));
+  tplvm__carve c;
+  c.base = base;
+  c.at = 0;
+  g->y = tplvm__take(&c, n * d);
+  g->mean = tplvm__take(&c, d);
+  g->scale = tplvm__take(&c, d);
+  g->params = tplvm__take(&c, (size_t)g->np);
+  g->ll_w = tplvm__take(&c, nk);
+  g->bc_k = tplvm__take(&c, (size_t)g->n_bcm * n * n);
+  g->seq_len = tplvm__take_ints(&c, (size_t)g->n_seq);
+  g->seq_act = tplvm__take_ints(&c, (size_t)g->n_seq);
+  g->ll_nbr = tplvm__take_ints(&c, nk);
+  return c.at;
+}
+
+static tplvm_result tplvm__md_alloc(const tplvm_context *ctx, tplvm__mimg *g) {
+  g->block = (double *)tplvm__alloc(ctx, tplvm__md_layout(g, NULL) * sizeof(double));
   if (!g->block) return TPLVM_ERR_OUT_OF_MEMORY;
-  p = g->block;
-  g->y = p; p += n * d;
-  g->mean = p; p += d;
-  g->scale = p; p += d;
-  g->params = p; p += g->np;
-  g->ll_w = p; p += nk;
-  g->bc_k = p; p += (size_t)g->n_bcm * n * n;
-  ip = (int *)p;
-  g->seq_len = ip; ip += g->n_seq;
-  g->seq_act = ip; ip += g->n_seq;
-  g->ll_nbr = ip;
+  tplvm__md_layout(g, g->block);
   return TPLVM_OK;
 }
 
@@ -5960,23 +6004,16 @@ TPLVM_DEF tplvm_result tplvm_gplvm_load(const tplvm_context *ctx, const void *bu
                                    TPLVM__SEC_BCON};
   static const tplvm__io_body body[4] = {tplvm__md_io_core, tplvm__md_io_dyn, tplvm__md_io_ll,
                                          tplvm__md_io_bc};
-  tplvm__io io, sec[4], cur;
+  tplvm__io io, sec[4];
   tplvm__mimg g;
-  unsigned ver = 0, tag = 0;
+  unsigned ver = 0;
   int have[4] = {0, 0, 0, 0}, k, c;
   tplvm_result r;
   if (!buf || !out) return TPLVM_ERR_NULL_ARGUMENT;
   if ((r = tplvm__io_open(&io, buf, size, tplvm__md_magic, TPLVM__MD_VERSION, 1, &ver)) < 0)
     return TPLVM__FAIL(ctx, r, "gplvm load: header");
-  while (io.at < io.size) {
-    if (!tplvm__io_get_section(&io, &tag, &cur)) return TPLVM__FAIL(ctx, io.err, "gplvm load: section");
-    for (k = 0; k < 4 && tags[k] != tag; ++k) {}
-    if (k == 4) continue; /* a section this version does not know */
-    if (have[k] || (k > 0 && !have[0])) return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "gplvm load: section order");
-    have[k] = 1;
-    sec[k] = cur;
-  }
-  if (!have[0]) return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "gplvm load: no MODL section");
+  if ((r = tplvm__io_sections(&io, tags, 4, sec, have)) < 0)
+    return TPLVM__FAIL(ctx, r, "gplvm load: sections (MODL first, each once)");
   memset(&g, 0, sizeof g);
   for (k = 0; k < 4; ++k) /* the dry pass */
     if (have[k] && (r = tplvm__io_run(&sec[k], body[k], &g)) < 0)
@@ -6766,10 +6803,9 @@ static int tplvm__bvh_name_ok(const char *name, unsigned flags) {
 }
 
 /* Depth-first order of the joints (children in index order) into order, each joint's depth
-   into depth; the parser's limit is 256 levels. */
-static tplvm_result tplvm__bvh_order(const tplvm_motion *b, int *order, int *depth) {
+   into depth (stack: n_joints entries of scratch); the parser's limit is 256 levels. */
+static tplvm_result tplvm__bvh_order(const tplvm_motion *b, int *order, int *depth, int *stack) {
   int n = 0, top = 0, j, k;
-  int *stack = depth + b->n_joints; /* n_joints more entries */
   stack[top++] = 0;
   depth[0] = 0;
   while (top) {
@@ -6872,7 +6908,7 @@ TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *b, unsigned flags, ch
                                        size_t cap, size_t *size) {
   tplvm__sb sb;
   char t[64];
-  int f, i, c, n, order[TPLVM_MAX_JOINTS], depth[2 * TPLVM_MAX_JOINTS];
+  int f, i, c, n, order[TPLVM_MAX_JOINTS], depth[TPLVM_MAX_JOINTS], stack[TPLVM_MAX_JOINTS];
   tplvm_channel ch[6];
   int src[6];
   double add[6];
@@ -6889,7 +6925,7 @@ TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *b, unsigned flags, ch
       for (c = 0; c < i; ++c)
         if (!strcmp(b->joints[c].name, b->joints[i].name)) return TPLVM_ERR_JOINT_NAME;
   }
-  if ((r = tplvm__bvh_order(b, order, depth)) < 0) return r;
+  if ((r = tplvm__bvh_order(b, order, depth, stack)) < 0) return r;
   sb.buf = NULL;
   sb.cap = 0;
   sb.len = 0;
@@ -9293,41 +9329,54 @@ static size_t tplvm__rt_scratch(const tplvm_runtime *rt) {
          (size_t)rt->dp + 8u;
 }
 
-/* The pose accumulator's place in a step's scratch. */
+/* The pose accumulator's place in a step's scratch (rt->scr doubles, set by derive). */
 static double *tplvm__rt_acc(const tplvm_runtime *rt, double *scr) {
-  return scr + tplvm__rt_scratch(rt) - (size_t)rt->dp - 8u;
+  return scr + rt->scr - (size_t)rt->dp - 8u;
 }
 
-/* Allocate the arrays for rt's sizes (n, d, q, n_act, act_off set). */
-static tplvm_result tplvm__rt_alloc(tplvm_runtime *rt) {
-  size_t np = (size_t)rt->act_off[rt->n_act], n = (size_t)rt->n, q = (size_t)rt->q, total;
-  double *p;
+/* The runtime's arrays for its sizes (n, d, q, n_act, act_off set): counted, or laid out. */
+static size_t tplvm__rt_layout(tplvm_runtime *rt, double *base) {
+  size_t np = (size_t)rt->act_off[rt->n_act], n = (size_t)rt->n, q = (size_t)rt->q;
+  tplvm__carve c;
+  c.base = base;
+  c.at = 0;
   rt->dp = (rt->d + 7) / 8 * 8;
-  total = 2u * rt->d + n * q * 2 + np * q * 3 +
-          (size_t)rt->n_act * (TPLVM__MIX_MAX * q + TPLVM__MIX_PACKED) + n * rt->dp + 8u;
-  rt->block = (double *)tplvm__alloc(&rt->ctx, total * sizeof(double));
+  rt->mean = tplvm__take(&c, (size_t)rt->d);
+  rt->scale = tplvm__take(&c, (size_t)rt->d);
+  rt->x = tplvm__take(&c, n * q);
+  rt->dxt = tplvm__take(&c, np * q);
+  rt->da = tplvm__take(&c, np * q);
+  rt->mix_xt = tplvm__take(&c, (size_t)rt->n_act * TPLVM__MIX_MAX * q);
+  rt->mix_linv = tplvm__take(&c, (size_t)rt->n_act * TPLVM__MIX_PACKED);
+  rt->xt = tplvm__take(&c, n * q);
+  rt->dat = tplvm__take(&c, np * q);
+  rt->alpha_p = tplvm__take64(&c, n * rt->dp);
+  return c.at;
+}
+
+/* Allocate the arrays for rt's sizes. */
+static tplvm_result tplvm__rt_alloc(tplvm_runtime *rt) {
+  rt->block = (double *)tplvm__alloc(&rt->ctx, tplvm__rt_layout(rt, NULL) * sizeof(double));
   if (!rt->block) return TPLVM_ERR_OUT_OF_MEMORY;
-  p = rt->block;
-  rt->mean = p; p += rt->d;
-  rt->scale = p; p += rt->d;
-  rt->x = p; p += n * q;
-  rt->dxt = p; p += np * q;
-  rt->da = p; p += np * q;
-  rt->mix_xt = p; p += (size_t)rt->n_act * TPLVM__MIX_MAX * q;
-  rt->mix_linv = p; p += (size_t)rt->n_act * TPLVM__MIX_PACKED;
-  rt->xt = p; p += n * q;
-  rt->dat = p; p += np * q;
-  rt->alpha_p = tplvm__align64(p);
+  tplvm__rt_layout(rt, rt->block);
   return TPLVM_OK;
 }
 
-/* Start-state arrays for n_seq sequences. */
+/* The start-state arrays for n_seq sequences: counted, or laid out from base. */
+static size_t tplvm__rt_layout_starts(tplvm_runtime *rt, double *base) {
+  tplvm__carve c;
+  c.base = base;
+  c.at = 0;
+  rt->seq_x0 = tplvm__take(&c, (size_t)rt->n_seq * rt->q);
+  rt->act_mean = tplvm__take(&c, (size_t)rt->n_act * rt->q);
+  rt->seq_act = tplvm__take_ints(&c, (size_t)rt->n_seq);
+  return c.at;
+}
+
 static tplvm_result tplvm__rt_alloc_starts(tplvm_runtime *rt) {
-  size_t nd = ((size_t)rt->n_seq + rt->n_act) * rt->q;
-  rt->seq_x0 = (double *)tplvm__alloc(&rt->ctx, (nd + (size_t)rt->n_seq) * sizeof(double));
-  if (!rt->seq_x0) return TPLVM_ERR_OUT_OF_MEMORY;
-  rt->act_mean = rt->seq_x0 + (size_t)rt->n_seq * rt->q;
-  rt->seq_act = (int *)(rt->act_mean + (size_t)rt->n_act * rt->q);
+  double *b = (double *)tplvm__alloc(&rt->ctx, tplvm__rt_layout_starts(rt, NULL) * sizeof(double));
+  if (!b) return TPLVM_ERR_OUT_OF_MEMORY;
+  tplvm__rt_layout_starts(rt, b); /* seq_x0 is the block's start: the destroy frees it */
   return TPLVM_OK;
 }
 
@@ -9551,8 +9600,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_load(const tplvm_context *ctx, const void *
   tplvm_runtime dry, *rt;
   tplvm_features fdry;
   tplvm_motion sdry;
-  unsigned ver = 0, tag = 0;
-  int have[5] = {0, 0, 0, 0, 0}, k;
+  unsigned ver = 0;
+  int have[5] = {0, 0, 0, 0, 0};
   tplvm_result r;
   static const unsigned tags[5] = {TPLVM__SEC_CORE, TPLVM__SEC_STRT, TPLVM__SEC_META,
                                    TPLVM__SEC_FEAT, TPLVM__SEC_SKEL};
@@ -9564,16 +9613,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_load(const tplvm_context *ctx, const void *
     have[0] = 1;
     sec[0] = core;
   } else {
-    while (io.at < io.size) {
-      if (!tplvm__io_get_section(&io, &tag, &core)) return TPLVM__FAIL(ctx, io.err, "runtime: section");
-      for (k = 0; k < 5 && tags[k] != tag; ++k) {}
-      if (k == 5) continue; /* a section this version does not know */
-      if (have[k] || (k > 0 && !have[0]) || (k == 0 && (have[1] || have[2] || have[3] || have[4])))
-        return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "runtime: section order");
-      have[k] = 1;
-      sec[k] = core;
-    }
-    if (!have[0]) return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "runtime: no CORE section");
+    if ((r = tplvm__io_sections(&io, tags, 5, sec, have)) < 0)
+      return TPLVM__FAIL(ctx, r, "runtime: sections (CORE first, each once)");
     if (have[4] && !have[3]) return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "runtime: skeleton without features");
   }
   /* the dry pass: every section checked before anything is allocated */
@@ -9797,16 +9838,29 @@ static void tplvm__rt_step(const tplvm_runtime *rt, double *scr, const double *x
 
 /* ---- per-character state ---- */
 
-/* Doubles after the header: x (q), weights (M), pose (dp), channels, scratch. */
-static size_t tplvm__rts_doubles(const tplvm_runtime *rt) {
-  return (size_t)rt->q + rt->n_act + 2u * (size_t)rt->dp +
-         (rt->feat ? 2u * (size_t)rt->feat->n_channels : 0u) + rt->scr;
+/* A state's arrays after its header: latent point, weights, pose, two sets of channels, the
+   spare pose row, scratch. Counted (st NULL) or laid out from base. */
+static size_t tplvm__rts_layout(const tplvm_runtime *rt, tplvm_runtime_state *st, double *base) {
+  size_t nch = rt->feat ? (size_t)rt->feat->n_channels : 0u;
+  tplvm_runtime_state tmp;
+  tplvm__carve c;
+  if (!st) st = &tmp;
+  c.base = base;
+  c.at = 0;
+  st->x = tplvm__take(&c, (size_t)rt->q);
+  st->w = tplvm__take(&c, (size_t)rt->n_act);
+  st->pose = tplvm__take(&c, (size_t)rt->dp);
+  st->ch = tplvm__take(&c, nch);
+  st->ch_next = tplvm__take(&c, nch);
+  st->spare = tplvm__take(&c, (size_t)rt->dp);
+  st->scr = tplvm__take(&c, rt->scr);
+  return c.at;
 }
 
 TPLVM_DEF size_t tplvm_runtime_state_size(const tplvm_runtime *rt) {
   if (!rt) return 0;
   return ((sizeof(tplvm_runtime_state) + 63u) & ~(size_t)63u) + 64u +
-         tplvm__rts_doubles(rt) * sizeof(double);
+         tplvm__rts_layout(rt, NULL, NULL) * sizeof(double);
 }
 
 /* Frame 0 of a character at latent point x with its root at root (NULL: the origin): the pose
@@ -9845,21 +9899,13 @@ static tplvm_result tplvm__rts_begin(const tplvm_runtime *rt, tplvm_runtime_stat
 TPLVM_DEF tplvm_result tplvm_runtime_state_init(const tplvm_runtime *rt, void *mem, size_t size,
                                                 tplvm_runtime_state **out) {
   tplvm_runtime_state *st;
-  double *p;
   tplvm_result r;
   if (!rt || !mem || !out) return TPLVM_ERR_NULL_ARGUMENT;
   if (size < tplvm_runtime_state_size(rt)) return TPLVM_ERR_BUFFER_TOO_SMALL;
   st = (tplvm_runtime_state *)(void *)tplvm__align64(mem);
   memset(st, 0, sizeof *st);
   st->rt = rt;
-  p = tplvm__align64((unsigned char *)st + sizeof *st);
-  st->x = p; p += rt->q;
-  st->w = p; p += rt->n_act;
-  st->pose = p; p += rt->dp;
-  st->ch = p; p += rt->feat ? rt->feat->n_channels : 0;
-  st->ch_next = p; p += rt->feat ? rt->feat->n_channels : 0;
-  st->spare = p; p += rt->dp;
-  st->scr = p;
+  tplvm__rts_layout(rt, st, tplvm__align64((unsigned char *)st + sizeof *st));
   memcpy(st->x, rt->act_mean, (size_t)rt->q * sizeof(double)); /* activity 0's mean */
   if ((r = tplvm__rts_begin(rt, st, st->x, NULL, 0)) < 0) return r;
   *out = st;

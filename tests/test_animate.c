@@ -12,7 +12,7 @@
      - tplvm_motion_create and a BVH round trip of a result;
      - every documented error with untouched outputs, and allocation-failure sweeps. */
 #include "ref.h"
-#include "../examples/gait.h"
+#include "gait_motion.h"
 #include <time.h>
 
 #define AN_NSEQ 3
@@ -23,33 +23,6 @@ static double *an_dalloc(size_t count) {
   double *p = (double *)malloc((count ? count : 1) * sizeof(double));
   assert_non_null(p);
   return p;
-}
-
-/* A procedural walk as a parsed BVH motion (default allocator). lc, rc (optional, frames):
-   the heel-strike flags of gait_generate. */
-static tplvm_motion *an_walk(const tplvm_context *ctx, const gait_style *st, int frames,
-                             unsigned long long seed, double phase0, int *lc, int *rc) {
-  gait_params gp;
-  double *ch = an_dalloc((size_t)frames * GAIT_CHANNELS);
-  size_t len;
-  char *buf;
-  tplvm_motion *m = NULL;
-  tplvm_parse_error err;
-  memset(&gp, 0, sizeof gp);
-  gp.fps = 30.0;
-  gp.frames = frames;
-  gp.seed = seed;
-  gp.noise = 0.3;
-  gp.phase0 = phase0;
-  assert_int_equal(gait_generate(st, &gp, ch, NULL, lc, rc), 0);
-  len = gait_to_bvh(ch, frames, 30.0, NULL, 0);
-  buf = (char *)malloc(len + 1);
-  assert_non_null(buf);
-  assert_int_equal((int)gait_to_bvh(ch, frames, 30.0, buf, len + 1), (int)len);
-  if (tplvm_bvh_parse(ctx, buf, len, &m, &err) != TPLVM_OK) fail_msg("gait BVH: line %d: %s", err.line, err.what);
-  free(buf);
-  free(ch);
-  return m;
 }
 
 static int an_joint(const tplvm_motion *m, const char *name) {
@@ -127,7 +100,7 @@ static const an_fixture *an_fitted(void) {
   for (s = 0; s < AN_NSEQ; ++s) {
     gait_style st;
     gait_default_style(GAIT_WALK, AN_SPEEDS[s], &st);
-    F->train[s] = an_walk(NULL, &st, frames, 11 + s, 0.7 * s, NULL, NULL);
+    F->train[s] = test_gait_motion(NULL, &st, frames, 11 + s, 0.7 * s, 0.3, NULL, NULL);
     F->len[s] = frames;
     F->n += frames;
   }
@@ -378,7 +351,7 @@ static void test_gradient_root_offset(void **state) {
   for (s = 0; s < 2; ++s) {
     gait_style st;
     gait_default_style(GAIT_WALK, 1.1 + 0.4 * s, &st);
-    ms[s] = an_walk(NULL, &st, len[s], 40 + s, 0.5 * s, NULL, NULL);
+    ms[s] = test_gait_motion(NULL, &st, len[s], 40 + s, 0.5 * s, 0.3, NULL, NULL);
     ms[s]->joints[0].offset[0] = 0.05;
     ms[s]->joints[0].offset[1] = -0.03;
     ms[s]->joints[0].offset[2] = 0.02;
@@ -553,7 +526,7 @@ static const an_solved *an_solve_all(void) {
     gait_default_style(GAIT_WALK, cs->speed, &st);
     st.stride_scale = cs->stride;
     st.knee_lift = cs->knee;
-    S->truth[c] = an_walk(NULL, &st, S->T, cs->seed, cs->phase0, lc, rc);
+    S->truth[c] = test_gait_motion(NULL, &st, S->T, cs->seed, cs->phase0, 0.3, lc, rc);
     S->k[c] = (tplvm_constraint *)malloc(sizeof(tplvm_constraint) * 4 * (size_t)S->T);
     assert_non_null(S->k[c]);
     S->nk[c] = an_contacts(F, S->truth[c], lc, rc, S->T, S->k[c]);

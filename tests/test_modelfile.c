@@ -9,7 +9,7 @@
 #include <unistd.h>
 #include "common.h"
 #include "ref.h"
-#include "../examples/gait.h"
+#include "gait_motion.h"
 
 enum { N = 60, D = 6, Q = 3 };
 
@@ -314,25 +314,9 @@ static void test_model_file_path(void **state) {
 /* ---- the feature mapping ---- */
 
 static tplvm_motion *gait_motion(int frames, double phase0) {
-  char *buf;
-  size_t len;
-  double *ch = (double *)malloc(sizeof(double) * frames * GAIT_CHANNELS);
-  tplvm_motion *m = NULL;
-  gait_params gp;
   gait_style st;
-  memset(&gp, 0, sizeof gp);
-  gp.fps = 30.0;
-  gp.frames = frames;
-  gp.phase0 = phase0;
   gait_default_style(GAIT_WALK, 1.3, &st);
-  assert_int_equal(gait_generate(&st, &gp, ch, NULL, NULL, NULL), 0);
-  len = gait_to_bvh(ch, frames, 30.0, NULL, 0);
-  buf = (char *)malloc(len + 1);
-  gait_to_bvh(ch, frames, 30.0, buf, len + 1);
-  assert_int_equal(tplvm_bvh_parse(NULL, buf, len, &m, NULL), TPLVM_OK);
-  free(buf);
-  free(ch);
-  return m;
+  return test_gait_motion(NULL, &st, frames, 0, phase0, 0.0, NULL, NULL);
 }
 
 static void test_features_file(void **state) {

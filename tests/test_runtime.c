@@ -11,7 +11,7 @@
    per step; allocation-failure sweeps; a long run. */
 #define _POSIX_C_SOURCE 200809L /* mkstemp, close, POSIX threads */
 #include "ref.h"
-#include "../examples/gait.h"
+#include "gait_motion.h"
 #include <float.h>
 #include <unistd.h>
 
@@ -2700,29 +2700,8 @@ static const char *const GAIT_NAMES[GACT] = {"walk", "run"};
 static tplvm_motion *gait_motion(gait_activity a, double speed, int frames,
                                  unsigned long long seed, double phase0) {
   gait_style st;
-  gait_params gp;
-  double *ch = dalloc((size_t)frames * GAIT_CHANNELS);
-  size_t len;
-  char *buf;
-  tplvm_motion *m = NULL;
-  tplvm_parse_error err;
   gait_default_style(a, speed, &st);
-  memset(&gp, 0, sizeof gp);
-  gp.fps = 30.0;
-  gp.frames = frames;
-  gp.seed = seed;
-  gp.noise = 0.3;
-  gp.phase0 = phase0;
-  assert_int_equal(gait_generate(&st, &gp, ch, NULL, NULL, NULL), 0);
-  len = gait_to_bvh(ch, frames, 30.0, NULL, 0);
-  buf = (char *)malloc(len + 1);
-  assert_non_null(buf);
-  assert_int_equal((int)gait_to_bvh(ch, frames, 30.0, buf, len + 1), (int)len);
-  if (tplvm_bvh_parse(NULL, buf, len, &m, &err) != TPLVM_OK)
-    fail_msg("gait BVH: line %d: %s", err.line, err.what);
-  free(buf);
-  free(ch);
-  return m;
+  return test_gait_motion(NULL, &st, frames, seed, phase0, 0.3, NULL, NULL);
 }
 
 static tplvm_runtime_desc gait_desc(const gait_fixture *G) {
