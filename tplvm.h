@@ -187,16 +187,17 @@ typedef double tplvm_real;
   X(TPLVM_ERR_PHASE_LENGTH, -54, "the phase array's stated length is not the number of frames") \
   X(TPLVM_ERR_JOINT_NAME, -55, "a joint name is empty or holds white space or braces (portable BVH: also quotes, backslashes or another joint's name)") \
   X(TPLVM_ERR_TOO_DEEP, -56, "the joint hierarchy is nested deeper than BVH readers take (256 levels)") \
-  X(TPLVM_ERR_REPEATED_AXIS, -57, "a joint repeats a rotation axis: portable BVH needs three distinct ones (convert with tplvm_motion_to_bvh)") \
+  X(TPLVM_ERR_REPEATED_AXIS, -57, "a joint repeats a rotation or position axis: portable BVH needs distinct ones (convert with tplvm_motion_to_bvh)") \
   X(TPLVM_ERR_UNKNOWN_UNIT, -58, "the motion's length unit is not known, so it cannot be converted to metres") \
   X(TPLVM_ERR_NO_FEATURES, -59, "the runtime has no feature mapping (give one to tplvm_runtime_create)") \
-  X(TPLVM_ERR_NO_SKELETON, -60, "the runtime has no skeleton (give one to tplvm_runtime_create)")
+  X(TPLVM_ERR_NO_SKELETON, -60, "the runtime has no skeleton (give one to tplvm_runtime_create)") \
+  X(TPLVM_ERR_DATA_RANGE, -61, "a data value's magnitude exceeds 1e300 (its differences and squares would overflow)")
 
 typedef enum tplvm_result {
 #define TPLVM__ENUM(name, value, text) name = value,
   TPLVM__RESULTS(TPLVM__ENUM)
 #undef TPLVM__ENUM
-  TPLVM_RESULT_MIN = -61
+  TPLVM_RESULT_MIN = -62
 } tplvm_result;
 
 /* Text for a result code ("" with TPLVM_NO_STRINGS, "unknown result" for foreign values). */
@@ -591,7 +592,10 @@ typedef struct tplvm_gplvm_desc {
   const tplvm_kernel *kernel; /* pose kernel; NULL: RBF + white with the defaults below */
   const tplvm_real *x_init; /* n x q starting latent positions (ld q); NULL: PCA */
   tplvm_real x_prior_precision; /* lambda of an isotropic Gaussian prior on X; 0: none */
-  int scale_data;           /* 1: divide each centred channel by its std; default 0: centre */
+  int scale_data;           /* 1: divide each centred channel by its std; default 0: centre
+                               (and, when the largest channel std is outside [2^-256, 2^256],
+                               divide by one power of two: see tplvm_gplvm_normalisation).
+                               |Y| may reach 1e300; beyond, TPLVM_ERR_DATA_RANGE */
   int no_hyper_prior;       /* 1: drop sum ln theta (GPy's convention); default 0: keep it */
   int include_constants;    /* 1: add the Gaussian normalising constants; default 0 */
   tplvm_dynamics_desc dynamics; /* zero: none */
@@ -719,7 +723,11 @@ TPLVM_DEF tplvm_result tplvm_gplvm_kernel(const tplvm_gplvm *model, tplvm_kernel
 /* The dynamics kernel of an activity (TPLVM_ERR_NO_DYNAMICS without dynamics). */
 TPLVM_DEF tplvm_result tplvm_gplvm_dynamics_kernel(const tplvm_gplvm *model, int activity,
                                                    tplvm_kernel *k);
-/* Data mean (d entries) and scale (d entries, all 1 unless scale_data) used to normalise Y. */
+/* Data mean (d entries) and scale (d entries) that normalise Y: the model describes
+   (Y - mean) / scale. The scale is each channel's std with scale_data (1 for a channel whose
+   spread is rounding noise next to its mean), else 1; except that when the largest channel std
+   lies outside [2^-256, 2^256] the 1s become one power of two near it, so that data at any
+   scale fits like the same data at unit scale (multiplied by a power of two: bitwise). */
 TPLVM_DEF tplvm_result tplvm_gplvm_normalisation(const tplvm_gplvm *model, tplvm_real *mean,
                                                  tplvm_real *scale);
 
@@ -728,7 +736,9 @@ TPLVM_DEF tplvm_result tplvm_gplvm_normalisation(const tplvm_gplvm *model, tplvm
      var  (optional, m entries, normalised units) = k(x*,x*) - k*^T K^-1 k*  [+ 1/theta3 noise
            when include_noise]; multiply by scale_d^2 for channel d in data units.
    This is the variance map of the paper's Fig. 1(a) when evaluated over a grid. Allocates
-   O(min(m,64) N) scratch from the model's allocator. */
+   O(min(m,64) N + m D) scratch from the model's allocator. A mean or variance that is not
+   finite (a model loaded from a file whose values overflow, a linear kernel far out) gives
+   TPLVM_ERR_NOT_FINITE and leaves mean and var untouched. */
 TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *model, int m, const tplvm_real *xs,
                                            size_t ldxs, tplvm_real *mean, size_t ldmean,
                                            tplvm_real *var, int include_noise);
@@ -883,8 +893,9 @@ TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *skeleton, const char 
    written as 0: a joint's own rotations keep their order and the missing axes follow, so
    E = R1 R2 R3 and forward kinematics are unchanged. Importers take position channels as
    the whole local position, so a joint with them gets OFFSET 0 and positions o + t. Names
-   must be unique and free of quotes and backslashes (TPLVM_ERR_JOINT_NAME). A joint that repeats a rotation axis
-   cannot be padded (TPLVM_ERR_REPEATED_AXIS; tplvm_motion_to_bvh converts it).
+   must be unique and free of quotes and backslashes (TPLVM_ERR_JOINT_NAME). A joint that
+   repeats an axis, rotation or position, cannot be padded (TPLVM_ERR_REPEATED_AXIS;
+   tplvm_motion_to_bvh converts it).
    OWN_CHANNELS writes the skeleton's channels as they are, which tools may refuse. */
 enum { TPLVM_BVH_PORTABLE = 0, TPLVM_BVH_OWN_CHANNELS = 1 };
 
@@ -5192,15 +5203,65 @@ static tplvm_result tplvm__gplvm_posterior(tplvm_gplvm *m, const double *x,
   return m->n_act ? tplvm__dyn_posterior(m, x, dk) : TPLVM_OK;
 }
 
-TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_gplvm_desc *desc,
-                                          tplvm_gplvm **out) {
-  tplvm_gplvm *m;
-  tplvm_backend backend;
+/* ---- creating a model: validate the description, lay out one block, normalise, start ---- */
+
+/* The counts a validated description fixes the workspace by. */
+typedef struct tplvm__gshape {
+  size_t n, d, q, nbc, nph, ll_k, nact; /* nbc: back-constrained dimensions; nph: n or 0 */
+  int dyn;
+} tplvm__gshape;
+
+/* Back-constraint kernels given as matrices: finite and symmetric; counts them into *nbc. */
+static tplvm_result tplvm__bc_validate(const tplvm_context *ctx, const tplvm_gplvm_desc *desc,
+                                       size_t *nbc, size_t *nph) {
+  size_t n = (size_t)desc->n, a, b;
+  int i;
+  *nbc = *nph = 0;
+  if (desc->bc_k) {
+    for (i = 0; i < desc->q; ++i) {
+      const double *kc = desc->bc_k[i];
+      double big = 0.0;
+      if (!kc) continue;
+      if (!tplvm__all_finite(kc, n * n)) return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "bc: kernel matrix");
+      for (a = 0; a < n * n; ++a) big = fabs(kc[a]) > big ? fabs(kc[a]) : big;
+      for (a = 0; a < n; ++a)
+        for (b = 0; b < a; ++b)
+          if (fabs(kc[a * n + b] - kc[b * n + a]) > 1e-12 * big)
+            return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "bc: kernel matrix not symmetric");
+      ++*nbc;
+    }
+    if (!*nbc && !desc->bc_phase) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bc: no dimension");
+  }
+  if (!desc->bc_phase) return TPLVM_OK;
+  for (i = 0; i < desc->q; ++i) {
+    if (desc->bc_phase[i] < TPLVM_PHASE_NONE || desc->bc_phase[i] > TPLVM_PHASE_SIN ||
+        (desc->bc_phase[i] && desc->bc_k && desc->bc_k[i]))
+      return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "bc: bc_phase entry");
+    if (desc->bc_phase[i]) { ++*nbc; *nph = n; }
+  }
+  if (!*nph) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bc: bc_phase marks no dimension");
+  if (!desc->phase) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bc: phase");
+  if (desc->n_phase != desc->n) return TPLVM__FAIL(ctx, TPLVM_ERR_PHASE_LENGTH, "bc: n_phase != n");
+  if (!tplvm__all_finite(desc->phase, n)) return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "bc: phase");
+  if (!(desc->phase_gamma > 0.0) || desc->phase_gamma > DBL_MAX)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_HYPERPARAMETER, "bc: phase_gamma");
+  return TPLVM_OK;
+}
+
+static double tplvm__max_abs_2d(const double *a, size_t rows, size_t cols, size_t ld) {
+  double big = 0.0;
+  size_t i, j;
+  for (i = 0; i < rows; ++i)
+    for (j = 0; j < cols; ++j) big = fabs(a[i * ld + j]) > big ? fabs(a[i * ld + j]) : big;
+  return big;
+}
+
+/* Every check on a description before anything is allocated; fills *s. */
+static tplvm_result tplvm__gplvm_validate(const tplvm_context *ctx, const tplvm_gplvm_desc *desc,
+                                          tplvm_backend *backend, tplvm__gshape *s) {
   tplvm_result r;
-  size_t ldy, n, d, q, ks, total, nph;
-  int i, j, dyn, nbc;
-  double *p;
-  if (!desc || !out || !desc->y) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "gplvm: desc");
+  size_t ldy;
+  if (!desc || !desc->y) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "gplvm: desc");
   if (desc->n < 2) return TPLVM__FAIL(ctx, TPLVM_ERR_TOO_FEW_POINTS, "gplvm: n < 2");
   if (desc->d < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "gplvm: d < 1");
   if (desc->q < 1 || desc->q > desc->d || desc->q > TPLVM_MAX_LATENT)
@@ -5212,183 +5273,188 @@ TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_
       (desc->include_constants != 0 && desc->include_constants != 1) ||
       !(desc->x_prior_precision >= 0.0) || desc->x_prior_precision > DBL_MAX)
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "gplvm: option out of range");
-  n = (size_t)desc->n; d = (size_t)desc->d; q = (size_t)desc->q;
-  if (!tplvm__size_ok(n, ldy, 1) || !tplvm__size_ok(n, n, 3) || !tplvm__size_ok(n, d, 4))
+  s->n = (size_t)desc->n; s->d = (size_t)desc->d; s->q = (size_t)desc->q;
+  if (!tplvm__size_ok(s->n, ldy, 1) || !tplvm__size_ok(s->n, s->n, 3) || !tplvm__size_ok(s->n, s->d, 4))
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "gplvm: too large");
   if (!tplvm__all_finite_2d(desc->y, desc->n, desc->d, ldy))
     return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "gplvm: Y has NaN or Inf");
-  if (desc->x_init && !tplvm__all_finite(desc->x_init, n * q))
+  if (tplvm__max_abs_2d(desc->y, s->n, s->d, ldy) > 1e300)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_DATA_RANGE, "gplvm: |Y| > 1e300");
+  if (desc->x_init && !tplvm__all_finite(desc->x_init, s->n * s->q))
     return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "gplvm: x_init has NaN or Inf");
   if (desc->kernel && (r = tplvm_kernel_validate(desc->kernel)) < 0)
     return TPLVM__FAIL(ctx, r, "gplvm: invalid kernel");
-  if ((r = tplvm__resolve_backend(ctx, &backend)) < 0)
+  if ((r = tplvm__resolve_backend(ctx, backend)) < 0)
     return TPLVM__FAIL(ctx, r, "gplvm: backend not available");
   if ((r = tplvm__dyn_validate(ctx, desc)) < 0) return r;
   if ((r = tplvm__ll_validate(ctx, desc)) < 0) return r;
-  dyn = desc->dynamics.n_sequences > 0;
-  nbc = 0;
-  if (desc->bc_k) {
-    for (i = 0; i < desc->q; ++i)
-      if (desc->bc_k[i]) {
-        const double *kc = desc->bc_k[i];
-        size_t a2, b2, nn2 = (size_t)desc->n;
-        double big = 0.0;
-        if (!tplvm__all_finite(kc, nn2 * nn2))
-          return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "bc: kernel matrix");
-        for (a2 = 0; a2 < nn2 * nn2; ++a2) big = fabs(kc[a2]) > big ? fabs(kc[a2]) : big;
-        for (a2 = 0; a2 < nn2; ++a2)
-          for (b2 = 0; b2 < a2; ++b2)
-            if (fabs(kc[a2 * nn2 + b2] - kc[b2 * nn2 + a2]) > 1e-12 * big)
-              return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "bc: kernel matrix not symmetric");
-        ++nbc;
-      }
-    if (!nbc && !desc->bc_phase) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bc: no dimension");
-  }
-  nph = 0;
-  if (desc->bc_phase) {
-    for (i = 0; i < desc->q; ++i) {
-      if (desc->bc_phase[i] < TPLVM_PHASE_NONE || desc->bc_phase[i] > TPLVM_PHASE_SIN ||
-          (desc->bc_phase[i] && desc->bc_k && desc->bc_k[i]))
-        return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "bc: bc_phase entry");
-      if (desc->bc_phase[i]) { ++nbc; nph = n; }
-    }
-    if (!nph) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bc: bc_phase marks no dimension");
-    if (!desc->phase) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bc: phase");
-    if (desc->n_phase != desc->n) return TPLVM__FAIL(ctx, TPLVM_ERR_PHASE_LENGTH, "bc: n_phase != n");
-    if (!tplvm__all_finite(desc->phase, n)) return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "bc: phase");
-    if (!(desc->phase_gamma > 0.0) || desc->phase_gamma > DBL_MAX)
-      return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_HYPERPARAMETER, "bc: phase_gamma");
-  }
+  if ((r = tplvm__bc_validate(ctx, desc, &s->nbc, &s->nph)) < 0) return r;
+  s->dyn = desc->dynamics.n_sequences > 0;
+  s->nact = s->dyn ? (size_t)(desc->dynamics.n_activities ? desc->dynamics.n_activities : 1) : 0;
+  s->ll_k = desc->ll_nbr ? (size_t)desc->ll_k : 0;
+  return TPLVM_OK;
+}
 
+/* The model's arrays in one block: with base NULL counts the doubles, else hands them out. */
+static size_t tplvm__gplvm_layout(tplvm_gplvm *m, const tplvm__gshape *s, double *base) {
+  size_t n = s->n, d = s->d, q = s->q;
+  tplvm__carve c;
+  c.base = base;
+  c.at = 0;
+  m->la.dim = (int)TPLVM__MAX(n, d);
+  m->la.work = tplvm__take64(&c, tplvm__la_work_size(m->la.dim));
+  m->w = tplvm__take(&c, n * n);
+  m->post_l = tplvm__take(&c, n * n);
+  m->y = tplvm__take(&c, n * d);
+  m->alpha = tplvm__take(&c, n * d);
+  m->post_alpha = tplvm__take(&c, n * d);
+  m->mean = tplvm__take(&c, d);
+  m->scale = tplvm__take(&c, d);
+  m->x = tplvm__take(&c, n * q);
+  m->xt = tplvm__take(&c, q * n);
+  m->dxt = tplvm__take(&c, q * n);
+  m->kscr = tplvm__take(&c, (2u * TPLVM_KERNEL_MAX_NODES + 4u) * n);
+  m->gbuf = tplvm__take(&c, n * q + (size_t)TPLVM_KERNEL_MAX_PARAMS * (1 + TPLVM_MAX_ACTIVITIES) + 64);
+  m->post_xt = tplvm__take(&c, n * q);
+  if (s->nbc) {
+    m->bc_k = tplvm__take(&c, s->nbc * n * n);
+    m->bc_x = tplvm__take(&c, n * q);
+    m->u = tplvm__take(&c, n * q + s->nbc + s->nph);
+  }
+  if (s->ll_k) {
+    m->ll_w = tplvm__take(&c, q * n * s->ll_k);
+    m->ll_r = tplvm__take(&c, n);
+    m->ll_on = (unsigned char *)(void *)tplvm__take(&c, (q + 7) / 8);
+  }
+  if (s->dyn) {
+    m->kx = tplvm__take(&c, n * n);
+    m->dpost_l = tplvm__take(&c, n * n);
+    m->zin = tplvm__take(&c, n * q);
+    m->zout = tplvm__take(&c, n * q);
+    m->za = tplvm__take(&c, n * q);
+    m->zt = tplvm__take(&c, n * q);
+    m->dpost_xt = tplvm__take(&c, n * q);
+    m->dpost_a = tplvm__take(&c, n * q);
+    m->mix_xt = tplvm__take(&c, s->nact * TPLVM__MIX_MAX * q);
+    m->mix_linv = tplvm__take(&c, s->nact * TPLVM__MIX_PACKED);
+    m->mix_tmp = tplvm__take(&c, (size_t)TPLVM__MIX_MAX * TPLVM__MIX_MAX);
+  }
+  return c.at;
+}
+
+/* Back-constraint slots, the given kernel matrices and the phases' kernels. */
+static void tplvm__bc_setup(tplvm_gplvm *m, const tplvm_gplvm_desc *desc, const tplvm__gshape *s) {
+  size_t n = s->n;
+  int i, slot = 0;
+  m->n_bc = (int)s->nbc;
+  for (i = 0; i < desc->q; ++i) {
+    int fixed = desc->bc_k && desc->bc_k[i], ph = desc->bc_phase && desc->bc_phase[i];
+    m->bc_slot[i] = fixed || ph ? slot++ : -1;
+    m->bc_phase[i] = (unsigned char)(ph ? desc->bc_phase[i] : 0);
+    if (fixed) memcpy(m->bc_k + (size_t)m->bc_slot[i] * n * n, desc->bc_k[i], n * n * sizeof(double));
+  }
+  if (s->nph) {
+    m->n_ph = (int)s->nph;
+    m->ph_gamma = desc->phase_gamma;
+    memcpy(m->u + n * s->q + s->nbc, desc->phase, s->nph * sizeof(double));
+    tplvm__ph_kernels(m, m->u + n * s->q + s->nbc);
+  }
+}
+
+/* Centre Y into m->y and scale it. With scale_data each channel is divided by its std, except
+   channels whose spread is rounding noise next to their mean (std <= 1e-9 (|mean| + the
+   largest channel std)); those, and without scale_data every channel, are divided by one
+   common scale c: 1, unless the largest channel std lies outside [2^-256, 2^256], where c is
+   the power of two nearest it (so squares and kernel variances stay finite; the kernel then
+   describes Y / c, as with scale_data it describes the scaled channels). Sums run on values
+   divided by a power of two at the channel's largest magnitude: they cannot overflow, and
+   where the plain sums would not, they are the same to the bit. */
+static void tplvm__gplvm_normalise(tplvm_gplvm *m, const tplvm_gplvm_desc *desc) {
+  size_t ldy = desc->ldy ? desc->ldy : (size_t)desc->d, n = (size_t)m->n, d = (size_t)m->d, i, j;
+  double top = 0.0, c = 1.0;
+  int e;
+  for (j = 0; j < d; ++j) { /* m->y: (y - mean) / s_j, m->scale: the std, for now */
+    double big = 0.0, mu = 0.0, ss = 0.0, s;
+    for (i = 0; i < n; ++i) big = fabs(desc->y[i * ldy + j]) > big ? fabs(desc->y[i * ldy + j]) : big;
+    (void)frexp(big, &e);
+    s = big > 0.0 ? ldexp(1.0, e) : 1.0; /* |y / s| < 1 */
+    for (i = 0; i < n; ++i) mu += desc->y[i * ldy + j] / s;
+    mu = mu / (double)n * s;
+    for (i = 0; i < n; ++i) {
+      double v = desc->y[i * ldy + j] / s - mu / s;
+      m->y[i * d + j] = v;
+      ss += v * v;
+    }
+    m->mean[j] = mu;
+    m->scale[j] = sqrt(ss / (double)n) * s;
+    m->alpha[j] = s; /* the alpha buffer is free until the first posterior */
+    top = m->scale[j] > top ? m->scale[j] : top;
+  }
+  if (top > 0.0 && (top > ldexp(1.0, 256) || top < ldexp(1.0, -256))) {
+    (void)frexp(top, &e);
+    c = ldexp(1.0, e);
+  }
+  for (j = 0; j < d; ++j) {
+    double sd = m->scale[j], s = m->alpha[j];
+    m->scale[j] = (m->scale_data && sd >= DBL_MIN && sd > 1e-9 * (fabs(m->mean[j]) + top)) ? sd : c;
+    for (i = 0; i < n; ++i) m->y[i * d + j] = m->y[i * d + j] * s / m->scale[j];
+  }
+}
+
+/* The starting point: X (given or PCA), the default kernel from the data's variance, the
+   back-constraints' fit to X, and the posterior at it. */
+static tplvm_result tplvm__gplvm_start(tplvm_gplvm *m, const tplvm_gplvm_desc *desc) {
+  size_t nd = (size_t)m->n * m->d, i;
+  tplvm_result r;
+  if (desc->x_init)
+    memcpy(m->x, desc->x_init, (size_t)m->n * m->q * sizeof(double));
+  else if ((r = tplvm__pca(&m->ctx, &m->la, m->n, m->d, m->q, m->y, m->x)) < 0)
+    return r;
+  if (desc->kernel) {
+    m->kernel = *desc->kernel;
+  } else {
+    double v = 0.0;
+    for (i = 0; i < nd; ++i) v += m->y[i] * m->y[i];
+    v /= (double)m->n * (double)m->d;
+    if (!(v > 1e-300)) v = 1.0;
+    if ((r = tplvm_kernel_init_rbf_white(&m->kernel, v, 1.0, 100.0 / v)) < 0)
+      return TPLVM__FAIL(&m->ctx, r, "gplvm: default kernel from the data's variance");
+  }
+  if (m->n_bc && (r = tplvm__bc_init(m)) < 0) return r;
+  return tplvm__gplvm_posterior(m, m->x, &m->kernel, m->dkern);
+}
+
+TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_gplvm_desc *desc,
+                                          tplvm_gplvm **out) {
+  tplvm__gshape s;
+  tplvm_backend backend;
+  tplvm_gplvm *m;
+  tplvm_result r;
+  if (!out) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "gplvm: out");
+  if ((r = tplvm__gplvm_validate(ctx, desc, &backend, &s)) < 0) return r;
   m = (tplvm_gplvm *)tplvm__alloc(ctx, sizeof *m);
   if (!m) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "gplvm: model");
   memset(m, 0, sizeof *m);
   if (ctx) m->ctx = *ctx;
-  m->ctx.backend = backend;
-  m->la.backend = backend;
+  m->ctx.backend = m->la.backend = backend;
   m->n = desc->n; m->d = desc->d; m->q = desc->q;
   m->scale_data = desc->scale_data;
   m->hyper_prior = !desc->no_hyper_prior;
   m->constants = desc->include_constants;
   m->lambda = desc->x_prior_precision;
-  ks = 2u * TPLVM_KERNEL_MAX_NODES + 4u;
-  total = n * d * 3 + 2 * d + n * q + n * n * 2 + 2 * q * n + ks * n +
-          tplvm__la_work_size(TPLVM__MAX(desc->n, desc->d)) + 8;
-  if (dyn) total += 2 * n * n + 6 * n * q; /* kx, dpost_l; zin, zout, za, zt, dpost_a, _xt */
-  total += n * q + (size_t)TPLVM_KERNEL_MAX_PARAMS * (1 + TPLVM_MAX_ACTIVITIES) + 64; /* gbuf */
-  total += n * q; /* post_xt */
-  if (desc->ll_nbr) total += q * n * (size_t)desc->ll_k + n + q; /* ll_w, ll_r, flags */
-  if (nbc) total += (size_t)nbc * n * n + n * q + n * q + (size_t)nbc + nph; /* bc_k, bc_x, u */
-  if (dyn) {       /* mixture subsets */
-    size_t nact = (size_t)(desc->dynamics.n_activities ? desc->dynamics.n_activities : 1);
-    total += nact * (TPLVM__MIX_MAX * q + TPLVM__MIX_PACKED) + TPLVM__MIX_MAX * TPLVM__MIX_MAX;
-  }
-  m->block = (double *)tplvm__alloc(ctx, total * sizeof(double));
+  m->block = (double *)tplvm__alloc(ctx, tplvm__gplvm_layout(m, &s, NULL) * sizeof(double));
   if (!m->block) {
     tplvm__free(ctx, m);
     return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "gplvm: workspace");
   }
-  p = tplvm__align64(m->block);
-  m->la.dim = TPLVM__MAX(desc->n, desc->d);
-  m->la.work = p; p += tplvm__la_work_size(m->la.dim);
-  m->w = p; p += n * n;
-  m->post_l = p; p += n * n;
-  m->y = p; p += n * d;
-  m->alpha = p; p += n * d;
-  m->post_alpha = p; p += n * d;
-  m->mean = p; p += d;
-  m->scale = p; p += d;
-  m->x = p; p += n * q;
-  m->xt = p; p += q * n;
-  m->dxt = p; p += q * n;
-  m->kscr = p; p += ks * n;
-  m->gbuf = p; p += n * q + (size_t)TPLVM_KERNEL_MAX_PARAMS * (1 + TPLVM_MAX_ACTIVITIES) + 64;
-  m->post_xt = p; p += n * q;
-  if (nbc) {
-    int slot = 0;
-    m->n_bc = nbc;
-    m->bc_k = p; p += (size_t)nbc * n * n;
-    m->bc_x = p; p += n * q;
-    m->u = p; p += n * q + (size_t)nbc + nph;
-    for (i = 0; i < desc->q; ++i) {
-      int fixed = desc->bc_k && desc->bc_k[i], ph = desc->bc_phase && desc->bc_phase[i];
-      m->bc_slot[i] = fixed || ph ? slot++ : -1;
-      m->bc_phase[i] = (unsigned char)(ph ? desc->bc_phase[i] : 0);
-      if (fixed)
-        memcpy(m->bc_k + (size_t)m->bc_slot[i] * n * n, desc->bc_k[i], n * n * sizeof(double));
-    }
-    if (nph) {
-      m->n_ph = (int)nph;
-      m->ph_gamma = desc->phase_gamma;
-      memcpy(m->u + n * q + nbc, desc->phase, nph * sizeof(double));
-      tplvm__ph_kernels(m, m->u + n * q + nbc);
-    }
-  }
-  if (desc->ll_nbr) {
-    m->ll_w = p; p += q * n * (size_t)desc->ll_k;
-    m->ll_r = p; p += n;
-    m->ll_on = (unsigned char *)(void *)p; p += q;
-    if ((r = tplvm__ll_setup(m, desc)) < 0) {
-      tplvm_gplvm_destroy(m);
-      return r;
-    }
-  }
-  if (dyn) {
-    m->kx = p; p += n * n;
-    m->dpost_l = p; p += n * n;
-    m->zin = p; p += n * q;
-    m->zout = p; p += n * q;
-    m->za = p; p += n * q;
-    m->zt = p; p += n * q;
-    m->dpost_xt = p; p += n * q;
-    m->dpost_a = p; p += n * q;
-    {
-      size_t nact = (size_t)(desc->dynamics.n_activities ? desc->dynamics.n_activities : 1);
-      m->mix_xt = p; p += nact * TPLVM__MIX_MAX * q;
-      m->mix_linv = p; p += nact * TPLVM__MIX_PACKED;
-      m->mix_tmp = p;
-    }
-    if ((r = tplvm__dyn_setup(m, desc)) < 0) {
-      tplvm_gplvm_destroy(m);
-      return r;
-    }
-  }
-
-  for (j = 0; j < desc->d; ++j) {
-    double mu = 0.0, var = 0.0;
-    for (i = 0; i < desc->n; ++i) mu += desc->y[(size_t)i * ldy + j];
-    mu /= desc->n;
-    for (i = 0; i < desc->n; ++i) {
-      double e = desc->y[(size_t)i * ldy + j] - mu;
-      var += e * e;
-    }
-    var /= desc->n;
-    m->mean[j] = mu;
-    /* a channel whose spread is rounding noise stays unscaled (as tplvm_features does) */
-    m->scale[j] = (m->scale_data && sqrt(var) > 1e-9 * (1.0 + fabs(mu))) ? sqrt(var) : 1.0;
-    for (i = 0; i < desc->n; ++i)
-      m->y[(size_t)i * d + j] = (desc->y[(size_t)i * ldy + j] - mu) / m->scale[j];
-  }
-  if (desc->x_init) {
-    for (i = 0; i < desc->n; ++i) memcpy(m->x + (size_t)i * q, desc->x_init + (size_t)i * q, q * sizeof(double));
-  } else if ((r = tplvm__pca(ctx, &m->la, desc->n, desc->d, desc->q, m->y, m->x)) < 0) {
+  tplvm__gplvm_layout(m, &s, m->block);
+  if (s.nbc) tplvm__bc_setup(m, desc, &s);
+  if ((s.ll_k && (r = tplvm__ll_setup(m, desc)) < 0) || (s.dyn && (r = tplvm__dyn_setup(m, desc)) < 0)) {
     tplvm_gplvm_destroy(m);
     return r;
   }
-  if (desc->kernel) {
-    m->kernel = *desc->kernel;
-  } else {
-    double v = 0.0;
-    for (i = 0; i < desc->n * desc->d; ++i) v += m->y[i] * m->y[i];
-    v /= (double)n * (double)d;
-    if (!(v > 1e-300)) v = 1.0;
-    tplvm_kernel_init_rbf_white(&m->kernel, v, 1.0, 100.0 / v);
-  }
-  if (m->n_bc && (r = tplvm__bc_init(m)) < 0) {
-    tplvm_gplvm_destroy(m);
-    return r;
-  }
-  if ((r = tplvm__gplvm_posterior(m, m->x, &m->kernel, m->dkern)) < 0) {
+  tplvm__gplvm_normalise(m, desc);
+  if ((r = tplvm__gplvm_start(m, desc)) < 0) {
     tplvm_gplvm_destroy(m);
     return r;
   }
@@ -5649,7 +5715,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
   int n, d, q, b, i, j, c, start, lad;
   tplvm__kplan plan;
   tplvm__la la;
-  double *scr, *kst, *xst, *ks, *mb;
+  double *scr, *kst, *xst, *ks, *mb, *smean, *svar;
   size_t kscr;
   tplvm_result r;
   if (!m) return TPLVM_ERR_NULL_ARGUMENT;
@@ -5661,8 +5727,12 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
   b = count < 64 ? count : 64;
   lad = TPLVM__MAX(TPLVM__MAX(n, d), b); /* packing buffers cover every dimension used */
   kscr = tplvm__kernel_scratch(&m->kernel);
+  if (!tplvm__size_ok((size_t)count, (size_t)d + 1, 2)) return TPLVM_ERR_INVALID_SIZE;
+  /* the results are staged (count x d means, count variances) and handed out only when all
+     are finite, so a failure leaves the caller's arrays untouched */
   scr = (double *)tplvm__alloc(&m->ctx, ((size_t)n * b + (size_t)q * b + kscr * b +
-                                         (size_t)b * d + b + tplvm__la_work_size(lad)) *
+                                         (size_t)b * d + b + tplvm__la_work_size(lad) +
+                                         (size_t)count * ((mean ? d : 0) + (var ? 1 : 0))) *
                                             sizeof(double) + 64u);
   if (!scr) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "predict: scratch");
   la.backend = m->la.backend;
@@ -5670,6 +5740,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
   la.dim = lad;
   kst = la.work + tplvm__la_work_size(lad);
   xst = kst + (size_t)n * b; ks = xst + (size_t)q * b; mb = ks + kscr * b;
+  smean = mb + (size_t)b * d + b;
+  svar = smean + (mean ? (size_t)count * d : 0);
   tplvm__kernel_plan(&m->kernel, &plan);
   for (start = 0; start < count; start += b) {
     int bb = count - start < b ? count - start : b;
@@ -5684,16 +5756,24 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
                      mb, (size_t)d);
       for (i = 0; i < bb; ++i)
         for (c = 0; c < d; ++c)
-          mean[(size_t)(start + i) * ldmean + c] = mb[(size_t)i * d + c] * m->scale[c] + m->mean[c];
+          smean[(size_t)(start + i) * d + c] = mb[(size_t)i * d + c] * m->scale[c] + m->mean[c];
     }
     if (var) {
       tplvm__kernel_diag(&m->kernel, &plan, bb, q, xb, ldxs, include_noise, vb);
       tplvm__la_trsm(&la, 0, n, bb, m->post_l, (size_t)n, kst, (size_t)bb);
       for (i = 0; i < n; ++i)
         for (j = 0; j < bb; ++j) vb[j] -= kst[(size_t)i * bb + j] * kst[(size_t)i * bb + j];
-      for (j = 0; j < bb; ++j) var[start + j] = vb[j] > 0.0 ? vb[j] : 0.0;
+      for (j = 0; j < bb; ++j) svar[start + j] = vb[j] > 0.0 ? vb[j] : 0.0;
     }
   }
+  if ((mean && !tplvm__all_finite(smean, (size_t)count * d)) || (var && !tplvm__all_finite(svar, (size_t)count))) {
+    tplvm__free(&m->ctx, scr);
+    return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_FINITE, "predict: a mean or variance overflows");
+  }
+  if (mean)
+    for (i = 0; i < count; ++i)
+      memcpy(mean + (size_t)i * ldmean, smean + (size_t)i * d, (size_t)d * sizeof(double));
+  if (var) memcpy(var, svar, (size_t)count * sizeof(double));
   tplvm__free(&m->ctx, scr);
   return TPLVM_OK;
 }
@@ -6578,11 +6658,20 @@ static tplvm_result tplvm__bvh_fail(tplvm__bvhp *P, const char *what) {
 /* the next token, which must exist */
 static int tplvm__bvh_want(tplvm__bvhp *P) { return tplvm__tok_next(&P->k); }
 
+/* Offsets are bounded so that sums over a chain of TPLVM_MAX_JOINTS joints stay finite. */
+#define TPLVM__MAX_OFFSET 1e300
+static int tplvm__offset_ok(const double *o) {
+  return fabs(o[0]) <= TPLVM__MAX_OFFSET && fabs(o[1]) <= TPLVM__MAX_OFFSET &&
+         fabs(o[2]) <= TPLVM__MAX_OFFSET;
+}
+
 static tplvm_result tplvm__bvh_offset(tplvm__bvhp *P, double *o) {
   int c;
   for (c = 0; c < 3; ++c)
     if (!tplvm__bvh_want(P) || !tplvm__tok_number(&P->k, &o[c]))
       return tplvm__bvh_fail(P, "OFFSET needs three numbers");
+    else if (!(fabs(o[c]) <= TPLVM__MAX_OFFSET))
+      return tplvm__bvh_fail(P, "an OFFSET beyond 1e300 (forward kinematics would overflow)");
   return TPLVM_OK;
 }
 
@@ -6624,7 +6713,13 @@ static tplvm_result tplvm__bvh_joint(tplvm__bvhp *P, int parent, int depth) {
   tplvm__joint_init(j, parent);
   j->first_channel = b->n_channels; /* where a CHANNELS line will put them, if any */
   if (!tplvm__bvh_want(P) || tplvm__tok_is(&P->k, "{")) return tplvm__bvh_fail(P, "joint name missing");
-  memcpy(j->name, P->k.t, P->k.n < TPLVM_JOINT_NAME - 1 ? P->k.n : TPLVM_JOINT_NAME - 1);
+  if (P->k.n >= TPLVM_JOINT_NAME) return tplvm__bvh_fail(P, "a joint name is longer than 63 characters");
+  memcpy(j->name, P->k.t, P->k.n);
+  for (c = 0; c < idx; ++c) /* names are keys (tools address joints by them): each once */
+    if (strcmp(b->joints[c].name, j->name) == 0) {
+      tplvm__bvh_fail(P, "two joints have one name");
+      return TPLVM_ERR_JOINT_NAME;
+    }
   if (!tplvm__bvh_want(P) || !tplvm__tok_is(&P->k, "{")) return tplvm__bvh_fail(P, "'{' expected after the joint name");
   for (;;) {
     if (!tplvm__bvh_want(P)) return tplvm__bvh_fail(P, "unexpected end inside a joint");
@@ -6747,7 +6842,7 @@ static tplvm_result tplvm__skel_check(const tplvm_motion *m); /* in >>impl-fk */
    Portable: the position channels as three (when any, always at the root) carrying the
    offset too, since importers take position channels as the whole local position and ignore
    the OFFSET (written as 0 then); then its rotations in their order and the missing axes
-   after them. Returns the count, or -1 for a repeated axis. */
+   after them. Returns the count, or -1 for a repeated axis (rotation or position). */
 static int tplvm__bvh_layout(const tplvm_joint *j, unsigned flags, tplvm_channel *ch, int *src,
                              double *add) {
   int c, k = 0, pos[3] = {-1, -1, -1}, has_pos = j->parent < 0, seen[3] = {0, 0, 0};
@@ -6761,7 +6856,8 @@ static int tplvm__bvh_layout(const tplvm_joint *j, unsigned flags, tplvm_channel
   }
   for (c = 0; c < j->n_channels; ++c)
     if (j->channel[c] <= TPLVM_CH_ZPOS) {
-      pos[j->channel[c]] = j->first_channel + c; /* a repeated position: the last one counts */
+      if (pos[j->channel[c]] >= 0) return -1; /* FK adds repeated positions: not one channel */
+      pos[j->channel[c]] = j->first_channel + c;
       has_pos = 1;
     }
   if (has_pos)
@@ -7336,7 +7432,11 @@ static tplvm_result tplvm__asf_root(tplvm__asfp *P) {
   switch (bit) {
     case TPLVM__ASF_ORDER: return tplvm__asf_channels(P, &rt->j);
     case TPLVM__ASF_AXIS: return tplvm__asf_ord(P, rt->ord, "root axis needs an order such as XYZ");
-    case TPLVM__ASF_POS: return tplvm__asf_nums(P, P->pos, 3, "position needs three numbers");
+    case TPLVM__ASF_POS: {
+      tplvm_result r = tplvm__asf_nums(P, P->pos, 3, "position needs three numbers");
+      if (r == TPLVM_OK && !tplvm__offset_ok(P->pos)) return TPLVM__ASF_FAIL(P, "the root position exceeds 1e300");
+      return r;
+    }
     default: return tplvm__asf_nums(P, rt->ang, 3, "orientation needs three numbers");
   }
 }
@@ -7508,6 +7608,13 @@ static tplvm_result tplvm__asf_run(tplvm__asfp *P) {
   for (i = 1; i < P->nb; ++i)
     if (P->b[i].parent < 0)
       return tplvm__asf_fail(&P->err, P->b[i].line, "a bone is not in the hierarchy");
+  for (i = 1; i < P->nb; ++i) { /* the offsets the skeleton will carry: direction * length */
+    double o[3];
+    int c;
+    for (c = 0; c < 3; ++c) o[c] = P->b[i].dir[c] * P->b[i].len;
+    if (!tplvm__offset_ok(o))
+      return tplvm__asf_fail(&P->err, P->b[i].line, "a bone's direction times its length exceeds 1e300");
+  }
   return TPLVM_OK;
 }
 
@@ -7751,15 +7858,16 @@ TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *s, const char *text, 
   } else {
     memset(P.slot, 0, (TPLVM__ASF_SLOTS + (size_t)s->n_joints) * sizeof(int));
     P.stamp = P.slot + TPLVM__ASF_SLOTS;
-    for (j = 0; j < s->n_joints; ++j) { /* a repeated name refers to its first joint */
+    for (j = 0; r == TPLVM_OK && j < s->n_joints; ++j) { /* names are keys: each once */
       const char *nm = s->joints[j].name;
       int where = 0;
       if (tplvm__asf_find(P.slot, (const char *)s->joints + offsetof(tplvm_joint, name),
-                          sizeof(tplvm_joint), nm, strlen(nm), &where) < 0)
-        P.slot[where] = j + 1;
+                          sizeof(tplvm_joint), nm, strlen(nm), &where) >= 0)
+        r = TPLVM__FAIL(ctx, TPLVM_ERR_JOINT_NAME, "amc: two joints of the skeleton have one name");
+      P.slot[where] = j + 1;
       if (s->joints[j].n_channels) P.need++;
     }
-    r = tplvm__amc_run(&P);
+    if (r == TPLVM_OK) r = tplvm__amc_run(&P);
   }
   if (r == TPLVM_OK) {
     m = (tplvm_motion *)tplvm__alloc(ctx, sizeof *m);
@@ -7882,8 +7990,8 @@ static tplvm_result tplvm__skel_check(const tplvm_motion *m) {
     const tplvm_joint *jt = &m->joints[j];
     if ((j == 0) != (jt->parent == -1) || jt->parent >= j || jt->parent < -1 ||
         jt->n_channels < 0 || jt->n_channels > 6 || jt->first_channel != next ||
-        (jt->rot_reversed != 0 && jt->rot_reversed != 1) || !tplvm__all_finite(jt->offset, 3) ||
-        !tplvm__all_finite(jt->axis, 9) || (jt->has_end && !tplvm__all_finite(jt->end_offset, 3)))
+        (jt->rot_reversed != 0 && jt->rot_reversed != 1) || !tplvm__offset_ok(jt->offset) ||
+        !tplvm__all_finite(jt->axis, 9) || (jt->has_end && !tplvm__offset_ok(jt->end_offset)))
       return TPLVM_ERR_INVALID_SKELETON;
     for (c = 0; c < jt->n_channels; ++c)
       if ((int)jt->channel[c] < 0 || (int)jt->channel[c] >= TPLVM_CH_COUNT) return TPLVM_ERR_INVALID_SKELETON;
@@ -8073,10 +8181,12 @@ TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_motion *m, tplvm_length_u
       d->end_offset[c] *= sc;
     }
     if (!tplvm__joint_bvh_ready(s)) {
+      int npos = 0;
       for (c = 0; c < s->n_channels; ++c) {
-        if (s->channel[c] <= TPLVM_CH_ZPOS) d->channel[k++] = s->channel[c];
+        if (s->channel[c] <= TPLVM_CH_ZPOS) npos = 3; /* any position: all three, summed */
         else nrot++;
       }
+      for (c = 0; c < npos; ++c) d->channel[k++] = (tplvm_channel)(TPLVM_CH_XPOS + c);
       if (nrot)
         for (c = 0; c < 3; ++c) d->channel[k++] = (tplvm_channel)(TPLVM_CH_XROT + zyx[c]);
       d->n_channels = k;
@@ -8108,10 +8218,10 @@ TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_motion *m, tplvm_length_u
               src[s->first_channel + c] * (s->channel[c] <= TPLVM_CH_ZPOS ? sc : 1.0);
         continue;
       }
-      for (c = 0; c < s->n_channels; ++c)
-        if (s->channel[c] <= TPLVM_CH_ZPOS) dst[d->first_channel + k++] = src[s->first_channel + c] * sc;
-      if (k == d->n_channels) continue;
       tplvm__joint_local(s, src, l, t);
+      if (d->n_channels && d->channel[0] == TPLVM_CH_XPOS)
+        for (c = 0; c < 3; ++c) dst[d->first_channel + k++] = t[c] * sc;
+      if (k == d->n_channels) continue;
       tplvm__euler(l, zyx, f ? dst + d->first_channel + k - nc : NULL, dst + d->first_channel + k);
     }
   }

@@ -392,6 +392,9 @@ static void test_asf_malformed(void **state) {
     {"name shin", "name root", 34, 0},
     {"name shin", longname, 34, 0},
     {"name shin", "name shin bone", 34, 0},
+    {"direction 0 0 1\n    length 3", "direction 1e300 1 0\n    length 1e10", 34, 0}, /* offset inf */
+    {"direction 0 -1 0", "direction 0 -1e300 0", 25, 0},    /* 4e300 */
+    {"position 1 2 3", "position 1 2 -1e301", 13, 0},
     {"    dof rz ry rx tx\n    limits (-10 10) (-20 20)\n           (-30 30) (-0.5 0.5)\n  end\n",
      "    dof rz ry rx tx\n", 48, 0},                         /* :hierarchy inside a bone */
     {":hierarchy", "", 51, 1},                                /* missing :hierarchy */
@@ -447,6 +450,15 @@ static void test_amc_malformed(void **state) {
   t = replaced(AMC, ":DEGREES", ":RADIANS", 0); /* 1e308 rad is no angle in degrees */
   expect_bad(t, &big, s);
   free(t);
+  { /* names are keys: a skeleton whose joints share a name is refused, outputs untouched */
+    tplvm_motion *d = parse_skeleton(ASF), *m = (tplvm_motion *)(void *)s;
+    tplvm_parse_error e;
+    assert_true(d->n_joints > 3);
+    strcpy(d->joints[3].name, d->joints[1].name);
+    assert_int_equal(tplvm_amc_parse(d, AMC, strlen(AMC), &m, &e), TPLVM_ERR_JOINT_NAME);
+    assert_true(m == (tplvm_motion *)(void *)s);
+    tplvm_motion_destroy(d);
+  }
   tplvm_motion_destroy(s);
 }
 

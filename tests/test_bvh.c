@@ -117,6 +117,20 @@ static void test_malformed(void **state) {
   expect_error("-9.5e-1\n", "-9.5e-1 10\n", 20);
   expect_error("-8 -9.5e-1\n", "\n", 21);
   expect_error("Frames: 2", "Frames: 3", 21);
+  expect_error("OFFSET 0 -0.5 0", "OFFSET 0 -0.5 2e300", 8); /* FK sums would overflow */
+  expect_error("OFFSET 0 -0.4 0.1", "OFFSET 0 -1e301 0.1", 12);
+  expect_error("ROOT hip", "ROOT hip_with_a_name_of_sixty_four_characters_that_readers_cut_offXYZ", 2);
+  { /* two joints with one name: their own code, the line in err, outputs untouched */
+    char buf[2048], *p;
+    tplvm_motion *b = (tplvm_motion *)(void *)buf;
+    tplvm_parse_error e;
+    strcpy(buf, SMALL);
+    p = strstr(buf, "JOINT knee");
+    memcpy(p + 6, "hip ", 4);
+    assert_int_equal(tplvm_bvh_parse(NULL, buf, strlen(buf), &b, &e), TPLVM_ERR_JOINT_NAME);
+    assert_int_equal(e.line, 6);
+    assert_true(b == (tplvm_motion *)(void *)buf);
+  }
 }
 
 static void test_truncations(void **state) {
@@ -352,6 +366,21 @@ static void test_portable_writer(void **state) {
     tplvm_motion_destroy(b);
     free(w);
     jt[2].channel[2] = TPLVM_CH_YROT;
+    { /* a repeated position axis (FK adds the two; the fuzzer's find): refused, converted */
+      tplvm_channel keep0 = jt[0].channel[0], keep1 = jt[0].channel[1];
+      jt[0].channel[0] = jt[0].channel[1] = TPLVM_CH_XPOS; /* root: X X Yrot */
+      assert_int_equal(tplvm_bvh_write(&m, TPLVM_BVH_PORTABLE, NULL, 0, &n), TPLVM_ERR_REPEATED_AXIS);
+      assert_int_equal(tplvm_motion_to_bvh(&m, TPLVM_UNIT_KEEP, &b), TPLVM_OK);
+      w = write_bvh(b, TPLVM_BVH_PORTABLE, &n);
+      assert_null(ref_bvh_importer_rules(w, n));
+      assert_int_equal(tplvm_bvh_parse(NULL, w, n, &c, NULL), TPLVM_OK);
+      CHECK_LE(fk_distance(&m, c), 1e-9, "repeated position axis converted to X Y Z");
+      tplvm_motion_destroy(c);
+      tplvm_motion_destroy(b);
+      free(w);
+      jt[0].channel[0] = keep0;
+      jt[0].channel[1] = keep1;
+    }
     assert_int_equal(tplvm_bvh_write(&m, 2u, NULL, 0, &n), TPLVM_ERR_INVALID_OPTION);
     strcpy(jt[1].name, "two words");
     assert_int_equal(tplvm_bvh_write(&m, 0, NULL, 0, &n), TPLVM_ERR_JOINT_NAME);

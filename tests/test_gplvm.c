@@ -948,11 +948,119 @@ static void test_oil(void **state) {
   free(y); free(lab);
 }
 
+/* ---- data far from unit scale ------------------------------------------------------------
+   Y times a power of two fits bitwise like Y (the normalisation divides it out exactly); Y
+   times 1e160 or 1e-150 like Y up to rounding; beyond 1e300 create refuses it. With dynamics
+   the runtime built from the model steps to finite poses at the data's scale. */
+
+/* A fitted GPDM on f * y (one sequence, 25 iterations), its latents into x, its predicted
+   means at xs into mean, its runtime pose at xs[0] into pose. */
+static void far_fit(const double *y0, double f, int scale, int n, int d, int q, double *x,
+                    const double *xs, double *mean, double *pose) {
+  double *y = dalloc((size_t)n * d), var[3];
+  tplvm_gplvm_desc desc;
+  tplvm_lbfgs_param prm;
+  tplvm_gplvm *m = NULL;
+  tplvm_runtime *rt = NULL;
+  tplvm_runtime_state *st = NULL;
+  void *mem;
+  int i, len[1];
+  tplvm_result res;
+  for (i = 0; i < n * d; ++i) y[i] = f * y0[i];
+  len[0] = n;
+  memset(&desc, 0, sizeof desc);
+  desc.n = n; desc.d = d; desc.q = q; desc.y = y; desc.scale_data = scale;
+  desc.dynamics.n_sequences = 1;
+  desc.dynamics.seq_length = len;
+  assert_int_equal(tplvm_gplvm_create(NULL, &desc, &m), TPLVM_OK);
+  tplvm_lbfgs_param_init(&prm);
+  prm.max_iterations = 25;
+  res = tplvm_gplvm_fit(m, &prm, NULL, NULL, NULL);
+  assert_true(res >= 0);
+  assert_int_equal(tplvm_gplvm_latent(m, x, (size_t)q), TPLVM_OK);
+  assert_int_equal(tplvm_gplvm_predict(m, 3, xs, (size_t)q, mean, (size_t)d, var, 1), TPLVM_OK);
+  for (i = 0; i < 3; ++i) assert_true(isfinite(var[i]) && var[i] > 0.0);
+  assert_int_equal(tplvm_runtime_from_model(NULL, m, &rt), TPLVM_OK);
+  mem = malloc(tplvm_runtime_state_size(rt));
+  assert_int_equal(tplvm_runtime_state_init(rt, mem, tplvm_runtime_state_size(rt), &st), TPLVM_OK);
+  assert_int_equal(tplvm_runtime_pose(rt, st, xs, pose), TPLVM_OK);
+  for (i = 0; i < d; ++i) assert_true(isfinite(pose[i]));
+  free(mem);
+  tplvm_runtime_destroy(rt);
+  tplvm_gplvm_destroy(m);
+  free(y);
+}
+
+static void test_data_far_from_unit_scale(void **state) {
+  enum { N = 24, D = 5, Q = 2 };
+  static const double FACTORS[] = {0x1p500, 0x1p-500, 1e160, 1e-150, 1e295};
+  test_rng r = {0xfa7ull};
+  double t[N], y0[N * D], x0[N * Q], x[N * Q], xs[3 * Q], m0[3 * D], mf[3 * D], p0[D], pf[D];
+  double top = 0.0, mu, ss;
+  int i, j, fi, scale;
+  (void)state;
+  curve_data(&r, N, D, t, y0);
+  for (j = 0; j < D; ++j) { /* largest channel std 0.75: in [1/2, 1), so 2^k Y scales by 2^k */
+    for (mu = 0.0, i = 0; i < N; ++i) mu += y0[i * D + j] / N;
+    for (ss = 0.0, i = 0; i < N; ++i) ss += (y0[i * D + j] - mu) * (y0[i * D + j] - mu) / N;
+    top = sqrt(ss) > top ? sqrt(ss) : top;
+  }
+  for (i = 0; i < N * D; ++i) y0[i] *= 0.75 / top;
+  for (scale = 0; scale <= 1; ++scale) {
+    double spread = 0.0;
+    far_fit(y0, 1.0, scale, N, D, Q, x0, x0, m0, p0);
+    for (i = 0; i < N * Q; ++i) spread = fabs(x0[i]) > spread ? fabs(x0[i]) : spread;
+    memcpy(xs, x0 + 5 * Q, sizeof xs);
+    far_fit(y0, 1.0, scale, N, D, Q, x0, xs, m0, p0);
+    for (fi = 0; fi < (int)(sizeof FACTORS / sizeof FACTORS[0]); ++fi) {
+      const double f = FACTORS[fi];
+      const int exact = frexp(f, &i) == 0.5;
+      double dx = 0.0, dm = 0.0, dp = 0.0;
+      far_fit(y0, f, scale, N, D, Q, x, xs, mf, pf);
+      for (i = 0; i < N * Q; ++i) dx = fabs(x[i] - x0[i]) > dx ? fabs(x[i] - x0[i]) : dx;
+      for (i = 0; i < 3 * D; ++i) dm = fabs(mf[i] / f - m0[i]) > dm ? fabs(mf[i] / f - m0[i]) : dm;
+      for (i = 0; i < D; ++i) dp = fabs(pf[i] / f - p0[i]) > dp ? fabs(pf[i] / f - p0[i]) : dp;
+      printf("  scale_data %d, Y x %.3g: latents differ by %.2g (of %.2g), means by %.2g, "
+             "runtime pose by %.2g (in units of f)\n", scale, f, dx, spread, dm, dp);
+      if (exact) {
+        assert_true(dx == 0.0);
+        assert_true(dm <= 1e-15 && dp <= 1e-15);
+      } else {
+        CHECK_LE(dx, 1e-6 * spread, "latents of f Y vs Y");
+        CHECK_LE(dm, 1e-6, "means of f Y / f vs those of Y");
+        CHECK_LE(dp, 1e-6, "runtime pose of f Y / f vs that of Y");
+      }
+    }
+  }
+  { /* the reproducer: n = 20, d = 3, q = 2, y = 1e160 sin(0.37 i); and |Y| > 1e300 */
+    double yb[20 * 3], mean[3], v;
+    tplvm_gplvm_desc desc;
+    tplvm_gplvm *m = NULL;
+    for (i = 0; i < 60; ++i) yb[i] = 1e160 * sin(0.37 * i);
+    memset(&desc, 0, sizeof desc);
+    desc.n = 20; desc.d = 3; desc.q = 2; desc.y = yb;
+    assert_int_equal(tplvm_gplvm_create(NULL, &desc, &m), TPLVM_OK);
+    assert_true(tplvm_gplvm_fit(m, NULL, NULL, NULL, NULL) >= 0);
+    assert_int_equal(tplvm_gplvm_latent(m, x, 2), TPLVM_OK);
+    assert_int_equal(tplvm_gplvm_predict(m, 1, x, 2, mean, 3, &v, 1), TPLVM_OK);
+    for (j = 0; j < 3; ++j) CHECK_LE(fabs(mean[j] - yb[j]), 0.2 * 1e160, "reproducer's mean");
+    tplvm_gplvm_destroy(m);
+    yb[7] = 2e300;
+    m = NULL;
+    assert_int_equal(tplvm_gplvm_create(NULL, &desc, &m), TPLVM_ERR_DATA_RANGE);
+    assert_null(m);
+    yb[7] = -1e300; /* the bound itself is taken */
+    assert_int_equal(tplvm_gplvm_create(NULL, &desc, &m), TPLVM_OK);
+    tplvm_gplvm_destroy(m);
+  }
+}
+
 int tplvm_test_gplvm(void) {
   const struct CMUnitTest tests[] = {
     cmocka_unit_test(test_objective_reference),
     cmocka_unit_test(test_objective_options),
     cmocka_unit_test(test_centring_and_scaling),
+    cmocka_unit_test(test_data_far_from_unit_scale),
     cmocka_unit_test(test_objective_wide),
     cmocka_unit_test(test_gradient_fd),
     cmocka_unit_test(test_packed_order),
