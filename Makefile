@@ -18,7 +18,7 @@
 #   make tsan            the runtime tests (threads stepping characters on one model) under TSan
 #   make bench           linear-algebra and objective timings, built-in vs OpenBLAS
 #   make fuzz-bvh, fuzz-asf, fuzz-runtime, fuzz-model   libFuzzer + ASan on the loaders
-#                        (FUZZ_SECONDS=60);
+#                        (FUZZ_SECONDS=60); make fuzz-all: all four in turn, logs in build/;
 #                        corpora are seeded from $(DATA)/cmu when present
 #   make examples        build every example
 CC      ?= cc
@@ -36,7 +36,7 @@ EXAMPLES := $(patsubst examples/%.c,$(BUILD)/%,$(wildcard examples/*.c))
 
 .PHONY: all test test-builtin test-openblas deps deps-openblas compile-matrix sanitize valgrind \
         bench examples demo demo-topology demo-topology-cmu demo-animate demo-animate-cmu demo-gpdm demo-gpdm-cmu \
-        demo-gplvm demo-oil fuzz-bvh fuzz-asf fuzz-runtime fuzz-model check-blender tsan clean
+        demo-gplvm demo-oil fuzz-bvh fuzz-asf fuzz-runtime fuzz-model fuzz-all check-blender tsan clean
 
 all: examples
 
@@ -137,7 +137,7 @@ bench: deps-openblas $(BUILD)/bench
 FUZZ_SECONDS ?= 60
 FUZZ_FLAGS := -std=c99 -g -O1 -fsanitize=fuzzer,address,undefined -I.
 
-$(BUILD)/fuzz-%: tests/fuzz_%.c tplvm.h | $(BUILD)
+$(BUILD)/fuzz-%: tests/fuzz_%.c tests/fuzz_motion.h tplvm.h | $(BUILD)
 	@sh tests/setup.sh fuzzer
 	clang $(FUZZ_FLAGS) $< -o $@ -lm
 
@@ -162,6 +162,16 @@ fuzz-model: $(BUILD)/fuzz-model $(BUILD)/gpdm_walk_run
 	@mkdir -p $(BUILD)/corpus-model
 	./$(BUILD)/gpdm_walk_run --out $(BUILD)/corpus-model --iters 5 --steps 2 >/dev/null
 	./$(BUILD)/fuzz-model -max_total_time=$(FUZZ_SECONDS) $(BUILD)/corpus-model
+
+# every fuzz target in turn, FUZZ_SECONDS each; a summary line per target at the end
+fuzz-all:
+	@rm -f $(BUILD)/fuzz-all.log
+	@for t in bvh asf runtime model; do \
+	  $(MAKE) --no-print-directory fuzz-$$t FUZZ_SECONDS=$(FUZZ_SECONDS) > $(BUILD)/fuzz-$$t.log 2>&1; rc=$$?; \
+	  echo "fuzz-$$t: exit $$rc, $$(grep -E '^(#[0-9]+.*DONE|Done [0-9]+ runs)' $(BUILD)/fuzz-$$t.log | tr '\n' ' ')" \
+	    | tee -a $(BUILD)/fuzz-all.log; \
+	  [ $$rc -eq 0 ] || { tail -40 $(BUILD)/fuzz-$$t.log; exit 1; }; \
+	done
 
 clean:
 	rm -rf $(BUILD) $(OUT)

@@ -2,11 +2,13 @@
    code, never a crash, a leak or an out-of-bounds read (run under ASan by make fuzz-asf). The
    input is an ASF, a NUL byte, then an AMC for it (without a NUL: the whole input is tried as
    both, the AMC against a fixed small skeleton). What parses must hold together: joints depth
-   first, channels consecutive, finite values. */
+   first, channels consecutive, finite values; and converted to BVH, written (when the writer
+   takes its names) and read back, it has the same forward kinematics. */
 #define TPLVM_IMPLEMENTATION
 #include "tplvm.h"
 #include <stdint.h>
 #include <stdlib.h>
+#include "fuzz_motion.h"
 
 static const char FIXED[] =
     ":root\n order TX TY TZ RX RY RZ\n:bonedata\n"
@@ -31,12 +33,23 @@ static void check(const tplvm_motion *m) {
 }
 
 static void amc(const tplvm_motion *s, const char *text, size_t len) {
-  tplvm_motion *m = NULL;
+  tplvm_motion *m = NULL, *cv = NULL;
   tplvm_parse_error e;
   tplvm_result r = tplvm_amc_parse(s, text, len, &m, &e);
   if (r == TPLVM_OK) {
     check(m);
     if (m->n_joints != s->n_joints || m->n_channels != s->n_channels) abort();
+    if (tplvm_motion_to_bvh(m, TPLVM_UNIT_KEEP, &cv) == TPLVM_OK) {
+      size_t n;
+      char *w = write_bvh(cv, TPLVM_BVH_PORTABLE, &n);
+      if (w) {
+        tplvm_motion *c = read_back(w, n);
+        same_fk(m, c);
+        tplvm_motion_destroy(c);
+        free(w);
+      }
+      tplvm_motion_destroy(cv);
+    }
     tplvm_motion_destroy(m);
   } else if (r != TPLVM_ERR_PARSE || m || e.line < 1) {
     abort();
