@@ -137,6 +137,7 @@ typedef double tplvm_real;
   X(TPLVM_ALREADY_MINIMIZED, 5, "the starting point already satisfies the gradient test") \
   X(TPLVM_CANCELLED, 6, "cancelled by the progress callback") \
   X(TPLVM_STOP_RESIDUAL, 7, "stopped: the constraint residual is still above the tolerance (best point kept)") \
+  X(TPLVM_STOP_MAX_EVALUATIONS, 8, "stopped: maximum number of objective evaluations reached (best point kept)") \
   X(TPLVM_ERR_NULL_ARGUMENT, -1, "a required pointer argument is NULL") \
   X(TPLVM_ERR_OUT_OF_MEMORY, -2, "the allocator returned NULL") \
   X(TPLVM_ERR_INVALID_SIZE, -3, "a size argument is negative, zero or too large") \
@@ -150,6 +151,7 @@ typedef double tplvm_real;
   X(TPLVM_ERR_INVALID_HYPERPARAMETER, -11, "a kernel hyperparameter is not positive and finite") \
   X(TPLVM_ERR_INVALID_BACKEND, -12, "the requested linear-algebra backend is not compiled in") \
   X(TPLVM_ERR_INVALID_OPTION, -13, "an option field is out of range") \
+  X(TPLVM_ERR_INVALID_MAX_EVALUATIONS, -19, "lbfgs: max_evaluations must be >= 0") \
   X(TPLVM_ERR_INVALID_M, -20, "lbfgs: m must be >= 1") \
   X(TPLVM_ERR_INVALID_EPSILON, -21, "lbfgs: epsilon must be >= 0") \
   X(TPLVM_ERR_INVALID_PAST, -22, "lbfgs: past must be >= 0") \
@@ -411,6 +413,7 @@ typedef struct tplvm_lbfgs_param {
   tplvm_real max_step;   /* largest step; default 1e20; > min_step */
   tplvm_real ftol;       /* sufficient decrease (Armijo) constant c1; default 1e-4; (0, 0.5) */
   tplvm_real wolfe;      /* curvature constant c2 (strong Wolfe); default 0.9; (ftol, 1) */
+  int max_evaluations;   /* objective evaluations in all, 0 means no limit; default 0; >= 0 */
 } tplvm_lbfgs_param;
 
 /* What a run did. */
@@ -571,7 +574,14 @@ typedef struct tplvm_gplvm tplvm_gplvm;
    inputs X_in (the x_t of its pairs) and outputs Z (x_t+1, or x_t+1 - x_t with differences):
      L_dyn = sum_a w [Q/2 ln|K_a| + 1/2 tr(K_a^-1 Z_a Z_a^T)] + 1/2 sum_s |x_s1|^2
              + sum ln alpha                            (w = D/Q when balanced, else 1)
-   K_a = K_X(X_in) of the activity's kernel; x_s1 is the first frame of sequence s. */
+   K_a = K_X(X_in) of the activity's kernel; x_s1 is the first frame of sequence s.
+   MAP fits of these terms let the dynamics noise collapse (its variance falls towards 0 and
+   the one-step predictions become overconfident: on real motion 2e-8 from a start of 1e-2),
+   which makes sequence inference under the dynamics ill-posed. A noise floor guards against
+   it: for each WHITE leaf of a learnt dynamics kernel with precision theta above 1/floor, the
+   objective adds k/2 (ln theta + ln floor)^2 with k = 10 Q max(1, pairs of the activity), a
+   stiff one-sided prior (the variance settles within a few percent of the floor when the
+   data push it down). */
 typedef struct tplvm_dynamics_desc {
   int n_sequences;          /* 0: no dynamics (a plain GP-LVM) */
   const int *seq_length;    /* frames of each sequence (>= 2), summing to n, in row order */
@@ -582,6 +592,8 @@ typedef struct tplvm_dynamics_desc {
   int differences;          /* 1: dynamics of x_t+1 - x_t; default 0: of x_t+1 */
   int fix_hyperparameters;  /* 1: alpha fixed, left out of the packed vector; default 0 */
   int balanced;             /* 1: weight the dynamics terms by D/Q; default 0 */
+  tplvm_real noise_floor;   /* keeps each WHITE variance 1/theta of a learnt dynamics kernel
+                               above it; 0: 1e-3 (the default); < 0: none (plain MAP, GPmat) */
 } tplvm_dynamics_desc;
 
 /* Zero-initialise, then set n, d, q, y, ldy; every other zero field means its default. */
@@ -787,16 +799,58 @@ TPLVM_DEF tplvm_result tplvm_gplvm_simulate(const tplvm_gplvm *model, const tplv
                                             tplvm_real *weights);
 
 /* Latent points of T new frames from their observed channels (missing data).
-   y (T x D, data units; NaN marks a missing channel, every frame needs one observed channel).
    Objective per frame: the negative log predictive density of its observed channels under the
    pose GP, sum_obs (y_d - mu_d(x))^2 / (2 s^2(x)) + n_obs/2 ln s^2(x) (normalised units, white
    noise in s^2), plus the model's lambda/2 |x|^2 prior when it has one. With activity >= 0 (a
    model with dynamics) the frames are one sequence inferred jointly: the objective adds that
-   activity's one-step term sum_t |x_t+1 - mu_a(x_t)|^2 / (2 s_a^2(x_t)) + Q/2 ln s_a^2(x_t);
-   with -1 the frames are independent. Start: for each frame the training latent point whose
-   data frame is nearest in the observed channels (as GPmat does), then L-BFGS (param may be
-   NULL). x (out, T x Q); y_full (out, optional, T x D): observed channels copied, missing ones
-   the posterior mean at x. report (optional) describes the optimisation. Allocates once. */
+   activity's one-step term w sum_t |x_t+1 - mu_a(x_t)|^2 / (2 s_a^2(x_t)) + Q/2 ln s_a^2(x_t)
+   (w = D/Q for a balanced model, else 1; no prior on the first frame); with -1 the frames are
+   independent. */
+typedef struct tplvm_infer_desc {
+  int T;                        /* frames, >= 1 */
+  const tplvm_real *y;          /* T x D, data units; NaN marks a missing channel (every frame
+                                   needs an observed one) */
+  size_t ldy;                   /* >= D */
+  int activity;                 /* >= 0: one sequence under that activity's dynamics; -1: none */
+  const tplvm_real *x_start;    /* optional T x Q start (ld_start >= Q), tried with the others */
+  size_t ld_start;
+  const tplvm_lbfgs_param *param; /* NULL: defaults (1000 iterations at most) */
+} tplvm_infer_desc;
+
+/* The starts an inference weighs (the one with the lowest objective is optimised). */
+typedef enum tplvm_infer_start {
+  TPLVM_INFER_START_NEAREST,    /* each frame at the training point nearest in its observed
+                                   channels (GPmat's start) */
+  TPLVM_INFER_START_FRAMES,     /* the frames inferred one by one from there (sequences only) */
+  TPLVM_INFER_START_GIVEN,      /* desc->x_start */
+  TPLVM_INFER_START_COUNT
+} tplvm_infer_start;
+
+typedef struct tplvm_infer_report {
+  tplvm_lbfgs_report lbfgs;     /* the run from the chosen start */
+  tplvm_infer_start start;      /* which start it was */
+  tplvm_real f_start[TPLVM_INFER_START_COUNT]; /* the objective at each start (NaN: not tried;
+                                   HUGE_VAL: not finite there) */
+  tplvm_real f;                 /* the objective at x: never above f_start[start] */
+} tplvm_infer_report;
+
+/* Infer: score every start, then L-BFGS from the best. x (out, T x Q); y_full (out,
+   optional, T x D): observed channels copied, missing ones the posterior mean at x; report
+   (optional). Errors (outputs untouched): NULL_ARGUMENT, INVALID_SIZE (T < 1),
+   INVALID_STRIDE, NO_DYNAMICS or INVALID_ACTIVITY, NOT_FINITE (Inf in y, NaN or Inf in
+   x_start), NO_OBSERVED (a frame with every channel missing), an invalid param's code,
+   OUT_OF_MEMORY. Returns the L-BFGS stop reason otherwise. Allocates once (O(T N) scratch). */
+TPLVM_DEF tplvm_result tplvm_gplvm_infer_from(const tplvm_gplvm *model, const tplvm_infer_desc *desc,
+                                              tplvm_real *x, size_t ldx, tplvm_real *y_full,
+                                              size_t ldyf, tplvm_infer_report *report);
+/* The inference objective (the one above) at latent points x (T x Q): its value into *f and,
+   with grad (optional, T x Q, ld Q), its gradient. Errors as tplvm_gplvm_infer_from's, and
+   NOT_FINITE when x or the objective is not finite. Allocates O(T N) scratch. */
+TPLVM_DEF tplvm_result tplvm_gplvm_infer_objective(const tplvm_gplvm *model,
+                                                   const tplvm_infer_desc *desc,
+                                                   const tplvm_real *x, size_t ldx, tplvm_real *f,
+                                                   tplvm_real *grad);
+/* tplvm_gplvm_infer_from with no caller's start and only the final run's report. */
 TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *model, int T, const tplvm_real *y,
                                          size_t ldy, int activity,
                                          const tplvm_lbfgs_param *param, tplvm_real *x,
@@ -3858,6 +3912,7 @@ TPLVM_DEF void tplvm_lbfgs_param_init(tplvm_lbfgs_param *p) {
   p->max_step = 1e20;
   p->ftol = 1e-4;
   p->wolfe = 0.9;
+  p->max_evaluations = 0;
 }
 
 TPLVM_DEF tplvm_result tplvm_lbfgs_param_validate(const tplvm_lbfgs_param *p) {
@@ -3872,6 +3927,7 @@ TPLVM_DEF tplvm_result tplvm_lbfgs_param_validate(const tplvm_lbfgs_param *p) {
   if (!(p->max_step > p->min_step) || p->max_step > DBL_MAX) return TPLVM_ERR_INVALID_MAX_STEP;
   if (!(p->ftol > 0.0 && p->ftol < 0.5)) return TPLVM_ERR_INVALID_FTOL;
   if (!(p->wolfe > p->ftol && p->wolfe < 1.0)) return TPLVM_ERR_INVALID_WOLFE;
+  if (p->max_evaluations < 0) return TPLVM_ERR_INVALID_MAX_EVALUATIONS;
   return TPLVM_OK;
 }
 
@@ -4067,9 +4123,15 @@ TPLVM_DEF tplvm_result tplvm_lbfgs(const tplvm_context *ctx, int n, tplvm_real *
     ls.f0 = f;
     ls.dg0 = dg;
     ls.max_evaluations = ls.evaluations + p.max_linesearch;
+    if (p.max_evaluations > 0 && p.max_evaluations < ls.max_evaluations)
+      ls.max_evaluations = p.max_evaluations;
     if (step < p.min_step) step = p.min_step;
     if (step > p.max_step) step = p.max_step;
     ok = tplvm__line_search(&ls, step, p.max_step, &step, &fnew);
+    if (!ok && ls.evaluations >= p.max_evaluations && p.max_evaluations > 0) {
+      status = TPLVM_STOP_MAX_EVALUATIONS; /* the budget ran out inside the search: x is the best */
+      goto done;
+    }
     if (!ok) { /* take the best sufficient-decrease point, if any, else x stays the best */
       double dphi;
       if (step <= 0.0) { status = TPLVM_STOP_LINESEARCH; goto done; }
@@ -4113,6 +4175,10 @@ TPLVM_DEF tplvm_result tplvm_lbfgs(const tplvm_context *ctx, int n, tplvm_real *
       }
     }
     if (p.max_iterations > 0 && k >= p.max_iterations) { status = TPLVM_STOP_MAX_ITERATIONS; goto done; }
+    if (p.max_evaluations > 0 && ls.evaluations >= p.max_evaluations) {
+      status = TPLVM_STOP_MAX_EVALUATIONS;
+      goto done;
+    }
     /* two-loop recursion: d = -H g */
     for (i = 0; i < n; ++i) d[i] = -g[i];
     for (j = 0; j < filled; ++j) {
@@ -4594,6 +4660,7 @@ struct tplvm_gplvm {
   /* dynamics (n_act == 0: none) */
   int n_act, n_seq, diff, fix_dyn, n_dyn_params;
   double dyn_w;                          /* D/Q when balanced, else 1 */
+  double dyn_floor;                      /* dynamics noise floor (variance), 0: none */
   tplvm_kernel dkern[TPLVM_MAX_ACTIVITIES];
   int act_off[TPLVM_MAX_ACTIVITIES + 1]; /* pairs of activity a: pair_in[act_off[a]..a+1) */
   int *ib;                               /* integer allocation: the arrays below */
@@ -4696,6 +4763,23 @@ static int tplvm__dyn_gather(const tplvm_gplvm *m, int a, const double *x, doubl
   return na;
 }
 
+/* The noise floor's one-sided prior on kernel k's WHITE leaves (see tplvm_dynamics_desc):
+   returns sum k/2 (ln theta + ln floor)^2 over precisions theta > 1/floor; adds its gradient
+   in the log parameters to g (optional). */
+static double tplvm__noise_floor(const tplvm_kernel *k, double floor, double stiff, double *g) {
+  double val = 0.0, top = -log(floor);
+  int i;
+  for (i = 0; i < k->n_nodes; ++i)
+    if (k->node[i].type == TPLVM_KERNEL_WHITE) {
+      int j = k->node[i].param;
+      double e = k->log_params[j] - top;
+      if (e <= 0.0) continue;
+      val += 0.5 * stiff * e * e;
+      if (g) g[j] += stiff * e;
+    }
+  return val;
+}
+
 /* Adds L_dyn at latent x with dynamics kernels dk to *f; with gx (n x q), adds its gradient
    with respect to x to gx and writes the hyperparameter gradient to gth (n_act blocks of
    n_dyn_params, only when the hyperparameters are learnt). */
@@ -4717,6 +4801,7 @@ static tplvm_result tplvm__dyn_objective(tplvm_gplvm *m, const double *x, const 
           val += dk[a].log_params[i];
           if (gt) gt[i] = 1.0;
         }
+      if (m->dyn_floor > 0.0) val += tplvm__noise_floor(&dk[a], m->dyn_floor, 10.0 * q * (na > 1 ? na : 1), gt);
     }
     if (!na) continue;
     tplvm__kernel_plan(&dk[a], &plan);
@@ -5133,6 +5218,8 @@ static tplvm_result tplvm__dyn_validate(const tplvm_context *ctx, const tplvm_gp
       (dd->fix_hyperparameters != 0 && dd->fix_hyperparameters != 1) ||
       (dd->balanced != 0 && dd->balanced != 1))
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "gpdm: option out of range");
+  if (dd->noise_floor != dd->noise_floor || fabs(dd->noise_floor) > DBL_MAX)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "gpdm: noise_floor not finite");
   if (dd->kernel && (r = tplvm_kernel_validate(dd->kernel)) < 0)
     return TPLVM__FAIL(ctx, r, "gpdm: invalid dynamics kernel");
   return TPLVM_OK;
@@ -5147,6 +5234,7 @@ static tplvm_result tplvm__dyn_setup(tplvm_gplvm *m, const tplvm_gplvm_desc *des
   m->diff = dd->differences;
   m->fix_dyn = dd->fix_hyperparameters;
   m->dyn_w = dd->balanced ? (double)m->d / m->q : 1.0;
+  m->dyn_floor = dd->noise_floor == 0.0 ? 1e-3 : dd->noise_floor > 0.0 ? dd->noise_floor : 0.0;
   m->ib = (int *)tplvm__alloc(&m->ctx, (3u * (size_t)m->n_seq + (size_t)m->n) * sizeof(int));
   if (!m->ib) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "gpdm: tables");
   m->seq_start = m->ib;
@@ -5783,13 +5871,14 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
      MODL  n, d, q, flags (scale_data, hyper prior, constants), lambda, the pose kernel, the
            normalised data Y (n x d), its mean and scale, then the packed parameters
      DYNM  sequences (length, activity), activities, differences, fixed, balanced, and every
-           activity's dynamics kernel
+           activity's dynamics kernel; from version 2 the noise floor (f64, 0: none; a
+           version-1 file has none, as its models were fitted without)
      LLPR  K, 1/sigma^2, per latent dimension a flag, then its neighbours and weights
      BCON  per latent dimension its kind (free, kernel matrix, cos or sin phase), the phase
            gamma, then each kernel matrix (n x n)
    Loading rebuilds the model through tplvm_gplvm_create (which checks every part again), puts
    back the stored data, normalisation and kernels bit for bit, then the packed parameters. */
-#define TPLVM__MD_VERSION 1u
+#define TPLVM__MD_VERSION 2u
 static const unsigned char tplvm__md_magic[8] = {'T', 'P', 'L', 'V', 'M', 'M', 'D', 0};
 #define TPLVM__SEC_MODL TPLVM__TAG('M', 'O', 'D', 'L')
 #define TPLVM__SEC_DYNM TPLVM__TAG('D', 'Y', 'N', 'M')
@@ -5803,6 +5892,8 @@ typedef struct tplvm__mimg {
   tplvm_kernel kernel;
   double *y, *mean, *scale, *params;
   int n_seq, n_act, diff, fix_dyn, balanced;
+  unsigned version;    /* of the file being read (writing: the current one) */
+  double dyn_floor;    /* 0: none */
   int *seq_len, *seq_act;
   tplvm_kernel dkern[TPLVM_MAX_ACTIVITIES];
   int ll_k, n_ll;
@@ -5851,6 +5942,7 @@ static void tplvm__md_io_dyn(tplvm__io *io, void *obj) {
   tplvm__io_ints(io, g->seq_len, (size_t)g->n_seq, 2, g->n);
   tplvm__io_ints(io, g->seq_act, (size_t)g->n_seq, 0, g->n_act - 1);
   for (a = 0; a < g->n_act; ++a) tplvm__io_kernel(io, &g->dkern[a]);
+  if (g->version >= 2) tplvm__io_real(io, &g->dyn_floor, 0.0, DBL_MAX);
 }
 
 static void tplvm__md_io_ll(tplvm__io *io, void *obj) {
@@ -5881,6 +5973,7 @@ static void tplvm__md_io_bc(tplvm__io *io, void *obj) {
 static void tplvm__md_image(const tplvm_gplvm *m, tplvm__mimg *g, double *params) {
   int c;
   memset(g, 0, sizeof *g);
+  g->version = TPLVM__MD_VERSION;
   g->n = m->n; g->d = m->d; g->q = m->q;
   g->scale_data = m->scale_data; g->hyper_prior = m->hyper_prior; g->constants = m->constants;
   g->lambda = m->lambda;
@@ -5891,6 +5984,7 @@ static void tplvm__md_image(const tplvm_gplvm *m, tplvm__mimg *g, double *params
   if (m->n_act) {
     g->n_seq = m->n_seq; g->n_act = m->n_act; g->diff = m->diff; g->fix_dyn = m->fix_dyn;
     g->balanced = m->dyn_w != 1.0;
+    g->dyn_floor = m->dyn_floor;
     g->seq_len = m->seq_len; g->seq_act = m->seq_act;
     memcpy(g->dkern, m->dkern, sizeof g->dkern);
   }
@@ -6026,6 +6120,7 @@ static tplvm_result tplvm__md_build(const tplvm_context *ctx, const tplvm__mimg 
     desc.dynamics.differences = g->diff;
     desc.dynamics.fix_hyperparameters = g->fix_dyn;
     desc.dynamics.balanced = g->balanced;
+    desc.dynamics.noise_floor = g->dyn_floor > 0.0 ? g->dyn_floor : -1.0;
   }
   if (g->ll_k) {
     for (c = 0; c < g->q; ++c) {
@@ -6095,6 +6190,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_load(const tplvm_context *ctx, const void *bu
   if ((r = tplvm__io_sections(&io, tags, 4, sec, have)) < 0)
     return TPLVM__FAIL(ctx, r, "gplvm load: sections (MODL first, each once)");
   memset(&g, 0, sizeof g);
+  g.version = ver;
   for (k = 0; k < 4; ++k) /* the dry pass */
     if (have[k] && (r = tplvm__io_run(&sec[k], body[k], &g)) < 0)
       return TPLVM__FAIL(ctx, r, "gplvm load: layout");
@@ -6332,6 +6428,7 @@ typedef struct tplvm__inf {
      their adjoints and the gradients in the targets (T x max(d, q) each), and per frame
      k(x,x), s^2, dL/ds^2 */
   double *bk, *bv, *bw, *bmu, *bgz, *bs2;
+  double *gd;         /* T x q: the dynamics gradient before its balanced weight (infer) */
   tplvm__la la;       /* the batch's products, with their own workspace: the model stays const */
   tplvm__kplan pplan, dplan;
 } tplvm__inf;
@@ -6494,67 +6591,97 @@ static void tplvm__inf_carve(tplvm__inf *in, double *p, int T) {
 
 static tplvm_real tplvm__infer_eval(void *user, const tplvm_real *xs, tplvm_real *g, int nv) {
   tplvm__inf *in = (tplvm__inf *)user;
+  const double w = in->m->dyn_w;
   double f;
+  int i;
   memset(g, 0, (size_t)nv * sizeof(double));
   f = tplvm__pose_nll(in, xs, in->T, in->y, g);
-  if (in->act >= 0) f += tplvm__dyn_nll(in, xs, in->T, g);
+  if (in->act < 0) return f;
+  if (w == 1.0) return f + tplvm__dyn_nll(in, xs, in->T, g);
+  memset(in->gd, 0, (size_t)nv * sizeof(double)); /* balanced: the fit's D/Q weight */
+  f += w * tplvm__dyn_nll(in, xs, in->T, in->gd);
+  for (i = 0; i < nv; ++i) g[i] += w * in->gd[i];
   return f;
 }
 
-TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *m, int T, const tplvm_real *y,
-                                         size_t ldy, int activity,
-                                         const tplvm_lbfgs_param *param, tplvm_real *x,
-                                         size_t ldx, tplvm_real *y_full, size_t ldyf,
-                                         tplvm_lbfgs_report *report) {
-  tplvm_lbfgs_param prm;
-  tplvm__inf in;
+/* Checks of an inference description against model m (the codes tplvm_gplvm_infer_from
+   documents). */
+static tplvm_result tplvm__infer_check(const tplvm_gplvm *m, const tplvm_infer_desc *d,
+                                       tplvm_lbfgs_param *prm) {
+  int t, c;
   tplvm_result r;
-  int n, d, q, t, c, i, nv;
-  size_t scr_n, wbytes;
-  double *blk, *yn, *xs, *p;
-  void *work;
-  if (!m || !y || !x) return TPLVM_ERR_NULL_ARGUMENT;
-  n = m->n; d = m->d; q = m->q;
-  if (T < 1) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_SIZE, "infer: T < 1");
-  if (ldy < (size_t)d || ldx < (size_t)q || (y_full && ldyf < (size_t)d))
+  if (!d->y) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NULL_ARGUMENT, "infer: y");
+  if (d->T < 1) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_SIZE, "infer: T < 1");
+  if (d->ldy < (size_t)m->d || (d->x_start && d->ld_start < (size_t)m->q))
     return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_STRIDE, "infer: leading dimension");
-  if (activity >= 0 && !m->n_act) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NO_DYNAMICS, "infer");
-  if (activity < -1 || activity >= (m->n_act ? m->n_act : 1))
+  if (d->activity >= 0 && !m->n_act) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NO_DYNAMICS, "infer");
+  if (d->activity < -1 || d->activity >= (m->n_act ? m->n_act : 1))
     return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_ACTIVITY, "infer: activity");
-  for (t = 0; t < T; ++t) {
+  for (t = 0; t < d->T; ++t) {
     int seen = 0;
-    for (c = 0; c < d; ++c) {
-      double v = y[(size_t)t * ldy + c];
+    for (c = 0; c < m->d; ++c) {
+      double v = d->y[(size_t)t * d->ldy + c];
       if (v != v) continue;
       if (fabs(v) > DBL_MAX) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_FINITE, "infer: Inf in y");
       seen = 1;
     }
     if (!seen) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NO_OBSERVED, "infer: frame all missing");
   }
-  if (param) prm = *param; else tplvm_lbfgs_param_init(&prm);
-  if ((r = tplvm_lbfgs_param_validate(&prm)) < 0) return TPLVM__FAIL(&m->ctx, r, "infer: param");
-  nv = T * q;
-  wbytes = tplvm_lbfgs_workspace_size(nv, prm.m);
-  if (!wbytes || !tplvm__size_ok((size_t)T, (size_t)d + q, 2)) return TPLVM_ERR_INVALID_SIZE;
-  scr_n = tplvm__inf_scratch(m, T);
-  blk = (double *)tplvm__alloc(&m->ctx, ((size_t)T * d + (size_t)nv + scr_n) * sizeof(double) +
-                                            wbytes);
-  if (!blk) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "infer: workspace");
-  yn = blk;
-  xs = yn + (size_t)T * d;
-  p = xs + nv;
-  in.m = m;
-  tplvm__inf_carve(&in, p, T);
-  work = xs + nv + scr_n;
-  for (t = 0; t < T; ++t) /* normalise; start at the nearest training frame */
-    for (c = 0; c < d; ++c) {
-      double v = y[(size_t)t * ldy + c];
-      yn[(size_t)t * d + c] = v != v ? v : (v - m->mean[c]) / m->scale[c];
+  if (d->x_start && !tplvm__all_finite_2d(d->x_start, d->T, m->q, d->ld_start))
+    return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_FINITE, "infer: x_start");
+  if (d->param) *prm = *d->param; else tplvm_lbfgs_param_init(prm);
+  if ((r = tplvm_lbfgs_param_validate(prm)) < 0) return TPLVM__FAIL(&m->ctx, r, "infer: param");
+  if (!tplvm__size_ok((size_t)d->T, (size_t)m->d + 4u * m->q, 2)) return TPLVM_ERR_INVALID_SIZE;
+  return TPLVM_OK;
+}
+
+/* An inference's arrays: normalised frames yn (T x d), the candidates' and the result's
+   latent points (T x q each), the balanced gradient buffer, the objective's scratch and the
+   L-BFGS workspace, in one block. */
+typedef struct tplvm__infer_ws {
+  double *blk, *yn, *xs, *xc, *work;
+  tplvm__inf in;
+} tplvm__infer_ws;
+
+static tplvm_result tplvm__infer_open(const tplvm_gplvm *m, const tplvm_infer_desc *d,
+                                      const tplvm_lbfgs_param *prm, tplvm__infer_ws *w) {
+  size_t T = (size_t)d->T, q = (size_t)m->q, nv = T * q, wbytes, scr_n;
+  double *p;
+  int t, c;
+  wbytes = tplvm_lbfgs_workspace_size((int)nv, prm->m);
+  if (!wbytes || nv > (size_t)0x7fffffff) return TPLVM_ERR_INVALID_SIZE;
+  scr_n = tplvm__inf_scratch(m, d->T);
+  w->blk = (double *)tplvm__alloc(&m->ctx, (T * m->d + 3 * nv + scr_n) * sizeof(double) + wbytes);
+  if (!w->blk) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "infer: workspace");
+  w->yn = w->blk;
+  w->xs = w->yn + T * m->d;
+  w->xc = w->xs + nv;
+  w->in.gd = w->xc + nv;
+  p = w->in.gd + nv;
+  w->in.m = m;
+  tplvm__inf_carve(&w->in, p, d->T);
+  w->work = p + scr_n;
+  for (t = 0; t < d->T; ++t)
+    for (c = 0; c < m->d; ++c) {
+      double v = d->y[(size_t)t * d->ldy + c];
+      w->yn[(size_t)t * m->d + c] = v != v ? v : (v - m->mean[c]) / m->scale[c];
     }
+  w->in.T = d->T;
+  w->in.act = d->activity;
+  w->in.y = w->yn;
+  tplvm__kernel_plan(&m->kernel, &w->in.pplan);
+  if (d->activity >= 0) tplvm__kernel_plan(&m->dkern[d->activity], &w->in.dplan);
+  return TPLVM_OK;
+}
+
+/* Each frame at the training latent point whose data frame is nearest in its observed
+   channels (normalised units), as GPmat starts. */
+static void tplvm__infer_nearest(const tplvm_gplvm *m, int T, const double *yn, double *xs) {
+  int t, i, c, q = m->q, d = m->d;
   for (t = 0; t < T; ++t) {
     double best = HUGE_VAL;
     int bi = 0;
-    for (i = 0; i < n; ++i) {
+    for (i = 0; i < m->n; ++i) {
       double dist = 0.0;
       for (c = 0; c < d; ++c) {
         double v = yn[(size_t)t * d + c];
@@ -6564,27 +6691,116 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *m, int T, const tplv
     }
     memcpy(xs + (size_t)t * q, m->x + (size_t)bi * q, (size_t)q * sizeof(double));
   }
-  in.m = m;
-  in.T = T;
-  in.act = activity;
-  in.y = yn;
-  tplvm__kernel_plan(&m->kernel, &in.pplan);
-  if (activity >= 0) tplvm__kernel_plan(&m->dkern[activity], &in.dplan);
-  r = tplvm_lbfgs(&m->ctx, nv, xs, NULL, tplvm__infer_eval, NULL, &in, &prm, work, report);
+}
+
+TPLVM_DEF tplvm_result tplvm_gplvm_infer_objective(const tplvm_gplvm *m, const tplvm_infer_desc *d,
+                                                   const tplvm_real *x, size_t ldx, tplvm_real *f,
+                                                   tplvm_real *grad) {
+  tplvm_lbfgs_param prm;
+  tplvm__infer_ws w;
+  tplvm_result r;
+  double v;
+  int t, q;
+  if (!m || !d || !x || !f) return TPLVM_ERR_NULL_ARGUMENT;
+  if ((r = tplvm__infer_check(m, d, &prm)) < 0) return r;
+  q = m->q;
+  if (ldx < (size_t)q) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_STRIDE, "infer objective: ldx");
+  if (!tplvm__all_finite_2d(x, d->T, q, ldx))
+    return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_FINITE, "infer objective: x");
+  if ((r = tplvm__infer_open(m, d, &prm, &w)) < 0) return r;
+  for (t = 0; t < d->T; ++t) memcpy(w.xs + (size_t)t * q, x + (size_t)t * ldx, (size_t)q * sizeof(double));
+  v = tplvm__infer_eval(&w.in, w.xs, w.xc, d->T * q);
+  if (v != v || fabs(v) > DBL_MAX || !tplvm__all_finite(w.xc, (size_t)d->T * q)) {
+    tplvm__free(&m->ctx, w.blk);
+    return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_FINITE, "infer objective: not finite at x");
+  }
+  *f = v;
+  if (grad) memcpy(grad, w.xc, (size_t)d->T * q * sizeof(double));
+  tplvm__free(&m->ctx, w.blk);
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_gplvm_infer_from(const tplvm_gplvm *m, const tplvm_infer_desc *d,
+                                              tplvm_real *x, size_t ldx, tplvm_real *y_full,
+                                              size_t ldyf, tplvm_infer_report *report) {
+  tplvm_lbfgs_param prm;
+  tplvm_lbfgs_report lr;
+  tplvm__infer_ws w;
+  tplvm_result r;
+  double fs[TPLVM_INFER_START_COUNT], fbest = HUGE_VAL, fend;
+  int t, c, k, q, nv, best = TPLVM_INFER_START_NEAREST;
+  size_t bytes;
+  if (!m || !d || !x) return TPLVM_ERR_NULL_ARGUMENT;
+  if ((r = tplvm__infer_check(m, d, &prm)) < 0) return r;
+  q = m->q;
+  if (ldx < (size_t)q || (y_full && ldyf < (size_t)m->d))
+    return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_STRIDE, "infer: leading dimension");
+  if ((r = tplvm__infer_open(m, d, &prm, &w)) < 0) return r;
+  nv = d->T * q;
+  bytes = (size_t)nv * sizeof(double);
+  for (k = 0; k < TPLVM_INFER_START_COUNT; ++k) fs[k] = NAN;
+  /* the candidates, each scored by the objective to be minimised; the best goes to xs */
+  for (k = 0; k < TPLVM_INFER_START_COUNT; ++k) {
+    double v;
+    if (k == TPLVM_INFER_START_NEAREST) {
+      tplvm__infer_nearest(m, d->T, w.yn, w.xc);
+    } else if (k == TPLVM_INFER_START_FRAMES) {
+      if (d->activity < 0) continue; /* without dynamics it is the run below */
+      tplvm__infer_nearest(m, d->T, w.yn, w.xc);
+      w.in.act = -1;
+      r = tplvm_lbfgs(&m->ctx, nv, w.xc, NULL, tplvm__infer_eval, NULL, &w.in, &prm, w.work, NULL);
+      w.in.act = d->activity;
+      if (r < 0) break;
+    } else {
+      if (!d->x_start) continue;
+      for (t = 0; t < d->T; ++t)
+        memcpy(w.xc + (size_t)t * q, d->x_start + (size_t)t * d->ld_start, (size_t)q * sizeof(double));
+    }
+    v = tplvm__infer_eval(&w.in, w.xc, (double *)w.work, nv); /* the workspace is free here */
+    fs[k] = v == v && fabs(v) <= DBL_MAX ? v : HUGE_VAL;
+    if (fs[k] < fbest || k == TPLVM_INFER_START_NEAREST) {
+      fbest = fs[k];
+      best = k;
+      memcpy(w.xs, w.xc, bytes);
+    }
+  }
+  if (r >= 0) r = tplvm_lbfgs(&m->ctx, nv, w.xs, &fend, tplvm__infer_eval, NULL, &w.in, &prm, w.work, &lr);
   if (r < 0) {
-    tplvm__free(&m->ctx, blk);
+    tplvm__free(&m->ctx, w.blk);
     return r;
   }
-  for (t = 0; t < T; ++t) memcpy(x + (size_t)t * ldx, xs + (size_t)t * q, (size_t)q * sizeof(double));
+  for (t = 0; t < d->T; ++t) memcpy(x + (size_t)t * ldx, w.xs + (size_t)t * q, (size_t)q * sizeof(double));
   if (y_full) { /* observed channels as given, missing ones the posterior mean at x */
-    tplvm__gp_means(&in, &m->kernel, &in.pplan, xs, T, m->post_xt, n, m->post_alpha, d, NULL);
-    for (t = 0; t < T; ++t)
-      for (c = 0; c < d; ++c) {
-        double v = y[(size_t)t * ldy + c];
-        y_full[(size_t)t * ldyf + c] = v == v ? v : in.bmu[(size_t)t * d + c] * m->scale[c] + m->mean[c];
+    tplvm__gp_means(&w.in, &m->kernel, &w.in.pplan, w.xs, d->T, m->post_xt, m->n, m->post_alpha, m->d, NULL);
+    for (t = 0; t < d->T; ++t)
+      for (c = 0; c < m->d; ++c) {
+        double v = d->y[(size_t)t * d->ldy + c];
+        y_full[(size_t)t * ldyf + c] = v == v ? v : w.in.bmu[(size_t)t * m->d + c] * m->scale[c] + m->mean[c];
       }
   }
-  tplvm__free(&m->ctx, blk);
+  if (report) {
+    report->lbfgs = lr;
+    report->start = (tplvm_infer_start)best;
+    for (k = 0; k < TPLVM_INFER_START_COUNT; ++k) report->f_start[k] = fs[k];
+    report->f = fend;
+  }
+  tplvm__free(&m->ctx, w.blk);
+  return r;
+}
+
+TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *m, int T, const tplvm_real *y,
+                                         size_t ldy, int activity,
+                                         const tplvm_lbfgs_param *param, tplvm_real *x,
+                                         size_t ldx, tplvm_real *y_full, size_t ldyf,
+                                         tplvm_lbfgs_report *report) {
+  tplvm_infer_desc d;
+  tplvm_infer_report rep;
+  tplvm_result r;
+  if (!m || !y || !x) return TPLVM_ERR_NULL_ARGUMENT;
+  memset(&d, 0, sizeof d);
+  d.T = T; d.y = y; d.ldy = ldy; d.activity = activity; d.param = param;
+  r = tplvm_gplvm_infer_from(m, &d, x, ldx, y_full, ldyf, &rep);
+  if (r >= 0 && report) *report = rep.lbfgs;
   return r;
 }
 

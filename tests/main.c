@@ -1,5 +1,7 @@
 #include "common.h"
 
+int tplvm_test_infer_cmu(void); /* tests/test_infer_cmu.c */
+
 int main(void) {
   int failed = 0;
   failed += tplvm_test_linalg();
@@ -9,6 +11,7 @@ int main(void) {
   failed += tplvm_test_errors();
   failed += tplvm_test_gpdm();
   failed += tplvm_test_infer();
+  failed += tplvm_test_infer_cmu();
   failed += tplvm_test_runtime();
   failed += tplvm_test_lle();
   failed += tplvm_test_bc();

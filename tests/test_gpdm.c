@@ -134,6 +134,7 @@ static int ref_pairs(const layout *L, int n, int a, int cross, int *in) {
 typedef struct ref_opts {
   int diff, balanced, fix, constants, prior, scale, cross;
   double lambda;
+  double floor; /* the dynamics noise floor as in tplvm_dynamics_desc (0: 1e-3, < 0: none) */
 } ref_opts;
 
 /* The GPDM negative log posterior at packed parameters p, from the header's formulas: the
@@ -171,6 +172,12 @@ static double ref_gpdm(int n, int d, int q, const double *y, const double *p,
     int m = ref_pairs(L, n, a, o.cross, in), r, c;
     if (!o.fix && o.prior) /* sum ln alpha, also for an activity without pairs */
       for (i = 0; i < dk->n_params; ++i) f += lpa[i];
+    if (!o.fix && o.floor >= 0.0) /* the floor's one-sided prior on each white precision */
+      for (i = 0; i < dk->n_nodes; ++i)
+        if (dk->node[i].type == TPLVM_KERNEL_WHITE) {
+          double e = lpa[dk->node[i].param] + log(o.floor > 0.0 ? o.floor : 1e-3);
+          if (e > 0.0) f += 0.5 * 10.0 * q * (m > 1 ? m : 1) * e * e;
+        }
     if (!m) continue;
     for (r = 0; r < m; ++r)
       for (c = 0; c < q; ++c) {
@@ -295,6 +302,7 @@ static void gpdm_desc(tplvm_gplvm_desc *desc, int n, int d, int q, const double 
   desc->dynamics.differences = o.diff;
   desc->dynamics.fix_hyperparameters = o.fix;
   desc->dynamics.balanced = o.balanced;
+  desc->dynamics.noise_floor = o.floor;
 }
 
 static tplvm_gplvm *make_gpdm(const tplvm_context *c, int n, int d, int q, const double *y,
@@ -330,9 +338,10 @@ static void small_data(double *y, double *x) {
 }
 
 static void test_objective_reference(void **state) {
-  static const char *NAMES[8] = {"positions", "differences", "balanced", "fixed alpha",
-                                 "constants", "diff+balanced+constants+lambda+scaled",
-                                 "no hyper prior", "activity 2 without sequences"};
+  static const char *NAMES[10] = {"positions", "differences", "balanced", "fixed alpha",
+                                  "constants", "diff+balanced+constants+lambda+scaled",
+                                  "no hyper prior", "activity 2 without sequences",
+                                  "noise floor 0.05 (active)", "no noise floor, differences"};
   double y[SN * SD], x[SN * SQ];
   layout L = {3, S_LEN, S_ACT, 2};
   tplvm_kernel k, dk;
@@ -343,10 +352,10 @@ static void test_objective_reference(void **state) {
   rbf_white(&k, 1.1, 0.9, 20.0);
   rbf_white(&dk, 0.8, 1.3, 50.0);
   for (bi = 0; bi < NBACKENDS; ++bi)
-    for (cfg = 0; cfg < 8; ++cfg) {
+    for (cfg = 0; cfg < 10; ++cfg) {
       test_alloc al;
       tplvm_context c = test_context(&al, BACKENDS[bi]);
-      ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0};
+      ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0, 0.0};
       tplvm_gplvm *m;
       double *p, *g, f0, f1, fr;
       int np, want, pass;
@@ -357,6 +366,8 @@ static void test_objective_reference(void **state) {
       if (cfg == 4) o.constants = 1;
       if (cfg == 5) { o.diff = 1; o.balanced = 1; o.constants = 1; o.lambda = 0.7; o.scale = 1; }
       if (cfg == 6) o.prior = 0;
+      if (cfg == 8) o.floor = 0.05; /* above the white variance 1/50: active */
+      if (cfg == 9) { o.floor = -1.0; o.diff = 1; }
       L.nact = cfg == 7 ? 3 : 2;
       m = make_gpdm(&c, SN, SD, SQ, y, x, &k, &L, &dk, o);
       np = tplvm_gplvm_num_params(m);
@@ -404,7 +415,7 @@ static void test_balanced_closed_form(void **state) {
   double y[SN * SD], x[SN * SQ], *p, fb, fu, ld, tr, dd = 0.0, xin[SN * SQ], z[SN * SQ];
   layout L = {3, S_LEN, S_ACT, 2};
   tplvm_kernel k, dk;
-  ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0};
+  ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0, 0.0};
   tplvm_gplvm *mb, *mu;
   int in[SN], a, np, mm, rr, c;
   (void)state;
@@ -460,7 +471,7 @@ static void test_sequence_boundaries(void **state) {
     for (diff = 0; diff < 2; ++diff) {
       static const int ONE[3] = {0, 0, 0};
       layout L = {3, S_LEN, act_case ? S_ACT : ONE, act_case ? 2 : 1};
-      ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0}, ow;
+      ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0, 0.0}, ow;
       tplvm_gplvm *m;
       double f, fr, fw;
       char where[160];
@@ -493,22 +504,25 @@ typedef struct grad_case {
 
 static void test_gradient_fd(void **state) {
   static const grad_case CASES[] = {
-    {"positions", 3, {6, 5, 7}, {0, 1, 0}, 2, 0, {0, 0, 0, 0, 1, 0, 0, 0.0}},
-    {"differences", 3, {6, 5, 7}, {0, 1, 0}, 2, 0, {1, 0, 0, 0, 1, 0, 0, 0.0}},
-    {"default dynamics kernel", 3, {6, 5, 7}, {0, 1, 0}, 2, 1, {0, 0, 0, 0, 1, 0, 0, 0.0}},
-    {"default kernel, differences", 3, {6, 5, 7}, {0, 1, 0}, 2, 1, {1, 0, 0, 0, 1, 0, 0, 0.0}},
-    {"one sequence", 1, {18}, {0}, 1, 1, {0, 0, 0, 0, 1, 0, 0, 0.0}},
+    {"positions", 3, {6, 5, 7}, {0, 1, 0}, 2, 0, {0, 0, 0, 0, 1, 0, 0, 0.0, 0.0}},
+    {"differences", 3, {6, 5, 7}, {0, 1, 0}, 2, 0, {1, 0, 0, 0, 1, 0, 0, 0.0, 0.0}},
+    {"default dynamics kernel", 3, {6, 5, 7}, {0, 1, 0}, 2, 1, {0, 0, 0, 0, 1, 0, 0, 0.0, 0.0}},
+    {"default kernel, differences", 3, {6, 5, 7}, {0, 1, 0}, 2, 1, {1, 0, 0, 0, 1, 0, 0, 0.0, 0.0}},
+    {"one sequence", 1, {18}, {0}, 1, 1, {0, 0, 0, 0, 1, 0, 0, 0.0, 0.0}},
     {"five sequences, one activity", 5, {4, 3, 4, 3, 4}, {0, 0, 0, 0, 0}, 1, 1,
-     {0, 0, 0, 0, 1, 0, 0, 0.0}},
-    {"three activities", 5, {4, 3, 4, 3, 4}, {0, 1, 2, 1, 0}, 3, 1, {0, 0, 0, 0, 1, 0, 0, 0.0}},
+     {0, 0, 0, 0, 1, 0, 0, 0.0, 0.0}},
+    {"three activities", 5, {4, 3, 4, 3, 4}, {0, 1, 2, 1, 0}, 3, 1, {0, 0, 0, 0, 1, 0, 0, 0.0, 0.0}},
     {"three activities, differences", 5, {4, 3, 4, 3, 4}, {2, 1, 0, 1, 2}, 3, 0,
-     {1, 0, 0, 0, 1, 0, 0, 0.0}},
-    {"balanced", 3, {6, 5, 7}, {0, 1, 0}, 2, 1, {0, 1, 0, 0, 1, 0, 0, 0.0}},
-    {"fixed hyperparameters", 3, {6, 5, 7}, {0, 1, 0}, 2, 1, {0, 0, 1, 0, 1, 0, 0, 0.0}},
-    {"scale_data", 3, {6, 5, 7}, {0, 1, 0}, 2, 1, {0, 0, 0, 0, 1, 1, 0, 0.0}},
-    {"x prior", 3, {6, 5, 7}, {0, 1, 0}, 2, 1, {1, 0, 0, 0, 1, 0, 0, 0.6}},
-    {"no hyper prior, constants", 3, {6, 5, 7}, {0, 1, 0}, 2, 1, {0, 0, 0, 1, 0, 0, 0, 0.0}},
-    {"activity 2 has no sequence", 3, {6, 5, 7}, {0, 1, 0}, 3, 1, {0, 0, 0, 0, 1, 0, 0, 0.0}},
+     {1, 0, 0, 0, 1, 0, 0, 0.0, 0.0}},
+    {"balanced", 3, {6, 5, 7}, {0, 1, 0}, 2, 1, {0, 1, 0, 0, 1, 0, 0, 0.0, 0.0}},
+    {"fixed hyperparameters", 3, {6, 5, 7}, {0, 1, 0}, 2, 1, {0, 0, 1, 0, 1, 0, 0, 0.0, 0.0}},
+    {"scale_data", 3, {6, 5, 7}, {0, 1, 0}, 2, 1, {0, 0, 0, 0, 1, 1, 0, 0.0, 0.0}},
+    {"x prior", 3, {6, 5, 7}, {0, 1, 0}, 2, 1, {1, 0, 0, 0, 1, 0, 0, 0.6, 0.0}},
+    {"no hyper prior, constants", 3, {6, 5, 7}, {0, 1, 0}, 2, 1, {0, 0, 0, 1, 0, 0, 0, 0.0, 0.0}},
+    {"activity 2 has no sequence", 3, {6, 5, 7}, {0, 1, 0}, 3, 1, {0, 0, 0, 0, 1, 0, 0, 0.0, 0.0}},
+    /* floors above the starting white variances 1/50, 1/100: the one-sided prior is active */
+    {"noise floor 0.05", 3, {6, 5, 7}, {0, 1, 0}, 2, 0, {0, 0, 0, 0, 1, 0, 0, 0.0, 0.05}},
+    {"noise floor 0.05, default kernel", 3, {6, 5, 7}, {0, 1, 0}, 3, 1, {1, 0, 0, 0, 0, 0, 0, 0.0, 0.05}},
   };
   enum { NC = (int)(sizeof CASES / sizeof CASES[0]) };
   double y[SN * SD], x[SN * SQ];
@@ -632,6 +646,7 @@ static const fit_fixture *fitted(void) {
   desc.dynamics.seq_length = F->lp.len;
   desc.dynamics.seq_activity = F->lp.act;
   desc.dynamics.n_activities = 2;
+  desc.dynamics.noise_floor = -1.0; /* plain MAP: the checks below assume its sharp one-step predictions */
   assert_int_equal(tplvm_gplvm_create(NULL, &desc, &F->m), TPLVM_OK);
   p = dalloc((size_t)tplvm_gplvm_num_params(F->m));
   assert_int_equal(tplvm_gplvm_get_params(F->m, p), TPLVM_OK);
@@ -972,7 +987,7 @@ static void test_predict_reference_small(void **state) {
   for (bi = 0; bi < NBACKENDS; ++bi)
     for (diff = 0; diff < 2; ++diff) {
       layout L = {3, S_LEN, S_ACT, 3};
-      ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0};
+      ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0, 0.0};
       tplvm_context c0;
       tplvm_gplvm *m;
       tplvm_kernel ka;
@@ -1030,7 +1045,7 @@ static void test_far_weights_closed_form(void **state) {
   double y[SN * SD], x[SN * SQ], *p, far[SQ] = {400.0, -300.0}, w[2], v[2], e[2], tot = 0.0;
   tplvm_kernel dk;
   layout L = {3, S_LEN, S_ACT, 2};
-  ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0};
+  ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0, 0.0};
   tplvm_gplvm *m;
   int a, off = SN * SQ + 3;
   (void)state;
@@ -1105,7 +1120,7 @@ static void test_create_errors(void **state) {
   tplvm_gplvm_desc base, d;
   tplvm_kernel dk, bad;
   layout L = {3, S_LEN, S_ACT, 2};
-  ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0};
+  ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0, 0.0};
   static const int SHORT[3] = {6, 5, 6}, LONG[3] = {6, 5, 8}, ONE[3] = {6, 1, 11};
   static const int ZERO[3] = {6, 0, 12}, NEG[3] = {6, -2, 14};
   static const int ACT_NEG[3] = {0, -1, 0}, ACT_BIG[3] = {0, 2, 0};
@@ -1158,7 +1173,7 @@ static void test_call_errors(void **state) {
   double nanx[SQ], infx[SQ];
   tplvm_kernel dk, kk;
   layout L = {3, S_LEN, S_ACT, 2};
-  ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0};
+  ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0, 0.0};
   tplvm_gplvm_desc desc;
   tplvm_gplvm *plain = NULL, *m;
   tplvm_rng rng;
@@ -1248,7 +1263,7 @@ static void test_alloc_sweep(void **state) {
   tplvm_gplvm_desc desc;
   tplvm_lbfgs_param prm;
   layout L = {3, S_LEN, S_ACT, 2};
-  ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0};
+  ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0, 0.0};
   int bi, variant, j;
   (void)state;
   small_data(y, x);

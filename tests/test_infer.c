@@ -570,8 +570,97 @@ static void test_variants(void **state) {
   assert_int_equal(rep.iterations, 2);
 }
 
+/* tplvm_gplvm_infer_objective against the reference objective and its finite differences;
+   tplvm_gplvm_infer_from weighs its starts: the result is never above the best start, the
+   best start is the one run from, a caller's start at the optimum wins and stays, the
+   optimum in reverse frame order loses; its errors leave x untouched. */
+static double infer_obj_eval(void *user, const double *x, double *g, int n) {
+  const void **u = (const void **)user;
+  double f;
+  (void)n;
+  if (tplvm_gplvm_infer_objective((const tplvm_gplvm *)u[0], (const tplvm_infer_desc *)u[1], x,
+                                  Q, &f, g) < 0)
+    return HUGE_VAL;
+  return f;
+}
+
+static void test_starts_and_objective(void **state) {
+  enum { T = 12 };
+  const fixture *F = fitted();
+  double y[T * D], x[T * Q], x2[T * Q], xf[T * Q], g[T * Q], gr[T * Q], f, fr, worst = 0.0;
+  tplvm_infer_desc desc;
+  tplvm_infer_report rep, rep2;
+  tplvm_gradient_check chk;
+  const void *u[2];
+  int a, act, t, c, k;
+  (void)state;
+  for (a = 0; a < NACT; ++a)
+    for (act = -1; act <= a; act += a + 1) {
+      for (t = 0; t < T; ++t)
+        for (c = 0; c < D; ++c)
+          y[t * D + c] = missing_channel(a, c) ? NAN : F->hy[a][(t + 3) * D + c];
+      memset(&desc, 0, sizeof desc);
+      desc.T = T; desc.y = y; desc.ldy = D; desc.activity = act;
+      assert_true(tplvm_gplvm_infer_from(F->m, &desc, x, Q, NULL, 0, &rep) > 0);
+      /* the result is no worse than any start tried, and the start run from is the best */
+      for (k = 0; k < TPLVM_INFER_START_COUNT; ++k) {
+        if (rep.f_start[k] != rep.f_start[k]) continue;
+        assert_true(rep.f <= rep.f_start[k]);
+        assert_true(rep.f_start[rep.start] <= rep.f_start[k]);
+      }
+      assert_true(rep.f_start[TPLVM_INFER_START_NEAREST] == rep.f_start[TPLVM_INFER_START_NEAREST]);
+      assert_true((rep.f_start[TPLVM_INFER_START_FRAMES] == rep.f_start[TPLVM_INFER_START_FRAMES]) == (act >= 0));
+      assert_true(rep.f_start[TPLVM_INFER_START_GIVEN] != rep.f_start[TPLVM_INFER_START_GIVEN]);
+      /* the objective at the result: the reported value, the reference's, its gradient */
+      assert_int_equal(tplvm_gplvm_infer_objective(F->m, &desc, x, Q, &f, g), TPLVM_OK);
+      fr = ref_objective(F, T, x, y, act);
+      CHECK_LE(fabs(f - rep.f), 1e-9 * (1.0 + fabs(f)), "infer_objective at x vs report.f");
+      CHECK_LE(fabs(f - fr), 1e-9 * (1.0 + fabs(f)), "infer_objective vs reference");
+      for (t = 0; t < T * Q; ++t) x2[t] = x[t] + 0.05 * sin(1.0 + 3.7 * t); /* off the optimum */
+      assert_int_equal(tplvm_gplvm_infer_objective(F->m, &desc, x2, Q, &f, g), TPLVM_OK);
+      ref_gradient(F, T, x2, y, act, gr);
+      for (t = 0; t < T * Q; ++t) {
+        double e = fabs(g[t] - gr[t]) / (1.0 + fabs(gr[t]));
+        worst = e > worst ? e : worst;
+      }
+      u[0] = F->m; u[1] = &desc;
+      assert_int_equal(tplvm_check_gradient(NULL, infer_obj_eval, (void *)u, T * Q, x2, 1e-5, 1e-6, &chk), TPLVM_OK);
+      CHECK_LE(chk.max_error, 1e-6, "infer_objective gradient vs finite differences");
+      /* a caller's start at the result wins (objective at most the others') and stays */
+      desc.x_start = x; desc.ld_start = Q;
+      assert_true(tplvm_gplvm_infer_from(F->m, &desc, x2, Q, NULL, 0, &rep2) > 0);
+      assert_int_equal(rep2.start, TPLVM_INFER_START_GIVEN);
+      assert_true(rep2.f <= rep.f + 1e-9 * (1.0 + fabs(rep.f)));
+      CHECK_LE(dist(T * Q, x, x2), 1e-3, "a start at the optimum stays there");
+      /* the result in reverse frame order (each frame at another frame's pose) loses */
+      for (t = 0; t < T; ++t) memcpy(xf + t * Q, x + (T - 1 - t) * Q, Q * sizeof(double));
+      desc.x_start = xf;
+      assert_true(tplvm_gplvm_infer_from(F->m, &desc, x2, Q, NULL, 0, &rep2) > 0);
+      assert_true(rep2.start != TPLVM_INFER_START_GIVEN);
+      assert_true(rep2.f_start[TPLVM_INFER_START_GIVEN] > rep2.f_start[rep2.start]);
+      /* errors: the caller's x untouched */
+      memcpy(x2, x, sizeof x2);
+      xf[5] = NAN;
+      assert_int_equal(tplvm_gplvm_infer_from(F->m, &desc, x2, Q, NULL, 0, &rep2), TPLVM_ERR_NOT_FINITE);
+      desc.ld_start = Q - 1;
+      assert_int_equal(tplvm_gplvm_infer_from(F->m, &desc, x2, Q, NULL, 0, &rep2), TPLVM_ERR_INVALID_STRIDE);
+      assert_int_equal(tplvm_gplvm_infer_objective(F->m, &desc, x, Q, &f, g), TPLVM_ERR_INVALID_STRIDE);
+      desc.x_start = NULL;
+      assert_int_equal(tplvm_gplvm_infer_objective(F->m, &desc, x, Q - 1, &f, g), TPLVM_ERR_INVALID_STRIDE);
+      assert_int_equal(tplvm_gplvm_infer_objective(F->m, &desc, x, Q, NULL, g), TPLVM_ERR_NULL_ARGUMENT);
+      assert_int_equal(tplvm_gplvm_infer_from(F->m, NULL, x2, Q, NULL, 0, &rep2), TPLVM_ERR_NULL_ARGUMENT);
+      assert_memory_equal(x2, x, sizeof x2);
+      printf("  activity %d for a %s take: start %s won (nearest %.6g, frames %.6g), result %.6g\n",
+             act, a ? "second" : "first",
+             rep.start == TPLVM_INFER_START_FRAMES ? "frames" : "nearest",
+             rep.f_start[TPLVM_INFER_START_NEAREST], rep.f_start[TPLVM_INFER_START_FRAMES], rep.f);
+    }
+  printf("  infer_objective gradient vs the reference's differences: largest error %.2g\n", worst);
+  CHECK_LE(worst, 5e-5, "infer_objective gradient vs reference (its differences' accuracy)");
+}
+
 /* The first L-BFGS iteration moves along -g from the start: with max_iterations = 1 the step
-   x1 - x0 (x0: the nearest frames' latent points, found here) must be parallel to minus the
+   x1 - x0 (x0: the start the report names, found here) must be parallel to minus the
    reference objective's gradient at x0, in both modes; the reported value is the reference
    objective at x1. A wrong gradient of the library's objective shows up as an angle. */
 static void test_first_step_direction(void **state) {
@@ -580,6 +669,8 @@ static void test_first_step_direction(void **state) {
   double y[T * D], x0[T * Q], x1[T * Q], g[T * Q], dx[T * Q], cosv, worst = 0.0;
   tplvm_lbfgs_param prm;
   tplvm_lbfgs_report rep;
+  tplvm_infer_desc desc;
+  tplvm_infer_report irep;
   int a, act, t, c, i;
   (void)state;
   tplvm_lbfgs_param_init(&prm);
@@ -589,10 +680,19 @@ static void test_first_step_direction(void **state) {
       for (t = 0; t < T; ++t)
         for (c = 0; c < D; ++c)
           y[t * D + c] = missing_channel(a, c) ? NAN : F->hy[a][(t + 5) * D + c];
-      for (t = 0; t < T; ++t)
-        memcpy(x0 + t * Q, F->x + nearest_frame(F, y + t * D) * Q, Q * sizeof(double));
-      assert_int_equal(tplvm_gplvm_infer(F->m, T, y, D, act, &prm, x1, Q, NULL, 0, &rep),
+      memset(&desc, 0, sizeof desc);
+      desc.T = T; desc.y = y; desc.ldy = D; desc.activity = act; desc.param = &prm;
+      assert_int_equal(tplvm_gplvm_infer_from(F->m, &desc, x1, Q, NULL, 0, &irep),
                        TPLVM_STOP_MAX_ITERATIONS);
+      rep = irep.lbfgs;
+      if (irep.start == TPLVM_INFER_START_NEAREST) {
+        for (t = 0; t < T; ++t)
+          memcpy(x0 + t * Q, F->x + nearest_frame(F, y + t * D) * Q, Q * sizeof(double));
+      } else { /* a sequence starting from its frames inferred one by one (same param) */
+        assert_int_equal(irep.start, TPLVM_INFER_START_FRAMES);
+        assert_true(act >= 0);
+        assert_true(tplvm_gplvm_infer(F->m, T, y, D, -1, &prm, x0, Q, NULL, 0, NULL) > 0);
+      }
       ref_gradient(F, T, x0, y, act, g);
       cosv = 0.0;
       for (i = 0; i < T * Q; ++i) {
@@ -777,6 +877,7 @@ int tplvm_test_infer(void) {
     cmocka_unit_test(test_training_frames),
     cmocka_unit_test(test_variants),
     cmocka_unit_test(test_first_step_direction),
+    cmocka_unit_test(test_starts_and_objective),
     cmocka_unit_test(test_errors),
     cmocka_unit_test(test_alloc_sweep),
   };

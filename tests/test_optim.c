@@ -230,6 +230,36 @@ static void test_max_iterations(void **state) {
   assert_true(rep.fx == fx);
 }
 
+/* max_evaluations caps the objective evaluations of the whole run: the best point so far is
+   kept, the count is within the cap, and a negative cap is refused. */
+static void test_max_evaluations(void **state) {
+  double x[10], x0[10], g[10], f0, fx;
+  tplvm_lbfgs_param prm;
+  tplvm_lbfgs_report rep;
+  objective o;
+  int cap;
+  (void)state;
+  obj_init(&o, rosen, 10);
+  for (cap = 1; cap <= 40; cap += 13) {
+    rosen_start(10, x);
+    memcpy(x0, x, sizeof x);
+    f0 = rosen(x0, g, 10, &o);
+    tplvm_lbfgs_param_init(&prm);
+    prm.max_evaluations = cap;
+    assert_int_equal(tplvm_lbfgs(NULL, 10, x, &fx, evaluate, NULL, &o, &prm, NULL, &rep),
+                     TPLVM_STOP_MAX_EVALUATIONS);
+    assert_true(rep.evaluations <= cap);
+    assert_true(fx <= f0);
+    assert_true(cap == 1 || fx < f0);
+    assert_true(rosen(x, g, 10, &o) == fx);
+  }
+  tplvm_lbfgs_param_init(&prm);
+  prm.max_evaluations = -1;
+  assert_int_equal(tplvm_lbfgs_param_validate(&prm), TPLVM_ERR_INVALID_MAX_EVALUATIONS);
+  assert_int_equal(tplvm_lbfgs(NULL, 10, x, &fx, evaluate, NULL, &o, &prm, NULL, &rep),
+                   TPLVM_ERR_INVALID_MAX_EVALUATIONS);
+}
+
 static void test_already_minimized(void **state) {
   double x[10], fx = -1.0;
   tplvm_lbfgs_report rep;
@@ -539,6 +569,7 @@ int tplvm_test_optim(void) {
     cmocka_unit_test(test_rosenbrock),
     cmocka_unit_test(test_ill_conditioned),
     cmocka_unit_test(test_max_iterations),
+    cmocka_unit_test(test_max_evaluations),
     cmocka_unit_test(test_already_minimized),
     cmocka_unit_test(test_cancel),
     cmocka_unit_test(test_wrong_gradient),
