@@ -164,7 +164,7 @@ fuzz-model: $(BUILD)/fuzz-model $(BUILD)/gpdm_walk_run
 	./$(BUILD)/fuzz-model -max_total_time=$(FUZZ_SECONDS) $(BUILD)/corpus-model
 
 # every fuzz target in turn, FUZZ_SECONDS each; a summary line per target at the end
-fuzz-all:
+fuzz-all: | $(BUILD)
 	@rm -f $(BUILD)/fuzz-all.log
 	@for t in bvh asf runtime model; do \
 	  $(MAKE) --no-print-directory fuzz-$$t FUZZ_SECONDS=$(FUZZ_SECONDS) > $(BUILD)/fuzz-$$t.log 2>&1; rc=$$?; \

@@ -696,7 +696,19 @@ TPLVM_DEF tplvm_result tplvm_gplvm_save(const tplvm_gplvm *model, void *buf, siz
    TPLVM_ERR_BAD_MAGIC, _TRUNCATED, _BAD_VERSION, _CHECKSUM, _CORRUPT, _OUT_OF_MEMORY), then
    rebuilt through tplvm_gplvm_create, so every part passes the same checks as a new model.
    With the same linear-algebra backend the loaded model's objective and gradient equal the
-   saved model's bit for bit, and a fit from it equals a fit from the saved model. */
+   saved model's bit for bit, and a fit from it equals a fit from the saved model.
+   Memory: a model of N points needs N x N matrices (two, four with dynamics, one more per
+   dimension back-constrained by a matrix) that the file, of size O(N (D + Q)), does not
+   hold: a 320 KB file can describe a model of 6 GB. For files from elsewhere, read
+   tplvm_gplvm_file_info's load_bytes first; the load allocates at most that. */
+typedef struct tplvm_model_info {
+  int n, d, q, n_activities, n_sequences; /* frames, data and latent dims, dynamics (0: none) */
+  unsigned version;                      /* of the file */
+  size_t load_bytes;                     /* the most tplvm_gplvm_load allocates at once
+                                            (peak; SIZE_MAX when it would not fit) */
+} tplvm_model_info;
+/* What a model file holds, checked as tplvm_gplvm_load checks it, without allocating. */
+TPLVM_DEF tplvm_result tplvm_gplvm_file_info(const void *buf, size_t size, tplvm_model_info *info);
 TPLVM_DEF tplvm_result tplvm_gplvm_load(const tplvm_context *ctx, const void *buf, size_t size,
                                         tplvm_gplvm **out);
 #ifndef TPLVM_NO_STDIO
@@ -868,8 +880,10 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *model, int T, const 
    E_j the product of its rotation channels and C_j its axis frame: identity for BVH, the
    ASF `axis` for ASF. BVH composes rotation channels in listed order (E = R1 R2 R3, the first
    listed outermost); ASF applies the first listed dof first (rot_reversed: E = R3 R2 R1).
-   Malformed input returns TPLVM_ERR_PARSE with the line and reason in *err; memory is bounded
-   by the input's size. Functions given a motion check its skeleton first (parents before
+   Malformed input returns TPLVM_ERR_PARSE with the line and reason in *err. Memory at its
+   peak, for an input of s bytes (tested with a counting allocator, tests/test_membound.c):
+   BVH 4 s + 520 KiB, ASF 32 s + 16 KiB, AMC 8 s + 32 KiB + the skeleton's copy; the
+   *_load_file forms s + 1 more (they read the file whole). Functions given a motion check its skeleton first (parents before
    children, channels laid out in joint order, finite offsets and axes; else
    TPLVM_ERR_INVALID_SKELETON), so hand-made skeletons are safe to pass.
    ============================================================================================ */
@@ -1054,7 +1068,8 @@ TPLVM_DEF tplvm_result tplvm_features_normalisation(const tplvm_features *f, tpl
    joints are not kept: a runtime file can carry them) to a checksummed file of its own, and
    load it back, checked like the other tplvm files (TPLVM_ERR_BAD_MAGIC, _TRUNCATED,
    _BAD_VERSION, _CHECKSUM, _CORRUPT, _OUT_OF_MEMORY). A loaded mapping encodes and decodes
-   bit for bit as the saved one. *size gets the bytes needed; buf NULL: size only. */
+   bit for bit as the saved one (loading takes at most 2 s + 1 KiB for s bytes). *size gets
+   the bytes needed; buf NULL: size only. */
 TPLVM_DEF tplvm_result tplvm_features_save(const tplvm_features *f, void *buf, size_t cap,
                                            size_t *size);
 TPLVM_DEF tplvm_result tplvm_features_load(const tplvm_context *ctx, const void *buf,
@@ -1177,8 +1192,9 @@ TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_motion *skeleton, int T,
    (tplvm_runtime_state, in the caller's memory: O(D) doubles, whatever N). Stepping allocates
    nothing. Saved to one versioned, checksummed little-endian file (tplvm_runtime_save);
    the loader checks magic, version, every size, range and value and the checksum, never reads
-   out of bounds, allocates nothing before the file is known to be sound (memory about twice
-   the file's size), and gives each failure its code. Files of version 1 (before start
+   out of bounds, allocates nothing before the file is known to be sound (then at most
+   3 s + 32 KiB for a file of s bytes; tplvm_runtime_load_file s + 1 more), and gives each
+   failure its code. Files of version 1 (before start
    states and skeletons) still load.
    ============================================================================================ */
 
@@ -6173,30 +6189,76 @@ static tplvm_result tplvm__md_build(const tplvm_context *ctx, const tplvm__mimg 
   return TPLVM_OK;
 }
 
+static const unsigned tplvm__md_tags[4] = {TPLVM__SEC_MODL, TPLVM__SEC_DYNM, TPLVM__SEC_LLPR,
+                                           TPLVM__SEC_BCON};
+static const tplvm__io_body tplvm__md_body[4] = {tplvm__md_io_core, tplvm__md_io_dyn,
+                                                 tplvm__md_io_ll, tplvm__md_io_bc};
+
+/* Header, sections and the dry pass over them into g (nothing allocated). */
+static tplvm_result tplvm__md_dry(const tplvm_context *ctx, const void *buf, size_t size,
+                                  tplvm__mimg *g, tplvm__io *sec, int *have) {
+  tplvm__io io;
+  unsigned ver = 0;
+  int k;
+  tplvm_result r;
+  if ((r = tplvm__io_open(&io, buf, size, tplvm__md_magic, TPLVM__MD_VERSION, 1, &ver)) < 0)
+    return TPLVM__FAIL(ctx, r, "gplvm load: header");
+  if ((r = tplvm__io_sections(&io, tplvm__md_tags, 4, sec, have)) < 0)
+    return TPLVM__FAIL(ctx, r, "gplvm load: sections (MODL first, each once)");
+  memset(g, 0, sizeof *g);
+  g->version = ver;
+  for (k = 0; k < 4; ++k)
+    if (have[k] && (r = tplvm__io_run(&sec[k], tplvm__md_body[k], g)) < 0)
+      return TPLVM__FAIL(ctx, r, "gplvm load: layout");
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_gplvm_file_info(const void *buf, size_t size, tplvm_model_info *info) {
+  tplvm__io sec[4];
+  tplvm__mimg g;
+  tplvm__gshape s;
+  tplvm_gplvm m;
+  int have[4] = {0, 0, 0, 0}, c;
+  size_t img, work, nn, extra;
+  tplvm_result r;
+  if (!buf || !info) return TPLVM_ERR_NULL_ARGUMENT;
+  if ((r = tplvm__md_dry(NULL, buf, size, &g, sec, have)) < 0) return r;
+  memset(&s, 0, sizeof s);
+  s.n = (size_t)g.n; s.d = (size_t)g.d; s.q = (size_t)g.q;
+  s.dyn = have[1];
+  s.nact = have[1] ? (size_t)g.n_act : 0;
+  s.ll_k = have[2] ? (size_t)g.ll_k : 0;
+  for (c = 0; have[3] && c < g.q; ++c)
+    if (g.bc_kind[c]) { s.nbc++; if (g.bc_kind[c] > 1) s.nph = s.n; }
+  nn = s.n * s.n;
+  info->n = g.n; info->d = g.d; info->q = g.q; info->version = g.version;
+  info->n_activities = have[1] ? g.n_act : 0;
+  info->n_sequences = have[1] ? g.n_seq : 0;
+  info->load_bytes = (size_t)-1;
+  /* live at the peak: the image's arrays, the start's copy of X, the model and its block
+     (sized as create sizes it), and its integer tables (neighbours, sequences and pairs) */
+  if (!tplvm__size_ok(s.n, s.n, 8u + s.nbc) || !tplvm__size_ok(s.n, s.d + s.q * (s.ll_k + 1), 8))
+    return TPLVM_OK;
+  memset(&m, 0, sizeof m);
+  img = tplvm__md_layout(&g, NULL);
+  work = tplvm__gplvm_layout(&m, &s, NULL);
+  extra = s.n * s.q + (s.q * s.n * s.ll_k + 3u * (size_t)g.n_seq + s.n) / 2u + 64u;
+  info->load_bytes = (img + work + extra) * sizeof(double) + sizeof(tplvm_gplvm) + 64u;
+  (void)nn;
+  return TPLVM_OK;
+}
+
 TPLVM_DEF tplvm_result tplvm_gplvm_load(const tplvm_context *ctx, const void *buf, size_t size,
                                         tplvm_gplvm **out) {
-  static const unsigned tags[4] = {TPLVM__SEC_MODL, TPLVM__SEC_DYNM, TPLVM__SEC_LLPR,
-                                   TPLVM__SEC_BCON};
-  static const tplvm__io_body body[4] = {tplvm__md_io_core, tplvm__md_io_dyn, tplvm__md_io_ll,
-                                         tplvm__md_io_bc};
-  tplvm__io io, sec[4];
+  tplvm__io sec[4];
   tplvm__mimg g;
-  unsigned ver = 0;
   int have[4] = {0, 0, 0, 0}, k, c;
   tplvm_result r;
   if (!buf || !out) return TPLVM_ERR_NULL_ARGUMENT;
-  if ((r = tplvm__io_open(&io, buf, size, tplvm__md_magic, TPLVM__MD_VERSION, 1, &ver)) < 0)
-    return TPLVM__FAIL(ctx, r, "gplvm load: header");
-  if ((r = tplvm__io_sections(&io, tags, 4, sec, have)) < 0)
-    return TPLVM__FAIL(ctx, r, "gplvm load: sections (MODL first, each once)");
-  memset(&g, 0, sizeof g);
-  g.version = ver;
-  for (k = 0; k < 4; ++k) /* the dry pass */
-    if (have[k] && (r = tplvm__io_run(&sec[k], body[k], &g)) < 0)
-      return TPLVM__FAIL(ctx, r, "gplvm load: layout");
+  if ((r = tplvm__md_dry(ctx, buf, size, &g, sec, have)) < 0) return r;
   if ((r = tplvm__md_alloc(ctx, &g)) < 0) return TPLVM__FAIL(ctx, r, "gplvm load: arrays");
   for (k = 0, r = TPLVM_OK; k < 4 && r == TPLVM_OK; ++k)
-    if (have[k]) r = tplvm__io_run(&sec[k], body[k], &g);
+    if (have[k]) r = tplvm__io_run(&sec[k], tplvm__md_body[k], &g);
   for (c = 0; c < g.d && r == TPLVM_OK; ++c)
     if (!(g.scale[c] > 0.0)) r = TPLVM_ERR_CORRUPT;
   if (r == TPLVM_OK) r = tplvm__md_build(ctx, &g, out);
@@ -9589,13 +9651,16 @@ struct tplvm_runtime {
   tplvm_kernel kernel, dkern[TPLVM_MAX_ACTIVITIES];
   int act_off[TPLVM_MAX_ACTIVITIES + 1];
   int mix_n[TPLVM_MAX_ACTIVITIES];
+  size_t mix_xo[TPLVM_MAX_ACTIVITIES], mix_lo[TPLVM_MAX_ACTIVITIES]; /* each activity's tables */
   double *block;
   double *mean, *scale, *x, *dxt, *da;        /* saved */
-  double *mix_xt, *mix_linv;                   /* saved: the mixture subsets, as in the model */
+  double *mix_xt, *mix_linv;                   /* saved: the mixture subsets (q x mix_n[a] and
+                                                  packed rows of L^-1 each, at mix_xo, mix_lo) */
   double *xt, *dat;                            /* derived: X^T, (K_a^-1 Z_a)^T */
   double *alpha_p;                             /* saved: K^-1 Y, rows padded to dp (zeros) */
   tplvm__kplan plan, dplan[TPLVM_MAX_ACTIVITIES]; /* derived: natural hyperparameters */
-  int dp;                                      /* D rounded up to a multiple of 8 */
+  int dp;                                      /* row stride of alpha_p: D, or from 8 on D
+                                                  rounded up to a multiple of 8 (AVX-512) */
   size_t scr;                                  /* derived: doubles of step scratch */
   /* start states: the first latent point of each training sequence, each activity's mean */
   int n_seq;
@@ -9664,16 +9729,25 @@ static double *tplvm__rt_acc(const tplvm_runtime *rt, double *scr) {
 static size_t tplvm__rt_layout(tplvm_runtime *rt, double *base) {
   size_t np = (size_t)rt->act_off[rt->n_act], n = (size_t)rt->n, q = (size_t)rt->q;
   tplvm__carve c;
+  size_t nx = 0, nl = 0;
+  int a;
+  for (a = 0; a < rt->n_act; ++a) { /* the mixture tables at their sizes (memory ~ the file) */
+    size_t sn = (size_t)rt->mix_n[a];
+    rt->mix_xo[a] = nx;
+    rt->mix_lo[a] = nl;
+    nx += sn * q;
+    nl += sn * (sn + 1) / 2;
+  }
   c.base = base;
   c.at = 0;
-  rt->dp = (rt->d + 7) / 8 * 8;
+  rt->dp = rt->d < 8 ? rt->d : (rt->d + 7) / 8 * 8; /* small D: no padding, no 8-lane path */
   rt->mean = tplvm__take(&c, (size_t)rt->d);
   rt->scale = tplvm__take(&c, (size_t)rt->d);
   rt->x = tplvm__take(&c, n * q);
   rt->dxt = tplvm__take(&c, np * q);
   rt->da = tplvm__take(&c, np * q);
-  rt->mix_xt = tplvm__take(&c, (size_t)rt->n_act * TPLVM__MIX_MAX * q);
-  rt->mix_linv = tplvm__take(&c, (size_t)rt->n_act * TPLVM__MIX_PACKED);
+  rt->mix_xt = tplvm__take(&c, nx);
+  rt->mix_linv = tplvm__take(&c, nl);
   rt->xt = tplvm__take(&c, n * q);
   rt->dat = tplvm__take(&c, np * q);
   rt->alpha_p = tplvm__take64(&c, n * rt->dp);
@@ -9787,6 +9861,7 @@ TPLVM_DEF tplvm_result tplvm_runtime_create(const tplvm_context *ctx, const tplv
   rt->n = m->n; rt->d = m->d; rt->q = q; rt->n_act = m->n_act; rt->diff = m->diff;
   rt->n_seq = m->n_seq;
   memcpy(rt->act_off, m->act_off, sizeof rt->act_off);
+  memcpy(rt->mix_n, m->mix_n, sizeof rt->mix_n); /* sizes the mixture tables */
   r = tplvm__rt_alloc(rt);
   if (r == TPLVM_OK) r = tplvm__rt_alloc_starts(rt);
   if (r == TPLVM_OK && desc && desc->features) r = tplvm__feat_copy(ctx, desc->features, &rt->feat);
@@ -9798,7 +9873,6 @@ TPLVM_DEF tplvm_result tplvm_runtime_create(const tplvm_context *ctx, const tplv
   np = (size_t)m->act_off[m->n_act];
   rt->kernel = m->kernel;
   memcpy(rt->dkern, m->dkern, sizeof rt->dkern);
-  memcpy(rt->mix_n, m->mix_n, sizeof rt->mix_n);
   memcpy(rt->mean, m->mean, (size_t)m->d * sizeof(double));
   memcpy(rt->scale, m->scale, (size_t)m->d * sizeof(double));
   memcpy(rt->x, m->x, (size_t)m->n * q * sizeof(double));
@@ -9806,8 +9880,12 @@ TPLVM_DEF tplvm_result tplvm_runtime_create(const tplvm_context *ctx, const tplv
     memcpy(rt->alpha_p + (size_t)a * rt->dp, m->post_alpha + (size_t)a * m->d, (size_t)m->d * sizeof(double));
   memcpy(rt->dxt, m->dpost_xt, np * q * sizeof(double));
   memcpy(rt->da, m->dpost_a, np * q * sizeof(double));
-  memcpy(rt->mix_xt, m->mix_xt, (size_t)m->n_act * TPLVM__MIX_MAX * q * sizeof(double));
-  memcpy(rt->mix_linv, m->mix_linv, (size_t)m->n_act * TPLVM__MIX_PACKED * sizeof(double));
+  for (a = 0; a < m->n_act; ++a) {
+    size_t sn = (size_t)m->mix_n[a];
+    memcpy(rt->mix_xt + rt->mix_xo[a], m->mix_xt + (size_t)a * TPLVM__MIX_MAX * q, sn * q * sizeof(double));
+    memcpy(rt->mix_linv + rt->mix_lo[a], m->mix_linv + (size_t)a * TPLVM__MIX_PACKED,
+           sn * (sn + 1) / 2 * sizeof(double));
+  }
   for (s = 0; s < m->n_seq; ++s) {
     rt->seq_act[s] = m->seq_act[s];
     memcpy(rt->seq_x0 + (size_t)s * q, m->x + (size_t)m->seq_start[s] * q, (size_t)q * sizeof(double));
@@ -9861,10 +9939,8 @@ static void tplvm__rt_io_core(tplvm__io *io, void *obj) {
     sn = rt->mix_n[a];
     tplvm__io_int(io, &sn, na ? 1 : 0, na < TPLVM__MIX_MAX ? na : TPLVM__MIX_MAX);
     rt->mix_n[a] = sn;
-    tplvm__io_f64s(io, rt->mix_xt ? rt->mix_xt + (size_t)a * TPLVM__MIX_MAX * rt->q : NULL,
-                   (size_t)sn * rt->q, 1);
-    tplvm__io_f64s(io, rt->mix_linv ? rt->mix_linv + (size_t)a * TPLVM__MIX_PACKED : NULL,
-                   (size_t)sn * (sn + 1) / 2, 1);
+    tplvm__io_f64s(io, rt->mix_xt ? rt->mix_xt + rt->mix_xo[a] : NULL, (size_t)sn * rt->q, 1);
+    tplvm__io_f64s(io, rt->mix_linv ? rt->mix_linv + rt->mix_lo[a] : NULL, (size_t)sn * (sn + 1) / 2, 1);
   }
 }
 
@@ -9964,6 +10040,7 @@ TPLVM_DEF tplvm_result tplvm_runtime_load(const tplvm_context *ctx, const void *
   if (ctx) rt->ctx = *ctx;
   rt->n = dry.n; rt->d = dry.d; rt->q = dry.q; rt->n_act = dry.n_act;
   memcpy(rt->act_off, dry.act_off, sizeof rt->act_off);
+  memcpy(rt->mix_n, dry.mix_n, sizeof rt->mix_n); /* sizes the mixture tables */
   rt->n_seq = have[1] ? dry.n_seq : 0;
   r = tplvm__rt_alloc(rt);
   if (r == TPLVM_OK) r = tplvm__rt_alloc_starts(rt);
@@ -10069,7 +10146,7 @@ static void tplvm__rt_pose(const tplvm_runtime *rt, double *scr, const double *x
   int j0, j, c, n = rt->n, d = rt->d, dp = rt->dp;
   double *TPLVM__RESTRICT acc = tplvm__rt_acc(rt, scr);
 #ifdef TPLVM__SIMD_AVX512
-  const int vec = d <= 64, nv = dp / 8; /* the weights stream once, summed in 8 registers */
+  const int vec = d >= 8 && d <= 64, nv = dp / 8; /* the weights stream once, in 8 registers */
   __m512d a0 = _mm512_setzero_pd(), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0, a6 = a0,
           a7 = a0;
 #endif
@@ -10150,8 +10227,8 @@ static void tplvm__rt_step(const tplvm_runtime *rt, double *scr, const double *x
       ks = tplvm__krow_root(&rt->dkern[a], &row);
       for (c = 0; c < q; ++c) m[c] += tplvm__dot(nb, ks, za + (size_t)c * na + j0);
     }
-    s2 = tplvm__sod_var(&rt->dkern[a], plan, q, x, rt->mix_xt + (size_t)a * TPLVM__MIX_MAX * q,
-                        rt->mix_n[a], rt->mix_linv + (size_t)a * TPLVM__MIX_PACKED, scr);
+    s2 = tplvm__sod_var(&rt->dkern[a], plan, q, x, rt->mix_xt + rt->mix_xo[a], rt->mix_n[a],
+                        rt->mix_linv + rt->mix_lo[a], scr);
     lw[a] = -0.5 * q * log(6.283185307179586477 * s2);
   }
   tplvm__normalise_log_weights(rt->n_act, lw);

@@ -1,5 +1,6 @@
 #include "common.h"
 
+int tplvm_test_membound(void); /* tests/test_membound.c */
 int tplvm_test_infer_cmu(void); /* tests/test_infer_cmu.c */
 
 int main(void) {
@@ -24,6 +25,7 @@ int main(void) {
   failed += tplvm_test_features();
   failed += tplvm_test_animate();
   failed += tplvm_test_modelfile();
+  failed += tplvm_test_membound();
   printf("tplvm: %d test group failure(s)\n", failed);
   return failed ? 1 : 0;
 }
