@@ -1,7 +1,8 @@
 #!/bin/sh
 # Compile matrix: every language level and compiler with -Werror, TPLVM_STATIC in two
-# translation units, OpenBLAS on and off, TPLVM_NO_SIMD, TPLVM_NO_STRINGS, TPLVM_NO_STDIO, and a check that
-# the default build links nothing but libc and libm.
+# translation units, OpenBLAS on and off, TPLVM_NO_SIMD, TPLVM_NO_STRINGS, TPLVM_NO_STDIO, 32-bit (i386:
+# 32-bit size_t and long, x87 arithmetic) with gcc and clang when the multilib files install, and a
+# check that the default build links nothing but libc and libm.
 set -e
 B=build/matrix
 mkdir -p "$B"
@@ -49,6 +50,29 @@ for cxx in g++ clang++; do
   run $cxx -std=c++11 $W -O2 -DTPLVM_USE_OPENBLAS -I. "$B/impl.cc" -o "$B/t_${cxx}_blas" -lopenblas -lm
 done
 for t in "$B"/t_*; do "$t" || { echo "tplvm: $t failed at run time"; exit 1; }; done
+# 32-bit: skipped, not failed, where gcc -m32 cannot be had (sh tests/setup.sh m32 installs it)
+if sh tests/setup.sh m32; then
+  for cc in gcc clang; do
+    run $cc -m32 -std=c99 $W -O2 -I. "$B/impl.c" -o "$B/m32_${cc}" -lm
+  done
+  printf 'int main(void) { return 0; }\n' > "$B/m32_probe.c"
+  gcc -m32 "$B/m32_probe.c" -o "$B/m32_probe"
+  r32=""
+  if ! "$B/m32_probe" 2>/dev/null; then
+    r32=qemu-i386 # the kernel runs no i386 code (booted without IA-32 emulation)
+    command -v qemu-i386 >/dev/null || r32=none
+  fi
+  if [ "$r32" = none ]; then
+    echo "  the 32-bit builds are not run: this kernel runs no i386 code and qemu-i386 is missing"
+  else
+    for cc in gcc clang; do
+      $r32 "$B/m32_${cc}" || { echo "tplvm: $B/m32_${cc} failed at run time"; exit 1; }
+    done
+    [ -z "$r32" ] || echo "  the 32-bit builds ran under qemu-i386"
+  fi
+else
+  echo "  skipped: the 32-bit builds (gcc -m32 is missing and could not be installed: sh tests/setup.sh m32)"
+fi
 libs=$(ldd "$B/t_gcc_c99" | awk '{print $1}' | grep -v -E '^(linux-vdso|/lib64/ld-linux|libc\.so|libm\.so)' || true)
 if [ -n "$libs" ]; then echo "tplvm: the default build links more than libc and libm: $libs"; exit 1; fi
 echo "compile matrix: $ok builds passed, default build links only libc and libm"

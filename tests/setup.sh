@@ -1,6 +1,6 @@
 #!/bin/sh
 # Install what the test suite needs on a Debian machine when it is missing.
-#   sh tests/setup.sh cmocka | openblas | fuzzer
+#   sh tests/setup.sh cmocka | openblas | fuzzer | m32
 set -e
 need() { # $1 package, $2 file that shows it is installed
   if [ -e "$2" ]; then return 0; fi
@@ -18,5 +18,15 @@ case "$1" in
   fuzzer) command -v clang >/dev/null || need clang /usr/bin/clang
           ls /usr/lib/llvm-*/lib/clang/*/lib/linux/libclang_rt.fuzzer-x86_64.a >/dev/null 2>&1 ||
             need libclang-rt-14-dev /usr/lib/llvm-14/lib/clang/14.0.6/lib/linux/libclang_rt.fuzzer-x86_64.a ;;
-  *) echo "usage: setup.sh cmocka|openblas|fuzzer" >&2; exit 2 ;;
+  m32) # gcc -m32 (clang -m32 takes the same files); x86-64 hosts only
+       case "$arch" in x86_64-*) ;; *) echo "tplvm: no i386 multilib on $arch" >&2; exit 1 ;; esac
+       need gcc-multilib "/usr/lib/gcc/$arch/$(gcc -dumpversion)/32/crtbegin.o"
+       # a kernel booted without IA-32 emulation (ia32_emulation=off) cannot run i386 code:
+       # qemu's user-mode emulator runs it then
+       t=$(mktemp -d)
+       printf 'int main(void) { return 0; }\n' > "$t/p.c"
+       gcc -m32 "$t/p.c" -o "$t/p" || { rm -rf "$t"; echo "tplvm: gcc -m32 does not link" >&2; exit 1; }
+       "$t/p" 2>/dev/null || command -v qemu-i386 >/dev/null || need qemu-user /usr/bin/qemu-i386
+       rm -rf "$t" ;;
+  *) echo "usage: setup.sh cmocka|openblas|fuzzer|m32" >&2; exit 2 ;;
 esac
