@@ -45,6 +45,7 @@ $(BUILD):
 
 deps:
 	@sh tests/setup.sh cmocka
+	@sh tests/setup.sh locale || echo "tplvm: no de_DE locale could be installed: the locale test will say it skipped"
 
 deps-openblas:
 	@sh tests/setup.sh openblas

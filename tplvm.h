@@ -47,7 +47,7 @@
      TPLVM_ASSERT(x)         assert(x)    implementation: programmer errors only
      TPLVM_USE_OPENBLAS      off          implementation: linear algebra through CBLAS/LAPACK
      TPLVM_NO_SIMD           off          implementation: never use intrinsics (plain C only)
-     TPLVM_NO_STDIO          off          implementation: no file functions, no BVH writer
+     TPLVM_NO_STDIO          off          implementation: no file functions (the BVH writer stays)
      TPLVM_NO_STRINGS        off          implementation: tplvm_result_string returns ""
 
    CONVENTIONS
@@ -880,12 +880,17 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *model, int T, const 
    E_j the product of its rotation channels and C_j its axis frame: identity for BVH, the
    ASF `axis` for ASF. BVH composes rotation channels in listed order (E = R1 R2 R3, the first
    listed outermost); ASF applies the first listed dof first (rot_reversed: E = R3 R2 R1).
-   Malformed input returns TPLVM_ERR_PARSE with the line and reason in *err. Memory at its
-   peak, for an input of s bytes (tested with a counting allocator, tests/test_membound.c):
-   BVH 4 s + 520 KiB, ASF 32 s + 16 KiB, AMC 8 s + 32 KiB + the skeleton's copy; the
-   *_load_file forms s + 1 more (they read the file whole). Functions given a motion check its skeleton first (parents before
-   children, channels laid out in joint order, finite offsets and axes; else
-   TPLVM_ERR_INVALID_SKELETON), so hand-made skeletons are safe to pass.
+   Numbers are read and written by the library's own code, not strtod and printf, so a
+   program's LC_NUMERIC (a decimal comma) changes nothing: reading is correctly rounded as
+   the C locale's strtod, writing is its "%.17g" (tests/test_numtext.c checks both against
+   the C library and under de_DE). Decimal numbers only: hex floats, inf and nan are
+   malformed (ASF limits take inf). Malformed input returns TPLVM_ERR_PARSE with the line and
+   reason in *err. Memory at its peak, for an input of s bytes (tested with a counting
+   allocator, tests/test_membound.c): BVH 4 s + 520 KiB, ASF 32 s + 16 KiB, AMC 8 s + 32 KiB
+   + the skeleton's copy; the *_load_file forms s + 1 more (they read the file whole).
+   Functions given a motion check its skeleton first (parents before children, channels laid
+   out in joint order, offsets within 1e300, finite axes; else TPLVM_ERR_INVALID_SKELETON), so
+   hand-made skeletons are safe to pass.
    ============================================================================================ */
 
 #define TPLVM_MAX_JOINTS 1024
@@ -967,9 +972,8 @@ TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *skeleton, const char 
    OWN_CHANNELS writes the skeleton's channels as they are, which tools may refuse. */
 enum { TPLVM_BVH_PORTABLE = 0, TPLVM_BVH_OWN_CHANNELS = 1 };
 
-#ifndef TPLVM_NO_STDIO /* the writer formats numbers with snprintf */
-/* Write BVH text (tab-indented hierarchy, %.17g numbers, so reading it back gives the same
-   motion, padded channels aside) with flags (TPLVM_BVH_*). Joints are written depth first
+/* Write BVH text (tab-indented hierarchy, %.17g numbers whatever the locale, so reading it
+   back gives the same motion, padded channels aside) with flags (TPLVM_BVH_*). Joints are written depth first
    and frame values follow that order whatever the skeleton's storage order. *size gets the
    bytes needed; buf NULL: size only; TPLVM_ERR_BUFFER_TOO_SMALL when cap < *size. Refused: a
    motion whose joints have an axis frame or reversed order (ASF: TPLVM_ERR_INVALID_OPTION;
@@ -977,6 +981,7 @@ enum { TPLVM_BVH_PORTABLE = 0, TPLVM_BVH_OWN_CHANNELS = 1 };
    (TPLVM_ERR_JOINT_NAME), nesting deeper than 256 (TPLVM_ERR_TOO_DEEP). No allocation. */
 TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *bvh, unsigned flags, char *buf,
                                        size_t cap, size_t *size);
+#ifndef TPLVM_NO_STDIO
 TPLVM_DEF tplvm_result tplvm_bvh_load_file(const tplvm_context *ctx, const char *path,
                                            tplvm_motion **out, tplvm_parse_error *err);
 TPLVM_DEF tplvm_result tplvm_bvh_save_file(const tplvm_motion *bvh, unsigned flags,
@@ -1330,7 +1335,7 @@ TPLVM_DEF tplvm_result tplvm_runtime_pose(const tplvm_runtime *rt, tplvm_runtime
 #include <math.h>
 #include <string.h>
 #include <stdint.h>
-#include <stdlib.h> /* strtod */
+#include <stdlib.h> /* malloc, free (TPLVM_MALLOC, TPLVM_FREE) */
 #include <float.h>
 
 #if !defined(TPLVM_NO_SIMD) && defined(__AVX512F__)
@@ -6905,13 +6910,279 @@ static int tplvm__tok_is(const tplvm__tok *k, const char *w) {
   return k->n == n && memcmp(k->t, w, n) == 0;
 }
 
+/* ---- numbers in text, whatever the C locale ----
+   A program that calls setlocale(LC_NUMERIC, ...) makes strtod and printf use its decimal
+   comma; motion files must not depend on that. Reading takes [+-] digits [. digits]
+   [e|E [+-] digits] (no hex, inf or nan), rounded correctly (to nearest, ties to even) as
+   the C locale's strtod rounds; writing gives printf's "%.17g" in the C locale, character
+   for character, so a double written and read back is the same double. Both are exact: a
+   first estimate in double arithmetic, then corrected by comparisons in big integers. */
+
+#define TPLVM__BIG_LIMBS 96 /* 3072 bits: 5^1074 2^53 (subnormals) with room */
+typedef struct tplvm__big {
+  uint32_t w[TPLVM__BIG_LIMBS]; /* little-endian limbs */
+  int n;                        /* limbs in use (no leading zero limb) */
+} tplvm__big;
+
+static void tplvm__big_set(tplvm__big *a, uint64_t v) {
+  a->w[0] = (uint32_t)v;
+  a->w[1] = (uint32_t)(v >> 32);
+  a->n = a->w[1] ? 2 : a->w[0] ? 1 : 0;
+}
+/* a = a m + c */
+static void tplvm__big_muladd(tplvm__big *a, uint32_t m, uint32_t c) {
+  uint64_t carry = c;
+  int i;
+  for (i = 0; i < a->n; ++i) {
+    uint64_t t = (uint64_t)a->w[i] * m + carry;
+    a->w[i] = (uint32_t)t;
+    carry = t >> 32;
+  }
+  if (carry && a->n < TPLVM__BIG_LIMBS) a->w[a->n++] = (uint32_t)carry;
+}
+/* a = a 10^k */
+static void tplvm__big_pow10(tplvm__big *a, int k) {
+  for (; k >= 9; k -= 9) tplvm__big_muladd(a, 1000000000u, 0);
+  for (; k > 0; --k) tplvm__big_muladd(a, 10u, 0);
+}
+/* a = a 2^k */
+static void tplvm__big_shl(tplvm__big *a, int k) {
+  int limbs = k / 32, bits = k % 32, i;
+  if (!a->n) return;
+  if (a->n + limbs + 1 > TPLVM__BIG_LIMBS) limbs = TPLVM__BIG_LIMBS - a->n - 1; /* not reached */
+  for (i = a->n - 1; i >= 0; --i) a->w[i + limbs] = a->w[i];
+  for (i = 0; i < limbs; ++i) a->w[i] = 0;
+  a->n += limbs;
+  if (bits) {
+    uint32_t carry = 0;
+    for (i = limbs; i < a->n; ++i) {
+      uint32_t t = a->w[i];
+      a->w[i] = (t << bits) | carry;
+      carry = t >> (32 - bits);
+    }
+    if (carry) a->w[a->n++] = carry;
+  }
+}
+static int tplvm__big_cmp(const tplvm__big *a, const tplvm__big *b) {
+  int i;
+  if (a->n != b->n) return a->n < b->n ? -1 : 1;
+  for (i = a->n - 1; i >= 0; --i)
+    if (a->w[i] != b->w[i]) return a->w[i] < b->w[i] ? -1 : 1;
+  return 0;
+}
+/* a = a - b, a >= b */
+static void tplvm__big_sub(tplvm__big *a, const tplvm__big *b) {
+  int64_t borrow = 0;
+  int i;
+  for (i = 0; i < a->n; ++i) {
+    int64_t t = (int64_t)a->w[i] - (i < b->n ? (int64_t)b->w[i] : 0) - borrow;
+    borrow = t < 0;
+    a->w[i] = (uint32_t)(t + (borrow ? ((int64_t)1 << 32) : 0));
+  }
+  while (a->n && !a->w[a->n - 1]) a->n--;
+}
+/* a = b q, q < 2^64 */
+static void tplvm__big_mul64(tplvm__big *a, const tplvm__big *b, uint64_t q) {
+  tplvm__big hi;
+  int i;
+  *a = *b;
+  tplvm__big_muladd(a, (uint32_t)q, 0);
+  hi = *b;
+  tplvm__big_muladd(&hi, (uint32_t)(q >> 32), 0);
+  tplvm__big_shl(&hi, 32);
+  { /* a += hi */
+    uint64_t carry = 0;
+    int n = hi.n > a->n ? hi.n : a->n;
+    for (i = a->n; i < n; ++i) a->w[i] = 0;
+    for (i = 0; i < n; ++i) {
+      uint64_t t = (uint64_t)a->w[i] + (i < hi.n ? hi.w[i] : 0) + carry;
+      a->w[i] = (uint32_t)t;
+      carry = t >> 32;
+    }
+    a->n = n;
+    if (carry && a->n < TPLVM__BIG_LIMBS) a->w[a->n++] = (uint32_t)carry;
+  }
+  while (a->n && !a->w[a->n - 1]) a->n--;
+}
+
+/* v (finite, > 0) = f 2^e with f an integer < 2^53 and e >= -1074 */
+static void tplvm__dbl_split(double v, uint64_t *f, int *e) {
+  int ex;
+  double fr = frexp(v, &ex);
+  *f = (uint64_t)ldexp(fr, 53);
+  *e = ex - 53;
+  if (*e < -1074) { /* subnormal: the low bits are zero */
+    *f >>= (-1074 - *e);
+    *e = -1074;
+  }
+}
+
+/* v times 10^k in double, in steps that stay in range (an estimate) */
+static double tplvm__scale10(double v, int k) {
+  static const double p[9] = {1e1, 1e2, 1e4, 1e8, 1e16, 1e32, 1e64, 1e128, 1e256};
+  int i, a;
+  while (k > 255 || k < -255) { /* whole steps first, so v stays representable */
+    v = k > 0 ? v * 1e255 : v / 1e255;
+    k += k > 0 ? -255 : 255;
+  }
+  for (a = k < 0 ? -k : k, i = 0; a; a >>= 1, ++i)
+    if (a & 1) v = k > 0 ? v * p[i] : v / p[i];
+  return v;
+}
+
+/* Compare D 10^E (D from the digits) with K 2^s. */
+static int tplvm__cmp_dec_bin(const tplvm__big *D, int E, uint64_t K, int s) {
+  tplvm__big a = *D, b;
+  tplvm__big_set(&b, K);
+  if (E >= 0) tplvm__big_pow10(&a, E); else tplvm__big_pow10(&b, -E);
+  if (s >= 0) tplvm__big_shl(&b, s); else tplvm__big_shl(&a, -s);
+  return tplvm__big_cmp(&a, &b);
+}
+
+/* Parse text t (n <= 63 bytes, the whole of it) as a finite double. Returns 0 when it is
+   not such a number or is beyond DBL_MAX after rounding. */
+static int tplvm__parse_double(const char *t, size_t n, double *out) {
+  const char *p = t, *end = t + n;
+  tplvm__big D;
+  uint64_t m19 = 0;
+  int neg = 0, nd = 0, nd19 = 0, E = 0, any = 0, esign = 1, ee = 0;
+  double z;
+  if (n > 63) return 0; /* tokens are short: D has at most 63 digits */
+  if (p < end && (*p == '+' || *p == '-')) neg = *p++ == '-';
+  D.n = 0;
+  for (; p < end && *p >= '0' && *p <= '9'; ++p) { /* integer digits */
+    any = 1;
+    if (!nd && *p == '0') continue;
+    tplvm__big_muladd(&D, 10u, (uint32_t)(*p - '0'));
+    if (nd19 < 19) { m19 = m19 * 10u + (uint64_t)(*p - '0'); nd19++; }
+    nd++;
+  }
+  if (p < end && *p == '.') {
+    ++p;
+    for (; p < end && *p >= '0' && *p <= '9'; ++p) {
+      any = 1;
+      if (!nd && *p == '0') { E--; continue; }
+      tplvm__big_muladd(&D, 10u, (uint32_t)(*p - '0'));
+      E--;
+      if (nd19 < 19) { m19 = m19 * 10u + (uint64_t)(*p - '0'); nd19++; }
+      nd++;
+    }
+  }
+  if (!any) return 0;
+  if (p < end && (*p == 'e' || *p == 'E')) {
+    int digits = 0;
+    ++p;
+    if (p < end && (*p == '+' || *p == '-')) esign = *p++ == '-' ? -1 : 1;
+    for (; p < end && *p >= '0' && *p <= '9'; ++p, ++digits)
+      if (ee < 100000) ee = ee * 10 + (*p - '0');
+    if (!digits) return 0;
+  }
+  if (p != end) return 0;
+  if (!nd) { *out = neg ? -0.0 : 0.0; return 1; }
+  E += esign * ee;
+  /* D 10^E, D of nd digits: beyond 10^309 it overflows, below 10^-344 it rounds to 0 */
+  if (nd + E > 310) return 0;
+  if (nd + E < -345) { *out = neg ? -0.0 : 0.0; return 1; }
+  z = tplvm__scale10((double)m19, E + (nd - nd19)); /* within a few units */
+  if (!(z <= DBL_MAX)) z = DBL_MAX;
+  for (;;) { /* move z by one unit until D 10^E lies within half a unit of it */
+    uint64_t f;
+    int e, c;
+    if (!(z <= DBL_MAX)) return 0;
+    if (z == 0.0) { /* between 0 and the smallest subnormal: its midpoint 2^-1075 */
+      c = tplvm__cmp_dec_bin(&D, E, 1u, -1075);
+      if (c <= 0) break; /* a tie goes to 0, the even one */
+      z = ldexp(1.0, -1074);
+      continue;
+    }
+    tplvm__dbl_split(z, &f, &e);
+    c = tplvm__cmp_dec_bin(&D, E, 2u * f + 1u, e - 1);
+    if (c > 0 || (c == 0 && (f & 1u))) { z = nextafter(z, HUGE_VAL); if (c == 0) break; continue; }
+    if (c == 0) break;
+    if (f == ((uint64_t)1 << 52) && e > -1074) c = tplvm__cmp_dec_bin(&D, E, 4u * f - 1u, e - 2);
+    else c = tplvm__cmp_dec_bin(&D, E, 2u * f - 1u, e - 1);
+    if (c < 0 || (c == 0 && (f & 1u))) { z = nextafter(z, 0.0); if (c == 0) break; continue; }
+    break;
+  }
+  if (!(z <= DBL_MAX)) return 0;
+  *out = neg ? -z : z;
+  return 1;
+}
+
+/* v (finite) as printf's "%.17g" in the C locale into out (at least 32 bytes); returns the
+   length. */
+static int tplvm__format_double(double v, char *out) {
+  static const uint64_t P16 = 10000000000000000ull, P17 = 100000000000000000ull;
+  char dg[18];
+  int len = 0, k, i, nz, e;
+  uint64_t f, q;
+  if (v != v || fabs(v) > DBL_MAX) return 0;
+  if (v < 0.0 || (v == 0.0 && 1.0 / v < 0.0)) { out[len++] = '-'; v = -v; }
+  if (v == 0.0) { out[len++] = '0'; out[len] = 0; return len; }
+  tplvm__dbl_split(v, &f, &e);
+  k = (int)floor(log10(v)); /* decimal exponent, corrected below */
+  for (;;) { /* q = round(v 10^(16-k)) exactly: v 10^(16-k) = P / Q */
+    tplvm__big P, Q, T;
+    double qd = tplvm__scale10(v, 16 - k);
+    int c;
+    tplvm__big_set(&P, f);
+    tplvm__big_set(&Q, 1u);
+    if (e >= 0) tplvm__big_shl(&P, e); else tplvm__big_shl(&Q, -e);
+    if (16 - k >= 0) tplvm__big_pow10(&P, 16 - k); else tplvm__big_pow10(&Q, k - 16);
+    q = qd < 1.0 ? 0u : qd >= 1.8e19 ? (uint64_t)1.8e19 : (uint64_t)qd;
+    tplvm__big_mul64(&T, &Q, q);
+    while (tplvm__big_cmp(&T, &P) > 0) { /* the estimate is at most a few units high */
+      --q;
+      tplvm__big_mul64(&T, &Q, q);
+    }
+    tplvm__big_sub(&P, &T); /* the remainder */
+    while (tplvm__big_cmp(&P, &Q) >= 0) {
+      tplvm__big_sub(&P, &Q);
+      ++q;
+    }
+    if (q < P16) { --k; continue; }
+    if (q >= P17) { ++k; continue; }
+    tplvm__big_shl(&P, 1); /* round: 2 r against Q, ties to even */
+    c = tplvm__big_cmp(&P, &Q);
+    if (c > 0 || (c == 0 && (q & 1u))) ++q;
+    if (q == P17) { q = P16; ++k; }
+    break;
+  }
+  for (i = 16; i >= 0; --i) { dg[i] = (char)('0' + q % 10u); q /= 10u; }
+  for (nz = 17; nz > 1 && dg[nz - 1] == '0'; --nz) {} /* significant digits kept */
+  if (k < -4 || k >= 17) { /* d.ddde+XX */
+    int a = k < 0 ? -k : k;
+    char ex[8];
+    int ne = 0;
+    out[len++] = dg[0];
+    if (nz > 1) {
+      out[len++] = '.';
+      for (i = 1; i < nz; ++i) out[len++] = dg[i];
+    }
+    out[len++] = 'e';
+    out[len++] = k < 0 ? '-' : '+';
+    do { ex[ne++] = (char)('0' + a % 10); a /= 10; } while (a);
+    if (ne < 2) ex[ne++] = '0';
+    while (ne) out[len++] = ex[--ne];
+  } else if (k >= 0) { /* ddd.ddd */
+    for (i = 0; i <= k; ++i) out[len++] = dg[i];
+    if (nz > k + 1) {
+      out[len++] = '.';
+      for (i = k + 1; i < nz; ++i) out[len++] = dg[i];
+    }
+  } else { /* 0.000ddd */
+    out[len++] = '0';
+    out[len++] = '.';
+    for (i = 0; i < -k - 1; ++i) out[len++] = '0';
+    for (i = 0; i < nz; ++i) out[len++] = dg[i];
+  }
+  out[len] = 0;
+  return len;
+}
+
+/* The token as a finite number (locale-independent, correctly rounded). */
 static int tplvm__tok_number(const tplvm__tok *k, double *v) {
-  char buf[64], *e;
-  if (k->n == 0 || k->n >= sizeof buf) return 0;
-  memcpy(buf, k->t, k->n);
-  buf[k->n] = 0;
-  *v = strtod(buf, &e);
-  return *e == 0 && fabs(*v) <= DBL_MAX;
+  return k->n > 0 && tplvm__parse_double(k->t, k->n, v);
 }
 
 typedef struct tplvm__bvhp {
@@ -7161,7 +7432,6 @@ static int tplvm__bvh_layout(const tplvm_joint *j, unsigned flags, tplvm_channel
   return k;
 }
 
-#ifndef TPLVM_NO_STDIO
 /* A name the parser reads back as one token: non-empty, terminated, no blanks or braces.
    Portable names also avoid quotes and backslashes, which importers build animation paths
    from (pose.bones["name"]). */
@@ -7208,8 +7478,16 @@ static void tplvm__sb_put(tplvm__sb *sb, const char *s) {
 
 static void tplvm__sb_num(tplvm__sb *sb, double v) {
   char t[40];
-  snprintf(t, sizeof t, "%.17g", v);
+  tplvm__format_double(v, t); /* "%.17g", whatever the locale */
   tplvm__sb_put(sb, t);
+}
+
+static void tplvm__sb_int(tplvm__sb *sb, int v) { /* v >= 0 */
+  char t[16];
+  int n = 15;
+  t[n] = 0;
+  do { t[--n] = (char)('0' + v % 10); v /= 10; } while (v && n > 0);
+  tplvm__sb_put(sb, t + n);
 }
 
 static void tplvm__sb_indent(tplvm__sb *sb, int depth) {
@@ -7227,7 +7505,6 @@ static void tplvm__bvh_write_hierarchy(const tplvm_motion *b, unsigned flags, co
   static const char *names[6] = {"Xposition", "Yposition", "Zposition",
                                  "Xrotation", "Yrotation", "Zrotation"};
   int i, c, k, n;
-  char t[24];
   tplvm_channel ch[6];
   int src[6];
   double add[6];
@@ -7251,8 +7528,8 @@ static void tplvm__bvh_write_hierarchy(const tplvm_motion *b, unsigned flags, co
     tplvm__sb_put(sb, "\n");
     if (n > 0 || j->parent < 0 || !(flags & TPLVM_BVH_OWN_CHANNELS)) {
       tplvm__sb_indent(sb, d + 1);
-      snprintf(t, sizeof t, "CHANNELS %d", n);
-      tplvm__sb_put(sb, t);
+      tplvm__sb_put(sb, "CHANNELS ");
+      tplvm__sb_int(sb, n);
       for (c = 0; c < n; ++c) { tplvm__sb_put(sb, " "); tplvm__sb_put(sb, names[ch[c]]); }
       tplvm__sb_put(sb, "\n");
     }
@@ -7281,7 +7558,6 @@ static void tplvm__bvh_write_hierarchy(const tplvm_motion *b, unsigned flags, co
 TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *b, unsigned flags, char *buf,
                                        size_t cap, size_t *size) {
   tplvm__sb sb;
-  char t[64];
   int f, i, c, n, order[TPLVM_MAX_JOINTS], depth[TPLVM_MAX_JOINTS], stack[TPLVM_MAX_JOINTS];
   tplvm_channel ch[6];
   int src[6];
@@ -7305,8 +7581,9 @@ TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *b, unsigned flags, ch
   sb.len = 0;
   for (;;) { /* once to size, once to write */
     tplvm__bvh_write_hierarchy(b, flags, order, depth, &sb);
-    snprintf(t, sizeof t, "MOTION\nFrames: %d\nFrame Time: ", b->n_frames);
-    tplvm__sb_put(&sb, t);
+    tplvm__sb_put(&sb, "MOTION\nFrames: ");
+    tplvm__sb_int(&sb, b->n_frames);
+    tplvm__sb_put(&sb, "\nFrame Time: ");
     tplvm__sb_num(&sb, b->frame_time);
     tplvm__sb_put(&sb, "\n");
     for (f = 0; f < b->n_frames; ++f) {
@@ -7334,6 +7611,7 @@ TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *b, unsigned flags, ch
   return TPLVM_OK;
 }
 
+#ifndef TPLVM_NO_STDIO
 TPLVM_DEF tplvm_result tplvm_bvh_load_file(const tplvm_context *ctx, const char *path,
                                            tplvm_motion **out, tplvm_parse_error *err) {
   char *buf;

@@ -2,6 +2,7 @@
 
 int tplvm_test_membound(void); /* tests/test_membound.c */
 int tplvm_test_infer_cmu(void); /* tests/test_infer_cmu.c */
+int tplvm_test_numtext(void); /* tests/test_numtext.c */
 
 int main(void) {
   int failed = 0;
@@ -26,6 +27,7 @@ int main(void) {
   failed += tplvm_test_animate();
   failed += tplvm_test_modelfile();
   failed += tplvm_test_membound();
+  failed += tplvm_test_numtext();
   printf("tplvm: %d test group failure(s)\n", failed);
   return failed ? 1 : 0;
 }

@@ -1,6 +1,6 @@
 #!/bin/sh
 # Install what the test suite needs on a Debian machine when it is missing.
-#   sh tests/setup.sh cmocka | openblas | fuzzer | m32
+#   sh tests/setup.sh cmocka | openblas | fuzzer | m32 | locale
 set -e
 need() { # $1 package, $2 file that shows it is installed
   if [ -e "$2" ]; then return 0; fi
@@ -28,5 +28,13 @@ case "$1" in
        gcc -m32 "$t/p.c" -o "$t/p" || { rm -rf "$t"; echo "tplvm: gcc -m32 does not link" >&2; exit 1; }
        "$t/p" 2>/dev/null || command -v qemu-i386 >/dev/null || need qemu-user /usr/bin/qemu-i386
        rm -rf "$t" ;;
-  *) echo "usage: setup.sh cmocka|openblas|fuzzer|m32" >&2; exit 2 ;;
+  locale) # a locale with a decimal comma, for the test that motion files ignore LC_NUMERIC
+       if locale -a 2>/dev/null | grep -qi '^de_DE\.utf-\?8$'; then exit 0; fi
+       need locales /usr/sbin/locale-gen
+       SUDO=""
+       if [ "$(id -u)" != 0 ]; then SUDO="sudo"; fi
+       $SUDO sed -i 's/^# *\(de_DE\.UTF-8 UTF-8\)/\1/' /etc/locale.gen
+       grep -q '^de_DE\.UTF-8 UTF-8' /etc/locale.gen || echo 'de_DE.UTF-8 UTF-8' | $SUDO tee -a /etc/locale.gen >/dev/null
+       $SUDO locale-gen >/dev/null ;;
+  *) echo "usage: setup.sh cmocka|openblas|fuzzer|m32|locale" >&2; exit 2 ;;
 esac
