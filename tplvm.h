@@ -574,6 +574,7 @@ typedef struct tplvm_gplvm tplvm_gplvm;
    inputs X_in (the x_t of its pairs) and outputs Z (x_t+1, or x_t+1 - x_t with differences):
      L_dyn = sum_a w [Q/2 ln|K_a| + 1/2 tr(K_a^-1 Z_a Z_a^T)] + 1/2 sum_s |x_s1|^2
              + sum ln alpha                            (w = D/Q when balanced, else 1)
+   (the first-frame term unless no_first_prior)
    K_a = K_X(X_in) of the activity's kernel; x_s1 is the first frame of sequence s.
    MAP fits of these terms let the dynamics noise collapse (its variance falls towards 0 and
    the one-step predictions become overconfident: on real motion 2e-8 from a start of 1e-2),
@@ -594,6 +595,7 @@ typedef struct tplvm_dynamics_desc {
   int balanced;             /* 1: weight the dynamics terms by D/Q; default 0 */
   tplvm_real noise_floor;   /* keeps each WHITE variance 1/theta of a learnt dynamics kernel
                                above it; 0: 1e-3 (the default); < 0: none (plain MAP, GPmat) */
+  int no_first_prior;       /* 1: drop 1/2 |x_s1|^2 (GPmat's default); default 0: keep it */
 } tplvm_dynamics_desc;
 
 /* Zero-initialise, then set n, d, q, y, ldy; every other zero field means its default. */
@@ -609,6 +611,8 @@ typedef struct tplvm_gplvm_desc {
                                divide by one power of two: see tplvm_gplvm_normalisation).
                                |Y| may reach 1e300; beyond, TPLVM_ERR_DATA_RANGE */
   int no_hyper_prior;       /* 1: drop sum ln theta (GPy's convention); default 0: keep it */
+  int no_centre;            /* 1: keep Y's mean (GPy's GPLVM does not centre; scales are then
+                               root mean squares about 0); default 0: centre each channel */
   int include_constants;    /* 1: add the Gaussian normalising constants; default 0 */
   tplvm_dynamics_desc dynamics; /* zero: none */
   /* Locally linear prior (paper Eq. 5): (1/ll_sigma2) sum_c sum_i (x_ic - sum_j w_cij x_jc)^2
@@ -4682,6 +4686,7 @@ struct tplvm_gplvm {
   int n_act, n_seq, diff, fix_dyn, n_dyn_params;
   double dyn_w;                          /* D/Q when balanced, else 1 */
   double dyn_floor;                      /* dynamics noise floor (variance), 0: none */
+  int first_prior;                       /* 1/2 |x_s1|^2 on each sequence's first frame */
   tplvm_kernel dkern[TPLVM_MAX_ACTIVITIES];
   int act_off[TPLVM_MAX_ACTIVITIES + 1]; /* pairs of activity a: pair_in[act_off[a]..a+1) */
   int *ib;                               /* integer allocation: the arrays below */
@@ -4862,7 +4867,7 @@ static tplvm_result tplvm__dyn_objective(tplvm_gplvm *m, const double *x, const 
       }
     }
   }
-  for (s = 0; s < m->n_seq; ++s) { /* Gaussian prior on each sequence's first frame */
+  for (s = 0; s < m->n_seq && m->first_prior; ++s) { /* Gaussian prior on each first frame */
     const double *x1 = x + (size_t)m->seq_start[s] * q;
     for (c = 0; c < q; ++c) {
       val += 0.5 * x1[c] * x1[c];
@@ -5237,7 +5242,8 @@ static tplvm_result tplvm__dyn_validate(const tplvm_context *ctx, const tplvm_gp
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SEQUENCE, "gpdm: lengths do not sum to n");
   if ((dd->differences != 0 && dd->differences != 1) ||
       (dd->fix_hyperparameters != 0 && dd->fix_hyperparameters != 1) ||
-      (dd->balanced != 0 && dd->balanced != 1))
+      (dd->balanced != 0 && dd->balanced != 1) ||
+      (dd->no_first_prior != 0 && dd->no_first_prior != 1))
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "gpdm: option out of range");
   if (dd->noise_floor != dd->noise_floor || fabs(dd->noise_floor) > DBL_MAX)
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "gpdm: noise_floor not finite");
@@ -5256,6 +5262,7 @@ static tplvm_result tplvm__dyn_setup(tplvm_gplvm *m, const tplvm_gplvm_desc *des
   m->fix_dyn = dd->fix_hyperparameters;
   m->dyn_w = dd->balanced ? (double)m->d / m->q : 1.0;
   m->dyn_floor = dd->noise_floor == 0.0 ? 1e-3 : dd->noise_floor > 0.0 ? dd->noise_floor : 0.0;
+  m->first_prior = !dd->no_first_prior;
   m->ib = (int *)tplvm__alloc(&m->ctx, (3u * (size_t)m->n_seq + (size_t)m->n) * sizeof(int));
   if (!m->ib) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "gpdm: tables");
   m->seq_start = m->ib;
@@ -5380,6 +5387,7 @@ static tplvm_result tplvm__gplvm_validate(const tplvm_context *ctx, const tplvm_
   if ((desc->scale_data != 0 && desc->scale_data != 1) ||
       (desc->no_hyper_prior != 0 && desc->no_hyper_prior != 1) ||
       (desc->include_constants != 0 && desc->include_constants != 1) ||
+      (desc->no_centre != 0 && desc->no_centre != 1) ||
       !(desc->x_prior_precision >= 0.0) || desc->x_prior_precision > DBL_MAX)
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "gplvm: option out of range");
   s->n = (size_t)desc->n; s->d = (size_t)desc->d; s->q = (size_t)desc->q;
@@ -5487,7 +5495,7 @@ static void tplvm__gplvm_normalise(tplvm_gplvm *m, const tplvm_gplvm_desc *desc)
     for (i = 0; i < n; ++i) big = fabs(desc->y[i * ldy + j]) > big ? fabs(desc->y[i * ldy + j]) : big;
     (void)frexp(big, &e);
     s = big > 0.0 ? ldexp(1.0, e) : 1.0; /* |y / s| < 1 */
-    for (i = 0; i < n; ++i) mu += desc->y[i * ldy + j] / s;
+    for (i = 0; i < n && !desc->no_centre; ++i) mu += desc->y[i * ldy + j] / s;
     mu = mu / (double)n * s;
     for (i = 0; i < n; ++i) {
       double v = desc->y[i * ldy + j] / s - mu / s;
@@ -5893,7 +5901,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
            normalised data Y (n x d), its mean and scale, then the packed parameters
      DYNM  sequences (length, activity), activities, differences, fixed, balanced, and every
            activity's dynamics kernel; from version 2 the noise floor (f64, 0: none; a
-           version-1 file has none, as its models were fitted without)
+           version-1 file has none, as its models were fitted without) and the first-frame
+           prior flag (i32; version 1: on)
      LLPR  K, 1/sigma^2, per latent dimension a flag, then its neighbours and weights
      BCON  per latent dimension its kind (free, kernel matrix, cos or sin phase), the phase
            gamma, then each kernel matrix (n x n)
@@ -5915,6 +5924,7 @@ typedef struct tplvm__mimg {
   int n_seq, n_act, diff, fix_dyn, balanced;
   unsigned version;    /* of the file being read (writing: the current one) */
   double dyn_floor;    /* 0: none */
+  int first_prior;     /* version 1: always 1 */
   int *seq_len, *seq_act;
   tplvm_kernel dkern[TPLVM_MAX_ACTIVITIES];
   int ll_k, n_ll;
@@ -5963,7 +5973,11 @@ static void tplvm__md_io_dyn(tplvm__io *io, void *obj) {
   tplvm__io_ints(io, g->seq_len, (size_t)g->n_seq, 2, g->n);
   tplvm__io_ints(io, g->seq_act, (size_t)g->n_seq, 0, g->n_act - 1);
   for (a = 0; a < g->n_act; ++a) tplvm__io_kernel(io, &g->dkern[a]);
-  if (g->version >= 2) tplvm__io_real(io, &g->dyn_floor, 0.0, DBL_MAX);
+  if (io->reading) g->first_prior = 1; /* version 1 */
+  if (g->version >= 2) {
+    tplvm__io_real(io, &g->dyn_floor, 0.0, DBL_MAX);
+    tplvm__io_int(io, &g->first_prior, 0, 1);
+  }
 }
 
 static void tplvm__md_io_ll(tplvm__io *io, void *obj) {
@@ -6006,6 +6020,7 @@ static void tplvm__md_image(const tplvm_gplvm *m, tplvm__mimg *g, double *params
     g->n_seq = m->n_seq; g->n_act = m->n_act; g->diff = m->diff; g->fix_dyn = m->fix_dyn;
     g->balanced = m->dyn_w != 1.0;
     g->dyn_floor = m->dyn_floor;
+    g->first_prior = m->first_prior;
     g->seq_len = m->seq_len; g->seq_act = m->seq_act;
     memcpy(g->dkern, m->dkern, sizeof g->dkern);
   }
@@ -6142,6 +6157,7 @@ static tplvm_result tplvm__md_build(const tplvm_context *ctx, const tplvm__mimg 
     desc.dynamics.fix_hyperparameters = g->fix_dyn;
     desc.dynamics.balanced = g->balanced;
     desc.dynamics.noise_floor = g->dyn_floor > 0.0 ? g->dyn_floor : -1.0;
+    desc.dynamics.no_first_prior = !g->first_prior;
   }
   if (g->ll_k) {
     for (c = 0; c < g->q; ++c) {

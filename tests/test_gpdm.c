@@ -494,6 +494,55 @@ static void test_sequence_boundaries(void **state) {
     }
 }
 
+/* no_first_prior (GPmat's default): the objective loses exactly 1/2 sum_s |x_s1|^2 and its
+   gradient x_s1 at the first frames; the gradient still matches finite differences; a saved
+   model keeps the option. */
+static void test_no_first_prior(void **state) {
+  double y[SN * SD], x[SN * SQ], f0, f1, want = 0.0, *p, *g0, *g1, f2;
+  layout L = {3, S_LEN, S_ACT, 2};
+  ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0, 0.0};
+  tplvm_gplvm_desc desc;
+  tplvm_gplvm *m0, *m1, *m2;
+  tplvm_gradient_check chk;
+  unsigned char *buf;
+  size_t size;
+  int s, c, i, np, start;
+  (void)state;
+  small_data(y, x);
+  gpdm_desc(&desc, SN, SD, SQ, y, x, NULL, &L, NULL, o);
+  assert_int_equal(tplvm_gplvm_create(NULL, &desc, &m0), TPLVM_OK);
+  desc.dynamics.no_first_prior = 1;
+  assert_int_equal(tplvm_gplvm_create(NULL, &desc, &m1), TPLVM_OK);
+  desc.dynamics.no_first_prior = 2;
+  assert_int_equal(tplvm_gplvm_create(NULL, &desc, &m2), TPLVM_ERR_INVALID_OPTION);
+  np = tplvm_gplvm_num_params(m0);
+  p = dalloc((size_t)np); g0 = dalloc((size_t)np); g1 = dalloc((size_t)np);
+  assert_int_equal(tplvm_gplvm_get_params(m0, p), TPLVM_OK);
+  assert_int_equal(tplvm_gplvm_objective(m0, p, &f0, g0), TPLVM_OK);
+  assert_int_equal(tplvm_gplvm_objective(m1, p, &f1, g1), TPLVM_OK);
+  for (s = 0, start = 0; s < 3; start += S_LEN[s], ++s)
+    for (c = 0; c < SQ; ++c) {
+      want += 0.5 * x[start * SQ + c] * x[start * SQ + c];
+      g0[start * SQ + c] -= x[start * SQ + c];
+    }
+  CHECK_LE(fabs((f0 - f1) - want), 1e-10 * (1.0 + fabs(f0)), "no_first_prior drops 1/2 |x_s1|^2");
+  for (i = 0; i < np; ++i) CHECK_LE(fabs(g0[i] - g1[i]), 1e-9 * (1.0 + fabs(g1[i])), "its gradient");
+  assert_int_equal(tplvm_check_gradient(NULL, gpdm_eval, m1, np, p, 0.0, 1e-6, &chk), TPLVM_OK);
+  CHECK_LE(chk.max_error, 1e-6, "no_first_prior gradient vs finite differences");
+  assert_int_equal(tplvm_gplvm_save(m1, NULL, 0, &size), TPLVM_OK);
+  buf = (unsigned char *)malloc(size);
+  assert_non_null(buf);
+  assert_int_equal(tplvm_gplvm_save(m1, buf, size, &size), TPLVM_OK);
+  assert_int_equal(tplvm_gplvm_load(NULL, buf, size, &m2), TPLVM_OK);
+  assert_int_equal(tplvm_gplvm_objective(m2, p, &f2, NULL), TPLVM_OK);
+  assert_int_equal(tplvm_gplvm_objective(m1, p, &f1, NULL), TPLVM_OK); /* the same path */
+  if (f2 != f1) fail_msg("loaded %.17g, saved %.17g (with the prior %.17g)", f2, f1, f0);
+  free(buf); free(p); free(g0); free(g1);
+  tplvm_gplvm_destroy(m0);
+  tplvm_gplvm_destroy(m1);
+  tplvm_gplvm_destroy(m2);
+}
+
 /* ---- 3. gradients ------------------------------------------------------------------------ */
 
 typedef struct grad_case {
@@ -1374,6 +1423,7 @@ int tplvm_test_gpdm(void) {
     cmocka_unit_test(test_balanced_closed_form),
     cmocka_unit_test(test_sequence_boundaries),
     cmocka_unit_test(test_gradient_fd),
+    cmocka_unit_test(test_no_first_prior),
     cmocka_unit_test(test_rng_moments),
     cmocka_unit_test(test_far_weights_closed_form),
     cmocka_unit_test(test_predict_reference_small),

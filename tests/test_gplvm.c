@@ -81,6 +81,7 @@ static void ref_moments(int n, int d, const double *y, double *mean, double *sd)
 typedef struct ref_opts {
   int prior, constants, scale;
   double lambda;
+  int keep_mean; /* no centring (GPy's GPLVM) */
 } ref_opts;
 
 static double ref_objective(int n, int d, int q, const double *y, const double *x,
@@ -89,6 +90,13 @@ static double ref_objective(int n, int d, int q, const double *y, const double *
   double *sd = dalloc((size_t)d), logdet = 0.0, tr = 0.0, f, xx = 0.0;
   int i, j;
   ref_moments(n, d, y, mean, sd);
+  if (o.keep_mean) /* no centring: the scale is the root mean square about 0 */
+    for (j = 0; j < d; ++j) {
+      double ss = 0.0;
+      for (i = 0; i < n; ++i) ss += y[i * d + j] * y[i * d + j];
+      mean[j] = 0.0;
+      sd[j] = sqrt(ss / n);
+    }
   for (i = 0; i < n; ++i)
     for (j = 0; j < n; ++j) kk[i * n + j] = ref_k(rk, q, x + i * q, x + j * q, i == j);
   assert_int_equal(ref_chol(n, kk), 0);
@@ -131,6 +139,7 @@ static tplvm_gplvm *make_model(const tplvm_context *ctx, int n, int d, int q, co
   desc.scale_data = o.scale;
   desc.no_hyper_prior = !o.prior;
   desc.include_constants = o.constants;
+  desc.no_centre = o.keep_mean;
   assert_int_equal(tplvm_gplvm_create(ctx, &desc, &m), TPLVM_OK);
   assert_non_null(m);
   return m;
@@ -166,7 +175,7 @@ static void test_objective_reference(void **state) {
   test_rng r = {0xfeedull};
   double y[N * D], x[N * Q];
   ref_kernel rks[2];
-  ref_opts o = {1, 0, 0, 0.0};
+  ref_opts o = {1, 0, 0, 0.0, 0};
   int bi, ki, i;
   (void)state;
   random_data(&r, N, D, y);
@@ -212,9 +221,10 @@ static void test_objective_reference(void **state) {
 static void test_objective_options(void **state) {
   enum { N = 12, D = 5, Q = 2, NP = N * Q + 3 };
   test_rng r = {0xbeefull};
-  double y[N * D], x[N * Q], g0[NP], g3[NP], xx = 0.0, sum_log = 0.0, f[5], want;
-  static const ref_opts OPTS[5] = {
-    {1, 0, 0, 0.0}, {0, 0, 0, 0.0}, {1, 1, 0, 0.0}, {1, 0, 0, 0.7}, {1, 1, 0, 0.7}};
+  double y[N * D], x[N * Q], g0[NP], g3[NP], xx = 0.0, sum_log = 0.0, f[7], want;
+  static const ref_opts OPTS[7] = {
+    {1, 0, 0, 0.0, 0}, {0, 0, 0, 0.0, 0}, {1, 1, 0, 0.0, 0}, {1, 0, 0, 0.7, 0}, {1, 1, 0, 0.7, 0},
+    {0, 1, 0, 0.0, 1} /* GPy's GPLVM: no centring, no hyperprior, constants */, {1, 0, 1, 0.0, 1}};
   ref_kernel rk;
   tplvm_kernel k;
   int i;
@@ -227,13 +237,15 @@ static void test_objective_options(void **state) {
   rk.type = 0; rk.th[0] = 0.9; rk.th[1] = 1.4; rk.th[2] = 20.0;
   build_kernel(&rk, &k);
   for (i = 0; i < 3; ++i) sum_log += log(rk.th[i]);
-  for (i = 0; i < 5; ++i) {
+  for (i = 0; i < 7; ++i) {
     tplvm_gplvm *m = make_model(NULL, N, D, Q, y, x, &k, OPTS[i]);
     f[i] = model_f(m, i == 0 ? g0 : i == 3 ? g3 : NULL);
     want = ref_objective(N, D, Q, y, x, &rk, OPTS[i]);
     CHECK_LE(relerr(f[i], want), 1e-10, "option set vs reference");
     tplvm_gplvm_destroy(m);
   }
+  /* the data here have channel means of -1..7: keeping them changes the objective a lot */
+  CHECK_LE(1.0, fabs(f[5] - f[2] + sum_log), "no centring changes the data term");
   /* each option adds exactly its term */
   CHECK_LE(fabs((f[0] - f[1]) - sum_log), 1e-10 * fabs(f[0]), "hyperprior term");
   CHECK_LE(fabs((f[2] - f[0]) - 0.5 * N * D * LN2PI), 1e-10 * fabs(f[0]), "constant term");
@@ -250,7 +262,7 @@ static void test_centring_and_scaling(void **state) {
   enum { N = 14, D = 4, Q = 2 };
   test_rng r = {0xcafeull};
   double y[N * D], y2[N * D], ys[N * D], x[N * Q], mean[D], sd[D], lm[D], ls[D], f1, f2;
-  ref_opts plain = {1, 0, 0, 0.0}, scaled = {1, 0, 1, 0.0};
+  ref_opts plain = {1, 0, 0, 0.0, 0}, scaled = {1, 0, 1, 0.0, 0};
   ref_kernel rk;
   tplvm_kernel k;
   tplvm_gplvm *m1, *m2;
@@ -311,7 +323,7 @@ static void test_objective_wide(void **state) {
   enum { N = 10, D = 40, Q = 3 };
   test_rng r = {0x1de4ull};
   double y[N * D], x[N * Q];
-  ref_opts o = {1, 0, 0, 0.0};
+  ref_opts o = {1, 0, 0, 0.0, 0};
   ref_kernel rk;
   int bi, i;
   (void)state;
@@ -353,7 +365,7 @@ static void test_gradient_fd(void **state) {
   for (bi = 0; bi < NBACKENDS; ++bi) {
     tplvm_context c = backend_ctx(BACKENDS[bi]);
     for (cfg = 0; cfg < 5; ++cfg) {
-      ref_opts o = {1, 0, 0, 0.0};
+      ref_opts o = {1, 0, 0, 0.0, 0};
       tplvm_kernel k, *kp = NULL;
       tplvm_gplvm *m;
       tplvm_gradient_check chk;
@@ -402,7 +414,7 @@ static void test_packed_order(void **state) {
   ref_kernel rk;
   tplvm_kernel k, kk;
   tplvm_gplvm *m;
-  ref_opts o = {1, 0, 0, 0.0};
+  ref_opts o = {1, 0, 0, 0.0, 0};
   int np, i, j, ic;
   (void)state;
   random_data(&r, N, D, y);
@@ -510,7 +522,7 @@ static void test_recovery(void **state) {
   (void)state;
   curve_data(&r, n, d, t, y);
   for (q = 1; q <= 2; ++q) {
-    ref_opts o = {1, 0, 0, 0.0};
+    ref_opts o = {1, 0, 0, 0.0, 0};
     tplvm_gplvm *m = make_model(NULL, n, d, q, y, NULL, NULL, o);
     tplvm_lbfgs_report rep;
     tplvm_result res;
@@ -540,7 +552,7 @@ static void test_fit_and_predict(void **state) {
   test_rng r = {0xf17ull};
   double t[N], y[N * D], x[N * Q], mean[N * D], var[N], varn[N], far[2 * Q], fmean[2 * D];
   double fvar[2], f_init, f_fit, ysd = 0.0, rms = 0.0, xmax = 0.0, mu[D], sd[D], *p;
-  ref_opts o = {1, 0, 0, 0.0};
+  ref_opts o = {1, 0, 0, 0.0, 0};
   tplvm_gplvm *m;
   tplvm_kernel k;
   tplvm_lbfgs_report rep;
@@ -605,7 +617,7 @@ static void predict_reference(int N, int D, int M) {
   double *ks = dalloc((size_t)N * M), *ksl = dalloc((size_t)N * M), *mu = dalloc((size_t)D);
   double *sd = dalloc((size_t)D), *v = dalloc((size_t)N), th[3];
   double merr = 0.0, verr = 0.0, mscale = 0.0;
-  ref_opts o = {1, 0, 1, 0.0};
+  ref_opts o = {1, 0, 1, 0.0, 0};
   ref_kernel rk;
   tplvm_gplvm *m;
   tplvm_kernel k;
@@ -679,7 +691,7 @@ static void test_model_state(void **state) {
   enum { N = 15, D = 4, Q = 2, M = 9 };
   test_rng r = {0x5747ull};
   double y[N * D], xs[M * Q], m0[M * D], v0[M], m1[M * D], v1[M], *p, *p2, *g, f;
-  ref_opts o = {1, 0, 0, 0.0};
+  ref_opts o = {1, 0, 0, 0.0, 0};
   tplvm_kernel k;
   tplvm_gplvm *m;
   int i, a, b, pr, w, np;
@@ -761,7 +773,7 @@ static void check_pca(int n, int d, int q) {
   double *c = dalloc((size_t)d * d), *u = dalloc((size_t)d), *mu = dalloc((size_t)d);
   double *sd = dalloc((size_t)d), *lam = dalloc((size_t)q), trace = 0.0, sum = 0.0;
   int rank = n - 1 < d ? n - 1 : d, qq = q < rank ? q : rank, i, j, a, b;
-  ref_opts o = {1, 0, 0, 0.0};
+  ref_opts o = {1, 0, 0, 0.0, 0};
   tplvm_gplvm *m;
   char where[64];
   sprintf(where, "PCA N=%d D=%d Q=%d", n, d, q);
@@ -906,7 +918,7 @@ static void test_oil(void **state) {
   char path[1024], lpath[1024];
   double *y = dalloc((size_t)ALL * D), *lab = dalloc((size_t)ALL * 3), x[N * Q];
   int label[N], i, e_pca, e_gp;
-  ref_opts o = {1, 0, 0, 0.0};
+  ref_opts o = {1, 0, 0, 0.0, 0};
   tplvm_gplvm *m;
   tplvm_lbfgs_report rep;
   tplvm_result res;
