@@ -1,4 +1,4 @@
-/* tplvm.h - v0.8.0 - Gaussian-process latent variable models in one C header
+/* tplvm.h - v0.9.0 - Gaussian-process latent variable models in one C header
      licence: MIT, see end of file
 
    Topologically-constrained latent variable models of human motion (Urtasun, Fleet, Geiger,
@@ -72,6 +72,17 @@
      tplvm_gplvm_destroy(model);
 
    HISTORY
+     0.9.0  Sequence inference from the best of three starts (tplvm_gplvm_infer_from, its
+            objective tplvm_gplvm_infer_objective); a noise floor on learnt dynamics
+            (noise_floor, default 1e-3: fits on real motion no longer collapse it);
+            L-BFGS max_evaluations; no_centre (GPy) and no_first_prior (GPmat); model files
+            version 2 (floor and first-frame flag; version 1 loads) and tplvm_gplvm_file_info
+            (the load's memory). Numbers in motion files read and written by the library's own
+            code, whatever LC_NUMERIC; the BVH writer without stdio. Data at any scale up to
+            |Y| <= 1e300 (TPLVM_ERR_DATA_RANGE beyond); offsets within 1e300; BVH names whole
+            and unique (TPLVM_ERR_JOINT_NAME); a repeated position axis refused by the portable
+            writer, converted by tplvm_motion_to_bvh; predictions that overflow are
+            TPLVM_ERR_NOT_FINITE; the runtime loader within 3 times the file.
      0.8.0  BVH written in the portable form tools import (Blender checked by make
             check-blender), TPLVM_BVH_OWN_CHANNELS for the skeleton's own; ASF to BVH in
             metres or centimetres. Runtime file version 2: start states, feature mapping,
@@ -99,9 +110,9 @@
 #define TPLVM_H_INCLUDED
 
 #define TPLVM_VERSION_MAJOR 0
-#define TPLVM_VERSION_MINOR 8
+#define TPLVM_VERSION_MINOR 9
 #define TPLVM_VERSION_PATCH 0
-#define TPLVM_VERSION_STRING "0.8.0"
+#define TPLVM_VERSION_STRING "0.9.0"
 
 #include <stddef.h>
 
