@@ -257,6 +257,13 @@ typedef struct tplvm_context {
 
 /* ============================================================================================
    >>linalg   row-major, lower-triangular factors: A = L L^T
+   Allocation: every function here that takes a context allocates, with the built-in
+   backends, one packing workspace from it per call (17 KB for tiny matrices, 87 KB at 64
+   rows, 0.95 MB at 256, 2.5 MB at 1024, 6.7 MB at 4096: it grows with the largest
+   dimension) and frees it before returning; with
+   OpenBLAS nothing. TPLVM_ERR_OUT_OF_MEMORY when that allocation fails, nothing changed.
+   The models keep one such workspace of their own, so their objectives and steps do not
+   allocate; call these for one-off work, not per frame.
    ============================================================================================ */
 
 /* Details of a Cholesky factorisation. */
