@@ -777,6 +777,15 @@ TPLVM_DEF tplvm_result tplvm_gplvm_dynamics_kernel(const tplvm_gplvm *model, int
 TPLVM_DEF tplvm_result tplvm_gplvm_normalisation(const tplvm_gplvm *model, tplvm_real *mean,
                                                  tplvm_real *scale);
 
+/* What a model is, as text (like GPy's print(model)): sizes, the data's normalisation, the
+   pose kernel with its hyperparameters in natural units (variances, inverse widths, noise
+   variances 1/theta), the objective's terms, the dynamics (activities, sequences, pairs,
+   kernels, options), the locally linear prior and the back-constraints. Numbers with 6
+   significant digits, whatever the locale. *size gets the bytes needed without the final
+   NUL; buf NULL: size only; TPLVM_ERR_BUFFER_TOO_SMALL when cap < *size + 1. No allocation. */
+TPLVM_DEF tplvm_result tplvm_gplvm_summary(const tplvm_gplvm *model, char *buf, size_t cap,
+                                           size_t *size);
+
 /* Posterior prediction at m latent points xs (m x Q):
      mean (optional, m x D, in data units: mean and scale restored) = k*^T K^-1 Y
      var  (optional, m entries, normalised units) = k(x*,x*) - k*^T K^-1 k*  [+ 1/theta3 noise
@@ -1934,6 +1943,313 @@ static void tplvm__exp_scaled(const double *in, double h, double s, double *v, i
 #endif
   for (; j < m; ++j) v[j] = s * exp(h * in[j]);
 }
+
+/* ---- numbers in text, whatever the C locale ----
+   A program that calls setlocale(LC_NUMERIC, ...) makes strtod and printf use its decimal
+   comma; motion files must not depend on that. Reading takes [+-] digits [. digits]
+   [e|E [+-] digits] (no hex, inf or nan), rounded correctly (to nearest, ties to even) as
+   the C locale's strtod rounds; writing gives printf's "%.17g" in the C locale, character
+   for character, so a double written and read back is the same double. Both are exact: a
+   first estimate in double arithmetic, then corrected by comparisons in big integers. */
+
+#define TPLVM__BIG_LIMBS 96 /* 3072 bits: 5^1074 2^53 (subnormals) with room */
+typedef struct tplvm__big {
+  uint32_t w[TPLVM__BIG_LIMBS]; /* little-endian limbs */
+  int n;                        /* limbs in use (no leading zero limb) */
+} tplvm__big;
+
+static void tplvm__big_set(tplvm__big *a, uint64_t v) {
+  a->w[0] = (uint32_t)v;
+  a->w[1] = (uint32_t)(v >> 32);
+  a->n = a->w[1] ? 2 : a->w[0] ? 1 : 0;
+}
+/* a = a m + c */
+static void tplvm__big_muladd(tplvm__big *a, uint32_t m, uint32_t c) {
+  uint64_t carry = c;
+  int i;
+  for (i = 0; i < a->n; ++i) {
+    uint64_t t = (uint64_t)a->w[i] * m + carry;
+    a->w[i] = (uint32_t)t;
+    carry = t >> 32;
+  }
+  if (carry && a->n < TPLVM__BIG_LIMBS) a->w[a->n++] = (uint32_t)carry;
+}
+/* a = a 10^k */
+static void tplvm__big_pow10(tplvm__big *a, int k) {
+  for (; k >= 9; k -= 9) tplvm__big_muladd(a, 1000000000u, 0);
+  for (; k > 0; --k) tplvm__big_muladd(a, 10u, 0);
+}
+/* a = a 2^k */
+static void tplvm__big_shl(tplvm__big *a, int k) {
+  int limbs = k / 32, bits = k % 32, i;
+  if (!a->n) return;
+  if (a->n + limbs + 1 > TPLVM__BIG_LIMBS) limbs = TPLVM__BIG_LIMBS - a->n - 1; /* not reached */
+  for (i = a->n - 1; i >= 0; --i) a->w[i + limbs] = a->w[i];
+  for (i = 0; i < limbs; ++i) a->w[i] = 0;
+  a->n += limbs;
+  if (bits) {
+    uint32_t carry = 0;
+    for (i = limbs; i < a->n; ++i) {
+      uint32_t t = a->w[i];
+      a->w[i] = (t << bits) | carry;
+      carry = t >> (32 - bits);
+    }
+    if (carry) a->w[a->n++] = carry;
+  }
+}
+static int tplvm__big_cmp(const tplvm__big *a, const tplvm__big *b) {
+  int i;
+  if (a->n != b->n) return a->n < b->n ? -1 : 1;
+  for (i = a->n - 1; i >= 0; --i)
+    if (a->w[i] != b->w[i]) return a->w[i] < b->w[i] ? -1 : 1;
+  return 0;
+}
+/* a = a - b, a >= b */
+static void tplvm__big_sub(tplvm__big *a, const tplvm__big *b) {
+  int64_t borrow = 0;
+  int i;
+  for (i = 0; i < a->n; ++i) {
+    int64_t t = (int64_t)a->w[i] - (i < b->n ? (int64_t)b->w[i] : 0) - borrow;
+    borrow = t < 0;
+    a->w[i] = (uint32_t)(t + (borrow ? ((int64_t)1 << 32) : 0));
+  }
+  while (a->n && !a->w[a->n - 1]) a->n--;
+}
+/* a = b q, q < 2^64 */
+static void tplvm__big_mul64(tplvm__big *a, const tplvm__big *b, uint64_t q) {
+  tplvm__big hi;
+  int i;
+  *a = *b;
+  tplvm__big_muladd(a, (uint32_t)q, 0);
+  hi = *b;
+  tplvm__big_muladd(&hi, (uint32_t)(q >> 32), 0);
+  tplvm__big_shl(&hi, 32);
+  { /* a += hi */
+    uint64_t carry = 0;
+    int n = hi.n > a->n ? hi.n : a->n;
+    for (i = a->n; i < n; ++i) a->w[i] = 0;
+    for (i = 0; i < n; ++i) {
+      uint64_t t = (uint64_t)a->w[i] + (i < hi.n ? hi.w[i] : 0) + carry;
+      a->w[i] = (uint32_t)t;
+      carry = t >> 32;
+    }
+    a->n = n;
+    if (carry && a->n < TPLVM__BIG_LIMBS) a->w[a->n++] = (uint32_t)carry;
+  }
+  while (a->n && !a->w[a->n - 1]) a->n--;
+}
+
+/* v (finite, > 0) = f 2^e with f an integer < 2^53 and e >= -1074 */
+static void tplvm__dbl_split(double v, uint64_t *f, int *e) {
+  int ex;
+  double fr = frexp(v, &ex);
+  *f = (uint64_t)ldexp(fr, 53);
+  *e = ex - 53;
+  if (*e < -1074) { /* subnormal: the low bits are zero */
+    *f >>= (-1074 - *e);
+    *e = -1074;
+  }
+}
+
+/* v times 10^k in double, in steps that stay in range (an estimate) */
+static double tplvm__scale10(double v, int k) {
+  static const double p[9] = {1e1, 1e2, 1e4, 1e8, 1e16, 1e32, 1e64, 1e128, 1e256};
+  int i, a;
+  while (k > 255 || k < -255) { /* whole steps first, so v stays representable */
+    v = k > 0 ? v * 1e255 : v / 1e255;
+    k += k > 0 ? -255 : 255;
+  }
+  for (a = k < 0 ? -k : k, i = 0; a; a >>= 1, ++i)
+    if (a & 1) v = k > 0 ? v * p[i] : v / p[i];
+  return v;
+}
+
+/* Compare D 10^E (D from the digits) with K 2^s. */
+static int tplvm__cmp_dec_bin(const tplvm__big *D, int E, uint64_t K, int s) {
+  tplvm__big a = *D, b;
+  tplvm__big_set(&b, K);
+  if (E >= 0) tplvm__big_pow10(&a, E); else tplvm__big_pow10(&b, -E);
+  if (s >= 0) tplvm__big_shl(&b, s); else tplvm__big_shl(&a, -s);
+  return tplvm__big_cmp(&a, &b);
+}
+
+/* Parse text t (n <= 63 bytes, the whole of it) as a finite double. Returns 0 when it is
+   not such a number or is beyond DBL_MAX after rounding. */
+static int tplvm__parse_double(const char *t, size_t n, double *out) {
+  const char *p = t, *end = t + n;
+  tplvm__big D;
+  uint64_t m19 = 0;
+  int neg = 0, nd = 0, nd19 = 0, E = 0, any = 0, esign = 1, ee = 0;
+  double z;
+  if (n > 63) return 0; /* tokens are short: D has at most 63 digits */
+  if (p < end && (*p == '+' || *p == '-')) neg = *p++ == '-';
+  D.n = 0;
+  for (; p < end && *p >= '0' && *p <= '9'; ++p) { /* integer digits */
+    any = 1;
+    if (!nd && *p == '0') continue;
+    tplvm__big_muladd(&D, 10u, (uint32_t)(*p - '0'));
+    if (nd19 < 19) { m19 = m19 * 10u + (uint64_t)(*p - '0'); nd19++; }
+    nd++;
+  }
+  if (p < end && *p == '.') {
+    ++p;
+    for (; p < end && *p >= '0' && *p <= '9'; ++p) {
+      any = 1;
+      if (!nd && *p == '0') { E--; continue; }
+      tplvm__big_muladd(&D, 10u, (uint32_t)(*p - '0'));
+      E--;
+      if (nd19 < 19) { m19 = m19 * 10u + (uint64_t)(*p - '0'); nd19++; }
+      nd++;
+    }
+  }
+  if (!any) return 0;
+  if (p < end && (*p == 'e' || *p == 'E')) {
+    int digits = 0;
+    ++p;
+    if (p < end && (*p == '+' || *p == '-')) esign = *p++ == '-' ? -1 : 1;
+    for (; p < end && *p >= '0' && *p <= '9'; ++p, ++digits)
+      if (ee < 100000) ee = ee * 10 + (*p - '0');
+    if (!digits) return 0;
+  }
+  if (p != end) return 0;
+  if (!nd) { *out = neg ? -0.0 : 0.0; return 1; }
+  E += esign * ee;
+  /* D 10^E, D of nd digits: beyond 10^309 it overflows, below 10^-344 it rounds to 0 */
+  if (nd + E > 310) return 0;
+  if (nd + E < -345) { *out = neg ? -0.0 : 0.0; return 1; }
+  z = tplvm__scale10((double)m19, E + (nd - nd19)); /* within a few units */
+  if (!(z <= DBL_MAX)) z = DBL_MAX;
+  for (;;) { /* move z by one unit until D 10^E lies within half a unit of it */
+    uint64_t f;
+    int e, c;
+    if (!(z <= DBL_MAX)) return 0;
+    if (z == 0.0) { /* between 0 and the smallest subnormal: its midpoint 2^-1075 */
+      c = tplvm__cmp_dec_bin(&D, E, 1u, -1075);
+      if (c <= 0) break; /* a tie goes to 0, the even one */
+      z = ldexp(1.0, -1074);
+      continue;
+    }
+    tplvm__dbl_split(z, &f, &e);
+    c = tplvm__cmp_dec_bin(&D, E, 2u * f + 1u, e - 1);
+    if (c > 0 || (c == 0 && (f & 1u))) { z = nextafter(z, HUGE_VAL); if (c == 0) break; continue; }
+    if (c == 0) break;
+    if (f == ((uint64_t)1 << 52) && e > -1074) c = tplvm__cmp_dec_bin(&D, E, 4u * f - 1u, e - 2);
+    else c = tplvm__cmp_dec_bin(&D, E, 2u * f - 1u, e - 1);
+    if (c < 0 || (c == 0 && (f & 1u))) { z = nextafter(z, 0.0); if (c == 0) break; continue; }
+    break;
+  }
+  if (!(z <= DBL_MAX)) return 0;
+  *out = neg ? -z : z;
+  return 1;
+}
+
+/* v (finite) as printf's "%.<p>g" (1 <= p <= 17) in the C locale into out (at least 32
+   bytes); returns the length. */
+static int tplvm__format_g(double v, int p, char *out) {
+  char dg[18];
+  int len = 0, k, i, nz, e;
+  uint64_t f, q, P16 = 1u, P17;
+  if (v != v || fabs(v) > DBL_MAX || p < 1 || p > 17) return 0;
+  for (i = 1; i < p; ++i) P16 *= 10u; /* 10^(p-1) <= q < 10^p */
+  P17 = P16 * 10u;
+  if (v < 0.0 || (v == 0.0 && 1.0 / v < 0.0)) { out[len++] = '-'; v = -v; }
+  if (v == 0.0) { out[len++] = '0'; out[len] = 0; return len; }
+  tplvm__dbl_split(v, &f, &e);
+  k = (int)floor(log10(v)); /* decimal exponent, corrected below */
+  for (;;) { /* q = round(v 10^(p-1-k)) exactly: v 10^(p-1-k) = P / Q */
+    tplvm__big P, Q, T;
+    double qd = tplvm__scale10(v, p - 1 - k);
+    int c;
+    tplvm__big_set(&P, f);
+    tplvm__big_set(&Q, 1u);
+    if (e >= 0) tplvm__big_shl(&P, e); else tplvm__big_shl(&Q, -e);
+    if (p - 1 - k >= 0) tplvm__big_pow10(&P, p - 1 - k); else tplvm__big_pow10(&Q, k - p + 1);
+    q = qd < 1.0 ? 0u : qd >= 1.8e19 ? (uint64_t)1.8e19 : (uint64_t)qd;
+    tplvm__big_mul64(&T, &Q, q);
+    while (tplvm__big_cmp(&T, &P) > 0) { /* the estimate is at most a few units high */
+      --q;
+      tplvm__big_mul64(&T, &Q, q);
+    }
+    tplvm__big_sub(&P, &T); /* the remainder */
+    while (tplvm__big_cmp(&P, &Q) >= 0) {
+      tplvm__big_sub(&P, &Q);
+      ++q;
+    }
+    if (q < P16) { --k; continue; }
+    if (q >= P17) { ++k; continue; }
+    tplvm__big_shl(&P, 1); /* round: 2 r against Q, ties to even */
+    c = tplvm__big_cmp(&P, &Q);
+    if (c > 0 || (c == 0 && (q & 1u))) ++q;
+    if (q == P17) { q = P16; ++k; }
+    break;
+  }
+  for (i = p - 1; i >= 0; --i) { dg[i] = (char)('0' + q % 10u); q /= 10u; }
+  for (nz = p; nz > 1 && dg[nz - 1] == '0'; --nz) {} /* significant digits kept */
+  if (k < -4 || k >= p) { /* d.ddde+XX */
+    int a = k < 0 ? -k : k;
+    char ex[8];
+    int ne = 0;
+    out[len++] = dg[0];
+    if (nz > 1) {
+      out[len++] = '.';
+      for (i = 1; i < nz; ++i) out[len++] = dg[i];
+    }
+    out[len++] = 'e';
+    out[len++] = k < 0 ? '-' : '+';
+    do { ex[ne++] = (char)('0' + a % 10); a /= 10; } while (a);
+    if (ne < 2) ex[ne++] = '0';
+    while (ne) out[len++] = ex[--ne];
+  } else if (k >= 0) { /* ddd.ddd */
+    for (i = 0; i <= k; ++i) out[len++] = dg[i];
+    if (nz > k + 1) {
+      out[len++] = '.';
+      for (i = k + 1; i < nz; ++i) out[len++] = dg[i];
+    }
+  } else { /* 0.000ddd */
+    out[len++] = '0';
+    out[len++] = '.';
+    for (i = 0; i < -k - 1; ++i) out[len++] = '0';
+    for (i = 0; i < nz; ++i) out[len++] = dg[i];
+  }
+  out[len] = 0;
+  return len;
+}
+
+static int tplvm__format_double(double v, char *out) { return tplvm__format_g(v, 17, out); }
+
+/* ---- text output: a writer that counts when it has no buffer ---- */
+
+typedef struct tplvm__sb {
+  char *buf;
+  size_t cap, len;
+} tplvm__sb;
+
+static void tplvm__sb_put(tplvm__sb *sb, const char *s) {
+  size_t n = strlen(s);
+  if (sb->buf && sb->len + n <= sb->cap) memcpy(sb->buf + sb->len, s, n);
+  sb->len += n;
+}
+
+static void tplvm__sb_num(tplvm__sb *sb, double v) {
+  char t[40];
+  tplvm__format_double(v, t); /* "%.17g", whatever the locale */
+  tplvm__sb_put(sb, t);
+}
+
+static void tplvm__sb_int(tplvm__sb *sb, int v) { /* v >= 0 */
+  char t[16];
+  int n = 15;
+  t[n] = 0;
+  do { t[--n] = (char)('0' + v % 10); v /= 10; } while (v && n > 0);
+  tplvm__sb_put(sb, t + n);
+}
+
+static void tplvm__sb_g(tplvm__sb *sb, double v, int p) {
+  char t[40];
+  tplvm__format_g(v, p, t);
+  tplvm__sb_put(sb, t);
+}
+
 
 /* ============================================================================================
    >>impl-linalg
@@ -5844,6 +6160,144 @@ TPLVM_DEF tplvm_result tplvm_gplvm_normalisation(const tplvm_gplvm *m, tplvm_rea
   return TPLVM_OK;
 }
 
+
+/* ---- summary ---- */
+
+/* Kernel k's node t in natural units: RBF(variance 1.2, inverse width 0.5) + WHITE(...). */
+static void tplvm__sum_kernel(tplvm__sb *sb, const tplvm_kernel *k, int t, int in_product) {
+  const tplvm_kernel_node *nd = &k->node[t];
+  const double *lp = k->log_params + (nd->param >= 0 ? nd->param : 0);
+  switch (nd->type) {
+    case TPLVM_KERNEL_RBF:
+      tplvm__sb_put(sb, "RBF(variance ");
+      tplvm__sb_g(sb, exp(lp[0]), 6);
+      tplvm__sb_put(sb, ", inverse width ");
+      tplvm__sb_g(sb, exp(lp[1]), 6);
+      tplvm__sb_put(sb, ")");
+      break;
+    case TPLVM_KERNEL_WHITE:
+      tplvm__sb_put(sb, "WHITE(noise variance ");
+      tplvm__sb_g(sb, exp(-lp[0]), 6);
+      tplvm__sb_put(sb, ")");
+      break;
+    case TPLVM_KERNEL_BIAS:
+      tplvm__sb_put(sb, "BIAS(");
+      tplvm__sb_g(sb, exp(lp[0]), 6);
+      tplvm__sb_put(sb, ")");
+      break;
+    case TPLVM_KERNEL_LINEAR:
+      tplvm__sb_put(sb, "LINEAR(variance ");
+      tplvm__sb_g(sb, exp(lp[0]), 6);
+      tplvm__sb_put(sb, ")");
+      break;
+    case TPLVM_KERNEL_SUM:
+      if (in_product) tplvm__sb_put(sb, "(");
+      tplvm__sum_kernel(sb, k, nd->a, 0);
+      tplvm__sb_put(sb, " + ");
+      tplvm__sum_kernel(sb, k, nd->b, 0);
+      if (in_product) tplvm__sb_put(sb, ")");
+      break;
+    default:
+      tplvm__sum_kernel(sb, k, nd->a, 1);
+      tplvm__sb_put(sb, " * ");
+      tplvm__sum_kernel(sb, k, nd->b, 1);
+      break;
+  }
+}
+
+static void tplvm__sum_line(tplvm__sb *sb, const char *a, int v, const char *b) {
+  tplvm__sb_put(sb, a);
+  tplvm__sb_int(sb, v);
+  tplvm__sb_put(sb, b);
+}
+
+static void tplvm__summary_text(const tplvm_gplvm *m, tplvm__sb *sb) {
+  int c, a, centred = 0, scaled = 0, any;
+  for (c = 0; c < m->d; ++c) {
+    centred |= m->mean[c] != 0.0;
+    scaled |= m->scale[c] != 1.0;
+  }
+  tplvm__sum_line(sb, m->n_act ? "GPDM: " : "GP-LVM: ", m->n, " frames, ");
+  tplvm__sum_line(sb, "", m->d, " data dimensions, ");
+  tplvm__sum_line(sb, "", m->q, " latent dimensions\n");
+  tplvm__sb_put(sb, "  data: ");
+  tplvm__sb_put(sb, centred ? "centred" : "not centred");
+  tplvm__sb_put(sb, m->scale_data ? ", each channel divided by its std\n"
+                                  : scaled ? ", divided by a power of two (far from unit scale)\n" : "\n");
+  tplvm__sb_put(sb, "  pose kernel: ");
+  tplvm__sum_kernel(sb, &m->kernel, m->kernel.n_nodes - 1, 0);
+  tplvm__sb_put(sb, "\n  objective: D/2 ln|K| + 1/2 tr(K^-1 Y Y^T)");
+  if (m->hyper_prior) tplvm__sb_put(sb, " + sum ln theta");
+  if (m->lambda > 0.0) {
+    tplvm__sb_put(sb, " + lambda/2 |X|^2 (lambda ");
+    tplvm__sb_g(sb, m->lambda, 6);
+    tplvm__sb_put(sb, ")");
+  }
+  if (m->ll_k) tplvm__sb_put(sb, " + LL prior");
+  if (m->n_act) tplvm__sb_put(sb, " + L_dyn");
+  if (m->constants) tplvm__sb_put(sb, " + constants");
+  tplvm__sb_put(sb, "\n");
+  if (m->n_act) {
+    tplvm__sum_line(sb, "  dynamics: ", m->n_act, m->n_act == 1 ? " activity, " : " activities, ");
+    tplvm__sum_line(sb, "", m->n_seq, m->n_seq == 1 ? " sequence, " : " sequences, ");
+    tplvm__sb_put(sb, m->diff ? "of differences x_t+1 - x_t" : "of positions x_t+1");
+    tplvm__sb_put(sb, m->fix_dyn ? ", hyperparameters fixed" : ", hyperparameters learnt");
+    if (m->dyn_w != 1.0) tplvm__sb_put(sb, ", balanced (weight D/Q)");
+    if (m->dyn_floor > 0.0 && !m->fix_dyn) {
+      tplvm__sb_put(sb, ", noise floor ");
+      tplvm__sb_g(sb, m->dyn_floor, 6);
+    }
+    tplvm__sb_put(sb, m->first_prior ? ", unit prior on first frames\n" : ", no first-frame prior\n");
+    for (a = 0; a < m->n_act; ++a) {
+      tplvm__sum_line(sb, "    activity ", a, ": ");
+      tplvm__sum_line(sb, "", m->act_off[a + 1] - m->act_off[a], " pairs, ");
+      tplvm__sum_kernel(sb, &m->dkern[a], m->dkern[a].n_nodes - 1, 0);
+      tplvm__sb_put(sb, "\n");
+    }
+  }
+  if (m->ll_k) {
+    tplvm__sum_line(sb, "  locally linear prior (Eq. 5): ", m->ll_k, " neighbours, 1/sigma^2 ");
+    tplvm__sb_g(sb, m->ll_inv_s2, 6);
+    tplvm__sb_put(sb, ", on latent dimensions");
+    for (c = 0; c < m->q; ++c)
+      if (m->ll_on[c]) tplvm__sum_line(sb, " ", c, "");
+    tplvm__sb_put(sb, "\n");
+  }
+  if (m->n_bc) {
+    tplvm__sb_put(sb, "  back-constraints (Eq. 3):");
+    for (c = 0, any = 0; c < m->q; ++c) {
+      if (m->bc_slot[c] < 0) continue;
+      tplvm__sum_line(sb, any++ ? "; " : " ", c, m->bc_phase[c] == TPLVM_PHASE_COS ? " cos of the phase"
+                                                   : m->bc_phase[c] == TPLVM_PHASE_SIN ? " sin of the phase"
+                                                                                       : " a kernel matrix");
+    }
+    if (m->n_ph) {
+      tplvm__sb_put(sb, "; the phase learnt, gamma ");
+      tplvm__sb_g(sb, m->ph_gamma, 6);
+    }
+    tplvm__sb_put(sb, "\n");
+  }
+}
+
+TPLVM_DEF tplvm_result tplvm_gplvm_summary(const tplvm_gplvm *m, char *buf, size_t cap,
+                                           size_t *size) {
+  tplvm__sb sb;
+  if (!m || !size) return TPLVM_ERR_NULL_ARGUMENT;
+  sb.buf = NULL;
+  sb.cap = 0;
+  sb.len = 0;
+  tplvm__summary_text(m, &sb);
+  *size = sb.len;
+  if (!buf) return TPLVM_OK;
+  if (cap < sb.len + 1) return TPLVM_ERR_BUFFER_TOO_SMALL;
+  sb.buf = buf;
+  sb.cap = cap;
+  sb.len = 0;
+  tplvm__summary_text(m, &sb);
+  buf[sb.len] = 0;
+  return TPLVM_OK;
+}
+
 TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, const tplvm_real *xs,
                                            size_t ldxs, tplvm_real *mean, size_t ldmean,
                                            tplvm_real *var, int include_noise) {
@@ -6944,276 +7398,6 @@ static int tplvm__tok_is(const tplvm__tok *k, const char *w) {
   return k->n == n && memcmp(k->t, w, n) == 0;
 }
 
-/* ---- numbers in text, whatever the C locale ----
-   A program that calls setlocale(LC_NUMERIC, ...) makes strtod and printf use its decimal
-   comma; motion files must not depend on that. Reading takes [+-] digits [. digits]
-   [e|E [+-] digits] (no hex, inf or nan), rounded correctly (to nearest, ties to even) as
-   the C locale's strtod rounds; writing gives printf's "%.17g" in the C locale, character
-   for character, so a double written and read back is the same double. Both are exact: a
-   first estimate in double arithmetic, then corrected by comparisons in big integers. */
-
-#define TPLVM__BIG_LIMBS 96 /* 3072 bits: 5^1074 2^53 (subnormals) with room */
-typedef struct tplvm__big {
-  uint32_t w[TPLVM__BIG_LIMBS]; /* little-endian limbs */
-  int n;                        /* limbs in use (no leading zero limb) */
-} tplvm__big;
-
-static void tplvm__big_set(tplvm__big *a, uint64_t v) {
-  a->w[0] = (uint32_t)v;
-  a->w[1] = (uint32_t)(v >> 32);
-  a->n = a->w[1] ? 2 : a->w[0] ? 1 : 0;
-}
-/* a = a m + c */
-static void tplvm__big_muladd(tplvm__big *a, uint32_t m, uint32_t c) {
-  uint64_t carry = c;
-  int i;
-  for (i = 0; i < a->n; ++i) {
-    uint64_t t = (uint64_t)a->w[i] * m + carry;
-    a->w[i] = (uint32_t)t;
-    carry = t >> 32;
-  }
-  if (carry && a->n < TPLVM__BIG_LIMBS) a->w[a->n++] = (uint32_t)carry;
-}
-/* a = a 10^k */
-static void tplvm__big_pow10(tplvm__big *a, int k) {
-  for (; k >= 9; k -= 9) tplvm__big_muladd(a, 1000000000u, 0);
-  for (; k > 0; --k) tplvm__big_muladd(a, 10u, 0);
-}
-/* a = a 2^k */
-static void tplvm__big_shl(tplvm__big *a, int k) {
-  int limbs = k / 32, bits = k % 32, i;
-  if (!a->n) return;
-  if (a->n + limbs + 1 > TPLVM__BIG_LIMBS) limbs = TPLVM__BIG_LIMBS - a->n - 1; /* not reached */
-  for (i = a->n - 1; i >= 0; --i) a->w[i + limbs] = a->w[i];
-  for (i = 0; i < limbs; ++i) a->w[i] = 0;
-  a->n += limbs;
-  if (bits) {
-    uint32_t carry = 0;
-    for (i = limbs; i < a->n; ++i) {
-      uint32_t t = a->w[i];
-      a->w[i] = (t << bits) | carry;
-      carry = t >> (32 - bits);
-    }
-    if (carry) a->w[a->n++] = carry;
-  }
-}
-static int tplvm__big_cmp(const tplvm__big *a, const tplvm__big *b) {
-  int i;
-  if (a->n != b->n) return a->n < b->n ? -1 : 1;
-  for (i = a->n - 1; i >= 0; --i)
-    if (a->w[i] != b->w[i]) return a->w[i] < b->w[i] ? -1 : 1;
-  return 0;
-}
-/* a = a - b, a >= b */
-static void tplvm__big_sub(tplvm__big *a, const tplvm__big *b) {
-  int64_t borrow = 0;
-  int i;
-  for (i = 0; i < a->n; ++i) {
-    int64_t t = (int64_t)a->w[i] - (i < b->n ? (int64_t)b->w[i] : 0) - borrow;
-    borrow = t < 0;
-    a->w[i] = (uint32_t)(t + (borrow ? ((int64_t)1 << 32) : 0));
-  }
-  while (a->n && !a->w[a->n - 1]) a->n--;
-}
-/* a = b q, q < 2^64 */
-static void tplvm__big_mul64(tplvm__big *a, const tplvm__big *b, uint64_t q) {
-  tplvm__big hi;
-  int i;
-  *a = *b;
-  tplvm__big_muladd(a, (uint32_t)q, 0);
-  hi = *b;
-  tplvm__big_muladd(&hi, (uint32_t)(q >> 32), 0);
-  tplvm__big_shl(&hi, 32);
-  { /* a += hi */
-    uint64_t carry = 0;
-    int n = hi.n > a->n ? hi.n : a->n;
-    for (i = a->n; i < n; ++i) a->w[i] = 0;
-    for (i = 0; i < n; ++i) {
-      uint64_t t = (uint64_t)a->w[i] + (i < hi.n ? hi.w[i] : 0) + carry;
-      a->w[i] = (uint32_t)t;
-      carry = t >> 32;
-    }
-    a->n = n;
-    if (carry && a->n < TPLVM__BIG_LIMBS) a->w[a->n++] = (uint32_t)carry;
-  }
-  while (a->n && !a->w[a->n - 1]) a->n--;
-}
-
-/* v (finite, > 0) = f 2^e with f an integer < 2^53 and e >= -1074 */
-static void tplvm__dbl_split(double v, uint64_t *f, int *e) {
-  int ex;
-  double fr = frexp(v, &ex);
-  *f = (uint64_t)ldexp(fr, 53);
-  *e = ex - 53;
-  if (*e < -1074) { /* subnormal: the low bits are zero */
-    *f >>= (-1074 - *e);
-    *e = -1074;
-  }
-}
-
-/* v times 10^k in double, in steps that stay in range (an estimate) */
-static double tplvm__scale10(double v, int k) {
-  static const double p[9] = {1e1, 1e2, 1e4, 1e8, 1e16, 1e32, 1e64, 1e128, 1e256};
-  int i, a;
-  while (k > 255 || k < -255) { /* whole steps first, so v stays representable */
-    v = k > 0 ? v * 1e255 : v / 1e255;
-    k += k > 0 ? -255 : 255;
-  }
-  for (a = k < 0 ? -k : k, i = 0; a; a >>= 1, ++i)
-    if (a & 1) v = k > 0 ? v * p[i] : v / p[i];
-  return v;
-}
-
-/* Compare D 10^E (D from the digits) with K 2^s. */
-static int tplvm__cmp_dec_bin(const tplvm__big *D, int E, uint64_t K, int s) {
-  tplvm__big a = *D, b;
-  tplvm__big_set(&b, K);
-  if (E >= 0) tplvm__big_pow10(&a, E); else tplvm__big_pow10(&b, -E);
-  if (s >= 0) tplvm__big_shl(&b, s); else tplvm__big_shl(&a, -s);
-  return tplvm__big_cmp(&a, &b);
-}
-
-/* Parse text t (n <= 63 bytes, the whole of it) as a finite double. Returns 0 when it is
-   not such a number or is beyond DBL_MAX after rounding. */
-static int tplvm__parse_double(const char *t, size_t n, double *out) {
-  const char *p = t, *end = t + n;
-  tplvm__big D;
-  uint64_t m19 = 0;
-  int neg = 0, nd = 0, nd19 = 0, E = 0, any = 0, esign = 1, ee = 0;
-  double z;
-  if (n > 63) return 0; /* tokens are short: D has at most 63 digits */
-  if (p < end && (*p == '+' || *p == '-')) neg = *p++ == '-';
-  D.n = 0;
-  for (; p < end && *p >= '0' && *p <= '9'; ++p) { /* integer digits */
-    any = 1;
-    if (!nd && *p == '0') continue;
-    tplvm__big_muladd(&D, 10u, (uint32_t)(*p - '0'));
-    if (nd19 < 19) { m19 = m19 * 10u + (uint64_t)(*p - '0'); nd19++; }
-    nd++;
-  }
-  if (p < end && *p == '.') {
-    ++p;
-    for (; p < end && *p >= '0' && *p <= '9'; ++p) {
-      any = 1;
-      if (!nd && *p == '0') { E--; continue; }
-      tplvm__big_muladd(&D, 10u, (uint32_t)(*p - '0'));
-      E--;
-      if (nd19 < 19) { m19 = m19 * 10u + (uint64_t)(*p - '0'); nd19++; }
-      nd++;
-    }
-  }
-  if (!any) return 0;
-  if (p < end && (*p == 'e' || *p == 'E')) {
-    int digits = 0;
-    ++p;
-    if (p < end && (*p == '+' || *p == '-')) esign = *p++ == '-' ? -1 : 1;
-    for (; p < end && *p >= '0' && *p <= '9'; ++p, ++digits)
-      if (ee < 100000) ee = ee * 10 + (*p - '0');
-    if (!digits) return 0;
-  }
-  if (p != end) return 0;
-  if (!nd) { *out = neg ? -0.0 : 0.0; return 1; }
-  E += esign * ee;
-  /* D 10^E, D of nd digits: beyond 10^309 it overflows, below 10^-344 it rounds to 0 */
-  if (nd + E > 310) return 0;
-  if (nd + E < -345) { *out = neg ? -0.0 : 0.0; return 1; }
-  z = tplvm__scale10((double)m19, E + (nd - nd19)); /* within a few units */
-  if (!(z <= DBL_MAX)) z = DBL_MAX;
-  for (;;) { /* move z by one unit until D 10^E lies within half a unit of it */
-    uint64_t f;
-    int e, c;
-    if (!(z <= DBL_MAX)) return 0;
-    if (z == 0.0) { /* between 0 and the smallest subnormal: its midpoint 2^-1075 */
-      c = tplvm__cmp_dec_bin(&D, E, 1u, -1075);
-      if (c <= 0) break; /* a tie goes to 0, the even one */
-      z = ldexp(1.0, -1074);
-      continue;
-    }
-    tplvm__dbl_split(z, &f, &e);
-    c = tplvm__cmp_dec_bin(&D, E, 2u * f + 1u, e - 1);
-    if (c > 0 || (c == 0 && (f & 1u))) { z = nextafter(z, HUGE_VAL); if (c == 0) break; continue; }
-    if (c == 0) break;
-    if (f == ((uint64_t)1 << 52) && e > -1074) c = tplvm__cmp_dec_bin(&D, E, 4u * f - 1u, e - 2);
-    else c = tplvm__cmp_dec_bin(&D, E, 2u * f - 1u, e - 1);
-    if (c < 0 || (c == 0 && (f & 1u))) { z = nextafter(z, 0.0); if (c == 0) break; continue; }
-    break;
-  }
-  if (!(z <= DBL_MAX)) return 0;
-  *out = neg ? -z : z;
-  return 1;
-}
-
-/* v (finite) as printf's "%.17g" in the C locale into out (at least 32 bytes); returns the
-   length. */
-static int tplvm__format_double(double v, char *out) {
-  static const uint64_t P16 = 10000000000000000ull, P17 = 100000000000000000ull;
-  char dg[18];
-  int len = 0, k, i, nz, e;
-  uint64_t f, q;
-  if (v != v || fabs(v) > DBL_MAX) return 0;
-  if (v < 0.0 || (v == 0.0 && 1.0 / v < 0.0)) { out[len++] = '-'; v = -v; }
-  if (v == 0.0) { out[len++] = '0'; out[len] = 0; return len; }
-  tplvm__dbl_split(v, &f, &e);
-  k = (int)floor(log10(v)); /* decimal exponent, corrected below */
-  for (;;) { /* q = round(v 10^(16-k)) exactly: v 10^(16-k) = P / Q */
-    tplvm__big P, Q, T;
-    double qd = tplvm__scale10(v, 16 - k);
-    int c;
-    tplvm__big_set(&P, f);
-    tplvm__big_set(&Q, 1u);
-    if (e >= 0) tplvm__big_shl(&P, e); else tplvm__big_shl(&Q, -e);
-    if (16 - k >= 0) tplvm__big_pow10(&P, 16 - k); else tplvm__big_pow10(&Q, k - 16);
-    q = qd < 1.0 ? 0u : qd >= 1.8e19 ? (uint64_t)1.8e19 : (uint64_t)qd;
-    tplvm__big_mul64(&T, &Q, q);
-    while (tplvm__big_cmp(&T, &P) > 0) { /* the estimate is at most a few units high */
-      --q;
-      tplvm__big_mul64(&T, &Q, q);
-    }
-    tplvm__big_sub(&P, &T); /* the remainder */
-    while (tplvm__big_cmp(&P, &Q) >= 0) {
-      tplvm__big_sub(&P, &Q);
-      ++q;
-    }
-    if (q < P16) { --k; continue; }
-    if (q >= P17) { ++k; continue; }
-    tplvm__big_shl(&P, 1); /* round: 2 r against Q, ties to even */
-    c = tplvm__big_cmp(&P, &Q);
-    if (c > 0 || (c == 0 && (q & 1u))) ++q;
-    if (q == P17) { q = P16; ++k; }
-    break;
-  }
-  for (i = 16; i >= 0; --i) { dg[i] = (char)('0' + q % 10u); q /= 10u; }
-  for (nz = 17; nz > 1 && dg[nz - 1] == '0'; --nz) {} /* significant digits kept */
-  if (k < -4 || k >= 17) { /* d.ddde+XX */
-    int a = k < 0 ? -k : k;
-    char ex[8];
-    int ne = 0;
-    out[len++] = dg[0];
-    if (nz > 1) {
-      out[len++] = '.';
-      for (i = 1; i < nz; ++i) out[len++] = dg[i];
-    }
-    out[len++] = 'e';
-    out[len++] = k < 0 ? '-' : '+';
-    do { ex[ne++] = (char)('0' + a % 10); a /= 10; } while (a);
-    if (ne < 2) ex[ne++] = '0';
-    while (ne) out[len++] = ex[--ne];
-  } else if (k >= 0) { /* ddd.ddd */
-    for (i = 0; i <= k; ++i) out[len++] = dg[i];
-    if (nz > k + 1) {
-      out[len++] = '.';
-      for (i = k + 1; i < nz; ++i) out[len++] = dg[i];
-    }
-  } else { /* 0.000ddd */
-    out[len++] = '0';
-    out[len++] = '.';
-    for (i = 0; i < -k - 1; ++i) out[len++] = '0';
-    for (i = 0; i < nz; ++i) out[len++] = dg[i];
-  }
-  out[len] = 0;
-  return len;
-}
-
 /* The token as a finite number (locale-independent, correctly rounded). */
 static int tplvm__tok_number(const tplvm__tok *k, double *v) {
   return k->n > 0 && tplvm__parse_double(k->t, k->n, v);
@@ -7497,31 +7681,6 @@ static tplvm_result tplvm__bvh_order(const tplvm_motion *b, int *order, int *dep
       }
   }
   return n == b->n_joints ? TPLVM_OK : TPLVM_ERR_INVALID_SKELETON;
-}
-
-typedef struct tplvm__sb {
-  char *buf;
-  size_t cap, len;
-} tplvm__sb;
-
-static void tplvm__sb_put(tplvm__sb *sb, const char *s) {
-  size_t n = strlen(s);
-  if (sb->buf && sb->len + n <= sb->cap) memcpy(sb->buf + sb->len, s, n);
-  sb->len += n;
-}
-
-static void tplvm__sb_num(tplvm__sb *sb, double v) {
-  char t[40];
-  tplvm__format_double(v, t); /* "%.17g", whatever the locale */
-  tplvm__sb_put(sb, t);
-}
-
-static void tplvm__sb_int(tplvm__sb *sb, int v) { /* v >= 0 */
-  char t[16];
-  int n = 15;
-  t[n] = 0;
-  do { t[--n] = (char)('0' + v % 10); v /= 10; } while (v && n > 0);
-  tplvm__sb_put(sb, t + n);
 }
 
 static void tplvm__sb_indent(tplvm__sb *sb, int depth) {

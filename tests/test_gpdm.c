@@ -543,6 +543,50 @@ static void test_no_first_prior(void **state) {
   tplvm_gplvm_destroy(m2);
 }
 
+/* tplvm_gplvm_summary: the kernels in natural units (as printf's %.6g prints them), the
+   dynamics' layout and options; sizing, a short buffer, no allocation. */
+static void test_summary(void **state) {
+  double y[SN * SD], x[SN * SQ];
+  layout L = {3, S_LEN, S_ACT, 2};
+  ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0, 0.0};
+  tplvm_kernel k, dk;
+  tplvm_gplvm *m;
+  test_alloc al;
+  tplvm_context c = test_context(&al, TPLVM_BACKEND_BUILTIN);
+  char want[256], *buf;
+  size_t size, size2;
+  long calls;
+  (void)state;
+  small_data(y, x);
+  rbf_white(&k, 1.1, 0.9, 20.0);
+  rbf_white(&dk, 0.8, 1.3, 50.0);
+  m = make_gpdm(&c, SN, SD, SQ, y, x, &k, &L, &dk, o);
+  calls = al.calls;
+  assert_int_equal(tplvm_gplvm_summary(m, NULL, 0, &size), TPLVM_OK);
+  buf = (char *)malloc(size + 1);
+  assert_non_null(buf);
+  assert_int_equal(tplvm_gplvm_summary(m, buf, size, &size2), TPLVM_ERR_BUFFER_TOO_SMALL);
+  assert_int_equal(tplvm_gplvm_summary(m, buf, size + 1, &size2), TPLVM_OK);
+  assert_int_equal(al.calls, calls); /* no allocation */
+  assert_int_equal(size2, size);
+  assert_int_equal(strlen(buf), size);
+  printf("%s", buf);
+  assert_non_null(strstr(buf, "GPDM: 18 frames, 4 data dimensions, 2 latent dimensions\n"));
+  snprintf(want, sizeof want, "pose kernel: RBF(variance %.6g, inverse width %.6g) + WHITE(noise variance %.6g)\n",
+           exp(log(1.1)), exp(log(0.9)), exp(-log(20.0)));
+  assert_non_null(strstr(buf, want));
+  assert_non_null(strstr(buf, "dynamics: 2 activities, 3 sequences, of positions x_t+1, hyperparameters learnt, noise floor 0.001, unit prior on first frames\n"));
+  snprintf(want, sizeof want, "activity 0: %d pairs, RBF(variance %.6g, inverse width %.6g) + WHITE(noise variance %.6g)\n",
+           (S_LEN[0] - 1) + (S_LEN[2] - 1), exp(log(0.8)), exp(log(1.3)), exp(-log(50.0)));
+  assert_non_null(strstr(buf, want));
+  assert_non_null(strstr(buf, "activity 1: 4 pairs"));
+  assert_non_null(strstr(buf, "objective: D/2 ln|K| + 1/2 tr(K^-1 Y Y^T) + sum ln theta + L_dyn\n"));
+  assert_int_equal(tplvm_gplvm_summary(NULL, buf, size + 1, &size2), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_gplvm_summary(m, buf, size + 1, NULL), TPLVM_ERR_NULL_ARGUMENT);
+  free(buf);
+  tplvm_gplvm_destroy(m);
+}
+
 /* ---- 3. gradients ------------------------------------------------------------------------ */
 
 typedef struct grad_case {
@@ -1424,6 +1468,7 @@ int tplvm_test_gpdm(void) {
     cmocka_unit_test(test_sequence_boundaries),
     cmocka_unit_test(test_gradient_fd),
     cmocka_unit_test(test_no_first_prior),
+    cmocka_unit_test(test_summary),
     cmocka_unit_test(test_rng_moments),
     cmocka_unit_test(test_far_weights_closed_form),
     cmocka_unit_test(test_predict_reference_small),
