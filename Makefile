@@ -21,6 +21,10 @@
 #                        (FUZZ_SECONDS=60); make fuzz-all: all four in turn, logs in build/;
 #                        corpora are seeded from $(DATA)/cmu when present
 #   make examples        build every example
+# Each example compiles the whole of tplvm.h at $(OPT), 10-15 s of one core apiece (a CC line
+# says so before each; V=1 shows the compiler commands): the first `make demo` compiles four,
+# about a minute, down to half with `make -j2 demo` when two cores are free (the programs then
+# run one after another, about 10 s).
 CC      ?= cc
 CXX     ?= c++
 OPT     ?= -O3 -march=native
@@ -35,7 +39,7 @@ TEST_SRC := $(wildcard tests/test_*.c) tests/main.c tests/impl.c
 EXAMPLES := $(patsubst examples/%.c,$(BUILD)/%,$(wildcard examples/*.c))
 
 .PHONY: all test test-builtin test-openblas deps deps-openblas compile-matrix sanitize valgrind \
-        bench examples demo demo-topology demo-topology-cmu demo-animate demo-animate-cmu demo-gpdm demo-gpdm-cmu \
+        bench examples demo demo-programs demo-topology demo-topology-cmu demo-animate demo-animate-cmu demo-gpdm demo-gpdm-cmu \
         demo-gplvm demo-oil fuzz-bvh fuzz-asf fuzz-runtime fuzz-model fuzz-all check-blender tsan clean
 
 all: examples
@@ -94,12 +98,34 @@ check-blender: $(if $(wildcard $(OUT)/*.bvh),,demo)
 	DATA=$(DATA) OUT=$(OUT) sh tests/blender/check_blender.sh
 
 # ---- examples, demo, bench ---------------------------------------------------------------
-$(BUILD)/%: examples/%.c tplvm.h examples/gait.h | $(BUILD)
-	$(CC) -std=c99 $(WARN) $(CFLAGS) -I. -Iexamples $< -o $@ -lm
+# V=1: print the compiler commands instead of the CC lines (errors show either way)
+V ?=
+EX_Q := $(if $(V),,@)
+# the CC line: what is compiled and roughly how long (measured: 10-15 s each at -O3
+# -march=native on one core of a busy 2-core machine; under a second without tplvm.h)
+ex_what = $(if $(shell grep -l TPLVM_IMPLEMENTATION $< 2>/dev/null),$< with the whole of \
+  tplvm.h at $(CFLAGS) (10-15 s),$< (a second))
+
+$(BUILD)/%: examples/%.c tplvm.h examples/gait.h examples/report.h | $(BUILD)
+	@$(if $(V),:,echo "CC $@: $(ex_what)")
+	$(EX_Q)$(CC) -std=c99 $(WARN) $(CFLAGS) -I. -Iexamples $< -o $@ -lm
 
 examples: $(EXAMPLES)
 
-demo: $(BUILD)/topology_fig2 $(BUILD)/animate_walk $(BUILD)/gpdm_walk_run $(BUILD)/engine_crowd
+# The four programs compile first (in parallel under -j; one line first says which are out of
+# date), then run one after another: engine_crowd loads the runtime gpdm_walk_run writes, and
+# their outputs in $(OUT) have distinct names.
+DEMO_BINS := $(BUILD)/topology_fig2 $(BUILD)/animate_walk $(BUILD)/gpdm_walk_run $(BUILD)/engine_crowd
+
+demo-programs: $(DEMO_BINS)
+	@:
+
+demo_par = $(if $(filter -j%,$(MAKEFLAGS)),,; make -j2 demo compiles two at once)
+demo:
+	@todo=; for b in $(DEMO_BINS); do $(MAKE) -s -q $$b 2>/dev/null || todo="$$todo $${b##*/}"; done; \
+	  set -- $$todo; [ $$# -eq 0 ] || echo "demo: compiling $$# programs ($${todo# }), each with" \
+	    "the whole of tplvm.h at $(CFLAGS), 10-15 s apiece$(demo_par); then they run, about 10 s"
+	@$(MAKE) --no-print-directory demo-programs
 	./$(BUILD)/topology_fig2 --out $(OUT)
 	./$(BUILD)/animate_walk --out $(OUT)
 	./$(BUILD)/gpdm_walk_run --out $(OUT)

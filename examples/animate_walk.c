@@ -32,13 +32,15 @@
    forward kinematics measured against the targets), the objective's terms, the joint-angle
    error against the held-out motion beside a nearest-neighbour baseline (the window of
    consecutive training frames, placed rigidly on the ground, that best fits the same
-   constraints), and the time, and writes into DIR (default out):
+   constraints), and the wall-clock time, and writes into DIR (default out):
      animate_<case>.bvh         the animated motion
      animate_<case>_truth.bvh   the held-out motion the constraints came from
    (ASF/AMC motions are written through tplvm_motion_to_bvh). */
+#define _POSIX_C_SOURCE 199309L /* clock_gettime (report.h), mkdir */
 #define TPLVM_IMPLEMENTATION
 #include "tplvm.h"
 #include "gait.h"
+#include "report.h"
 
 #include <errno.h>
 #include <stdio.h>
@@ -59,15 +61,8 @@ static void log_stderr(tplvm_log_level level, tplvm_result code, const char *msg
           tplvm_result_string(code), line, msg ? msg : "");
 }
 
-static double seconds(clock_t since) { return (double)(clock() - since) / CLOCKS_PER_SEC; }
-
-static int on_progress(void *user, const tplvm_lbfgs_progress *p) {
-  clock_t *start = (clock_t *)user;
-  if (p->iteration % 50 == 0 || p->iteration == 1)
-    printf("  fit iteration %4d  objective %12.4f  |grad| %10.3e  (%.1f s)\n", p->iteration, p->fx,
-           p->gnorm, seconds(*start));
-  return 0;
-}
+/* wall-clock seconds since `since` (a wall_seconds() value) */
+static double seconds(double since) { return wall_seconds() - since; }
 
 /* ---- motions ------------------------------------------------------------------------------ */
 
@@ -231,7 +226,7 @@ static int train(trained *tr, const tplvm_context *ctx, int iters, const char *w
   tplvm_result r;
   double *y;
   int s, row = 0;
-  clock_t start = clock();
+  fit_log flog;
   memset(&fd, 0, sizeof fd);
   fd.up = tr->up == 2 ? TPLVM_UP_Z : TPLVM_UP_Y;
   if ((r = tplvm_features_create(ctx, &fd, tr->n_seq, (const tplvm_motion *const *)tr->seq, &tr->fe)) != TPLVM_OK) {
@@ -265,12 +260,13 @@ static int train(trained *tr, const tplvm_context *ctx, int iters, const char *w
          what, tr->n, tr->d, Q, iters);
   tplvm_lbfgs_param_init(&prm);
   prm.max_iterations = iters;
-  r = tplvm_gplvm_fit(tr->model, &prm, on_progress, &start, &rep);
+  fit_log_start(&flog, 50, "  ");
+  r = tplvm_gplvm_fit(tr->model, &prm, fit_log_progress, &flog, &rep);
   if (r < 0) {
     fprintf(stderr, "animate_walk: fit: %s\n", tplvm_result_string(r));
     return 0;
   }
-  printf("  done: %s after %d iterations (%.1f s)\n", tplvm_result_string(r), rep.iterations, seconds(start));
+  fit_log_summary(&flog, r, &rep, &prm, iters == 200 ? "the default; --iters K" : "--iters K");
   return 1;
 }
 
@@ -362,7 +358,7 @@ static int animate_case(const trained *tr, const char *name, const char *title,
   int nc = truth->n_channels, i, c, bs = -1, bw = -1;
   double *y = (double *)malloc(sizeof(double) * (size_t)T * tr->d);
   double *ch = (double *)malloc(sizeof(double) * (size_t)T * nc), fit = 0.0, mm = 1000.0 / tr->unit;
-  clock_t t0;
+  double t0;
   if (!y || !ch) return 0;
   printf("\n%s: %s\n  %d constraints over %d frames; solving (start search over every training "
          "frame, then augmented-Lagrangian rounds of L-BFGS) ...\n", name, title, nk, T);
@@ -377,7 +373,7 @@ static int animate_case(const trained *tr, const char *name, const char *title,
   ad.units_per_metre = tr->unit;
   /* default starts: simulations from every training frame and every training window;
      ad.param NULL: 500 L-BFGS iterations a round */
-  t0 = clock();
+  t0 = wall_seconds();
   r = tplvm_animate(NULL, &ad, y, (size_t)tr->d, NULL, 0, &start, &rep);
   res->time = seconds(t0);
   if (r < 0) {
@@ -614,7 +610,7 @@ int main(int argc, char **argv) {
   int iters = 200, i;
   tplvm_context ctx;
   result res[4];
-  clock_t start = clock();
+  double start = wall_seconds();
   for (i = 1; i < argc; ++i) {
     if (!strcmp(argv[i], "--out") && i + 1 < argc) out = argv[++i];
     else if (!strcmp(argv[i], "--iters") && i + 1 < argc) iters = atoi(argv[++i]);
@@ -638,6 +634,6 @@ int main(int argc, char **argv) {
     printf("  %-28s %8.3f / %-8.3f             %6.2f / %-6.2f                          %5.1f\n",
            names[cmu != NULL][i], res[i].res_max, res[i].res_mean, res[i].err, res[i].err_nn,
            res[i].time);
-  printf("total %.1f s\n", seconds(start));
+  printf("total %.1f s (wall clock)\n", seconds(start));
   return 0;
 }

@@ -31,9 +31,11 @@
      gpdm_runtime.tplvm     the runtime model an engine loads: dynamics, pose GP, start
                             states, and (procedural) the feature mapping and the skeleton,
                             with the frame time and the names "walk" and "run" */
+#define _POSIX_C_SOURCE 199309L /* clock_gettime (report.h), mkdir */
 #define TPLVM_IMPLEMENTATION
 #include "tplvm.h"
 #include "gait.h"
+#include "report.h"
 
 #include <errno.h>
 #include <stdio.h>
@@ -52,14 +54,6 @@ static void log_stderr(tplvm_log_level level, tplvm_result code, const char *msg
   (void)user;
   fprintf(stderr, "tplvm %s (%s, tplvm.h:%d): %s\n", level == TPLVM_LOG_ERROR ? "error" : "note",
           tplvm_result_string(code), line, msg ? msg : "");
-}
-
-static int on_progress(void *user, const tplvm_lbfgs_progress *p) {
-  clock_t *start = (clock_t *)user;
-  if (p->iteration % 25 == 0 || p->iteration == 1)
-    printf("  iteration %4d  objective %12.4f  |grad| %10.3e  (%.1f s)\n", p->iteration, p->fx,
-           p->gnorm, (double)(clock() - *start) / CLOCKS_PER_SEC);
-  return 0;
 }
 
 static double dist2(const double *a, const double *b) {
@@ -288,7 +282,7 @@ int main(int argc, char **argv) {
   tplvm_runtime_desc rd;
   tplvm_runtime *rt = NULL, *rt2 = NULL;
   tplvm_result r;
-  clock_t start;
+  fit_log flog;
   char path[1024];
   FILE *f;
 
@@ -370,16 +364,15 @@ int main(int argc, char **argv) {
   }
   tplvm_lbfgs_param_init(&prm);
   prm.max_iterations = iters;
-  start = clock();
+  fit_log_start(&flog, 25, "  ");
   printf("fitting a balanced GPDM, Q = %d, two activities with their own dynamics: %d parameters, "
          "at most %d iterations\n", Q, tplvm_gplvm_num_params(model), iters);
-  r = tplvm_gplvm_fit(model, &prm, on_progress, &start, &rep);
+  r = tplvm_gplvm_fit(model, &prm, fit_log_progress, &flog, &rep);
   if (r < 0) {
     fprintf(stderr, "gpdm_walk_run: fit failed: %s\n", tplvm_result_string(r));
     return 1;
   }
-  printf("done: %s after %d iterations, objective %.4f (%.1f s)\n", tplvm_result_string(r),
-         rep.iterations, rep.fx, (double)(clock() - start) / CLOCKS_PER_SEC);
+  fit_log_summary(&flog, r, &rep, &prm, iters == 300 ? "the default; --iters K" : "--iters K");
   tplvm_gplvm_latent(model, x, Q);
 
   { /* starting points: near the walks (9/10 of the way from the run frame nearest to the walks
@@ -585,7 +578,7 @@ int main(int argc, char **argv) {
   }
   {
     double xr[Q], xn[Q], w[2], pr[DMAX], dev = 0.0, cdev = 0.0;
-    clock_t t0;
+    double t0;
     int k, reps = 20000;
     size_t sbytes = tplvm_runtime_state_size(rt2);
     void *smem = malloc(sbytes);
@@ -607,7 +600,7 @@ int main(int argc, char **argv) {
         if (e > dev) dev = e;
       }
     }
-    t0 = clock();
+    t0 = wall_seconds();
     for (k = 0; k < reps; ++k) {
       tplvm_runtime_step(rt2, st, xr, xn, w, pr);
       memcpy(xr, xn, sizeof xr);
@@ -617,7 +610,7 @@ int main(int argc, char **argv) {
            "takes %.1f us here\n", path, name0 ? name0 : "", name1 ? name1 : "",
            info.n_sequences, info.frame_time,
            info.has_skeleton ? "with the feature mapping and the skeleton" : "no skeleton",
-           steps, dev, (double)(clock() - t0) / CLOCKS_PER_SEC / reps * 1e6);
+           steps, dev, (wall_seconds() - t0) / reps * 1e6);
     if (info.has_skeleton) {
       /* a character advanced from simulation 1's start: the runtime file alone gives the
          channels the model's poses decode to with the mapping (root from the origin) */
@@ -631,12 +624,12 @@ int main(int argc, char **argv) {
           if (e > cdev) cdev = e;
         }
       }
-      t0 = clock();
+      t0 = wall_seconds();
       for (k = 0; k < reps; ++k) tplvm_runtime_advance(rt2, st);
       printf("  a character state (%lu bytes) advanced %d frames from the same start gives the "
              "decoded channels to %.1e;\n  one advance (step and the skeleton's %d channels) "
              "takes %.1f us here\n", (unsigned long)sbytes, steps, cdev, info.n_channels,
-             (double)(clock() - t0) / CLOCKS_PER_SEC / reps * 1e6);
+             (wall_seconds() - t0) / reps * 1e6);
     }
     free(smem);
   }

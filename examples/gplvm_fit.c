@@ -8,8 +8,10 @@
    Writes DIR_OUT/gplvm_latent.csv (x1, x2, class) and DIR_OUT/gplvm_latent.svg, and prints
    the leave-one-out nearest-neighbour classification errors in latent space for the GP-LVM
    and for PCA. */
+#define _POSIX_C_SOURCE 199309L /* clock_gettime (report.h), mkdir */
 #define TPLVM_IMPLEMENTATION
 #include "tplvm.h"
+#include "report.h"
 
 #include <errno.h>
 #include <stdio.h>
@@ -133,18 +135,6 @@ static int nn_errors(int n, int q, const double *x, const int *label) {
   return err;
 }
 
-typedef struct progress_state {
-  clock_t start;
-} progress_state;
-
-static int on_progress(void *user, const tplvm_lbfgs_progress *p) {
-  progress_state *ps = (progress_state *)user;
-  if (p->iteration % 25 == 0 || p->iteration == 1)
-    printf("  iteration %4d  objective %12.4f  |grad| %10.3e  (%.1f s)\n", p->iteration, p->fx,
-           p->gnorm, (double)(clock() - ps->start) / CLOCKS_PER_SEC);
-  return 0;
-}
-
 static const char *class_colour[] = {"#d62728", "#1f77b4", "#2ca02c", "#9467bd"};
 
 static int write_svg(const char *path, tplvm_gplvm *model, int n, const double *x,
@@ -224,7 +214,7 @@ int main(int argc, char **argv) {
   tplvm_lbfgs_report rep;
   tplvm_kernel k;
   tplvm_result r;
-  progress_state ps;
+  fit_log flog;
   double *x, *x0;
   char path[1024], svg[1024];
   FILE *f;
@@ -266,17 +256,15 @@ int main(int argc, char **argv) {
   tplvm_gplvm_latent(model, x0, 2);
   tplvm_lbfgs_param_init(&prm);
   prm.max_iterations = iters;
-  ps.start = clock();
+  fit_log_start(&flog, 25, "  ");
   printf("fitting: PCA start, then L-BFGS on %d parameters (at most %d iterations)\n",
          tplvm_gplvm_num_params(model), iters);
-  r = tplvm_gplvm_fit(model, &prm, on_progress, &ps, &rep);
+  r = tplvm_gplvm_fit(model, &prm, fit_log_progress, &flog, &rep);
   if (r < 0) {
     fprintf(stderr, "gplvm_fit: fit failed: %s\n", tplvm_result_string(r));
     return 1;
   }
-  printf("done: %s after %d iterations, %d evaluations, objective %.4f (%.1f s)\n",
-         tplvm_result_string(r), rep.iterations, rep.evaluations, rep.fx,
-         (double)(clock() - ps.start) / CLOCKS_PER_SEC);
+  fit_log_summary(&flog, r, &rep, &prm, iters == 400 ? "the default; --iters K" : "--iters K");
   tplvm_gplvm_latent(model, x, 2);
   if (tplvm_gplvm_kernel(model, &k) == TPLVM_OK)
     printf("kernel: theta1 (variance) %.4g, theta2 (inverse width) %.4g, theta3 (noise "

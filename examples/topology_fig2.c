@@ -47,10 +47,15 @@
    and from a run frame; the mixture weights along the way, the activities visited and the
    activity of the training frame nearest the final point are printed, and the trajectories
    drawn on DIR/fig2_g_hybrid.svg.
-   For each model the program prints the circular correlation between
-   the latent angle (dimensions 1-2 around their centroid, each scaled by its standard
-   deviation: the eccentric angle of a loop that is an ellipse along the axes; the raw angle's
-   figure is printed beside it) and the phase, and the mean distance
+   For each model the program prints how its fit ended (examples/report.h: converged, or
+   stopped at the --iters cap, and how much the objective fell over the last 10 iterations;
+   wall-clock time); for (g) also its objective split into the locally linear prior on x3 and
+   the rest: that prior, 1/sigma^2 = 3.3e5 times |x3 - W x3|^2 on a back-constrained x3, is
+   what keeps (g)'s objective positive at 300 iterations (still at 1000, -3.3e4 at 3000) while
+   (a)-(f)'s (the prior on free latents, or no prior) are negative by 100. It also prints the
+   circular correlation between the latent angle (dimensions 1-2 around their centroid, each
+   scaled by its standard deviation: the eccentric angle of a loop that is an ellipse along the
+   axes; the raw angle's figure is printed beside it) and the phase, and the mean distance
    between contact points of the walks and of the runs (same foot) relative to the latent
    spread, and writes DIR/fig2_<model>.svg with the contacts coloured.
    --cmu DIR (the data folder, e.g. ../shared/data): the same seven models and settings on CMU
@@ -75,9 +80,11 @@
    (35_17, 35_19..35_26) instead, the first 60 frames of each (jogs have 35-42). Prints each
    sequence's frames, Fourier period and strikes, then the same lines and table; writes
    DIR/fig2_cmu_<model>.svg. */
+#define _POSIX_C_SOURCE 199309L /* clock_gettime (report.h), mkdir */
 #define TPLVM_IMPLEMENTATION
 #include "tplvm.h"
 #include "gait.h"
+#include "report.h"
 
 #include <errno.h>
 #include <stdio.h>
@@ -644,10 +651,18 @@ static int write_svg(const char *path, const char *title, const double *x, int n
 #undef PY
 }
 
-static int on_progress(void *user, const tplvm_lbfgs_progress *p) {
-  (void)user;
-  if (p->iteration % 100 == 0) printf("    iteration %4d  objective %12.3f\n", p->iteration, p->fx);
-  return 0;
+/* Eq. 5's locally linear prior at latent points x, (1/sigma^2) sum_c |x_c - W_c x_c|^2 over
+   the dimensions with weights (nbr[c] non-NULL), as the model's objective adds it. */
+static double ll_term(const double *x, const int *const *nbr, const double *const *w) {
+  double s = 0.0;
+  int c, i, a;
+  for (c = 0; c < Q; ++c)
+    for (i = 0; nbr[c] && i < N; ++i) {
+      double r = x[i * Q + c];
+      for (a = 0; a < KNN; ++a) r -= w[c][i * KNN + a] * x[nbr[c][i * KNN + a] * Q + c];
+      s += r * r;
+    }
+  return s / LL_SIGMA2;
 }
 
 /* LLE weights for one dimension: the poses or a phase feature, optionally + transitions. With
@@ -788,7 +803,7 @@ int main(int argc, char **argv) {
   int *nbr[Q];
   double *w[Q], *bck[Q];
   figures fig[7];
-  clock_t start = clock();
+  double start = wall_seconds();
   char path[1024];
   for (i = 1; i < argc; ++i) {
     if (!strcmp(argv[i], "--out") && i + 1 < argc) out = argv[++i];
@@ -847,6 +862,7 @@ int main(int argc, char **argv) {
     tplvm_lbfgs_param prm;
     tplvm_lbfgs_report rep;
     tplvm_result r;
+    fit_log flog;
     int hyb = m_i == 6, topo = m_i == 1 || m_i == 2 || m_i >= 4, trans = m_i == 2 || m_i == 5;
     const int *cnbr[Q];
     const double *cw[Q], *cbk[Q];
@@ -912,16 +928,23 @@ int main(int argc, char **argv) {
     prm.max_iterations = iters;
     printf("  %s: fitting %d parameters (%d frames)\n", titles[m_i],
            tplvm_gplvm_num_params(model), N);
-    r = tplvm_gplvm_fit(model, &prm, on_progress, NULL, &rep);
+    fit_log_start(&flog, 100, "    ");
+    r = tplvm_gplvm_fit(model, &prm, fit_log_progress, &flog, &rep);
     if (r < 0) {
       fprintf(stderr, "topology_fig2: fit %s: %s\n", names[m_i], tplvm_result_string(r));
       return 1;
     }
+    fit_log_summary(&flog, r, &rep, &prm, iters == 300 ? "the default; --iters K" : "--iters K");
     tplvm_gplvm_latent(model, x, Q);
     fig[m_i] = measure(x);
-    printf("    %s after %d iterations; circular correlation %.3f (raw angle %.3f), walk-%s "
-           "contact distance %.3f of the spread\n", tplvm_result_string(r), rep.iterations,
-           fig[m_i].circ, fig[m_i].circ_raw, run_word, fig[m_i].trans);
+    if (hyb) { /* why its objective, unlike (a)-(f)'s, can be positive */
+      double ll = ll_term(x, cnbr, cw);
+      printf("    objective = %.4g (locally linear prior on x3, |x3 - W x3|^2 / %g: x3 is "
+             "back-constrained, so it falls slowly) %s %.4g (GPDM terms, negative as in "
+             "(a)-(f))\n", ll, LL_SIGMA2, rep.fx - ll < 0 ? "-" : "+", fabs(rep.fx - ll));
+    }
+    printf("    circular correlation %.3f (raw angle %.3f), walk-%s contact distance %.3f of the "
+           "spread\n", fig[m_i].circ, fig[m_i].circ_raw, run_word, fig[m_i].trans);
     snprintf(path, sizeof path, "%s/fig2_%s%s.svg", out, prefix, names[m_i]);
     if (hyb) { /* from a walk frame (the middle walk's first) and a run frame (the middle run's) */
       const double *tr[2];
@@ -946,7 +969,7 @@ int main(int argc, char **argv) {
            fig[m_i].trans);
   printf("transitions shrink the walk-%s contact distance by %.1fx (LL) and %.1fx (BC)\n",
          run_word, fig[1].trans / (fig[2].trans + 1e-300), fig[4].trans / (fig[5].trans + 1e-300));
-  printf("(%.1f s)\n", (double)(clock() - start) / CLOCKS_PER_SEC);
+  printf("(%.1f s wall clock)\n", wall_seconds() - start);
   for (c = 0; c < Q; ++c) {
     free(nbr[c]);
     free(w[c]);
