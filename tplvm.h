@@ -490,10 +490,12 @@ TPLVM_DEF tplvm_result tplvm_check_gradient(const tplvm_context *ctx, tplvm_eval
                  is 0 on the neighbourhoods of frames outside every set (their weights keep the
                  other terms'). Same fields as TRANSITION.
    The K neighbours of i are the points with the smallest C_jj(i) (for EUCLIDEAN, the squared
-   distance). The weights solve (C + r tr(C)/K I) w = 1 (by pivoted elimination, as a transition
-   term need not keep C positive definite; when tr(C) <= 0, K max|C_jl| stands in for it) and
-   are rescaled to sum to one: r is the regulariser (default 1e-3, needed when K exceeds the
-   feature dimension or C is singular).
+   distance). The weights solve (C + (r/K + 1e-14) tr(C) I) w = 1 (by pivoted elimination, as
+   a transition term need not keep C positive definite; when tr(C) <= 0, K max|C_jl| stands in
+   for tr(C)) and are rescaled to sum to one: r is the regulariser (default 1e-3, needed when K
+   exceeds the feature dimension or C is singular); the fixed 1e-14 tr(C) keeps r = 0 solvable.
+   scikit-learn's LocallyLinearEmbedding adds reg tr(C): its reg is r = K reg here, the two
+   then differing by the fixed 1e-14 tr(C) alone (1e-11 of the default's regularisation).
    ============================================================================================ */
 
 #define TPLVM_COV_MAX_NODES 8
