@@ -6714,7 +6714,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_file_info(const void *buf, size_t size, tplvm
   tplvm__gshape s;
   tplvm_gplvm m;
   int have[4] = {0, 0, 0, 0}, c;
-  size_t img, work, nn, extra;
+  size_t img, work, extra;
   tplvm_result r;
   if (!buf || !info) return TPLVM_ERR_NULL_ARGUMENT;
   if ((r = tplvm__md_dry(NULL, buf, size, &g, sec, have)) < 0) return r;
@@ -6725,7 +6725,6 @@ TPLVM_DEF tplvm_result tplvm_gplvm_file_info(const void *buf, size_t size, tplvm
   s.ll_k = have[2] ? (size_t)g.ll_k : 0;
   for (c = 0; have[3] && c < g.q; ++c)
     if (g.bc_kind[c]) { s.nbc++; if (g.bc_kind[c] > 1) s.nph = s.n; }
-  nn = s.n * s.n;
   info->n = g.n; info->d = g.d; info->q = g.q; info->version = g.version;
   info->n_activities = have[1] ? g.n_act : 0;
   info->n_sequences = have[1] ? g.n_seq : 0;
@@ -6739,7 +6738,6 @@ TPLVM_DEF tplvm_result tplvm_gplvm_file_info(const void *buf, size_t size, tplvm
   work = tplvm__gplvm_layout(&m, &s, NULL);
   extra = s.n * s.q + (s.q * s.n * s.ll_k + 3u * (size_t)g.n_seq + s.n) / 2u + 64u;
   info->load_bytes = (img + work + extra) * sizeof(double) + sizeof(tplvm_gplvm) + 64u;
-  (void)nn;
   return TPLVM_OK;
 }
 

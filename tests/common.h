@@ -69,6 +69,20 @@ static inline const char *test_data_dir(void) {
   const char *d = getenv("TPLVM_DATA");
   return d && *d ? d : "../shared/data";
 }
+/* rows x cols whitespace-separated numbers of a text file into out (1), or 0 when the file is
+   missing or short. */
+static inline int test_read_matrix(const char *path, int rows, int cols, double *out) {
+  FILE *f = fopen(path, "r");
+  int i;
+  if (!f) return 0;
+  for (i = 0; i < rows * cols; ++i)
+    if (fscanf(f, "%lf", &out[i]) != 1) {
+      fclose(f);
+      return 0;
+    }
+  fclose(f);
+  return 1;
+}
 /* The CMU BVH file DATA/cmu/bvh/<name>.bvh, or NULL with a message when the data folder does
    not have it; a file that is there but does not parse fails the test. */
 static inline tplvm_motion *test_load_cmu_bvh(const char *name) {

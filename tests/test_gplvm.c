@@ -883,19 +883,6 @@ static void test_pca_more_latent_dims_than_points(void **state) {
 
 /* ---- oil flow ---------------------------------------------------------------------------- */
 
-static int read_matrix(const char *path, int rows, int cols, double *out) {
-  FILE *f = fopen(path, "r");
-  int i;
-  if (!f) return 0;
-  for (i = 0; i < rows * cols; ++i)
-    if (fscanf(f, "%lf", &out[i]) != 1) {
-      fclose(f);
-      return 0;
-    }
-  fclose(f);
-  return 1;
-}
-
 static int loo_1nn_errors(int n, int q, const double *x, const int *label) {
   int i, j, errors = 0;
   for (i = 0; i < n; ++i) {
@@ -938,8 +925,8 @@ static void test_oil(void **state) {
     free(y); free(lab);
     skip();
   }
-  assert_true(read_matrix(path, ALL, D, y));
-  assert_true(read_matrix(lpath, ALL, 3, lab));
+  assert_true(test_read_matrix(path, ALL, D, y));
+  assert_true(test_read_matrix(lpath, ALL, 3, lab));
   for (i = 0; i < N; ++i) {
     int c, best = 0;
     for (c = 1; c < 3; ++c)

@@ -44,17 +44,8 @@ typedef struct cmu_result {
 
 static int cmu_read(const char *name, int rows, int cols, double *out) {
   char path[1024];
-  FILE *f;
-  int i;
   snprintf(path, sizeof path, "%.900s/cmu/lawrence-preprocessed/text/%s", test_data_dir(), name);
-  if (!(f = fopen(path, "r"))) return 0;
-  for (i = 0; i < rows * cols; ++i)
-    if (fscanf(f, "%lf", &out[i]) != 1) {
-      fclose(f);
-      return 0;
-    }
-  fclose(f);
-  return 1;
+  return test_read_matrix(path, rows, cols, out);
 }
 
 /* As examples/gpdm_walk_run.c: root tx, tz and ry as per-frame differences (ry wrapped to
