@@ -1,4 +1,4 @@
-/* tplvm.h - v0.9.0 - Gaussian-process latent variable models in one C header
+/* tplvm.h - v0.10.0 - Gaussian-process latent variable models in one C header
      licence: MIT, see end of file
 
    Topologically-constrained latent variable models of human motion (Urtasun, Fleet, Geiger,
@@ -61,8 +61,26 @@
      not to be shared between threads without the caller's lock, except a runtime model, which
      any number of threads step at once, each character with its own tplvm_runtime_state.
 
+   NAMES
+     tplvm_<object>_<verb>. Memory and file forms of every format: _load (from a buffer and its
+     length) and _load_file (from a path); _save (into a caller's buffer, *size the bytes
+     needed) and _save_file. Structs a function fills through an out-pointer end in _info;
+     structs a caller fills to describe what to make end in _desc. Every enum has a _COUNT after its
+     values (tplvm_result, a set of codes, has TPLVM_RESULT_MIN instead). Names of 0.9.0 that
+     broke these rules are kept for one version in >>deprecated.
+
+   CONTEXTS AND ERRORS
+     A function takes a context (first argument; NULL for the defaults) when it makes an
+     object, or when it allocates or logs without being given an object; a function given an
+     object (model, runtime, feature mapping, motion, animation's model) uses the context that
+     object was made with. Every error is returned as one code per cause, and logged at
+     TPLVM_LOG_ERROR through the context's logger with a message naming the function and the
+     argument, field or item index at fault. Functions with no context to hand (kernel
+     builders, L-BFGS parameter checks, phase, contacts, transition kernels, logdet) report
+     through their result alone.
+
    QUICK START
-     tplvm_gplvm_desc desc;  tplvm_gplvm *model;  tplvm_lbfgs_report rep;
+     tplvm_gplvm_desc desc;  tplvm_gplvm *model;  tplvm_lbfgs_info rep;
      memset(&desc, 0, sizeof desc);          // zero means default everywhere
      desc.n = N; desc.d = D; desc.q = 2; desc.y = Y; desc.ldy = D;
      if (tplvm_gplvm_create(NULL, &desc, &model) < 0) ...;
@@ -72,6 +90,17 @@
      tplvm_gplvm_destroy(model);
 
    HISTORY
+     0.10.0 One naming rule (NAMES): tplvm_bvh_load, tplvm_asf_load, tplvm_amc_load and
+            tplvm_bvh_save for the memory forms, out-structs in _info (tplvm_lbfgs_info,
+            tplvm_infer_info, tplvm_animate_info, tplvm_gradient_info, tplvm_parse_info); the
+            old names forward for one version (>>deprecated). One rule for contexts: makers
+            take one, so tplvm_amc_load_file, tplvm_motion_create and tplvm_motion_to_bvh now
+            take a context first (before: the source motion's), and tplvm_animate uses its
+            model's (before: its own argument). One code per cause: TPLVM_ERR_INVALID_OPTION
+            is no longer returned (21 codes from TPLVM_ERR_INVALID_FLAG to
+            TPLVM_ERR_STATE_MISMATCH, and TPLVM_ERR_NO_DIMENSION where NULL_ARGUMENT stood);
+            every error of a function with a context is logged, naming the item at fault.
+            _COUNT on every enum.
      0.9.0  Sequence inference from the best of three starts (tplvm_gplvm_infer_from, its
             objective tplvm_gplvm_infer_objective); a noise floor on learnt dynamics
             (noise_floor, default 1e-3: fits on real motion no longer collapse it);
@@ -110,9 +139,9 @@
 #define TPLVM_H_INCLUDED
 
 #define TPLVM_VERSION_MAJOR 0
-#define TPLVM_VERSION_MINOR 9
+#define TPLVM_VERSION_MINOR 10
 #define TPLVM_VERSION_PATCH 0
-#define TPLVM_VERSION_STRING "0.9.0"
+#define TPLVM_VERSION_STRING "0.10.0"
 
 #include <stddef.h>
 
@@ -161,7 +190,7 @@ typedef double tplvm_real;
   X(TPLVM_ERR_KERNEL_FULL, -10, "the kernel has no room for another node or parameter") \
   X(TPLVM_ERR_INVALID_HYPERPARAMETER, -11, "a kernel hyperparameter is not positive and finite") \
   X(TPLVM_ERR_INVALID_BACKEND, -12, "the requested linear-algebra backend is not compiled in") \
-  X(TPLVM_ERR_INVALID_OPTION, -13, "an option field is out of range") \
+  X(TPLVM_ERR_INVALID_OPTION, -13, "an option is out of range (0.9.0 and before; now each cause has its code)") \
   X(TPLVM_ERR_INVALID_MAX_EVALUATIONS, -19, "lbfgs: max_evaluations must be >= 0") \
   X(TPLVM_ERR_INVALID_M, -20, "lbfgs: m must be >= 1") \
   X(TPLVM_ERR_INVALID_EPSILON, -21, "lbfgs: epsilon must be >= 0") \
@@ -204,13 +233,33 @@ typedef double tplvm_real;
   X(TPLVM_ERR_UNKNOWN_UNIT, -58, "the motion's length unit is not known, so it cannot be converted to metres") \
   X(TPLVM_ERR_NO_FEATURES, -59, "the runtime has no feature mapping (give one to tplvm_runtime_create)") \
   X(TPLVM_ERR_NO_SKELETON, -60, "the runtime has no skeleton (give one to tplvm_runtime_create)") \
-  X(TPLVM_ERR_DATA_RANGE, -61, "a data value's magnitude exceeds 1e300 (its differences and squares would overflow)")
+  X(TPLVM_ERR_DATA_RANGE, -61, "a data value's magnitude exceeds 1e300 (its differences and squares would overflow)") \
+  X(TPLVM_ERR_INVALID_FLAG, -62, "a flag field or argument is neither 0 nor 1") \
+  X(TPLVM_ERR_INVALID_ENUM, -63, "an enumerated option (axis, unit, phase kind, BVH flags) is not one of its values") \
+  X(TPLVM_ERR_INVALID_TRANSPOSE, -64, "a transpose argument is neither 0 (as is) nor 1 (transposed)") \
+  X(TPLVM_ERR_INVALID_MAX_TRIES, -65, "chol: max_tries must be >= 1") \
+  X(TPLVM_ERR_INVALID_FLOOR, -66, "a floor (gradient check floor >= 0, dynamics noise_floor) is not finite or out of range") \
+  X(TPLVM_ERR_INVALID_REGULARISER, -67, "lle: the regulariser is not finite") \
+  X(TPLVM_ERR_INVALID_CONTACT_PARAM, -68, "contacts: level must lie in (0, 1] and half_window be >= 1") \
+  X(TPLVM_ERR_INVALID_VARIANCE, -69, "a variance or precision option (ll_sigma2 > 0, x_prior_precision >= 0) is out of range") \
+  X(TPLVM_ERR_INVALID_TRANSITION_SET, -70, "a transition set index is outside [0, n_trans)") \
+  X(TPLVM_ERR_NOT_SYMMETRIC, -71, "a back-constraint kernel matrix is not symmetric") \
+  X(TPLVM_ERR_PHASE_WITH_MATRIX, -72, "a dimension has both a phase back-constraint and a bc_k matrix") \
+  X(TPLVM_ERR_NO_DIMENSION, -73, "a per-dimension option (bc_k, bc_phase, ll_nbr and ll_w) marks no latent dimension") \
+  X(TPLVM_ERR_NOT_BVH_READY, -74, "a joint has an axis frame or ASF rotation order: convert with tplvm_motion_to_bvh first") \
+  X(TPLVM_ERR_INVALID_DROP, -75, "features: the root's channels cannot be dropped, nor every channel") \
+  X(TPLVM_ERR_INVALID_ANIMATE_SCALE, -76, "animate: units_per_metre, tolerance and smooth_sigma2 must be >= 0 and finite") \
+  X(TPLVM_ERR_INVALID_COUNT, -77, "a count option (max_rounds, max_starts) is negative") \
+  X(TPLVM_ERR_INVALID_PENALTY, -78, "animate: the penalty weight mu must be >= 0 and finite") \
+  X(TPLVM_ERR_INVALID_FRAME_TIME, -79, "the frame time must be finite and in its range (> 0; runtime: 0 to 3600 s)") \
+  X(TPLVM_ERR_INVALID_NAME, -80, "a name is NULL or longer than TPLVM_NAME_MAX - 1 bytes") \
+  X(TPLVM_ERR_STATE_MISMATCH, -81, "the runtime state was made for another runtime")
 
 typedef enum tplvm_result {
 #define TPLVM__ENUM(name, value, text) name = value,
   TPLVM__RESULTS(TPLVM__ENUM)
 #undef TPLVM__ENUM
-  TPLVM_RESULT_MIN = -62
+  TPLVM_RESULT_MIN = -82
 } tplvm_result;
 
 /* Text for a result code ("" with TPLVM_NO_STRINGS, "unknown result" for foreign values). */
@@ -226,7 +275,9 @@ typedef struct tplvm_allocator {
   void *user_data;
 } tplvm_allocator;
 
-typedef enum tplvm_log_level { TPLVM_LOG_ERROR, TPLVM_LOG_WARN, TPLVM_LOG_INFO } tplvm_log_level;
+typedef enum tplvm_log_level {
+  TPLVM_LOG_ERROR, TPLVM_LOG_WARN, TPLVM_LOG_INFO, TPLVM_LOG_LEVEL_COUNT
+} tplvm_log_level;
 
 /* Optional logger: called with a level, the result code concerned (or TPLVM_OK), a message
    (NULL with TPLVM_NO_STRINGS) and the header line. Silent when NULL. */
@@ -435,11 +486,11 @@ typedef struct tplvm_lbfgs_param {
 } tplvm_lbfgs_param;
 
 /* What a run did. */
-typedef struct tplvm_lbfgs_report {
+typedef struct tplvm_lbfgs_info {
   tplvm_result status;
   int iterations, evaluations;
   tplvm_real fx, gnorm;
-} tplvm_lbfgs_report;
+} tplvm_lbfgs_info;
 
 TPLVM_DEF void tplvm_lbfgs_param_init(tplvm_lbfgs_param *p);
 TPLVM_DEF tplvm_result tplvm_lbfgs_param_validate(const tplvm_lbfgs_param *p);
@@ -458,20 +509,20 @@ TPLVM_DEF tplvm_result tplvm_lbfgs(const tplvm_context *ctx, int n, tplvm_real *
                                    tplvm_real *fx, tplvm_evaluate_fn evaluate,
                                    tplvm_progress_fn progress, void *user,
                                    const tplvm_lbfgs_param *param, void *work,
-                                   tplvm_lbfgs_report *report);
+                                   tplvm_lbfgs_info *report);
 
-typedef struct tplvm_gradient_check {
+typedef struct tplvm_gradient_info {
   tplvm_real max_error;     /* max_i |g_i - fd_i| / max(|g|_inf, tiny): normwise relative */
   tplvm_real max_rel_error; /* max_i |g_i - fd_i| / max(|g_i|, |fd_i|, floor) */
   int worst_index;          /* index of the largest componentwise error */
-} tplvm_gradient_check;
+} tplvm_gradient_info;
 
 /* Compare evaluate's gradient at x with fourth-order central differences, step h_i =
    step * max(1, |x_i|) (step 0 means 1e-4). floor (>= 0) guards the componentwise ratio.
    x is restored on return. */
 TPLVM_DEF tplvm_result tplvm_check_gradient(const tplvm_context *ctx, tplvm_evaluate_fn evaluate,
                                             void *user, int n, tplvm_real *x, tplvm_real step,
-                                            tplvm_real floor, tplvm_gradient_check *out);
+                                            tplvm_real floor, tplvm_gradient_info *out);
 
 /* ============================================================================================
    >>priors   locally linear embedding weights (paper Sec. 3.1, Eq. 4; Sec. 4.1, Eqs. 6-8)
@@ -653,7 +704,7 @@ typedef struct tplvm_gplvm_desc {
      there: K_Y + K_trans alone cannot move transition frames together). The optimiser then
      works on a_c and a_c0 instead of x_c; they start at the least-squares fit to the PCA (or
      x_init) column. NULL: none. A matrix that is not symmetric is refused
-     (TPLVM_ERR_INVALID_OPTION), as the gradient uses K_c = K_c^T. */
+     (TPLVM_ERR_NOT_SYMMETRIC), as the gradient uses K_c = K_c^T. */
   const tplvm_real *const *bc_k;
   /* Learnable phase (beyond the paper, whose footnote 4 leaves it open): bc_phase is an array
      of q entries, TPLVM_PHASE_NONE, TPLVM_PHASE_COS or TPLVM_PHASE_SIN. A dimension marked
@@ -661,7 +712,7 @@ typedef struct tplvm_gplvm_desc {
        k(i, m) = exp(-phase_gamma/2 (cos phi_i - cos phi_m)^2)     (sin for SIN)
      of a per-frame phase phi that is optimised with the model: phase (n entries, radians) is
      its start, and the packed vector gets n more entries at its end, phi_1 .. phi_n, after
-     the biases. Its bc_k entry must be NULL (TPLVM_ERR_INVALID_OPTION); phase_gamma > 0 and
+     the biases. Its bc_k entry must be NULL (TPLVM_ERR_PHASE_WITH_MATRIX); phase_gamma > 0 and
      finite (TPLVM_ERR_INVALID_HYPERPARAMETER); n_phase, the number of entries in phase, must
      be n (TPLVM_ERR_PHASE_LENGTH otherwise, before phase is read). NULL: no learnable
      phase. */
@@ -706,7 +757,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_objective(tplvm_gplvm *model, const tplvm_rea
    TPLVM_ERR_NOT_PD when K is not positive definite at the starting point. */
 TPLVM_DEF tplvm_result tplvm_gplvm_fit(tplvm_gplvm *model, const tplvm_lbfgs_param *param,
                                        tplvm_progress_fn progress, void *user,
-                                       tplvm_lbfgs_report *report);
+                                       tplvm_lbfgs_info *report);
 
 /* Save a model with everything it holds: the normalised data with its mean and scale, the
    latent points (or back-constraint weights), the pose kernel, dynamics (sequences,
@@ -744,7 +795,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_load_file(const tplvm_context *ctx, const cha
 /* Transition similarity of paper Eq. 9 for back-constraints: K_ij = sum_m sum_l delta_ml
    k(t_i, s_m) k(t_j, s_l), k(t, s) = exp(-gamma/2 (t - s)^2), over the n_trans transition
    frames s (times) with their sets (delta_ml = 1 when s_m and s_l are in the same set; set
-   indices in [0, n_trans), else TPLVM_ERR_INVALID_OPTION). gamma > 0 and finite (else
+   indices in [0, n_trans), else TPLVM_ERR_INVALID_TRANSITION_SET). gamma > 0 and finite (else
    TPLVM_ERR_INVALID_HYPERPARAMETER). K is n x n (ld ldk). */
 TPLVM_DEF tplvm_result tplvm_transition_similarity(int n, const tplvm_real *t, int n_trans,
                                                    const tplvm_real *s, const int *set,
@@ -871,13 +922,13 @@ typedef enum tplvm_infer_start {
   TPLVM_INFER_START_COUNT
 } tplvm_infer_start;
 
-typedef struct tplvm_infer_report {
-  tplvm_lbfgs_report lbfgs;     /* the run from the chosen start */
+typedef struct tplvm_infer_info {
+  tplvm_lbfgs_info lbfgs;     /* the run from the chosen start */
   tplvm_infer_start start;      /* which start it was */
   tplvm_real f_start[TPLVM_INFER_START_COUNT]; /* the objective at each start (NaN: not tried;
                                    HUGE_VAL: not finite there) */
   tplvm_real f;                 /* the objective at x: never above f_start[start] */
-} tplvm_infer_report;
+} tplvm_infer_info;
 
 /* Infer: score every start, then L-BFGS from the best. x (out, T x Q); y_full (out,
    optional, T x D): observed channels copied, missing ones the posterior mean at x; report
@@ -887,7 +938,7 @@ typedef struct tplvm_infer_report {
    OUT_OF_MEMORY. Returns the L-BFGS stop reason otherwise. Allocates once (O(T N) scratch). */
 TPLVM_DEF tplvm_result tplvm_gplvm_infer_from(const tplvm_gplvm *model, const tplvm_infer_desc *desc,
                                               tplvm_real *x, size_t ldx, tplvm_real *y_full,
-                                              size_t ldyf, tplvm_infer_report *report);
+                                              size_t ldyf, tplvm_infer_info *report);
 /* The inference objective (the one above) at latent points x (T x Q): its value into *f and,
    with grad (optional, T x Q, ld Q), its gradient. Errors as tplvm_gplvm_infer_from's, and
    NOT_FINITE when x or the objective is not finite. Allocates O(T N) scratch. */
@@ -900,7 +951,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *model, int T, const 
                                          size_t ldy, int activity,
                                          const tplvm_lbfgs_param *param, tplvm_real *x,
                                          size_t ldx, tplvm_real *y_full, size_t ldyf,
-                                         tplvm_lbfgs_report *report);
+                                         tplvm_lbfgs_info *report);
 
 /* ============================================================================================
    >>motion   skeletons and motion: BVH and ASF/AMC files, forward kinematics, features
@@ -959,10 +1010,10 @@ typedef struct tplvm_motion {
   double *motion;            /* n_frames x n_channels */
 } tplvm_motion;
 
-typedef struct tplvm_parse_error {
+typedef struct tplvm_parse_info {
   int line;                  /* 1-based line of the problem, 0 if none */
   const char *what;          /* a static description ("" with TPLVM_NO_STRINGS) */
-} tplvm_parse_error;
+} tplvm_parse_info;
 
 TPLVM_DEF void tplvm_motion_destroy(tplvm_motion *motion);
 /* Index of the joint called name, or -1. */
@@ -970,8 +1021,8 @@ TPLVM_DEF int tplvm_motion_find_joint(const tplvm_motion *motion, const char *na
 
 /* Parse len bytes of BVH text (need not be zero-terminated). err (optional) gets the line and
    reason of a TPLVM_ERR_PARSE. *out untouched on failure. */
-TPLVM_DEF tplvm_result tplvm_bvh_parse(const tplvm_context *ctx, const char *text, size_t len,
-                                       tplvm_motion **out, tplvm_parse_error *err);
+TPLVM_DEF tplvm_result tplvm_bvh_load(const tplvm_context *ctx, const char *text, size_t len,
+                                       tplvm_motion **out, tplvm_parse_info *err);
 /* Acclaim skeleton (ASF): :units (length, angle deg or rad), :root (order, axis, position,
    orientation), :bonedata (id, name, direction, length, axis with its order, dof, limits),
    :hierarchy. The result has the skeleton and no frames; one joint per bone plus the root, in
@@ -982,16 +1033,17 @@ TPLVM_DEF tplvm_result tplvm_bvh_parse(const tplvm_context *ctx, const char *tex
    dof l, names of 64 characters or more and more than TPLVM_MAX_JOINTS - 1 bones are parse
    errors. Translation dofs (tx ty tz) are applied in the parent's rest frame, not along the
    bone's axis frame (CMU files have none). The result's motion buffer is allocated (empty). */
-TPLVM_DEF tplvm_result tplvm_asf_parse(const tplvm_context *ctx, const char *text, size_t len,
-                                       tplvm_motion **out, tplvm_parse_error *err);
+TPLVM_DEF tplvm_result tplvm_asf_load(const tplvm_context *ctx, const char *text, size_t len,
+                                       tplvm_motion **out, tplvm_parse_info *err);
 /* Acclaim motion (AMC) for the skeleton of an ASF: frames numbered from 1 in order, each
    naming every bone with dof once, values in dof order. The result is a copy of the skeleton
    with the frames (frame_time 1/120 s, CMU's rate). Values are degrees unless a :RADIANS
    header says otherwise (whatever the ASF's unit); bones without dof may appear with no
-   values; names are case sensitive. A skeleton that is not one tplvm_asf_parse could make
+   values; names are case sensitive. A skeleton that is not one tplvm_asf_load could make
    returns TPLVM_ERR_INVALID_SIZE or TPLVM_ERR_NULL_ARGUMENT. */
-TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *skeleton, const char *text,
-                                       size_t len, tplvm_motion **out, tplvm_parse_error *err);
+TPLVM_DEF tplvm_result tplvm_amc_load(const tplvm_context *ctx, const tplvm_motion *skeleton,
+                                      const char *text, size_t len, tplvm_motion **out,
+                                      tplvm_parse_info *err);
 /* Channel layouts for the BVH writer. PORTABLE (the default, 0) is the form animation tools
    import (Blender's importer among them): a CHANNELS line on every joint, the root with
    Xposition Yposition Zposition and three rotations, every other joint three rotations
@@ -1009,20 +1061,21 @@ enum { TPLVM_BVH_PORTABLE = 0, TPLVM_BVH_OWN_CHANNELS = 1 };
    back gives the same motion, padded channels aside) with flags (TPLVM_BVH_*). Joints are written depth first
    and frame values follow that order whatever the skeleton's storage order. *size gets the
    bytes needed; buf NULL: size only; TPLVM_ERR_BUFFER_TOO_SMALL when cap < *size. Refused: a
-   motion whose joints have an axis frame or reversed order (ASF: TPLVM_ERR_INVALID_OPTION;
+   motion whose joints have an axis frame or reversed order (ASF: TPLVM_ERR_NOT_BVH_READY;
    convert it with tplvm_motion_to_bvh first), a joint name BVH cannot carry
    (TPLVM_ERR_JOINT_NAME), nesting deeper than 256 (TPLVM_ERR_TOO_DEEP). No allocation. */
-TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *bvh, unsigned flags, char *buf,
+TPLVM_DEF tplvm_result tplvm_bvh_save(const tplvm_motion *bvh, unsigned flags, char *buf,
                                        size_t cap, size_t *size);
 #ifndef TPLVM_NO_STDIO
 TPLVM_DEF tplvm_result tplvm_bvh_load_file(const tplvm_context *ctx, const char *path,
-                                           tplvm_motion **out, tplvm_parse_error *err);
+                                           tplvm_motion **out, tplvm_parse_info *err);
 TPLVM_DEF tplvm_result tplvm_bvh_save_file(const tplvm_motion *bvh, unsigned flags,
                                            const char *path);
 TPLVM_DEF tplvm_result tplvm_asf_load_file(const tplvm_context *ctx, const char *path,
-                                           tplvm_motion **out, tplvm_parse_error *err);
-TPLVM_DEF tplvm_result tplvm_amc_load_file(const tplvm_motion *skeleton, const char *path,
-                                           tplvm_motion **out, tplvm_parse_error *err);
+                                           tplvm_motion **out, tplvm_parse_info *err);
+TPLVM_DEF tplvm_result tplvm_amc_load_file(const tplvm_context *ctx, const tplvm_motion *skeleton,
+                                           const char *path, tplvm_motion **out,
+                                           tplvm_parse_info *err);
 #endif
 
 /* Length units of tplvm_motion_to_bvh: KEEP the motion's own, or METRES / CENTIMETRES (which
@@ -1039,8 +1092,8 @@ typedef enum tplvm_length_unit {
    angles continuous along the motion, giving the same world rotations and positions in every
    frame. Offsets, end sites and position channels are scaled to unit; converted, the copy's
    length_unit is 1 and its metres_per_unit says what that unit is (1 or 0.01). */
-TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_motion *motion, tplvm_length_unit unit,
-                                           tplvm_motion **out);
+TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_context *ctx, const tplvm_motion *motion,
+                                           tplvm_length_unit unit, tplvm_motion **out);
 
 /* Forward kinematics of one frame (n_channels values): world positions pos (n_joints x 3) and
    rotations rot (n_joints x 9, row-major R_j). No allocation. */
@@ -1072,7 +1125,7 @@ TPLVM_DEF tplvm_result tplvm_fk_jacobian(const tplvm_motion *skeleton, const tpl
    along each motion (no jumps of 360 degrees). Kept channels follow in channel order; dropped
    ones come back as their training mean. Then, unless no_normalise, each feature has its
    training mean subtracted and is divided by its standard deviation (1 for a constant one). */
-typedef enum tplvm_up_axis { TPLVM_UP_Y = 0, TPLVM_UP_Z, TPLVM_UP_X } tplvm_up_axis;
+typedef enum tplvm_up_axis { TPLVM_UP_Y = 0, TPLVM_UP_Z, TPLVM_UP_X, TPLVM_UP_COUNT } tplvm_up_axis;
 
 typedef struct tplvm_features_desc {
   tplvm_up_axis up;               /* default TPLVM_UP_Y (BVH, CMU ASF) */
@@ -1181,7 +1234,7 @@ typedef struct tplvm_animate_desc {
   void *user;                      /* passed to progress */
 } tplvm_animate_desc;
 
-typedef struct tplvm_animate_report {
+typedef struct tplvm_animate_info {
   tplvm_real max_residual;         /* largest |f(y) - u| at the result, skeleton units */
   tplvm_real l_pose, l_dyn, l_smooth; /* the objective's terms at the result */
   int rounds, evaluations;
@@ -1189,7 +1242,7 @@ typedef struct tplvm_animate_report {
   int start_window;                /* 1: the start is a window of training frames, 0: a
                                       simulation */
   tplvm_real start_residual;       /* its largest residual after the rigid placement */
-} tplvm_animate_report;
+} tplvm_animate_info;
 
 /* Solve for the sequence: y (out, T x D features, ld ldy; decode with tplvm_features_decode
    and *start), x (optional out, T x Q latent points), start (out, the root at frame 0),
@@ -1201,9 +1254,9 @@ typedef struct tplvm_animate_report {
    Allocates its workspace once, and for each simulated start the scratch of
    tplvm_gplvm_simulate and tplvm_gplvm_predict: 1 + 2S allocations for S simulated starts
    (max_starts, or every training point). */
-TPLVM_DEF tplvm_result tplvm_animate(const tplvm_context *ctx, const tplvm_animate_desc *desc,
-                                     tplvm_real *y, size_t ldy, tplvm_real *x, size_t ldx,
-                                     tplvm_root_state *start, tplvm_animate_report *report);
+TPLVM_DEF tplvm_result tplvm_animate(const tplvm_animate_desc *desc, tplvm_real *y, size_t ldy,
+                                     tplvm_real *x, size_t ldx, tplvm_root_state *start,
+                                     tplvm_animate_info *report);
 
 /* The objective tplvm_animate minimises, at packed v = [Y (T x D features, row-major), X
    (T x Q), start (horizontal position along the axis after up, then the next, then heading in
@@ -1214,9 +1267,9 @@ TPLVM_DEF tplvm_result tplvm_animate_objective(const tplvm_animate_desc *desc, c
                                                tplvm_real mu, tplvm_real *f, tplvm_real *grad);
 
 /* A motion with the skeleton of `skeleton` and T frames of channels (T x n_channels, ld ldc),
-   for writing with tplvm_bvh_write. */
-TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_motion *skeleton, int T,
-                                           const tplvm_real *channels, size_t ldc,
+   for writing with tplvm_bvh_save. */
+TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_context *ctx, const tplvm_motion *skeleton,
+                                           int T, const tplvm_real *channels, size_t ldc,
                                            double frame_time, tplvm_motion **out);
 
 /* ============================================================================================
@@ -1259,7 +1312,7 @@ typedef struct tplvm_runtime_info {
 /* Runtime of a fitted model with dynamics (TPLVM_ERR_NO_DYNAMICS otherwise); desc may be NULL.
    Errors: a skeleton without features (TPLVM_ERR_NO_FEATURES), features of another dimension
    or a skeleton they do not describe (TPLVM_ERR_SKELETON_MISMATCH), a bad frame time or name
-   (TPLVM_ERR_INVALID_OPTION). Allocates the runtime and copies of features and skeleton. */
+   (TPLVM_ERR_INVALID_FRAME_TIME, TPLVM_ERR_INVALID_NAME). Allocates the runtime and copies of features and skeleton. */
 TPLVM_DEF tplvm_result tplvm_runtime_create(const tplvm_context *ctx, const tplvm_gplvm *model,
                                             const tplvm_runtime_desc *desc, tplvm_runtime **out);
 /* tplvm_runtime_create with no optional parts. */
@@ -1302,7 +1355,7 @@ TPLVM_DEF size_t tplvm_runtime_state_size(const tplvm_runtime *rt);
    tplvm_runtime_state_size). It starts at activity 0's mean, the root at the origin, frame
    0 the pose there. No
    allocation; the memory stays the caller's (no destroy). A state belongs to the runtime
-   it was made for (TPLVM_ERR_INVALID_OPTION with another). */
+   it was made for (TPLVM_ERR_STATE_MISMATCH with another). */
 TPLVM_DEF tplvm_result tplvm_runtime_state_init(const tplvm_runtime *rt, void *mem, size_t size,
                                                 tplvm_runtime_state **out);
 /* Restart a character at latent point x (Q) with its root at root (NULL: the origin, heading
@@ -1336,6 +1389,37 @@ TPLVM_DEF tplvm_result tplvm_runtime_step(const tplvm_runtime *rt, tplvm_runtime
                                           tplvm_real *weights, tplvm_real *pose);
 TPLVM_DEF tplvm_result tplvm_runtime_pose(const tplvm_runtime *rt, tplvm_runtime_state *st,
                                           const tplvm_real *x, tplvm_real *pose);
+
+/* ============================================================================================
+   >>deprecated  the names of 0.9.0, kept for one version (gone in 0.11.0)
+   They forward to the names of the NAMES rule (see CONVENTIONS). TPLVM_NO_DEPRECATED leaves
+   them out; GCC and clang warn where they are used.
+   ============================================================================================ */
+#ifndef TPLVM_NO_DEPRECATED
+#if defined(__GNUC__) || defined(__clang__)
+#define TPLVM__DEPRECATED(use) __attribute__((deprecated("use " use)))
+#else
+#define TPLVM__DEPRECATED(use)
+#endif
+typedef tplvm_lbfgs_info tplvm_lbfgs_report TPLVM__DEPRECATED("tplvm_lbfgs_info");
+typedef tplvm_infer_info tplvm_infer_report TPLVM__DEPRECATED("tplvm_infer_info");
+typedef tplvm_animate_info tplvm_animate_report TPLVM__DEPRECATED("tplvm_animate_info");
+typedef tplvm_gradient_info tplvm_gradient_check TPLVM__DEPRECATED("tplvm_gradient_info");
+typedef tplvm_parse_info tplvm_parse_error TPLVM__DEPRECATED("tplvm_parse_info");
+TPLVM_DEF tplvm_result tplvm_bvh_parse(const tplvm_context *ctx, const char *text, size_t len,
+                                       tplvm_motion **out, tplvm_parse_info *err)
+    TPLVM__DEPRECATED("tplvm_bvh_load");
+TPLVM_DEF tplvm_result tplvm_asf_parse(const tplvm_context *ctx, const char *text, size_t len,
+                                       tplvm_motion **out, tplvm_parse_info *err)
+    TPLVM__DEPRECATED("tplvm_asf_load");
+/* with the skeleton's context, as in 0.9.0 */
+TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *skeleton, const char *text,
+                                       size_t len, tplvm_motion **out, tplvm_parse_info *err)
+    TPLVM__DEPRECATED("tplvm_amc_load");
+TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *bvh, unsigned flags, char *buf,
+                                       size_t cap, size_t *size)
+    TPLVM__DEPRECATED("tplvm_bvh_save");
+#endif
 
 #ifdef __cplusplus
 }
@@ -1451,6 +1535,32 @@ static tplvm_result tplvm__log(const tplvm_context *c, tplvm_log_level level, tp
   return code;
 }
 #define TPLVM__FAIL(ctx, code, msg) tplvm__log((ctx), TPLVM_LOG_ERROR, (code), (msg), __LINE__)
+/* An object's context, or none for a NULL object. */
+#define TPLVM__CTX(obj) ((obj) ? &(obj)->ctx : (const tplvm_context *)NULL)
+
+/* The same with the index of the item at fault appended to the message ("... frame 12"). */
+static tplvm_result tplvm__log_item(const tplvm_context *c, tplvm_result code, const char *message,
+                                    long item, int line) {
+#ifndef TPLVM_NO_STRINGS
+  char buf[160], dig[24];
+  size_t n = 0, k = 0;
+  unsigned long u = item < 0 ? 0ul - (unsigned long)item : (unsigned long)item;
+  if (!c || !c->logger.func) return code;
+  while (message[n] && n < sizeof buf - 26) { buf[n] = message[n]; ++n; }
+  buf[n++] = ' ';
+  if (item < 0) buf[n++] = '-';
+  do { dig[k++] = (char)('0' + (int)(u % 10u)); u /= 10u; } while (u);
+  while (k) buf[n++] = dig[--k];
+  buf[n] = 0;
+  return tplvm__log(c, TPLVM_LOG_ERROR, code, buf, line);
+#else
+  (void)item;
+  return tplvm__log(c, TPLVM_LOG_ERROR, code, message, line);
+#endif
+}
+#define TPLVM__FAILI(ctx, code, msg, item) tplvm__log_item((ctx), (code), (msg), (long)(item), __LINE__)
+
+static int tplvm__flag_ok(int v) { return v == 0 || v == 1; }
 
 /* a * b * c doubles fit in size_t bytes */
 static int tplvm__size_ok(size_t a, size_t b, size_t c) {
@@ -3313,7 +3423,7 @@ TPLVM_DEF tplvm_result tplvm_chol_factor_jitter(const tplvm_context *ctx, int n,
   int i, j, t, piv = 0;
   tplvm_result r = tplvm__check_square(ctx, n, a, lda);
   if (r < 0) return r;
-  if (max_tries < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "chol: max_tries < 1");
+  if (max_tries < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_MAX_TRIES, "chol: max_tries < 1");
   if ((r = tplvm__la_open(ctx, n, &la)) < 0) return r;
   copy = (double *)tplvm__alloc(ctx, (size_t)n * (size_t)n * sizeof(double));
   if (!copy) {
@@ -3370,7 +3480,7 @@ TPLVM_DEF tplvm_result tplvm_trsm_lower(const tplvm_context *ctx, int trans, int
   tplvm_result r;
   if ((r = tplvm__check_square(ctx, n, l, ldl)) < 0) return r;
   if ((r = tplvm__check_rect(ctx, n, m, b, ldb)) < 0) return r;
-  if (trans != 0 && trans != 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "trans");
+  if (trans != 0 && trans != 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_TRANSPOSE, "trsm: trans must be 0 or 1");
   if ((r = tplvm__la_open(ctx, n > m ? n : m, &la)) < 0) return r;
   tplvm__la_trsm(&la, trans, n, m, l, ldl, b, ldb);
   tplvm__la_close(ctx, &la);
@@ -3436,7 +3546,7 @@ TPLVM_DEF tplvm_result tplvm_gemm(const tplvm_context *ctx, int transa, int tran
   tplvm__la la;
   tplvm_result r;
   if ((transa != 0 && transa != 1) || (transb != 0 && transb != 1))
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "gemm: trans must be 0 or 1");
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_TRANSPOSE, "gemm: transa and transb must be 0 or 1");
   if ((r = tplvm__check_rect(ctx, transa ? k : m, transa ? m : k, a, lda)) < 0) return r;
   if ((r = tplvm__check_rect(ctx, transb ? n : k, transb ? k : n, b, ldb)) < 0) return r;
   if ((r = tplvm__check_rect(ctx, m, n, c, ldc)) < 0) return r;
@@ -4414,7 +4524,7 @@ TPLVM_DEF tplvm_result tplvm_lbfgs(const tplvm_context *ctx, int n, tplvm_real *
                                    tplvm_real *fx, tplvm_evaluate_fn evaluate,
                                    tplvm_progress_fn progress, void *user,
                                    const tplvm_lbfgs_param *param, void *work,
-                                   tplvm_lbfgs_report *report) {
+                                   tplvm_lbfgs_info *report) {
   tplvm_lbfgs_param p;
   void *owned = NULL;
   double *g, *d, *xt, *gt, *s, *y, *rho, *alf;
@@ -4579,15 +4689,18 @@ done:
 
 TPLVM_DEF tplvm_result tplvm_check_gradient(const tplvm_context *ctx, tplvm_evaluate_fn evaluate,
                                             void *user, int n, tplvm_real *x, tplvm_real step,
-                                            tplvm_real floor, tplvm_gradient_check *out) {
+                                            tplvm_real floor, tplvm_gradient_info *out) {
   double *g, *tmp, gmax = 0.0, emax = 0.0, rmax = 0.0;
   int i, worst = 0;
   if (!evaluate || !x || !out) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "check_gradient");
-  if (n < 1 || !tplvm__size_ok((size_t)n, 2, 1)) return TPLVM_ERR_INVALID_SIZE;
+  if (n < 1 || !tplvm__size_ok((size_t)n, 2, 1))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "check_gradient: n");
   if (step == 0.0) step = 1e-4;
-  if (!(step > 0.0) || step > DBL_MAX) return TPLVM_ERR_INVALID_STEP;
-  if (!(floor >= 0.0) || floor > DBL_MAX) return TPLVM_ERR_INVALID_OPTION;
-  if (!tplvm__all_finite(x, (size_t)n)) return TPLVM_ERR_NOT_FINITE;
+  if (!(step > 0.0) || step > DBL_MAX)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STEP, "check_gradient: step");
+  if (!(floor >= 0.0) || floor > DBL_MAX) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLOOR, "gradient check: floor");
+  if (!tplvm__all_finite(x, (size_t)n))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "check_gradient: x not finite");
   g = (double *)tplvm__alloc(ctx, 2u * (size_t)n * sizeof(double));
   if (!g) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "check_gradient: scratch");
   tmp = g + n;
@@ -4595,7 +4708,7 @@ TPLVM_DEF tplvm_result tplvm_check_gradient(const tplvm_context *ctx, tplvm_eval
     double f0 = evaluate(user, x, g, n);
     if (f0 != f0 || fabs(f0) > DBL_MAX || !tplvm__all_finite(g, (size_t)n)) {
       tplvm__free(ctx, g);
-      return TPLVM_ERR_OBJECTIVE_NOT_FINITE;
+      return TPLVM__FAIL(ctx, TPLVM_ERR_OBJECTIVE_NOT_FINITE, "check_gradient");
     }
   }
   for (i = 0; i < n; ++i) gmax = fabs(g[i]) > gmax ? fabs(g[i]) : gmax;
@@ -4743,10 +4856,10 @@ TPLVM_DEF tplvm_result tplvm_lle_weights(const tplvm_context *ctx, int n,
   if (n < 2) return TPLVM__FAIL(ctx, TPLVM_ERR_TOO_FEW_POINTS, "lle: n < 2");
   if (k < 1 || k >= n) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_NEIGHBOURS, "lle: need 1 <= K < N");
   if (reg < 0.0) reg = 1e-3;
-  if (!(reg <= DBL_MAX)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "lle: regulariser");
+  if (!(reg <= DBL_MAX)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_REGULARISER, "lle: regulariser");
   if ((r = tplvm__cov_validate(n, cov)) < 0) return TPLVM__FAIL(ctx, r, "lle: covariance");
   if (!tplvm__size_ok((size_t)n, (size_t)k, 2) || !tplvm__size_ok((size_t)k, (size_t)k, 2))
-    return TPLVM_ERR_INVALID_SIZE;
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "lle_weights");
   /* scratch: distances n, C k x k, weights k, candidate order n (ints), results n k x 2 */
   scr = (double *)tplvm__alloc(ctx, ((size_t)n + (size_t)k * k + k + (size_t)n * k) * sizeof(double) +
                                         ((size_t)n + (size_t)n * k) * sizeof(int));
@@ -4911,7 +5024,7 @@ TPLVM_DEF tplvm_result tplvm_detect_contacts(int t, const tplvm_real *height, si
   int k, j, n = 0;
   if (!height || !contact) return TPLVM_ERR_NULL_ARGUMENT;
   if (t < 1 || stride < 1) return TPLVM_ERR_INVALID_SIZE;
-  if (!(level > 0.0 && level <= 1.0) || half_window < 1) return TPLVM_ERR_INVALID_OPTION;
+  if (!(level > 0.0 && level <= 1.0) || half_window < 1) return TPLVM_ERR_INVALID_CONTACT_PARAM;
   for (k = 0; k < t; ++k) {
     double v = height[(size_t)k * stride];
     if (!(fabs(v) <= DBL_MAX)) return TPLVM_ERR_NOT_FINITE;
@@ -5320,7 +5433,7 @@ static tplvm_result tplvm__ll_validate(const tplvm_context *ctx, const tplvm_gpl
   if (desc->ll_k < 1 || desc->ll_k >= desc->n)
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_NEIGHBOURS, "ll prior: need 1 <= ll_k < n");
   if (!(desc->ll_sigma2 > 0.0) || desc->ll_sigma2 > DBL_MAX)
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "ll prior: ll_sigma2 must be > 0");
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_VARIANCE, "ll prior: ll_sigma2 must be > 0");
   for (c = 0; c < desc->q; ++c) {
     if (!desc->ll_nbr[c] != !desc->ll_w[c])
       return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "ll prior: dimension without weights");
@@ -5334,7 +5447,7 @@ static tplvm_result tplvm__ll_validate(const tplvm_context *ctx, const tplvm_gpl
     if (!tplvm__all_finite(desc->ll_w[c], (size_t)desc->n * desc->ll_k))
       return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "ll prior: weights");
   }
-  return any ? TPLVM_OK : TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "ll prior: no dimension");
+  return any ? TPLVM_OK : TPLVM__FAIL(ctx, TPLVM_ERR_NO_DIMENSION, "ll prior: ll_nbr marks no dimension");
 }
 
 /* Copies of the prior's weights (one allocation for the neighbour table). */
@@ -5509,7 +5622,7 @@ TPLVM_DEF tplvm_result tplvm_transition_similarity(int n, const tplvm_real *t, i
   if (!tplvm__all_finite(t, (size_t)n) || !tplvm__all_finite(s, (size_t)n_trans))
     return TPLVM_ERR_NOT_FINITE;
   for (m = 0; m < n_trans; ++m) {
-    if (set[m] < 0 || set[m] >= n_trans) return TPLVM_ERR_INVALID_OPTION;
+    if (set[m] < 0 || set[m] >= n_trans) return TPLVM_ERR_INVALID_TRANSITION_SET;
     if (set[m] + 1 > ns) ns = set[m] + 1;
   }
   /* K = Phi Phi^T with Phi_is = sum over the set's frames of k(t_i, s_m) (Eq. 9 regrouped) */
@@ -5576,13 +5689,13 @@ static tplvm_result tplvm__dyn_validate(const tplvm_context *ctx, const tplvm_gp
   }
   if (total != desc->n)
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SEQUENCE, "gpdm: lengths do not sum to n");
-  if ((dd->differences != 0 && dd->differences != 1) ||
-      (dd->fix_hyperparameters != 0 && dd->fix_hyperparameters != 1) ||
-      (dd->balanced != 0 && dd->balanced != 1) ||
-      (dd->no_first_prior != 0 && dd->no_first_prior != 1))
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "gpdm: option out of range");
+  if (!tplvm__flag_ok(dd->differences)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gpdm: differences");
+  if (!tplvm__flag_ok(dd->fix_hyperparameters))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gpdm: fix_hyperparameters");
+  if (!tplvm__flag_ok(dd->balanced)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gpdm: balanced");
+  if (!tplvm__flag_ok(dd->no_first_prior)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gpdm: no_first_prior");
   if (dd->noise_floor != dd->noise_floor || fabs(dd->noise_floor) > DBL_MAX)
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "gpdm: noise_floor not finite");
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLOOR, "gpdm: noise_floor not finite");
   if (dd->kernel && (r = tplvm_kernel_validate(dd->kernel)) < 0)
     return TPLVM__FAIL(ctx, r, "gpdm: invalid dynamics kernel");
   return TPLVM_OK;
@@ -5679,19 +5792,20 @@ static tplvm_result tplvm__bc_validate(const tplvm_context *ctx, const tplvm_gpl
       for (a = 0; a < n; ++a)
         for (b = 0; b < a; ++b)
           if (fabs(kc[a * n + b] - kc[b * n + a]) > 1e-12 * big)
-            return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "bc: kernel matrix not symmetric");
+            return TPLVM__FAILI(ctx, TPLVM_ERR_NOT_SYMMETRIC, "bc: kernel matrix not symmetric, dimension", i);
       ++*nbc;
     }
-    if (!*nbc && !desc->bc_phase) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bc: no dimension");
+    if (!*nbc && !desc->bc_phase) return TPLVM__FAIL(ctx, TPLVM_ERR_NO_DIMENSION, "bc: bc_k marks no dimension");
   }
   if (!desc->bc_phase) return TPLVM_OK;
   for (i = 0; i < desc->q; ++i) {
-    if (desc->bc_phase[i] < TPLVM_PHASE_NONE || desc->bc_phase[i] > TPLVM_PHASE_SIN ||
-        (desc->bc_phase[i] && desc->bc_k && desc->bc_k[i]))
-      return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "bc: bc_phase entry");
+    if (desc->bc_phase[i] < TPLVM_PHASE_NONE || desc->bc_phase[i] > TPLVM_PHASE_SIN)
+      return TPLVM__FAILI(ctx, TPLVM_ERR_INVALID_ENUM, "bc: bc_phase of dimension", i);
+    if (desc->bc_phase[i] && desc->bc_k && desc->bc_k[i])
+      return TPLVM__FAILI(ctx, TPLVM_ERR_PHASE_WITH_MATRIX, "bc: bc_phase and bc_k of dimension", i);
     if (desc->bc_phase[i]) { ++*nbc; *nph = n; }
   }
-  if (!*nph) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bc: bc_phase marks no dimension");
+  if (!*nph) return TPLVM__FAIL(ctx, TPLVM_ERR_NO_DIMENSION, "bc: bc_phase marks no dimension");
   if (!desc->phase) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bc: phase");
   if (desc->n_phase != desc->n) return TPLVM__FAIL(ctx, TPLVM_ERR_PHASE_LENGTH, "bc: n_phase != n");
   if (!tplvm__all_finite(desc->phase, n)) return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "bc: phase");
@@ -5720,12 +5834,13 @@ static tplvm_result tplvm__gplvm_validate(const tplvm_context *ctx, const tplvm_
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_LATENT_DIM, "gplvm: q must be in [1, min(d, TPLVM_MAX_LATENT)]");
   ldy = desc->ldy ? desc->ldy : (size_t)desc->d;
   if (ldy < (size_t)desc->d) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "gplvm: ldy < d");
-  if ((desc->scale_data != 0 && desc->scale_data != 1) ||
-      (desc->no_hyper_prior != 0 && desc->no_hyper_prior != 1) ||
-      (desc->include_constants != 0 && desc->include_constants != 1) ||
-      (desc->no_centre != 0 && desc->no_centre != 1) ||
-      !(desc->x_prior_precision >= 0.0) || desc->x_prior_precision > DBL_MAX)
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "gplvm: option out of range");
+  if (!tplvm__flag_ok(desc->scale_data)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gplvm: scale_data");
+  if (!tplvm__flag_ok(desc->no_hyper_prior)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gplvm: no_hyper_prior");
+  if (!tplvm__flag_ok(desc->include_constants))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gplvm: include_constants");
+  if (!tplvm__flag_ok(desc->no_centre)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gplvm: no_centre");
+  if (!(desc->x_prior_precision >= 0.0) || desc->x_prior_precision > DBL_MAX)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_VARIANCE, "gplvm: x_prior_precision");
   s->n = (size_t)desc->n; s->d = (size_t)desc->d; s->q = (size_t)desc->q;
   if (!tplvm__size_ok(s->n, ldy, 1) || !tplvm__size_ok(s->n, s->n, 3) || !tplvm__size_ok(s->n, s->d, 4))
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "gplvm: too large");
@@ -5932,7 +6047,8 @@ TPLVM_DEF int tplvm_gplvm_num_params(const tplvm_gplvm *m) {
 }
 
 TPLVM_DEF tplvm_result tplvm_gplvm_get_params(const tplvm_gplvm *m, tplvm_real *p) {
-  if (!m || !p) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!m || !p)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_get_params: m or p NULL");
   /* the latent block: X, or with back-constraints a in the constrained columns */
   memcpy(p, m->n_bc ? m->u : m->x, (size_t)m->n * m->q * sizeof(double));
   p += (size_t)m->n * m->q;
@@ -5986,7 +6102,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_set_params(tplvm_gplvm *m, const tplvm_real *
   tplvm_kernel k, dk[TPLVM_MAX_ACTIVITIES];
   tplvm_result r;
   const double *x;
-  if (!m || !p) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!m || !p)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_set_params: m or p NULL");
   if ((r = tplvm__gplvm_unpack(m, p, &k, dk)) < 0) return TPLVM__FAIL(&m->ctx, r, "gplvm: params");
   x = tplvm__gplvm_latent_of(m, p);
   if ((r = tplvm__gplvm_posterior(m, x, &k, dk)) < 0) {
@@ -6014,17 +6131,19 @@ TPLVM_DEF tplvm_result tplvm_gplvm_objective(tplvm_gplvm *m, const tplvm_real *p
   tplvm_result r;
   double logdet, tr = 0.0, val, xx = 0.0, *g;
   const double *x;
-  if (!m || !p || !f) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!m || !p || !f)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_objective: m or p or f NULL");
   g = grad ? m->gbuf : NULL; /* the caller's grad is written only on success */
   n = m->n; d = m->d; q = m->q;
   nn = (size_t)n; nq = nn * q;
-  if ((r = tplvm__gplvm_unpack(m, p, &k, dk)) < 0) return r;
+  if ((r = tplvm__gplvm_unpack(m, p, &k, dk)) < 0) return TPLVM__FAIL(TPLVM__CTX(m), r, "gplvm_objective: parameters");
   x = tplvm__gplvm_latent_of(m, p); /* back-constraints: Eq. 3 */
   tplvm__kernel_plan(&k, &plan);
   /* Eq. 1: K = K_Y(X, X), lower triangle, factor in place */
   tplvm__transpose(n, q, x, (size_t)q, m->xt, nn);
   tplvm__kernel_sym(&k, &plan, n, q, m->xt, m->w, nn, 0, m->kscr);
-  if (tplvm__la_chol(&m->la, n, m->w, nn)) return TPLVM_ERR_NOT_PD;
+  if (tplvm__la_chol(&m->la, n, m->w, nn))
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NOT_PD, "gplvm_objective: K not positive definite");
   logdet = tplvm__logdet_factor(n, m->w, nn);
   if (g) { /* K^-1 is needed anyway: alpha = K^-1 Y by one product, tr = sum Y .* alpha */
     tplvm__la_inverse_apply(&m->la, n, d, m->w, nn, m->y, (size_t)d, m->alpha, (size_t)d);
@@ -6046,7 +6165,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_objective(tplvm_gplvm *m, const tplvm_real *p
     val += 0.5 * (double)n * d * LN2PI;
     if (m->lambda > 0.0) val += 0.5 * (double)nq * (LN2PI - log(m->lambda));
   }
-  if (val != val || fabs(val) > DBL_MAX) return TPLVM_ERR_NOT_FINITE;
+  if (val != val || fabs(val) > DBL_MAX)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NOT_FINITE, "gplvm_objective: value not finite");
   if (g) {
     /* dL/dK = 1/2 (D K^-1 - K^-1 Y Y^T K^-1), lower triangle, by one rank-d update */
     tplvm__la_syrk(&m->la, n, d, -0.5, m->alpha, (size_t)d, 0.5 * d, m->w, nn);
@@ -6065,7 +6185,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_objective(tplvm_gplvm *m, const tplvm_real *p
   if (m->n_bc && g) /* dL/da = K_c dL/dx_c, dL/da_c0 = sum_i dL/dx_ic */
     tplvm__bc_chain(m, g, g + (size_t)tplvm_gplvm_num_params(m) - m->n_bc - m->n_ph,
                     m->alpha /* free again: n of its n x d entries */);
-  if (val != val || fabs(val) > DBL_MAX) return TPLVM_ERR_NOT_FINITE;
+  if (val != val || fabs(val) > DBL_MAX)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NOT_FINITE, "gplvm_objective: value not finite");
   if (grad) memcpy(grad, g, (size_t)tplvm_gplvm_num_params(m) * sizeof(double));
   *f = val;
   return TPLVM_OK;
@@ -6095,7 +6216,7 @@ static int tplvm__fit_progress_cb(void *user, const tplvm_lbfgs_progress *pr) {
 
 TPLVM_DEF tplvm_result tplvm_gplvm_fit(tplvm_gplvm *m, const tplvm_lbfgs_param *param,
                                        tplvm_progress_fn progress, void *user,
-                                       tplvm_lbfgs_report *report) {
+                                       tplvm_lbfgs_info *report) {
   tplvm_lbfgs_param prm;
   tplvm__fit_progress fp;
   tplvm_result r, r2;
@@ -6103,12 +6224,12 @@ TPLVM_DEF tplvm_result tplvm_gplvm_fit(tplvm_gplvm *m, const tplvm_lbfgs_param *
   double *p;
   void *work;
   size_t wbytes;
-  if (!m) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!m) return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_fit: m NULL");
   if (param) prm = *param; else tplvm_lbfgs_param_init(&prm);
   if ((r = tplvm_lbfgs_param_validate(&prm)) < 0) return TPLVM__FAIL(&m->ctx, r, "fit: param");
   np = tplvm_gplvm_num_params(m);
   wbytes = tplvm_lbfgs_workspace_size(np, prm.m);
-  if (!wbytes) return TPLVM_ERR_INVALID_SIZE;
+  if (!wbytes) return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_SIZE, "gplvm_fit: workspace size");
   p = (double *)tplvm__alloc(&m->ctx, wbytes + (size_t)np * sizeof(double));
   if (!p) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "fit: workspace");
   work = p + np;
@@ -6132,31 +6253,38 @@ TPLVM_DEF tplvm_result tplvm_gplvm_fit(tplvm_gplvm *m, const tplvm_lbfgs_param *
 
 TPLVM_DEF tplvm_result tplvm_gplvm_latent(const tplvm_gplvm *m, tplvm_real *x, size_t ldx) {
   int i;
-  if (!m || !x) return TPLVM_ERR_NULL_ARGUMENT;
-  if (ldx < (size_t)m->q) return TPLVM_ERR_INVALID_STRIDE;
+  if (!m || !x)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_latent: m or x NULL");
+  if (ldx < (size_t)m->q)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_STRIDE, "gplvm_latent: ldx < q");
   for (i = 0; i < m->n; ++i)
     memcpy(x + (size_t)i * ldx, m->x + (size_t)i * m->q, (size_t)m->q * sizeof(double));
   return TPLVM_OK;
 }
 
 TPLVM_DEF tplvm_result tplvm_gplvm_kernel(const tplvm_gplvm *m, tplvm_kernel *k) {
-  if (!m || !k) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!m || !k)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_kernel: m or k NULL");
   *k = m->kernel;
   return TPLVM_OK;
 }
 
 TPLVM_DEF tplvm_result tplvm_gplvm_dynamics_kernel(const tplvm_gplvm *m, int activity,
                                                    tplvm_kernel *k) {
-  if (!m || !k) return TPLVM_ERR_NULL_ARGUMENT;
-  if (!m->n_act) return TPLVM_ERR_NO_DYNAMICS;
-  if (activity < 0 || activity >= m->n_act) return TPLVM_ERR_INVALID_ACTIVITY;
+  if (!m || !k)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_dynamics_kernel: m or k NULL");
+  if (!m->n_act)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NO_DYNAMICS, "gplvm_dynamics_kernel: no dynamics");
+  if (activity < 0 || activity >= m->n_act)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_ACTIVITY, "gplvm_dynamics_kernel: activity");
   *k = m->dkern[activity];
   return TPLVM_OK;
 }
 
 TPLVM_DEF tplvm_result tplvm_gplvm_normalisation(const tplvm_gplvm *m, tplvm_real *mean,
                                                  tplvm_real *scale) {
-  if (!m || (!mean && !scale)) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!m || (!mean && !scale))
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_normalisation: m or mean or scale NULL");
   if (mean) memcpy(mean, m->mean, (size_t)m->d * sizeof(double));
   if (scale) memcpy(scale, m->scale, (size_t)m->d * sizeof(double));
   return TPLVM_OK;
@@ -6284,14 +6412,16 @@ static void tplvm__summary_text(const tplvm_gplvm *m, tplvm__sb *sb) {
 TPLVM_DEF tplvm_result tplvm_gplvm_summary(const tplvm_gplvm *m, char *buf, size_t cap,
                                            size_t *size) {
   tplvm__sb sb;
-  if (!m || !size) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!m || !size)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_summary: m or size NULL");
   sb.buf = NULL;
   sb.cap = 0;
   sb.len = 0;
   tplvm__summary_text(m, &sb);
   *size = sb.len;
   if (!buf) return TPLVM_OK;
-  if (cap < sb.len + 1) return TPLVM_ERR_BUFFER_TOO_SMALL;
+  if (cap < sb.len + 1)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_BUFFER_TOO_SMALL, "gplvm_summary: cap < sb.len + 1");
   sb.buf = buf;
   sb.cap = cap;
   sb.len = 0;
@@ -6309,16 +6439,17 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
   double *scr, *kst, *xst, *ks, *mb, *smean, *svar;
   size_t kscr;
   tplvm_result r;
-  if (!m) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!m) return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_predict: m NULL");
   n = m->n; d = m->d; q = m->q;
   if ((r = tplvm__check_points(&m->ctx, count, q, xs, ldxs)) < 0) return r;
   if (!mean && !var) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NULL_ARGUMENT, "predict: no output");
   if (mean && ldmean < (size_t)d) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_STRIDE, "predict: ldmean");
-  if (include_noise != 0 && include_noise != 1) return TPLVM_ERR_INVALID_OPTION;
+  if (!tplvm__flag_ok(include_noise)) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_FLAG, "predict: include_noise");
   b = count < 64 ? count : 64;
   lad = TPLVM__MAX(TPLVM__MAX(n, d), b); /* packing buffers cover every dimension used */
   kscr = tplvm__kernel_scratch(&m->kernel);
-  if (!tplvm__size_ok((size_t)count, (size_t)d + 1, 2)) return TPLVM_ERR_INVALID_SIZE;
+  if (!tplvm__size_ok((size_t)count, (size_t)d + 1, 2))
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_SIZE, "gplvm_predict: count too large");
   /* the results are staged (count x d means, count variances) and handed out only when all
      are finite, so a failure leaves the caller's arrays untouched */
   scr = (double *)tplvm__alloc(&m->ctx, ((size_t)n * b + (size_t)q * b + kscr * b +
@@ -6565,7 +6696,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_save(const tplvm_gplvm *m, void *buf, size_t 
                                         size_t *size) {
   tplvm__md_src s;
   tplvm_result r;
-  if (!m || !size) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!m || !size)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_save: m or size NULL");
   if ((r = tplvm__md_source(m, &s)) < 0) return r;
   r = tplvm__io_save(tplvm__md_write, &s, buf, cap, size);
   tplvm__free(&m->ctx, s.g.params);
@@ -6747,7 +6879,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_load(const tplvm_context *ctx, const void *bu
   tplvm__mimg g;
   int have[4] = {0, 0, 0, 0}, k, c;
   tplvm_result r;
-  if (!buf || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!buf || !out) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "gplvm_load: buf or out NULL");
   if ((r = tplvm__md_dry(ctx, buf, size, &g, sec, have)) < 0) return r;
   if ((r = tplvm__md_alloc(ctx, &g)) < 0) return TPLVM__FAIL(ctx, r, "gplvm load: arrays");
   for (k = 0, r = TPLVM_OK; k < 4 && r == TPLVM_OK; ++k)
@@ -6763,7 +6895,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_load(const tplvm_context *ctx, const void *bu
 TPLVM_DEF tplvm_result tplvm_gplvm_save_file(const tplvm_gplvm *m, const char *path) {
   tplvm__md_src s;
   tplvm_result r;
-  if (!m || !path) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!m || !path)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_save_file: m or path NULL");
   if ((r = tplvm__md_source(m, &s)) < 0) return r;
   r = tplvm__io_save_file(&m->ctx, tplvm__md_write, &s, path);
   tplvm__free(&m->ctx, s.g.params);
@@ -6777,7 +6910,8 @@ static tplvm_result tplvm__gplvm_load_any(const tplvm_context *ctx, const void *
 
 TPLVM_DEF tplvm_result tplvm_gplvm_load_file(const tplvm_context *ctx, const char *path,
                                              tplvm_gplvm **out) {
-  if (!path || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!path || !out)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "gplvm_load_file: path or out NULL");
   return tplvm__io_load_file(ctx, path, tplvm__gplvm_load_any, out, "gplvm load: read file");
 }
 #endif
@@ -6875,10 +7009,13 @@ TPLVM_DEF tplvm_result tplvm_gplvm_dynamics_predict(const tplvm_gplvm *m, int ac
   tplvm_result r;
   if ((r = tplvm__check_dyn(m)) < 0) return r;
   q = m->q;
-  if (activity < 0 || activity >= m->n_act) return TPLVM_ERR_INVALID_ACTIVITY;
+  if (activity < 0 || activity >= m->n_act)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_ACTIVITY, "gplvm_dynamics_predict: activity");
   if ((r = tplvm__check_points(&m->ctx, count, q, x, ldx)) < 0) return r;
-  if (!mean && !var) return TPLVM_ERR_NULL_ARGUMENT;
-  if (mean && ldmean < (size_t)q) return TPLVM_ERR_INVALID_STRIDE;
+  if (!mean && !var)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_dynamics_predict: mean or var NULL");
+  if (mean && ldmean < (size_t)q)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_STRIDE, "gplvm_dynamics_predict: ldmean < q");
   scr = (double *)tplvm__alloc(&m->ctx, (tplvm__dyn_scratch(m) + (size_t)q) * sizeof(double));
   if (!scr) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "dynamics_predict: scratch");
   mp = mu;
@@ -6913,8 +7050,10 @@ TPLVM_DEF tplvm_result tplvm_gplvm_mixture_weights(const tplvm_gplvm *m, const t
   double *scr;
   tplvm_result r;
   if ((r = tplvm__check_dyn(m)) < 0) return r;
-  if (!x || !w) return TPLVM_ERR_NULL_ARGUMENT;
-  if (!tplvm__all_finite(x, (size_t)m->q)) return TPLVM_ERR_NOT_FINITE;
+  if (!x || !w)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_mixture_weights: x or w NULL");
+  if (!tplvm__all_finite(x, (size_t)m->q))
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NOT_FINITE, "gplvm_mixture_weights: x not finite");
   scr = (double *)tplvm__alloc(&m->ctx, (tplvm__dyn_scratch(m) + (size_t)m->n_act * (m->q + 2)) *
                                             sizeof(double));
   if (!scr) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "mixture_weights: scratch");
@@ -6935,11 +7074,14 @@ TPLVM_DEF tplvm_result tplvm_gplvm_simulate(const tplvm_gplvm *m, const tplvm_re
   int t, a, c, q, na;
   tplvm_result r;
   if ((r = tplvm__check_dyn(m)) < 0) return r;
-  if (!x0 || !xs) return TPLVM_ERR_NULL_ARGUMENT;
-  if (steps < 1) return TPLVM_ERR_INVALID_SIZE;
+  if (!x0 || !xs)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_simulate: x0 or xs NULL");
+  if (steps < 1)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_SIZE, "gplvm_simulate: steps < 1");
   q = m->q;
   na = m->n_act;
-  if (!tplvm__all_finite(x0, (size_t)q)) return TPLVM_ERR_NOT_FINITE;
+  if (!tplvm__all_finite(x0, (size_t)q))
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NOT_FINITE, "gplvm_simulate: x0 not finite");
   scr = (double *)tplvm__alloc(&m->ctx, (tplvm__dyn_scratch(m) + (size_t)na * (q + 2)) *
                                             sizeof(double));
   if (!scr) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "simulate: scratch");
@@ -7186,7 +7328,8 @@ static tplvm_result tplvm__infer_check(const tplvm_gplvm *m, const tplvm_infer_d
     return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_FINITE, "infer: x_start");
   if (d->param) *prm = *d->param; else tplvm_lbfgs_param_init(prm);
   if ((r = tplvm_lbfgs_param_validate(prm)) < 0) return TPLVM__FAIL(&m->ctx, r, "infer: param");
-  if (!tplvm__size_ok((size_t)d->T, (size_t)m->d + 4u * m->q, 2)) return TPLVM_ERR_INVALID_SIZE;
+  if (!tplvm__size_ok((size_t)d->T, (size_t)m->d + 4u * m->q, 2))
+    return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_SIZE, "infer: T too large");
   return TPLVM_OK;
 }
 
@@ -7204,7 +7347,7 @@ static tplvm_result tplvm__infer_open(const tplvm_gplvm *m, const tplvm_infer_de
   double *p;
   int t, c;
   wbytes = tplvm_lbfgs_workspace_size((int)nv, prm->m);
-  if (!wbytes || nv > (size_t)0x7fffffff) return TPLVM_ERR_INVALID_SIZE;
+  if (!wbytes || nv > (size_t)0x7fffffff) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_SIZE, "infer: too large");
   scr_n = tplvm__inf_scratch(m, d->T);
   w->blk = (double *)tplvm__alloc(&m->ctx, (T * m->d + 3 * nv + scr_n) * sizeof(double) + wbytes);
   if (!w->blk) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "infer: workspace");
@@ -7256,7 +7399,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer_objective(const tplvm_gplvm *m, const t
   tplvm_result r;
   double v;
   int t, q;
-  if (!m || !d || !x || !f) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!m || !d || !x || !f)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_infer_objective: m or d or x or f NULL");
   if ((r = tplvm__infer_check(m, d, &prm)) < 0) return r;
   q = m->q;
   if (ldx < (size_t)q) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_STRIDE, "infer objective: ldx");
@@ -7277,15 +7421,16 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer_objective(const tplvm_gplvm *m, const t
 
 TPLVM_DEF tplvm_result tplvm_gplvm_infer_from(const tplvm_gplvm *m, const tplvm_infer_desc *d,
                                               tplvm_real *x, size_t ldx, tplvm_real *y_full,
-                                              size_t ldyf, tplvm_infer_report *report) {
+                                              size_t ldyf, tplvm_infer_info *report) {
   tplvm_lbfgs_param prm;
-  tplvm_lbfgs_report lr;
+  tplvm_lbfgs_info lr;
   tplvm__infer_ws w;
   tplvm_result r;
   double fs[TPLVM_INFER_START_COUNT], fbest = HUGE_VAL, fend;
   int t, c, k, q, nv, best = TPLVM_INFER_START_NEAREST;
   size_t bytes;
-  if (!m || !d || !x) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!m || !d || !x)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_infer_from: m or d or x NULL");
   if ((r = tplvm__infer_check(m, d, &prm)) < 0) return r;
   q = m->q;
   if (ldx < (size_t)q || (y_full && ldyf < (size_t)m->d))
@@ -7347,11 +7492,12 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *m, int T, const tplv
                                          size_t ldy, int activity,
                                          const tplvm_lbfgs_param *param, tplvm_real *x,
                                          size_t ldx, tplvm_real *y_full, size_t ldyf,
-                                         tplvm_lbfgs_report *report) {
+                                         tplvm_lbfgs_info *report) {
   tplvm_infer_desc d;
-  tplvm_infer_report rep;
+  tplvm_infer_info rep;
   tplvm_result r;
-  if (!m || !y || !x) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!m || !y || !x)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_infer: m or y or x NULL");
   memset(&d, 0, sizeof d);
   d.T = T; d.y = y; d.ldy = ldy; d.activity = activity; d.param = param;
   r = tplvm_gplvm_infer_from(m, &d, x, ldx, y_full, ldyf, &rep);
@@ -7408,7 +7554,7 @@ typedef struct tplvm__bvhp {
   tplvm__tok k;
   tplvm_motion *b;
   int cap;
-  tplvm_parse_error err;
+  tplvm_parse_info err;
 } tplvm__bvhp;
 
 static tplvm_result tplvm__bvh_fail(tplvm__bvhp *P, const char *what) {
@@ -7543,13 +7689,13 @@ TPLVM_DEF void tplvm_motion_destroy(tplvm_motion *b) {
   tplvm__free(&ctx, b);
 }
 
-TPLVM_DEF tplvm_result tplvm_bvh_parse(const tplvm_context *ctx, const char *text, size_t len,
-                                       tplvm_motion **out, tplvm_parse_error *err) {
+TPLVM_DEF tplvm_result tplvm_bvh_load(const tplvm_context *ctx, const char *text, size_t len,
+                                       tplvm_motion **out, tplvm_parse_info *err) {
   tplvm__bvhp P;
   tplvm_result r;
   double nf, ft;
   size_t i, total;
-  if (!text || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!text || !out) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bvh_load: text or out NULL");
   memset(&P, 0, sizeof P);
   P.ctx = ctx;
   P.k.p = text;
@@ -7748,7 +7894,7 @@ static void tplvm__bvh_write_hierarchy(const tplvm_motion *b, unsigned flags, co
   }
 }
 
-TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *b, unsigned flags, char *buf,
+TPLVM_DEF tplvm_result tplvm_bvh_save(const tplvm_motion *b, unsigned flags, char *buf,
                                        size_t cap, size_t *size) {
   tplvm__sb sb;
   int f, i, c, n, order[TPLVM_MAX_JOINTS], depth[TPLVM_MAX_JOINTS], stack[TPLVM_MAX_JOINTS];
@@ -7756,19 +7902,24 @@ TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *b, unsigned flags, ch
   int src[6];
   double add[6];
   tplvm_result r;
-  if (!b || !size) return TPLVM_ERR_NULL_ARGUMENT;
-  if ((r = tplvm__skel_check(b)) < 0) return r;
-  if (flags > TPLVM_BVH_OWN_CHANNELS) return TPLVM_ERR_INVALID_OPTION;
-  if (b->n_frames > 0 && !b->motion) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!b || !size)
+    return TPLVM__FAIL(TPLVM__CTX(b), TPLVM_ERR_NULL_ARGUMENT, "bvh_save: b or size NULL");
+  if ((r = tplvm__skel_check(b)) < 0) return TPLVM__FAIL(TPLVM__CTX(b), r, "bvh_save: skeleton");
+  if (flags > TPLVM_BVH_OWN_CHANNELS) return TPLVM__FAIL(&b->ctx, TPLVM_ERR_INVALID_ENUM, "bvh: flags");
+  if (b->n_frames > 0 && !b->motion)
+    return TPLVM__FAIL(TPLVM__CTX(b), TPLVM_ERR_NULL_ARGUMENT, "bvh_save: motion NULL");
   for (i = 0; i < b->n_joints; ++i) {
-    if (!tplvm__joint_plain(&b->joints[i])) return TPLVM_ERR_INVALID_OPTION;
-    if (!tplvm__bvh_name_ok(b->joints[i].name, flags)) return TPLVM_ERR_JOINT_NAME;
-    if (tplvm__bvh_layout(&b->joints[i], flags, ch, src, add) < 0) return TPLVM_ERR_REPEATED_AXIS;
+    if (!tplvm__joint_plain(&b->joints[i])) return TPLVM__FAILI(&b->ctx, TPLVM_ERR_NOT_BVH_READY, "bvh: joint", i);
+    if (!tplvm__bvh_name_ok(b->joints[i].name, flags))
+      return TPLVM__FAILI(TPLVM__CTX(b), TPLVM_ERR_JOINT_NAME, "bvh_save: name of joint", i);
+    if (tplvm__bvh_layout(&b->joints[i], flags, ch, src, add) < 0)
+      return TPLVM__FAILI(TPLVM__CTX(b), TPLVM_ERR_REPEATED_AXIS, "bvh_save: channels of joint", i);
     if (!(flags & TPLVM_BVH_OWN_CHANNELS)) /* importers key joints by name */
       for (c = 0; c < i; ++c)
-        if (!strcmp(b->joints[c].name, b->joints[i].name)) return TPLVM_ERR_JOINT_NAME;
+        if (!strcmp(b->joints[c].name, b->joints[i].name))
+          return TPLVM__FAILI(TPLVM__CTX(b), TPLVM_ERR_JOINT_NAME, "bvh_save: name repeated by joint", i);
   }
-  if ((r = tplvm__bvh_order(b, order, depth, stack)) < 0) return r;
+  if ((r = tplvm__bvh_order(b, order, depth, stack)) < 0) return TPLVM__FAIL(TPLVM__CTX(b), r, "bvh_save: hierarchy");
   sb.buf = NULL;
   sb.cap = 0;
   sb.len = 0;
@@ -7795,7 +7946,8 @@ TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *b, unsigned flags, ch
     }
     if (sb.buf || !buf) break;
     *size = sb.len;
-    if (cap < sb.len) return TPLVM_ERR_BUFFER_TOO_SMALL;
+    if (cap < sb.len)
+      return TPLVM__FAIL(TPLVM__CTX(b), TPLVM_ERR_BUFFER_TOO_SMALL, "bvh_save: cap < sb.len");
     sb.buf = buf;
     sb.cap = cap;
     sb.len = 0;
@@ -7806,13 +7958,14 @@ TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *b, unsigned flags, ch
 
 #ifndef TPLVM_NO_STDIO
 TPLVM_DEF tplvm_result tplvm_bvh_load_file(const tplvm_context *ctx, const char *path,
-                                           tplvm_motion **out, tplvm_parse_error *err) {
+                                           tplvm_motion **out, tplvm_parse_info *err) {
   char *buf;
   size_t len = 0;
   tplvm_result r;
-  if (!path || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!path || !out)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bvh_load_file: path or out NULL");
   if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, "bvh: read file");
-  r = tplvm_bvh_parse(ctx, buf, len, out, err);
+  r = tplvm_bvh_load(ctx, buf, len, out, err);
   tplvm__free(ctx, buf);
   return r;
 }
@@ -7822,11 +7975,12 @@ TPLVM_DEF tplvm_result tplvm_bvh_save_file(const tplvm_motion *b, unsigned flags
   size_t size;
   char *buf;
   tplvm_result r;
-  if (!b || !path) return TPLVM_ERR_NULL_ARGUMENT;
-  if ((r = tplvm_bvh_write(b, flags, NULL, 0, &size)) < 0) return r;
+  if (!b || !path)
+    return TPLVM__FAIL(TPLVM__CTX(b), TPLVM_ERR_NULL_ARGUMENT, "bvh_save_file: b or path NULL");
+  if ((r = tplvm_bvh_save(b, flags, NULL, 0, &size)) < 0) return r;
   buf = (char *)tplvm__alloc(&b->ctx, size ? size : 1);
-  if (!buf) return TPLVM_ERR_OUT_OF_MEMORY;
-  r = tplvm_bvh_write(b, flags, buf, size, &size);
+  if (!buf) return TPLVM__FAIL(TPLVM__CTX(b), TPLVM_ERR_OUT_OF_MEMORY, "bvh_save_file: allocation");
+  r = tplvm_bvh_save(b, flags, buf, size, &size);
   if (r == TPLVM_OK) r = tplvm__write_file(path, buf, size);
   tplvm__free(&b->ctx, buf);
   return r;
@@ -7954,7 +8108,7 @@ static int tplvm__asf_line(tplvm__asf_rd *R) {
   return 0;
 }
 
-static tplvm_result tplvm__asf_fail(tplvm_parse_error *e, int line, const char *what) {
+static tplvm_result tplvm__asf_fail(tplvm_parse_info *e, int line, const char *what) {
   e->line = line;
 #ifdef TPLVM_NO_STRINGS
   (void)what;
@@ -8059,7 +8213,7 @@ typedef struct tplvm__asfp {
   int *slot;          /* name index over b[].j.name */
   int rad;            /* :units angle rad */
   double unit, pos[3];
-  tplvm_parse_error err;
+  tplvm_parse_info err;
 } tplvm__asfp;
 
 #define TPLVM__ASF_FAIL(P, what) tplvm__asf_fail(&(P)->err, (P)->R.k.tline, (what))
@@ -8423,12 +8577,12 @@ static tplvm_result tplvm__asf_build(tplvm__asfp *P, tplvm_motion **out) {
   return TPLVM_OK;
 }
 
-TPLVM_DEF tplvm_result tplvm_asf_parse(const tplvm_context *ctx, const char *text, size_t len,
-                                       tplvm_motion **out, tplvm_parse_error *err) {
+TPLVM_DEF tplvm_result tplvm_asf_load(const tplvm_context *ctx, const char *text, size_t len,
+                                       tplvm_motion **out, tplvm_parse_info *err) {
   tplvm__asfp P;
   tplvm_motion *m = NULL;
   tplvm_result r;
-  if (!text || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!text || !out) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "asf_load: text or out NULL");
   memset(&P, 0, sizeof P);
   P.ctx = ctx;
   P.R.p = text;
@@ -8481,7 +8635,7 @@ typedef struct tplvm__amcp {
   double *v;          /* fcap frames x n_channels */
   size_t fcap, maxf;  /* maxf: more frames than the input can hold values for */
   int nf, rad, need, got, fline; /* joints with channels, named so far in the current frame */
-  tplvm_parse_error err;
+  tplvm_parse_info err;
 } tplvm__amcp;
 
 #define TPLVM__AMC_FAIL(P, what) tplvm__asf_fail(&(P)->err, (P)->R.k.tline, (what))
@@ -8572,15 +8726,14 @@ static tplvm_result tplvm__amc_run(tplvm__amcp *P) {
   return r;
 }
 
-TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *s, const char *text, size_t len,
-                                       tplvm_motion **out, tplvm_parse_error *err) {
+TPLVM_DEF tplvm_result tplvm_amc_load(const tplvm_context *ctx, const tplvm_motion *s,
+                                      const char *text, size_t len, tplvm_motion **out,
+                                      tplvm_parse_info *err) {
   tplvm__amcp P;
   tplvm_motion *m = NULL;
   tplvm_result r = TPLVM_OK;
-  const tplvm_context *ctx;
   int j, c;
-  if (!s || !text || !out || !s->joints) return TPLVM_ERR_NULL_ARGUMENT;
-  ctx = &s->ctx;
+  if (!s || !text || !out || !s->joints) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "amc: skeleton, text or out");
   if (s->n_joints < 1 || s->n_joints > TPLVM_MAX_JOINTS || s->n_channels < 0 ||
       s->n_channels > 6 * TPLVM_MAX_JOINTS)
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "amc: skeleton sizes");
@@ -8624,7 +8777,7 @@ TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *s, const char *text, 
       r = TPLVM_ERR_OUT_OF_MEMORY;
     } else {
       memset(m, 0, sizeof *m);
-      m->ctx = s->ctx;
+      if (ctx) m->ctx = *ctx;
       m->joints = (tplvm_joint *)tplvm__alloc(ctx, (size_t)s->n_joints * sizeof(tplvm_joint));
       if (P.v) {
         m->motion = P.v;
@@ -8663,27 +8816,28 @@ TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *s, const char *text, 
 
 #ifndef TPLVM_NO_STDIO
 TPLVM_DEF tplvm_result tplvm_asf_load_file(const tplvm_context *ctx, const char *path,
-                                           tplvm_motion **out, tplvm_parse_error *err) {
+                                           tplvm_motion **out, tplvm_parse_info *err) {
   char *buf = NULL;
   size_t len = 0;
   tplvm_result r;
-  if (!path || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!path || !out)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "asf_load_file: path or out NULL");
   if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, "asf: read file");
-  r = tplvm_asf_parse(ctx, buf, len, out, err);
+  r = tplvm_asf_load(ctx, buf, len, out, err);
   tplvm__free(ctx, buf);
   return r;
 }
 
-TPLVM_DEF tplvm_result tplvm_amc_load_file(const tplvm_motion *skeleton, const char *path,
-                                           tplvm_motion **out, tplvm_parse_error *err) {
+TPLVM_DEF tplvm_result tplvm_amc_load_file(const tplvm_context *ctx, const tplvm_motion *skeleton,
+                                           const char *path, tplvm_motion **out,
+                                           tplvm_parse_info *err) {
   char *buf = NULL;
   size_t len = 0;
   tplvm_result r;
-  if (!skeleton || !path || !out) return TPLVM_ERR_NULL_ARGUMENT;
-  if ((r = tplvm__read_file(&skeleton->ctx, path, &buf, &len)) < 0)
-    return TPLVM__FAIL(&skeleton->ctx, r, "amc: read file");
-  r = tplvm_amc_parse(skeleton, buf, len, out, err);
-  tplvm__free(&skeleton->ctx, buf);
+  if (!skeleton || !path || !out) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "amc: skeleton, path or out");
+  if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, "amc: read file");
+  r = tplvm_amc_load(ctx, skeleton, buf, len, out, err);
+  tplvm__free(ctx, buf);
   return r;
 }
 #endif
@@ -8781,9 +8935,11 @@ static void tplvm__fk_end_run(const tplvm_motion *m, const double *pos, const do
 TPLVM_DEF tplvm_result tplvm_fk(const tplvm_motion *m, const tplvm_real *frame, tplvm_real *pos,
                                 tplvm_real *rot) {
   tplvm_result r = tplvm__skel_check(m);
-  if (r < 0) return r;
-  if (!frame || !pos || !rot) return TPLVM_ERR_NULL_ARGUMENT;
-  if (!tplvm__all_finite(frame, (size_t)m->n_channels)) return TPLVM_ERR_NOT_FINITE;
+  if (r < 0) return TPLVM__FAIL(TPLVM__CTX(m), r, "fk: skeleton");
+  if (!frame || !pos || !rot)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "fk: frame or pos or rot NULL");
+  if (!tplvm__all_finite(frame, (size_t)m->n_channels))
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NOT_FINITE, "fk: frame not finite");
   tplvm__fk_run(m, frame, pos, rot);
   return TPLVM_OK;
 }
@@ -8791,9 +8947,11 @@ TPLVM_DEF tplvm_result tplvm_fk(const tplvm_motion *m, const tplvm_real *frame, 
 TPLVM_DEF tplvm_result tplvm_fk_end(const tplvm_motion *m, const tplvm_real *pos,
                                     const tplvm_real *rot, int j, tplvm_real *end) {
   tplvm_result r = tplvm__skel_check(m);
-  if (r < 0) return r;
-  if (!pos || !rot || !end) return TPLVM_ERR_NULL_ARGUMENT;
-  if (j < 0 || j >= m->n_joints || !m->joints[j].has_end) return TPLVM_ERR_NO_SUCH_JOINT;
+  if (r < 0) return TPLVM__FAIL(TPLVM__CTX(m), r, "fk_end: skeleton");
+  if (!pos || !rot || !end)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "fk_end: pos or rot or end NULL");
+  if (j < 0 || j >= m->n_joints || !m->joints[j].has_end)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NO_SUCH_JOINT, "fk_end: j");
   tplvm__fk_end_run(m, pos, rot, j, end);
   return TPLVM_OK;
 }
@@ -8839,15 +8997,19 @@ TPLVM_DEF tplvm_result tplvm_fk_jacobian(const tplvm_motion *m, const tplvm_real
                                          size_t ldj) {
   int s, a, k;
   tplvm_result r = tplvm__skel_check(m);
-  if (r < 0) return r;
-  if (!frame || !pos || !rot || !sel || !jac) return TPLVM_ERR_NULL_ARGUMENT;
-  if (n_sel < 1) return TPLVM_ERR_INVALID_SIZE;
-  if (ldj < (size_t)m->n_channels) return TPLVM_ERR_INVALID_STRIDE;
+  if (r < 0) return TPLVM__FAIL(TPLVM__CTX(m), r, "fk_jacobian: skeleton");
+  if (!frame || !pos || !rot || !sel || !jac)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "fk_jacobian: frame or pos or rot or sel or jac NULL");
+  if (n_sel < 1)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_SIZE, "fk_jacobian: n_sel < 1");
+  if (ldj < (size_t)m->n_channels)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_STRIDE, "fk_jacobian: ldj < n_channels");
   if (!tplvm__all_finite(frame, (size_t)m->n_channels) ||
       !tplvm__all_finite(pos, 3u * m->n_joints) || !tplvm__all_finite(rot, 9u * m->n_joints))
-    return TPLVM_ERR_NOT_FINITE;
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NOT_FINITE, "fk_jacobian");
   for (s = 0; s < n_sel; ++s)
-    if (sel[s] < 0 || sel[s] >= m->n_joints) return TPLVM_ERR_NO_SUCH_JOINT;
+    if (sel[s] < 0 || sel[s] >= m->n_joints)
+      return TPLVM__FAILI(TPLVM__CTX(m), TPLVM_ERR_NO_SUCH_JOINT, "fk_jacobian: sel entry", s);
   for (s = 0; s < n_sel; ++s) {
     double *jx = jac + (size_t)(3 * s) * ldj, *jy = jx + ldj, *jz = jy + ldj;
     for (k = 0; k < m->n_channels; ++k) jx[k] = jy[k] = jz[k] = 0.0;
@@ -8896,29 +9058,30 @@ static int tplvm__joint_bvh_ready(const tplvm_joint *j) {
   return tplvm__joint_plain(j) && tplvm__bvh_layout(j, TPLVM_BVH_PORTABLE, ch, src, add) >= 0;
 }
 
-TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_motion *m, tplvm_length_unit unit,
-                                           tplvm_motion **out) {
+TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_context *ctx, const tplvm_motion *m,
+                                           tplvm_length_unit unit, tplvm_motion **out) {
   static const int zyx[3] = {2, 1, 0};
   tplvm_motion *b;
   tplvm_result r = tplvm__skel_check(m);
   int j, c, nc = 0, f;
   double sc = 1.0;
-  if (r < 0) return r;
-  if (!out || (m->n_frames > 0 && !m->motion)) return TPLVM_ERR_NULL_ARGUMENT;
-  if ((int)unit < 0 || unit >= TPLVM_UNIT_COUNT) return TPLVM_ERR_INVALID_OPTION;
+  if (r < 0) return TPLVM__FAIL(ctx, r, "to_bvh: motion");
+  if (!out || (m->n_frames > 0 && !m->motion)) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "to_bvh: out or motion");
+  if ((int)unit < 0 || unit >= TPLVM_UNIT_COUNT) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_ENUM, "to_bvh: unit");
   if (unit != TPLVM_UNIT_KEEP) {
     if (!(m->metres_per_unit > 0.0) || !(m->metres_per_unit <= DBL_MAX))
-      return TPLVM__FAIL(&m->ctx, TPLVM_ERR_UNKNOWN_UNIT, "to_bvh: length unit");
+      return TPLVM__FAIL(ctx, TPLVM_ERR_UNKNOWN_UNIT, "to_bvh: length unit");
     sc = m->metres_per_unit * (unit == TPLVM_UNIT_CENTIMETRES ? 100.0 : 1.0);
   }
-  b = (tplvm_motion *)tplvm__alloc(&m->ctx, sizeof *b);
-  if (!b) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "to_bvh: object");
+  b = (tplvm_motion *)tplvm__alloc(ctx, sizeof *b);
+  if (!b) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "to_bvh: object");
   *b = *m;
+  if (ctx) b->ctx = *ctx; else memset(&b->ctx, 0, sizeof b->ctx);
   b->motion = NULL;
-  b->joints = (tplvm_joint *)tplvm__alloc(&m->ctx, (size_t)m->n_joints * sizeof(tplvm_joint));
+  b->joints = (tplvm_joint *)tplvm__alloc(ctx, (size_t)m->n_joints * sizeof(tplvm_joint));
   if (!b->joints) {
-    tplvm__free(&m->ctx, b);
-    return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "to_bvh: joints");
+    tplvm__free(ctx, b);
+    return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "to_bvh: joints");
   }
   for (j = 0; j < m->n_joints; ++j) { /* position channels as they were, then Z Y X rotation */
     const tplvm_joint *s = &m->joints[j];
@@ -8948,11 +9111,11 @@ TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_motion *m, tplvm_length_u
     nc += d->n_channels;
   }
   b->n_channels = nc;
-  b->motion = (double *)tplvm__alloc(&m->ctx, ((size_t)m->n_frames * nc + 1) * sizeof(double));
+  b->motion = (double *)tplvm__alloc(ctx, ((size_t)m->n_frames * nc + 1) * sizeof(double));
   if (!b->motion) {
-    tplvm__free(&m->ctx, b->joints);
-    tplvm__free(&m->ctx, b);
-    return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "to_bvh: motion");
+    tplvm__free(ctx, b->joints);
+    tplvm__free(ctx, b);
+    return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "to_bvh: motion");
   }
   for (f = 0; f < m->n_frames; ++f) {
     const double *src = m->motion + (size_t)f * m->n_channels;
@@ -9096,6 +9259,32 @@ TPLVM_DEF void tplvm_features_destroy(tplvm_features *f) {
   tplvm__free(&ctx, f);
 }
 
+/* The mapping's object with its arrays for tmp's sizes (n_joints, n_channels, dim); the
+   scalars of tmp are copied, the arrays left for the caller. */
+static tplvm_result tplvm__feat_alloc(const tplvm_context *ctx, const tplvm_features *tmp,
+                                      tplvm_features **out) {
+  size_t nc = (size_t)tmp->n_channels, nj = (size_t)tmp->n_joints, dim = (size_t)tmp->dim;
+  size_t bytes = ((sizeof(tplvm_features) + 15) & ~(size_t)15) +
+                 (2 * dim + nc) * sizeof(double) + (nc + nj) * sizeof(int) + 2 * nc + 16;
+  unsigned char *mem = (unsigned char *)tplvm__alloc(ctx, bytes);
+  tplvm_features *f = (tplvm_features *)mem;
+  double *d;
+  if (!mem) return TPLVM_ERR_OUT_OF_MEMORY;
+  memset(mem, 0, bytes);
+  *f = *tmp;
+  if (ctx) f->ctx = *ctx; else memset(&f->ctx, 0, sizeof f->ctx);
+  d = (double *)(mem + ((sizeof *f + 15) & ~(size_t)15)); /* doubles, ints, then bytes */
+  f->mean = d; d += dim;
+  f->scale = d; d += dim;
+  f->drop_value = d; d += nc;
+  f->fidx = (int *)d;
+  f->parent = f->fidx + nc;
+  f->kind = (unsigned char *)(f->parent + nj);
+  f->ctype = f->kind + nc;
+  *out = f;
+  return TPLVM_OK;
+}
+
 TPLVM_DEF tplvm_result tplvm_features_create(const tplvm_context *ctx,
                                              const tplvm_features_desc *desc, int n_motions,
                                              const tplvm_motion *const *motions,
@@ -9106,16 +9295,18 @@ TPLVM_DEF tplvm_result tplvm_features_create(const tplvm_context *ctx,
   const tplvm_joint *root;
   tplvm_result r;
   int i, j, c, dim, npos = 0, nrot, maxf = 0;
-  size_t nc, bytes, total = 0;
+  size_t nc, total = 0;
   double *buf, *s1, *s2, *cm;
-  unsigned char *mem;
-  if (!desc || !motions || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!desc || !motions || !out)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "features_create: desc or motions or out NULL");
   if (n_motions < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "features: n_motions");
-  if ((int)desc->up < 0 || (int)desc->up > 2 || (desc->absolute_root != 0 && desc->absolute_root != 1) ||
-      (desc->no_normalise != 0 && desc->no_normalise != 1))
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "features: desc");
+  if ((int)desc->up < 0 || (int)desc->up >= TPLVM_UP_COUNT)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_ENUM, "features: up");
+  if (!tplvm__flag_ok(desc->absolute_root)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "features: absolute_root");
+  if (!tplvm__flag_ok(desc->no_normalise)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "features: no_normalise");
   for (i = 0; i < n_motions; ++i)
-    if (!motions[i]) return TPLVM_ERR_NULL_ARGUMENT;
+    if (!motions[i])
+      return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "features_create: motions[i] NULL");
   m0 = motions[0];
   if ((r = tplvm__skel_check(m0)) < 0) return TPLVM__FAIL(ctx, r, "features: skeleton");
   root = &m0->joints[0];
@@ -9138,8 +9329,6 @@ TPLVM_DEF tplvm_result tplvm_features_create(const tplvm_context *ctx,
     memcpy(tmp.root_offset, root->offset, sizeof tmp.root_offset);
   }
   nc = (size_t)m0->n_channels;
-  bytes = sizeof *f + nc * (2 + sizeof(int) + sizeof(double)) + (size_t)m0->n_joints * sizeof(int) +
-          16 * sizeof(double);
   dim = tmp.absolute ? 0 : TPLVM__FEAT_ROOT;
   for (c = 0; c < (int)nc; ++c)
     if (!(desc->drop && desc->drop[c]) || (!tmp.absolute && c >= root->first_channel &&
@@ -9147,26 +9336,11 @@ TPLVM_DEF tplvm_result tplvm_features_create(const tplvm_context *ctx,
   if (!tmp.absolute && desc->drop)
     for (c = 0; c < root->n_channels; ++c)
       if (desc->drop[root->first_channel + c])
-        return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "features: root channels cannot be dropped");
+        return TPLVM__FAILI(ctx, TPLVM_ERR_INVALID_DROP, "features: the root's channel cannot be dropped:", root->first_channel + c);
   if (!tmp.absolute) dim -= root->n_channels;
-  if (dim < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "features: every channel dropped");
-  bytes += 2u * (size_t)dim * sizeof(double);
-  mem = (unsigned char *)tplvm__alloc(ctx, bytes);
-  if (!mem) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "features: object");
-  f = (tplvm_features *)mem;
-  *f = tmp;
-  if (ctx) f->ctx = *ctx; else memset(&f->ctx, 0, sizeof f->ctx);
-  f->dim = dim;
-  { /* doubles first for alignment, then ints, then bytes */
-    double *d = (double *)(mem + ((sizeof *f + 15) & ~(size_t)15));
-    f->mean = d; d += dim;
-    f->scale = d; d += dim;
-    f->drop_value = d; d += nc;
-    f->fidx = (int *)d;
-    f->parent = f->fidx + nc;
-    f->kind = (unsigned char *)(f->parent + m0->n_joints);
-    f->ctype = f->kind + nc;
-  }
+  if (dim < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_DROP, "features: every channel dropped");
+  tmp.dim = dim;
+  if (tplvm__feat_alloc(ctx, &tmp, &f) < 0) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "features: object");
   for (j = 0; j < m0->n_joints; ++j) {
     const tplvm_joint *jt = &m0->joints[j];
     f->parent[j] = jt->parent;
@@ -9191,12 +9365,12 @@ TPLVM_DEF tplvm_result tplvm_features_create(const tplvm_context *ctx,
   }
   if (r == TPLVM_OK && total < 1) r = TPLVM_ERR_INVALID_SIZE;
   if (r < 0) {
-    tplvm__free(ctx, mem);
+    tplvm__free(ctx, f);
     return TPLVM__FAIL(ctx, r, "features: motions");
   }
   buf = (double *)tplvm__alloc(ctx, ((size_t)maxf * f->dim + 2u * f->dim + nc) * sizeof(double));
   if (!buf) {
-    tplvm__free(ctx, mem);
+    tplvm__free(ctx, f);
     return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "features: scratch");
   }
   s1 = buf + (size_t)maxf * f->dim;
@@ -9238,7 +9412,8 @@ TPLVM_DEF int tplvm_features_dim(const tplvm_features *f) { return f ? f->dim : 
 
 TPLVM_DEF tplvm_result tplvm_features_normalisation(const tplvm_features *f, tplvm_real *mean,
                                                     tplvm_real *scale) {
-  if (!f || !mean || !scale) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!f || !mean || !scale)
+    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT, "features_normalisation: f or mean or scale NULL");
   memcpy(mean, f->mean, (size_t)f->dim * sizeof(double));
   memcpy(scale, f->scale, (size_t)f->dim * sizeof(double));
   return TPLVM_OK;
@@ -9248,10 +9423,13 @@ TPLVM_DEF tplvm_result tplvm_features_encode(const tplvm_features *f, const tplv
                                              tplvm_real *y, size_t ldy) {
   tplvm_result r;
   int t, c;
-  if (!f || !m || !y) return TPLVM_ERR_NULL_ARGUMENT;
-  if (ldy < (size_t)f->dim) return TPLVM_ERR_INVALID_STRIDE;
-  if ((r = tplvm__feat_match(f, m)) < 0) return r;
-  if (m->n_frames < 1) return TPLVM_ERR_INVALID_SIZE;
+  if (!f || !m || !y)
+    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT, "features_encode: f or m or y NULL");
+  if (ldy < (size_t)f->dim)
+    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_INVALID_STRIDE, "features_encode: ldy < dim");
+  if ((r = tplvm__feat_match(f, m)) < 0) return TPLVM__FAIL(TPLVM__CTX(f), r, "features_encode: motion of another skeleton");
+  if (m->n_frames < 1)
+    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_INVALID_SIZE, "features_encode: n_frames < 1");
   tplvm__feat_raw(f, m, y, ldy);
   for (t = 0; t < m->n_frames; ++t)
     for (c = 0; c < f->dim; ++c) y[(size_t)t * ldy + c] = (y[(size_t)t * ldy + c] - f->mean[c]) / f->scale[c];
@@ -9264,10 +9442,13 @@ TPLVM_DEF tplvm_result tplvm_features_root_state(const tplvm_features *f, const 
   const double *fr;
   double rr[9];
   int c;
-  if (!f || !m || !s) return TPLVM_ERR_NULL_ARGUMENT;
-  if ((r = tplvm__feat_match(f, m)) < 0) return r;
-  if (f->absolute) return TPLVM_ERR_ROOT_CHANNELS;
-  if (frame < 0 || frame >= m->n_frames) return TPLVM_ERR_INVALID_SIZE;
+  if (!f || !m || !s)
+    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT, "features_root_state: f or m or s NULL");
+  if ((r = tplvm__feat_match(f, m)) < 0) return TPLVM__FAIL(TPLVM__CTX(f), r, "features_root_state: motion of another skeleton");
+  if (f->absolute)
+    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_ROOT_CHANNELS, "features_root_state: absolute");
+  if (frame < 0 || frame >= m->n_frames)
+    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_INVALID_SIZE, "features_root_state: frame");
   fr = m->motion + (size_t)frame * m->n_channels;
   for (c = 0; c < 3; ++c) s->position[c] = f->root_offset[c] + fr[f->pos_at[c]];
   s->heading = tplvm__feat_heading(f, m, fr, rr);
@@ -9295,32 +9476,6 @@ static void tplvm__feat_root_step(const tplvm_features *f, int t, const double *
 
 
 /* ---- saving and loading the mapping and skeletons ---- */
-
-/* The mapping's object with its arrays for tmp's sizes (n_joints, n_channels, dim); the
-   scalars of tmp are copied, the arrays left for the caller. */
-static tplvm_result tplvm__feat_alloc(const tplvm_context *ctx, const tplvm_features *tmp,
-                                      tplvm_features **out) {
-  size_t nc = (size_t)tmp->n_channels, nj = (size_t)tmp->n_joints, dim = (size_t)tmp->dim;
-  size_t bytes = ((sizeof(tplvm_features) + 15) & ~(size_t)15) +
-                 (2 * dim + nc) * sizeof(double) + (nc + nj) * sizeof(int) + 2 * nc + 16;
-  unsigned char *mem = (unsigned char *)tplvm__alloc(ctx, bytes);
-  tplvm_features *f = (tplvm_features *)mem;
-  double *d;
-  if (!mem) return TPLVM_ERR_OUT_OF_MEMORY;
-  memset(mem, 0, bytes);
-  *f = *tmp;
-  if (ctx) f->ctx = *ctx; else memset(&f->ctx, 0, sizeof f->ctx);
-  d = (double *)(mem + ((sizeof *f + 15) & ~(size_t)15)); /* doubles, ints, then bytes */
-  f->mean = d; d += dim;
-  f->scale = d; d += dim;
-  f->drop_value = d; d += nc;
-  f->fidx = (int *)d;
-  f->parent = f->fidx + nc;
-  f->kind = (unsigned char *)(f->parent + nj);
-  f->ctype = f->kind + nc;
-  *out = f;
-  return TPLVM_OK;
-}
 
 static tplvm_result tplvm__feat_copy(const tplvm_context *ctx, const tplvm_features *s,
                                      tplvm_features **out) {
@@ -9474,7 +9629,8 @@ static void tplvm__feat_write(tplvm__io *io, const void *obj) {
 
 TPLVM_DEF tplvm_result tplvm_features_save(const tplvm_features *f, void *buf, size_t cap,
                                            size_t *size) {
-  if (!f || !size) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!f || !size)
+    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT, "features_save: f or size NULL");
   return tplvm__io_save(tplvm__feat_write, f, buf, cap, size);
 }
 
@@ -9484,7 +9640,8 @@ TPLVM_DEF tplvm_result tplvm_features_load(const tplvm_context *ctx, const void 
   tplvm_features dry, *f = NULL;
   unsigned ver = 0, tag = 0;
   tplvm_result r;
-  if (!buf || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!buf || !out)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "features_load: buf or out NULL");
   if ((r = tplvm__io_open(&io, buf, size, tplvm__ft_magic, TPLVM__FT_VERSION, 1, &ver)) < 0)
     return TPLVM__FAIL(ctx, r, "features: header");
   if (!tplvm__io_get_section(&io, &tag, &sec)) return TPLVM__FAIL(ctx, io.err, "features: section");
@@ -9505,7 +9662,8 @@ TPLVM_DEF tplvm_result tplvm_features_load(const tplvm_context *ctx, const void 
 
 #ifndef TPLVM_NO_STDIO
 TPLVM_DEF tplvm_result tplvm_features_save_file(const tplvm_features *f, const char *path) {
-  if (!f || !path) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!f || !path)
+    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT, "features_save_file: f or path NULL");
   return tplvm__io_save_file(&f->ctx, tplvm__feat_write, f, path);
 }
 
@@ -9516,7 +9674,8 @@ static tplvm_result tplvm__features_load_any(const tplvm_context *ctx, const voi
 
 TPLVM_DEF tplvm_result tplvm_features_load_file(const tplvm_context *ctx, const char *path,
                                                 tplvm_features **out) {
-  if (!path || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!path || !out)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "features_load_file: path or out NULL");
   return tplvm__io_load_file(ctx, path, tplvm__features_load_any, out, "features: read file");
 }
 #endif
@@ -9565,15 +9724,18 @@ TPLVM_DEF tplvm_result tplvm_features_decode(const tplvm_features *f, int T, con
                                              tplvm_real *ch, size_t ldc) {
   int t, c;
   tplvm_root_state rs;
-  if (!f || !y || !ch) return TPLVM_ERR_NULL_ARGUMENT;
-  if (T < 1) return TPLVM_ERR_INVALID_SIZE;
-  if (ldy < (size_t)f->dim || ldc < (size_t)f->n_channels) return TPLVM_ERR_INVALID_STRIDE;
+  if (!f || !y || !ch)
+    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT, "features_decode: f or y or ch NULL");
+  if (T < 1) return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_INVALID_SIZE, "features_decode: T < 1");
+  if (ldy < (size_t)f->dim || ldc < (size_t)f->n_channels)
+    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_INVALID_STRIDE, "features_decode: ldy < dim or ldc < n_channels");
   if ((start && (!tplvm__all_finite(start->position, 3) ||
                                              !tplvm__all_finite(&start->heading, 1))))
-    return TPLVM_ERR_NOT_FINITE;
+    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NOT_FINITE, "features_decode");
   for (t = 0; t < T; ++t)
     for (c = 0; c < f->dim; ++c)
-      if (!tplvm__all_finite(y + (size_t)t * ldy + c, 1)) return TPLVM_ERR_NOT_FINITE;
+      if (!tplvm__all_finite(y + (size_t)t * ldy + c, 1))
+        return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NOT_FINITE, "features_decode: y + t * ldy + c not finite");
   memset(&rs, 0, sizeof rs);
   if (start) rs = *start;
   for (t = 0; t < T; ++t)
@@ -9790,8 +9952,9 @@ static tplvm_result tplvm__anim_check(const tplvm_animate_desc *d) {
   }
   if (!(d->units_per_metre >= 0.0) || !(d->tolerance >= 0.0) || !(d->smooth_sigma2 >= 0.0) ||
       !tplvm__all_finite(&d->units_per_metre, 1) || !tplvm__all_finite(&d->tolerance, 1) ||
-      !tplvm__all_finite(&d->smooth_sigma2, 1) || d->max_rounds < 0 || d->max_starts < 0)
-    return TPLVM_ERR_INVALID_OPTION;
+      !tplvm__all_finite(&d->smooth_sigma2, 1))
+    return TPLVM_ERR_INVALID_ANIMATE_SCALE;
+  if (d->max_rounds < 0 || d->max_starts < 0) return TPLVM_ERR_INVALID_COUNT;
   for (i = 0; i < d->n_constraints; ++i) {
     const tplvm_constraint *c = &d->constraints[i];
     if (c->frame < 0 || c->frame >= d->T || c->joint < 0 || c->joint >= d->skeleton->n_joints ||
@@ -9962,9 +10125,10 @@ static double tplvm__anim_size(const tplvm__anim *A) {
   return s > 0.0 ? sqrt(s) : 1.0;
 }
 
-TPLVM_DEF tplvm_result tplvm_animate(const tplvm_context *ctx, const tplvm_animate_desc *d,
-                                     tplvm_real *y, size_t ldy, tplvm_real *x, size_t ldx,
-                                     tplvm_root_state *start, tplvm_animate_report *report) {
+TPLVM_DEF tplvm_result tplvm_animate(const tplvm_animate_desc *d, tplvm_real *y, size_t ldy,
+                                     tplvm_real *x, size_t ldx, tplvm_root_state *start,
+                                     tplvm_animate_info *report) {
+  const tplvm_context *ctx = d && d->model ? &d->model->ctx : NULL; /* the model's */
   tplvm__anim A;
   tplvm_lbfgs_param prm;
   tplvm_result r;
@@ -10062,9 +10226,9 @@ TPLVM_DEF tplvm_result tplvm_animate_objective(const tplvm_animate_desc *d, cons
   tplvm_result r;
   size_t nv, nd;
   double *blk, val;
-  if ((r = tplvm__anim_check(d)) < 0) return r;
+  if ((r = tplvm__anim_check(d)) < 0) return TPLVM__FAIL(d && d->model ? &d->model->ctx : NULL, r, "animate_objective: desc");
   if (!v || !f) return TPLVM_ERR_NULL_ARGUMENT;
-  if (!(mu >= 0.0) || !tplvm__all_finite(&mu, 1)) return TPLVM_ERR_INVALID_OPTION;
+  if (!(mu >= 0.0) || !tplvm__all_finite(&mu, 1)) return TPLVM__FAIL(&d->model->ctx, TPLVM_ERR_INVALID_PENALTY, "animate: mu");
   nv = (size_t)d->T * (d->model->d + d->model->q) + 3;
   if (!tplvm__all_finite(v, nv)) return TPLVM_ERR_NOT_FINITE;
   nd = tplvm__anim_doubles(d);
@@ -10079,31 +10243,36 @@ TPLVM_DEF tplvm_result tplvm_animate_objective(const tplvm_animate_desc *d, cons
   return TPLVM_OK;
 }
 
-TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_motion *sk, int T, const tplvm_real *ch,
-                                           size_t ldc, double frame_time, tplvm_motion **out) {
+TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_context *ctx, const tplvm_motion *sk, int T,
+                                           const tplvm_real *ch, size_t ldc, double frame_time,
+                                           tplvm_motion **out) {
   tplvm_motion *b;
   tplvm_result r = tplvm__skel_check(sk);
   int t;
-  if (r < 0) return r;
-  if (!ch || !out) return TPLVM_ERR_NULL_ARGUMENT;
-  if (T < 1) return TPLVM_ERR_INVALID_SIZE;
-  if (ldc < (size_t)sk->n_channels) return TPLVM_ERR_INVALID_STRIDE;
-  if (!(frame_time > 0.0) || !tplvm__all_finite(&frame_time, 1)) return TPLVM_ERR_INVALID_OPTION;
+  if (r < 0) return TPLVM__FAIL(ctx, r, "motion: skeleton");
+  if (!ch || !out) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "motion: channels or out");
+  if (T < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "motion: T < 1");
+  if (ldc < (size_t)sk->n_channels) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "motion: ldc < n_channels");
+  if (!(frame_time > 0.0) || !tplvm__all_finite(&frame_time, 1))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FRAME_TIME, "motion: frame_time");
   for (t = 0; t < T; ++t)
-    if (!tplvm__all_finite(ch + (size_t)t * ldc, (size_t)sk->n_channels)) return TPLVM_ERR_NOT_FINITE;
-  if (!tplvm__size_ok((size_t)T, (size_t)sk->n_channels + 1, sizeof(double))) return TPLVM_ERR_INVALID_SIZE;
-  b = (tplvm_motion *)tplvm__alloc(&sk->ctx, sizeof *b);
-  if (!b) return TPLVM_ERR_OUT_OF_MEMORY;
+    if (!tplvm__all_finite(ch + (size_t)t * ldc, (size_t)sk->n_channels))
+      return TPLVM__FAILI(ctx, TPLVM_ERR_NOT_FINITE, "motion: channels of frame", t);
+  if (!tplvm__size_ok((size_t)T, (size_t)sk->n_channels + 1, sizeof(double)))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "motion: too large");
+  b = (tplvm_motion *)tplvm__alloc(ctx, sizeof *b);
+  if (!b) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "motion: object");
   *b = *sk;
+  if (ctx) b->ctx = *ctx; else memset(&b->ctx, 0, sizeof b->ctx);
   b->n_frames = T;
   b->frame_time = frame_time;
-  b->joints = (tplvm_joint *)tplvm__alloc(&sk->ctx, (size_t)sk->n_joints * sizeof(tplvm_joint));
-  b->motion = (double *)tplvm__alloc(&sk->ctx, ((size_t)T * sk->n_channels + 1) * sizeof(double));
+  b->joints = (tplvm_joint *)tplvm__alloc(ctx, (size_t)sk->n_joints * sizeof(tplvm_joint));
+  b->motion = (double *)tplvm__alloc(ctx, ((size_t)T * sk->n_channels + 1) * sizeof(double));
   if (!b->joints || !b->motion) {
-    tplvm__free(&sk->ctx, b->joints);
-    tplvm__free(&sk->ctx, b->motion);
-    tplvm__free(&sk->ctx, b);
-    return TPLVM_ERR_OUT_OF_MEMORY;
+    tplvm__free(ctx, b->joints);
+    tplvm__free(ctx, b->motion);
+    tplvm__free(ctx, b);
+    return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "motion: channels");
   }
   memcpy(b->joints, sk->joints, (size_t)sk->n_joints * sizeof(tplvm_joint));
   for (t = 0; t < T; ++t)
@@ -10308,7 +10477,7 @@ TPLVM_DEF tplvm_result tplvm_runtime_create(const tplvm_context *ctx, const tplv
   tplvm_result r;
   int q, a, s;
   size_t np;
-  if (!m || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!m || !out) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "runtime_create: m or out NULL");
   if (!m->n_act) return TPLVM__FAIL(ctx, TPLVM_ERR_NO_DYNAMICS, "runtime: model has no dynamics");
   if (desc) {
     if (desc->skeleton && !desc->features)
@@ -10318,11 +10487,11 @@ TPLVM_DEF tplvm_result tplvm_runtime_create(const tplvm_context *ctx, const tplv
     if (desc->skeleton && (r = tplvm__feat_match(desc->features, desc->skeleton)) < 0)
       return TPLVM__FAIL(ctx, r, "runtime: skeleton and features");
     if (!(desc->frame_time >= 0.0 && desc->frame_time <= 3600.0))
-      return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "runtime: frame_time");
+      return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FRAME_TIME, "runtime: frame_time");
     if (desc->activity_names)
       for (a = 0; a < m->n_act; ++a)
         if (!tplvm__name_ok(desc->activity_names[a]))
-          return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_OPTION, "runtime: an activity name is NULL or too long");
+          return TPLVM__FAILI(ctx, TPLVM_ERR_INVALID_NAME, "runtime: activity_names", a);
   }
   q = m->q;
   rt = (tplvm_runtime *)tplvm__alloc(ctx, sizeof *rt);
@@ -10452,7 +10621,8 @@ static void tplvm__rt_write(tplvm__io *io, const void *obj) {
 TPLVM_DEF tplvm_result tplvm_runtime_save(const tplvm_runtime *rt, void *buf, size_t cap,
                                           size_t *size) {
   tplvm_result r;
-  if (!rt || !size) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!rt || !size)
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_save: rt or size NULL");
   r = tplvm__io_save(tplvm__rt_write, rt, buf, cap, size);
   return r < 0 ? TPLVM__FAIL(&rt->ctx, r, "runtime: save buffer") : r;
 }
@@ -10478,7 +10648,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_load(const tplvm_context *ctx, const void *
   tplvm_result r;
   static const unsigned tags[5] = {TPLVM__SEC_CORE, TPLVM__SEC_STRT, TPLVM__SEC_META,
                                    TPLVM__SEC_FEAT, TPLVM__SEC_SKEL};
-  if (!buf || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!buf || !out)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "runtime_load: buf or out NULL");
   if ((r = tplvm__io_open(&io, buf, size, tplvm__rt_magic, TPLVM__RT_VERSION, 2, &ver)) < 0)
     return TPLVM__FAIL(ctx, r, "runtime: header");
   if (ver == 1) { /* a CORE body alone */
@@ -10540,7 +10711,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_load(const tplvm_context *ctx, const void *
 
 #ifndef TPLVM_NO_STDIO
 TPLVM_DEF tplvm_result tplvm_runtime_save_file(const tplvm_runtime *rt, const char *path) {
-  if (!rt || !path) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!rt || !path)
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_save_file: rt or path NULL");
   return tplvm__io_save_file(&rt->ctx, tplvm__rt_write, rt, path);
 }
 
@@ -10551,7 +10723,8 @@ static tplvm_result tplvm__runtime_load_any(const tplvm_context *ctx, const void
 
 TPLVM_DEF tplvm_result tplvm_runtime_load_file(const tplvm_context *ctx, const char *path,
                                                tplvm_runtime **out) {
-  if (!path || !out) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!path || !out)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "runtime_load_file: path or out NULL");
   return tplvm__io_load_file(ctx, path, tplvm__runtime_load_any, out, "runtime: read file");
 }
 #endif
@@ -10565,7 +10738,8 @@ TPLVM_DEF int tplvm_runtime_dims(const tplvm_runtime *rt, int *q, int *d, int *m
 }
 
 TPLVM_DEF tplvm_result tplvm_runtime_query(const tplvm_runtime *rt, tplvm_runtime_info *info) {
-  if (!rt || !info) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!rt || !info)
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_query: rt or info NULL");
   memset(info, 0, sizeof *info);
   info->n = rt->n;
   info->d = rt->d;
@@ -10595,8 +10769,10 @@ TPLVM_DEF const tplvm_motion *tplvm_runtime_skeleton(const tplvm_runtime *rt) {
 TPLVM_DEF tplvm_result tplvm_runtime_start_state(const tplvm_runtime *rt, int activity,
                                                  int sequence, tplvm_real *x) {
   int s, k = 0;
-  if (!rt || !x) return TPLVM_ERR_NULL_ARGUMENT;
-  if (activity < 0 || activity >= rt->n_act) return TPLVM_ERR_INVALID_ACTIVITY;
+  if (!rt || !x)
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_start_state: rt or x NULL");
+  if (activity < 0 || activity >= rt->n_act)
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_INVALID_ACTIVITY, "runtime_start_state: activity");
   if (sequence < 0) {
     memcpy(x, rt->act_mean + (size_t)activity * rt->q, (size_t)rt->q * sizeof(double));
     return TPLVM_OK;
@@ -10606,7 +10782,7 @@ TPLVM_DEF tplvm_result tplvm_runtime_start_state(const tplvm_runtime *rt, int ac
       memcpy(x, rt->seq_x0 + (size_t)s * rt->q, (size_t)rt->q * sizeof(double));
       return TPLVM_OK;
     }
-  return TPLVM_ERR_INVALID_SEQUENCE;
+  return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_INVALID_SEQUENCE, "runtime_start_state");
 }
 
 /* ---- stepping ---- */
@@ -10774,25 +10950,28 @@ TPLVM_DEF tplvm_result tplvm_runtime_state_init(const tplvm_runtime *rt, void *m
                                                 tplvm_runtime_state **out) {
   tplvm_runtime_state *st;
   tplvm_result r;
-  if (!rt || !mem || !out) return TPLVM_ERR_NULL_ARGUMENT;
-  if (size < tplvm_runtime_state_size(rt)) return TPLVM_ERR_BUFFER_TOO_SMALL;
+  if (!rt || !mem || !out)
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_state_init: rt or mem or out NULL");
+  if (size < tplvm_runtime_state_size(rt))
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_BUFFER_TOO_SMALL, "runtime_state_init: size < tplvm_runtime_state_size(rt)");
   st = (tplvm_runtime_state *)(void *)tplvm__align64(mem);
   memset(st, 0, sizeof *st);
   st->rt = rt;
   tplvm__rts_layout(rt, st, tplvm__align64((unsigned char *)st + sizeof *st));
   memcpy(st->x, rt->act_mean, (size_t)rt->q * sizeof(double)); /* activity 0's mean */
-  if ((r = tplvm__rts_begin(rt, st, st->x, NULL, 0)) < 0) return r;
+  if ((r = tplvm__rts_begin(rt, st, st->x, NULL, 0)) < 0) return TPLVM__FAIL(TPLVM__CTX(rt), r, "runtime_state_init");
   *out = st;
   return TPLVM_OK;
 }
 
 TPLVM_DEF tplvm_result tplvm_runtime_state_start(const tplvm_runtime *rt, tplvm_runtime_state *st,
                                                  const tplvm_real *x, const tplvm_root_state *root) {
-  if (!rt || !st || !x) return TPLVM_ERR_NULL_ARGUMENT;
-  if (st->rt != rt) return TPLVM_ERR_INVALID_OPTION;
+  if (!rt || !st || !x)
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_state_start: rt or st or x NULL");
+  if (st->rt != rt) return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
   if (!tplvm__all_finite(x, (size_t)rt->q) ||
       (root && (!tplvm__all_finite(root->position, 3) || !tplvm__all_finite(&root->heading, 1))))
-    return TPLVM_ERR_NOT_FINITE;
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NOT_FINITE, "runtime_state_start");
   return tplvm__rts_begin(rt, st, x, root, 1);
 }
 
@@ -10800,8 +10979,9 @@ TPLVM_DEF tplvm_result tplvm_runtime_advance(const tplvm_runtime *rt, tplvm_runt
   double xn[TPLVM_MAX_LATENT], w[TPLVM_MAX_ACTIVITIES];
   tplvm_root_state rs;
   int ok;
-  if (!rt || !st) return TPLVM_ERR_NULL_ARGUMENT;
-  if (st->rt != rt) return TPLVM_ERR_INVALID_OPTION;
+  if (!rt || !st)
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_advance: rt or st NULL");
+  if (st->rt != rt) return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
   tplvm__rt_step(rt, st->scr, st->x, xn, w);
   tplvm__rt_pose(rt, st->scr, xn, st->pose);
   ok = tplvm__all_finite(xn, (size_t)rt->q) && tplvm__all_finite(st->pose, (size_t)rt->d);
@@ -10814,7 +10994,7 @@ TPLVM_DEF tplvm_result tplvm_runtime_advance(const tplvm_runtime *rt, tplvm_runt
   }
   if (!ok) { /* the state stays as it was */
     tplvm__rt_pose(rt, st->scr, st->x, st->pose);
-    return TPLVM_ERR_NOT_FINITE;
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NOT_FINITE, "runtime_advance");
   }
   if (rt->feat) {
     double *t = st->ch;
@@ -10833,9 +11013,11 @@ TPLVM_DEF tplvm_result tplvm_runtime_state_frame(const tplvm_runtime *rt,
                                                  const tplvm_runtime_state *st, tplvm_real *x,
                                                  tplvm_real *weights, tplvm_real *features,
                                                  tplvm_real *channels, tplvm_root_state *root) {
-  if (!rt || !st) return TPLVM_ERR_NULL_ARGUMENT;
-  if (st->rt != rt) return TPLVM_ERR_INVALID_OPTION;
-  if (channels && !rt->feat) return TPLVM_ERR_NO_FEATURES;
+  if (!rt || !st)
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_state_frame: rt or st NULL");
+  if (st->rt != rt) return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
+  if (channels && !rt->feat)
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NO_FEATURES, "runtime_state_frame: channels without a feature mapping");
   if (x) memcpy(x, st->x, (size_t)rt->q * sizeof(double));
   if (weights) memcpy(weights, st->w, (size_t)rt->n_act * sizeof(double));
   if (features) memcpy(features, st->pose, (size_t)rt->d * sizeof(double));
@@ -10850,20 +11032,25 @@ TPLVM_DEF tplvm_result tplvm_runtime_state_frame(const tplvm_runtime *rt,
 TPLVM_DEF tplvm_result tplvm_runtime_state_fk(const tplvm_runtime *rt,
                                               const tplvm_runtime_state *st, tplvm_real *pos,
                                               tplvm_real *rot) {
-  if (!rt || !st || !pos || !rot) return TPLVM_ERR_NULL_ARGUMENT;
-  if (st->rt != rt) return TPLVM_ERR_INVALID_OPTION;
-  if (!rt->skel) return TPLVM_ERR_NO_SKELETON;
+  if (!rt || !st || !pos || !rot)
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_state_fk: rt or st or pos or rot NULL");
+  if (st->rt != rt) return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
+  if (!rt->skel)
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NO_SKELETON, "runtime_state_fk: no skeleton");
   tplvm__fk_run(rt->skel, st->ch, pos, rot); /* the skeleton was checked at load */
   return TPLVM_OK;
 }
 
 TPLVM_DEF tplvm_result tplvm_runtime_pose(const tplvm_runtime *rt, tplvm_runtime_state *st,
                                           const tplvm_real *x, tplvm_real *pose) {
-  if (!rt || !st || !x || !pose) return TPLVM_ERR_NULL_ARGUMENT;
-  if (st->rt != rt) return TPLVM_ERR_INVALID_OPTION;
-  if (!tplvm__all_finite(x, (size_t)rt->q)) return TPLVM_ERR_NOT_FINITE;
+  if (!rt || !st || !x || !pose)
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_pose: rt or st or x or pose NULL");
+  if (st->rt != rt) return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
+  if (!tplvm__all_finite(x, (size_t)rt->q))
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NOT_FINITE, "runtime_pose: x not finite");
   tplvm__rt_pose(rt, st->scr, x, st->spare);
-  if (!tplvm__all_finite(st->spare, (size_t)rt->d)) return TPLVM_ERR_NOT_FINITE;
+  if (!tplvm__all_finite(st->spare, (size_t)rt->d))
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NOT_FINITE, "runtime_pose: st->spare not finite");
   memcpy(pose, st->spare, (size_t)rt->d * sizeof(double));
   return TPLVM_OK;
 }
@@ -10872,20 +11059,46 @@ TPLVM_DEF tplvm_result tplvm_runtime_step(const tplvm_runtime *rt, tplvm_runtime
                                           const tplvm_real *x, tplvm_real *x_next,
                                           tplvm_real *weights, tplvm_real *pose) {
   double lw[TPLVM_MAX_ACTIVITIES], xn[TPLVM_MAX_LATENT];
-  if (!rt || !st || !x || !x_next) return TPLVM_ERR_NULL_ARGUMENT;
-  if (st->rt != rt) return TPLVM_ERR_INVALID_OPTION;
-  if (!tplvm__all_finite(x, (size_t)rt->q)) return TPLVM_ERR_NOT_FINITE;
+  if (!rt || !st || !x || !x_next)
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_step: rt or st or x or x_next NULL");
+  if (st->rt != rt) return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
+  if (!tplvm__all_finite(x, (size_t)rt->q))
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NOT_FINITE, "runtime_step: x not finite");
   tplvm__rt_step(rt, st->scr, x, xn, lw);
-  if (!tplvm__all_finite(xn, (size_t)rt->q)) return TPLVM_ERR_NOT_FINITE;
+  if (!tplvm__all_finite(xn, (size_t)rt->q))
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NOT_FINITE, "runtime_step: xn not finite");
   if (pose) { /* into the spare row first: outputs are written only when all are finite */
     tplvm__rt_pose(rt, st->scr, xn, st->spare);
-    if (!tplvm__all_finite(st->spare, (size_t)rt->d)) return TPLVM_ERR_NOT_FINITE;
+    if (!tplvm__all_finite(st->spare, (size_t)rt->d))
+      return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NOT_FINITE, "runtime_step: st->spare not finite");
     memcpy(pose, st->spare, (size_t)rt->d * sizeof(double));
   }
   memcpy(x_next, xn, (size_t)rt->q * sizeof(double));
   if (weights) memcpy(weights, lw, (size_t)rt->n_act * sizeof(double));
   return TPLVM_OK;
 }
+
+/* ============================================================================================
+   >>impl-deprecated
+   ============================================================================================ */
+#ifndef TPLVM_NO_DEPRECATED
+TPLVM_DEF tplvm_result tplvm_bvh_parse(const tplvm_context *ctx, const char *text, size_t len,
+                                       tplvm_motion **out, tplvm_parse_info *err) {
+  return tplvm_bvh_load(ctx, text, len, out, err);
+}
+TPLVM_DEF tplvm_result tplvm_asf_parse(const tplvm_context *ctx, const char *text, size_t len,
+                                       tplvm_motion **out, tplvm_parse_info *err) {
+  return tplvm_asf_load(ctx, text, len, out, err);
+}
+TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *skeleton, const char *text,
+                                       size_t len, tplvm_motion **out, tplvm_parse_info *err) {
+  return tplvm_amc_load(skeleton ? &skeleton->ctx : NULL, skeleton, text, len, out, err);
+}
+TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *bvh, unsigned flags, char *buf,
+                                       size_t cap, size_t *size) {
+  return tplvm_bvh_save(bvh, flags, buf, cap, size);
+}
+#endif
 
 #endif /* TPLVM_IMPLEMENTATION_INCLUDED */
 #endif /* TPLVM_IMPLEMENTATION */

@@ -425,7 +425,7 @@ int main(int argc, char **argv) {
     txt = (char *)malloc(len + 1);
     if (!txt) return 1;
     gait_to_bvh(gch, NF, 30.0, txt, len + 1);
-    if (tplvm_bvh_parse(NULL, txt, len, &mo, NULL) != TPLVM_OK) return 1;
+    if (tplvm_bvh_load(NULL, txt, len, &mo, NULL) != TPLVM_OK) return 1;
     free(txt);
     nj = mo->n_joints;
     nc = mo->n_channels;

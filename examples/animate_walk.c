@@ -10,7 +10,7 @@
 
    Data: four walks (1.0, 1.25, 1.5, 1.75 m/s, 60 frames at 30 Hz each) from the procedural
    gait generator (examples/gait.h), exported as BVH (Z up, metres) and read back with
-   tplvm_bvh_parse; heading-invariant features (tplvm_features_*), a balanced GPDM with Q = 3.
+   tplvm_bvh_load; heading-invariant features (tplvm_features_*), a balanced GPDM with Q = 3.
    Each case takes the constraints from a held-out walk made here (other seed, phase and
    speed or style than any training walk), turned and moved on the ground so that the start
    search has to find where and which way to walk:
@@ -74,7 +74,7 @@ static tplvm_motion *gait_motion(const gait_style *st, int frames, unsigned long
   size_t len;
   char *buf = NULL;
   tplvm_motion *m = NULL;
-  tplvm_parse_error err;
+  tplvm_parse_info err;
   memset(&gp, 0, sizeof gp);
   gp.fps = 30.0;
   gp.frames = frames;
@@ -86,7 +86,7 @@ static tplvm_motion *gait_motion(const gait_style *st, int frames, unsigned long
     buf = (char *)malloc(len + 1);
     if (buf) {
       gait_to_bvh(ch, frames, 30.0, buf, len + 1);
-      if (tplvm_bvh_parse(NULL, buf, len, &m, &err) != TPLVM_OK) {
+      if (tplvm_bvh_load(NULL, buf, len, &m, &err) != TPLVM_OK) {
         fprintf(stderr, "animate_walk: gait BVH, line %d: %s\n", err.line, err.what);
         m = NULL;
       }
@@ -117,11 +117,11 @@ static tplvm_motion *cmu_motion(const char *dir, const tplvm_motion *asf, const 
                                 int first, int count) {
   char path[1024];
   tplvm_motion *m = NULL;
-  tplvm_parse_error err;
+  tplvm_parse_info err;
   tplvm_result r;
   int t, nc;
   snprintf(path, sizeof path, "%s/cmu/%s/%s.%s", dir, asf ? "asf-amc" : "bvh", name, asf ? "amc" : "bvh");
-  r = asf ? tplvm_amc_load_file(asf, path, &m, &err) : tplvm_bvh_load_file(NULL, path, &m, &err);
+  r = asf ? tplvm_amc_load_file(NULL, asf, path, &m, &err) : tplvm_bvh_load_file(NULL, path, &m, &err);
   if (r != TPLVM_OK) {
     fprintf(stderr, "animate_walk: cannot read %s (line %d: %s)\n", path, err.line, err.what ? err.what : "");
     return NULL;
@@ -222,7 +222,7 @@ static int train(trained *tr, const tplvm_context *ctx, int iters, const char *w
   tplvm_features_desc fd;
   tplvm_gplvm_desc gd;
   tplvm_lbfgs_param prm;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   tplvm_result r;
   double *y;
   int s, row = 0;
@@ -339,8 +339,8 @@ static void save_bvh(const tplvm_motion *sk, int T, const double *ch, const char
   tplvm_motion *m = NULL, *b = NULL;
   char path[1024];
   snprintf(path, sizeof path, "%s/animate_%s%s.bvh", out, name, suffix);
-  if (tplvm_motion_create(sk, T, ch, (size_t)sk->n_channels, sk->frame_time, &m) == TPLVM_OK &&
-      tplvm_motion_to_bvh(m, TPLVM_UNIT_KEEP, &b) == TPLVM_OK && tplvm_bvh_save_file(b, TPLVM_BVH_PORTABLE, path) == TPLVM_OK)
+  if (tplvm_motion_create(NULL, sk, T, ch, (size_t)sk->n_channels, sk->frame_time, &m) == TPLVM_OK &&
+      tplvm_motion_to_bvh(NULL, m, TPLVM_UNIT_KEEP, &b) == TPLVM_OK && tplvm_bvh_save_file(b, TPLVM_BVH_PORTABLE, path) == TPLVM_OK)
     printf("  wrote %s\n", path);
   else
     fprintf(stderr, "animate_walk: cannot write %s\n", path);
@@ -352,7 +352,7 @@ static int animate_case(const trained *tr, const char *name, const char *title,
                         const tplvm_motion *truth, int T, const tplvm_constraint *k, int nk,
                         const char *out, result *res) {
   tplvm_animate_desc ad;
-  tplvm_animate_report rep;
+  tplvm_animate_info rep;
   tplvm_root_state start;
   tplvm_result r;
   int nc = truth->n_channels, i, c, bs = -1, bw = -1;
@@ -374,7 +374,7 @@ static int animate_case(const trained *tr, const char *name, const char *title,
   /* default starts: simulations from every training frame and every training window;
      ad.param NULL: 500 L-BFGS iterations a round */
   t0 = wall_seconds();
-  r = tplvm_animate(NULL, &ad, y, (size_t)tr->d, NULL, 0, &start, &rep);
+  r = tplvm_animate(&ad, y, (size_t)tr->d, NULL, 0, &start, &rep);
   res->time = seconds(t0);
   if (r < 0) {
     fprintf(stderr, "animate_walk: animate: %s\n", tplvm_result_string(r));
@@ -526,7 +526,7 @@ static int run_cmu(const tplvm_context *ctx, const char *dir, int iters, const c
   trained tr;
   tplvm_constraint *k;
   tplvm_motion *truth, *asf = NULL;
-  tplvm_parse_error err;
+  tplvm_parse_info err;
   int s, nk, T;
   k = (tplvm_constraint *)malloc(sizeof(tplvm_constraint) * 400);
   if (!k) return 0;

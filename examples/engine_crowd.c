@@ -450,7 +450,7 @@ int main(int argc, char **argv) {
       dist = hypot(end.position[(up + 1) % 3] - roots[i].position[(up + 1) % 3],
                    end.position[(up + 2) % 3] - roots[i].position[(up + 2) % 3]);
       snprintf(fpath, sizeof fpath, "%s/engine_character_%d.bvh", out, i);
-      if ((r = tplvm_motion_create(sk, T + 1, ch, (size_t)nc, info.frame_time, &mo)) != TPLVM_OK ||
+      if ((r = tplvm_motion_create(NULL, sk, T + 1, ch, (size_t)nc, info.frame_time, &mo)) != TPLVM_OK ||
           (r = tplvm_bvh_save_file(mo, TPLVM_BVH_PORTABLE, fpath)) != TPLVM_OK) {
         fprintf(stderr, "engine_crowd: cannot write %s: %s\n", fpath, tplvm_result_string(r));
         return 1;

@@ -6,7 +6,7 @@
 
    Data: two walks (1.1, 1.5 m/s) and two runs (3.0, 3.8 m/s) from the procedural gait
    generator in examples/gait.h (made here, so the example runs anywhere), 75 frames each at
-   30 frames per second, exported as BVH (Z up, metres) and read back with tplvm_bvh_parse:
+   30 frames per second, exported as BVH (Z up, metres) and read back with tplvm_bvh_load:
    an 18-joint skeleton with 34 channels. A feature mapping (tplvm_features_*, heading-
    invariant root: per-frame ground displacement and turn in the root's own frame, height,
    tilt; joint angles; each feature normalised over the training frames) turns every frame
@@ -73,7 +73,7 @@ static tplvm_motion *gait_motion(gait_activity a, double speed, int frames, doub
   char *buf = NULL;
   size_t len;
   tplvm_motion *m = NULL;
-  tplvm_parse_error err;
+  tplvm_parse_info err;
   gait_default_style(a, speed, &st);
   memset(&gp, 0, sizeof gp);
   gp.fps = 30.0;
@@ -85,7 +85,7 @@ static tplvm_motion *gait_motion(gait_activity a, double speed, int frames, doub
     len = gait_to_bvh(ch, frames, gp.fps, NULL, 0);
     if ((buf = (char *)malloc(len + 1)) != NULL) {
       gait_to_bvh(ch, frames, gp.fps, buf, len + 1);
-      if (tplvm_bvh_parse(NULL, buf, len, &m, &err) != TPLVM_OK) {
+      if (tplvm_bvh_load(NULL, buf, len, &m, &err) != TPLVM_OK) {
         fprintf(stderr, "gpdm_walk_run: gait BVH, line %d: %s\n", err.line, err.what);
         m = NULL;
       }
@@ -278,7 +278,7 @@ int main(int argc, char **argv) {
   tplvm_gplvm_desc desc;
   tplvm_gplvm *model = NULL, *model2 = NULL;
   tplvm_lbfgs_param prm;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   tplvm_runtime_desc rd;
   tplvm_runtime *rt = NULL, *rt2 = NULL;
   tplvm_result r;

@@ -211,7 +211,7 @@ int main(int argc, char **argv) {
   tplvm_gplvm_desc desc;
   tplvm_gplvm *model = NULL;
   tplvm_lbfgs_param prm;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   tplvm_kernel k;
   tplvm_result r;
   fit_log flog;

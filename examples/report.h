@@ -60,7 +60,7 @@ static inline int fit_log_progress(void *user, const tplvm_lbfgs_progress *p) {
 /* One line after the fit; r is tplvm_gplvm_fit's return, rep its report, prm the parameters
    it ran with. */
 static inline void fit_log_summary(const fit_log *log, tplvm_result r,
-                                   const tplvm_lbfgs_report *rep, const tplvm_lbfgs_param *prm,
+                                   const tplvm_lbfgs_info *rep, const tplvm_lbfgs_param *prm,
                                    const char *cap_note) {
   int span = log->last - 1 < FIT_LOG_WINDOW ? log->last - 1 : FIT_LOG_WINDOW;
   printf("%s", log->indent);

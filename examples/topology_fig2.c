@@ -198,7 +198,7 @@ static int cmu_load(const char *dir) {
   static double lb[CMU_ROWS * CMU_SEQS];
   const char *sub = "cmu/lawrence-preprocessed/text";
   char path[1024], name[128];
-  tplvm_parse_error err;
+  tplvm_parse_info err;
   FILE *f;
   int c, s, i;
   snprintf(path, sizeof path, "%s/%s/Y.txt", dir, sub);
@@ -374,7 +374,7 @@ static const char *const bvh_g_names[BVH_G_SEQS] = {
 static tplvm_motion *bvh_take(const char *dir, const char *name) {
   char path[1024];
   tplvm_motion *m = NULL;
-  tplvm_parse_error err;
+  tplvm_parse_info err;
   int t, nc;
   snprintf(path, sizeof path, "%s/cmu/bvh/%s.bvh", dir, name);
   if (tplvm_bvh_load_file(NULL, path, &m, &err) != TPLVM_OK) {
@@ -860,7 +860,7 @@ int main(int argc, char **argv) {
     tplvm_gplvm_desc desc;
     tplvm_gplvm *model;
     tplvm_lbfgs_param prm;
-    tplvm_lbfgs_report rep;
+    tplvm_lbfgs_info rep;
     tplvm_result r;
     fit_log flog;
     int hyb = m_i == 6, topo = m_i == 1 || m_i == 2 || m_i >= 4, trans = m_i == 2 || m_i == 5;

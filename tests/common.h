@@ -88,7 +88,7 @@ static inline int test_read_matrix(const char *path, int rows, int cols, double 
 static inline tplvm_motion *test_load_cmu_bvh(const char *name) {
   char path[1024];
   tplvm_motion *m = NULL;
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   FILE *f;
   snprintf(path, sizeof path, "%s/cmu/bvh/%s.bvh", test_data_dir(), name);
   f = fopen(path, "rb");

@@ -34,12 +34,12 @@ static void check(const tplvm_motion *m) {
 
 static void amc(const tplvm_motion *s, const char *text, size_t len) {
   tplvm_motion *m = NULL, *cv = NULL;
-  tplvm_parse_error e;
-  tplvm_result r = tplvm_amc_parse(s, text, len, &m, &e);
+  tplvm_parse_info e;
+  tplvm_result r = tplvm_amc_load(&s->ctx, s, text, len, &m, &e);
   if (r == TPLVM_OK) {
     check(m);
     if (m->n_joints != s->n_joints || m->n_channels != s->n_channels) abort();
-    if (tplvm_motion_to_bvh(m, TPLVM_UNIT_KEEP, &cv) == TPLVM_OK) {
+    if (tplvm_motion_to_bvh(&m->ctx, m, TPLVM_UNIT_KEEP, &cv) == TPLVM_OK) {
       size_t n;
       char *w = write_bvh(cv, TPLVM_BVH_PORTABLE, &n);
       if (w) {
@@ -61,12 +61,12 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size) {
   size_t na = nul ? (size_t)(nul - data) : size, nb = nul ? size - na - 1 : size;
   char *a = (char *)malloc(na ? na : 1), *b = (char *)malloc(nb ? nb : 1); /* exactly sized */
   tplvm_motion *s = NULL, *fixed = NULL;
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   tplvm_result r;
   if (!a || !b) abort();
   memcpy(a, data, na);
   memcpy(b, nul ? nul + 1 : data, nb);
-  r = tplvm_asf_parse(NULL, a, na, &s, &e);
+  r = tplvm_asf_load(NULL, a, na, &s, &e);
   if (r == TPLVM_OK) {
     check(s);
     if (s->n_frames != 0) abort();
@@ -76,7 +76,7 @@ int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size) {
     abort();
   }
   if (!nul || r != TPLVM_OK) {
-    if (tplvm_asf_parse(NULL, FIXED, sizeof FIXED - 1, &fixed, NULL) != TPLVM_OK) abort();
+    if (tplvm_asf_load(NULL, FIXED, sizeof FIXED - 1, &fixed, NULL) != TPLVM_OK) abort();
     amc(fixed, b, nb);
     tplvm_motion_destroy(fixed);
   }

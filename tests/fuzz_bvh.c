@@ -11,12 +11,12 @@
 
 int LLVMFuzzerTestOneInput(const uint8_t *data, size_t size) {
   tplvm_motion *b = NULL, *c;
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   char *copy = (char *)malloc(size ? size : 1), *w, *w2; /* exactly sized: ASan sees any overread */
   size_t n, n2;
   if (!copy) return 0;
   memcpy(copy, data, size);
-  if (tplvm_bvh_parse(NULL, copy, size, &b, &e) == TPLVM_OK) {
+  if (tplvm_bvh_load(NULL, copy, size, &b, &e) == TPLVM_OK) {
     if ((w = write_bvh(b, TPLVM_BVH_OWN_CHANNELS, &n)) != NULL) {
       c = read_back(w, n);
       same_motion(b, c);

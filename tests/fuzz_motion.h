@@ -7,16 +7,16 @@
 
 static char *write_bvh(const tplvm_motion *m, unsigned flags, size_t *n) {
   char *w;
-  if (tplvm_bvh_write(m, flags, NULL, 0, n) != TPLVM_OK) return NULL;
+  if (tplvm_bvh_save(m, flags, NULL, 0, n) != TPLVM_OK) return NULL;
   w = (char *)malloc(*n ? *n : 1);
   if (!w) abort();
-  if (tplvm_bvh_write(m, flags, w, *n, n) != TPLVM_OK) abort(); /* the size it gave is enough */
+  if (tplvm_bvh_save(m, flags, w, *n, n) != TPLVM_OK) abort(); /* the size it gave is enough */
   return w;
 }
 
 static tplvm_motion *read_back(const char *w, size_t n) {
   tplvm_motion *c = NULL;
-  if (tplvm_bvh_parse(NULL, w, n, &c, NULL) != TPLVM_OK) abort(); /* what it wrote reads back */
+  if (tplvm_bvh_load(NULL, w, n, &c, NULL) != TPLVM_OK) abort(); /* what it wrote reads back */
   return c;
 }
 

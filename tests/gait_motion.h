@@ -15,7 +15,7 @@ static inline tplvm_motion *test_gait_motion(const tplvm_context *ctx, const gai
   size_t len;
   char *buf;
   tplvm_motion *m = NULL;
-  tplvm_parse_error err;
+  tplvm_parse_info err;
   assert_non_null(ch);
   memset(&gp, 0, sizeof gp);
   gp.fps = 30.0;
@@ -28,7 +28,7 @@ static inline tplvm_motion *test_gait_motion(const tplvm_context *ctx, const gai
   buf = (char *)malloc(len + 1);
   assert_non_null(buf);
   assert_int_equal((int)gait_to_bvh(ch, frames, 30.0, buf, len + 1), (int)len);
-  if (tplvm_bvh_parse(ctx, buf, len, &m, &err) != TPLVM_OK)
+  if (tplvm_bvh_load(ctx, buf, len, &m, &err) != TPLVM_OK)
     fail_msg("gait BVH: line %d: %s", err.line, err.what);
   free(buf);
   free(ch);

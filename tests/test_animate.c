@@ -90,7 +90,7 @@ static const an_fixture *an_fitted(void) {
   tplvm_features_desc fd;
   tplvm_gplvm_desc gd;
   tplvm_lbfgs_param prm;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   tplvm_result r;
   int s, frames = test_quick() ? 36 : 50;
   if (F->ready) return F;
@@ -260,7 +260,7 @@ static void an_check_problem(const char *what, const tplvm_animate_desc *ad, con
                         ad->n_constraints, NULL);
   assert_int_equal(tplvm_animate_objective(ad, v, 0.0, &f0, NULL), TPLVM_OK);
   for (i = 0; i < n_mu; ++i) {
-    tplvm_gradient_check gc;
+    tplvm_gradient_info gc;
     double mu = mus[i], pd;
     an_eval_mu = mu;
     assert_int_equal(tplvm_check_gradient(NULL, an_eval, (void *)ad, nv, w, 1e-3, 1e-8, &gc), TPLVM_OK);
@@ -470,7 +470,7 @@ typedef struct an_solved {
   tplvm_result r[AN_CASES];
   double *y[AN_CASES], *x[AN_CASES];
   tplvm_root_state start[AN_CASES];
-  tplvm_animate_report rep[AN_CASES];
+  tplvm_animate_info rep[AN_CASES];
   double seconds[AN_CASES];
 } an_solved;
 static an_solved AS;
@@ -539,7 +539,7 @@ static const an_solved *an_solve_all(void) {
        every third frame only, these walks came out at 2.00, 2.40 and 6.01 deg, pooled 3.82
        against the baseline's 3.46) */
     t0 = clock();
-    S->r[c] = tplvm_animate(NULL, &ad, S->y[c], (size_t)D, S->x[c], AN_Q, &S->start[c], &S->rep[c]);
+    S->r[c] = tplvm_animate(&ad, S->y[c], (size_t)D, S->x[c], AN_Q, &S->start[c], &S->rep[c]);
     S->seconds[c] = (double)(clock() - t0) / CLOCKS_PER_SEC;
     assert_true(S->r[c] >= 0);
     free(lc);
@@ -558,7 +558,7 @@ static void test_solve_contacts(void **state) {
   int c, D = F->d;
   (void)state;
   for (c = 0; c < S->n_cases; ++c) {
-    const tplvm_animate_report *rp = &S->rep[c];
+    const tplvm_animate_info *rp = &S->rep[c];
     const tplvm_motion *sk = S->truth[c];
     double *ch = an_dalloc((size_t)S->T * sk->n_channels), worst = 0.0, mean = 0.0;
     int i, j;
@@ -674,16 +674,16 @@ static void test_heldout_accuracy(void **state) {
 static tplvm_motion *an_amc(const tplvm_motion *sk, const char *dir, const char *name, int from, int len) {
   char path[1024 + 64];
   tplvm_motion *m = NULL, *out = NULL;
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   double *ch;
   int t, nc = sk->n_channels;
   snprintf(path, sizeof path, "%s/%s.amc", dir, name);
-  if (tplvm_amc_load_file(sk, path, &m, &e) != TPLVM_OK) fail_msg("%s: line %d: %s", path, e.line, e.what);
+  if (tplvm_amc_load_file(&sk->ctx, sk, path, &m, &e) != TPLVM_OK) fail_msg("%s: line %d: %s", path, e.line, e.what);
   if (len <= 0 || from + 4 * (len - 1) >= m->n_frames) len = (m->n_frames - 1 - from) / 4 + 1;
   ch = an_dalloc((size_t)len * nc);
   for (t = 0; t < len; ++t)
     memcpy(ch + (size_t)t * nc, m->motion + (size_t)(from + 4 * t) * nc, (size_t)nc * sizeof(double));
-  assert_int_equal(tplvm_motion_create(m, len, ch, (size_t)nc, 4.0 / 120.0, &out), TPLVM_OK);
+  assert_int_equal(tplvm_motion_create(&m->ctx, m, len, ch, (size_t)nc, 4.0 / 120.0, &out), TPLVM_OK);
   free(ch);
   tplvm_motion_destroy(m);
   return out;
@@ -699,13 +699,13 @@ static void test_heldout_real_walk(void **state) {
                                   "07_07-walk", "07_08-walk", "07_09", "07_10"};
   char dir[768], path[1024];
   tplvm_motion *sk = NULL, *train[9], *truth;
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   tplvm_features *fe;
   tplvm_features_desc fd;
   tplvm_gplvm *g;
   tplvm_result fr;
   tplvm_animate_desc ad;
-  tplvm_animate_report rep;
+  tplvm_animate_info rep;
   tplvm_root_state st;
   tplvm_constraint k[64];
   int n = 0, s, t, D, T = 40, nk = 0, lf, rf, nc, ca, cb, bs = 0, bw = 0, i;
@@ -759,7 +759,7 @@ static void test_heldout_real_walk(void **state) {
   ys = an_dalloc((size_t)T * D);
   ch = an_dalloc((size_t)T * nc);
   t0 = clock();
-  assert_int_equal(tplvm_animate(NULL, &ad, ys, (size_t)D, NULL, 0, &st, &rep), TPLVM_OK);
+  assert_int_equal(tplvm_animate(&ad, ys, (size_t)D, NULL, 0, &st, &rep), TPLVM_OK);
   assert_int_equal(tplvm_features_decode(fe, T, ys, (size_t)D, &st, ch, (size_t)nc), TPLVM_OK);
   for (i = 0; i < nk; ++i) { /* residuals from the decoded result */
     double p[3], d2 = 0.0;
@@ -843,7 +843,7 @@ static void test_terms(void **state) {
   int D = F->d, T = S->T, nv = T * (D + AN_Q) + 3, c;
   (void)state;
   for (c = 0; c < S->n_cases; ++c) {
-    const tplvm_animate_report *rp = &S->rep[c];
+    const tplvm_animate_info *rp = &S->rep[c];
     tplvm_animate_desc ad;
     double *v = an_dalloc((size_t)nv), f0, f1, lp, ld, ls, sum = rp->l_pose + rp->l_dyn + rp->l_smooth, pen, mr;
     memcpy(v, S->y[c], (size_t)T * D * sizeof(double));
@@ -879,13 +879,13 @@ static void test_motion_create(void **state) {
   char *buf;
   static tplvm_motion dummy;
   tplvm_motion *m = NULL, *back = NULL, *sentinel = &dummy;
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   test_alloc al;
   tplvm_context ctx;
   long k;
   (void)state;
   assert_int_equal(tplvm_features_decode(F->fe, T, S->y[0], (size_t)F->d, &S->start[0], ch, ldc), TPLVM_OK);
-  assert_int_equal(tplvm_motion_create(sk, T, ch, ldc, 1.0 / 30.0, &m), TPLVM_OK);
+  assert_int_equal(tplvm_motion_create(&sk->ctx, sk, T, ch, ldc, 1.0 / 30.0, &m), TPLVM_OK);
   assert_int_equal(m->n_frames, T);
   assert_int_equal(m->n_channels, nc);
   assert_int_equal(m->n_joints, sk->n_joints);
@@ -895,12 +895,12 @@ static void test_motion_create(void **state) {
     assert_int_equal(m->joints[j].parent, sk->joints[j].parent);
   }
   for (j = 0; j < T; ++j) assert_memory_equal(m->motion + (size_t)j * nc, ch + (size_t)j * ldc, (size_t)nc * sizeof(double));
-  assert_int_equal(tplvm_bvh_write(m, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &size), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_save(m, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &size), TPLVM_OK);
   buf = (char *)malloc(size + 1);
   assert_non_null(buf);
-  assert_int_equal(tplvm_bvh_write(m, TPLVM_BVH_OWN_CHANNELS, buf, size + 1, &size2), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_save(m, TPLVM_BVH_OWN_CHANNELS, buf, size + 1, &size2), TPLVM_OK);
   assert_true(size2 == size);
-  assert_int_equal(tplvm_bvh_parse(NULL, buf, size, &back, &e), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_load(NULL, buf, size, &back, &e), TPLVM_OK);
   assert_int_equal(back->n_frames, T);
   assert_memory_equal(back->motion, m->motion, (size_t)T * nc * sizeof(double));
   free(buf);
@@ -908,15 +908,15 @@ static void test_motion_create(void **state) {
   tplvm_motion_destroy(m);
   /* errors, *out untouched */
   m = sentinel;
-  assert_int_equal(tplvm_motion_create(NULL, T, ch, ldc, 0.1, &m), TPLVM_ERR_NULL_ARGUMENT);
-  assert_int_equal(tplvm_motion_create(sk, T, NULL, ldc, 0.1, &m), TPLVM_ERR_NULL_ARGUMENT);
-  assert_int_equal(tplvm_motion_create(sk, T, ch, ldc, 0.1, NULL), TPLVM_ERR_NULL_ARGUMENT);
-  assert_int_equal(tplvm_motion_create(sk, 0, ch, ldc, 0.1, &m), TPLVM_ERR_INVALID_SIZE);
-  assert_int_equal(tplvm_motion_create(sk, T, ch, (size_t)nc - 1, 0.1, &m), TPLVM_ERR_INVALID_STRIDE);
-  assert_int_equal(tplvm_motion_create(sk, T, ch, ldc, 0.0, &m), TPLVM_ERR_INVALID_OPTION);
-  assert_int_equal(tplvm_motion_create(sk, T, ch, ldc, NAN, &m), TPLVM_ERR_INVALID_OPTION);
+  assert_int_equal(tplvm_motion_create(NULL, NULL, T, ch, ldc, 0.1, &m), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_motion_create(&sk->ctx, sk, T, NULL, ldc, 0.1, &m), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_motion_create(&sk->ctx, sk, T, ch, ldc, 0.1, NULL), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_motion_create(&sk->ctx, sk, 0, ch, ldc, 0.1, &m), TPLVM_ERR_INVALID_SIZE);
+  assert_int_equal(tplvm_motion_create(&sk->ctx, sk, T, ch, (size_t)nc - 1, 0.1, &m), TPLVM_ERR_INVALID_STRIDE);
+  assert_int_equal(tplvm_motion_create(&sk->ctx, sk, T, ch, ldc, 0.0, &m), TPLVM_ERR_INVALID_FRAME_TIME);
+  assert_int_equal(tplvm_motion_create(&sk->ctx, sk, T, ch, ldc, NAN, &m), TPLVM_ERR_INVALID_FRAME_TIME);
   ch[(size_t)(T - 1) * ldc + 7] = NAN;
-  assert_int_equal(tplvm_motion_create(sk, T, ch, ldc, 0.1, &m), TPLVM_ERR_NOT_FINITE);
+  assert_int_equal(tplvm_motion_create(&sk->ctx, sk, T, ch, ldc, 0.1, &m), TPLVM_ERR_NOT_FINITE);
   ch[(size_t)(T - 1) * ldc + 7] = 0.0;
   assert_true(m == sentinel);
   /* on a skeleton made by a counting allocator: each allocation failing in turn */
@@ -935,7 +935,7 @@ static void test_motion_create(void **state) {
     buf = (char *)malloc(len + 1);
     assert_non_null(buf);
     gait_to_bvh(g, 2, 30.0, buf, len + 1);
-    assert_int_equal(tplvm_bvh_parse(&ctx, buf, len, &own, &e), TPLVM_OK);
+    assert_int_equal(tplvm_bvh_load(&ctx, buf, len, &own, &e), TPLVM_OK);
     free(buf);
     for (k = 1; k < 10; ++k) {
       long live = al.live;
@@ -943,7 +943,7 @@ static void test_motion_create(void **state) {
       al.calls = 0;
       al.fail_at = k;
       m = sentinel;
-      r = tplvm_motion_create(own, T, ch, ldc, 0.1, &m);
+      r = tplvm_motion_create(&own->ctx, own, T, ch, ldc, 0.1, &m);
       al.fail_at = 0;
       if (r == TPLVM_OK) {
         assert_true(k > 1);
@@ -975,7 +975,7 @@ static void test_errors(void **state) {
   tplvm_animate_desc ad, bd;
   double *y = an_dalloc((size_t)T * D + 8), *x = an_dalloc((size_t)T * AN_Q + 8), *v, fv;
   tplvm_root_state st;
-  tplvm_animate_report rep;
+  tplvm_animate_info rep;
   unsigned char ys[sizeof(double) * 8], xs0[sizeof(double) * 8], sts[sizeof st], reps[sizeof rep];
   tplvm_lbfgs_param bad;
   tplvm_features *fe_abs, *fe_drop;
@@ -1009,7 +1009,7 @@ static void test_errors(void **state) {
   } while (0)
 #define AN_EXPECT(desc_, code_)                                                                   \
   do {                                                                                            \
-    assert_int_equal(tplvm_animate(NULL, (desc_), y, (size_t)D, x, AN_Q, &st, &rep), (code_));    \
+    assert_int_equal(tplvm_animate((desc_), y, (size_t)D, x, AN_Q, &st, &rep), (code_));    \
     AN_UNTOUCHED();                                                                               \
   } while (0)
   /* NULL pointers */
@@ -1018,9 +1018,9 @@ static void test_errors(void **state) {
   bd = ad; bd.features = NULL; AN_EXPECT(&bd, TPLVM_ERR_NULL_ARGUMENT);
   bd = ad; bd.skeleton = NULL; AN_EXPECT(&bd, TPLVM_ERR_NULL_ARGUMENT);
   bd = ad; bd.constraints = NULL; AN_EXPECT(&bd, TPLVM_ERR_NULL_ARGUMENT);
-  assert_int_equal(tplvm_animate(NULL, &ad, NULL, (size_t)D, x, AN_Q, &st, &rep), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_animate(&ad, NULL, (size_t)D, x, AN_Q, &st, &rep), TPLVM_ERR_NULL_ARGUMENT);
   AN_UNTOUCHED();
-  assert_int_equal(tplvm_animate(NULL, &ad, y, (size_t)D, x, AN_Q, NULL, &rep), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_animate(&ad, y, (size_t)D, x, AN_Q, NULL, &rep), TPLVM_ERR_NULL_ARGUMENT);
   AN_UNTOUCHED();
   /* a model without dynamics */
   memset(&gd, 0, sizeof gd);
@@ -1076,16 +1076,16 @@ static void test_errors(void **state) {
   AN_EXPECT(&bd, TPLVM_ERR_INVALID_SKELETON);
   free(broken.joints);
   /* leading dimensions */
-  assert_int_equal(tplvm_animate(NULL, &ad, y, (size_t)D - 1, x, AN_Q, &st, &rep), TPLVM_ERR_INVALID_STRIDE);
+  assert_int_equal(tplvm_animate(&ad, y, (size_t)D - 1, x, AN_Q, &st, &rep), TPLVM_ERR_INVALID_STRIDE);
   AN_UNTOUCHED();
-  assert_int_equal(tplvm_animate(NULL, &ad, y, (size_t)D, x, AN_Q - 1, &st, &rep), TPLVM_ERR_INVALID_STRIDE);
+  assert_int_equal(tplvm_animate(&ad, y, (size_t)D, x, AN_Q - 1, &st, &rep), TPLVM_ERR_INVALID_STRIDE);
   AN_UNTOUCHED();
   /* options and the optimiser's parameters */
-  bd = ad; bd.tolerance = -1e-3; AN_EXPECT(&bd, TPLVM_ERR_INVALID_OPTION);
-  bd = ad; bd.units_per_metre = NAN; AN_EXPECT(&bd, TPLVM_ERR_INVALID_OPTION);
-  bd = ad; bd.smooth_sigma2 = -1.0; AN_EXPECT(&bd, TPLVM_ERR_INVALID_OPTION);
-  bd = ad; bd.max_rounds = -1; AN_EXPECT(&bd, TPLVM_ERR_INVALID_OPTION);
-  bd = ad; bd.max_starts = -2; AN_EXPECT(&bd, TPLVM_ERR_INVALID_OPTION);
+  bd = ad; bd.tolerance = -1e-3; AN_EXPECT(&bd, TPLVM_ERR_INVALID_ANIMATE_SCALE);
+  bd = ad; bd.units_per_metre = NAN; AN_EXPECT(&bd, TPLVM_ERR_INVALID_ANIMATE_SCALE);
+  bd = ad; bd.smooth_sigma2 = -1.0; AN_EXPECT(&bd, TPLVM_ERR_INVALID_ANIMATE_SCALE);
+  bd = ad; bd.max_rounds = -1; AN_EXPECT(&bd, TPLVM_ERR_INVALID_COUNT);
+  bd = ad; bd.max_starts = -2; AN_EXPECT(&bd, TPLVM_ERR_INVALID_COUNT);
   tplvm_lbfgs_param_init(&bad);
   bad.m = 0;
   bd = ad; bd.param = &bad; AN_EXPECT(&bd, TPLVM_ERR_INVALID_M);
@@ -1096,8 +1096,8 @@ static void test_errors(void **state) {
   assert_int_equal(tplvm_animate_objective(NULL, v, 0.0, &fv, NULL), TPLVM_ERR_NULL_ARGUMENT);
   assert_int_equal(tplvm_animate_objective(&ad, NULL, 0.0, &fv, NULL), TPLVM_ERR_NULL_ARGUMENT);
   assert_int_equal(tplvm_animate_objective(&ad, v, 0.0, NULL, NULL), TPLVM_ERR_NULL_ARGUMENT);
-  assert_int_equal(tplvm_animate_objective(&ad, v, -1.0, &fv, NULL), TPLVM_ERR_INVALID_OPTION);
-  assert_int_equal(tplvm_animate_objective(&ad, v, NAN, &fv, NULL), TPLVM_ERR_INVALID_OPTION);
+  assert_int_equal(tplvm_animate_objective(&ad, v, -1.0, &fv, NULL), TPLVM_ERR_INVALID_PENALTY);
+  assert_int_equal(tplvm_animate_objective(&ad, v, NAN, &fv, NULL), TPLVM_ERR_INVALID_PENALTY);
   bd = ad; bd.model = nodyn;
   assert_int_equal(tplvm_animate_objective(&bd, v, 0.0, &fv, NULL), TPLVM_ERR_NO_DYNAMICS);
   bd = ad; bd.features = fe_abs;
@@ -1131,7 +1131,7 @@ static void test_alloc_failures(void **state) {
   int len[2] = {12, 12}, T = 4, D = F->d, nv, i;
   double *y = an_dalloc((size_t)T * D), *x = an_dalloc((size_t)T * AN_Q), *v, fv, *g;
   tplvm_root_state st;
-  tplvm_animate_report rep;
+  tplvm_animate_info rep;
   long base, calls = 0, kk;
   tplvm_result r;
   (void)state;
@@ -1163,7 +1163,7 @@ static void test_alloc_failures(void **state) {
   ad.param = &prm;
   base = al.live;
   al.calls = 0;
-  r = tplvm_animate(&ctx, &ad, y, (size_t)D, x, AN_Q, &st, &rep);
+  r = tplvm_animate(&ad, y, (size_t)D, x, AN_Q, &st, &rep);
   assert_true(r >= 0);
   calls = al.calls;
   assert_int_equal(al.live, base);
@@ -1171,7 +1171,7 @@ static void test_alloc_failures(void **state) {
   { /* the optional outputs left out: the same sequence */
     double *y2 = an_dalloc((size_t)T * D);
     tplvm_root_state st2;
-    assert_int_equal(tplvm_animate(&ctx, &ad, y2, (size_t)D, NULL, 0, &st2, NULL), r);
+    assert_int_equal(tplvm_animate(&ad, y2, (size_t)D, NULL, 0, &st2, NULL), r);
     assert_memory_equal(y2, y, (size_t)T * D * sizeof(double));
     assert_memory_equal(&st2, &st, sizeof st);
     free(y2);
@@ -1183,7 +1183,7 @@ static void test_alloc_failures(void **state) {
     memset(&rep, AN_SENT, sizeof rep);
     al.calls = 0;
     al.fail_at = kk;
-    r = tplvm_animate(&ctx, &ad, y, (size_t)D, x, AN_Q, &st, &rep);
+    r = tplvm_animate(&ad, y, (size_t)D, x, AN_Q, &st, &rep);
     al.fail_at = 0;
     assert_int_equal(r, TPLVM_ERR_OUT_OF_MEMORY);
     assert_int_equal(al.live, base);
@@ -1191,7 +1191,7 @@ static void test_alloc_failures(void **state) {
     for (i = 0; i < T * AN_Q; ++i) assert_true(x[i] == 7.0);
     {
       tplvm_root_state s2;
-      tplvm_animate_report r2;
+      tplvm_animate_info r2;
       memset(&s2, AN_SENT, sizeof s2);
       memset(&r2, AN_SENT, sizeof r2);
       assert_memory_equal(&st, &s2, sizeof st);

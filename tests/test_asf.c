@@ -107,8 +107,8 @@ static char *crlf(const char *text, size_t *len) {
 
 static tplvm_motion *parse_skeleton(const char *text) {
   tplvm_motion *s = NULL;
-  tplvm_parse_error e;
-  if (tplvm_asf_parse(NULL, text, strlen(text), &s, &e) != TPLVM_OK)
+  tplvm_parse_info e;
+  if (tplvm_asf_load(NULL, text, strlen(text), &s, &e) != TPLVM_OK)
     fail_msg("asf: line %d: %s", e.line, e.what);
   return s;
 }
@@ -127,11 +127,11 @@ static void test_asf_small(void **state) {
   static const double rx_rz[9] = {0, -1, 0, 0, 0, -1, 1, 0, 0};     /* 90 0 90 ZYX: Rx Rz */
   static const double id[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
   tplvm_motion *s = NULL;
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   const tplvm_joint *J;
   (void)state;
   e.line = -1;
-  assert_int_equal(tplvm_asf_parse(NULL, ASF, strlen(ASF), &s, &e), TPLVM_OK);
+  assert_int_equal(tplvm_asf_load(NULL, ASF, strlen(ASF), &s, &e), TPLVM_OK);
   assert_int_equal(e.line, 0);
   assert_int_equal(s->n_joints, 5);
   assert_int_equal(s->n_channels, 13);
@@ -255,13 +255,13 @@ static void test_amc_small(void **state) {
   static const double row0[13] = {1, 2, 3, 4, 5, 6, 9, 10, 11, 12, 7, 8, 13};
   tplvm_motion *s = parse_skeleton(ASF), *m = NULL, *mr = NULL, *mc = NULL, *sc = NULL;
   const double k = 180.0 / 3.14159265358979323846;
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   char *rad, *a, *b;
   size_t la, lb;
   int c;
   (void)state;
   e.line = -1;
-  assert_int_equal(tplvm_amc_parse(s, AMC, strlen(AMC), &m, &e), TPLVM_OK);
+  assert_int_equal(tplvm_amc_load(&s->ctx, s, AMC, strlen(AMC), &m, &e), TPLVM_OK);
   assert_int_equal(e.line, 0);
   assert_int_equal(m->n_frames, 2);
   assert_int_equal(m->n_channels, 13);
@@ -276,7 +276,7 @@ static void test_amc_small(void **state) {
   }
   /* :RADIANS: rotation values become degrees, position values stay */
   rad = replaced(AMC, ":DEGREES", ":RADIANS", 0);
-  assert_int_equal(tplvm_amc_parse(s, rad, strlen(rad), &mr, NULL), TPLVM_OK);
+  assert_int_equal(tplvm_amc_load(&s->ctx, s, rad, strlen(rad), &mr, NULL), TPLVM_OK);
   for (c = 0; c < 13; ++c) {
     int pos = (c >= 3 && c <= 5) || c == 9; /* root TX TY TZ, arm tx */
     double want = pos ? row0[c] : row0[c] * k;
@@ -285,9 +285,9 @@ static void test_amc_small(void **state) {
   /* CRLF files give the same skeleton and motion */
   a = crlf(ASF, &la);
   b = crlf(AMC, &lb);
-  assert_int_equal(tplvm_asf_parse(NULL, a, la, &sc, NULL), TPLVM_OK);
+  assert_int_equal(tplvm_asf_load(NULL, a, la, &sc, NULL), TPLVM_OK);
   assert_memory_equal(sc->joints, s->joints, 5 * sizeof(tplvm_joint));
-  assert_int_equal(tplvm_amc_parse(sc, b, lb, &mc, NULL), TPLVM_OK);
+  assert_int_equal(tplvm_amc_load(&sc->ctx, sc, b, lb, &mc, NULL), TPLVM_OK);
   assert_int_equal(mc->n_frames, 2);
   assert_memory_equal(mc->motion, m->motion, 26 * sizeof(double));
   tplvm_motion_destroy(s);
@@ -324,11 +324,11 @@ typedef struct bad_case { const char *what, *with; int line, to_end; } bad_case;
 static void expect_bad(const char *base, const bad_case *c, const tplvm_motion *skel) {
   char *t = replaced(base, c->what, c->with, c->to_end);
   tplvm_motion *m = (tplvm_motion *)(void *)t; /* sentinel: must stay */
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   tplvm_result r;
   e.line = -1;
   e.what = NULL;
-  r = skel ? tplvm_amc_parse(skel, t, strlen(t), &m, &e) : tplvm_asf_parse(NULL, t, strlen(t), &m, &e);
+  r = skel ? tplvm_amc_load(&skel->ctx, skel, t, strlen(t), &m, &e) : tplvm_asf_load(NULL, t, strlen(t), &m, &e);
   if (r != TPLVM_ERR_PARSE)
     fail_msg("'%s' -> '%s': result %d, expected a parse error", c->what, c->with, (int)r);
   if (e.line != c->line)
@@ -452,10 +452,10 @@ static void test_amc_malformed(void **state) {
   free(t);
   { /* names are keys: a skeleton whose joints share a name is refused, outputs untouched */
     tplvm_motion *d = parse_skeleton(ASF), *m = (tplvm_motion *)(void *)s;
-    tplvm_parse_error e;
+    tplvm_parse_info e;
     assert_true(d->n_joints > 3);
     strcpy(d->joints[3].name, d->joints[1].name);
-    assert_int_equal(tplvm_amc_parse(d, AMC, strlen(AMC), &m, &e), TPLVM_ERR_JOINT_NAME);
+    assert_int_equal(tplvm_amc_load(&d->ctx, d, AMC, strlen(AMC), &m, &e), TPLVM_ERR_JOINT_NAME);
     assert_true(m == (tplvm_motion *)(void *)s);
     tplvm_motion_destroy(d);
   }
@@ -478,10 +478,10 @@ static void test_truncations(void **state) {
       tplvm_result r;
       memcpy(cp, text, len);
       if (which) { /* the AMC against a skeleton made with the counting allocator */
-        assert_int_equal(tplvm_asf_parse(&c, ASF, strlen(ASF), &sk, NULL), TPLVM_OK);
-        r = tplvm_amc_parse(sk, cp, len, &m, NULL);
+        assert_int_equal(tplvm_asf_load(&c, ASF, strlen(ASF), &sk, NULL), TPLVM_OK);
+        r = tplvm_amc_load(&sk->ctx, sk, cp, len, &m, NULL);
       } else {
-        r = tplvm_asf_parse(&c, cp, len, &m, NULL);
+        r = tplvm_asf_load(&c, cp, len, &m, NULL);
       }
       if (r == TPLVM_OK) tplvm_motion_destroy(m);
       else {
@@ -503,32 +503,32 @@ static void test_null_arguments(void **state) {
   tplvm_joint joints[5];
   char path[1024];
   (void)state;
-  assert_int_equal(tplvm_asf_parse(NULL, NULL, 0, &m, NULL), TPLVM_ERR_NULL_ARGUMENT);
-  assert_int_equal(tplvm_asf_parse(NULL, ASF, strlen(ASF), NULL, NULL), TPLVM_ERR_NULL_ARGUMENT);
-  assert_int_equal(tplvm_amc_parse(NULL, AMC, strlen(AMC), &m, NULL), TPLVM_ERR_NULL_ARGUMENT);
-  assert_int_equal(tplvm_amc_parse(s, NULL, 0, &m, NULL), TPLVM_ERR_NULL_ARGUMENT);
-  assert_int_equal(tplvm_amc_parse(s, AMC, strlen(AMC), NULL, NULL), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_asf_load(NULL, NULL, 0, &m, NULL), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_asf_load(NULL, ASF, strlen(ASF), NULL, NULL), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_amc_load(NULL, NULL, AMC, strlen(AMC), &m, NULL), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_amc_load(&s->ctx, s, NULL, 0, &m, NULL), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_amc_load(&s->ctx, s, AMC, strlen(AMC), NULL, NULL), TPLVM_ERR_NULL_ARGUMENT);
   bad = *s; /* skeletons that cannot be read into */
   bad.joints = NULL;
-  assert_int_equal(tplvm_amc_parse(&bad, AMC, strlen(AMC), &m, NULL), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_amc_load(&bad.ctx, &bad, AMC, strlen(AMC), &m, NULL), TPLVM_ERR_NULL_ARGUMENT);
   bad = *s;
   bad.n_joints = 0;
-  assert_int_equal(tplvm_amc_parse(&bad, AMC, strlen(AMC), &m, NULL), TPLVM_ERR_INVALID_SIZE);
+  assert_int_equal(tplvm_amc_load(&bad.ctx, &bad, AMC, strlen(AMC), &m, NULL), TPLVM_ERR_INVALID_SIZE);
   memcpy(joints, s->joints, sizeof joints);
   joints[4].first_channel = 12 + 1; /* past n_channels */
   bad = *s;
   bad.joints = joints;
-  assert_int_equal(tplvm_amc_parse(&bad, AMC, strlen(AMC), &m, NULL), TPLVM_ERR_INVALID_SIZE);
+  assert_int_equal(tplvm_amc_load(&bad.ctx, &bad, AMC, strlen(AMC), &m, NULL), TPLVM_ERR_INVALID_SIZE);
   assert_true(m == sentinel);
   assert_int_equal(tplvm_asf_load_file(NULL, NULL, &m, NULL), TPLVM_ERR_NULL_ARGUMENT);
-  assert_int_equal(tplvm_amc_load_file(NULL, "x.amc", &m, NULL), TPLVM_ERR_NULL_ARGUMENT);
-  assert_int_equal(tplvm_amc_load_file(s, NULL, &m, NULL), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_amc_load_file(NULL, NULL, "x.amc", &m, NULL), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_amc_load_file(&s->ctx, s, NULL, &m, NULL), TPLVM_ERR_NULL_ARGUMENT);
   snprintf(path, sizeof path, "%s/no/such/file.asf", test_data_dir());
   assert_int_equal(tplvm_asf_load_file(NULL, path, &m, NULL), TPLVM_ERR_IO);
-  assert_int_equal(tplvm_amc_load_file(s, path, &m, NULL), TPLVM_ERR_IO);
+  assert_int_equal(tplvm_amc_load_file(&s->ctx, s, path, &m, NULL), TPLVM_ERR_IO);
   assert_true(m == sentinel);
   /* an empty motion is a motion: no frames */
-  assert_int_equal(tplvm_amc_parse(s, "", 0, &m, NULL), TPLVM_OK);
+  assert_int_equal(tplvm_amc_load(&s->ctx, s, "", 0, &m, NULL), TPLVM_OK);
   assert_int_equal(m->n_frames, 0);
   assert_non_null(m->motion);
   tplvm_motion_destroy(m);
@@ -573,7 +573,7 @@ static void test_alloc_sweep(void **state) {
     test_alloc al, as;
     tplvm_motion *s = NULL, *m = NULL, *sentinel = (tplvm_motion *)(void *)&al;
     tplvm_context cs = test_context(&as, TPLVM_BACKEND_DEFAULT);
-    tplvm_parse_error e;
+    tplvm_parse_info e;
     long k;
     int done = 0;
     for (k = 1; k < 100 && !done; ++k) {
@@ -581,7 +581,7 @@ static void test_alloc_sweep(void **state) {
       tplvm_result r;
       al.fail_at = k;
       m = sentinel;
-      r = tplvm_asf_parse(&c, asfs[t], strlen(asfs[t]), &m, &e);
+      r = tplvm_asf_load(&c, asfs[t], strlen(asfs[t]), &m, &e);
       if (r == TPLVM_OK) {
         assert_int_equal(m->n_joints, t ? 41 : 5);
         tplvm_motion_destroy(m);
@@ -595,7 +595,7 @@ static void test_alloc_sweep(void **state) {
     }
     assert_true(done);
     /* AMC: the allocations go to the skeleton's allocator */
-    assert_int_equal(tplvm_asf_parse(&cs, asfs[t], strlen(asfs[t]), &s, NULL), TPLVM_OK);
+    assert_int_equal(tplvm_asf_load(&cs, asfs[t], strlen(asfs[t]), &s, NULL), TPLVM_OK);
     done = 0;
     for (k = 1; k < 100 && !done; ++k) {
       long live = as.live;
@@ -603,7 +603,7 @@ static void test_alloc_sweep(void **state) {
       as.calls = 0;
       as.fail_at = k;
       m = sentinel;
-      r = tplvm_amc_parse(s, amcs[t], strlen(amcs[t]), &m, &e);
+      r = tplvm_amc_load(&s->ctx, s, amcs[t], strlen(amcs[t]), &m, &e);
       if (r == TPLVM_OK) {
         assert_int_equal(m->n_frames, t ? 40 : 2);
         assert_true(as.live > live);
@@ -646,16 +646,16 @@ static void test_bounded_memory(void **state) {
   c.allocator.free_fn = peak_free_fn;
   c.allocator.user_data = &pa;
   /* the largest skeleton: 1023 bones and the root */
-  assert_int_equal(tplvm_asf_parse(&c, asf, strlen(asf), &s, NULL), TPLVM_OK);
+  assert_int_equal(tplvm_asf_load(&c, asf, strlen(asf), &s, NULL), TPLVM_OK);
   assert_int_equal(s->n_joints, 1024);
   assert_true(pa.peak < 16 * strlen(asf));
   tplvm_motion_destroy(s);
   free(asf);
   asf = chain_asf(3);
-  assert_int_equal(tplvm_asf_parse(&c, asf, strlen(asf), &s, NULL), TPLVM_OK);
+  assert_int_equal(tplvm_asf_load(&c, asf, strlen(asf), &s, NULL), TPLVM_OK);
   /* a long motion */
   pa.peak = pa.a.bytes;
-  assert_int_equal(tplvm_amc_parse(s, amc, strlen(amc), &m, NULL), TPLVM_OK);
+  assert_int_equal(tplvm_amc_load(&s->ctx, s, amc, strlen(amc), &m, NULL), TPLVM_OK);
   assert_int_equal(m->n_frames, 2000);
   assert_true(pa.peak < 8 * strlen(amc) + 65536);
   tplvm_motion_destroy(m);
@@ -664,12 +664,12 @@ static void test_bounded_memory(void **state) {
   for (i = 0; i + 1 < n; i += 2) { many[i] = '1'; many[i + 1] = '\n'; }
   pa.peak = pa.a.bytes;
   m = NULL;
-  assert_int_equal(tplvm_amc_parse(s, many, n, &m, NULL), TPLVM_ERR_PARSE);
+  assert_int_equal(tplvm_amc_load(&s->ctx, s, many, n, &m, NULL), TPLVM_ERR_PARSE);
   assert_true(pa.peak < 65536);
   /* a skeleton with too many bones is refused */
   free(asf);
   asf = chain_asf(1024);
-  assert_int_equal(tplvm_asf_parse(&c, asf, strlen(asf), &m, NULL), TPLVM_ERR_PARSE);
+  assert_int_equal(tplvm_asf_load(&c, asf, strlen(asf), &m, NULL), TPLVM_ERR_PARSE);
   tplvm_motion_destroy(s);
   assert_int_equal(pa.a.live, 0);
   free(asf);
@@ -732,7 +732,7 @@ static void test_cmu_files(void **state) {
   for (i = 0; i < (int)(sizeof F / sizeof F[0]); ++i) {
     char pa[1024], pm[1024];
     tplvm_motion *s = NULL, *m = NULL;
-    tplvm_parse_error e;
+    tplvm_parse_info e;
     const tplvm_joint *J;
     int j, c, nch = 0, ends = 0;
     FILE *f;
@@ -742,7 +742,7 @@ static void test_cmu_files(void **state) {
     fclose(f);
     ++found;
     if (tplvm_asf_load_file(NULL, pa, &s, &e) != TPLVM_OK) fail_msg("%s: line %d: %s", pa, e.line, e.what);
-    if (tplvm_amc_load_file(s, pm, &m, &e) != TPLVM_OK) fail_msg("%s: line %d: %s", pm, e.line, e.what);
+    if (tplvm_amc_load_file(&s->ctx, s, pm, &m, &e) != TPLVM_OK) fail_msg("%s: line %d: %s", pm, e.line, e.what);
     assert_int_equal(m->n_frames, F[i].frames); /* the data README's counts */
     assert_int_equal(s->n_joints, 31);          /* 30 bones and the root */
     assert_int_equal(s->n_channels, 62);
@@ -793,6 +793,37 @@ static void test_cmu_files(void **state) {
          lawrence ? "; 35_01 matches Lawrence's 90 preprocessed rows exactly" : "");
 }
 
+/* The 0.9.0 names: tplvm_asf_parse and tplvm_amc_parse (with the skeleton's context) forward to
+   the loaders and give the same motion. */
+#if defined(__GNUC__) || defined(__clang__)
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wdeprecated-declarations"
+#endif
+static void test_deprecated_names(void **state) {
+  test_alloc al;
+  tplvm_context c = test_context(&al, TPLVM_BACKEND_DEFAULT);
+  tplvm_motion *s = NULL, *s2 = NULL, *m = NULL, *m2 = NULL;
+  (void)state;
+  assert_int_equal(tplvm_asf_parse(&c, ASF, strlen(ASF), &s, NULL), TPLVM_OK);
+  assert_int_equal(tplvm_asf_load(NULL, ASF, strlen(ASF), &s2, NULL), TPLVM_OK);
+  assert_int_equal(s->n_joints, s2->n_joints);
+  assert_memory_equal(s->joints, s2->joints, (size_t)s->n_joints * sizeof(tplvm_joint));
+  assert_int_equal(tplvm_amc_parse(s, AMC, strlen(AMC), &m, NULL), TPLVM_OK);
+  assert_true(m->ctx.allocator.user_data == &al); /* the skeleton's context, as before */
+  assert_int_equal(tplvm_amc_load(NULL, s2, AMC, strlen(AMC), &m2, NULL), TPLVM_OK);
+  assert_true(m2->ctx.allocator.user_data == NULL);
+  assert_int_equal(m->n_frames, m2->n_frames);
+  assert_memory_equal(m->motion, m2->motion, (size_t)m->n_frames * m->n_channels * sizeof(double));
+  tplvm_motion_destroy(m);
+  tplvm_motion_destroy(m2);
+  tplvm_motion_destroy(s);
+  tplvm_motion_destroy(s2);
+  assert_int_equal(al.live, 0);
+}
+#if defined(__GNUC__) || defined(__clang__)
+#pragma GCC diagnostic pop
+#endif
+
 int tplvm_test_asf(void) {
   const struct CMUnitTest tests[] = {
     cmocka_unit_test(test_asf_small),
@@ -806,6 +837,7 @@ int tplvm_test_asf(void) {
     cmocka_unit_test(test_alloc_sweep),
     cmocka_unit_test(test_bounded_memory),
     cmocka_unit_test(test_cmu_files),
+    cmocka_unit_test(test_deprecated_names),
   };
   return cmocka_run_group_tests_name("asf", tests, NULL, NULL);
 }

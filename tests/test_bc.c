@@ -565,7 +565,7 @@ static void test_gradient_fd(void **state) {
       test_alloc al;
       tplvm_context ctx = test_context(&al, BACKENDS[bi]);
       tplvm_gplvm *m;
-      tplvm_gradient_check chk;
+      tplvm_gradient_info chk;
       int np;
       double *p, *g, f, gmax;
       bc_setup_init(&s, cs);
@@ -698,7 +698,7 @@ static void test_transition_similarity(void **state) {
   EXPECT_TS(tplvm_transition_similarity(TN, t, TS, s, set, INFINITY, k, LD), TPLVM_ERR_INVALID_HYPERPARAMETER);
   EXPECT_TS(tplvm_transition_similarity(TN, t, TS, s, set, gamma, k, TN - 1), TPLVM_ERR_INVALID_STRIDE);
   setb[3] = -1;
-  EXPECT_TS(tplvm_transition_similarity(TN, t, TS, s, setb, gamma, k, LD), TPLVM_ERR_INVALID_OPTION);
+  EXPECT_TS(tplvm_transition_similarity(TN, t, TS, s, setb, gamma, k, LD), TPLVM_ERR_INVALID_TRANSITION_SET);
   setb[3] = 1;
   tn[4] = NAN;
   EXPECT_TS(tplvm_transition_similarity(TN, tn, TS, s, set, gamma, k, LD), TPLVM_ERR_NOT_FINITE);
@@ -741,7 +741,7 @@ static void test_topology(void **state) {
   tplvm_gplvm_desc desc;
   tplvm_gplvm *m;
   tplvm_lbfgs_param prm;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   double rb, ru, r0;
   (void)state;
   /* slow: 2 cycles of 24 frames; fast: 2 cycles of 12 frames; the fast one sits elsewhere */
@@ -822,7 +822,7 @@ static void test_errors(void **state) {
   EXPECT_CREATE(&s.desc, TPLVM_ERR_NOT_FINITE);
   kb[BN * BN - 1] = F.k[K_SIN][BN * BN - 1];
   s.desc.bc_k = none;
-  EXPECT_CREATE(&s.desc, TPLVM_ERR_NULL_ARGUMENT);
+  EXPECT_CREATE(&s.desc, TPLVM_ERR_NO_DIMENSION);
   s.desc.bc_k = s.bck;
   { /* q = 64 works with back-constraints, q = 65 does not */
     enum { WN = 4, WD = 65 };

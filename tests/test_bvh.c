@@ -28,9 +28,9 @@ static const char *SMALL =
 
 static void test_small(void **state) {
   tplvm_motion *b = NULL;
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   (void)state;
-  assert_int_equal(tplvm_bvh_parse(NULL, SMALL, strlen(SMALL), &b, &e), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_load(NULL, SMALL, strlen(SMALL), &b, &e), TPLVM_OK);
   assert_int_equal(b->n_joints, 2);
   assert_int_equal(b->n_channels, 9);
   assert_int_equal(b->n_frames, 2);
@@ -58,20 +58,20 @@ static void test_crlf_and_roundtrip(void **state) {
     if (SMALL[i] == '\n') crlf[m++] = '\r';
     crlf[m++] = SMALL[i];
   }
-  assert_int_equal(tplvm_bvh_parse(NULL, SMALL, n, &a, NULL), TPLVM_OK);
-  assert_int_equal(tplvm_bvh_parse(NULL, crlf, m, &b, NULL), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_load(NULL, SMALL, n, &a, NULL), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_load(NULL, crlf, m, &b, NULL), TPLVM_OK);
   assert_memory_equal(a->motion, b->motion, sizeof(double) * 18);
   assert_memory_equal(a->joints, b->joints, sizeof(tplvm_joint) * 2);
-  assert_int_equal(tplvm_bvh_write(a, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &sz), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_save(a, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &sz), TPLVM_OK);
   w = (char *)malloc(sz);
-  assert_int_equal(tplvm_bvh_write(a, TPLVM_BVH_OWN_CHANNELS, w, sz - 1, &sz2), TPLVM_ERR_BUFFER_TOO_SMALL);
-  assert_int_equal(tplvm_bvh_write(a, TPLVM_BVH_OWN_CHANNELS, w, sz, &sz2), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_save(a, TPLVM_BVH_OWN_CHANNELS, w, sz - 1, &sz2), TPLVM_ERR_BUFFER_TOO_SMALL);
+  assert_int_equal(tplvm_bvh_save(a, TPLVM_BVH_OWN_CHANNELS, w, sz, &sz2), TPLVM_OK);
   assert_int_equal(sz, sz2);
-  assert_int_equal(tplvm_bvh_parse(NULL, w, sz, &c, NULL), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_load(NULL, w, sz, &c, NULL), TPLVM_OK);
   assert_memory_equal(a->motion, c->motion, sizeof(double) * 18);
   assert_memory_equal(a->joints, c->joints, sizeof(tplvm_joint) * 2);
   w2 = (char *)malloc(sz); /* writing what was read gives the same bytes */
-  assert_int_equal(tplvm_bvh_write(c, TPLVM_BVH_OWN_CHANNELS, w2, sz, &sz2), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_save(c, TPLVM_BVH_OWN_CHANNELS, w2, sz, &sz2), TPLVM_OK);
   assert_memory_equal(w, w2, sz);
   tplvm_motion_destroy(a);
   tplvm_motion_destroy(b);
@@ -86,7 +86,7 @@ static void expect_error(const char *what, const char *with, int line) {
   char buf[2048];
   const char *p = strstr(SMALL, what);
   tplvm_motion *b = (tplvm_motion *)(void *)buf; /* sentinel: must stay */
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   size_t pre;
   assert_non_null(p);
   pre = (size_t)(p - SMALL);
@@ -94,7 +94,7 @@ static void expect_error(const char *what, const char *with, int line) {
   strcpy(buf + pre, with);
   strcat(buf, p + strlen(what));
   e.line = -1;
-  assert_int_equal(tplvm_bvh_parse(NULL, buf, strlen(buf), &b, &e), TPLVM_ERR_PARSE);
+  assert_int_equal(tplvm_bvh_load(NULL, buf, strlen(buf), &b, &e), TPLVM_ERR_PARSE);
   if (e.line != line) fail_msg("'%s' -> '%s': line %d (%s), expected %d", what, with, e.line, e.what, line);
   assert_true(b == (tplvm_motion *)(void *)buf);
   assert_non_null(e.what);
@@ -123,11 +123,11 @@ static void test_malformed(void **state) {
   { /* two joints with one name: their own code, the line in err, outputs untouched */
     char buf[2048], *p;
     tplvm_motion *b = (tplvm_motion *)(void *)buf;
-    tplvm_parse_error e;
+    tplvm_parse_info e;
     strcpy(buf, SMALL);
     p = strstr(buf, "JOINT knee");
     memcpy(p + 6, "hip ", 4);
-    assert_int_equal(tplvm_bvh_parse(NULL, buf, strlen(buf), &b, &e), TPLVM_ERR_JOINT_NAME);
+    assert_int_equal(tplvm_bvh_load(NULL, buf, strlen(buf), &b, &e), TPLVM_ERR_JOINT_NAME);
     assert_int_equal(e.line, 6);
     assert_true(b == (tplvm_motion *)(void *)buf);
   }
@@ -141,7 +141,7 @@ static void test_truncations(void **state) {
     tplvm_motion *b = NULL;
     tplvm_result r;
     memcpy(cp, SMALL, len);
-    r = tplvm_bvh_parse(NULL, cp, len, &b, NULL);
+    r = tplvm_bvh_load(NULL, cp, len, &b, NULL);
     if (r == TPLVM_OK) { /* only when the cut falls inside the final value's digits */
       assert_true(len >= n - 7);
       tplvm_motion_destroy(b);
@@ -162,7 +162,7 @@ static void test_alloc_sweep(void **state) {
     tplvm_motion *b = NULL;
     tplvm_result r;
     al.fail_at = k;
-    r = tplvm_bvh_parse(&c, SMALL, strlen(SMALL), &b, NULL);
+    r = tplvm_bvh_load(&c, SMALL, strlen(SMALL), &b, NULL);
     if (r == TPLVM_OK) {
       tplvm_motion_destroy(b);
       assert_int_equal(al.live, 0);
@@ -189,7 +189,7 @@ static void test_cmu_files(void **state) {
   for (i = 0; i < (int)(sizeof F / sizeof F[0]); ++i) {
     char path[1024];
     tplvm_motion *b = NULL, *c = NULL;
-    tplvm_parse_error e;
+    tplvm_parse_info e;
     size_t sz;
     char *w;
     FILE *f;
@@ -204,10 +204,10 @@ static void test_cmu_files(void **state) {
     assert_int_equal(b->n_joints, 43);
     assert_int_equal(b->n_channels, 132);
     assert_true(fabs(b->frame_time - 1.0 / 120.0) < 1e-6);
-    assert_int_equal(tplvm_bvh_write(b, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &sz), TPLVM_OK);
+    assert_int_equal(tplvm_bvh_save(b, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &sz), TPLVM_OK);
     w = (char *)malloc(sz);
-    assert_int_equal(tplvm_bvh_write(b, TPLVM_BVH_OWN_CHANNELS, w, sz, &sz), TPLVM_OK);
-    assert_int_equal(tplvm_bvh_parse(NULL, w, sz, &c, NULL), TPLVM_OK);
+    assert_int_equal(tplvm_bvh_save(b, TPLVM_BVH_OWN_CHANNELS, w, sz, &sz), TPLVM_OK);
+    assert_int_equal(tplvm_bvh_load(NULL, w, sz, &c, NULL), TPLVM_OK);
     assert_memory_equal(b->motion, c->motion, sizeof(double) * b->n_frames * b->n_channels);
     tplvm_motion_destroy(b);
     tplvm_motion_destroy(c);
@@ -261,10 +261,10 @@ static double fk_distance(const tplvm_motion *a, const tplvm_motion *b) {
 
 static char *write_bvh(const tplvm_motion *m, unsigned flags, size_t *n) {
   char *w;
-  assert_int_equal(tplvm_bvh_write(m, flags, NULL, 0, n), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_save(m, flags, NULL, 0, n), TPLVM_OK);
   w = (char *)malloc(*n);
   assert_non_null(w);
-  assert_int_equal(tplvm_bvh_write(m, flags, w, *n, n), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_save(m, flags, w, *n, n), TPLVM_OK);
   return w;
 }
 
@@ -273,11 +273,11 @@ static void test_zero_channel_frames(void **state) {
   const char *big = "HIERARCHY ROOT r { OFFSET 0 0 0 CHANNELS 0 } MOTION Frames: 1000000000 Frame Time: 0.1";
   const char *ok = "HIERARCHY ROOT r { OFFSET 0 0 0 CHANNELS 0 } MOTION Frames: 3 Frame Time: 0.1\n\n\n";
   tplvm_motion *m = NULL;
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   (void)state;
-  assert_int_equal(tplvm_bvh_parse(NULL, big, strlen(big), &m, &e), TPLVM_ERR_PARSE);
+  assert_int_equal(tplvm_bvh_load(NULL, big, strlen(big), &m, &e), TPLVM_ERR_PARSE);
   assert_null(m);
-  assert_int_equal(tplvm_bvh_parse(NULL, ok, strlen(ok), &m, &e), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_load(NULL, ok, strlen(ok), &m, &e), TPLVM_OK);
   assert_int_equal(m->n_frames, 3);
   tplvm_motion_destroy(m);
 }
@@ -289,7 +289,7 @@ static void test_portable_writer(void **state) {
   const char *why;
   int j;
   (void)state;
-  assert_int_equal(tplvm_bvh_parse(NULL, SPARSE, strlen(SPARSE), &a, NULL), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_load(NULL, SPARSE, strlen(SPARSE), &a, NULL), TPLVM_OK);
   assert_int_equal(a->n_channels, 12);
   /* the skeleton's own layout breaks the importers' rules; the default does not */
   own = write_bvh(a, TPLVM_BVH_OWN_CHANNELS, &n2);
@@ -297,13 +297,13 @@ static void test_portable_writer(void **state) {
   w = write_bvh(a, TPLVM_BVH_PORTABLE, &n);
   why = ref_bvh_importer_rules(w, n);
   if (why) fail_msg("portable BVH breaks an importer rule: %s\n%.*s", why, (int)n, w);
-  assert_int_equal(tplvm_bvh_parse(NULL, w, n, &b, NULL), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_load(NULL, w, n, &b, NULL), TPLVM_OK);
   assert_int_equal(b->n_joints, a->n_joints);
   assert_int_equal(b->n_channels, 6 + 3 * 4 + 6); /* neck keeps positions: 3 + 3 */
   for (j = 1; j < b->n_joints; ++j) assert_true(b->joints[j].n_channels == 3 || b->joints[j].n_channels == 6);
   CHECK_LE(fk_distance(a, b), 1e-12, "portable BVH: same world positions and rotations");
   /* written again, the portable form is a fixed point */
-  assert_int_equal(tplvm_bvh_parse(NULL, own, n2, &c, NULL), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_load(NULL, own, n2, &c, NULL), TPLVM_OK);
   assert_memory_equal(c->motion, a->motion, sizeof(double) * 36);
   tplvm_motion_destroy(c);
   free(own);
@@ -346,7 +346,7 @@ static void test_portable_writer(void **state) {
     m.length_unit = 1.0;
     for (i = 0; i < 2; ++i) {
       w = write_bvh(&m, i ? TPLVM_BVH_OWN_CHANNELS : TPLVM_BVH_PORTABLE, &n);
-      assert_int_equal(tplvm_bvh_parse(NULL, w, n, &b, NULL), TPLVM_OK);
+      assert_int_equal(tplvm_bvh_load(NULL, w, n, &b, NULL), TPLVM_OK);
       assert_string_equal(b->joints[2].name, "a1"); /* read back depth first */
       CHECK_LE(fk_distance(&m, b), 1e-12, "BVH of a skeleton stored breadth first");
       tplvm_motion_destroy(b);
@@ -354,14 +354,14 @@ static void test_portable_writer(void **state) {
     }
     /* refusals, each with its code */
     jt[2].channel[2] = TPLVM_CH_ZROT; /* b: Z X Z */
-    assert_int_equal(tplvm_bvh_write(&m, TPLVM_BVH_PORTABLE, NULL, 0, &n), TPLVM_ERR_REPEATED_AXIS);
-    assert_int_equal(tplvm_bvh_write(&m, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &n), TPLVM_OK);
-    assert_int_equal(tplvm_motion_to_bvh(&m, TPLVM_UNIT_KEEP, &b), TPLVM_OK); /* converts it */
+    assert_int_equal(tplvm_bvh_save(&m, TPLVM_BVH_PORTABLE, NULL, 0, &n), TPLVM_ERR_REPEATED_AXIS);
+    assert_int_equal(tplvm_bvh_save(&m, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &n), TPLVM_OK);
+    assert_int_equal(tplvm_motion_to_bvh(&m.ctx, &m, TPLVM_UNIT_KEEP, &b), TPLVM_OK); /* converts it */
     w = write_bvh(b, TPLVM_BVH_PORTABLE, &n);
     assert_null(ref_bvh_importer_rules(w, n));
-    assert_int_equal(tplvm_bvh_parse(NULL, w, n, &c, NULL), TPLVM_OK);
+    assert_int_equal(tplvm_bvh_load(NULL, w, n, &c, NULL), TPLVM_OK);
     CHECK_LE(fk_distance(&m, c), 1e-9, "repeated axis converted to Z Y X");
-    assert_int_equal(tplvm_motion_to_bvh(&m, TPLVM_UNIT_METRES, &c), TPLVM_ERR_UNKNOWN_UNIT);
+    assert_int_equal(tplvm_motion_to_bvh(&m.ctx, &m, TPLVM_UNIT_METRES, &c), TPLVM_ERR_UNKNOWN_UNIT);
     tplvm_motion_destroy(c);
     tplvm_motion_destroy(b);
     free(w);
@@ -369,11 +369,11 @@ static void test_portable_writer(void **state) {
     { /* a repeated position axis (FK adds the two; the fuzzer's find): refused, converted */
       tplvm_channel keep0 = jt[0].channel[0], keep1 = jt[0].channel[1];
       jt[0].channel[0] = jt[0].channel[1] = TPLVM_CH_XPOS; /* root: X X Yrot */
-      assert_int_equal(tplvm_bvh_write(&m, TPLVM_BVH_PORTABLE, NULL, 0, &n), TPLVM_ERR_REPEATED_AXIS);
-      assert_int_equal(tplvm_motion_to_bvh(&m, TPLVM_UNIT_KEEP, &b), TPLVM_OK);
+      assert_int_equal(tplvm_bvh_save(&m, TPLVM_BVH_PORTABLE, NULL, 0, &n), TPLVM_ERR_REPEATED_AXIS);
+      assert_int_equal(tplvm_motion_to_bvh(&m.ctx, &m, TPLVM_UNIT_KEEP, &b), TPLVM_OK);
       w = write_bvh(b, TPLVM_BVH_PORTABLE, &n);
       assert_null(ref_bvh_importer_rules(w, n));
-      assert_int_equal(tplvm_bvh_parse(NULL, w, n, &c, NULL), TPLVM_OK);
+      assert_int_equal(tplvm_bvh_load(NULL, w, n, &c, NULL), TPLVM_OK);
       CHECK_LE(fk_distance(&m, c), 1e-9, "repeated position axis converted to X Y Z");
       tplvm_motion_destroy(c);
       tplvm_motion_destroy(b);
@@ -381,19 +381,19 @@ static void test_portable_writer(void **state) {
       jt[0].channel[0] = keep0;
       jt[0].channel[1] = keep1;
     }
-    assert_int_equal(tplvm_bvh_write(&m, 2u, NULL, 0, &n), TPLVM_ERR_INVALID_OPTION);
+    assert_int_equal(tplvm_bvh_save(&m, 2u, NULL, 0, &n), TPLVM_ERR_INVALID_ENUM);
     strcpy(jt[1].name, "two words");
-    assert_int_equal(tplvm_bvh_write(&m, 0, NULL, 0, &n), TPLVM_ERR_JOINT_NAME);
+    assert_int_equal(tplvm_bvh_save(&m, 0, NULL, 0, &n), TPLVM_ERR_JOINT_NAME);
     jt[1].name[0] = 0;
-    assert_int_equal(tplvm_bvh_write(&m, 0, NULL, 0, &n), TPLVM_ERR_JOINT_NAME);
+    assert_int_equal(tplvm_bvh_save(&m, 0, NULL, 0, &n), TPLVM_ERR_JOINT_NAME);
     strcpy(jt[1].name, "a{");
-    assert_int_equal(tplvm_bvh_write(&m, 0, NULL, 0, &n), TPLVM_ERR_JOINT_NAME);
+    assert_int_equal(tplvm_bvh_save(&m, 0, NULL, 0, &n), TPLVM_ERR_JOINT_NAME);
     strcpy(jt[1].name, "a\"");
-    assert_int_equal(tplvm_bvh_write(&m, TPLVM_BVH_PORTABLE, NULL, 0, &n), TPLVM_ERR_JOINT_NAME);
-    assert_int_equal(tplvm_bvh_write(&m, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &n), TPLVM_OK);
+    assert_int_equal(tplvm_bvh_save(&m, TPLVM_BVH_PORTABLE, NULL, 0, &n), TPLVM_ERR_JOINT_NAME);
+    assert_int_equal(tplvm_bvh_save(&m, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &n), TPLVM_OK);
     strcpy(jt[1].name, "b"); /* twice: importers key joints by name */
-    assert_int_equal(tplvm_bvh_write(&m, TPLVM_BVH_PORTABLE, NULL, 0, &n), TPLVM_ERR_JOINT_NAME);
-    assert_int_equal(tplvm_bvh_write(&m, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &n), TPLVM_OK);
+    assert_int_equal(tplvm_bvh_save(&m, TPLVM_BVH_PORTABLE, NULL, 0, &n), TPLVM_ERR_JOINT_NAME);
+    assert_int_equal(tplvm_bvh_save(&m, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &n), TPLVM_OK);
   }
   /* a chain deeper than the reader takes is refused, one level less is written and read */
   {
@@ -413,10 +413,10 @@ static void test_portable_writer(void **state) {
     m.frame_time = 0.1;
     m.motion = zero;
     m.n_joints = 258; /* depths 0 .. 257 */
-    assert_int_equal(tplvm_bvh_write(&m, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &n), TPLVM_ERR_TOO_DEEP);
+    assert_int_equal(tplvm_bvh_save(&m, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &n), TPLVM_ERR_TOO_DEEP);
     m.n_joints = 257;
     w = write_bvh(&m, TPLVM_BVH_OWN_CHANNELS, &n);
-    assert_int_equal(tplvm_bvh_parse(NULL, w, n, &b, NULL), TPLVM_OK);
+    assert_int_equal(tplvm_bvh_load(NULL, w, n, &b, NULL), TPLVM_OK);
     assert_int_equal(b->n_joints, 257);
     tplvm_motion_destroy(b);
     free(w);

@@ -100,7 +100,7 @@ static int xc_joint(const tplvm_motion *m, const char *name) {
 static void xc_load_trial(xc_trial *t) {
   char pa[1024], pm[1024], pb[1024];
   tplvm_motion *s = NULL, *m = NULL, *b = NULL;
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   double *pos, *rot;
   int n, k, f, root_a, root_b, lfoot, ank_a[2], ank_b[2];
   snprintf(pa, sizeof pa, "%s/cmu/asf-amc/%s", test_data_dir(), t->asf);
@@ -112,7 +112,7 @@ static void xc_load_trial(xc_trial *t) {
   }
   if (tplvm_asf_load_file(NULL, pa, &s, &e) != TPLVM_OK)
     fail_msg("%s: line %d: %s", pa, e.line, e.what);
-  if (tplvm_amc_load_file(s, pm, &m, &e) != TPLVM_OK)
+  if (tplvm_amc_load_file(&s->ctx, s, pm, &m, &e) != TPLVM_OK)
     fail_msg("%s: line %d: %s", pm, e.line, e.what);
   if (tplvm_bvh_load_file(NULL, pb, &b, &e) != TPLVM_OK)
     fail_msg("%s: line %d: %s", pb, e.line, e.what);

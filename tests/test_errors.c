@@ -76,13 +76,13 @@ static void test_create_errors(void **state) {
   d2 = desc; d2.q = D + 1; EXPECT_CREATE(&d2, TPLVM_ERR_INVALID_LATENT_DIM);
   d2 = desc; d2.d = 0; EXPECT_CREATE(&d2, TPLVM_ERR_INVALID_SIZE);
   d2 = desc; d2.ldy = D - 1; EXPECT_CREATE(&d2, TPLVM_ERR_INVALID_STRIDE);
-  d2 = desc; d2.scale_data = 2; EXPECT_CREATE(&d2, TPLVM_ERR_INVALID_OPTION);
-  d2 = desc; d2.scale_data = -1; EXPECT_CREATE(&d2, TPLVM_ERR_INVALID_OPTION);
-  d2 = desc; d2.no_hyper_prior = 2; EXPECT_CREATE(&d2, TPLVM_ERR_INVALID_OPTION);
-  d2 = desc; d2.include_constants = 7; EXPECT_CREATE(&d2, TPLVM_ERR_INVALID_OPTION);
-  d2 = desc; d2.x_prior_precision = -1.0; EXPECT_CREATE(&d2, TPLVM_ERR_INVALID_OPTION);
-  d2 = desc; d2.x_prior_precision = NAN; EXPECT_CREATE(&d2, TPLVM_ERR_INVALID_OPTION);
-  d2 = desc; d2.x_prior_precision = INFINITY; EXPECT_CREATE(&d2, TPLVM_ERR_INVALID_OPTION);
+  d2 = desc; d2.scale_data = 2; EXPECT_CREATE(&d2, TPLVM_ERR_INVALID_FLAG);
+  d2 = desc; d2.scale_data = -1; EXPECT_CREATE(&d2, TPLVM_ERR_INVALID_FLAG);
+  d2 = desc; d2.no_hyper_prior = 2; EXPECT_CREATE(&d2, TPLVM_ERR_INVALID_FLAG);
+  d2 = desc; d2.include_constants = 7; EXPECT_CREATE(&d2, TPLVM_ERR_INVALID_FLAG);
+  d2 = desc; d2.x_prior_precision = -1.0; EXPECT_CREATE(&d2, TPLVM_ERR_INVALID_VARIANCE);
+  d2 = desc; d2.x_prior_precision = NAN; EXPECT_CREATE(&d2, TPLVM_ERR_INVALID_VARIANCE);
+  d2 = desc; d2.x_prior_precision = INFINITY; EXPECT_CREATE(&d2, TPLVM_ERR_INVALID_VARIANCE);
   /* non-finite data, in the first, a middle and the last entry */
   for (i = 0; i < 3; ++i) {
     int at = i == 0 ? 0 : i == 1 ? (N * D) / 2 + 1 : N * D - 1;
@@ -195,7 +195,7 @@ static void test_objective_errors(void **state) {
     for (i = 0; i < np; ++i) assert_true(g[i] == 42.0);
     /* fitting from there is an error and leaves the model as it was */
     {
-      tplvm_lbfgs_report rep;
+      tplvm_lbfgs_info rep;
       tplvm_result res = tplvm_gplvm_fit(m, NULL, NULL, NULL, &rep);
       assert_true(res < 0);
       assert_int_equal(tplvm_gplvm_get_params(m, g), TPLVM_OK);
@@ -381,7 +381,7 @@ static tplvm_result linalg_fn(const tplvm_context *ctx, void *user, int phase) {
 typedef struct odata {
   double x[6], keep[6];
   int evaluations;
-  tplvm_gradient_check chk, chk_keep;
+  tplvm_gradient_info chk, chk_keep;
 } odata;
 
 static double quartic(void *user, const double *x, double *g, int n) {
@@ -701,6 +701,177 @@ static void test_logger(void **state) {
   assert_int_equal(lr.code, TPLVM_ERR_NOT_PD);
 }
 
+/* ---- one code per cause, each logged with the item at fault ------------------------------ */
+
+typedef struct last_log {
+  int calls;
+  tplvm_result code;
+  char message[200];
+} last_log;
+
+static void last_logger(tplvm_log_level level, tplvm_result code, const char *message, int line,
+                        void *user) {
+  last_log *ll = (last_log *)user;
+  (void)level;
+  (void)line;
+  ll->calls++;
+  if (ll->calls == 1) { /* the first message is the one at the point of failure */
+    ll->code = code;
+    snprintf(ll->message, sizeof ll->message, "%s", message ? message : "");
+  }
+}
+
+/* r must be want, logged once or more with want first and a message holding `item` */
+static void expect_logged(last_log *ll, tplvm_result r, tplvm_result want, const char *item,
+                          int line) {
+  if (r != want || ll->calls < 1 || ll->code != want || !strstr(ll->message, item)) {
+    print_error("line %d: got %d, logged %d time(s), first %d \"%s\"; want %d with \"%s\"\n", line,
+                (int)r, ll->calls, (int)ll->code, ll->message, (int)want, item);
+    _fail(__FILE__, line);
+  }
+  memset(ll, 0, sizeof *ll);
+}
+#define EXPECT_LOGGED(call, want, item) expect_logged(&ll, (call), (want), (item), __LINE__)
+
+static tplvm_real cause_quadratic(void *user, const tplvm_real *x, tplvm_real *g, int n) {
+  tplvm_real f = 0.0;
+  int i;
+  (void)user;
+  for (i = 0; i < n; ++i) {
+    f += 0.5 * x[i] * x[i];
+    if (g) g[i] = x[i];
+  }
+  return f;
+}
+
+static const char CAUSE_BVH[] =
+    "HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0 0\n"
+    "  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n"
+    "  JOINT Knee\n  {\n    OFFSET 0 -1 0\n    CHANNELS 3 Zrotation Xrotation Yrotation\n"
+    "    End Site\n    {\n      OFFSET 0 -1 0\n    }\n  }\n}\n"
+    "MOTION\nFrames: 3\nFrame Time: 0.1\n"
+    "0 1 0 0 0 0 10 0 0\n0.1 1 0 5 0 0 20 0 0\n0.2 1 0 10 0 0 30 0 0\n";
+
+static void test_codes_per_cause(void **state) {
+  double y[N * D], x[N * Q], a[4] = {4.0, 1.0, 1.0, 3.0}, c[4], kb[N * N], ch[3 * 9];
+  const double *bck[Q];
+  int phase_kind[Q], seq_len[1] = {N};
+  tplvm_gplvm_desc desc, d2;
+  tplvm_gplvm *m = SENTINEL_MODEL;
+  tplvm_motion *bvh = NULL, *out = NULL;
+  tplvm_features_desc fd;
+  tplvm_features *feat = NULL;
+  tplvm_gradient_info gi;
+  tplvm_context ctx;
+  last_log ll;
+  unsigned char drop[9];
+  int i, j;
+  (void)state;
+  make_data(y, x);
+  memset(&ctx, 0, sizeof ctx);
+  memset(&ll, 0, sizeof ll);
+  ctx.logger.func = last_logger;
+  ctx.logger.user_data = &ll;
+  base_desc(&desc, y);
+  /* descriptions: flags, variances, back-constraint matrices and phases */
+  d2 = desc; d2.scale_data = 2;
+  EXPECT_LOGGED(tplvm_gplvm_create(&ctx, &d2, &m), TPLVM_ERR_INVALID_FLAG, "scale_data");
+  d2 = desc; d2.no_centre = -1;
+  EXPECT_LOGGED(tplvm_gplvm_create(&ctx, &d2, &m), TPLVM_ERR_INVALID_FLAG, "no_centre");
+  d2 = desc; d2.x_prior_precision = -1.0;
+  EXPECT_LOGGED(tplvm_gplvm_create(&ctx, &d2, &m), TPLVM_ERR_INVALID_VARIANCE, "x_prior_precision");
+  for (i = 0; i < N; ++i)
+    for (j = 0; j < N; ++j) kb[i * N + j] = exp(-0.1 * (i - j) * (i - j));
+  kb[3 * N + 5] += 0.5; /* no longer symmetric */
+  bck[0] = NULL;
+  bck[1] = kb;
+  d2 = desc; d2.bc_k = bck;
+  EXPECT_LOGGED(tplvm_gplvm_create(&ctx, &d2, &m), TPLVM_ERR_NOT_SYMMETRIC, "dimension 1");
+  bck[1] = NULL;
+  EXPECT_LOGGED(tplvm_gplvm_create(&ctx, &d2, &m), TPLVM_ERR_NO_DIMENSION, "bc_k");
+  kb[3 * N + 5] -= 0.5;
+  bck[0] = kb;
+  phase_kind[0] = TPLVM_PHASE_COS;
+  phase_kind[1] = TPLVM_PHASE_NONE;
+  d2.bc_phase = phase_kind;
+  EXPECT_LOGGED(tplvm_gplvm_create(&ctx, &d2, &m), TPLVM_ERR_PHASE_WITH_MATRIX, "dimension 0");
+  phase_kind[0] = 9;
+  EXPECT_LOGGED(tplvm_gplvm_create(&ctx, &d2, &m), TPLVM_ERR_INVALID_ENUM, "bc_phase of dimension 0");
+  assert_true(m == SENTINEL_MODEL);
+  d2 = desc; d2.dynamics.n_sequences = 1; d2.dynamics.seq_length = seq_len; d2.dynamics.balanced = 3;
+  EXPECT_LOGGED(tplvm_gplvm_create(&ctx, &d2, &m), TPLVM_ERR_INVALID_FLAG, "balanced");
+  /* linear algebra and the gradient checker */
+  memcpy(c, a, sizeof a);
+  EXPECT_LOGGED(tplvm_gemm(&ctx, 2, 0, 2, 2, 2, 1.0, a, 2, a, 2, 0.0, c, 2),
+                TPLVM_ERR_INVALID_TRANSPOSE, "gemm");
+  EXPECT_LOGGED(tplvm_trsm_lower(&ctx, 3, 2, 2, a, 2, c, 2), TPLVM_ERR_INVALID_TRANSPOSE, "trsm");
+  EXPECT_LOGGED(tplvm_chol_factor_jitter(&ctx, 2, c, 2, 0, NULL), TPLVM_ERR_INVALID_MAX_TRIES, "max_tries");
+  assert_memory_equal(c, a, sizeof a);
+  EXPECT_LOGGED(tplvm_check_gradient(&ctx, cause_quadratic, NULL, 2, c, 1e-4, -1.0, &gi), TPLVM_ERR_INVALID_FLOOR, "floor");
+  /* motion: BVH save of a joint with ASF order, an unknown unit, a bad frame, a bad time */
+  assert_int_equal(tplvm_bvh_load(&ctx, CAUSE_BVH, sizeof CAUSE_BVH - 1, &bvh, NULL), TPLVM_OK);
+  bvh->joints[1].rot_reversed = 1;
+  {
+    size_t size;
+    EXPECT_LOGGED(tplvm_bvh_save(bvh, TPLVM_BVH_PORTABLE, NULL, 0, &size), TPLVM_ERR_NOT_BVH_READY, "joint 1");
+    bvh->joints[1].rot_reversed = 0;
+    EXPECT_LOGGED(tplvm_bvh_save(bvh, 5u, NULL, 0, &size), TPLVM_ERR_INVALID_ENUM, "flags");
+  }
+  EXPECT_LOGGED(tplvm_motion_to_bvh(&ctx, bvh, (tplvm_length_unit)9, &out), TPLVM_ERR_INVALID_ENUM, "unit");
+  for (i = 0; i < 3 * 9; ++i) ch[i] = bvh->motion[i];
+  EXPECT_LOGGED(tplvm_motion_create(&ctx, bvh, 3, ch, 9, 0.0, &out), TPLVM_ERR_INVALID_FRAME_TIME, "frame_time");
+  ch[2 * 9 + 4] = NAN;
+  EXPECT_LOGGED(tplvm_motion_create(&ctx, bvh, 3, ch, 9, 0.1, &out), TPLVM_ERR_NOT_FINITE, "frame 2");
+  EXPECT_LOGGED(tplvm_fk(bvh, ch, NULL, NULL), TPLVM_ERR_NULL_ARGUMENT, "pos"); /* the motion's logger */
+  assert_null(out);
+  /* features: the root's channels cannot be dropped */
+  memset(&fd, 0, sizeof fd);
+  memset(drop, 0, sizeof drop);
+  drop[1] = 1;
+  fd.drop = drop;
+  EXPECT_LOGGED(tplvm_features_create(&ctx, &fd, 1, (const tplvm_motion *const *)&bvh, &feat),
+                TPLVM_ERR_INVALID_DROP, "dropped: 1");
+  fd.drop = NULL;
+  fd.up = (tplvm_up_axis)TPLVM_UP_COUNT;
+  EXPECT_LOGGED(tplvm_features_create(&ctx, &fd, 1, (const tplvm_motion *const *)&bvh, &feat),
+                TPLVM_ERR_INVALID_ENUM, "up");
+  assert_null(feat);
+  tplvm_motion_destroy(bvh);
+}
+
+/* The names of 0.9.0 still work for one version, forwarding to the new ones. */
+#if defined(__GNUC__) || defined(__clang__)
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wdeprecated-declarations"
+#endif
+static void test_deprecated_names(void **state) {
+  tplvm_motion *a = NULL, *b = NULL;
+  tplvm_parse_error e; /* the old name of tplvm_parse_info */
+  tplvm_lbfgs_report rep;
+  size_t na = 0, nb = 0;
+  char *ta, *tb;
+  (void)state;
+  memset(&rep, 0, sizeof rep);
+  assert_int_equal(sizeof rep, sizeof(tplvm_lbfgs_info));
+  assert_int_equal(tplvm_bvh_parse(NULL, CAUSE_BVH, sizeof CAUSE_BVH - 1, &a, &e), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_load(NULL, CAUSE_BVH, sizeof CAUSE_BVH - 1, &b, NULL), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_write(a, TPLVM_BVH_PORTABLE, NULL, 0, &na), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_save(b, TPLVM_BVH_PORTABLE, NULL, 0, &nb), TPLVM_OK);
+  assert_int_equal(na, nb);
+  ta = (char *)malloc(na);
+  tb = (char *)malloc(nb);
+  assert_int_equal(tplvm_bvh_write(a, TPLVM_BVH_PORTABLE, ta, na, &na), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_save(b, TPLVM_BVH_PORTABLE, tb, nb, &nb), TPLVM_OK);
+  assert_memory_equal(ta, tb, na);
+  free(ta);
+  free(tb);
+  tplvm_motion_destroy(a);
+  tplvm_motion_destroy(b);
+}
+#if defined(__GNUC__) || defined(__clang__)
+#pragma GCC diagnostic pop
+#endif
+
 int tplvm_test_errors(void) {
   const struct CMUnitTest tests[] = {
     cmocka_unit_test(test_create_errors),
@@ -711,6 +882,8 @@ int tplvm_test_errors(void) {
     cmocka_unit_test(test_no_allocation_in_iterations),
     cmocka_unit_test(test_result_strings),
     cmocka_unit_test(test_logger),
+    cmocka_unit_test(test_codes_per_cause),
+    cmocka_unit_test(test_deprecated_names),
   };
   return cmocka_run_group_tests_name("errors", tests, NULL, NULL);
 }

@@ -534,7 +534,7 @@ static void test_roundtrip_synthetic(void **state) {
   tplvm_features_destroy(f);
   {
     tplvm_motion *b = NULL;
-    assert_int_equal(tplvm_motion_to_bvh(ms[0], TPLVM_UNIT_KEEP, &b), TPLVM_OK); /* and its BVH conversion */
+    assert_int_equal(tplvm_motion_to_bvh(&ms[0]->ctx, ms[0], TPLVM_UNIT_KEEP, &b), TPLVM_OK); /* and its BVH conversion */
     ms[1] = b;
     f = make_features(&d, 1, ms + 1);
     memset(&rep, 0, sizeof rep);
@@ -812,27 +812,27 @@ static void test_errors(void **state) {
   assert_int_equal(tplvm_features_create(NULL, &d, 2, (const tplvm_motion *const *)ms, NULL), TPLVM_ERR_NULL_ARGUMENT);
   /* bad options */
   d.up = (tplvm_up_axis)3;
-  EXPECT_CREATE(2, ms, TPLVM_ERR_INVALID_OPTION);
+  EXPECT_CREATE(2, ms, TPLVM_ERR_INVALID_ENUM);
   d.up = (tplvm_up_axis)-1;
-  EXPECT_CREATE(2, ms, TPLVM_ERR_INVALID_OPTION);
+  EXPECT_CREATE(2, ms, TPLVM_ERR_INVALID_ENUM);
   d.up = TPLVM_UP_Y;
   d.absolute_root = 2;
-  EXPECT_CREATE(2, ms, TPLVM_ERR_INVALID_OPTION);
+  EXPECT_CREATE(2, ms, TPLVM_ERR_INVALID_FLAG);
   d.absolute_root = 0;
   d.no_normalise = -1;
-  EXPECT_CREATE(2, ms, TPLVM_ERR_INVALID_OPTION);
+  EXPECT_CREATE(2, ms, TPLVM_ERR_INVALID_FLAG);
   d.no_normalise = 0;
   /* dropping a root channel in heading mode; every channel in absolute mode */
   memset(drop, 0, sizeof drop);
   drop[1] = 1;
   d.drop = drop;
-  EXPECT_CREATE(2, ms, TPLVM_ERR_INVALID_OPTION);
+  EXPECT_CREATE(2, ms, TPLVM_ERR_INVALID_DROP);
   drop[1] = 0;
   drop[4] = 1;
-  EXPECT_CREATE(2, ms, TPLVM_ERR_INVALID_OPTION);
+  EXPECT_CREATE(2, ms, TPLVM_ERR_INVALID_DROP);
   memset(drop, 1, sizeof drop);
   d.absolute_root = 1;
-  EXPECT_CREATE(2, ms, TPLVM_ERR_INVALID_OPTION);
+  EXPECT_CREATE(2, ms, TPLVM_ERR_INVALID_DROP);
   d.absolute_root = 0;
   d.drop = NULL;
   /* skeleton mismatch: another channel type, another channel count, another parent */

@@ -125,8 +125,8 @@ enum { H_HIP, H_A, H_B, H_C, H_D, H_E, H_NJ = 6, H_NC = 18 };
 
 static tplvm_motion *load_hand(void) {
   tplvm_motion *m = NULL;
-  tplvm_parse_error e;
-  if (tplvm_bvh_parse(NULL, HAND, strlen(HAND), &m, &e) != TPLVM_OK)
+  tplvm_parse_info e;
+  if (tplvm_bvh_load(NULL, HAND, strlen(HAND), &m, &e) != TPLVM_OK)
     fail_msg("hand-made BVH: line %d: %s", e.line, e.what);
   assert_int_equal(m->n_joints, H_NJ);
   assert_int_equal(m->n_channels, H_NC);
@@ -564,8 +564,8 @@ static void test_to_bvh(void **state) {
       CHECK_LE(max_abs_diff(p, rp, 3 * A_NJ) + max_abs_diff(r, rr, 9 * A_NJ), 1e-12, "ASF-like vs reference");
     }
   }
-  assert_int_equal(tplvm_bvh_write(a, TPLVM_BVH_PORTABLE, NULL, 0, &sz), TPLVM_ERR_INVALID_OPTION);
-  assert_int_equal(tplvm_motion_to_bvh(a, TPLVM_UNIT_KEEP, &b), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_save(a, TPLVM_BVH_PORTABLE, NULL, 0, &sz), TPLVM_ERR_NOT_BVH_READY);
+  assert_int_equal(tplvm_motion_to_bvh(&a->ctx, a, TPLVM_UNIT_KEEP, &b), TPLVM_OK);
   /* layout: position channels as they were, then Z Y X; plain joints untouched */
   {
     static const int want_n[A_NJ] = {6, 3, 3, 3, 3, 3, 0, 2};
@@ -618,11 +618,11 @@ static void test_to_bvh(void **state) {
   printf("  to_bvh: poses to %.2g, largest step %.3g degrees, largest angle %.4g\n",
          fmax(wpos, wrot), jump, big);
   /* the converted motion is writable and reads back to the same poses */
-  assert_int_equal(tplvm_bvh_write(b, TPLVM_BVH_PORTABLE, NULL, 0, &sz), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_save(b, TPLVM_BVH_PORTABLE, NULL, 0, &sz), TPLVM_OK);
   text = (char *)malloc(sz);
-  assert_int_equal(tplvm_bvh_write(b, TPLVM_BVH_PORTABLE, text, sz, &sz), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_save(b, TPLVM_BVH_PORTABLE, text, sz, &sz), TPLVM_OK);
   assert_null(ref_bvh_importer_rules(text, sz)); /* joints with 0 or 2 dof padded to three */
-  assert_int_equal(tplvm_bvh_parse(NULL, text, sz, &c, NULL), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_load(NULL, text, sz, &c, NULL), TPLVM_OK);
   wpos = wrot = 0.0;
   compare_fk(a, c, &wpos, &wrot);
   CHECK_LE(wpos + wrot, 1e-9, "to_bvh, written and read back");
@@ -638,7 +638,7 @@ static void test_to_bvh(void **state) {
     for (u = 0; u < 2; ++u) {
       double s = u ? 100.0 * a->metres_per_unit : a->metres_per_unit;
       tplvm_motion **dst = u ? &cm : &mm;
-      assert_int_equal(tplvm_motion_to_bvh(a, u ? TPLVM_UNIT_CENTIMETRES : TPLVM_UNIT_METRES, dst), TPLVM_OK);
+      assert_int_equal(tplvm_motion_to_bvh(&a->ctx, a, u ? TPLVM_UNIT_CENTIMETRES : TPLVM_UNIT_METRES, dst), TPLVM_OK);
       assert_true((*dst)->length_unit == 1.0 && (*dst)->metres_per_unit == (u ? 0.01 : 1.0));
       for (f = 0; f < a->n_frames; f += 7) {
         assert_int_equal(tplvm_fk(a, a->motion + (size_t)f * A_NC, pa, ra), TPLVM_OK);
@@ -648,9 +648,9 @@ static void test_to_bvh(void **state) {
       }
     }
     CHECK_LE(werr, 1e-9, "to_bvh in metres and centimetres: scaled poses");
-    assert_int_equal(tplvm_motion_to_bvh(a, (tplvm_length_unit)7, &c), TPLVM_ERR_INVALID_OPTION);
+    assert_int_equal(tplvm_motion_to_bvh(&a->ctx, a, (tplvm_length_unit)7, &c), TPLVM_ERR_INVALID_ENUM);
     a->metres_per_unit = 0.0;
-    assert_int_equal(tplvm_motion_to_bvh(a, TPLVM_UNIT_METRES, &c), TPLVM_ERR_UNKNOWN_UNIT);
+    assert_int_equal(tplvm_motion_to_bvh(&a->ctx, a, TPLVM_UNIT_METRES, &c), TPLVM_ERR_UNKNOWN_UNIT);
     assert_null(c);
     tplvm_motion_destroy(mm);
     tplvm_motion_destroy(cm);
@@ -659,7 +659,7 @@ static void test_to_bvh(void **state) {
   tplvm_motion_destroy(b);
   {
     tplvm_motion *h = load_hand();
-    assert_int_equal(tplvm_motion_to_bvh(h, TPLVM_UNIT_KEEP, &c), TPLVM_OK);
+    assert_int_equal(tplvm_motion_to_bvh(&h->ctx, h, TPLVM_UNIT_KEEP, &c), TPLVM_OK);
     assert_int_equal(c->n_channels, h->n_channels);
     assert_memory_equal(c->joints, h->joints, sizeof(tplvm_joint) * H_NJ);
     assert_memory_equal(c->motion, h->motion, sizeof(double) * H_NC * h->n_frames);
@@ -701,7 +701,7 @@ static void test_to_bvh_gimbal(void **state) {
     fr[3] = 30.0; fr[4] = y; fr[5] = -50.0;
     fr[6] = -20.0; fr[7] = -y; fr[8] = 70.0;
   }
-  assert_int_equal(tplvm_motion_to_bvh(a, TPLVM_UNIT_KEEP, &b), TPLVM_OK);
+  assert_int_equal(tplvm_motion_to_bvh(&a->ctx, a, TPLVM_UNIT_KEEP, &b), TPLVM_OK);
   for (f = 0; f < nf; ++f) {
     double e;
     assert_int_equal(tplvm_fk(a, a->motion + f * nc, pa, ra), TPLVM_OK);
@@ -786,11 +786,11 @@ static void test_errors(void **state) {
   }
   /* tplvm_motion_to_bvh */
   out = (tplvm_motion *)(void *)&bad; /* sentinel */
-  assert_int_equal(tplvm_motion_to_bvh(NULL, TPLVM_UNIT_KEEP, &out), TPLVM_ERR_NULL_ARGUMENT);
-  assert_int_equal(tplvm_motion_to_bvh(m, TPLVM_UNIT_KEEP, NULL), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_motion_to_bvh(NULL, NULL, TPLVM_UNIT_KEEP, &out), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_motion_to_bvh(&m->ctx, m, TPLVM_UNIT_KEEP, NULL), TPLVM_ERR_NULL_ARGUMENT);
   bad = *m;
   bad.motion = NULL;
-  assert_int_equal(tplvm_motion_to_bvh(&bad, TPLVM_UNIT_KEEP, &out), TPLVM_ERR_NULL_ARGUMENT);
+  assert_int_equal(tplvm_motion_to_bvh(&bad.ctx, &bad, TPLVM_UNIT_KEEP, &out), TPLVM_ERR_NULL_ARGUMENT);
   assert_true(out == (tplvm_motion *)(void *)&bad);
   tplvm_motion_destroy(m);
   /* allocator failures: every allocation in turn, no leak, *out untouched */
@@ -800,7 +800,7 @@ static void test_errors(void **state) {
     a = make_asf_like(&c, 12);
     al.fail_at = k;
     out = (tplvm_motion *)(void *)&bad;
-    r = tplvm_motion_to_bvh(a, TPLVM_UNIT_KEEP, &out);
+    r = tplvm_motion_to_bvh(&a->ctx, a, TPLVM_UNIT_KEEP, &out);
     if (r == TPLVM_OK) {
       double wpos = 0.0, wrot = 0.0;
       assert_true(k > 1);
@@ -847,7 +847,7 @@ static void test_gait_bvh(void **state) {
     txt = (char *)malloc(len + 1);
     assert_non_null(txt);
     assert_int_equal(gait_to_bvh(ch, NF, 30.0, txt, len + 1), len);
-    assert_int_equal(tplvm_bvh_parse(NULL, txt, len, &m, NULL), TPLVM_OK);
+    assert_int_equal(tplvm_bvh_load(NULL, txt, len, &m, NULL), TPLVM_OK);
     free(txt);
     assert_int_equal(m->n_channels, GAIT_BVH_CHANNELS);
     for (f = 0; f < NF; ++f) {

@@ -503,7 +503,7 @@ static void test_no_first_prior(void **state) {
   ref_opts o = {0, 0, 0, 0, 1, 0, 0, 0.0, 0.0};
   tplvm_gplvm_desc desc;
   tplvm_gplvm *m0, *m1, *m2;
-  tplvm_gradient_check chk;
+  tplvm_gradient_info chk;
   unsigned char *buf;
   size_t size;
   int s, c, i, np, start;
@@ -514,7 +514,7 @@ static void test_no_first_prior(void **state) {
   desc.dynamics.no_first_prior = 1;
   assert_int_equal(tplvm_gplvm_create(NULL, &desc, &m1), TPLVM_OK);
   desc.dynamics.no_first_prior = 2;
-  assert_int_equal(tplvm_gplvm_create(NULL, &desc, &m2), TPLVM_ERR_INVALID_OPTION);
+  assert_int_equal(tplvm_gplvm_create(NULL, &desc, &m2), TPLVM_ERR_INVALID_FLAG);
   np = tplvm_gplvm_num_params(m0);
   p = dalloc((size_t)np); g0 = dalloc((size_t)np); g1 = dalloc((size_t)np);
   assert_int_equal(tplvm_gplvm_get_params(m0, p), TPLVM_OK);
@@ -632,7 +632,7 @@ static void test_gradient_fd(void **state) {
       test_alloc al;
       tplvm_context c = poison_context(&al, BACKENDS[bi]);
       test_rng r = {0x9a7ull + (uint64_t)ci};
-      tplvm_gradient_check chk;
+      tplvm_gradient_info chk;
       tplvm_gplvm *m;
       double *p, f;
       int np;
@@ -724,7 +724,7 @@ static const fit_fixture *fitted(void) {
   int quick = test_quick(), i, c, s, a;
   tplvm_gplvm_desc desc;
   tplvm_lbfgs_param prm;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   tplvm_result res;
   double *p, f_start, f_end;
   if (F->ready) return F;
@@ -1240,11 +1240,11 @@ static void test_create_errors(void **state) {
   EXPECT_CREATE(&d, TPLVM_ERR_INVALID_ACTIVITY);
   d = base; d.dynamics.n_activities = TPLVM_MAX_ACTIVITIES; d.dynamics.seq_activity = ACT9;
   EXPECT_CREATE(&d, TPLVM_ERR_INVALID_ACTIVITY);
-  d = base; d.dynamics.differences = 2; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_OPTION);
-  d = base; d.dynamics.differences = -1; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_OPTION);
-  d = base; d.dynamics.fix_hyperparameters = 2; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_OPTION);
-  d = base; d.dynamics.balanced = -1; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_OPTION);
-  d = base; d.dynamics.balanced = 3; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_OPTION);
+  d = base; d.dynamics.differences = 2; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_FLAG);
+  d = base; d.dynamics.differences = -1; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_FLAG);
+  d = base; d.dynamics.fix_hyperparameters = 2; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_FLAG);
+  d = base; d.dynamics.balanced = -1; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_FLAG);
+  d = base; d.dynamics.balanced = 3; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_FLAG);
   bad = dk; bad.n_params = 2; d = base; d.dynamics.kernel = &bad;
   EXPECT_CREATE(&d, TPLVM_ERR_INVALID_KERNEL);
   { /* the valid edges succeed: MAX_ACTIVITIES with the last one used, seq_activity NULL */

@@ -334,7 +334,7 @@ static void test_objective_wide(void **state) {
     tplvm_context c = backend_ctx(BACKENDS[bi]);
     tplvm_kernel k;
     tplvm_gplvm *m;
-    tplvm_gradient_check chk;
+    tplvm_gradient_info chk;
     double *p, f;
     int np;
     build_kernel(&rk, &k);
@@ -368,7 +368,7 @@ static void test_gradient_fd(void **state) {
       ref_opts o = {1, 0, 0, 0.0, 0};
       tplvm_kernel k, *kp = NULL;
       tplvm_gplvm *m;
-      tplvm_gradient_check chk;
+      tplvm_gradient_info chk;
       double *p;
       int np;
       char where[80];
@@ -524,7 +524,7 @@ static void test_recovery(void **state) {
   for (q = 1; q <= 2; ++q) {
     ref_opts o = {1, 0, 0, 0.0, 0};
     tplvm_gplvm *m = make_model(NULL, n, d, q, y, NULL, NULL, o);
-    tplvm_lbfgs_report rep;
+    tplvm_lbfgs_info rep;
     tplvm_result res;
     double best_pca = 0.0, best = 0.0;
     assert_int_equal(tplvm_gplvm_latent(m, x, (size_t)q), TPLVM_OK);
@@ -555,7 +555,7 @@ static void test_fit_and_predict(void **state) {
   ref_opts o = {1, 0, 0, 0.0, 0};
   tplvm_gplvm *m;
   tplvm_kernel k;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   tplvm_result res;
   int i, j, np;
   (void)state;
@@ -907,7 +907,7 @@ static void test_oil(void **state) {
   int label[N], i, e_pca, e_gp;
   ref_opts o = {1, 0, 0, 0.0, 0};
   tplvm_gplvm *m;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   tplvm_result res;
   FILE *probe;
   (void)state;

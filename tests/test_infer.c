@@ -166,7 +166,7 @@ static const fixture *fitted(void) {
   gen g;
   tplvm_gplvm_desc desc;
   tplvm_lbfgs_param prm;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   tplvm_result res;
   double *yc, *xin, *z, mean_lib[D], scale_lib[D];
   if (F->ready) return F;
@@ -355,7 +355,7 @@ static double norm2(size_t n, const double *v) {
    frames' latent points) and, unless the run hit its iteration limit, a local minimum
    (coordinate probes of +-h do not decrease it). */
 static void check_minimum(const fixture *F, int T, const double *xs, const double *y, int act,
-                          const tplvm_lbfgs_report *rep, const char *where) {
+                          const tplvm_lbfgs_info *rep, const char *where) {
   double *xp = dalloc((size_t)T * Q), *x0 = dalloc((size_t)T * Q), *g = dalloc((size_t)T * Q);
   double f, f0, worst = 0.0, h = 1e-3 * F->spread, gn;
   int t, c, sgn;
@@ -420,7 +420,7 @@ static void test_missing_data(void **state) {
     for (mode = 0; mode < 2; ++mode) {
       int act = mode ? a : -1;
       char where[96];
-      tplvm_lbfgs_report rep;
+      tplvm_lbfgs_info rep;
       tplvm_result r;
       fill(x, (size_t)T * Q, NAN);
       fill(yf, (size_t)T * D, NAN);
@@ -477,7 +477,7 @@ static void test_training_frames(void **state) {
   const fixture *F = fitted();
   int T = 0, t, c, i, idx[64];
   double y[64 * D], x[64 * Q], yf[64 * D], dmax = 0.0, dsum = 0.0, pe = 0.0, pe0 = 0.0;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   (void)state;
   for (i = 3; i < F->n && T < 64; i += 7) idx[T++] = i;
   for (t = 0; t < T; ++t) memcpy(y + t * D, F->y + idx[t] * D, D * sizeof(double));
@@ -516,7 +516,7 @@ static void test_variants(void **state) {
   double y1[D], x1[Q], yf1[D];
   test_rng r = {0x77aull};
   tplvm_lbfgs_param prm;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   int t, c, act;
   (void)state;
   /* random masks, at least one observed channel per frame, on the held-out run sequence */
@@ -589,8 +589,8 @@ static void test_starts_and_objective(void **state) {
   const fixture *F = fitted();
   double y[T * D], x[T * Q], x2[T * Q], xf[T * Q], g[T * Q], gr[T * Q], f, fr, worst = 0.0;
   tplvm_infer_desc desc;
-  tplvm_infer_report rep, rep2;
-  tplvm_gradient_check chk;
+  tplvm_infer_info rep, rep2;
+  tplvm_gradient_info chk;
   const void *u[2];
   int a, act, t, c, k;
   (void)state;
@@ -668,9 +668,9 @@ static void test_first_step_direction(void **state) {
   const fixture *F = fitted();
   double y[T * D], x0[T * Q], x1[T * Q], g[T * Q], dx[T * Q], cosv, worst = 0.0;
   tplvm_lbfgs_param prm;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   tplvm_infer_desc desc;
-  tplvm_infer_report irep;
+  tplvm_infer_info irep;
   int a, act, t, c, i;
   (void)state;
   tplvm_lbfgs_param_init(&prm);
@@ -717,7 +717,7 @@ static double EX[EBUF], EYF[EBUF];
 static void expect_infer(const tplvm_gplvm *m, int T, const double *y, size_t ldy, int act,
                          const tplvm_lbfgs_param *prm, double *x, size_t ldx, double *yf,
                          size_t ldyf, tplvm_result want, int line) {
-  tplvm_lbfgs_report rep, rep0;
+  tplvm_lbfgs_info rep, rep0;
   tplvm_result r;
   memset(&rep, 0x5a, sizeof rep);
   rep0 = rep;
@@ -744,7 +744,7 @@ static void test_errors(void **state) {
   tplvm_gplvm_desc desc;
   tplvm_gplvm *plain = NULL;
   tplvm_lbfgs_param prm;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   const tplvm_gplvm *m = F->m;
   int c, t;
   long calls;
@@ -841,7 +841,7 @@ static void test_alloc_sweep(void **state) {
     int failures = 0, done = 0;
     assert_true(tplvm_gplvm_infer(F->m, T, y, D, act, NULL, x_ok, Q, yf_ok, D, NULL) > 0);
     for (k = 1; k <= 50 && !done; ++k) {
-      tplvm_lbfgs_report rep, rep0;
+      tplvm_lbfgs_info rep, rep0;
       tplvm_result r;
       memset(&rep, 0x5a, sizeof rep);
       rep0 = rep;

@@ -96,7 +96,7 @@ static int cmu_fit_model(const cmu_case *cc, cmu_fit *f, cmu_result *res) {
   tplvm_gplvm_desc desc;
   tplvm_gplvm *m = NULL;
   tplvm_lbfgs_param prm;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   tplvm_kernel dk;
   clock_t t0;
 
@@ -199,7 +199,7 @@ static void cmu_reconstruct(const cmu_case *cc, const cmu_fit *f, cmu_result *re
   double *yq, *yf, *xf, *xs, mean[CMU_D], scale[CMU_D];
   int t, c, i;
   tplvm_infer_desc id;
-  tplvm_infer_report fr, sr;
+  tplvm_infer_info fr, sr;
   clock_t t0;
 
   yq = (double *)malloc(sizeof(double) * T * CMU_D);

@@ -679,7 +679,7 @@ static void test_chol_jitter_indefinite(void **state) {
       assert_int_equal(info.failed_pivot, -1);
       /* max_tries < 1 is refused with the input untouched */
       memcpy(w, a, (size_t)n * lda * sizeof(double));
-      assert_int_equal(tplvm_chol_factor_jitter(&c, n, w, lda, 0, &info), TPLVM_ERR_INVALID_OPTION);
+      assert_int_equal(tplvm_chol_factor_jitter(&c, n, w, lda, 0, &info), TPLVM_ERR_INVALID_MAX_TRIES);
       assert_memory_equal(w, a, (size_t)n * lda * sizeof(double));
     }
     free(a); free(w);
@@ -697,12 +697,12 @@ static void test_argument_errors(void **state) {
   assert_int_equal(tplvm_chol_factor_jitter(NULL, 4, a, 3, 3, NULL), TPLVM_ERR_INVALID_STRIDE);
   assert_int_equal(tplvm_chol_inverse(NULL, 4, a, 2), TPLVM_ERR_INVALID_STRIDE);
   assert_int_equal(tplvm_chol_logdet(4, a, 2, &ld), TPLVM_ERR_INVALID_STRIDE);
-  assert_int_equal(tplvm_trsm_lower(NULL, 2, 4, 2, a, 4, b, 2), TPLVM_ERR_INVALID_OPTION);
+  assert_int_equal(tplvm_trsm_lower(NULL, 2, 4, 2, a, 4, b, 2), TPLVM_ERR_INVALID_TRANSPOSE);
   assert_int_equal(tplvm_trsm_lower(NULL, 0, 4, 2, a, 4, b, 1), TPLVM_ERR_INVALID_STRIDE);
   assert_int_equal(tplvm_trsm_lower(NULL, 0, 4, 0, a, 4, b, 2), TPLVM_ERR_INVALID_SIZE);
   assert_int_equal(tplvm_chol_solve(NULL, 4, 2, a, 4, NULL, 2), TPLVM_ERR_NULL_ARGUMENT);
   assert_int_equal(tplvm_gemm(NULL, 2, 0, 2, 2, 2, 1.0, a, 4, a, 4, 0.0, b, 2),
-                   TPLVM_ERR_INVALID_OPTION);
+                   TPLVM_ERR_INVALID_TRANSPOSE);
   assert_int_equal(tplvm_gemm(NULL, 0, 0, 2, 2, 2, 1.0, a, 1, a, 4, 0.0, b, 2),
                    TPLVM_ERR_INVALID_STRIDE);
   assert_int_equal(tplvm_gemm(NULL, 0, 0, 2, 2, 2, 1.0, a, 4, a, 4, 0.0, b, 1),

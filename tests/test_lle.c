@@ -695,8 +695,8 @@ static void test_weights_errors(void **state) {
                    TPLVM_ERR_NULL_ARGUMENT);
   for (i = 0; i < N * N; ++i) assert_true(nbr[i] == NBR_SENTINEL && w[i] == W_SENTINEL);
   /* regulariser not finite */
-  EXPECT_LLE(&good, N, 3, NAN, TPLVM_ERR_INVALID_OPTION);
-  EXPECT_LLE(&good, N, 3, INFINITY, TPLVM_ERR_INVALID_OPTION);
+  EXPECT_LLE(&good, N, 3, NAN, TPLVM_ERR_INVALID_REGULARISER);
+  EXPECT_LLE(&good, N, 3, INFINITY, TPLVM_ERR_INVALID_REGULARISER);
   /* duplicate points: point 0's three nearest coincide with it (K = 3, and K = 1 for a pair) */
   memcpy(fd, f, sizeof f);
   for (i = 1; i < 4; ++i) memcpy(fd + 3 * i, fd, 3 * sizeof(double));
@@ -1000,7 +1000,7 @@ static void test_prior_gradient_fd(void **state) {
       const double *ww[2];
       tplvm_gplvm_desc d;
       tplvm_gplvm *m;
-      tplvm_gradient_check chk;
+      tplvm_gradient_info chk;
       test_alloc al;
       tplvm_context ctx = test_context(&al, BACKENDS[bi]);
       test_rng rng = {0xfd0ull + (uint64_t)cfg};
@@ -1077,7 +1077,7 @@ static void test_prior_changes_fit(void **state) {
   for (s = 0; s < 3; ++s) {
     tplvm_gplvm_desc d;
     tplvm_gplvm *m;
-    tplvm_lbfgs_report rep;
+    tplvm_lbfgs_info rep;
     tplvm_result r;
     ll_desc(&d, &L, 2, NULL, s ? nb : NULL, s ? ww : NULL, S2[s], 0);
     d.x_init = xq;
@@ -1135,7 +1135,7 @@ static void test_prior_create_errors(void **state) {
   }
   d = base; d.ll_w = NULL; EXPECT_CREATE(&d, TPLVM_ERR_NULL_ARGUMENT);
   d = base; d.ll_nbr = NULL; EXPECT_CREATE(&d, TPLVM_ERR_NULL_ARGUMENT);
-  d = base; d.ll_nbr = nnull; d.ll_w = wnull; EXPECT_CREATE(&d, TPLVM_ERR_NULL_ARGUMENT);
+  d = base; d.ll_nbr = nnull; d.ll_w = wnull; EXPECT_CREATE(&d, TPLVM_ERR_NO_DIMENSION);
   nbad[0] = nb[0]; nbad[1] = NULL; wbad[0] = ww[0]; wbad[1] = ww[1];
   d = base; d.ll_nbr = nbad; d.ll_w = wbad; EXPECT_CREATE(&d, TPLVM_ERR_NULL_ARGUMENT);
   nbad[1] = nb[1]; wbad[1] = NULL;
@@ -1145,10 +1145,10 @@ static void test_prior_create_errors(void **state) {
   d = base; d.ll_k = MN; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_NEIGHBOURS);
   d = base; d.ll_k = MN + 5; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_NEIGHBOURS);
   /* sigma2: the header says "> 0"; the code reports an out-of-range option */
-  d = base; d.ll_sigma2 = 0.0; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_OPTION);
-  d = base; d.ll_sigma2 = -1.0; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_OPTION);
-  d = base; d.ll_sigma2 = NAN; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_OPTION);
-  d = base; d.ll_sigma2 = INFINITY; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_OPTION);
+  d = base; d.ll_sigma2 = 0.0; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_VARIANCE);
+  d = base; d.ll_sigma2 = -1.0; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_VARIANCE);
+  d = base; d.ll_sigma2 = NAN; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_VARIANCE);
+  d = base; d.ll_sigma2 = INFINITY; EXPECT_CREATE(&d, TPLVM_ERR_INVALID_VARIANCE);
   /* neighbour indices: out of range, the point itself; in dimension 1, last row too */
   {
     static const int POS[4] = {0, 37, MN * MK - 1, 50};

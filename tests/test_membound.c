@@ -218,10 +218,10 @@ typedef struct mb_ctx {
 static tplvm_result bvh_case(mb_ctx *X, const char *what, const char *text, size_t len,
                              const char *path, tplvm_motion **keep) {
   tplvm_motion *m = NULL;
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   tplvm_result r, rf;
   size_t base = mb_start(&X->al);
-  r = tplvm_bvh_parse(&X->c, text, len, &m, &e);
+  r = tplvm_bvh_load(&X->c, text, len, &m, &e);
   X->parse_biggest = X->al.biggest;
   mb_check(X->parse, what, len, X->al.peak - base, 0);
   if (r == TPLVM_OK && keep) *keep = m;
@@ -289,7 +289,7 @@ static void test_bvh(void **state) {
      tplvm_joint per joint, grown by doubling: 1536 at most while it moves to 1024), bounded
      by TPLVM_MAX_JOINTS whatever the text */
   jbytes = (size_t)(1536 * sizeof(tplvm_joint) + 16384);
-  mb_stat_init(&sp, "tplvm_bvh_parse", 4, (double)jbytes, "1536 joints + 16 KiB");
+  mb_stat_init(&sp, "tplvm_bvh_load", 4, (double)jbytes, "1536 joints + 16 KiB");
   mb_stat_init(&sf, "tplvm_bvh_load_file", 5, (double)jbytes + 1, "1536 joints + 16 KiB + 1");
   X.c = mb_context(&X.al);
   X.parse = &sp;
@@ -420,10 +420,10 @@ static double amc_extra(const tplvm_motion *s) {
 static tplvm_result asf_case(mb_ctx *X, const char *what, const char *text, size_t len,
                              const char *path, tplvm_motion **keep) {
   tplvm_motion *m = NULL;
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   tplvm_result r, rf;
   size_t base = mb_start(&X->al);
-  r = tplvm_asf_parse(&X->c, text, len, &m, &e);
+  r = tplvm_asf_load(&X->c, text, len, &m, &e);
   mb_check(X->parse, what, len, X->al.peak - base, 0);
   if (r == TPLVM_OK && keep) *keep = m;
   else tplvm_motion_destroy(m);
@@ -439,16 +439,16 @@ static tplvm_result asf_case(mb_ctx *X, const char *what, const char *text, size
 static tplvm_result amc_case(mb_ctx *X, const tplvm_motion *s, const char *what,
                              const char *text, size_t len, const char *path, int *frames) {
   tplvm_motion *m = NULL;
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   tplvm_result r, rf;
   size_t base = mb_start(&X->al);
-  r = tplvm_amc_parse(s, text, len, &m, &e);
+  r = tplvm_amc_load(&s->ctx, s, text, len, &m, &e);
   mb_check(X->parse, what, len, X->al.peak - base, amc_extra(s));
   if (r == TPLVM_OK && frames) *frames = m->n_frames;
   tplvm_motion_destroy(m);
   m = NULL;
   base = mb_start(&X->al);
-  rf = tplvm_amc_load_file(s, path ? path : tmp_write(text, len), &m, &e);
+  rf = tplvm_amc_load_file(&s->ctx, s, path ? path : tmp_write(text, len), &m, &e);
   mb_check(X->file, what, len, X->al.peak - base, amc_extra(s));
   assert_int_equal(rf, r);
   tplvm_motion_destroy(m);
@@ -490,9 +490,9 @@ static void test_asf_amc(void **state) {
   char what[96];
   tplvm_motion *s = NULL;
   (void)state;
-  mb_stat_init(&ap, "tplvm_asf_parse", 32, 16384, "16 KiB");
+  mb_stat_init(&ap, "tplvm_asf_load", 32, 16384, "16 KiB");
   mb_stat_init(&af, "tplvm_asf_load_file", 33, 16385, "16 KiB + 1");
-  mb_stat_init(&mp, "tplvm_amc_parse", 8, 32768, "32 KiB + S");
+  mb_stat_init(&mp, "tplvm_amc_load", 8, 32768, "32 KiB + S");
   mb_stat_init(&mf, "tplvm_amc_load_file", 9, 32769, "32 KiB + 1 + S");
   X.c = mb_context(&X.al);
   X.parse = &ap;
@@ -565,7 +565,7 @@ static void test_asf_amc(void **state) {
                              ":hierarchy\nbegin\nroot a\nend\n";
     static const int NFR[3] = {200000, 17, 16};
     s = NULL;
-    assert_int_equal(tplvm_asf_parse(&Y.c, ONE, strlen(ONE), &s, NULL), TPLVM_OK);
+    assert_int_equal(tplvm_asf_load(&Y.c, ONE, strlen(ONE), &s, NULL), TPLVM_OK);
     assert_int_equal(s->n_channels, 1);
     for (t = 0; t < 3; ++t) {
       memset(&b, 0, sizeof b);
@@ -586,7 +586,7 @@ static void test_asf_amc(void **state) {
   memset(&b, 0, sizeof b);
   asf_many_bones(&b, 1023, 1);
   s = NULL;
-  assert_int_equal(tplvm_asf_parse(&Y.c, b.p, b.n, &s, NULL), TPLVM_OK);
+  assert_int_equal(tplvm_asf_load(&Y.c, b.p, b.n, &s, NULL), TPLVM_OK);
   free(b.p);
   memset(&b, 0, sizeof b);
   for (t = 1; t <= 17; ++t) {
@@ -1089,7 +1089,7 @@ static void test_feature_files(void **state) {
     sb_printf(&b, "Frames: 2\nFrame Time: 1\n");
     for (i = 0; i < 2 * 6 * nj; ++i) sb_printf(&b, "%d ", i % 7);
     m = NULL;
-    assert_int_equal(tplvm_bvh_parse(NULL, b.p, b.n, &m, NULL), TPLVM_OK);
+    assert_int_equal(tplvm_bvh_load(NULL, b.p, b.n, &m, NULL), TPLVM_OK);
     free(b.p);
     drop = (unsigned char *)calloc((size_t)m->n_channels, 1);
     assert_non_null(drop);

@@ -439,7 +439,7 @@ static void test_runtime_with_skeleton(void **state) {
   assert_int_equal(tplvm_runtime_create(NULL, m, &rd, &rt), TPLVM_ERR_NO_FEATURES);
   rd.features = f;
   rd.frame_time = -1.0;
-  assert_int_equal(tplvm_runtime_create(NULL, m, &rd, &rt), TPLVM_ERR_INVALID_OPTION);
+  assert_int_equal(tplvm_runtime_create(NULL, m, &rd, &rt), TPLVM_ERR_INVALID_FRAME_TIME);
   rd.frame_time = 0.0;
   assert_null(rt);
   assert_int_equal(tplvm_runtime_create(NULL, m, &rd, &rt), TPLVM_OK);
@@ -495,7 +495,7 @@ static void test_runtime_with_skeleton(void **state) {
   }
   /* a state of one runtime is refused by another */
   assert_int_equal(tplvm_runtime_create(NULL, m, NULL, &rt), TPLVM_OK);
-  assert_int_equal(tplvm_runtime_advance(rt, st), TPLVM_ERR_INVALID_OPTION);
+  assert_int_equal(tplvm_runtime_advance(rt, st), TPLVM_ERR_STATE_MISMATCH);
   {
     size_t sb = tplvm_runtime_state_size(rt);
     unsigned char *m2 = (unsigned char *)malloc(sb);

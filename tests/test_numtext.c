@@ -55,7 +55,7 @@ typedef struct num_run {
   char *text;          /* the BVH */
   double *want;        /* strtod of each value string */
   char **str;          /* the value strings */
-  char *written;       /* tplvm_bvh_write of what was read */
+  char *written;       /* tplvm_bvh_save of what was read */
   size_t wlen;
 } num_run;
 
@@ -104,13 +104,13 @@ static void num_free(num_run *R, int n) {
 /* Parse R's text and write it back; returns the motion (the caller destroys it). */
 static tplvm_motion *num_parse_write(num_run *R, char **written, size_t *wlen) {
   tplvm_motion *m = NULL;
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   size_t n;
-  assert_int_equal(tplvm_bvh_parse(NULL, R->text, strlen(R->text), &m, &e), TPLVM_OK);
-  assert_int_equal(tplvm_bvh_write(m, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &n), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_load(NULL, R->text, strlen(R->text), &m, &e), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_save(m, TPLVM_BVH_OWN_CHANNELS, NULL, 0, &n), TPLVM_OK);
   *written = (char *)malloc(n + 1);
   assert_non_null(*written);
-  assert_int_equal(tplvm_bvh_write(m, TPLVM_BVH_OWN_CHANNELS, *written, n, &n), TPLVM_OK);
+  assert_int_equal(tplvm_bvh_save(m, TPLVM_BVH_OWN_CHANNELS, *written, n, &n), TPLVM_OK);
   (*written)[n] = 0;
   *wlen = n;
   return m;
@@ -157,7 +157,7 @@ static void test_numbers_against_libc(void **state) {
       tplvm_motion *b = NULL;
       one[0] = BAD[i];
       t = bvh_of(one, 1);
-      if (tplvm_bvh_parse(NULL, t, strlen(t), &b, NULL) != TPLVM_ERR_PARSE)
+      if (tplvm_bvh_load(NULL, t, strlen(t), &b, NULL) != TPLVM_ERR_PARSE)
         fail_msg("'%s' was not refused", BAD[i]);
       free(t);
     }

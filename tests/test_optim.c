@@ -153,7 +153,7 @@ static void test_rosenbrock(void **state) {
   for (s = 0; s < 3; ++s) {
     int n = NS[s];
     double x[50], g[50], fx = NAN, err = 0.0, f;
-    tplvm_lbfgs_report rep;
+    tplvm_lbfgs_info rep;
     objective o;
     tplvm_result r;
     char where[32];
@@ -182,7 +182,7 @@ static void test_ill_conditioned(void **state) {
   enum { N = 100 };
   double a[N], c[N], x[N], fx, err = 0.0;
   tplvm_lbfgs_param prm;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   objective o;
   tplvm_result r;
   test_rng rng = {0x1111ull};
@@ -212,7 +212,7 @@ static void test_ill_conditioned(void **state) {
 static void test_max_iterations(void **state) {
   double x[10], x0[10], g[10], f0, fx;
   tplvm_lbfgs_param prm;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   objective o;
   (void)state;
   obj_init(&o, rosen, 10);
@@ -235,7 +235,7 @@ static void test_max_iterations(void **state) {
 static void test_max_evaluations(void **state) {
   double x[10], x0[10], g[10], f0, fx;
   tplvm_lbfgs_param prm;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   objective o;
   int cap;
   (void)state;
@@ -262,7 +262,7 @@ static void test_max_evaluations(void **state) {
 
 static void test_already_minimized(void **state) {
   double x[10], fx = -1.0;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   objective o;
   int i;
   (void)state;
@@ -279,7 +279,7 @@ static void test_already_minimized(void **state) {
 
 static void test_cancel(void **state) {
   double x[10], last[10], fx;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   objective o;
   (void)state;
   obj_init(&o, rosen, 10);
@@ -300,7 +300,7 @@ static void test_wrong_gradient(void **state) {
   (void)state;
   for (s = 0; s < 3; ++s) {
     double x[10], g[10], f0, fx = NAN;
-    tplvm_lbfgs_report rep;
+    tplvm_lbfgs_info rep;
     objective o;
     tplvm_result r;
     int i;
@@ -322,7 +322,7 @@ static void test_wrong_gradient(void **state) {
 static void test_nan_barrier(void **state) {
   double x[3], fx, a[3] = {1.0, 1.0, 1.0}, c[3] = {1.8, 0.0, 0.0};
   tplvm_lbfgs_param prm;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   objective o;
   tplvm_result r;
   (void)state;
@@ -355,7 +355,7 @@ static void test_not_finite_start(void **state) {
   (void)state;
   for (mode = 1; mode <= 4; ++mode) {
     double x[4] = {0.5, -0.5, 0.25, 2.0}, keep[4], fx = 123.0;
-    tplvm_lbfgs_report rep;
+    tplvm_lbfgs_info rep;
     objective o;
     tplvm_result r;
     obj_init(&o, rosen, 4);
@@ -388,7 +388,7 @@ static void test_wolfe_conditions(void **state) {
     int n = 10;
     double x[10], px[10], pg[10], fx;
     tplvm_lbfgs_param prm;
-    tplvm_lbfgs_report rep;
+    tplvm_lbfgs_info rep;
     objective o;
     obj_init(&o, rosen, n);
     tplvm_lbfgs_param_init(&prm);
@@ -487,7 +487,7 @@ static void test_workspace(void **state) {
     size_t bytes = tplvm_lbfgs_workspace_size(n, MS[s]);
     unsigned char *raw = (unsigned char *)malloc(bytes + 1);
     tplvm_lbfgs_param prm;
-    tplvm_lbfgs_report rep, rep2;
+    tplvm_lbfgs_info rep, rep2;
     test_alloc al;
     tplvm_context ctx = test_context(&al, TPLVM_BACKEND_DEFAULT);
     objective o;
@@ -521,7 +521,7 @@ static void test_workspace(void **state) {
 static void test_check_gradient(void **state) {
   enum { N = 12 };
   double x[N], keep[N];
-  tplvm_gradient_check chk, keepchk;
+  tplvm_gradient_info chk, keepchk;
   objective o;
   test_rng r = {0x777ull};
   int i, idx;
@@ -555,7 +555,7 @@ static void test_check_gradient(void **state) {
   assert_int_equal(tplvm_check_gradient(NULL, evaluate, &o, N, x, -1.0, 0.0, &chk), TPLVM_ERR_INVALID_STEP);
   assert_int_equal(tplvm_check_gradient(NULL, evaluate, &o, N, x, NAN, 0.0, &chk), TPLVM_ERR_INVALID_STEP);
   assert_int_equal(tplvm_check_gradient(NULL, evaluate, &o, N, x, INFINITY, 0.0, &chk), TPLVM_ERR_INVALID_STEP);
-  assert_int_equal(tplvm_check_gradient(NULL, evaluate, &o, N, x, 0.0, -1.0, &chk), TPLVM_ERR_INVALID_OPTION);
+  assert_int_equal(tplvm_check_gradient(NULL, evaluate, &o, N, x, 0.0, -1.0, &chk), TPLVM_ERR_INVALID_FLOOR);
   o.nan_at_start = 1;
   assert_int_equal(tplvm_check_gradient(NULL, evaluate, &o, N, x, 0.0, 0.0, &chk), TPLVM_ERR_OBJECTIVE_NOT_FINITE);
   o.nan_at_start = 0;

@@ -170,8 +170,8 @@ static void test_contacts_errors(void **state) {
   double h[6] = {3, 2, 1, 2, 3, 4};
   int c[6] = {7, 7, 7, 7, 7, 7}, n = -1, k;
   (void)state;
-  assert_int_equal(tplvm_detect_contacts(6, h, 1, 0.0, 2, c, &n), TPLVM_ERR_INVALID_OPTION);
-  assert_int_equal(tplvm_detect_contacts(6, h, 1, 0.5, 0, c, &n), TPLVM_ERR_INVALID_OPTION);
+  assert_int_equal(tplvm_detect_contacts(6, h, 1, 0.0, 2, c, &n), TPLVM_ERR_INVALID_CONTACT_PARAM);
+  assert_int_equal(tplvm_detect_contacts(6, h, 1, 0.5, 0, c, &n), TPLVM_ERR_INVALID_CONTACT_PARAM);
   assert_int_equal(tplvm_detect_contacts(0, h, 1, 0.5, 2, c, &n), TPLVM_ERR_INVALID_SIZE);
   assert_int_equal(tplvm_detect_contacts(6, NULL, 1, 0.5, 2, c, &n), TPLVM_ERR_NULL_ARGUMENT);
   h[4] = NAN;

@@ -455,7 +455,7 @@ static const fixture *fitted(void) {
   int quick = test_quick(), s, i, j, a, c, t;
   tplvm_gplvm_desc desc;
   tplvm_lbfgs_param prm;
-  tplvm_lbfgs_report rep;
+  tplvm_lbfgs_info rep;
   double *yc, *xin, *z;
   if (F->ready) return F;
   assert_false(F->failed);
@@ -2234,13 +2234,13 @@ static void test_states(void **state) {
   get_frame(rt2, other, &fo);
   fill(x, Q, -7.0); fill(w, NACT, -7.0); fill(p, D, -7.0); fill(pos, 3, -7.0); fill(rot, 9, -7.0);
   root = start;
-  assert_int_equal(tplvm_runtime_state_start(F->rt, other, x0, NULL), TPLVM_ERR_INVALID_OPTION);
-  assert_int_equal(tplvm_runtime_advance(F->rt, other), TPLVM_ERR_INVALID_OPTION);
-  assert_int_equal(tplvm_runtime_state_frame(F->rt, other, x, w, p, NULL, &root), TPLVM_ERR_INVALID_OPTION);
-  assert_int_equal(tplvm_runtime_state_fk(F->rt, other, pos, rot), TPLVM_ERR_INVALID_OPTION);
-  assert_int_equal(tplvm_runtime_step(F->rt, other, x0, x, w, p), TPLVM_ERR_INVALID_OPTION);
-  assert_int_equal(tplvm_runtime_pose(F->rt, other, x0, p), TPLVM_ERR_INVALID_OPTION);
-  assert_int_equal(tplvm_runtime_advance(rt2, st), TPLVM_ERR_INVALID_OPTION);
+  assert_int_equal(tplvm_runtime_state_start(F->rt, other, x0, NULL), TPLVM_ERR_STATE_MISMATCH);
+  assert_int_equal(tplvm_runtime_advance(F->rt, other), TPLVM_ERR_STATE_MISMATCH);
+  assert_int_equal(tplvm_runtime_state_frame(F->rt, other, x, w, p, NULL, &root), TPLVM_ERR_STATE_MISMATCH);
+  assert_int_equal(tplvm_runtime_state_fk(F->rt, other, pos, rot), TPLVM_ERR_STATE_MISMATCH);
+  assert_int_equal(tplvm_runtime_step(F->rt, other, x0, x, w, p), TPLVM_ERR_STATE_MISMATCH);
+  assert_int_equal(tplvm_runtime_pose(F->rt, other, x0, p), TPLVM_ERR_STATE_MISMATCH);
+  assert_int_equal(tplvm_runtime_advance(rt2, st), TPLVM_ERR_STATE_MISMATCH);
   assert_true(all_equal(x, Q, -7.0) && all_equal(w, NACT, -7.0) && all_equal(p, D, -7.0) &&
               all_equal(pos, 3, -7.0) && all_equal(rot, 9, -7.0));
   assert_memory_equal(&root, &start, sizeof start);
@@ -2904,12 +2904,12 @@ static void test_skeleton_runtime(void **state) {
   for (i = 0; i < 4; ++i) {
     d = gait_desc(G);
     d.frame_time = bad_times[i];
-    assert_int_equal(tplvm_runtime_create(&ctx, G->m, &d, &out), TPLVM_ERR_INVALID_OPTION);
+    assert_int_equal(tplvm_runtime_create(&ctx, G->m, &d, &out), TPLVM_ERR_INVALID_FRAME_TIME);
   }
   for (i = 0; i < 2; ++i) {
     d = gait_desc(G);
     d.activity_names = bad_names[i];
-    assert_int_equal(tplvm_runtime_create(&ctx, G->m, &d, &out), TPLVM_ERR_INVALID_OPTION);
+    assert_int_equal(tplvm_runtime_create(&ctx, G->m, &d, &out), TPLVM_ERR_INVALID_NAME);
   }
   assert_true(out == SENTINEL_RT);
   assert_int_equal(al.calls, 0);

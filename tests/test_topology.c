@@ -438,7 +438,7 @@ static void test_learnable_phase(void **state) {
   tplvm_gplvm_desc d;
   tplvm_gplvm *m;
   tplvm_lbfgs_param prm;
-  tplvm_gradient_check gc;
+  tplvm_gradient_info gc;
   (void)state;
   topo_make(&g);
   for (i = 0; i < TN; ++i) { /* Box-Muller noise, fixed seed */

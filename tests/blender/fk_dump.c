@@ -33,10 +33,10 @@ static tplvm_result save_bvh(const tplvm_motion *m, const char *path) {
 }
 
 static tplvm_result to_bvh(const tplvm_motion *m, tplvm_length_unit unit, tplvm_motion **out) {
-  return tplvm_motion_to_bvh(m, unit, out);
+  return tplvm_motion_to_bvh(&m->ctx, m, unit, out);
 }
 
-static int fail(const char *what, const char *path, tplvm_result r, const tplvm_parse_error *e) {
+static int fail(const char *what, const char *path, tplvm_result r, const tplvm_parse_info *e) {
   fprintf(stderr, "fk_dump: %s %s: %s", what, path, tplvm_result_string(r));
   if (e && e->line > 0) fprintf(stderr, " (line %d: %s)", e->line, e->what);
   fprintf(stderr, "\n");
@@ -52,7 +52,7 @@ static void print_frame(int f, const tplvm_motion *m, const double *pos) {
 
 static int positions(const char *path) {
   tplvm_motion *m = NULL;
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   tplvm_result r;
   double *pos, *rot, *zero, lo, hi;
   int frames[3], k, j, status = 0;
@@ -101,11 +101,11 @@ static int positions(const char *path) {
 
 static int asf2bvh(const char *asf, const char *amc, const char *out, tplvm_length_unit unit) {
   tplvm_motion *s = NULL, *m = NULL, *b = NULL;
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   tplvm_result r;
   int status = 0;
   if ((r = tplvm_asf_load_file(NULL, asf, &s, &e)) < 0) return fail("cannot load", asf, r, &e);
-  if ((r = tplvm_amc_load_file(s, amc, &m, &e)) < 0) status = fail("cannot load", amc, r, &e);
+  if ((r = tplvm_amc_load_file(&s->ctx, s, amc, &m, &e)) < 0) status = fail("cannot load", amc, r, &e);
   else if ((r = to_bvh(m, unit, &b)) < 0) status = fail("cannot convert", amc, r, NULL);
   else if ((r = save_bvh(b, out)) < 0) status = fail("cannot write", out, r, NULL);
   tplvm_motion_destroy(b);
@@ -117,7 +117,7 @@ static int asf2bvh(const char *asf, const char *amc, const char *out, tplvm_leng
 /* Read any BVH and write it back in the default (portable) form. */
 static int resave(const char *in, const char *out) {
   tplvm_motion *m = NULL;
-  tplvm_parse_error e;
+  tplvm_parse_info e;
   tplvm_result r;
   int status = 0;
   if ((r = tplvm_bvh_load_file(NULL, in, &m, &e)) < 0) return fail("cannot load", in, r, &e);
