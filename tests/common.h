@@ -26,6 +26,35 @@ static inline double test_normal(test_rng *r) {
   return sqrt(-2.0 * log(u)) * cos(6.283185307179586 * v);
 }
 
+/* Blocks for test data from malloc, exactly count elements (one for 0) so ASan sees any access
+   past them; a failed malloc fails the test; the caller frees. */
+static inline double *dalloc(size_t count) {
+  double *p = (double *)malloc((count ? count : 1) * sizeof(double));
+  assert_non_null(p);
+  return p;
+}
+static inline int *ialloc(size_t count) {
+  int *p = (int *)malloc((count ? count : 1) * sizeof(int));
+  assert_non_null(p);
+  return p;
+}
+static inline unsigned char *balloc(size_t count) { /* exactly count bytes (1 for 0) */
+  unsigned char *p = (unsigned char *)malloc(count ? count : 1);
+  assert_non_null(p);
+  return p;
+}
+/* a[0..n) = v; whether every a[0..n) == v (a NaN is never equal) */
+static inline void fill(double *a, size_t n, double v) {
+  size_t i;
+  for (i = 0; i < n; ++i) a[i] = v;
+}
+static inline int all_equal(const double *a, size_t n, double v) {
+  size_t i;
+  for (i = 0; i < n; ++i)
+    if (!(a[i] == v)) return 0;
+  return 1;
+}
+
 /* Allocator that counts live blocks and bytes and fails at the fail_at-th allocation
    (1-based; 0 never fails). */
 typedef struct test_alloc {

@@ -19,12 +19,6 @@
 #define AN_Q 3
 #define AN_MAXJ 64
 
-static double *an_dalloc(size_t count) {
-  double *p = (double *)malloc((count ? count : 1) * sizeof(double));
-  assert_non_null(p);
-  return p;
-}
-
 static int an_joint(const tplvm_motion *m, const char *name) {
   int j = tplvm_motion_find_joint(m, name);
   if (j < 0) fail_msg("joint %s not found", name);
@@ -108,7 +102,7 @@ static const an_fixture *an_fitted(void) {
   fd.up = TPLVM_UP_Z;
   assert_int_equal(tplvm_features_create(NULL, &fd, AN_NSEQ, (const tplvm_motion *const *)F->train, &F->fe), TPLVM_OK);
   F->d = tplvm_features_dim(F->fe);
-  F->y = an_dalloc((size_t)F->n * F->d);
+  F->y = dalloc((size_t)F->n * F->d);
   for (s = 0; s < AN_NSEQ; ++s)
     assert_int_equal(tplvm_features_encode(F->fe, F->train[s], F->y + (size_t)s * frames * F->d, (size_t)F->d), TPLVM_OK);
   memset(&gd, 0, sizeof gd);
@@ -127,10 +121,10 @@ static const an_fixture *an_fitted(void) {
   printf("  animate fixture: GPDM on %d procedural walks (%.1f, %.1f, %.1f m/s) x %d frames, "
          "D = %d features, Q = %d, %d iterations (%s)\n", AN_NSEQ, AN_SPEEDS[0], AN_SPEEDS[1],
          AN_SPEEDS[2], frames, F->d, AN_Q, rep.iterations, tplvm_result_string(r));
-  F->xl = an_dalloc((size_t)F->n * AN_Q);
+  F->xl = dalloc((size_t)F->n * AN_Q);
   assert_int_equal(tplvm_gplvm_latent(F->m, F->xl, AN_Q), TPLVM_OK);
-  F->mean = an_dalloc((size_t)F->d);
-  F->scale = an_dalloc((size_t)F->d);
+  F->mean = dalloc((size_t)F->d);
+  F->scale = dalloc((size_t)F->d);
   assert_int_equal(tplvm_gplvm_normalisation(F->m, F->mean, F->scale), TPLVM_OK);
   F->lheel = an_joint(F->train[0], "LeftHeel");
   F->ltoe = an_joint(F->train[0], "LeftToe");
@@ -173,7 +167,7 @@ typedef struct an_block {
 static tplvm_real an_block_eval(void *user, const tplvm_real *b, tplvm_real *g, int n) {
   an_block *B = (an_block *)user;
   int D = tplvm_features_dim(B->ad->features), nv = B->ad->T * (D + AN_Q) + 3;
-  double f, *full = g ? an_dalloc((size_t)nv) : NULL;
+  double f, *full = g ? dalloc((size_t)nv) : NULL;
   tplvm_result r;
   memcpy(B->v + B->off, b, (size_t)n * sizeof(double));
   r = tplvm_animate_objective(B->ad, B->v, B->mu, &f, full);
@@ -188,7 +182,7 @@ static tplvm_real an_block_eval(void *user, const tplvm_real *b, tplvm_real *g, 
    their latent points plus another; start (0.3, -0.2) m, heading 20 degrees. */
 static double *an_perturbed(const an_fixture *F, int T, int from) {
   int D = F->d, i, nv = T * (D + AN_Q) + 3;
-  double *v = an_dalloc((size_t)nv);
+  double *v = dalloc((size_t)nv);
   for (i = 0; i < T * D; ++i) v[i] = F->y[(size_t)(from + i / D) * D + i % D] + 0.1 * sin(1.7 * i);
   for (i = 0; i < T * AN_Q; ++i) v[T * D + i] = F->xl[(size_t)from * AN_Q + i] + 0.05 * cos(0.9 * i);
   v[nv - 3] = 0.3;
@@ -204,7 +198,7 @@ static double an_penalty_here(const tplvm_features *fe, const tplvm_motion *sk, 
                               double *maxres) {
   tplvm_root_state st;
   int nc = sk->n_channels, i, c, fw = (up + 1) % 3, sd = (up + 2) % 3;
-  double *ch = an_dalloc((size_t)T * nc), s = 0.0;
+  double *ch = dalloc((size_t)T * nc), s = 0.0;
   const double *start = v + (size_t)T * (D + AN_Q);
   memset(&st, 0, sizeof st);
   st.position[fw] = start[0];
@@ -234,7 +228,7 @@ static tplvm_gplvm *an_fit(const tplvm_features *fe, tplvm_motion *const *ms, in
   int s, n = 0, D = tplvm_features_dim(fe), len[16];
   assert_true(n_seq >= 1 && n_seq <= 16);
   for (s = 0; s < n_seq; ++s) n += len[s] = ms[s]->n_frames;
-  *y = an_dalloc((size_t)n * D);
+  *y = dalloc((size_t)n * D);
   for (s = 0, n = 0; s < n_seq; n += len[s], ++s)
     assert_int_equal(tplvm_features_encode(fe, ms[s], *y + (size_t)n * D, (size_t)D), TPLVM_OK);
   memset(&gd, 0, sizeof gd);
@@ -254,7 +248,7 @@ static tplvm_gplvm *an_fit(const tplvm_features *fe, tplvm_motion *const *ms, in
 static void an_check_problem(const char *what, const tplvm_animate_desc *ad, const double *v,
                              int up, const double *mus, int n_mu, double fd_tol) {
   int D = tplvm_features_dim(ad->features), nv = ad->T * (D + AN_Q) + 3, i;
-  double *w = an_dalloc((size_t)nv), f0, f1, pen;
+  double *w = dalloc((size_t)nv), f0, f1, pen;
   memcpy(w, v, (size_t)nv * sizeof(double));
   pen = an_penalty_here(ad->features, ad->skeleton, up, ad->T, D, v, ad->constraints,
                         ad->n_constraints, NULL);
@@ -275,7 +269,7 @@ static void an_check_problem(const char *what, const tplvm_animate_desc *ad, con
       off[0] = 0; off[1] = ad->T * D; off[2] = ad->T * (D + AN_Q); off[3] = nv;
       for (b = 0; b < 3; ++b) {
         an_block B;
-        double *sub = an_dalloc((size_t)(off[b + 1] - off[b]));
+        double *sub = dalloc((size_t)(off[b + 1] - off[b]));
         B.ad = ad; B.v = w; B.off = off[b]; B.mu = mu;
         memcpy(sub, v + off[b], (size_t)(off[b + 1] - off[b]) * sizeof(double));
         assert_int_equal(tplvm_check_gradient(NULL, an_block_eval, &B, off[b + 1] - off[b], sub, 1e-3, 1e-8, &gc), TPLVM_OK);
@@ -363,8 +357,8 @@ static void test_gradient_root_offset(void **state) {
   m = an_fit(fe, ms, 2, 20, &y, &fit);
   assert_true(fit > 0);
   nv = T * (D + AN_Q) + 3;
-  v = an_dalloc((size_t)nv);
-  xl = an_dalloc((size_t)60 * AN_Q);
+  v = dalloc((size_t)nv);
+  xl = dalloc((size_t)60 * AN_Q);
   assert_int_equal(tplvm_gplvm_latent(m, xl, AN_Q), TPLVM_OK);
   for (i = 0; i < T * D; ++i) v[i] = y[(size_t)(5 + i / D) * D + i % D] + 0.05 * sin(2.3 * i);
   for (i = 0; i < T * AN_Q; ++i) v[T * D + i] = xl[5 * AN_Q + i] + 0.02 * cos(i);
@@ -417,8 +411,8 @@ static void test_gradient_cmu(void **state) {
   g = an_fit(fe, &sub, 1, 15, &y, &fit);
   assert_true(fit > 0);
   nv = T * (D + AN_Q) + 3;
-  v = an_dalloc((size_t)nv);
-  xl = an_dalloc((size_t)n * AN_Q);
+  v = dalloc((size_t)nv);
+  xl = dalloc((size_t)n * AN_Q);
   assert_int_equal(tplvm_gplvm_latent(g, xl, AN_Q), TPLVM_OK);
   for (i = 0; i < T * D; ++i) v[i] = y[(size_t)(8 + i / D) * D + i % D] + 0.05 * sin(1.3 * i);
   for (i = 0; i < T * AN_Q; ++i) v[T * D + i] = xl[8 * AN_Q + i] + 0.02 * cos(i);
@@ -531,8 +525,8 @@ static const an_solved *an_solve_all(void) {
     assert_non_null(S->k[c]);
     S->nk[c] = an_contacts(F, S->truth[c], lc, rc, S->T, S->k[c]);
     assert_true(S->nk[c] >= 2);
-    S->y[c] = an_dalloc((size_t)S->T * D);
-    S->x[c] = an_dalloc((size_t)S->T * AN_Q);
+    S->y[c] = dalloc((size_t)S->T * D);
+    S->x[c] = dalloc((size_t)S->T * AN_Q);
     an_desc(F, S->truth[c], S->T, S->k[c], S->nk[c], &prm, &ad);
     /* default starts: simulations from every training frame and every training window (the
        result stays close to its start, so the start's sampling matters: with simulations from
@@ -560,7 +554,7 @@ static void test_solve_contacts(void **state) {
   for (c = 0; c < S->n_cases; ++c) {
     const tplvm_animate_report *rp = &S->rep[c];
     const tplvm_motion *sk = S->truth[c];
-    double *ch = an_dalloc((size_t)S->T * sk->n_channels), worst = 0.0, mean = 0.0;
+    double *ch = dalloc((size_t)S->T * sk->n_channels), worst = 0.0, mean = 0.0;
     int i, j;
     assert_int_equal(tplvm_features_decode(F->fe, S->T, S->y[c], (size_t)D, &S->start[c], ch, (size_t)sk->n_channels), TPLVM_OK);
     for (i = 0; i < S->nk[c]; ++i) {
@@ -649,7 +643,7 @@ static void test_heldout_accuracy(void **state) {
   (void)state;
   for (c = 0; c < S->n_cases; ++c) {
     const tplvm_motion *sk = S->truth[c];
-    double *ch = an_dalloc((size_t)S->T * sk->n_channels), ea, eb, fit;
+    double *ch = dalloc((size_t)S->T * sk->n_channels), ea, eb, fit;
     int ca, cb, bs = 0, bw = 0;
     assert_int_equal(tplvm_features_decode(F->fe, S->T, S->y[c], (size_t)F->d, &S->start[c], ch, (size_t)sk->n_channels), TPLVM_OK);
     ea = an_angle_sse(sk, ch, (size_t)sk->n_channels, sk->motion, (size_t)sk->n_channels, S->T, &ca);
@@ -680,7 +674,7 @@ static tplvm_motion *an_amc(const tplvm_motion *sk, const char *dir, const char 
   snprintf(path, sizeof path, "%s/%s.amc", dir, name);
   if (tplvm_amc_load_file(sk, path, &m, &e) != TPLVM_OK) fail_msg("%s: line %d: %s", path, e.line, e.what);
   if (len <= 0 || from + 4 * (len - 1) >= m->n_frames) len = (m->n_frames - 1 - from) / 4 + 1;
-  ch = an_dalloc((size_t)len * nc);
+  ch = dalloc((size_t)len * nc);
   for (t = 0; t < len; ++t)
     memcpy(ch + (size_t)t * nc, m->motion + (size_t)(from + 4 * t) * nc, (size_t)nc * sizeof(double));
   assert_int_equal(tplvm_motion_create(m, len, ch, (size_t)nc, 4.0 / 120.0, &out), TPLVM_OK);
@@ -756,8 +750,8 @@ static void test_heldout_real_walk(void **state) {
   ad.model = g; ad.features = fe; ad.skeleton = truth; ad.T = T;
   ad.n_constraints = nk; ad.constraints = k;
   ad.units_per_metre = 1.0 / 0.056444; /* the CMU ASF length unit: 1/0.45 inch */
-  ys = an_dalloc((size_t)T * D);
-  ch = an_dalloc((size_t)T * nc);
+  ys = dalloc((size_t)T * D);
+  ch = dalloc((size_t)T * nc);
   t0 = clock();
   assert_int_equal(tplvm_animate(NULL, &ad, ys, (size_t)D, NULL, 0, &st, &rep), TPLVM_OK);
   assert_int_equal(tplvm_features_decode(fe, T, ys, (size_t)D, &st, ch, (size_t)nc), TPLVM_OK);
@@ -797,8 +791,8 @@ static void an_terms_here(const an_fixture *F, int T, const double *v, double s2
                           double *ld, double *ls) {
   int D = F->d, t, c, i;
   const double *y = v, *x = v + (size_t)T * D;
-  double *mean = an_dalloc((size_t)T * D), *var = an_dalloc((size_t)T), *dm = an_dalloc((size_t)T * AN_Q),
-         *dv = an_dalloc((size_t)T), *sig = an_dalloc((size_t)D), vm = 0.0;
+  double *mean = dalloc((size_t)T * D), *var = dalloc((size_t)T), *dm = dalloc((size_t)T * AN_Q),
+         *dv = dalloc((size_t)T), *sig = dalloc((size_t)D), vm = 0.0;
   assert_int_equal(tplvm_gplvm_predict(F->m, T, x, AN_Q, mean, (size_t)D, var, 1), TPLVM_OK);
   *lp = 0.0;
   for (t = 0; t < T; ++t) {
@@ -845,7 +839,7 @@ static void test_terms(void **state) {
   for (c = 0; c < S->n_cases; ++c) {
     const tplvm_animate_report *rp = &S->rep[c];
     tplvm_animate_desc ad;
-    double *v = an_dalloc((size_t)nv), f0, f1, lp, ld, ls, sum = rp->l_pose + rp->l_dyn + rp->l_smooth, pen, mr;
+    double *v = dalloc((size_t)nv), f0, f1, lp, ld, ls, sum = rp->l_pose + rp->l_dyn + rp->l_smooth, pen, mr;
     memcpy(v, S->y[c], (size_t)T * D * sizeof(double));
     memcpy(v + (size_t)T * D, S->x[c], (size_t)T * AN_Q * sizeof(double));
     v[nv - 3] = S->start[c].position[0]; /* Z up: x, then y */
@@ -875,7 +869,7 @@ static void test_motion_create(void **state) {
   const tplvm_motion *sk = S->truth[0];
   int nc = sk->n_channels, T = S->T, j;
   size_t ldc = (size_t)nc + 3, size = 0, size2 = 0;
-  double *ch = an_dalloc((size_t)T * ldc);
+  double *ch = dalloc((size_t)T * ldc);
   char *buf;
   static tplvm_motion dummy;
   tplvm_motion *m = NULL, *back = NULL, *sentinel = &dummy;
@@ -973,7 +967,7 @@ static void test_errors(void **state) {
   int T = 6, D = F->d, nk = 2, nv;
   tplvm_constraint k[2], kb[2];
   tplvm_animate_desc ad, bd;
-  double *y = an_dalloc((size_t)T * D + 8), *x = an_dalloc((size_t)T * AN_Q + 8), *v, fv;
+  double *y = dalloc((size_t)T * D + 8), *x = dalloc((size_t)T * AN_Q + 8), *v, fv;
   tplvm_root_state st;
   tplvm_animate_report rep;
   unsigned char ys[sizeof(double) * 8], xs0[sizeof(double) * 8], sts[sizeof st], reps[sizeof rep];
@@ -1129,7 +1123,7 @@ static void test_alloc_failures(void **state) {
   tplvm_animate_desc ad;
   tplvm_constraint k[2];
   int len[2] = {12, 12}, T = 4, D = F->d, nv, i;
-  double *y = an_dalloc((size_t)T * D), *x = an_dalloc((size_t)T * AN_Q), *v, fv, *g;
+  double *y = dalloc((size_t)T * D), *x = dalloc((size_t)T * AN_Q), *v, fv, *g;
   tplvm_root_state st;
   tplvm_animate_report rep;
   long base, calls = 0, kk;
@@ -1139,7 +1133,7 @@ static void test_alloc_failures(void **state) {
   gd.n = 24; gd.d = D; gd.q = AN_Q; gd.y = F->y; /* 12 frames of each of the first two walks */
   gd.ldy = (size_t)D;
   {
-    double *yy = an_dalloc((size_t)24 * D);
+    double *yy = dalloc((size_t)24 * D);
     memcpy(yy, F->y, (size_t)12 * D * sizeof(double));
     memcpy(yy + (size_t)12 * D, F->y + (size_t)F->len[0] * D, (size_t)12 * D * sizeof(double));
     gd.y = yy;
@@ -1169,7 +1163,7 @@ static void test_alloc_failures(void **state) {
   assert_int_equal(al.live, base);
   assert_int_equal(calls, 1 + 2 * ad.max_starts); /* as documented: workspace, then per start */
   { /* the optional outputs left out: the same sequence */
-    double *y2 = an_dalloc((size_t)T * D);
+    double *y2 = dalloc((size_t)T * D);
     tplvm_root_state st2;
     assert_int_equal(tplvm_animate(&ctx, &ad, y2, (size_t)D, NULL, 0, &st2, NULL), r);
     assert_memory_equal(y2, y, (size_t)T * D * sizeof(double));
@@ -1201,8 +1195,8 @@ static void test_alloc_failures(void **state) {
   printf("  tplvm_animate: each of its %ld allocations failed in turn, no leak, outputs untouched\n", calls);
   /* the objective allocates once, from the model's allocator */
   nv = T * (D + AN_Q) + 3;
-  v = an_dalloc((size_t)nv);
-  g = an_dalloc((size_t)nv);
+  v = dalloc((size_t)nv);
+  g = dalloc((size_t)nv);
   for (i = 0; i < T * D; ++i) v[i] = F->y[i];
   for (i = 0; i < T * AN_Q; ++i) v[T * D + i] = 0.1 * i;
   v[nv - 3] = v[nv - 2] = v[nv - 1] = 0.0;

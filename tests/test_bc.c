@@ -21,12 +21,6 @@ static char sentinel_object;
 #define MAX_SWEEP 500
 static const double TWO_PI = 6.283185307179586;
 
-static double *dalloc(size_t count) {
-  double *p = (double *)malloc((count ? count : 1) * sizeof(double));
-  assert_non_null(p);
-  return p;
-}
-
 static double absmax(const double *a, int n) {
   double m = 0.0;
   int i;

@@ -14,17 +14,6 @@ static char sentinel_object;
 #define SENTINEL_MODEL ((tplvm_gplvm *)(void *)&sentinel_object)
 #define MAX_SWEEP 500
 
-static double *dalloc(size_t count) {
-  double *p = (double *)malloc((count ? count : 1) * sizeof(double));
-  assert_non_null(p);
-  return p;
-}
-
-static void fill(double *a, size_t n, double v) {
-  size_t i;
-  for (i = 0; i < n; ++i) a[i] = v;
-}
-
 enum { N = 12, D = 4, Q = 2 };
 
 static void make_data(double *y, double *x) {

@@ -20,20 +20,9 @@ static char sentinel_object;
 #define SENTINEL_MODEL ((tplvm_gplvm *)(void *)&sentinel_object)
 #define MAX_SWEEP 500
 
-static double *dalloc(size_t count) {
-  double *p = (double *)malloc((count ? count : 1) * sizeof(double));
-  assert_non_null(p);
-  return p;
-}
-
 static double relerr(double a, double b) {
   double d = fabs(a - b), s = fabs(b) > 1.0 ? fabs(b) : 1.0;
   return d != d ? HUGE_VAL : d / s;
-}
-
-static void fill(double *a, size_t n, double v) {
-  size_t i;
-  for (i = 0; i < n; ++i) a[i] = v;
 }
 
 /* Counting allocator whose fresh blocks hold 0x40 bytes (the double 32.5...), so a result

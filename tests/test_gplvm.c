@@ -15,12 +15,6 @@ static const char *BACKEND_NAMES[] = {"default", "builtin", "plainc", "openblas"
 
 static const double LN2PI = 1.8378770664093454836;
 
-static double *dalloc(size_t count) {
-  double *p = (double *)malloc((count ? count : 1) * sizeof(double));
-  assert_non_null(p);
-  return p;
-}
-
 static double relerr(double a, double b) {
   double d = fabs(a - b), s = fabs(b) > 1.0 ? fabs(b) : 1.0;
   return d != d ? HUGE_VAL : d / s;

@@ -6,24 +6,6 @@
 #include "ref.h"
 
 
-static double *dalloc(size_t count) {
-  double *p = (double *)malloc((count ? count : 1) * sizeof(double));
-  assert_non_null(p);
-  return p;
-}
-
-static void fill(double *a, size_t n, double v) {
-  size_t i;
-  for (i = 0; i < n; ++i) a[i] = v;
-}
-
-static int all_equal(const double *a, size_t n, double v) {
-  size_t i;
-  for (i = 0; i < n; ++i)
-    if (!(a[i] == v)) return 0;
-  return 1;
-}
-
 static double dist(int q, const double *a, const double *b) {
   double s = 0.0;
   int c;

@@ -39,17 +39,6 @@ static void check_le_(double v, double tol, const char *what, const char *where,
 
 /* ---- reference code (naive, written for the test) ---------------------------------------- */
 
-static double *dalloc(size_t count) {
-  double *p = (double *)malloc((count ? count : 1) * sizeof(double));
-  assert_non_null(p);
-  return p;
-}
-
-static void fill(double *a, size_t count, double v) {
-  size_t i;
-  for (i = 0; i < count; ++i) a[i] = v;
-}
-
 static void random_matrix(test_rng *r, int rows, int cols, double *a, size_t lda) {
   int i, j;
   for (i = 0; i < rows; ++i)

@@ -31,26 +31,6 @@
 #include <time.h> /* clock_gettime */
 #endif
 
-static double *dalloc(size_t count) {
-  double *p = (double *)malloc((count ? count : 1) * sizeof(double));
-  assert_non_null(p);
-  return p;
-}
-static unsigned char *balloc(size_t count) { /* exactly count bytes (1 for 0) */
-  unsigned char *p = (unsigned char *)malloc(count ? count : 1);
-  assert_non_null(p);
-  return p;
-}
-static void fill(double *a, size_t n, double v) {
-  size_t i;
-  for (i = 0; i < n; ++i) a[i] = v;
-}
-static int all_equal(const double *a, size_t n, double v) {
-  size_t i;
-  for (i = 0; i < n; ++i)
-    if (!(a[i] == v)) return 0;
-  return 1;
-}
 static int all_finite(const double *a, size_t n) {
   size_t i;
   for (i = 0; i < n; ++i)
