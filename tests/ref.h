@@ -47,6 +47,89 @@ static inline void ref_backward(int n, const double *l, double *v) { /* L^T v' =
   }
 }
 
+/* k(a, b) of node t of kernel k at log hyperparameters lp, evaluated from the definitions in
+   the header's >>kernels section (recursive from the node, not the library's forward pass);
+   same: a and b are the same point (white applies). ref_k_lp: the whole kernel (its root) at
+   lp; ref_k: at the kernel's own log_params. */
+static inline double ref_knode(const tplvm_kernel *k, const double *lp, int t, int q,
+                               const double *a, const double *b, int same) {
+  const tplvm_kernel_node *nd = &k->node[t];
+  double s = 0.0;
+  int c;
+  switch (nd->type) {
+    case TPLVM_KERNEL_RBF:
+      for (c = 0; c < q; ++c) s += (a[c] - b[c]) * (a[c] - b[c]);
+      return exp(lp[nd->param]) * exp(-0.5 * exp(lp[nd->param + 1]) * s);
+    case TPLVM_KERNEL_WHITE: return same ? 1.0 / exp(lp[nd->param]) : 0.0;
+    case TPLVM_KERNEL_BIAS: return exp(lp[nd->param]);
+    case TPLVM_KERNEL_LINEAR:
+      for (c = 0; c < q; ++c) s += a[c] * b[c];
+      return exp(lp[nd->param]) * s;
+    case TPLVM_KERNEL_SUM:
+      return ref_knode(k, lp, nd->a, q, a, b, same) + ref_knode(k, lp, nd->b, q, a, b, same);
+    case TPLVM_KERNEL_PRODUCT:
+      return ref_knode(k, lp, nd->a, q, a, b, same) * ref_knode(k, lp, nd->b, q, a, b, same);
+    default: fail_msg("unknown kernel node"); return 0.0;
+  }
+}
+static inline double ref_k_lp(const tplvm_kernel *k, const double *lp, int q, const double *a,
+                              const double *b, int same) {
+  return ref_knode(k, lp, k->n_nodes - 1, q, a, b, same);
+}
+static inline double ref_k(const tplvm_kernel *k, int q, const double *a, const double *b,
+                           int same) {
+  return ref_knode(k, k->log_params, k->n_nodes - 1, q, a, b, same);
+}
+
+/* A GP with m inputs xin (m x q, copied) and outputs z (m x cols, optional when cols is 0):
+   the Cholesky factor of K = k(xin, xin) (white on the diagonal) and K^-1 Z, by ref_k and
+   ref_chol. */
+typedef struct ref_gp {
+  int m, q, cols;
+  tplvm_kernel k;
+  double *xin, *l, *alpha;
+} ref_gp;
+static inline void ref_gp_init(ref_gp *g, const tplvm_kernel *k, int m, int q, const double *xin,
+                               int cols, const double *z) {
+  double *tmp = dalloc((size_t)m);
+  int i, j, c;
+  g->m = m; g->q = q; g->cols = cols; g->k = *k;
+  g->xin = dalloc((size_t)m * q);
+  memcpy(g->xin, xin, (size_t)m * q * sizeof(double));
+  g->l = dalloc((size_t)m * m);
+  g->alpha = dalloc((size_t)m * (cols ? cols : 1));
+  for (i = 0; i < m; ++i)
+    for (j = 0; j < m; ++j) g->l[i * m + j] = ref_k(k, q, xin + i * q, xin + j * q, i == j);
+  assert_int_equal(ref_chol(m, g->l), 0);
+  for (c = 0; c < cols; ++c) {
+    for (i = 0; i < m; ++i) tmp[i] = z[i * cols + c];
+    ref_forward(m, g->l, tmp);
+    ref_backward(m, g->l, tmp);
+    for (i = 0; i < m; ++i) g->alpha[i * cols + c] = tmp[i];
+  }
+  free(tmp);
+}
+static inline void ref_gp_free(ref_gp *g) {
+  free(g->xin); free(g->l); free(g->alpha);
+  memset(g, 0, sizeof *g);
+}
+/* the posterior mean (cols values, into mean) and variance (white included, returned) at x */
+static inline double ref_gp_point(const ref_gp *g, const double *x, double *mean) {
+  double *ks = dalloc((size_t)g->m), s2;
+  int i, c;
+  for (i = 0; i < g->m; ++i) ks[i] = ref_k(&g->k, g->q, g->xin + i * g->q, x, 0);
+  for (c = 0; c < g->cols; ++c) {
+    double s = 0.0;
+    for (i = 0; i < g->m; ++i) s += ks[i] * g->alpha[i * g->cols + c];
+    mean[c] = s;
+  }
+  ref_forward(g->m, g->l, ks);
+  s2 = ref_k(&g->k, g->q, x, x, 1);
+  for (i = 0; i < g->m; ++i) s2 -= ks[i] * ks[i];
+  free(ks);
+  return s2;
+}
+
 /* 3 x 3 rotations: row-major, column vectors, degrees */
 static inline void ref_rot3(int axis, double deg, double *r) { /* about x (0), y (1), z (2) */
   double c = cos(deg * 3.14159265358979323846 / 180.0), s = sin(deg * 3.14159265358979323846 / 180.0);

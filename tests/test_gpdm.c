@@ -40,33 +40,7 @@ static tplvm_context poison_context(test_alloc *a, tplvm_backend backend) {
 
 /* ---- independent reference ---------------------------------------------------------------- */
 
-/* k(a, b) of node t of kernel k at log hyperparameters lp, evaluated from the definitions in
-   the header's >>kernels section; same: a and b are the same point (white applies). */
-static double ref_knode(const tplvm_kernel *k, const double *lp, int t, int q, const double *a,
-                        const double *b, int same) {
-  const tplvm_kernel_node *nd = &k->node[t];
-  double s = 0.0;
-  int c;
-  switch (nd->type) {
-    case TPLVM_KERNEL_RBF:
-      for (c = 0; c < q; ++c) s += (a[c] - b[c]) * (a[c] - b[c]);
-      return exp(lp[nd->param]) * exp(-0.5 * exp(lp[nd->param + 1]) * s);
-    case TPLVM_KERNEL_WHITE: return same ? 1.0 / exp(lp[nd->param]) : 0.0;
-    case TPLVM_KERNEL_BIAS: return exp(lp[nd->param]);
-    case TPLVM_KERNEL_LINEAR:
-      for (c = 0; c < q; ++c) s += a[c] * b[c];
-      return exp(lp[nd->param]) * s;
-    case TPLVM_KERNEL_SUM:
-      return ref_knode(k, lp, nd->a, q, a, b, same) + ref_knode(k, lp, nd->b, q, a, b, same);
-    case TPLVM_KERNEL_PRODUCT:
-      return ref_knode(k, lp, nd->a, q, a, b, same) * ref_knode(k, lp, nd->b, q, a, b, same);
-    default: fail_msg("unknown kernel node"); return 0.0;
-  }
-}
-static double ref_k(const tplvm_kernel *k, const double *lp, int q, const double *a,
-                    const double *b, int same) {
-  return ref_knode(k, lp, k->n_nodes - 1, q, a, b, same);
-}
+/* (kernels from the header's definitions at log hyperparameters lp, ref_k_lp: tests/ref.h) */
 
 /* ln|K| and tr(K^-1 Z Z^T) for K = k(xin, xin) (m points), Z m x cols (ld cols) */
 static void ref_gp_terms(int m, int q, const double *xin, int cols, const double *z,
@@ -74,7 +48,7 @@ static void ref_gp_terms(int m, int q, const double *xin, int cols, const double
   double *kk = dalloc((size_t)m * m), *v = dalloc((size_t)m);
   int i, j, c;
   for (i = 0; i < m; ++i)
-    for (j = 0; j < m; ++j) kk[i * m + j] = ref_k(k, lp, q, xin + i * q, xin + j * q, i == j);
+    for (j = 0; j < m; ++j) kk[i * m + j] = ref_k_lp(k, lp, q, xin + i * q, xin + j * q, i == j);
   assert_int_equal(ref_chol(m, kk), 0);
   *logdet = 0.0;
   for (i = 0; i < m; ++i) *logdet += 2.0 * log(kk[i * m + i]);
@@ -198,9 +172,9 @@ static void ref_dyn_predict(int n, int q, const double *x, const layout *L, int 
   al = dalloc((size_t)m);
   for (r = 0; r < m; ++r)
     for (j = 0; j < m; ++j)
-      kk[r * m + j] = ref_k(dk, dk->log_params, q, x + in[r] * q, x + in[j] * q, r == j);
+      kk[r * m + j] = ref_k_lp(dk, dk->log_params, q, x + in[r] * q, x + in[j] * q, r == j);
   assert_int_equal(ref_chol(m, kk), 0);
-  for (r = 0; r < m; ++r) ks[r] = ref_k(dk, dk->log_params, q, x + in[r] * q, xs, 0);
+  for (r = 0; r < m; ++r) ks[r] = ref_k_lp(dk, dk->log_params, q, x + in[r] * q, xs, 0);
   for (c = 0; c < q; ++c) {
     double s = diff ? xs[c] : 0.0;
     for (r = 0; r < m; ++r) al[r] = x[(in[r] + 1) * q + c] - (diff ? x[in[r] * q + c] : 0.0);
@@ -211,7 +185,7 @@ static void ref_dyn_predict(int n, int q, const double *x, const layout *L, int 
   }
   memcpy(v, ks, (size_t)m * sizeof(double));
   ref_forward(m, kk, v);
-  *var = ref_k(dk, dk->log_params, q, xs, xs, 1);
+  *var = ref_k_lp(dk, dk->log_params, q, xs, xs, 1);
   for (r = 0; r < m; ++r) *var -= v[r] * v[r];
   free(in); free(kk); free(ks); free(v); free(al);
 }
@@ -225,7 +199,7 @@ static double ref_mix_var(int n, int q, const double *x, const layout *L, int a,
   double *kk, *v, var;
   assert_non_null(in);
   na = ref_pairs(L, n, a, 0, in);
-  var = ref_k(dk, dk->log_params, q, xs, xs, 1);
+  var = ref_k_lp(dk, dk->log_params, q, xs, xs, 1);
   if (!na) { free(in); return var; }
   sn = na < 64 ? na : 64;
   sub = (int *)malloc((size_t)sn * sizeof(int));
@@ -234,9 +208,9 @@ static double ref_mix_var(int n, int q, const double *x, const layout *L, int a,
   kk = dalloc((size_t)sn * sn); v = dalloc((size_t)sn);
   for (r = 0; r < sn; ++r)
     for (j = 0; j < sn; ++j)
-      kk[r * sn + j] = ref_k(dk, dk->log_params, q, x + sub[r] * q, x + sub[j] * q, r == j);
+      kk[r * sn + j] = ref_k_lp(dk, dk->log_params, q, x + sub[r] * q, x + sub[j] * q, r == j);
   assert_int_equal(ref_chol(sn, kk), 0);
-  for (r = 0; r < sn; ++r) v[r] = ref_k(dk, dk->log_params, q, x + sub[r] * q, xs, 0);
+  for (r = 0; r < sn; ++r) v[r] = ref_k_lp(dk, dk->log_params, q, x + sub[r] * q, xs, 0);
   ref_forward(sn, kk, v);
   for (r = 0; r < sn; ++r) var -= v[r] * v[r];
   free(in); free(sub); free(kk); free(v);
@@ -1102,7 +1076,7 @@ static void test_predict_reference_small(void **state) {
             ref_dyn_predict(SN, SQ, p, &L, a, diff, &ka, xs + j * SQ, mr, &vr);
           } else { /* no pairs: the prior */
             for (c = 0; c < SQ; ++c) mr[c] = diff ? xs[j * SQ + c] : 0.0;
-            vr = ref_k(&ka, ka.log_params, SQ, xs + j * SQ, xs + j * SQ, 1);
+            vr = ref_k_lp(&ka, ka.log_params, SQ, xs + j * SQ, xs + j * SQ, 1);
           }
           for (c = 0; c < SQ; ++c) {
             double e = relerr(mean[j * SQ + c], mr[c]);

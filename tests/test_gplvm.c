@@ -47,7 +47,8 @@ static void build_kernel(const ref_kernel *rk, tplvm_kernel *k) {
 
 static int ref_nparams(const ref_kernel *rk) { return rk->type == 0 ? 3 : 5; }
 
-static double ref_k(const ref_kernel *rk, int q, const double *a, const double *b, int same) {
+static double ref_k_closed(const ref_kernel *rk, int q, const double *a, const double *b,
+                           int same) {
   double r2 = 0.0, dt = 0.0, v;
   int c;
   for (c = 0; c < q; ++c) {
@@ -92,7 +93,7 @@ static double ref_objective(int n, int d, int q, const double *y, const double *
       sd[j] = sqrt(ss / n);
     }
   for (i = 0; i < n; ++i)
-    for (j = 0; j < n; ++j) kk[i * n + j] = ref_k(rk, q, x + i * q, x + j * q, i == j);
+    for (j = 0; j < n; ++j) kk[i * n + j] = ref_k_closed(rk, q, x + i * q, x + j * q, i == j);
   assert_int_equal(ref_chol(n, kk), 0);
   for (i = 0; i < n; ++i) logdet += 2.0 * log(kk[i * n + i]);
   for (j = 0; j < d; ++j) {
@@ -634,9 +635,9 @@ static void predict_reference(int N, int D, int M) {
       for (c = 0; c <= Q; ++c) xs[i * (Q + 1) + c] = c < Q ? 1.5 * test_normal(&r) : NAN;
     /* independent posterior: K and k* by hand, cross-checked against tplvm_kernel_cross */
     for (i = 0; i < N; ++i)
-      for (j = 0; j < N; ++j) kk[i * N + j] = ref_k(&rk, Q, x + i * Q, x + j * Q, i == j);
+      for (j = 0; j < N; ++j) kk[i * N + j] = ref_k_closed(&rk, Q, x + i * Q, x + j * Q, i == j);
     for (i = 0; i < N; ++i)
-      for (j = 0; j < M; ++j) ks[i * M + j] = ref_k(&rk, Q, x + i * Q, xs + j * (Q + 1), 0);
+      for (j = 0; j < M; ++j) ks[i * M + j] = ref_k_closed(&rk, Q, x + i * Q, xs + j * (Q + 1), 0);
     assert_int_equal(tplvm_kernel_cross(NULL, &k, N, M, Q, x, Q, xs, Q + 1, ksl, (size_t)M),
                      TPLVM_OK);
     for (i = 0; i < N * M; ++i) CHECK_LE(fabs(ksl[i] - ks[i]), 1e-13 * th[0], "k* by hand");

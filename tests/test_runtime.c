@@ -73,76 +73,7 @@ static tplvm_runtime_state *state_new(const tplvm_runtime *rt, void **mem) {
 
 /* ---- independent reference: kernels from the header's definitions, Cholesky ------------- */
 
-static double ref_knode(const tplvm_kernel *k, int t, int q, const double *a, const double *b,
-                        int same) {
-  const tplvm_kernel_node *nd = &k->node[t];
-  const double *lp = k->log_params;
-  double s = 0.0;
-  int c;
-  switch (nd->type) {
-    case TPLVM_KERNEL_RBF:
-      for (c = 0; c < q; ++c) s += (a[c] - b[c]) * (a[c] - b[c]);
-      return exp(lp[nd->param]) * exp(-0.5 * exp(lp[nd->param + 1]) * s);
-    case TPLVM_KERNEL_WHITE: return same ? 1.0 / exp(lp[nd->param]) : 0.0;
-    case TPLVM_KERNEL_BIAS: return exp(lp[nd->param]);
-    case TPLVM_KERNEL_LINEAR:
-      for (c = 0; c < q; ++c) s += a[c] * b[c];
-      return exp(lp[nd->param]) * s;
-    case TPLVM_KERNEL_SUM:
-      return ref_knode(k, nd->a, q, a, b, same) + ref_knode(k, nd->b, q, a, b, same);
-    case TPLVM_KERNEL_PRODUCT:
-      return ref_knode(k, nd->a, q, a, b, same) * ref_knode(k, nd->b, q, a, b, same);
-    default: fail_msg("unknown kernel node"); return 0.0;
-  }
-}
-static double ref_k(const tplvm_kernel *k, int q, const double *a, const double *b, int same) {
-  return ref_knode(k, k->n_nodes - 1, q, a, b, same);
-}
-/* GP with m inputs (m x q) and outputs z (m x cols, optional): factor and K^-1 Z */
-typedef struct ref_gp {
-  int m, q, cols;
-  tplvm_kernel k;
-  double *xin, *l, *alpha;
-} ref_gp;
-static void ref_gp_init(ref_gp *g, const tplvm_kernel *k, int m, int q, const double *xin,
-                        int cols, const double *z) {
-  double *tmp = dalloc((size_t)m);
-  int i, j, c;
-  g->m = m; g->q = q; g->cols = cols; g->k = *k;
-  g->xin = dalloc((size_t)m * q);
-  memcpy(g->xin, xin, (size_t)m * q * sizeof(double));
-  g->l = dalloc((size_t)m * m);
-  g->alpha = dalloc((size_t)m * (cols ? cols : 1));
-  for (i = 0; i < m; ++i)
-    for (j = 0; j < m; ++j) g->l[i * m + j] = ref_k(k, q, xin + i * q, xin + j * q, i == j);
-  assert_int_equal(ref_chol(m, g->l), 0);
-  for (c = 0; c < cols; ++c) {
-    for (i = 0; i < m; ++i) tmp[i] = z[i * cols + c];
-    ref_forward(m, g->l, tmp);
-    ref_backward(m, g->l, tmp);
-    for (i = 0; i < m; ++i) g->alpha[i * cols + c] = tmp[i];
-  }
-  free(tmp);
-}
-static void ref_gp_free(ref_gp *g) {
-  free(g->xin); free(g->l); free(g->alpha);
-  memset(g, 0, sizeof *g);
-}
-static double ref_gp_point(const ref_gp *g, const double *x, double *mean) {
-  double *ks = dalloc((size_t)g->m), s2;
-  int i, c;
-  for (i = 0; i < g->m; ++i) ks[i] = ref_k(&g->k, g->q, g->xin + i * g->q, x, 0);
-  for (c = 0; c < g->cols; ++c) {
-    double s = 0.0;
-    for (i = 0; i < g->m; ++i) s += ks[i] * g->alpha[i * g->cols + c];
-    mean[c] = s;
-  }
-  ref_forward(g->m, g->l, ks);
-  s2 = ref_k(&g->k, g->q, x, x, 1);
-  for (i = 0; i < g->m; ++i) s2 -= ks[i] * ks[i];
-  free(ks);
-  return s2;
-}
+/* (ref_k and the GP ref_gp_* on it are in tests/ref.h) */
 
 /* sum_i |k(x, x_i) alpha_ic| for each output column c: the size of the terms of the mean's
    dot products, which bounds what a different summation order can change */
