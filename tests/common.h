@@ -93,6 +93,38 @@ static inline tplvm_context test_context(test_alloc *a, tplvm_backend backend) {
   return c;
 }
 
+/* The allocation-failure sweep: attempt(ctx, al, user) runs on a fresh counting allocator (al,
+   backend) whose k-th allocation fails, for k = 1, 2, ..., max_k, until an attempt succeeds.
+   An attempt returns what the call under test returned: a negative result, which must be
+   TPLVM_ERR_OUT_OF_MEMORY (the attempt checks its outputs were left alone), or TPLVM_OK once
+   it has checked and destroyed what it made. Either way nothing may be left allocated. Fails
+   the test when no attempt up to max_k succeeds; returns how many failed. */
+typedef tplvm_result (*test_sweep_fn)(tplvm_context *ctx, test_alloc *al, void *user);
+static inline int test_fail_each_alloc(tplvm_backend backend, long max_k, test_sweep_fn attempt,
+                                   void *user) {
+  long k;
+  int failures = 0;
+  for (k = 1; k <= max_k; ++k) {
+    test_alloc al;
+    tplvm_context ctx = test_context(&al, backend);
+    tplvm_result r;
+    al.fail_at = k;
+    r = attempt(&ctx, &al, user);
+    if (r < 0) {
+      assert_int_equal(r, TPLVM_ERR_OUT_OF_MEMORY);
+      assert_int_equal(al.live, 0);
+      failures++;
+      continue;
+    }
+    assert_int_equal(r, TPLVM_OK);
+    assert_int_equal(al.live, 0);
+    return failures;
+  }
+  fail_msg("allocation-failure sweep: no attempt succeeded with allocations 1 to %ld failing",
+           max_k);
+  return failures;
+}
+
 /* Data folder (TPLVM_DATA, default ../shared/data); NULL path when a file is missing. */
 static inline const char *test_data_dir(void) {
   const char *d = getenv("TPLVM_DATA");

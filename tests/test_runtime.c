@@ -2403,53 +2403,75 @@ static void test_errors(void **state) {
 
 /* ---- 8. allocation failures ---------------------------------------------------------- */
 
+/* One attempt of the runtime allocation-failure sweeps (test_fail_each_alloc in tests/common.h):
+   stage 0 makes the runtime from the model (tplvm_runtime_create with desc, or
+   tplvm_runtime_from_model without), stage 1 loads copy, stage 2 the file path. A failed
+   attempt leaves the output alone; a runtime made saves to the bytes of buf, then passes
+   more (optional) before it is destroyed. */
+typedef struct rt_sweep rt_sweep;
+struct rt_sweep {
+  int stage;
+  const tplvm_gplvm *m;
+  const tplvm_runtime_desc *desc;  /* NULL: tplvm_runtime_from_model */
+  const unsigned char *buf, *copy; /* the saved runtime, size bytes; a copy of it to load */
+  size_t size;
+  const char *path;                /* a file holding buf */
+  unsigned char *b2;               /* size bytes to save into */
+  const double *x;                 /* latent points, for more */
+  void (*more)(tplvm_runtime *out, test_alloc *al, const rt_sweep *s);
+};
+static tplvm_result rt_sweep_attempt(tplvm_context *ctx, test_alloc *al, void *user) {
+  const rt_sweep *s = (const rt_sweep *)user;
+  tplvm_runtime *out = SENTINEL_RT;
+  tplvm_runtime_desc d;
+  tplvm_result r;
+  size_t sz;
+  if (s->desc) d = *s->desc;
+  r = s->stage == 0 ? (s->desc ? tplvm_runtime_create(ctx, s->m, &d, &out)
+                               : tplvm_runtime_from_model(ctx, s->m, &out))
+      : s->stage == 1 ? tplvm_runtime_load(ctx, s->copy, s->size, &out)
+                      : tplvm_runtime_load_file(ctx, s->path, &out);
+  if (r < 0) {
+    assert_true(out == SENTINEL_RT);
+    return r;
+  }
+  assert_int_equal(r, TPLVM_OK);
+  assert_true(out != SENTINEL_RT && out != NULL);
+  assert_int_equal(tplvm_runtime_save(out, s->b2, s->size, &sz), TPLVM_OK);
+  assert_memory_equal(s->b2, s->buf, s->size);
+  if (s->more) s->more(out, al, s);
+  tplvm_runtime_destroy(out);
+  return TPLVM_OK;
+}
+/* A runtime made from the model fails save_file when its buffer cannot be had (save_file
+   allocates it from the runtime's allocator), leaking nothing, and saves otherwise. */
+static void rt_sweep_save_file(tplvm_runtime *out, test_alloc *al, const rt_sweep *s) {
+  long c0 = al->calls, live0 = al->live;
+  if (s->stage != 0) return;
+  al->fail_at = c0 + 1;
+  assert_int_equal(tplvm_runtime_save_file(out, s->path), TPLVM_ERR_OUT_OF_MEMORY);
+  assert_int_equal(al->live, live0);
+  al->fail_at = 0;
+  assert_int_equal(tplvm_runtime_save_file(out, s->path), TPLVM_OK);
+  assert_int_equal(al->live, live0);
+}
+
 static void test_alloc_sweeps(void **state) {
   const fixture *F = fitted();
   unsigned char *copy = balloc(F->size), *b2 = balloc(F->size);
   char path[64];
   int stage, failures[3] = {0, 0, 0};
+  rt_sweep s;
   (void)state;
   memcpy(copy, F->buf, F->size);
   make_temp(path);
   write_bytes(path, F->buf, F->size);
+  memset(&s, 0, sizeof s);
+  s.m = F->m; s.buf = F->buf; s.copy = copy; s.size = F->size; s.path = path; s.b2 = b2;
+  s.more = rt_sweep_save_file;
   for (stage = 0; stage < 3; ++stage) {
-    long k;
-    int done = 0;
-    for (k = 1; k <= 20 && !done; ++k) {
-      test_alloc al;
-      tplvm_context ctx = test_context(&al, TPLVM_BACKEND_DEFAULT);
-      tplvm_runtime *out = SENTINEL_RT;
-      tplvm_result r;
-      size_t sz;
-      al.fail_at = k;
-      r = stage == 0 ? tplvm_runtime_from_model(&ctx, F->m, &out)
-          : stage == 1 ? tplvm_runtime_load(&ctx, copy, F->size, &out)
-                       : tplvm_runtime_load_file(&ctx, path, &out);
-      if (r < 0) {
-        assert_int_equal(r, TPLVM_ERR_OUT_OF_MEMORY);
-        assert_true(out == SENTINEL_RT);
-        assert_int_equal(al.live, 0);
-        failures[stage]++;
-        continue;
-      }
-      assert_int_equal(r, TPLVM_OK);
-      assert_true(out != SENTINEL_RT && out != NULL);
-      assert_int_equal(tplvm_runtime_save(out, b2, F->size, &sz), TPLVM_OK);
-      assert_memory_equal(b2, F->buf, F->size);
-      if (stage == 0) { /* save_file allocates its buffer from the runtime's allocator */
-        long c0 = al.calls, live0 = al.live;
-        al.fail_at = c0 + 1;
-        assert_int_equal(tplvm_runtime_save_file(out, path), TPLVM_ERR_OUT_OF_MEMORY);
-        assert_int_equal(al.live, live0);
-        al.fail_at = 0;
-        assert_int_equal(tplvm_runtime_save_file(out, path), TPLVM_OK);
-        assert_int_equal(al.live, live0);
-      }
-      tplvm_runtime_destroy(out);
-      assert_int_equal(al.live, 0);
-      done = 1;
-    }
-    assert_true(done);
+    s.stage = stage;
+    failures[stage] = test_fail_each_alloc(TPLVM_BACKEND_DEFAULT, 20, rt_sweep_attempt, &s);
     assert_true(failures[stage] >= (stage == 2 ? 2 : 1));
   }
   assert_int_equal(remove(path), 0);
@@ -3358,62 +3380,42 @@ static void test_channel_overflow(void **state) {
 
 /* ---- 14. allocation failures with features and skeleton -------------------------------- */
 
+/* A character on a runtime made (with features and skeleton) allocates nothing. */
+static void rt_sweep_character(tplvm_runtime *out, test_alloc *al, const rt_sweep *s) {
+  tplvm_runtime_state *st;
+  double pos[3 * GMAXJ], rot[9 * GMAXJ];
+  void *mem;
+  long calls = al->calls;
+  int t;
+  al->fail_at = calls + 1;
+  mem = balloc(tplvm_runtime_state_size(out));
+  assert_int_equal(tplvm_runtime_state_init(out, mem, tplvm_runtime_state_size(out), &st), TPLVM_OK);
+  assert_int_equal(tplvm_runtime_state_start(out, st, s->x, NULL), TPLVM_OK);
+  for (t = 0; t < 10; ++t) {
+    assert_int_equal(tplvm_runtime_advance(out, st), TPLVM_OK);
+    assert_int_equal(tplvm_runtime_state_fk(out, st, pos, rot), TPLVM_OK);
+  }
+  assert_int_equal(al->calls, calls);
+  free(mem);
+}
+
 static void test_skeleton_alloc(void **state) {
   const gait_fixture *G = gfitted();
   unsigned char *copy = balloc(G->size), *b2 = balloc(G->size);
   char path[64];
   int stage, failures[3] = {0, 0, 0};
+  tplvm_runtime_desc d = gait_desc(G);
+  rt_sweep s;
   (void)state;
   memcpy(copy, G->buf, G->size);
   make_temp(path);
   write_bytes(path, G->buf, G->size);
+  memset(&s, 0, sizeof s);
+  s.m = G->m; s.desc = &d; s.buf = G->buf; s.copy = copy; s.size = G->size; s.path = path;
+  s.b2 = b2; s.x = G->x; s.more = rt_sweep_character;
   for (stage = 0; stage < 3; ++stage) {
-    long k;
-    int done = 0;
-    for (k = 1; k <= 40 && !done; ++k) {
-      test_alloc al;
-      tplvm_context ctx = test_context(&al, TPLVM_BACKEND_DEFAULT);
-      tplvm_runtime *out = SENTINEL_RT;
-      tplvm_runtime_desc d = gait_desc(G);
-      tplvm_runtime_state *st;
-      tplvm_result r;
-      double pos[3 * GMAXJ], rot[9 * GMAXJ];
-      size_t sz;
-      void *mem;
-      long calls;
-      int t;
-      al.fail_at = k;
-      r = stage == 0 ? tplvm_runtime_create(&ctx, G->m, &d, &out)
-          : stage == 1 ? tplvm_runtime_load(&ctx, copy, G->size, &out)
-                       : tplvm_runtime_load_file(&ctx, path, &out);
-      if (r < 0) {
-        assert_int_equal(r, TPLVM_ERR_OUT_OF_MEMORY);
-        assert_true(out == SENTINEL_RT);
-        assert_int_equal(al.live, 0);
-        failures[stage]++;
-        continue;
-      }
-      assert_int_equal(r, TPLVM_OK);
-      assert_true(out != SENTINEL_RT && out != NULL);
-      assert_int_equal(tplvm_runtime_save(out, b2, G->size, &sz), TPLVM_OK);
-      assert_memory_equal(b2, G->buf, G->size);
-      /* a character on it allocates nothing */
-      calls = al.calls;
-      al.fail_at = calls + 1;
-      mem = balloc(tplvm_runtime_state_size(out));
-      assert_int_equal(tplvm_runtime_state_init(out, mem, tplvm_runtime_state_size(out), &st), TPLVM_OK);
-      assert_int_equal(tplvm_runtime_state_start(out, st, G->x, NULL), TPLVM_OK);
-      for (t = 0; t < 10; ++t) {
-        assert_int_equal(tplvm_runtime_advance(out, st), TPLVM_OK);
-        assert_int_equal(tplvm_runtime_state_fk(out, st, pos, rot), TPLVM_OK);
-      }
-      assert_int_equal(al.calls, calls);
-      free(mem);
-      tplvm_runtime_destroy(out);
-      assert_int_equal(al.live, 0);
-      done = 1;
-    }
-    assert_true(done);
+    s.stage = stage;
+    failures[stage] = test_fail_each_alloc(TPLVM_BACKEND_DEFAULT, 40, rt_sweep_attempt, &s);
     assert_true(failures[stage] >= 4); /* the object, its arrays, the starts, mapping, skeleton */
   }
   assert_int_equal(remove(path), 0);
