@@ -125,6 +125,23 @@ static inline int test_fail_each_alloc(tplvm_backend backend, long max_k, test_s
   return failures;
 }
 
+/* The saved bytes of a runtime or a model, in a block of exactly their size (the caller frees
+   it); a save that fails fails the test. */
+static inline unsigned char *test_runtime_saved(const tplvm_runtime *rt, size_t *size) {
+  unsigned char *b;
+  assert_int_equal(tplvm_runtime_save(rt, NULL, 0, size), TPLVM_OK);
+  b = balloc(*size);
+  assert_int_equal(tplvm_runtime_save(rt, b, *size, size), TPLVM_OK);
+  return b;
+}
+static inline unsigned char *test_model_saved(const tplvm_gplvm *m, size_t *size) {
+  unsigned char *b;
+  assert_int_equal(tplvm_gplvm_save(m, NULL, 0, size), TPLVM_OK);
+  b = balloc(*size);
+  assert_int_equal(tplvm_gplvm_save(m, b, *size, size), TPLVM_OK);
+  return b;
+}
+
 /* Data folder (TPLVM_DATA, default ../shared/data); NULL path when a file is missing. */
 static inline const char *test_data_dir(void) {
   const char *d = getenv("TPLVM_DATA");

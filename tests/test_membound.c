@@ -662,15 +662,6 @@ static tplvm_gplvm *make_model(const model_spec *ms, const double *y) {
   return m;
 }
 
-static unsigned char *save_rt(const tplvm_runtime *rt, size_t *n) {
-  unsigned char *p;
-  assert_int_equal(tplvm_runtime_save(rt, NULL, 0, n), TPLVM_OK);
-  p = (unsigned char *)malloc(*n);
-  assert_non_null(p);
-  assert_int_equal(tplvm_runtime_save(rt, p, *n, n), TPLVM_OK);
-  return p;
-}
-
 /* A runtime's memory: its arrays sized from the file (the mixture tables at the subsets'
    sizes, K^-1 Y padded to 8 columns only from D = 8 on, X and K_a^-1 Z_a also transposed);
    the constant covers the object and the tiny files. */
@@ -724,7 +715,7 @@ static void test_runtime_files(void **state) {
     tplvm_runtime *rt = NULL;
     unsigned char *buf;
     assert_int_equal(tplvm_runtime_from_model(NULL, m, &rt), TPLVM_OK);
-    buf = save_rt(rt, &size);
+    buf = test_runtime_saved(rt, &size);
     runtime_case(&X, ms->name, buf, size);
     free(buf);
     tplvm_runtime_destroy(rt);
@@ -758,7 +749,7 @@ static void test_runtime_files(void **state) {
     rd.skeleton = g;
     rd.activity_names = NAMES;
     assert_int_equal(tplvm_runtime_create(NULL, m, &rd, &rt), TPLVM_OK);
-    buf = save_rt(rt, &size);
+    buf = test_runtime_saved(rt, &size);
     runtime_case(&X, ms.name, buf, size);
     free(buf);
     tplvm_runtime_destroy(rt);
@@ -780,7 +771,7 @@ static void test_runtime_files(void **state) {
     unsigned r;
     char what[96];
     assert_int_equal(tplvm_runtime_from_model(NULL, m, &rt), TPLVM_OK);
-    buf = save_rt(rt, &size);
+    buf = test_runtime_saved(rt, &size);
     tplvm_runtime_destroy(rt);
     for (r = 4; r <= 64; r *= 4) {
       big = grow_runtime(buf, size, r, &bsize);
@@ -951,15 +942,6 @@ static void model_case(mb_ctx *X, const char *what, const unsigned char *buf, si
   tplvm_gplvm_destroy(l);
 }
 
-static unsigned char *save_md(const tplvm_gplvm *m, size_t *n) {
-  unsigned char *p;
-  assert_int_equal(tplvm_gplvm_save(m, NULL, 0, n), TPLVM_OK);
-  p = (unsigned char *)malloc(*n);
-  assert_non_null(p);
-  assert_int_equal(tplvm_gplvm_save(m, p, *n, n), TPLVM_OK);
-  return p;
-}
-
 static void test_model_files(void **state) {
   static const model_spec SMALL = {"GP-LVM N 100 D 1 Q 1", 100, 1, 1, 0, 1, 100};
   mb_stat gp, gf;
@@ -980,7 +962,7 @@ static void test_model_files(void **state) {
     size_t base;
     y = make_y(ms->n, ms->d, ms->len, 5 + k);
     m = make_model(ms, y);
-    buf = save_md(m, &size);
+    buf = test_model_saved(m, &size);
     model_case(&X, ms->name, buf, size, ms->n);
     /* the N^2 part alone, for the larger models */
     if (ms->n >= 300) {
@@ -999,7 +981,7 @@ static void test_model_files(void **state) {
      its N x N workspace: the allocator here refuses anything above 64 MB */
   y = make_y(SMALL.n, SMALL.d, SMALL.len, 3);
   m = make_model(&SMALL, y);
-  buf = save_md(m, &size);
+  buf = test_model_saved(m, &size);
   big = grow_model(buf, 400, &bsize);
   model_case(&X, "GP-LVM N 400 D 1 Q 1 (rows of N 100 repeated)", big, bsize, 400);
   free(big);

@@ -1043,14 +1043,6 @@ static tplvm_runtime *load_good(const unsigned char *p, size_t n) {
   assert_non_null(rt);
   return rt;
 }
-/* rt's saved bytes (the caller frees them). */
-static unsigned char *saved(const tplvm_runtime *rt, size_t *size) {
-  unsigned char *b;
-  assert_int_equal(tplvm_runtime_save(rt, NULL, 0, size), TPLVM_OK);
-  b = balloc(*size);
-  assert_int_equal(tplvm_runtime_save(rt, b, *size, size), TPLVM_OK);
-  return b;
-}
 
 /* A file assembled here from sections: magic, version, the pieces, the checksum. */
 typedef struct piece {
@@ -1119,8 +1111,8 @@ static void check_taken(const tplvm_runtime *rt, const tplvm_runtime *ref, int w
   rt_layout L, RL;
   tplvm_runtime_info info;
   int a, k;
-  b = saved(rt, &size);
-  rb = saved(ref, &rsize);
+  b = test_runtime_saved(rt, &size);
+  rb = test_runtime_saved(ref, &rsize);
   parse(b, size, &L);
   parse(rb, rsize, &RL);
   assert_int_equal(L.len[S_CORE], RL.len[S_CORE]);
@@ -1267,7 +1259,7 @@ static void test_version1(void **state) {
   }
   /* saved again, it is a version-2 file with the same CORE body, no start states and no
      metadata, which must load back to the same runtime */
-  b2 = saved(rt1, &s2);
+  b2 = test_runtime_saved(rt1, &s2);
   parse(b2, s2, &L2);
   assert_int_equal(L2.len[S_CORE], L1.len[S_CORE]);
   assert_memory_equal(b2 + L2.body[S_CORE], v1 + 12, L1.len[S_CORE]);
@@ -1327,7 +1319,7 @@ static void test_sections(void **state) {
                  : where[i][k] == 0 ? core : where[i][k] == 1 ? strt : meta;
       b = build_file(2, p, m, &size);
       rt = load_good(b, size);
-      b2 = saved(rt, &s2); /* unknown sections are not kept */
+      b2 = test_runtime_saved(rt, &s2); /* unknown sections are not kept */
       assert_int_equal(s2, F->size);
       assert_memory_equal(b2, F->buf, s2);
       same_steps(rt, F->rt, pts, 20);
@@ -1668,7 +1660,7 @@ static tplvm_result resealed_flip(unsigned char *work, size_t size, const rt_lay
     r = tplvm_runtime_load(&ctx, work, size, &rt);
     if (r == TPLVM_OK) {
       size_t s2;
-      unsigned char *b2 = saved(rt, &s2);
+      unsigned char *b2 = test_runtime_saved(rt, &s2);
       void *mem;
       tplvm_runtime_state *st = state_new(rt, &mem);
       int i, q, d, m;
@@ -1896,7 +1888,7 @@ static void test_crafted(void **state) {
       assert_string_equal(tplvm_runtime_activity_name(rt, 1), "run");
       {
         size_t s2;
-        unsigned char *b2 = saved(rt, &s2);
+        unsigned char *b2 = test_runtime_saved(rt, &s2);
         assert_int_equal(s2, size);
         assert_memory_equal(b2, f, size);
         free(b2);
@@ -2551,11 +2543,11 @@ static void test_latent_limit(void **state) {
   assert_int_equal(tplvm_gplvm_create(NULL, &desc, &m), TPLVM_OK);
   assert_int_equal(tplvm_gplvm_latent(m, xl, QL), TPLVM_OK);
   assert_int_equal(tplvm_runtime_from_model(NULL, m, &rt), TPLVM_OK);
-  b = saved(rt, &size);
+  b = test_runtime_saved(rt, &size);
   parse(b, size, &L);
   assert_true(L.q == QL && L.d == DL && L.n == NL && L.n_seq == 2);
   rt2 = load_good(b, size);
-  b2 = saved(rt2, &s2);
+  b2 = test_runtime_saved(rt2, &s2);
   assert_int_equal(s2, size);
   assert_memory_equal(b2, b, size);
   sa = state_new(rt, &ma);
@@ -2696,7 +2688,7 @@ static const gait_fixture *gfitted(void) {
   }
   rd = gait_desc(G);
   assert_int_equal(tplvm_runtime_create(NULL, G->m, &rd, &G->rt), TPLVM_OK);
-  G->buf = saved(G->rt, &G->size);
+  G->buf = test_runtime_saved(G->rt, &G->size);
   parse(G->buf, G->size, &G->lay);
   printf("  skeleton fixture: GPDM on 2 procedural walks and a run x %d frames, D = %d features of"
          " %d channels (%d joints), Q = %d (%s); runtime file %lu bytes (FEAT %lu, SKEL %lu),"
@@ -2855,7 +2847,7 @@ static void test_skeleton_runtime(void **state) {
   assert_true(info.frame_time == 3600.0);
   assert_string_equal(tplvm_runtime_activity_name(rt3, 0), ok_names[0]);
   assert_string_equal(tplvm_runtime_activity_name(rt3, 1), "");
-  b2 = saved(rt3, &s2);
+  b2 = test_runtime_saved(rt3, &s2);
   rt2 = load_good(b2, s2);
   check_taken(rt2, rt3, W_ALL, G->x, 10);
   tplvm_runtime_destroy(rt2);
@@ -2878,7 +2870,7 @@ static void test_skeleton_runtime(void **state) {
   assert_int_equal(tplvm_runtime_state_frame(rt3, st, NULL, NULL, NULL, ya, NULL), TPLVM_OK);
   assert_true(all_finite(ya, (size_t)G->nch));
   assert_int_equal(tplvm_runtime_state_fk(rt3, st, pa, ra), TPLVM_ERR_NO_SKELETON);
-  b2 = saved(rt3, &s2);
+  b2 = test_runtime_saved(rt3, &s2);
   rt2 = load_good(b2, s2);
   check_taken(rt2, rt3, W_ALL, G->x, 10);
   {
@@ -3221,7 +3213,7 @@ static void test_skeleton_files(void **state) {
     res = tplvm_runtime_load(NULL, fw, G->size, &rt);
     if (res == TPLVM_OK) {
       size_t s2;
-      unsigned char *b2 = saved(rt, &s2);
+      unsigned char *b2 = test_runtime_saved(rt, &s2);
       tplvm_runtime_info info;
       void *mem;
       tplvm_runtime_state *st;
