@@ -33,11 +33,6 @@ static inline double *dalloc(size_t count) {
   assert_non_null(p);
   return p;
 }
-static inline int *ialloc(size_t count) {
-  int *p = (int *)malloc((count ? count : 1) * sizeof(int));
-  assert_non_null(p);
-  return p;
-}
 static inline unsigned char *balloc(size_t count) { /* exactly count bytes (1 for 0) */
   unsigned char *p = (unsigned char *)malloc(count ? count : 1);
   assert_non_null(p);

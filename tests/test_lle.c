@@ -22,6 +22,12 @@ static char sentinel_object;
 #define NBR_SENTINEL (-77)
 #define W_SENTINEL (-7.25)
 
+static int *ialloc(size_t count) {
+  int *p = (int *)malloc((count ? count : 1) * sizeof(int));
+  assert_non_null(p);
+  return p;
+}
+
 /* ---- independent reference ---------------------------------------------------------------- */
 
 /* C_jl(i) of node t, from the definitions in the header's >>priors section (recursive from
