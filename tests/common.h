@@ -26,6 +26,30 @@ static inline double test_normal(test_rng *r) {
   return sqrt(-2.0 * log(u)) * cos(6.283185307179586 * v);
 }
 
+/* Blocks for test data from malloc, exactly count elements (one for 0) so ASan sees any access
+   past them; a failed malloc fails the test; the caller frees. */
+static inline double *dalloc(size_t count) {
+  double *p = (double *)malloc((count ? count : 1) * sizeof(double));
+  assert_non_null(p);
+  return p;
+}
+static inline unsigned char *balloc(size_t count) { /* exactly count bytes (1 for 0) */
+  unsigned char *p = (unsigned char *)malloc(count ? count : 1);
+  assert_non_null(p);
+  return p;
+}
+/* a[0..n) = v; whether every a[0..n) == v (a NaN is never equal) */
+static inline void fill(double *a, size_t n, double v) {
+  size_t i;
+  for (i = 0; i < n; ++i) a[i] = v;
+}
+static inline int all_equal(const double *a, size_t n, double v) {
+  size_t i;
+  for (i = 0; i < n; ++i)
+    if (!(a[i] == v)) return 0;
+  return 1;
+}
+
 /* Allocator that counts live blocks and bytes and fails at the fail_at-th allocation
    (1-based; 0 never fails). */
 typedef struct test_alloc {
@@ -62,6 +86,55 @@ static inline tplvm_context test_context(test_alloc *a, tplvm_backend backend) {
   c.allocator.user_data = a;
   c.backend = backend;
   return c;
+}
+
+/* The allocation-failure sweep: attempt(ctx, al, user) runs on a fresh counting allocator (al,
+   backend) whose k-th allocation fails, for k = 1, 2, ..., max_k, until an attempt succeeds.
+   An attempt returns what the call under test returned: a negative result, which must be
+   TPLVM_ERR_OUT_OF_MEMORY (the attempt checks its outputs were left alone), or TPLVM_OK once
+   it has checked and destroyed what it made. Either way nothing may be left allocated. Fails
+   the test when no attempt up to max_k succeeds; returns how many failed. */
+typedef tplvm_result (*test_sweep_fn)(tplvm_context *ctx, test_alloc *al, void *user);
+static inline int test_fail_each_alloc(tplvm_backend backend, long max_k, test_sweep_fn attempt,
+                                   void *user) {
+  long k;
+  int failures = 0;
+  for (k = 1; k <= max_k; ++k) {
+    test_alloc al;
+    tplvm_context ctx = test_context(&al, backend);
+    tplvm_result r;
+    al.fail_at = k;
+    r = attempt(&ctx, &al, user);
+    if (r < 0) {
+      assert_int_equal(r, TPLVM_ERR_OUT_OF_MEMORY);
+      assert_int_equal(al.live, 0);
+      failures++;
+      continue;
+    }
+    assert_int_equal(r, TPLVM_OK);
+    assert_int_equal(al.live, 0);
+    return failures;
+  }
+  fail_msg("allocation-failure sweep: no attempt succeeded with allocations 1 to %ld failing",
+           max_k);
+  return failures;
+}
+
+/* The saved bytes of a runtime or a model, in a block of exactly their size (the caller frees
+   it); a save that fails fails the test. */
+static inline unsigned char *test_runtime_saved(const tplvm_runtime *rt, size_t *size) {
+  unsigned char *b;
+  assert_int_equal(tplvm_runtime_save(rt, NULL, 0, size), TPLVM_OK);
+  b = balloc(*size);
+  assert_int_equal(tplvm_runtime_save(rt, b, *size, size), TPLVM_OK);
+  return b;
+}
+static inline unsigned char *test_model_saved(const tplvm_gplvm *m, size_t *size) {
+  unsigned char *b;
+  assert_int_equal(tplvm_gplvm_save(m, NULL, 0, size), TPLVM_OK);
+  b = balloc(*size);
+  assert_int_equal(tplvm_gplvm_save(m, b, *size, size), TPLVM_OK);
+  return b;
 }
 
 /* Data folder (TPLVM_DATA, default ../shared/data); NULL path when a file is missing. */

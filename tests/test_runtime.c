@@ -31,26 +31,6 @@
 #include <time.h> /* clock_gettime */
 #endif
 
-static double *dalloc(size_t count) {
-  double *p = (double *)malloc((count ? count : 1) * sizeof(double));
-  assert_non_null(p);
-  return p;
-}
-static unsigned char *balloc(size_t count) { /* exactly count bytes (1 for 0) */
-  unsigned char *p = (unsigned char *)malloc(count ? count : 1);
-  assert_non_null(p);
-  return p;
-}
-static void fill(double *a, size_t n, double v) {
-  size_t i;
-  for (i = 0; i < n; ++i) a[i] = v;
-}
-static int all_equal(const double *a, size_t n, double v) {
-  size_t i;
-  for (i = 0; i < n; ++i)
-    if (!(a[i] == v)) return 0;
-  return 1;
-}
 static int all_finite(const double *a, size_t n) {
   size_t i;
   for (i = 0; i < n; ++i)
@@ -93,76 +73,7 @@ static tplvm_runtime_state *state_new(const tplvm_runtime *rt, void **mem) {
 
 /* ---- independent reference: kernels from the header's definitions, Cholesky ------------- */
 
-static double ref_knode(const tplvm_kernel *k, int t, int q, const double *a, const double *b,
-                        int same) {
-  const tplvm_kernel_node *nd = &k->node[t];
-  const double *lp = k->log_params;
-  double s = 0.0;
-  int c;
-  switch (nd->type) {
-    case TPLVM_KERNEL_RBF:
-      for (c = 0; c < q; ++c) s += (a[c] - b[c]) * (a[c] - b[c]);
-      return exp(lp[nd->param]) * exp(-0.5 * exp(lp[nd->param + 1]) * s);
-    case TPLVM_KERNEL_WHITE: return same ? 1.0 / exp(lp[nd->param]) : 0.0;
-    case TPLVM_KERNEL_BIAS: return exp(lp[nd->param]);
-    case TPLVM_KERNEL_LINEAR:
-      for (c = 0; c < q; ++c) s += a[c] * b[c];
-      return exp(lp[nd->param]) * s;
-    case TPLVM_KERNEL_SUM:
-      return ref_knode(k, nd->a, q, a, b, same) + ref_knode(k, nd->b, q, a, b, same);
-    case TPLVM_KERNEL_PRODUCT:
-      return ref_knode(k, nd->a, q, a, b, same) * ref_knode(k, nd->b, q, a, b, same);
-    default: fail_msg("unknown kernel node"); return 0.0;
-  }
-}
-static double ref_k(const tplvm_kernel *k, int q, const double *a, const double *b, int same) {
-  return ref_knode(k, k->n_nodes - 1, q, a, b, same);
-}
-/* GP with m inputs (m x q) and outputs z (m x cols, optional): factor and K^-1 Z */
-typedef struct ref_gp {
-  int m, q, cols;
-  tplvm_kernel k;
-  double *xin, *l, *alpha;
-} ref_gp;
-static void ref_gp_init(ref_gp *g, const tplvm_kernel *k, int m, int q, const double *xin,
-                        int cols, const double *z) {
-  double *tmp = dalloc((size_t)m);
-  int i, j, c;
-  g->m = m; g->q = q; g->cols = cols; g->k = *k;
-  g->xin = dalloc((size_t)m * q);
-  memcpy(g->xin, xin, (size_t)m * q * sizeof(double));
-  g->l = dalloc((size_t)m * m);
-  g->alpha = dalloc((size_t)m * (cols ? cols : 1));
-  for (i = 0; i < m; ++i)
-    for (j = 0; j < m; ++j) g->l[i * m + j] = ref_k(k, q, xin + i * q, xin + j * q, i == j);
-  assert_int_equal(ref_chol(m, g->l), 0);
-  for (c = 0; c < cols; ++c) {
-    for (i = 0; i < m; ++i) tmp[i] = z[i * cols + c];
-    ref_forward(m, g->l, tmp);
-    ref_backward(m, g->l, tmp);
-    for (i = 0; i < m; ++i) g->alpha[i * cols + c] = tmp[i];
-  }
-  free(tmp);
-}
-static void ref_gp_free(ref_gp *g) {
-  free(g->xin); free(g->l); free(g->alpha);
-  memset(g, 0, sizeof *g);
-}
-static double ref_gp_point(const ref_gp *g, const double *x, double *mean) {
-  double *ks = dalloc((size_t)g->m), s2;
-  int i, c;
-  for (i = 0; i < g->m; ++i) ks[i] = ref_k(&g->k, g->q, g->xin + i * g->q, x, 0);
-  for (c = 0; c < g->cols; ++c) {
-    double s = 0.0;
-    for (i = 0; i < g->m; ++i) s += ks[i] * g->alpha[i * g->cols + c];
-    mean[c] = s;
-  }
-  ref_forward(g->m, g->l, ks);
-  s2 = ref_k(&g->k, g->q, x, x, 1);
-  for (i = 0; i < g->m; ++i) s2 -= ks[i] * ks[i];
-  free(ks);
-  return s2;
-}
+/* (ref_k and the GP ref_gp_* on it are in tests/ref.h) */
 
 /* sum_i |k(x, x_i) alpha_ic| for each output column c: the size of the terms of the mean's
    dot products, which bounds what a different summation order can change */
@@ -1132,14 +1043,6 @@ static tplvm_runtime *load_good(const unsigned char *p, size_t n) {
   assert_non_null(rt);
   return rt;
 }
-/* rt's saved bytes (the caller frees them). */
-static unsigned char *saved(const tplvm_runtime *rt, size_t *size) {
-  unsigned char *b;
-  assert_int_equal(tplvm_runtime_save(rt, NULL, 0, size), TPLVM_OK);
-  b = balloc(*size);
-  assert_int_equal(tplvm_runtime_save(rt, b, *size, size), TPLVM_OK);
-  return b;
-}
 
 /* A file assembled here from sections: magic, version, the pieces, the checksum. */
 typedef struct piece {
@@ -1208,8 +1111,8 @@ static void check_taken(const tplvm_runtime *rt, const tplvm_runtime *ref, int w
   rt_layout L, RL;
   tplvm_runtime_info info;
   int a, k;
-  b = saved(rt, &size);
-  rb = saved(ref, &rsize);
+  b = test_runtime_saved(rt, &size);
+  rb = test_runtime_saved(ref, &rsize);
   parse(b, size, &L);
   parse(rb, rsize, &RL);
   assert_int_equal(L.len[S_CORE], RL.len[S_CORE]);
@@ -1356,7 +1259,7 @@ static void test_version1(void **state) {
   }
   /* saved again, it is a version-2 file with the same CORE body, no start states and no
      metadata, which must load back to the same runtime */
-  b2 = saved(rt1, &s2);
+  b2 = test_runtime_saved(rt1, &s2);
   parse(b2, s2, &L2);
   assert_int_equal(L2.len[S_CORE], L1.len[S_CORE]);
   assert_memory_equal(b2 + L2.body[S_CORE], v1 + 12, L1.len[S_CORE]);
@@ -1416,7 +1319,7 @@ static void test_sections(void **state) {
                  : where[i][k] == 0 ? core : where[i][k] == 1 ? strt : meta;
       b = build_file(2, p, m, &size);
       rt = load_good(b, size);
-      b2 = saved(rt, &s2); /* unknown sections are not kept */
+      b2 = test_runtime_saved(rt, &s2); /* unknown sections are not kept */
       assert_int_equal(s2, F->size);
       assert_memory_equal(b2, F->buf, s2);
       same_steps(rt, F->rt, pts, 20);
@@ -1757,7 +1660,7 @@ static tplvm_result resealed_flip(unsigned char *work, size_t size, const rt_lay
     r = tplvm_runtime_load(&ctx, work, size, &rt);
     if (r == TPLVM_OK) {
       size_t s2;
-      unsigned char *b2 = saved(rt, &s2);
+      unsigned char *b2 = test_runtime_saved(rt, &s2);
       void *mem;
       tplvm_runtime_state *st = state_new(rt, &mem);
       int i, q, d, m;
@@ -1985,7 +1888,7 @@ static void test_crafted(void **state) {
       assert_string_equal(tplvm_runtime_activity_name(rt, 1), "run");
       {
         size_t s2;
-        unsigned char *b2 = saved(rt, &s2);
+        unsigned char *b2 = test_runtime_saved(rt, &s2);
         assert_int_equal(s2, size);
         assert_memory_equal(b2, f, size);
         free(b2);
@@ -2492,53 +2395,75 @@ static void test_errors(void **state) {
 
 /* ---- 8. allocation failures ---------------------------------------------------------- */
 
+/* One attempt of the runtime allocation-failure sweeps (test_fail_each_alloc in tests/common.h):
+   stage 0 makes the runtime from the model (tplvm_runtime_create with desc, or
+   tplvm_runtime_from_model without), stage 1 loads copy, stage 2 the file path. A failed
+   attempt leaves the output alone; a runtime made saves to the bytes of buf, then passes
+   more (optional) before it is destroyed. */
+typedef struct rt_sweep rt_sweep;
+struct rt_sweep {
+  int stage;
+  const tplvm_gplvm *m;
+  const tplvm_runtime_desc *desc;  /* NULL: tplvm_runtime_from_model */
+  const unsigned char *buf, *copy; /* the saved runtime, size bytes; a copy of it to load */
+  size_t size;
+  const char *path;                /* a file holding buf */
+  unsigned char *b2;               /* size bytes to save into */
+  const double *x;                 /* latent points, for more */
+  void (*more)(tplvm_runtime *out, test_alloc *al, const rt_sweep *s);
+};
+static tplvm_result rt_sweep_attempt(tplvm_context *ctx, test_alloc *al, void *user) {
+  const rt_sweep *s = (const rt_sweep *)user;
+  tplvm_runtime *out = SENTINEL_RT;
+  tplvm_runtime_desc d;
+  tplvm_result r;
+  size_t sz;
+  if (s->desc) d = *s->desc;
+  r = s->stage == 0 ? (s->desc ? tplvm_runtime_create(ctx, s->m, &d, &out)
+                               : tplvm_runtime_from_model(ctx, s->m, &out))
+      : s->stage == 1 ? tplvm_runtime_load(ctx, s->copy, s->size, &out)
+                      : tplvm_runtime_load_file(ctx, s->path, &out);
+  if (r < 0) {
+    assert_true(out == SENTINEL_RT);
+    return r;
+  }
+  assert_int_equal(r, TPLVM_OK);
+  assert_true(out != SENTINEL_RT && out != NULL);
+  assert_int_equal(tplvm_runtime_save(out, s->b2, s->size, &sz), TPLVM_OK);
+  assert_memory_equal(s->b2, s->buf, s->size);
+  if (s->more) s->more(out, al, s);
+  tplvm_runtime_destroy(out);
+  return TPLVM_OK;
+}
+/* A runtime made from the model fails save_file when its buffer cannot be had (save_file
+   allocates it from the runtime's allocator), leaking nothing, and saves otherwise. */
+static void rt_sweep_save_file(tplvm_runtime *out, test_alloc *al, const rt_sweep *s) {
+  long c0 = al->calls, live0 = al->live;
+  if (s->stage != 0) return;
+  al->fail_at = c0 + 1;
+  assert_int_equal(tplvm_runtime_save_file(out, s->path), TPLVM_ERR_OUT_OF_MEMORY);
+  assert_int_equal(al->live, live0);
+  al->fail_at = 0;
+  assert_int_equal(tplvm_runtime_save_file(out, s->path), TPLVM_OK);
+  assert_int_equal(al->live, live0);
+}
+
 static void test_alloc_sweeps(void **state) {
   const fixture *F = fitted();
   unsigned char *copy = balloc(F->size), *b2 = balloc(F->size);
   char path[64];
   int stage, failures[3] = {0, 0, 0};
+  rt_sweep s;
   (void)state;
   memcpy(copy, F->buf, F->size);
   make_temp(path);
   write_bytes(path, F->buf, F->size);
+  memset(&s, 0, sizeof s);
+  s.m = F->m; s.buf = F->buf; s.copy = copy; s.size = F->size; s.path = path; s.b2 = b2;
+  s.more = rt_sweep_save_file;
   for (stage = 0; stage < 3; ++stage) {
-    long k;
-    int done = 0;
-    for (k = 1; k <= 20 && !done; ++k) {
-      test_alloc al;
-      tplvm_context ctx = test_context(&al, TPLVM_BACKEND_DEFAULT);
-      tplvm_runtime *out = SENTINEL_RT;
-      tplvm_result r;
-      size_t sz;
-      al.fail_at = k;
-      r = stage == 0 ? tplvm_runtime_from_model(&ctx, F->m, &out)
-          : stage == 1 ? tplvm_runtime_load(&ctx, copy, F->size, &out)
-                       : tplvm_runtime_load_file(&ctx, path, &out);
-      if (r < 0) {
-        assert_int_equal(r, TPLVM_ERR_OUT_OF_MEMORY);
-        assert_true(out == SENTINEL_RT);
-        assert_int_equal(al.live, 0);
-        failures[stage]++;
-        continue;
-      }
-      assert_int_equal(r, TPLVM_OK);
-      assert_true(out != SENTINEL_RT && out != NULL);
-      assert_int_equal(tplvm_runtime_save(out, b2, F->size, &sz), TPLVM_OK);
-      assert_memory_equal(b2, F->buf, F->size);
-      if (stage == 0) { /* save_file allocates its buffer from the runtime's allocator */
-        long c0 = al.calls, live0 = al.live;
-        al.fail_at = c0 + 1;
-        assert_int_equal(tplvm_runtime_save_file(out, path), TPLVM_ERR_OUT_OF_MEMORY);
-        assert_int_equal(al.live, live0);
-        al.fail_at = 0;
-        assert_int_equal(tplvm_runtime_save_file(out, path), TPLVM_OK);
-        assert_int_equal(al.live, live0);
-      }
-      tplvm_runtime_destroy(out);
-      assert_int_equal(al.live, 0);
-      done = 1;
-    }
-    assert_true(done);
+    s.stage = stage;
+    failures[stage] = test_fail_each_alloc(TPLVM_BACKEND_DEFAULT, 20, rt_sweep_attempt, &s);
     assert_true(failures[stage] >= (stage == 2 ? 2 : 1));
   }
   assert_int_equal(remove(path), 0);
@@ -2618,11 +2543,11 @@ static void test_latent_limit(void **state) {
   assert_int_equal(tplvm_gplvm_create(NULL, &desc, &m), TPLVM_OK);
   assert_int_equal(tplvm_gplvm_latent(m, xl, QL), TPLVM_OK);
   assert_int_equal(tplvm_runtime_from_model(NULL, m, &rt), TPLVM_OK);
-  b = saved(rt, &size);
+  b = test_runtime_saved(rt, &size);
   parse(b, size, &L);
   assert_true(L.q == QL && L.d == DL && L.n == NL && L.n_seq == 2);
   rt2 = load_good(b, size);
-  b2 = saved(rt2, &s2);
+  b2 = test_runtime_saved(rt2, &s2);
   assert_int_equal(s2, size);
   assert_memory_equal(b2, b, size);
   sa = state_new(rt, &ma);
@@ -2763,7 +2688,7 @@ static const gait_fixture *gfitted(void) {
   }
   rd = gait_desc(G);
   assert_int_equal(tplvm_runtime_create(NULL, G->m, &rd, &G->rt), TPLVM_OK);
-  G->buf = saved(G->rt, &G->size);
+  G->buf = test_runtime_saved(G->rt, &G->size);
   parse(G->buf, G->size, &G->lay);
   printf("  skeleton fixture: GPDM on 2 procedural walks and a run x %d frames, D = %d features of"
          " %d channels (%d joints), Q = %d (%s); runtime file %lu bytes (FEAT %lu, SKEL %lu),"
@@ -2922,7 +2847,7 @@ static void test_skeleton_runtime(void **state) {
   assert_true(info.frame_time == 3600.0);
   assert_string_equal(tplvm_runtime_activity_name(rt3, 0), ok_names[0]);
   assert_string_equal(tplvm_runtime_activity_name(rt3, 1), "");
-  b2 = saved(rt3, &s2);
+  b2 = test_runtime_saved(rt3, &s2);
   rt2 = load_good(b2, s2);
   check_taken(rt2, rt3, W_ALL, G->x, 10);
   tplvm_runtime_destroy(rt2);
@@ -2945,7 +2870,7 @@ static void test_skeleton_runtime(void **state) {
   assert_int_equal(tplvm_runtime_state_frame(rt3, st, NULL, NULL, NULL, ya, NULL), TPLVM_OK);
   assert_true(all_finite(ya, (size_t)G->nch));
   assert_int_equal(tplvm_runtime_state_fk(rt3, st, pa, ra), TPLVM_ERR_NO_SKELETON);
-  b2 = saved(rt3, &s2);
+  b2 = test_runtime_saved(rt3, &s2);
   rt2 = load_good(b2, s2);
   check_taken(rt2, rt3, W_ALL, G->x, 10);
   {
@@ -3288,7 +3213,7 @@ static void test_skeleton_files(void **state) {
     res = tplvm_runtime_load(NULL, fw, G->size, &rt);
     if (res == TPLVM_OK) {
       size_t s2;
-      unsigned char *b2 = saved(rt, &s2);
+      unsigned char *b2 = test_runtime_saved(rt, &s2);
       tplvm_runtime_info info;
       void *mem;
       tplvm_runtime_state *st;
@@ -3447,62 +3372,42 @@ static void test_channel_overflow(void **state) {
 
 /* ---- 14. allocation failures with features and skeleton -------------------------------- */
 
+/* A character on a runtime made (with features and skeleton) allocates nothing. */
+static void rt_sweep_character(tplvm_runtime *out, test_alloc *al, const rt_sweep *s) {
+  tplvm_runtime_state *st;
+  double pos[3 * GMAXJ], rot[9 * GMAXJ];
+  void *mem;
+  long calls = al->calls;
+  int t;
+  al->fail_at = calls + 1;
+  mem = balloc(tplvm_runtime_state_size(out));
+  assert_int_equal(tplvm_runtime_state_init(out, mem, tplvm_runtime_state_size(out), &st), TPLVM_OK);
+  assert_int_equal(tplvm_runtime_state_start(out, st, s->x, NULL), TPLVM_OK);
+  for (t = 0; t < 10; ++t) {
+    assert_int_equal(tplvm_runtime_advance(out, st), TPLVM_OK);
+    assert_int_equal(tplvm_runtime_state_fk(out, st, pos, rot), TPLVM_OK);
+  }
+  assert_int_equal(al->calls, calls);
+  free(mem);
+}
+
 static void test_skeleton_alloc(void **state) {
   const gait_fixture *G = gfitted();
   unsigned char *copy = balloc(G->size), *b2 = balloc(G->size);
   char path[64];
   int stage, failures[3] = {0, 0, 0};
+  tplvm_runtime_desc d = gait_desc(G);
+  rt_sweep s;
   (void)state;
   memcpy(copy, G->buf, G->size);
   make_temp(path);
   write_bytes(path, G->buf, G->size);
+  memset(&s, 0, sizeof s);
+  s.m = G->m; s.desc = &d; s.buf = G->buf; s.copy = copy; s.size = G->size; s.path = path;
+  s.b2 = b2; s.x = G->x; s.more = rt_sweep_character;
   for (stage = 0; stage < 3; ++stage) {
-    long k;
-    int done = 0;
-    for (k = 1; k <= 40 && !done; ++k) {
-      test_alloc al;
-      tplvm_context ctx = test_context(&al, TPLVM_BACKEND_DEFAULT);
-      tplvm_runtime *out = SENTINEL_RT;
-      tplvm_runtime_desc d = gait_desc(G);
-      tplvm_runtime_state *st;
-      tplvm_result r;
-      double pos[3 * GMAXJ], rot[9 * GMAXJ];
-      size_t sz;
-      void *mem;
-      long calls;
-      int t;
-      al.fail_at = k;
-      r = stage == 0 ? tplvm_runtime_create(&ctx, G->m, &d, &out)
-          : stage == 1 ? tplvm_runtime_load(&ctx, copy, G->size, &out)
-                       : tplvm_runtime_load_file(&ctx, path, &out);
-      if (r < 0) {
-        assert_int_equal(r, TPLVM_ERR_OUT_OF_MEMORY);
-        assert_true(out == SENTINEL_RT);
-        assert_int_equal(al.live, 0);
-        failures[stage]++;
-        continue;
-      }
-      assert_int_equal(r, TPLVM_OK);
-      assert_true(out != SENTINEL_RT && out != NULL);
-      assert_int_equal(tplvm_runtime_save(out, b2, G->size, &sz), TPLVM_OK);
-      assert_memory_equal(b2, G->buf, G->size);
-      /* a character on it allocates nothing */
-      calls = al.calls;
-      al.fail_at = calls + 1;
-      mem = balloc(tplvm_runtime_state_size(out));
-      assert_int_equal(tplvm_runtime_state_init(out, mem, tplvm_runtime_state_size(out), &st), TPLVM_OK);
-      assert_int_equal(tplvm_runtime_state_start(out, st, G->x, NULL), TPLVM_OK);
-      for (t = 0; t < 10; ++t) {
-        assert_int_equal(tplvm_runtime_advance(out, st), TPLVM_OK);
-        assert_int_equal(tplvm_runtime_state_fk(out, st, pos, rot), TPLVM_OK);
-      }
-      assert_int_equal(al.calls, calls);
-      free(mem);
-      tplvm_runtime_destroy(out);
-      assert_int_equal(al.live, 0);
-      done = 1;
-    }
-    assert_true(done);
+    s.stage = stage;
+    failures[stage] = test_fail_each_alloc(TPLVM_BACKEND_DEFAULT, 40, rt_sweep_attempt, &s);
     assert_true(failures[stage] >= 4); /* the object, its arrays, the starts, mapping, skeleton */
   }
   assert_int_equal(remove(path), 0);
