@@ -18,18 +18,26 @@
      >>linalg    Cholesky with jitter, triangular solves, log-determinant, SPD inverse, GEMM/SYRK
      >>kernels   RBF, white, bias, linear, sums and element-wise products, gradient contractions
      >>optim     L-BFGS with a strong-Wolfe line search, finite-difference gradient checker
-     >>priors    LLE weights with Euclidean, phase and transition covariances (Eqs. 4, 6-8),
-                 phase estimation (Fourier, key frames), foot-contact detection
-     >>models    GP-LVM, GPDM, LL prior, back-constraints: objective (Eqs. 1-3, 5, 9), fit,
-                 model files
-     >>infer     dynamics prediction, mixture of activities, simulation, missing data
+     >>priors    the locally linear prior and topology: LLE weights with Euclidean, phase and
+                 transition covariances (Eqs. 4, 6-8), phase estimation (Fourier, key
+                 frames), foot-contact detection, transition kernels for back-constraints
+                 (Eq. 9) and the transition gate
+     >>dynamics  the GPDM prior's description (Eq. 2): sequences, activities, noise floor
+     >>models    GP-LVM with dynamics, LL prior, back-constraints: objective (Eqs. 1-3, 5,
+                 9), fit, prediction, summary, model files
+     >>infer     a fitted model's dynamics: prediction, mixture of activities, simulation;
+                 missing-data inference of frames and sequences
      >>motion    skeleton + motion type; BVH read/write (portable for tools), ASF/AMC read,
-                 ASF to BVH; forward kinematics and its Jacobian; feature vectors
-                 (heading-invariant root, unwrapped angles, normalisation) and back, files
+                 ASF to BVH; motions from channels; forward kinematics and its Jacobian
+     >>features  feature vectors (heading-invariant root, unwrapped angles, normalisation)
+                 and back to channels; feature-mapping files
      >>animate   MAP animation from sparse joint-position constraints (Eqs. 10-12)
      >>runtime   what an engine loads: immutable runtime model (file), per-character states
                  stepped every frame, pose features, joint channels and world positions
-     >>impl-*    the implementation, in the same order (binary files in >>impl-types)
+     >>deprecated  the names of 0.9.0, forwarding for one version
+     >>impl-*    the implementation, in the same order (binary files and numbers in text in
+                 >>impl-types, the text tokenizer in >>impl-motion, rotations in >>impl-rot);
+                 no section calls a later one
 
    FILES
      Runtime models ("TPLVMRT"), models ("TPLVMMD") and feature mappings ("TPLVMFT") share
@@ -525,7 +533,8 @@ TPLVM_DEF tplvm_result tplvm_check_gradient(const tplvm_context *ctx, tplvm_eval
                                             tplvm_real floor, tplvm_gradient_info *out);
 
 /* ============================================================================================
-   >>priors   locally linear embedding weights (paper Sec. 3.1, Eq. 4; Sec. 4.1, Eqs. 6-8)
+   >>priors   the locally linear prior and topology (paper Secs. 3.1, 4.1-4.3, Eqs. 4, 6-9)
+   Locally linear embedding weights (Sec. 3.1, Eq. 4; Sec. 4.1, Eqs. 6-8):
    For point i and two of its neighbours j, l the local covariance C_jl(i) is a tree of
    terms combined by sums and element-wise products (Sec. 4.3), each node one of:
      EUCLIDEAN   (f_i - f_j) . (f_i - f_l) on features f (n x dim): the data Y (Eq. 4), or
@@ -612,31 +621,38 @@ TPLVM_DEF tplvm_result tplvm_detect_contacts(int t, const tplvm_real *height, si
                                              tplvm_real level, int half_window, int *contact,
                                              int *count);
 
+/* Transition similarity of paper Eq. 9 for back-constraints: K_ij = sum_m sum_l delta_ml
+   k(t_i, s_m) k(t_j, s_l), k(t, s) = exp(-gamma/2 (t - s)^2), over the n_trans transition
+   frames s (times) with their sets (delta_ml = 1 when s_m and s_l are in the same set; set
+   indices in [0, n_trans), else TPLVM_ERR_INVALID_TRANSITION_SET). gamma > 0 and finite (else
+   TPLVM_ERR_INVALID_HYPERPARAMETER). K is n x n (ld ldk). */
+TPLVM_DEF tplvm_result tplvm_transition_similarity(int n, const tplvm_real *t, int n_trans,
+                                                   const tplvm_real *s, const int *set,
+                                                   tplvm_real gamma, tplvm_real *kmat,
+                                                   size_t ldk);
+/* Transition gate (beyond the paper): G_ij = (1 - w_i)(1 - w_j), w_i = max_m
+   exp(-gamma/2 (t_i - s_m)^2) over the n_trans transition frames s, so G is 0 on the rows and
+   columns of the transition frames and near 1 away from them. Why: in a sum K_Y + K_trans
+   (Sec. 4.3) two frames i, j of one transition set have equal K_trans rows, so
+   x_i - x_j = (K_Y row i - K_Y row j) a whatever Eq. 9 adds; the transition term cannot bring
+   them together. With K = K_Y o G + K_trans (o: element-wise product) the pose part vanishes
+   at the transition frames, their latent positions come from K_trans alone, and the frames of
+   one set share a position whichever activity they belong to (up to the tails of the other
+   sets' RBFs, e^(-gamma/2 d^2) at distance d). G = v v^T, v = 1 - w, so
+   K_Y o G = diag(v) K_Y diag(v) stays positive semi-definite. gamma > 0 and finite (else
+   TPLVM_ERR_INVALID_HYPERPARAMETER); t, s finite (TPLVM_ERR_NOT_FINITE). G is n x n (ld ldg). */
+TPLVM_DEF tplvm_result tplvm_transition_gate(int n, const tplvm_real *t, int n_trans,
+                                             const tplvm_real *s, tplvm_real gamma,
+                                             tplvm_real *g, size_t ldg);
+
 /* ============================================================================================
-   >>models   GP-LVM
-   Objective (paper Eq. 1 with the hyperprior of Eq. 5), a negative log posterior:
-     L(X, theta) = D/2 ln|K| + 1/2 tr(K^-1 Y Y^T) + sum_p ln theta_p
-                   [+ lambda/2 |X|_F^2]  [+ ND/2 ln(2 pi)  (+ NQ/2 ln(2 pi/lambda))]
-   K = K(X,X) of the model's kernel. Y is the data after centring (and scaling when asked).
-   With the locally linear prior it adds (1/sigma^2) sum_c |x_c - W_c x_c|^2 (Eq. 5; its
-   normalising constant is left out even with include_constants, as the paper does).
-   With dynamics the objective adds L_dyn (below; the GPDM, L_GPLVM + L_dyn) and the constants
-   then include (sum_a n_a + n_sequences) Q/2 ln(2 pi).
-   Packed parameter vector, length N*Q + n_params (+ M * n_dyn_params) (+ n_bc): X row-major
-   (x_11 .. x_1Q, x_21 ..), then the pose kernel's log hyperparameters in node order, then
-   those of each activity's dynamics kernel (activity 0 first) unless they are fixed, then one
-   bias a_c0 per back-constrained dimension (then the n phases when the phase is learnt). For
-   a back-constrained dimension c the entries
-   (i, c) of the first block hold a_ci instead of x_ic. The gradient is with respect to that
-   vector (so with respect to ln theta for the hyperparameters, to a for the constraints).
+   >>dynamics the GPDM prior a model can carry (paper Eq. 2), over sequences and activities
+   Its description sits here, ahead of the model's that holds it; its terms are computed with
+   the model's objective (>>impl-models); a fitted model's dynamics are queried, predicted,
+   mixed and simulated in >>infer.
    ============================================================================================ */
 
-typedef struct tplvm_gplvm tplvm_gplvm;
-
 #define TPLVM_MAX_ACTIVITIES 8
-/* The largest latent dimension Q any model or runtime takes (TPLVM_ERR_INVALID_LATENT_DIM
-   above it); it sizes the fixed per-dimension arrays. */
-#define TPLVM_MAX_LATENT 64
 
 /* Latent dynamics: the GPDM prior of paper Eq. 2 (footnote 3; Wang, Fleet & Hertzmann 2008)
    over several sequences and activities. Sequences are consecutive runs of rows of Y; pairs
@@ -670,6 +686,31 @@ typedef struct tplvm_dynamics_desc {
 } tplvm_dynamics_desc;
 
 /* Zero-initialise, then set n, d, q, y, ldy; every other zero field means its default. */
+/* ============================================================================================
+   >>models   GP-LVM
+   Objective (paper Eq. 1 with the hyperprior of Eq. 5), a negative log posterior:
+     L(X, theta) = D/2 ln|K| + 1/2 tr(K^-1 Y Y^T) + sum_p ln theta_p
+                   [+ lambda/2 |X|_F^2]  [+ ND/2 ln(2 pi)  (+ NQ/2 ln(2 pi/lambda))]
+   K = K(X,X) of the model's kernel. Y is the data after centring (and scaling when asked).
+   With the locally linear prior it adds (1/sigma^2) sum_c |x_c - W_c x_c|^2 (Eq. 5; its
+   normalising constant is left out even with include_constants, as the paper does).
+   With dynamics the objective adds L_dyn (below; the GPDM, L_GPLVM + L_dyn) and the constants
+   then include (sum_a n_a + n_sequences) Q/2 ln(2 pi).
+   Packed parameter vector, length N*Q + n_params (+ M * n_dyn_params) (+ n_bc): X row-major
+   (x_11 .. x_1Q, x_21 ..), then the pose kernel's log hyperparameters in node order, then
+   those of each activity's dynamics kernel (activity 0 first) unless they are fixed, then one
+   bias a_c0 per back-constrained dimension (then the n phases when the phase is learnt). For
+   a back-constrained dimension c the entries
+   (i, c) of the first block hold a_ci instead of x_ic. The gradient is with respect to that
+   vector (so with respect to ln theta for the hyperparameters, to a for the constraints).
+   ============================================================================================ */
+
+typedef struct tplvm_gplvm tplvm_gplvm;
+
+/* The largest latent dimension Q any model or runtime takes (TPLVM_ERR_INVALID_LATENT_DIM
+   above it); it sizes the fixed per-dimension arrays. */
+#define TPLVM_MAX_LATENT 64
+
 typedef struct tplvm_gplvm_desc {
   int n, d, q;              /* frames, data dimensions, latent dimensions (1 <= q <= d) */
   const tplvm_real *y;      /* n x d data, copied */
@@ -791,30 +832,6 @@ TPLVM_DEF tplvm_result tplvm_gplvm_save_file(const tplvm_gplvm *model, const cha
 TPLVM_DEF tplvm_result tplvm_gplvm_load_file(const tplvm_context *ctx, const char *path,
                                              tplvm_gplvm **out);
 #endif
-
-/* Transition similarity of paper Eq. 9 for back-constraints: K_ij = sum_m sum_l delta_ml
-   k(t_i, s_m) k(t_j, s_l), k(t, s) = exp(-gamma/2 (t - s)^2), over the n_trans transition
-   frames s (times) with their sets (delta_ml = 1 when s_m and s_l are in the same set; set
-   indices in [0, n_trans), else TPLVM_ERR_INVALID_TRANSITION_SET). gamma > 0 and finite (else
-   TPLVM_ERR_INVALID_HYPERPARAMETER). K is n x n (ld ldk). */
-TPLVM_DEF tplvm_result tplvm_transition_similarity(int n, const tplvm_real *t, int n_trans,
-                                                   const tplvm_real *s, const int *set,
-                                                   tplvm_real gamma, tplvm_real *kmat,
-                                                   size_t ldk);
-/* Transition gate (beyond the paper): G_ij = (1 - w_i)(1 - w_j), w_i = max_m
-   exp(-gamma/2 (t_i - s_m)^2) over the n_trans transition frames s, so G is 0 on the rows and
-   columns of the transition frames and near 1 away from them. Why: in a sum K_Y + K_trans
-   (Sec. 4.3) two frames i, j of one transition set have equal K_trans rows, so
-   x_i - x_j = (K_Y row i - K_Y row j) a whatever Eq. 9 adds; the transition term cannot bring
-   them together. With K = K_Y o G + K_trans (o: element-wise product) the pose part vanishes
-   at the transition frames, their latent positions come from K_trans alone, and the frames of
-   one set share a position whichever activity they belong to (up to the tails of the other
-   sets' RBFs, e^(-gamma/2 d^2) at distance d). G = v v^T, v = 1 - w, so
-   K_Y o G = diag(v) K_Y diag(v) stays positive semi-definite. gamma > 0 and finite (else
-   TPLVM_ERR_INVALID_HYPERPARAMETER); t, s finite (TPLVM_ERR_NOT_FINITE). G is n x n (ld ldg). */
-TPLVM_DEF tplvm_result tplvm_transition_gate(int n, const tplvm_real *t, int n_trans,
-                                             const tplvm_real *s, tplvm_real gamma,
-                                             tplvm_real *g, size_t ldg);
 
 /* Copy the N x Q latent positions / the kernel (log hyperparameters included) out. */
 TPLVM_DEF tplvm_result tplvm_gplvm_latent(const tplvm_gplvm *model, tplvm_real *x, size_t ldx);
@@ -954,7 +971,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *model, int T, const 
                                          tplvm_lbfgs_info *report);
 
 /* ============================================================================================
-   >>motion   skeletons and motion: BVH and ASF/AMC files, forward kinematics, features
+   >>motion   skeletons and motion: BVH and ASF/AMC files, motions from channels, kinematics
    One type holds a skeleton and its motion, whichever file it came from. Joints are stored
    depth first, parents before children; the motion is n_frames x n_channels, each joint's
    channels at first_channel in its own order. Angles are degrees, lengths the file's units.
@@ -1095,6 +1112,12 @@ typedef enum tplvm_length_unit {
 TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_context *ctx, const tplvm_motion *motion,
                                            tplvm_length_unit unit, tplvm_motion **out);
 
+/* A motion with the skeleton of `skeleton` and T frames of channels (T x n_channels, ld ldc),
+   for writing with tplvm_bvh_save. */
+TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_context *ctx, const tplvm_motion *skeleton,
+                                           int T, const tplvm_real *channels, size_t ldc,
+                                           double frame_time, tplvm_motion **out);
+
 /* Forward kinematics of one frame (n_channels values): world positions pos (n_joints x 3) and
    rotations rot (n_joints x 9, row-major R_j). No allocation. */
 TPLVM_DEF tplvm_result tplvm_fk(const tplvm_motion *skeleton, const tplvm_real *frame,
@@ -1111,6 +1134,10 @@ TPLVM_DEF tplvm_result tplvm_fk_jacobian(const tplvm_motion *skeleton, const tpl
                                          const tplvm_real *pos, const tplvm_real *rot,
                                          int n_sel, const int *sel, tplvm_real *jac,
                                          size_t ldj);
+
+/* ============================================================================================
+   >>features feature vectors for learning, one per frame, and back to joint channels
+   ============================================================================================ */
 
 /* Feature vectors for learning (one per frame) and back to channels.
    Heading-invariant (the default): the root's 3 position and 3 rotation channels become
@@ -1265,12 +1292,6 @@ TPLVM_DEF tplvm_result tplvm_animate(const tplvm_animate_desc *desc, tplvm_real 
    allocates scratch from the model's allocator. */
 TPLVM_DEF tplvm_result tplvm_animate_objective(const tplvm_animate_desc *desc, const tplvm_real *v,
                                                tplvm_real mu, tplvm_real *f, tplvm_real *grad);
-
-/* A motion with the skeleton of `skeleton` and T frames of channels (T x n_channels, ld ldc),
-   for writing with tplvm_bvh_save. */
-TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_context *ctx, const tplvm_motion *skeleton,
-                                           int T, const tplvm_real *channels, size_t ldc,
-                                           double frame_time, tplvm_motion **out);
 
 /* ============================================================================================
    >>runtime  what an engine loads: the fitted dynamics and pose GP, stepped every frame
@@ -1778,26 +1799,6 @@ static void tplvm__io_str(tplvm__io *io, char *s, size_t cap) {
     s[n] = 0;
     if (strlen(s) != n) tplvm__io_bad(io, TPLVM_ERR_CORRUPT);
   }
-}
-
-/* A kernel: node count, parameter count, each node (type, children, parameter; -1 as all ones)
-   and the log hyperparameters; reading validates the tree. */
-static void tplvm__io_kernel(tplvm__io *io, tplvm_kernel *k) {
-  int i;
-  if (io->reading) tplvm_kernel_init(k);
-  tplvm__io_int(io, &k->n_nodes, 1, TPLVM_KERNEL_MAX_NODES);
-  tplvm__io_int(io, &k->n_params, 0, TPLVM_KERNEL_MAX_PARAMS);
-  for (i = 0; i < k->n_nodes && io->err == TPLVM_OK; ++i) {
-    int t = (int)k->node[i].type;
-    tplvm__io_int(io, &t, 0, (int)TPLVM_KERNEL_TYPE_COUNT - 1);
-    k->node[i].type = (tplvm_kernel_type)t;
-    tplvm__io_int(io, &k->node[i].a, -1, TPLVM_KERNEL_MAX_NODES - 1);
-    tplvm__io_int(io, &k->node[i].b, -1, TPLVM_KERNEL_MAX_NODES - 1);
-    tplvm__io_int(io, &k->node[i].param, -1, TPLVM_KERNEL_MAX_PARAMS - 1);
-  }
-  tplvm__io_f64s(io, k->log_params, (size_t)k->n_params, 1);
-  if (io->reading && io->err == TPLVM_OK && tplvm_kernel_validate(k) != TPLVM_OK)
-    tplvm__io_bad(io, TPLVM_ERR_CORRUPT);
 }
 
 typedef void (*tplvm__io_body)(tplvm__io *io, void *obj);
@@ -4362,6 +4363,28 @@ TPLVM_DEF tplvm_result tplvm_kernel_gradient(const tplvm_context *ctx, const tpl
   return TPLVM_OK;
 }
 
+/* ---- in files ---- */
+
+/* A kernel: node count, parameter count, each node (type, children, parameter; -1 as all ones)
+   and the log hyperparameters; reading validates the tree. */
+static void tplvm__io_kernel(tplvm__io *io, tplvm_kernel *k) {
+  int i;
+  if (io->reading) tplvm_kernel_init(k);
+  tplvm__io_int(io, &k->n_nodes, 1, TPLVM_KERNEL_MAX_NODES);
+  tplvm__io_int(io, &k->n_params, 0, TPLVM_KERNEL_MAX_PARAMS);
+  for (i = 0; i < k->n_nodes && io->err == TPLVM_OK; ++i) {
+    int t = (int)k->node[i].type;
+    tplvm__io_int(io, &t, 0, (int)TPLVM_KERNEL_TYPE_COUNT - 1);
+    k->node[i].type = (tplvm_kernel_type)t;
+    tplvm__io_int(io, &k->node[i].a, -1, TPLVM_KERNEL_MAX_NODES - 1);
+    tplvm__io_int(io, &k->node[i].b, -1, TPLVM_KERNEL_MAX_NODES - 1);
+    tplvm__io_int(io, &k->node[i].param, -1, TPLVM_KERNEL_MAX_PARAMS - 1);
+  }
+  tplvm__io_f64s(io, k->log_params, (size_t)k->n_params, 1);
+  if (io->reading && io->err == TPLVM_OK && tplvm_kernel_validate(k) != TPLVM_OK)
+    tplvm__io_bad(io, TPLVM_ERR_CORRUPT);
+}
+
 /* ============================================================================================
    >>impl-optim
    L-BFGS two-loop recursion (Nocedal & Wright, Alg. 7.4) with H0 = s^T y / y^T y, and the
@@ -5044,6 +5067,69 @@ TPLVM_DEF tplvm_result tplvm_detect_contacts(int t, const tplvm_real *height, si
   return TPLVM_OK;
 }
 
+/* ---- transition kernels for back-constraints (Eq. 9; the gate beyond it) ---- */
+
+TPLVM_DEF tplvm_result tplvm_transition_similarity(int n, const tplvm_real *t, int n_trans,
+                                                   const tplvm_real *s, const int *set,
+                                                   tplvm_real gamma, tplvm_real *kmat,
+                                                   size_t ldk) {
+  int i, j, m, ns = 0;
+  if (!t || !s || !set || !kmat) return TPLVM_ERR_NULL_ARGUMENT;
+  if (n < 1 || n_trans < 1) return TPLVM_ERR_INVALID_SIZE;
+  if (ldk < (size_t)n) return TPLVM_ERR_INVALID_STRIDE;
+  if (!(gamma > 0.0) || gamma > DBL_MAX) return TPLVM_ERR_INVALID_HYPERPARAMETER;
+  if (!tplvm__all_finite(t, (size_t)n) || !tplvm__all_finite(s, (size_t)n_trans))
+    return TPLVM_ERR_NOT_FINITE;
+  for (m = 0; m < n_trans; ++m) {
+    if (set[m] < 0 || set[m] >= n_trans) return TPLVM_ERR_INVALID_TRANSITION_SET;
+    if (set[m] + 1 > ns) ns = set[m] + 1;
+  }
+  /* K = Phi Phi^T with Phi_is = sum over the set's frames of k(t_i, s_m) (Eq. 9 regrouped) */
+  for (i = 0; i < n; ++i)
+    for (j = 0; j <= i; ++j) {
+      double sacc = 0.0;
+      int st;
+      for (st = 0; st < ns; ++st) {
+        double pi = 0.0, pj = 0.0;
+        for (m = 0; m < n_trans; ++m)
+          if (set[m] == st) {
+            double di = t[i] - s[m], dj = t[j] - s[m];
+            pi += exp(-0.5 * gamma * di * di);
+            pj += exp(-0.5 * gamma * dj * dj);
+          }
+        sacc += pi * pj;
+      }
+      kmat[(size_t)i * ldk + j] = kmat[(size_t)j * ldk + i] = sacc;
+    }
+  return TPLVM_OK;
+}
+
+TPLVM_DEF tplvm_result tplvm_transition_gate(int n, const tplvm_real *t, int n_trans,
+                                             const tplvm_real *s, tplvm_real gamma,
+                                             tplvm_real *g, size_t ldg) {
+  int i, j, m;
+  if (!t || !s || !g) return TPLVM_ERR_NULL_ARGUMENT;
+  if (n < 1 || n_trans < 1) return TPLVM_ERR_INVALID_SIZE;
+  if (ldg < (size_t)n) return TPLVM_ERR_INVALID_STRIDE;
+  if (!(gamma > 0.0) || gamma > DBL_MAX) return TPLVM_ERR_INVALID_HYPERPARAMETER;
+  if (!tplvm__all_finite(t, (size_t)n) || !tplvm__all_finite(s, (size_t)n_trans))
+    return TPLVM_ERR_NOT_FINITE;
+  for (i = 0; i < n; ++i) { /* v_i = 1 - w_i into the diagonal first, then the outer product */
+    double w = 0.0;
+    for (m = 0; m < n_trans; ++m) {
+      double d = t[i] - s[m], e = exp(-0.5 * gamma * d * d);
+      if (e > w) w = e;
+    }
+    g[(size_t)i * ldg + i] = 1.0 - w;
+  }
+  for (i = 0; i < n; ++i)
+    for (j = 0; j < i; ++j)
+      g[(size_t)i * ldg + j] = g[(size_t)j * ldg + i] =
+          g[(size_t)i * ldg + i] * g[(size_t)j * ldg + j];
+  for (i = 0; i < n; ++i) g[(size_t)i * ldg + i] *= g[(size_t)i * ldg + i];
+  return TPLVM_OK;
+}
+
 /* ============================================================================================
    >>impl-models
    ============================================================================================ */
@@ -5607,67 +5693,6 @@ static tplvm_result tplvm__bc_init(tplvm_gplvm *m) {
     for (i = 0; i < n; ++i) m->u[(size_t)i * q + c] = m->alpha[i];
   }
   tplvm__bc_latent(m, m->u, bias, m->x); /* the fitted columns replace the start */
-  return TPLVM_OK;
-}
-
-TPLVM_DEF tplvm_result tplvm_transition_similarity(int n, const tplvm_real *t, int n_trans,
-                                                   const tplvm_real *s, const int *set,
-                                                   tplvm_real gamma, tplvm_real *kmat,
-                                                   size_t ldk) {
-  int i, j, m, ns = 0;
-  if (!t || !s || !set || !kmat) return TPLVM_ERR_NULL_ARGUMENT;
-  if (n < 1 || n_trans < 1) return TPLVM_ERR_INVALID_SIZE;
-  if (ldk < (size_t)n) return TPLVM_ERR_INVALID_STRIDE;
-  if (!(gamma > 0.0) || gamma > DBL_MAX) return TPLVM_ERR_INVALID_HYPERPARAMETER;
-  if (!tplvm__all_finite(t, (size_t)n) || !tplvm__all_finite(s, (size_t)n_trans))
-    return TPLVM_ERR_NOT_FINITE;
-  for (m = 0; m < n_trans; ++m) {
-    if (set[m] < 0 || set[m] >= n_trans) return TPLVM_ERR_INVALID_TRANSITION_SET;
-    if (set[m] + 1 > ns) ns = set[m] + 1;
-  }
-  /* K = Phi Phi^T with Phi_is = sum over the set's frames of k(t_i, s_m) (Eq. 9 regrouped) */
-  for (i = 0; i < n; ++i)
-    for (j = 0; j <= i; ++j) {
-      double sacc = 0.0;
-      int st;
-      for (st = 0; st < ns; ++st) {
-        double pi = 0.0, pj = 0.0;
-        for (m = 0; m < n_trans; ++m)
-          if (set[m] == st) {
-            double di = t[i] - s[m], dj = t[j] - s[m];
-            pi += exp(-0.5 * gamma * di * di);
-            pj += exp(-0.5 * gamma * dj * dj);
-          }
-        sacc += pi * pj;
-      }
-      kmat[(size_t)i * ldk + j] = kmat[(size_t)j * ldk + i] = sacc;
-    }
-  return TPLVM_OK;
-}
-
-TPLVM_DEF tplvm_result tplvm_transition_gate(int n, const tplvm_real *t, int n_trans,
-                                             const tplvm_real *s, tplvm_real gamma,
-                                             tplvm_real *g, size_t ldg) {
-  int i, j, m;
-  if (!t || !s || !g) return TPLVM_ERR_NULL_ARGUMENT;
-  if (n < 1 || n_trans < 1) return TPLVM_ERR_INVALID_SIZE;
-  if (ldg < (size_t)n) return TPLVM_ERR_INVALID_STRIDE;
-  if (!(gamma > 0.0) || gamma > DBL_MAX) return TPLVM_ERR_INVALID_HYPERPARAMETER;
-  if (!tplvm__all_finite(t, (size_t)n) || !tplvm__all_finite(s, (size_t)n_trans))
-    return TPLVM_ERR_NOT_FINITE;
-  for (i = 0; i < n; ++i) { /* v_i = 1 - w_i into the diagonal first, then the outer product */
-    double w = 0.0;
-    for (m = 0; m < n_trans; ++m) {
-      double d = t[i] - s[m], e = exp(-0.5 * gamma * d * d);
-      if (e > w) w = e;
-    }
-    g[(size_t)i * ldg + i] = 1.0 - w;
-  }
-  for (i = 0; i < n; ++i)
-    for (j = 0; j < i; ++j)
-      g[(size_t)i * ldg + j] = g[(size_t)j * ldg + i] =
-          g[(size_t)i * ldg + i] * g[(size_t)j * ldg + j];
-  for (i = 0; i < n; ++i) g[(size_t)i * ldg + i] *= g[(size_t)i * ldg + i];
   return TPLVM_OK;
 }
 
@@ -7506,7 +7531,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *m, int T, const tplv
 }
 
 /* ============================================================================================
-   >>impl-bvh
+   >>impl-motion  the motion type, and the text tokenizer BVH and ASF share
    ============================================================================================ */
 
 typedef struct tplvm__tok {
@@ -7549,6 +7574,58 @@ static int tplvm__tok_number(const tplvm__tok *k, double *v) {
   return k->n > 0 && tplvm__parse_double(k->t, k->n, v);
 }
 
+TPLVM_DEF int tplvm_motion_find_joint(const tplvm_motion *m, const char *name) {
+  int j;
+  if (!m || !name || !m->joints) return -1;
+  for (j = 0; j < m->n_joints; ++j)
+    if (strcmp(m->joints[j].name, name) == 0) return j;
+  return -1;
+}
+
+TPLVM_DEF void tplvm_motion_destroy(tplvm_motion *b) {
+  tplvm_context ctx;
+  if (!b) return;
+  ctx = b->ctx;
+  tplvm__free(&ctx, b->joints);
+  tplvm__free(&ctx, b->motion);
+  tplvm__free(&ctx, b);
+}
+
+/* Offsets are bounded so that sums over a chain of TPLVM_MAX_JOINTS joints stay finite. */
+#define TPLVM__MAX_OFFSET 1e300
+static int tplvm__offset_ok(const double *o) {
+  return fabs(o[0]) <= TPLVM__MAX_OFFSET && fabs(o[1]) <= TPLVM__MAX_OFFSET &&
+         fabs(o[2]) <= TPLVM__MAX_OFFSET;
+}
+
+/* A skeleton every function here can walk: parents before children (so no cycles), each
+   joint's channels valid and inside the row, channels laid out in joint order, finite
+   offsets and axis frames. Motions made by the parsers always pass; hand-made ones are
+   checked because FK trusts these fields. */
+static tplvm_result tplvm__skel_check(const tplvm_motion *m) {
+  int j, c, next = 0;
+  if (!m || !m->joints) return TPLVM_ERR_NULL_ARGUMENT;
+  if (m->n_joints < 1 || m->n_joints > TPLVM_MAX_JOINTS || m->n_channels < 0 ||
+      m->n_channels > 6 * TPLVM_MAX_JOINTS)
+    return TPLVM_ERR_INVALID_SIZE;
+  for (j = 0; j < m->n_joints; ++j) {
+    const tplvm_joint *jt = &m->joints[j];
+    if ((j == 0) != (jt->parent == -1) || jt->parent >= j || jt->parent < -1 ||
+        jt->n_channels < 0 || jt->n_channels > 6 || jt->first_channel != next ||
+        (jt->rot_reversed != 0 && jt->rot_reversed != 1) || !tplvm__offset_ok(jt->offset) ||
+        !tplvm__all_finite(jt->axis, 9) || (jt->has_end && !tplvm__offset_ok(jt->end_offset)))
+      return TPLVM_ERR_INVALID_SKELETON;
+    for (c = 0; c < jt->n_channels; ++c)
+      if ((int)jt->channel[c] < 0 || (int)jt->channel[c] >= TPLVM_CH_COUNT) return TPLVM_ERR_INVALID_SKELETON;
+    next += jt->n_channels;
+  }
+  return next == m->n_channels ? TPLVM_OK : TPLVM_ERR_INVALID_SKELETON;
+}
+
+/* ============================================================================================
+   >>impl-bvh
+   ============================================================================================ */
+
 typedef struct tplvm__bvhp {
   const tplvm_context *ctx;
   tplvm__tok k;
@@ -7570,13 +7647,6 @@ static tplvm_result tplvm__bvh_fail(tplvm__bvhp *P, const char *what) {
 
 /* the next token, which must exist */
 static int tplvm__bvh_want(tplvm__bvhp *P) { return tplvm__tok_next(&P->k); }
-
-/* Offsets are bounded so that sums over a chain of TPLVM_MAX_JOINTS joints stay finite. */
-#define TPLVM__MAX_OFFSET 1e300
-static int tplvm__offset_ok(const double *o) {
-  return fabs(o[0]) <= TPLVM__MAX_OFFSET && fabs(o[1]) <= TPLVM__MAX_OFFSET &&
-         fabs(o[2]) <= TPLVM__MAX_OFFSET;
-}
 
 static tplvm_result tplvm__bvh_offset(tplvm__bvhp *P, double *o) {
   int c;
@@ -7672,23 +7742,6 @@ static tplvm_result tplvm__bvh_joint(tplvm__bvhp *P, int parent, int depth) {
   }
 }
 
-TPLVM_DEF int tplvm_motion_find_joint(const tplvm_motion *m, const char *name) {
-  int j;
-  if (!m || !name || !m->joints) return -1;
-  for (j = 0; j < m->n_joints; ++j)
-    if (strcmp(m->joints[j].name, name) == 0) return j;
-  return -1;
-}
-
-TPLVM_DEF void tplvm_motion_destroy(tplvm_motion *b) {
-  tplvm_context ctx;
-  if (!b) return;
-  ctx = b->ctx;
-  tplvm__free(&ctx, b->joints);
-  tplvm__free(&ctx, b->motion);
-  tplvm__free(&ctx, b);
-}
-
 TPLVM_DEF tplvm_result tplvm_bvh_load(const tplvm_context *ctx, const char *text, size_t len,
                                        tplvm_motion **out, tplvm_parse_info *err) {
   tplvm__bvhp P;
@@ -7749,7 +7802,6 @@ TPLVM_DEF tplvm_result tplvm_bvh_load(const tplvm_context *ctx, const char *text
   return TPLVM_OK;
 }
 
-static tplvm_result tplvm__skel_check(const tplvm_motion *m); /* in >>impl-fk */
 
 /* A joint's channels as written: type, source channel (-1: none) and a value added to it.
    Portable: the position channels as three (when any, always at the root) carrying the
@@ -8057,7 +8109,7 @@ static void tplvm__m3vec(const double *a, const double *v, double *w) { /* w = a
    >>impl-asf   Acclaim skeleton (ASF) and motion (AMC) readers
    Both are line based: a keyword and its values share a line (ASF limits may continue on
    lines that start with '('), lines end at LF with an optional CR, '#' starts a comment line.
-   Uses the tokenizer helpers of >>impl-bvh (tplvm__tok, tplvm__tok_is, tplvm__tok_number).
+   Uses the tokenizer of >>impl-motion (tplvm__tok, tplvm__tok_is, tplvm__tok_number).
    ============================================================================================ */
 
 #define TPLVM__ASF_SLOTS 2048 /* name index: a power of two, twice TPLVM_MAX_JOINTS */
@@ -8879,30 +8931,6 @@ static void tplvm__joint_local(const tplvm_joint *j, const double *frame, double
     if (j->channel[c] <= TPLVM_CH_ZPOS) t[j->channel[c]] += frame[j->first_channel + c];
 }
 
-/* A skeleton every function here can walk: parents before children (so no cycles), each
-   joint's channels valid and inside the row, channels laid out in joint order, finite
-   offsets and axis frames. Motions made by the parsers always pass; hand-made ones are
-   checked because FK trusts these fields. */
-static tplvm_result tplvm__skel_check(const tplvm_motion *m) {
-  int j, c, next = 0;
-  if (!m || !m->joints) return TPLVM_ERR_NULL_ARGUMENT;
-  if (m->n_joints < 1 || m->n_joints > TPLVM_MAX_JOINTS || m->n_channels < 0 ||
-      m->n_channels > 6 * TPLVM_MAX_JOINTS)
-    return TPLVM_ERR_INVALID_SIZE;
-  for (j = 0; j < m->n_joints; ++j) {
-    const tplvm_joint *jt = &m->joints[j];
-    if ((j == 0) != (jt->parent == -1) || jt->parent >= j || jt->parent < -1 ||
-        jt->n_channels < 0 || jt->n_channels > 6 || jt->first_channel != next ||
-        (jt->rot_reversed != 0 && jt->rot_reversed != 1) || !tplvm__offset_ok(jt->offset) ||
-        !tplvm__all_finite(jt->axis, 9) || (jt->has_end && !tplvm__offset_ok(jt->end_offset)))
-      return TPLVM_ERR_INVALID_SKELETON;
-    for (c = 0; c < jt->n_channels; ++c)
-      if ((int)jt->channel[c] < 0 || (int)jt->channel[c] >= TPLVM_CH_COUNT) return TPLVM_ERR_INVALID_SKELETON;
-    next += jt->n_channels;
-  }
-  return next == m->n_channels ? TPLVM_OK : TPLVM_ERR_INVALID_SKELETON;
-}
-
 /* Forward kinematics of a checked skeleton (the public tplvm_fk validates, then calls this;
    the animation objective calls it directly, its skeleton checked once). */
 static void tplvm__fk_run(const tplvm_motion *m, const double *frame, double *pos, double *rot) {
@@ -9145,7 +9173,47 @@ TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_context *ctx, const tplvm
   return TPLVM_OK;
 }
 
-/* ---- feature vectors ---- */
+TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_context *ctx, const tplvm_motion *sk, int T,
+                                           const tplvm_real *ch, size_t ldc, double frame_time,
+                                           tplvm_motion **out) {
+  tplvm_motion *b;
+  tplvm_result r = tplvm__skel_check(sk);
+  int t;
+  if (r < 0) return TPLVM__FAIL(ctx, r, "motion: skeleton");
+  if (!ch || !out) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "motion: channels or out");
+  if (T < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "motion: T < 1");
+  if (ldc < (size_t)sk->n_channels) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "motion: ldc < n_channels");
+  if (!(frame_time > 0.0) || !tplvm__all_finite(&frame_time, 1))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FRAME_TIME, "motion: frame_time");
+  for (t = 0; t < T; ++t)
+    if (!tplvm__all_finite(ch + (size_t)t * ldc, (size_t)sk->n_channels))
+      return TPLVM__FAILI(ctx, TPLVM_ERR_NOT_FINITE, "motion: channels of frame", t);
+  if (!tplvm__size_ok((size_t)T, (size_t)sk->n_channels + 1, sizeof(double)))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "motion: too large");
+  b = (tplvm_motion *)tplvm__alloc(ctx, sizeof *b);
+  if (!b) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "motion: object");
+  *b = *sk;
+  if (ctx) b->ctx = *ctx; else memset(&b->ctx, 0, sizeof b->ctx);
+  b->n_frames = T;
+  b->frame_time = frame_time;
+  b->joints = (tplvm_joint *)tplvm__alloc(ctx, (size_t)sk->n_joints * sizeof(tplvm_joint));
+  b->motion = (double *)tplvm__alloc(ctx, ((size_t)T * sk->n_channels + 1) * sizeof(double));
+  if (!b->joints || !b->motion) {
+    tplvm__free(ctx, b->joints);
+    tplvm__free(ctx, b->motion);
+    tplvm__free(ctx, b);
+    return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "motion: channels");
+  }
+  memcpy(b->joints, sk->joints, (size_t)sk->n_joints * sizeof(tplvm_joint));
+  for (t = 0; t < T; ++t)
+    memcpy(b->motion + (size_t)t * sk->n_channels, ch + (size_t)t * ldc, (size_t)sk->n_channels * sizeof(double));
+  *out = b;
+  return TPLVM_OK;
+}
+
+/* ============================================================================================
+   >>impl-features
+   ============================================================================================ */
 
 struct tplvm_features {
   tplvm_context ctx;
@@ -10240,44 +10308,6 @@ TPLVM_DEF tplvm_result tplvm_animate_objective(const tplvm_animate_desc *d, cons
   val = tplvm__anim_eval(&A, v, grad ? grad : blk + nd, (int)nv);
   tplvm__free(&d->model->ctx, blk);
   *f = val;
-  return TPLVM_OK;
-}
-
-TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_context *ctx, const tplvm_motion *sk, int T,
-                                           const tplvm_real *ch, size_t ldc, double frame_time,
-                                           tplvm_motion **out) {
-  tplvm_motion *b;
-  tplvm_result r = tplvm__skel_check(sk);
-  int t;
-  if (r < 0) return TPLVM__FAIL(ctx, r, "motion: skeleton");
-  if (!ch || !out) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "motion: channels or out");
-  if (T < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "motion: T < 1");
-  if (ldc < (size_t)sk->n_channels) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "motion: ldc < n_channels");
-  if (!(frame_time > 0.0) || !tplvm__all_finite(&frame_time, 1))
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FRAME_TIME, "motion: frame_time");
-  for (t = 0; t < T; ++t)
-    if (!tplvm__all_finite(ch + (size_t)t * ldc, (size_t)sk->n_channels))
-      return TPLVM__FAILI(ctx, TPLVM_ERR_NOT_FINITE, "motion: channels of frame", t);
-  if (!tplvm__size_ok((size_t)T, (size_t)sk->n_channels + 1, sizeof(double)))
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "motion: too large");
-  b = (tplvm_motion *)tplvm__alloc(ctx, sizeof *b);
-  if (!b) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "motion: object");
-  *b = *sk;
-  if (ctx) b->ctx = *ctx; else memset(&b->ctx, 0, sizeof b->ctx);
-  b->n_frames = T;
-  b->frame_time = frame_time;
-  b->joints = (tplvm_joint *)tplvm__alloc(ctx, (size_t)sk->n_joints * sizeof(tplvm_joint));
-  b->motion = (double *)tplvm__alloc(ctx, ((size_t)T * sk->n_channels + 1) * sizeof(double));
-  if (!b->joints || !b->motion) {
-    tplvm__free(ctx, b->joints);
-    tplvm__free(ctx, b->motion);
-    tplvm__free(ctx, b);
-    return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "motion: channels");
-  }
-  memcpy(b->joints, sk->joints, (size_t)sk->n_joints * sizeof(tplvm_joint));
-  for (t = 0; t < T; ++t)
-    memcpy(b->motion + (size_t)t * sk->n_channels, ch + (size_t)t * ldc, (size_t)sk->n_channels * sizeof(double));
-  *out = b;
   return TPLVM_OK;
 }
 
