@@ -1,14 +1,15 @@
 /* tplvm microbenchmarks: kernel matrix, kernel gradient contraction, Cholesky, SPD inverse and
    the full GP-LVM objective + gradient, for N in {100, 250, 500, 1000, 2000}, D = 62, Q = 3;
    the per-frame runtime step, for one character and for a crowd of 1000 characters on one
-   runtime; the pose term of inference for 40 frames together against one frame at a time;
-   forward kinematics of one frame with its analytic Jacobian against central differences
-   (n = joints), and decoding one frame of features.
+   runtime; the inference objective (value and gradient) of 40 frames together against 40
+   one-frame objectives; forward kinematics of one frame with its analytic Jacobian against
+   central differences (n = joints), and decoding one frame of features. Only the public API.
    The built-in code (with and without SIMD micro-kernels) and OpenBLAS (1 thread and its
    default) run in the same process on the same inputs. Each line:
      bench case=<name> impl=<builtin|builtin-plainc|openblas> threads=<t> n=<N> ms=<median> gflops=<g or ->
    followed by the ratios the targets are stated in. Build: make bench (needs OpenBLAS).
-   Optional arguments: the sizes to run (default all five). */
+   Optional arguments: the sizes to run (default all five). The first line names the OpenBLAS
+   kernel compared against (unset OPENBLAS_CORETYPE for the machine's native one). */
 #define _POSIX_C_SOURCE 199309L
 #define TPLVM_IMPLEMENTATION
 #include "tplvm.h"
@@ -17,8 +18,6 @@
 #include <stdlib.h>
 #include <string.h>
 #include <time.h>
-
-#include "../examples/gait.h"
 
 #ifndef TPLVM_USE_OPENBLAS
 #error "bench: build with -DTPLVM_USE_OPENBLAS (make bench does)"
@@ -44,30 +43,53 @@ static double urand(unsigned long long *s) {
   return (double)(*s >> 11) * (1.0 / 9007199254740992.0);
 }
 
-/* infer_frames' unit of work, the per-frame path the batch replaced: the pose kernel row k* at
-   x, v = L^-1 k* and u = L^-T v by rows of L (dot products, then axpys); returns k(x,x) - |v|^2. */
-static double frame_solves(tplvm__inf *in, const double *x, double *v, double *u) {
-  const tplvm_gplvm *m = in->m;
-  const double *ks, *l = m->post_l;
-  double kxx;
-  int r, n = m->n;
-  tplvm__krow row;
-  tplvm__inf_row(in, &row);
-  row.m = n;
-  row.diag = -1;
-  tplvm__kernel_row(&m->kernel, &in->pplan, Q, x, 1, m->post_xt, (size_t)n, &row);
-  ks = tplvm__krow_root(&m->kernel, &row);
-  tplvm__kernel_diag(&m->kernel, &in->pplan, 1, Q, x, Q, 1, &kxx);
-  for (r = 0; r < n; ++r) {
-    v[r] = (ks[r] - tplvm__dot(r, l + (size_t)r * n, v)) / l[(size_t)r * n + r];
-    kxx -= v[r] * v[r];
+/* The procedural walker's skeleton (18 joints, 34 channels, metres, Z up) for the kinematics
+   cases, and a smooth motion on it: each rotation channel a sinusoid of its own phase. */
+static const char BENCH_SKELETON[] =
+    "HIERARCHY\nROOT Hips\n{\nOFFSET 0 0 0\n"
+    "CHANNELS 6 Xposition Yposition Zposition Zrotation Yrotation Xrotation\n"
+    "JOINT Spine\n{\nOFFSET 0 0 0.1\nCHANNELS 3 Yrotation Xrotation Zrotation\n"
+    "JOINT Neck\n{\nOFFSET 0 0 0.42\nCHANNELS 2 Yrotation Zrotation\n"
+    "JOINT Head\n{\nOFFSET 0 0 0.12\nCHANNELS 1 Yrotation\nEnd Site\n{\nOFFSET 0 0 0.1\n}\n}\n}\n"
+    "JOINT LeftShoulder\n{\nOFFSET 0 0.18 0.36\nCHANNELS 3 Yrotation Xrotation Zrotation\n"
+    "JOINT LeftElbow\n{\nOFFSET 0 0 -0.29\nCHANNELS 1 Yrotation\nEnd Site\n{\nOFFSET 0 0 -0.26\n}\n}\n}\n"
+    "JOINT RightShoulder\n{\nOFFSET 0 -0.18 0.36\nCHANNELS 3 Yrotation Xrotation Zrotation\n"
+    "JOINT RightElbow\n{\nOFFSET 0 0 -0.29\nCHANNELS 1 Yrotation\nEnd Site\n{\nOFFSET 0 0 -0.26\n}\n}\n}\n"
+    "}\n"
+    "JOINT LeftHip\n{\nOFFSET 0 0.09 -0.06\nCHANNELS 3 Yrotation Xrotation Zrotation\n"
+    "JOINT LeftKnee\n{\nOFFSET 0 0 -0.44\nCHANNELS 1 Yrotation\n"
+    "JOINT LeftAnkle\n{\nOFFSET 0 0 -0.43\nCHANNELS 2 Yrotation Xrotation\n"
+    "JOINT LeftHeel\n{\nOFFSET -0.06 0 -0.07\nCHANNELS 0\nEnd Site\n{\nOFFSET -0.02 0 0\n}\n}\n"
+    "JOINT LeftToe\n{\nOFFSET 0.13 0 -0.07\nCHANNELS 1 Yrotation\nEnd Site\n{\nOFFSET 0.06 0 0\n}\n}\n"
+    "}\n}\n}\n"
+    "JOINT RightHip\n{\nOFFSET 0 -0.09 -0.06\nCHANNELS 3 Yrotation Xrotation Zrotation\n"
+    "JOINT RightKnee\n{\nOFFSET 0 0 -0.44\nCHANNELS 1 Yrotation\n"
+    "JOINT RightAnkle\n{\nOFFSET 0 0 -0.43\nCHANNELS 2 Yrotation Xrotation\n"
+    "JOINT RightHeel\n{\nOFFSET -0.06 0 -0.07\nCHANNELS 0\nEnd Site\n{\nOFFSET -0.02 0 0\n}\n}\n"
+    "JOINT RightToe\n{\nOFFSET 0.13 0 -0.07\nCHANNELS 1 Yrotation\nEnd Site\n{\nOFFSET 0.06 0 0\n}\n}\n"
+    "}\n}\n}\n"
+    "}\n";
+
+/* BENCH_SKELETON with nf frames at 30 fps: walking forward along x at 1.3 m/s, pelvis at
+   0.95 m, every rotation channel 15 sin(2 pi t + c) degrees. NULL on failure. */
+static tplvm_motion *bench_motion(int nf) {
+  enum { NCH = 34 };
+  size_t cap = sizeof BENCH_SKELETON + 64 + (size_t)nf * NCH * 24, len;
+  char *txt = (char *)malloc(cap);
+  tplvm_motion *mo = NULL;
+  int f, c;
+  if (!txt) return NULL;
+  len = (size_t)snprintf(txt, cap, "%sMOTION\nFrames: %d\nFrame Time: 0.0333333333\n",
+                         BENCH_SKELETON, nf);
+  for (f = 0; f < nf; ++f) {
+    double t = f / 30.0;
+    len += (size_t)snprintf(txt + len, cap - len, "%.6f 0 0.95", 1.3 * t);
+    for (c = 3; c < NCH; ++c) len += (size_t)snprintf(txt + len, cap - len, " %.6f", 15.0 * sin(6.283185307179586 * t + c));
+    len += (size_t)snprintf(txt + len, cap - len, "\n");
   }
-  memcpy(u, v, (size_t)n * sizeof(double));
-  for (r = n - 1; r >= 0; --r) {
-    u[r] /= l[(size_t)r * n + r];
-    tplvm__axpy(r, -u[r], l + (size_t)r * n, u);
-  }
-  return kxx;
+  if (tplvm_bvh_load(NULL, txt, len, &mo, NULL) != TPLVM_OK) mo = NULL;
+  free(txt);
+  return mo;
 }
 
 /* repetitions: enough for about 0.4 s of work per case, between 3 and MAXREP */
@@ -176,6 +198,8 @@ int main(int argc, char **argv) {
   }
   openblas_set_num_threads(1);
   def_threads = openblas_get_num_procs();
+  printf("# OpenBLAS kernel: %s (OPENBLAS_CORETYPE %s)\n", openblas_get_corename(),
+         getenv("OPENBLAS_CORETYPE") ? getenv("OPENBLAS_CORETYPE") : "unset: native");
   impls[0].name = "builtin"; impls[0].backend = TPLVM_BACKEND_BUILTIN; impls[0].threads = 1;
   impls[1].name = "builtin-plainc"; impls[1].backend = TPLVM_BACKEND_PLAINC; impls[1].threads = 1;
   impls[2].name = "openblas"; impls[2].backend = TPLVM_BACKEND_OPENBLAS; impls[2].threads = 1;
@@ -361,32 +385,33 @@ int main(int argc, char **argv) {
       free(blk);
       free(lat);
     }
-    { /* infer_batch: the pose term of inference and animation (value and gradient in the
-         latent points) for T = 40 frames at once, against the frame-at-a-time path's
-         triangular solves alone (infer_frames: kernel row, L^-1 k*, L^-T of it per frame; its
-         means and gradients, which would add to it, are left out) */
+    { /* infer_batch: the inference objective (pose term; value and gradient in the latent
+         points) of TB = 40 frames with three channels missing, evaluated together, against
+         infer_frames: the same objective one frame at a time (TB calls of T = 1), the path of
+         a caller that infers frames singly. Both through tplvm_gplvm_infer_objective, which
+         allocates its scratch once per call. */
       enum { TB = 40 };
-      static double lat[TB * Q], zz[TB * D], gx[TB * Q], tb[201], tf[201], fv[500], fu[500];
-      tplvm__inf in;
-      double *scr, fsum = 0.0;
+      static double lat[TB * Q], yy[TB * D], gx[TB * Q], tb[201], tf[201];
+      tplvm_infer_desc idb, idf;
+      double fsum = 0.0, fv;
       int fr, k2;
-      memset(&in, 0, sizeof in);
-      in.m = model;
-      scr = (double *)malloc(tplvm__inf_scratch(model, TB) * sizeof(double));
-      if (!scr) return 1;
-      tplvm__inf_carve(&in, scr, TB);
-      in.la.backend = TPLVM_BACKEND_BUILTIN;
-      tplvm__kernel_plan(&model->kernel, &in.pplan);
       for (fr = 0; fr < TB * Q; ++fr) lat[fr] = 0.5 * (urand(&seed) - 0.5);
-      for (fr = 0; fr < TB * D; ++fr) zz[fr] = urand(&seed) - 0.5;
+      for (fr = 0; fr < TB * D; ++fr) yy[fr] = fr % D < 3 ? NAN : urand(&seed) - 0.5;
+      memset(&idb, 0, sizeof idb);
+      idb.T = TB; idb.y = yy; idb.ldy = D; idb.activity = -1;
+      idf = idb;
+      idf.T = 1;
       for (r = 0; r < 201; ++r) {
         double t0 = now_ms();
-        memset(gx, 0, sizeof gx);
-        fsum += tplvm__pose_nll(&in, lat, TB, zz, gx);
+        if (tplvm_gplvm_infer_objective(model, &idb, lat, Q, &fv, gx) != TPLVM_OK) return 1;
+        fsum += fv;
         tb[r] = now_ms() - t0;
         t0 = now_ms();
-        memset(gx, 0, sizeof gx);
-        for (k2 = 0; k2 < TB; ++k2) fsum += frame_solves(&in, lat + k2 * Q, fv, fu);
+        for (k2 = 0; k2 < TB; ++k2) {
+          idf.y = yy + (size_t)k2 * D;
+          if (tplvm_gplvm_infer_objective(model, &idf, lat + k2 * Q, Q, &fv, gx) != TPLVM_OK) return 1;
+          fsum += fv;
+        }
         tf[r] = now_ms() - t0;
       }
       qsort(tb, 201, sizeof tb[0], cmp_double);
@@ -395,7 +420,6 @@ int main(int argc, char **argv) {
       emit("infer_frames", "builtin", 1, n, tf[100], 0);
       infer_ratio = tf[100] / tb[100];
       if (!(fsum == fsum)) return 1;
-      free(scr);
     }
     tplvm_runtime_destroy(rt);
     free(smem);
@@ -406,27 +430,14 @@ int main(int argc, char **argv) {
   /* forward kinematics on the procedural skeleton (18 joints, 34 channels, 60 frames) */
   {
     enum { NF = 60, NR = 2001 };
-    static double gch[NF * GAIT_CHANNELS], t[NR], y[NF * 64], ch[64];
-    gait_style st;
-    gait_params gp;
-    tplvm_motion *mo;
+    static double t[NR], y[NF * 64], ch[64];
+    tplvm_motion *mo = bench_motion(NF);
     tplvm_features *fe;
     tplvm_features_desc fd;
     const tplvm_motion *ms[1];
-    size_t len;
-    char *txt;
     int nj, nc, sel[64], r2, k, dim;
     double pos[3 * 64], rot[9 * 64], p2[3 * 64], jac[3 * 64 * 64], t_an, t_fd;
-    gait_default_style(GAIT_WALK, 1.3, &st);
-    memset(&gp, 0, sizeof gp);
-    gp.fps = 30; gp.frames = NF; gp.seed = 1; gp.noise = 0.3;
-    gait_generate(&st, &gp, gch, NULL, NULL, NULL);
-    len = gait_to_bvh(gch, NF, 30.0, NULL, 0);
-    txt = (char *)malloc(len + 1);
-    if (!txt) return 1;
-    gait_to_bvh(gch, NF, 30.0, txt, len + 1);
-    if (tplvm_bvh_load(NULL, txt, len, &mo, NULL) != TPLVM_OK) return 1;
-    free(txt);
+    if (!mo) return 1;
     nj = mo->n_joints;
     nc = mo->n_channels;
     for (k = 0; k < nj; ++k) sel[k] = k;
@@ -480,8 +491,8 @@ int main(int argc, char **argv) {
     emit("features_decode", "builtin", 1, nj, t[NR / 2], 0);
     printf("# fk_jacobian analytic vs central differences: %.1fx faster (%d joints, %d channels)\n",
            t_fd / t_an, nj, nc);
-    printf("# infer_batch (40 frames, value and gradient) vs infer_frames (their solves one "
-           "frame at a time): %.1fx faster (n = 500)\n", infer_ratio);
+    printf("# infer_batch (40 frames, value and gradient) vs infer_frames (the same objective "
+           "one frame at a time): %.1fx faster (n = 500)\n", infer_ratio);
     tplvm_features_destroy(fe);
     tplvm_motion_destroy(mo);
   }
