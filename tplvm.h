@@ -34,6 +34,9 @@
      >>animate   MAP animation from sparse joint-position constraints (Eqs. 10-12)
      >>runtime   what an engine loads: immutable runtime model (file), per-character states
                  stepped every frame, pose features, joint channels and world positions
+     >>notes     the longer explanations the API's one-line comments point to: LLE
+                 regulariser, back-constraints, learnable phase, transition gate, noise floor,
+                 mixture weights
      >>deprecated  the names of 0.9.0, forwarding for one version
      >>impl-*    the implementation, in the same order (binary files and numbers in text in
                  >>impl-types, the text tokenizer in >>impl-motion, rotations in >>impl-rot);
@@ -72,7 +75,9 @@
    NAMES
      tplvm_<object>_<verb>. Memory and file forms of every format: _load (from a buffer and its
      length) and _load_file (from a path); _save (into a caller's buffer, *size the bytes
-     needed) and _save_file. Structs a function fills through an out-pointer end in _info;
+     needed) and _save_file (which builds the image in one buffer from the object's context;
+     _load_file reads the file whole from ctx; both add TPLVM_ERR_IO). Structs a function
+     fills through an out-pointer end in _info;
      structs a caller fills to describe what to make end in _desc. Every enum has a _COUNT after its
      values (tplvm_result, a set of codes, has TPLVM_RESULT_MIN instead). Names of 0.9.0 that
      broke these rules are kept for one version in >>deprecated.
@@ -319,7 +324,7 @@ typedef struct tplvm_context {
    Allocation: every function here that takes a context allocates, with the built-in
    backends, one packing workspace from it per call (17 KB for tiny matrices, 87 KB at 64
    rows, 0.95 MB at 256, 2.5 MB at 1024, 6.7 MB at 4096: it grows with the largest
-   dimension) and frees it before returning; with
+   dimension; tplvm_chol_factor_jitter also an n x n copy) and frees it before returning; with
    OpenBLAS nothing. TPLVM_ERR_OUT_OF_MEMORY when that allocation fails, nothing changed.
    The models keep one such workspace of their own, so their objectives and steps do not
    allocate; call these for one-off work, not per frame.
@@ -334,47 +339,62 @@ typedef struct tplvm_chol_info {
 
 /* In-place Cholesky factorisation A = L L^T of the n x n SPD matrix a (lower triangle read,
    L written into it; the strict upper triangle is neither read nor written).
-   Parameters: ctx (in, optional), n >= 1, a (in/out), lda >= n, info (out, optional).
-   Return: TPLVM_OK; TPLVM_ERR_NOT_PD (a holds partial work, info->failed_pivot says where);
-   argument errors leave a untouched. Thread safety: distinct a may be factored concurrently. */
+   Args: ctx (optional), n >= 1, a (in/out, n x n, lda >= n), info (out, optional).
+   Returns: TPLVM_OK; TPLVM_ERR_NOT_PD (a holds partial work, info->failed_pivot says where);
+   INVALID_SIZE, INVALID_STRIDE, INVALID_BACKEND, OUT_OF_MEMORY leave a untouched.
+   Allocates the packing workspace from ctx. Distinct a may be factored concurrently. */
 TPLVM_DEF tplvm_result tplvm_chol_factor(const tplvm_context *ctx, int n, tplvm_real *a,
                                          size_t lda, tplvm_chol_info *info);
 
 /* As tplvm_chol_factor, but on failure retries with jitter added to the diagonal: first
-   1e-10 * mean(diag), then ten times more each try, up to max_tries tries in all (>= 1).
-   On failure a is restored to its input. info reports the jitter used and the last pivot. */
+   1e-10 * mean|a_ii|, then ten times more each try, up to max_tries tries in all (>= 1, else
+   TPLVM_ERR_INVALID_MAX_TRIES). On NOT_PD a is restored to its input. info (optional) reports
+   the tries, the jitter used (0 on failure) and the last failed pivot. Allocates from ctx the
+   packing workspace and an n x n copy of a; a success with jitter is logged at LOG_WARN. */
 TPLVM_DEF tplvm_result tplvm_chol_factor_jitter(const tplvm_context *ctx, int n, tplvm_real *a,
                                                 size_t lda, int max_tries,
                                                 tplvm_chol_info *info);
 
-/* Solve L X = B (trans = 0) or L^T X = B (trans = 1) for the n x m right-hand sides b
-   (overwritten by X). l holds L in its lower triangle. */
+/* Solve L X = B (trans = 0) or L^T X = B (trans = 1) in place. l (in, n x n, ldl >= n) holds
+   L in its lower triangle; b (in/out, n x m, ldb >= m) is overwritten by X; n, m >= 1.
+   Returns TPLVM_OK or INVALID_SIZE, INVALID_STRIDE, INVALID_TRANSPOSE, INVALID_BACKEND,
+   OUT_OF_MEMORY (b untouched). Allocates the packing workspace from ctx. */
 TPLVM_DEF tplvm_result tplvm_trsm_lower(const tplvm_context *ctx, int trans, int n, int m,
                                         const tplvm_real *l, size_t ldl, tplvm_real *b,
                                         size_t ldb);
 
-/* Solve A X = B given the Cholesky factor of A; b (n x m) is overwritten by X. */
+/* Solve A X = B given the Cholesky factor of A: l (in, n x n, ldl >= n, L in its lower
+   triangle), b (in/out, n x m, ldb >= m) overwritten by X. Errors as tplvm_trsm_lower's
+   (but no transpose). Allocates the packing workspace from ctx. */
 TPLVM_DEF tplvm_result tplvm_chol_solve(const tplvm_context *ctx, int n, int m,
                                         const tplvm_real *l, size_t ldl, tplvm_real *b,
                                         size_t ldb);
 
-/* ln|A| = 2 sum ln L_ii from the factor. TPLVM_ERR_NOT_PD if a diagonal entry is <= 0. */
+/* ln|A| = 2 sum ln L_ii from the factor l (in, n x n, ldl >= n) into *logdet (out).
+   TPLVM_ERR_NOT_PD if a diagonal entry is <= 0 or Inf; INVALID_SIZE, INVALID_STRIDE.
+   No context (errors not logged), no allocation. */
 TPLVM_DEF tplvm_result tplvm_chol_logdet(int n, const tplvm_real *l, size_t ldl,
                                          tplvm_real *logdet);
 
-/* Overwrite the factor L (lower triangle of a) by the full symmetric inverse of A = L L^T,
-   both triangles filled. */
+/* Overwrite the factor L (lower triangle of a: in/out, n x n, lda >= n) by the full
+   symmetric inverse of A = L L^T, both triangles filled. TPLVM_ERR_NOT_PD (a untouched) when
+   a diagonal entry of L is <= 0 or Inf; INVALID_SIZE, INVALID_STRIDE, INVALID_BACKEND,
+   OUT_OF_MEMORY. Allocates the packing workspace from ctx. */
 TPLVM_DEF tplvm_result tplvm_chol_inverse(const tplvm_context *ctx, int n, tplvm_real *a,
                                           size_t lda);
 
-/* C = alpha op(A) op(B) + beta C, op(A) m x k, op(B) k x n; trans flags 0 or 1. With beta = 0,
-   C is not read (it may hold NaN). */
+/* C = alpha op(A) op(B) + beta C, op(A) m x k, op(B) k x n, C (in/out) m x n; trans flags 0
+   or 1 (else TPLVM_ERR_INVALID_TRANSPOSE); each ld >= its stored matrix's columns (a: k, or m
+   when transposed). With beta = 0, C is not read (it may hold NaN). INVALID_SIZE (a size < 1),
+   INVALID_STRIDE, INVALID_BACKEND, OUT_OF_MEMORY. Allocates the packing workspace from ctx. */
 TPLVM_DEF tplvm_result tplvm_gemm(const tplvm_context *ctx, int transa, int transb, int m,
                                   int n, int k, tplvm_real alpha, const tplvm_real *a,
                                   size_t lda, const tplvm_real *b, size_t ldb, tplvm_real beta,
                                   tplvm_real *c, size_t ldc);
 
-/* Lower triangle of C = alpha A A^T + beta C, A n x k; the strict upper triangle untouched. */
+/* Lower triangle of C = alpha A A^T + beta C, a (in, n x k, lda >= k), c (in/out, n x n,
+   ldc >= n); the strict upper triangle untouched. INVALID_SIZE, INVALID_STRIDE,
+   INVALID_BACKEND, OUT_OF_MEMORY. Allocates the packing workspace from ctx. */
 TPLVM_DEF tplvm_result tplvm_syrk_lower(const tplvm_context *ctx, int n, int k,
                                         tplvm_real alpha, const tplvm_real *a, size_t lda,
                                         tplvm_real beta, tplvm_real *c, size_t ldc);
@@ -423,10 +443,15 @@ typedef struct tplvm_kernel {
 
 /* Empty kernel (no nodes). */
 TPLVM_DEF void tplvm_kernel_init(tplvm_kernel *k);
-/* The paper's pose kernel: RBF(theta1, theta2) + WHITE(theta3). */
+/* The paper's pose kernel: RBF(theta1, theta2) + WHITE(theta3), natural units, into k (out;
+   untouched on error). TPLVM_ERR_INVALID_HYPERPARAMETER as the add functions below. */
 TPLVM_DEF tplvm_result tplvm_kernel_init_rbf_white(tplvm_kernel *k, tplvm_real theta1,
                                                    tplvm_real theta2, tplvm_real theta3);
-/* Add a node; values are in natural units (> 0, finite). *node (optional) gets its index. */
+/* Add a node to k (in/out; unchanged on error); *node (optional) gets its index. Leaf values
+   are in natural units: > 0, finite, |ln v| < 700 (else TPLVM_ERR_INVALID_HYPERPARAMETER).
+   SUM and PRODUCT take two distinct earlier nodes a, b that no other binary node uses (else
+   TPLVM_ERR_INVALID_KERNEL). TPLVM_ERR_KERNEL_FULL past TPLVM_KERNEL_MAX_NODES nodes or
+   TPLVM_KERNEL_MAX_PARAMS parameters. No context (errors not logged), no allocation. */
 TPLVM_DEF tplvm_result tplvm_kernel_add_rbf(tplvm_kernel *k, tplvm_real variance,
                                             tplvm_real inv_width, int *node);
 TPLVM_DEF tplvm_result tplvm_kernel_add_white(tplvm_kernel *k, tplvm_real precision, int *node);
@@ -434,26 +459,36 @@ TPLVM_DEF tplvm_result tplvm_kernel_add_bias(tplvm_kernel *k, tplvm_real varianc
 TPLVM_DEF tplvm_result tplvm_kernel_add_linear(tplvm_kernel *k, tplvm_real variance, int *node);
 TPLVM_DEF tplvm_result tplvm_kernel_add_sum(tplvm_kernel *k, int a, int b, int *node);
 TPLVM_DEF tplvm_result tplvm_kernel_add_product(tplvm_kernel *k, int a, int b, int *node);
-/* Structure and parameter checks: TPLVM_ERR_INVALID_KERNEL or TPLVM_ERR_NOT_FINITE. */
+/* Structure and parameter checks: TPLVM_ERR_INVALID_KERNEL (no node, a bad tree or parameter
+   index) or TPLVM_ERR_NOT_FINITE (log_params). No context, no allocation. */
 TPLVM_DEF tplvm_result tplvm_kernel_validate(const tplvm_kernel *k);
 
-/* K(X,X), n x n, both triangles, white on the diagonal. x is n x q. */
+/* K(X,X) into kmat (out, n x n, ldk >= n), both triangles, white on the diagonal, at the
+   points x (in, n x q, ldx >= q; n, q >= 1). Errors: the kernel's (INVALID_KERNEL, NOT_FINITE),
+   INVALID_SIZE, INVALID_STRIDE, NOT_FINITE (x), OUT_OF_MEMORY. Allocates (q + 2 n_nodes + 4) n
+   doubles of scratch from ctx for the call. */
 TPLVM_DEF tplvm_result tplvm_kernel_matrix(const tplvm_context *ctx, const tplvm_kernel *k,
                                            int n, int q, const tplvm_real *x, size_t ldx,
                                            tplvm_real *kmat, size_t ldk);
-/* K(X,X*), n x m, white contributes nothing. */
+/* K(X,X*) into kmat (out, n x m, ldk >= m); white contributes nothing. x (in, n x q,
+   ldx >= q), xs (in, m x q, ldxs >= q). Errors as tplvm_kernel_matrix's. Allocates
+   (q + 2 n_nodes + 4) m doubles of scratch from ctx. */
 TPLVM_DEF tplvm_result tplvm_kernel_cross(const tplvm_context *ctx, const tplvm_kernel *k,
                                           int n, int m, int q, const tplvm_real *x, size_t ldx,
                                           const tplvm_real *xs, size_t ldxs, tplvm_real *kmat,
                                           size_t ldk);
-/* diag K(X*,X*): k(x,x) for each of the n rows; include_white adds the white terms. */
+/* diag K(X*,X*) into d (out, n): k(x,x) for each of the n rows of x (in, n x q, ldx >= q);
+   include_white nonzero adds the white terms. Errors as tplvm_kernel_matrix's, unlogged (no
+   context); no allocation. */
 TPLVM_DEF tplvm_result tplvm_kernel_diag(const tplvm_kernel *k, int n, int q,
                                          const tplvm_real *x, size_t ldx, int include_white,
                                          tplvm_real *d);
 /* Gradient contractions of K = K(X,X) with a given n x n matrix G (any, not only symmetric):
      dx[i*lddx + c] = sum_ij G_ij dK_ij / dX_ic       (optional, n x q)
      dtheta[p]      = sum_ij G_ij dK_ij / d ln(theta_p) (optional, k->n_params)
-   O(n^2 q) time, O(n) extra memory. Outputs are overwritten, not accumulated. */
+   x (in, n x q, ldx >= q), g (in, n x n, ldg >= n, finite), dx with lddx >= q. Outputs are
+   overwritten, not accumulated. Errors as tplvm_kernel_matrix's, NOT_FINITE also for G.
+   O(n^2 q) time; allocates (2 q + 2 n_nodes + 4) n doubles of scratch from ctx. */
 TPLVM_DEF tplvm_result tplvm_kernel_gradient(const tplvm_context *ctx, const tplvm_kernel *k,
                                              int n, int q, const tplvm_real *x, size_t ldx,
                                              const tplvm_real *g, size_t ldg, tplvm_real *dx,
@@ -483,7 +518,7 @@ typedef struct tplvm_lbfgs_param {
   int m;                 /* corrections kept; default 8; 1..1024 */
   tplvm_real epsilon;    /* stop when |g| <= epsilon max(1,|x|); default 1e-5; >= 0 */
   int past;              /* distance for the decrease test, 0 disables it; default 5; 0..64 */
-  tplvm_real delta;      /* stop when (f[k-past]-f[k]) <= delta max(1,|f[k]|); default 1e-10 */
+  tplvm_real delta;      /* stop when f[k-past]-f[k] <= delta max(1,|f[k]|); 1e-10; >= 0 */
   int max_iterations;    /* 0 means no limit; default 1000; >= 0 */
   int max_linesearch;    /* evaluations per line search; default 40; >= 1 */
   tplvm_real min_step;   /* smallest step; default 1e-20; > 0 */
@@ -500,9 +535,14 @@ typedef struct tplvm_lbfgs_info {
   tplvm_real fx, gnorm;
 } tplvm_lbfgs_info;
 
+/* Fill p with the defaults above (NULL: nothing). */
 TPLVM_DEF void tplvm_lbfgs_param_init(tplvm_lbfgs_param *p);
+/* Check every field of p: TPLVM_OK, or the first bad field's own code (TPLVM_ERR_INVALID_M,
+   _EPSILON, _PAST, _DELTA, _MAX_ITERATIONS, _MAX_LINESEARCH, _MIN_STEP, _MAX_STEP, _FTOL,
+   _WOLFE, _MAX_EVALUATIONS). No context (not logged), no allocation. */
 TPLVM_DEF tplvm_result tplvm_lbfgs_param_validate(const tplvm_lbfgs_param *p);
-/* Bytes of workspace tplvm_lbfgs needs for n variables and m corrections. */
+/* Bytes of workspace tplvm_lbfgs needs for n variables and m corrections (0 when n < 1,
+   m < 1 or the size overflows). */
 TPLVM_DEF size_t tplvm_lbfgs_workspace_size(int n, int m);
 
 /* Minimise f from x (in: start, out: the best point found, always, whatever the return).
@@ -511,8 +551,9 @@ TPLVM_DEF size_t tplvm_lbfgs_workspace_size(int n, int m);
    work (optional: tplvm_lbfgs_workspace_size(n, m) bytes, any alignment; NULL allocates from
    ctx once), report (optional).
    Return: a positive stop reason (TPLVM_STOP_*, TPLVM_ALREADY_MINIMIZED, TPLVM_CANCELLED),
-   or an error (invalid parameter, TPLVM_ERR_OBJECTIVE_NOT_FINITE at x0, out of memory).
-   No allocation happens after the start when work is given (or once it is allocated). */
+   or an error: INVALID_SIZE (n < 1 or too large), the bad param field's code, NOT_FINITE (x0),
+   TPLVM_ERR_OBJECTIVE_NOT_FINITE (f or g at x0; report filled), OUT_OF_MEMORY.
+   Allocates nothing when work is given, else the workspace from ctx once at the start. */
 TPLVM_DEF tplvm_result tplvm_lbfgs(const tplvm_context *ctx, int n, tplvm_real *x,
                                    tplvm_real *fx, tplvm_evaluate_fn evaluate,
                                    tplvm_progress_fn progress, void *user,
@@ -525,9 +566,11 @@ typedef struct tplvm_gradient_info {
   int worst_index;          /* index of the largest componentwise error */
 } tplvm_gradient_info;
 
-/* Compare evaluate's gradient at x with fourth-order central differences, step h_i =
-   step * max(1, |x_i|) (step 0 means 1e-4). floor (>= 0) guards the componentwise ratio.
-   x is restored on return. */
+/* Compare evaluate's gradient at x (in/out, n >= 1; restored on return) with fourth-order
+   central differences, step h_i = step * max(1, |x_i|) (step 0 means 1e-4; else > 0 and
+   finite, TPLVM_ERR_INVALID_STEP); floor (>= 0, TPLVM_ERR_INVALID_FLOOR) guards the
+   componentwise ratio; out (out, required). Errors also INVALID_SIZE, NOT_FINITE (x),
+   OBJECTIVE_NOT_FINITE (f or g at x), OUT_OF_MEMORY. Allocates 2 n doubles from ctx. */
 TPLVM_DEF tplvm_result tplvm_check_gradient(const tplvm_context *ctx, tplvm_evaluate_fn evaluate,
                                             void *user, int n, tplvm_real *x, tplvm_real step,
                                             tplvm_real floor, tplvm_gradient_info *out);
@@ -540,22 +583,12 @@ TPLVM_DEF tplvm_result tplvm_check_gradient(const tplvm_context *ctx, tplvm_eval
      EUCLIDEAN   (f_i - f_j) . (f_i - f_l) on features f (n x dim): the data Y (Eq. 4), or
                  cos(phase) (Eq. 7) or sin(phase) (Eq. 8) as one-column features
      TRANSITION  1 - delta_jl exp(-beta (t_j - t_l)^2), delta_jl = 1 when frames j and l are in
-                 the same transition set (Eq. 6). Literal: it does not depend on i, so C_jj = 0
-                 for every transition frame j and SUM moves every point's neighbourhood (not
-                 only the transition frames') towards the transition frames.
-     TRANSITION_CENTRED  Eq. 6 read as a distance and centred at i like Eq. 4:
-                 kappa_ii - kappa_ij - kappa_il + kappa_jl, kappa_ab = exp(-beta (t_a - t_b)^2)
-                 when a and b are in the same set, else 0. C_jj(i) is then ~0 for i's set
-                 partners, 1 for a non-member neighbour of a transition frame i, and the term
-                 is 0 on the neighbourhoods of frames outside every set (their weights keep the
-                 other terms'). Same fields as TRANSITION.
+                 the same transition set: Eq. 6 literally (NOTES: transition covariances)
+     TRANSITION_CENTRED  Eq. 6 read as a distance and centred at i like Eq. 4 (same fields as
+                 TRANSITION; NOTES: transition covariances)
    The K neighbours of i are the points with the smallest C_jj(i) (for EUCLIDEAN, the squared
-   distance). The weights solve (C + (r/K + 1e-14) tr(C) I) w = 1 (by pivoted elimination, as
-   a transition term need not keep C positive definite; when tr(C) <= 0, K max|C_jl| stands in
-   for tr(C)) and are rescaled to sum to one: r is the regulariser (default 1e-3, needed when K
-   exceeds the feature dimension or C is singular); the fixed 1e-14 tr(C) keeps r = 0 solvable.
-   scikit-learn's LocallyLinearEmbedding adds reg tr(C): its reg is r = K reg here, the two
-   then differing by the fixed 1e-14 tr(C) alone (1e-11 of the default's regularisation).
+   distance); their weights solve the regularised local system and sum to one (NOTES: LLE
+   regulariser, which also relates r to scikit-learn's reg).
    ============================================================================================ */
 
 #define TPLVM_COV_MAX_NODES 8
@@ -573,8 +606,8 @@ typedef struct tplvm_cov_node {
   tplvm_cov_type type;
   int a, b;                /* SUM, PRODUCT: children, earlier node indices */
   const tplvm_real *f;     /* EUCLIDEAN: n x dim features with leading dimension ldf */
-  size_t ldf;
-  int dim;
+  size_t ldf;              /* EUCLIDEAN: >= dim */
+  int dim;                 /* EUCLIDEAN: feature columns, >= 1 */
   const tplvm_real *t;     /* TRANSITION: frame time of each point (n) */
   const int *set;          /* TRANSITION: transition set of each point, -1 for none (n) */
   tplvm_real beta;         /* TRANSITION: > 0 */
@@ -591,8 +624,10 @@ typedef struct tplvm_lle_cov {
    the default 1e-3. Errors: TPLVM_ERR_INVALID_NEIGHBOURS (k < 1 or k >= n),
    TPLVM_ERR_INVALID_COVARIANCE, TPLVM_ERR_NOT_FINITE (features), TPLVM_ERR_DUPLICATE_POINTS
    (a local covariance that is all zero, or singular even regularised: a pivot below
-   1e-13 of its scale); outputs untouched then. Neighbours tied in C_jj(i) are taken in index
-   order (a transition term alone gives every set member C_jj = 0). O(n^2 (dim + k) + n k^3). */
+   1e-13 of its scale), TOO_FEW_POINTS (n < 2), INVALID_REGULARISER (reg not finite),
+   INVALID_SIZE; outputs untouched then. Neighbours tied in C_jj(i) are taken in index
+   order (a transition term alone gives every set member C_jj = 0). O(n^2 (dim + k) + n k^3);
+   allocates O(n k) scratch from ctx for the call. */
 TPLVM_DEF tplvm_result tplvm_lle_weights(const tplvm_context *ctx, int n,
                                          const tplvm_lle_cov *cov, int k, tplvm_real reg,
                                          int *nbr, tplvm_real *w);
@@ -602,13 +637,17 @@ TPLVM_DEF tplvm_result tplvm_lle_weights(const tplvm_context *ctx, int n,
    frequencies between 1.5 cycles per sequence and 0.5 cycles per frame of the power summed over
    the centred channels (refined by a parabola through the grid's peak); phase[t] =
    2 pi f t + phi0 in [0, 2 pi), phi0 such that the strongest channel's fundamental peaks at
-   phase 0. period (optional) gets 1/f in frames. t >= 4 frames, y is t x d (ld ldy).
-   TPLVM_ERR_NOT_PERIODIC for a constant sequence. */
+   phase 0. phase (out, t entries); period (optional) gets 1/f in frames. t >= 4 frames, y is
+   t x d (in, ldy >= d). TPLVM_ERR_NOT_PERIODIC for a constant sequence; INVALID_SIZE,
+   INVALID_STRIDE, NOT_FINITE, OUT_OF_MEMORY. No context: allocates d doubles with TPLVM_MALLOC
+   (the default allocator) for the call, and errors are not logged. */
 TPLVM_DEF tplvm_result tplvm_phase_fourier(int t, int d, const tplvm_real *y, size_t ldy,
                                            tplvm_real *phase, tplvm_real *period);
 /* Phase by interpolation between key frames (e.g. the left-foot contacts): keys[0..n_keys)
    increasing frame indices in [0, t), key j has phase phase0 + 2 pi j; linear in between and
-   extrapolated with the nearest interval's rate; returned in [0, 2 pi). */
+   extrapolated with the nearest interval's rate; phase (out, t entries) in [0, 2 pi).
+   TPLVM_ERR_INVALID_KEYFRAMES (fewer than two, not increasing, outside [0, t)), INVALID_SIZE
+   (t < 1), NOT_FINITE (phase0). No context, no allocation. */
 TPLVM_DEF tplvm_result tplvm_phase_keyframes(int t, int n_keys, const int *keys,
                                              tplvm_real phase0, tplvm_real *phase);
 /* Foot contacts from a height signal (e.g. a heel's height above the ground, one value per
@@ -616,7 +655,9 @@ TPLVM_DEF tplvm_result tplvm_phase_keyframes(int t, int n_keys, const int *keys,
    through min + level (max - min) (the strike: below it, the frame before above it), ignoring
    a new strike within half_window frames of the previous one; else 0. A sequence that starts
    below the level starts with a contact. *count (optional) gets their number. Such frames
-   form a transition set (paper Secs. 4.1-4.2). level in (0, 1], half_window >= 1. */
+   form a transition set (paper Secs. 4.1-4.2). contact (out, t entries). level in (0, 1]
+   and half_window >= 1 (else TPLVM_ERR_INVALID_CONTACT_PARAM); INVALID_SIZE (t < 1,
+   stride < 1), NOT_FINITE (height). No context, no allocation. */
 TPLVM_DEF tplvm_result tplvm_detect_contacts(int t, const tplvm_real *height, size_t stride,
                                              tplvm_real level, int half_window, int *contact,
                                              int *count);
@@ -625,22 +666,19 @@ TPLVM_DEF tplvm_result tplvm_detect_contacts(int t, const tplvm_real *height, si
    k(t_i, s_m) k(t_j, s_l), k(t, s) = exp(-gamma/2 (t - s)^2), over the n_trans transition
    frames s (times) with their sets (delta_ml = 1 when s_m and s_l are in the same set; set
    indices in [0, n_trans), else TPLVM_ERR_INVALID_TRANSITION_SET). gamma > 0 and finite (else
-   TPLVM_ERR_INVALID_HYPERPARAMETER). K is n x n (ld ldk). */
+   TPLVM_ERR_INVALID_HYPERPARAMETER). t (in, n), s and set (in, n_trans); K (out, n x n,
+   ldk >= n). INVALID_SIZE (n or n_trans < 1), INVALID_STRIDE, NOT_FINITE (t, s). No context,
+   no allocation. */
 TPLVM_DEF tplvm_result tplvm_transition_similarity(int n, const tplvm_real *t, int n_trans,
                                                    const tplvm_real *s, const int *set,
                                                    tplvm_real gamma, tplvm_real *kmat,
                                                    size_t ldk);
 /* Transition gate (beyond the paper): G_ij = (1 - w_i)(1 - w_j), w_i = max_m
    exp(-gamma/2 (t_i - s_m)^2) over the n_trans transition frames s, so G is 0 on the rows and
-   columns of the transition frames and near 1 away from them. Why: in a sum K_Y + K_trans
-   (Sec. 4.3) two frames i, j of one transition set have equal K_trans rows, so
-   x_i - x_j = (K_Y row i - K_Y row j) a whatever Eq. 9 adds; the transition term cannot bring
-   them together. With K = K_Y o G + K_trans (o: element-wise product) the pose part vanishes
-   at the transition frames, their latent positions come from K_trans alone, and the frames of
-   one set share a position whichever activity they belong to (up to the tails of the other
-   sets' RBFs, e^(-gamma/2 d^2) at distance d). G = v v^T, v = 1 - w, so
-   K_Y o G = diag(v) K_Y diag(v) stays positive semi-definite. gamma > 0 and finite (else
-   TPLVM_ERR_INVALID_HYPERPARAMETER); t, s finite (TPLVM_ERR_NOT_FINITE). G is n x n (ld ldg). */
+   columns of the transition frames and near 1 away from them; use K_Y o G + K_trans as a
+   back-constraint (NOTES: transition gate). t (in, n), s (in, n_trans), G (out, n x n,
+   ldg >= n). gamma > 0 and finite (else TPLVM_ERR_INVALID_HYPERPARAMETER); t, s finite
+   (TPLVM_ERR_NOT_FINITE); INVALID_SIZE, INVALID_STRIDE. No context, no allocation. */
 TPLVM_DEF tplvm_result tplvm_transition_gate(int n, const tplvm_real *t, int n_trans,
                                              const tplvm_real *s, tplvm_real gamma,
                                              tplvm_real *g, size_t ldg);
@@ -662,30 +700,23 @@ TPLVM_DEF tplvm_result tplvm_transition_gate(int n, const tplvm_real *t, int n_t
      L_dyn = sum_a w [Q/2 ln|K_a| + 1/2 tr(K_a^-1 Z_a Z_a^T)] + 1/2 sum_s |x_s1|^2
              + sum ln alpha                            (w = D/Q when balanced, else 1)
    (the first-frame term unless no_first_prior)
-   K_a = K_X(X_in) of the activity's kernel; x_s1 is the first frame of sequence s.
-   MAP fits of these terms let the dynamics noise collapse (its variance falls towards 0 and
-   the one-step predictions become overconfident: on real motion 2e-8 from a start of 1e-2),
-   which makes sequence inference under the dynamics ill-posed. A noise floor guards against
-   it: for each WHITE leaf of a learnt dynamics kernel with precision theta above 1/floor, the
-   objective adds k/2 (ln theta + ln floor)^2 with k = 10 Q max(1, pairs of the activity), a
-   stiff one-sided prior (the variance settles within a few percent of the floor when the
-   data push it down). */
+   K_a = K_X(X_in) of the activity's kernel; x_s1 is the first frame of sequence s. A noise
+   floor keeps learnt dynamics noise from collapsing (NOTES: noise floor). Errors, from
+   tplvm_gplvm_create: INVALID_SEQUENCE, INVALID_ACTIVITY, INVALID_FLAG, INVALID_FLOOR and the
+   kernel's codes. */
 typedef struct tplvm_dynamics_desc {
-  int n_sequences;          /* 0: no dynamics (a plain GP-LVM) */
+  int n_sequences;          /* 0: no dynamics (a plain GP-LVM); else >= 1 */
   const int *seq_length;    /* frames of each sequence (>= 2), summing to n, in row order */
   const int *seq_activity;  /* activity of each sequence in [0, n_activities); NULL: all 0 */
-  int n_activities;         /* 0 means 1; at most TPLVM_MAX_ACTIVITIES */
-  const tplvm_kernel *kernel; /* starting dynamics kernel of every activity;
-                                 NULL: RBF(1, 1) + LINEAR(1) + WHITE(100), Wang's choice */
+  int n_activities;         /* 0 means 1; 1 .. TPLVM_MAX_ACTIVITIES (8) */
+  const tplvm_kernel *kernel; /* every activity's start; NULL: RBF(1,1)+LINEAR(1)+WHITE(100) */
   int differences;          /* 1: dynamics of x_t+1 - x_t; default 0: of x_t+1 */
   int fix_hyperparameters;  /* 1: alpha fixed, left out of the packed vector; default 0 */
-  int balanced;             /* 1: weight the dynamics terms by D/Q; default 0 */
-  tplvm_real noise_floor;   /* keeps each WHITE variance 1/theta of a learnt dynamics kernel
-                               above it; 0: 1e-3 (the default); < 0: none (plain MAP, GPmat) */
+  int balanced;             /* 1: weight the dynamics terms by D/Q (Wang); default 0: by 1 */
+  tplvm_real noise_floor;   /* finite; 0: 1e-3; < 0: none, plain MAP (NOTES: noise floor) */
   int no_first_prior;       /* 1: drop 1/2 |x_s1|^2 (GPmat's default); default 0: keep it */
 } tplvm_dynamics_desc;
 
-/* Zero-initialise, then set n, d, q, y, ldy; every other zero field means its default. */
 /* ============================================================================================
    >>models   GP-LVM
    Objective (paper Eq. 1 with the hyperprior of Eq. 5), a negative log posterior:
@@ -711,66 +742,47 @@ typedef struct tplvm_gplvm tplvm_gplvm;
    above it); it sizes the fixed per-dimension arrays. */
 #define TPLVM_MAX_LATENT 64
 
+/* What to make: zero-initialise, then set n, d, q, y, ldy; every other zero field means its
+   default. Locally linear prior (paper Eq. 5): (1/ll_sigma2) sum_c sum_i (x_ic - sum_j w_cij
+   x_jc)^2 over the latent dimensions c whose neighbours and weights (tplvm_lle_weights) are
+   given, each dimension with its own neighbourhood (Sec. 4.1); with dynamics, the LL-GPDM.
+   Back-constraints (Eq. 3, Sec. 4.2) and the learnable phase: NOTES. */
 typedef struct tplvm_gplvm_desc {
-  int n, d, q;              /* frames, data dimensions, latent dimensions (1 <= q <= d) */
-  const tplvm_real *y;      /* n x d data, copied */
-  size_t ldy;               /* leading dimension of y; 0 means d */
-  const tplvm_kernel *kernel; /* pose kernel; NULL: RBF + white with the defaults below */
-  const tplvm_real *x_init; /* n x q starting latent positions (ld q); NULL: PCA */
-  tplvm_real x_prior_precision; /* lambda of an isotropic Gaussian prior on X; 0: none */
-  int scale_data;           /* 1: divide each centred channel by its std; default 0: centre
-                               (and, when the largest channel std is outside [2^-256, 2^256],
-                               divide by one power of two: see tplvm_gplvm_normalisation).
-                               |Y| may reach 1e300; beyond, TPLVM_ERR_DATA_RANGE */
+  int n, d, q;              /* frames >= 2, data dimensions >= 1, latent 1 <= q <= min(d, 64) */
+  const tplvm_real *y;      /* n x d data, copied; finite, |Y| <= 1e300 (else DATA_RANGE) */
+  size_t ldy;               /* leading dimension of y; 0 means d; else >= d */
+  const tplvm_kernel *kernel; /* pose kernel, copied; NULL: RBF + white (defaults below) */
+  const tplvm_real *x_init; /* n x q starting latent positions (ld q), finite; NULL: PCA */
+  tplvm_real x_prior_precision; /* lambda of a Gaussian prior on X; 0: none; >= 0, finite */
+  int scale_data;           /* 1: divide each channel by its std (tplvm_gplvm_normalisation); 0 */
   int no_hyper_prior;       /* 1: drop sum ln theta (GPy's convention); default 0: keep it */
-  int no_centre;            /* 1: keep Y's mean (GPy's GPLVM does not centre; scales are then
-                               root mean squares about 0); default 0: centre each channel */
+  int no_centre;            /* 1: keep Y's mean (GPy; scales are then RMS about 0); 0: centre */
   int include_constants;    /* 1: add the Gaussian normalising constants; default 0 */
-  tplvm_dynamics_desc dynamics; /* zero: none */
-  /* Locally linear prior (paper Eq. 5): (1/ll_sigma2) sum_c sum_i (x_ic - sum_j w_cij x_jc)^2
-     over the latent dimensions c whose weights are given: ll_nbr and ll_w are arrays of q
-     pointers (NULL entries: no prior on that dimension), each to n x ll_k neighbours and
-     weights from tplvm_lle_weights, so each dimension has its own neighbourhood (Sec. 4.1).
-     LL-GPDM: together with dynamics. NULL arrays: no prior. */
-  const int *const *ll_nbr;
-  const tplvm_real *const *ll_w;
-  int ll_k;
-  tplvm_real ll_sigma2;     /* > 0 and finite when the prior is used (else INVALID_OPTION) */
-  /* Back-constraints (paper Eq. 3, Sec. 4.2): latent dimension c becomes a kernel regression
-     of fixed inputs, x_ic = sum_m a_cm k_c(i, m) + a_c0. bc_k is an array of q pointers to
-     n x n symmetric matrices k_c (copied; NULL: a free dimension), for instance
-     tplvm_kernel_matrix of an RBF on Y, or of an RBF on cos or on sin of the phase (the
-     cylinder of Sec. 4.2), or tplvm_transition_similarity (Eq. 9), added or multiplied
-     element-wise (Sec. 4.3); for transitions, K_Y o tplvm_transition_gate + K_trans (see
-     there: K_Y + K_trans alone cannot move transition frames together). The optimiser then
-     works on a_c and a_c0 instead of x_c; they start at the least-squares fit to the PCA (or
-     x_init) column. NULL: none. A matrix that is not symmetric is refused
-     (TPLVM_ERR_NOT_SYMMETRIC), as the gradient uses K_c = K_c^T. */
-  const tplvm_real *const *bc_k;
-  /* Learnable phase (beyond the paper, whose footnote 4 leaves it open): bc_phase is an array
-     of q entries, TPLVM_PHASE_NONE, TPLVM_PHASE_COS or TPLVM_PHASE_SIN. A dimension marked
-     COS (SIN) is back-constrained, as in Sec. 4.2, by the RBF
-       k(i, m) = exp(-phase_gamma/2 (cos phi_i - cos phi_m)^2)     (sin for SIN)
-     of a per-frame phase phi that is optimised with the model: phase (n entries, radians) is
-     its start, and the packed vector gets n more entries at its end, phi_1 .. phi_n, after
-     the biases. Its bc_k entry must be NULL (TPLVM_ERR_PHASE_WITH_MATRIX); phase_gamma > 0 and
-     finite (TPLVM_ERR_INVALID_HYPERPARAMETER); n_phase, the number of entries in phase, must
-     be n (TPLVM_ERR_PHASE_LENGTH otherwise, before phase is read). NULL: no learnable
-     phase. */
-  const int *bc_phase;
-  const tplvm_real *phase;
-  int n_phase;
-  tplvm_real phase_gamma;
+  tplvm_dynamics_desc dynamics; /* the GPDM prior (>>dynamics); zero: none */
+  const int *const *ll_nbr; /* LL prior: q pointers (NULL: none there) to n x ll_k; NULL: none */
+  const tplvm_real *const *ll_w; /* its weights, n x ll_k, non-NULL exactly where ll_nbr is */
+  int ll_k;                 /* neighbours per point, 1 <= ll_k < n, when the prior is used */
+  tplvm_real ll_sigma2;     /* sigma^2 of the LL prior; > 0 and finite when it is used */
+  const tplvm_real *const *bc_k; /* q n x n or NULL; NULL: none (NOTES: back-constraints) */
+  const int *bc_phase;      /* q TPLVM_PHASE_*; NULL: no learnable phase (NOTES: learnable phase) */
+  const tplvm_real *phase;  /* with bc_phase: the n starting phases, radians, finite */
+  int n_phase;              /* with bc_phase: the entries in phase, must be n */
+  tplvm_real phase_gamma;   /* with bc_phase: the phase RBF's gamma, > 0 and finite */
 } tplvm_gplvm_desc;
 
 enum { TPLVM_PHASE_NONE = 0, TPLVM_PHASE_COS = 1, TPLVM_PHASE_SIN = 2 };
 /* Default kernel: theta1 = mean channel variance of the (centred/scaled) data, theta2 = 1
    (PCA latents have unit variance), theta3 = 100 / theta1 (noise 1% of the signal). */
 
-/* Create a model: validates desc (sizes, finite data, kernel), copies and centres Y,
-   initialises X (PCA, each latent dimension scaled to unit variance, or x_init), and allocates
-   all workspace: one N x N buffer for the objective and one for the posterior factor.
-   Return: TPLVM_OK, or an argument/data error with *out untouched and nothing allocated. */
+/* Create a model *out (out) from desc (in; its arrays are copied): validates desc, copies and
+   centres Y, initialises X (PCA, each latent dimension scaled to unit variance, or x_init),
+   and allocates all its memory from ctx (N x N buffers for the objective and the posterior
+   factor, more with dynamics and back-constraints); objectives and fits reuse it.
+   Return: TPLVM_OK, or with *out untouched and nothing left allocated: TOO_FEW_POINTS,
+   INVALID_SIZE, INVALID_LATENT_DIM, INVALID_STRIDE, INVALID_FLAG, INVALID_VARIANCE
+   (x_prior_precision, ll_sigma2), NOT_FINITE, DATA_RANGE, the kernels' codes, INVALID_BACKEND,
+   the dynamics' codes (>>dynamics), INVALID_NEIGHBOURS, NO_DIMENSION, NOT_SYMMETRIC,
+   INVALID_ENUM, PHASE_WITH_MATRIX, PHASE_LENGTH, INVALID_HYPERPARAMETER, NOT_PD, OUT_OF_MEMORY. */
 TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_gplvm_desc *desc,
                                           tplvm_gplvm **out);
 /* Free the model with the allocator that made it. NULL is fine. */
@@ -779,13 +791,16 @@ TPLVM_DEF void tplvm_gplvm_destroy(tplvm_gplvm *model);
 /* Length of the packed parameter vector: N*Q + n_params (+ M * n_dyn_params with learnt
    dynamics hyperparameters) (+ one bias per back-constrained dimension). */
 TPLVM_DEF int tplvm_gplvm_num_params(const tplvm_gplvm *model);
-/* Copy the model's current packed parameters into p. */
+/* Copy the model's current packed parameters into p (out, tplvm_gplvm_num_params entries).
+   No allocation. */
 TPLVM_DEF tplvm_result tplvm_gplvm_get_params(const tplvm_gplvm *model, tplvm_real *p);
-/* Set the model's parameters and refresh the posterior used by prediction.
-   TPLVM_ERR_NOT_FINITE or TPLVM_ERR_NOT_PD (model unchanged) on failure. */
+/* Set the model's parameters from p (in, tplvm_gplvm_num_params entries) and refresh the
+   posterior used by prediction. TPLVM_ERR_NOT_FINITE or TPLVM_ERR_NOT_PD (model unchanged) on
+   failure. No allocation (the model's workspace). */
 TPLVM_DEF tplvm_result tplvm_gplvm_set_params(tplvm_gplvm *model, const tplvm_real *p);
 
-/* Value (and gradient, when grad is not NULL) of the objective at packed parameters p.
+/* Value *f (out) and gradient grad (optional out, num_params entries) of the objective at
+   packed parameters p (in, num_params entries).
    Does not change the model's parameters; uses the model's workspace: no allocation, not to be
    called on one model from two threads at once. TPLVM_ERR_NOT_PD when K(X,X) is not PD at p,
    TPLVM_ERR_NOT_FINITE for a non-finite p; *f and grad untouched then. */
@@ -794,8 +809,11 @@ TPLVM_DEF tplvm_result tplvm_gplvm_objective(tplvm_gplvm *model, const tplvm_rea
 
 /* Fit by L-BFGS on X and ln theta from the current parameters (PCA after create). The best
    point found is kept whatever the stop reason; report (optional) says why it stopped.
-   Return: the optimiser's positive stop reason, or an error (model unchanged), e.g.
-   TPLVM_ERR_NOT_PD when K is not positive definite at the starting point. */
+   param (optional: NULL defaults), progress and user (optional, passed to tplvm_lbfgs).
+   Return: the optimiser's positive stop reason, or an error (model unchanged): TPLVM_ERR_NOT_PD
+   when K is not positive definite at the starting point, OBJECTIVE_NOT_FINITE, a bad param
+   field's code, INVALID_SIZE, OUT_OF_MEMORY. Allocates the packed vector and the L-BFGS
+   workspace from the model's context for the call. */
 TPLVM_DEF tplvm_result tplvm_gplvm_fit(tplvm_gplvm *model, const tplvm_lbfgs_param *param,
                                        tplvm_progress_fn progress, void *user,
                                        tplvm_lbfgs_info *report);
@@ -805,7 +823,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_fit(tplvm_gplvm *model, const tplvm_lbfgs_par
    activities, kernels and options), the locally linear prior's neighbours and weights, the
    back-constraint matrices and phases, and the objective's options. A file of one version,
    sections and a checksum, as the runtime's (see >>runtime). *size gets the bytes needed; buf
-   NULL: size only. Allocates the packed parameter vector for the call. */
+   NULL: size only; TPLVM_ERR_BUFFER_TOO_SMALL when cap < *size. Allocates the packed
+   parameter vector from the model's context for the call (OUT_OF_MEMORY). */
 TPLVM_DEF tplvm_result tplvm_gplvm_save(const tplvm_gplvm *model, void *buf, size_t cap,
                                         size_t *size);
 /* Load a model saved by tplvm_gplvm_save: checked as strictly as a runtime file (codes
@@ -820,10 +839,10 @@ TPLVM_DEF tplvm_result tplvm_gplvm_save(const tplvm_gplvm *model, void *buf, siz
 typedef struct tplvm_model_info {
   int n, d, q, n_activities, n_sequences; /* frames, data and latent dims, dynamics (0: none) */
   unsigned version;                      /* of the file */
-  size_t load_bytes;                     /* the most tplvm_gplvm_load allocates at once
-                                            (peak; SIZE_MAX when it would not fit) */
+  size_t load_bytes;                     /* tplvm_gplvm_load's peak; SIZE_MAX: would not fit */
 } tplvm_model_info;
-/* What a model file holds, checked as tplvm_gplvm_load checks it, without allocating. */
+/* What a model file (buf, size bytes) holds into info (out), checked as tplvm_gplvm_load
+   checks the file (same codes), without allocating; no context (errors not logged). */
 TPLVM_DEF tplvm_result tplvm_gplvm_file_info(const void *buf, size_t size, tplvm_model_info *info);
 TPLVM_DEF tplvm_result tplvm_gplvm_load(const tplvm_context *ctx, const void *buf, size_t size,
                                         tplvm_gplvm **out);
@@ -833,17 +852,20 @@ TPLVM_DEF tplvm_result tplvm_gplvm_load_file(const tplvm_context *ctx, const cha
                                              tplvm_gplvm **out);
 #endif
 
-/* Copy the N x Q latent positions / the kernel (log hyperparameters included) out. */
+/* Copy the N x Q latent positions into x (out, ldx >= Q, else INVALID_STRIDE) / the pose
+   kernel (log hyperparameters included) into k (out). No allocation. */
 TPLVM_DEF tplvm_result tplvm_gplvm_latent(const tplvm_gplvm *model, tplvm_real *x, size_t ldx);
 TPLVM_DEF tplvm_result tplvm_gplvm_kernel(const tplvm_gplvm *model, tplvm_kernel *k);
-/* The dynamics kernel of an activity (TPLVM_ERR_NO_DYNAMICS without dynamics). */
+/* The dynamics kernel of an activity into k (out): TPLVM_ERR_NO_DYNAMICS without dynamics,
+   INVALID_ACTIVITY outside [0, M). No allocation. */
 TPLVM_DEF tplvm_result tplvm_gplvm_dynamics_kernel(const tplvm_gplvm *model, int activity,
                                                    tplvm_kernel *k);
 /* Data mean (d entries) and scale (d entries) that normalise Y: the model describes
    (Y - mean) / scale. The scale is each channel's std with scale_data (1 for a channel whose
    spread is rounding noise next to its mean), else 1; except that when the largest channel std
    lies outside [2^-256, 2^256] the 1s become one power of two near it, so that data at any
-   scale fits like the same data at unit scale (multiplied by a power of two: bitwise). */
+   scale fits like the same data at unit scale (multiplied by a power of two: bitwise).
+   mean and scale (out) are each optional, not both. No allocation. */
 TPLVM_DEF tplvm_result tplvm_gplvm_normalisation(const tplvm_gplvm *model, tplvm_real *mean,
                                                  tplvm_real *scale);
 
@@ -863,7 +885,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_summary(const tplvm_gplvm *model, char *buf, 
    This is the variance map of the paper's Fig. 1(a) when evaluated over a grid. Allocates
    O(min(m,64) N + m D) scratch from the model's allocator. A mean or variance that is not
    finite (a model loaded from a file whose values overflow, a linear kernel far out) gives
-   TPLVM_ERR_NOT_FINITE and leaves mean and var untouched. */
+   TPLVM_ERR_NOT_FINITE and leaves mean and var untouched. Also INVALID_SIZE (m < 1),
+   INVALID_STRIDE (ldxs < Q, ldmean < D), INVALID_FLAG (include_noise not 0 or 1). */
 TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *model, int m, const tplvm_real *xs,
                                            size_t ldxs, tplvm_real *mean, size_t ldmean,
                                            tplvm_real *var, int include_noise);
@@ -883,21 +906,19 @@ TPLVM_DEF tplvm_real tplvm_rng_normal(tplvm_rng *rng);
 
 /* One-step prediction of an activity's dynamics GP at count latent points x (count x Q):
    mean (optional, count x Q) of x_t+1 (the difference added back when the model uses
-   differences) and variance (optional, count entries; isotropic, white noise included). */
+   differences) and variance (optional, count entries; isotropic, white noise included), at
+   least one of them; x with ldx >= Q, mean with ldmean >= Q. Errors: NO_DYNAMICS,
+   INVALID_ACTIVITY, INVALID_SIZE (count < 1), INVALID_STRIDE, NOT_FINITE (x), OUT_OF_MEMORY.
+   Allocates scratch from the model's context for the call. */
 TPLVM_DEF tplvm_result tplvm_gplvm_dynamics_predict(const tplvm_gplvm *model, int activity,
                                                     int count, const tplvm_real *x, size_t ldx,
                                                     tplvm_real *mean, size_t ldmean,
                                                     tplvm_real *var);
 
-/* Mixture weights of the activities at latent point x (Q entries) into w (M entries), the
-   rule the simulation and the runtime step use (paper Sec. 4.4 leaves it open): each
-   activity's one-step predictive density evaluated at its own mean, w_a ~ (2 pi s_a^2(x))^(-Q/2),
-   normalised; an activity whose training states lie near x predicts with small variance and
-   dominates. Far from all data the weights reflect each activity's kernel rather than
-   proximity (an RBF-only kernel tends to its prior variance; a linear term keeps the variance
-   its data leave along the linear trend), so they need not even out. s_a^2 is the predictive variance of
-   the activity's dynamics GP restricted to at most 64 of its pairs' inputs, the pairs
-   floor(k n_a / 64) in frame order (so a frame costs O(64^2) whatever N). */
+/* Mixture weights of the activities at latent point x (in, Q entries) into w (out, M
+   entries), summing to one: w_a ~ (2 pi s_a^2(x))^(-Q/2), the rule the simulation and the
+   runtime step use (NOTES: mixture weights). Errors: NO_DYNAMICS, NOT_FINITE (x),
+   OUT_OF_MEMORY. Allocates scratch from the model's context for the call. */
 TPLVM_DEF tplvm_result tplvm_gplvm_mixture_weights(const tplvm_gplvm *model, const tplvm_real *x,
                                                    tplvm_real *w);
 
@@ -905,8 +926,10 @@ TPLVM_DEF tplvm_result tplvm_gplvm_mixture_weights(const tplvm_gplvm *model, con
    of the activities' dynamics at xs[t]: its mean sum_a w_a mu_a(xs[t]) when rng is NULL, else
    a draw (an activity picked with probability w_a, then x ~ N(mu_a, v_a I) with v_a the full
    one-step variance of tplvm_gplvm_dynamics_predict). xs is
-   (steps + 1) x Q; weights (optional, steps x M) records the w used at each step. Poses of a
-   trajectory: tplvm_gplvm_predict on xs. Allocates O(N) scratch once. */
+   (steps + 1) x Q (out, ld Q); weights (optional out, steps x M) records the w used at each
+   step. Poses of a trajectory: tplvm_gplvm_predict on xs. Errors: NO_DYNAMICS, INVALID_SIZE
+   (steps < 1), NOT_FINITE (x0, or a step that leaves the finite numbers), OUT_OF_MEMORY.
+   Allocates O(N) scratch from the model's context once. */
 TPLVM_DEF tplvm_result tplvm_gplvm_simulate(const tplvm_gplvm *model, const tplvm_real *x0,
                                             int steps, tplvm_rng *rng, tplvm_real *xs,
                                             tplvm_real *weights);
@@ -921,19 +944,17 @@ TPLVM_DEF tplvm_result tplvm_gplvm_simulate(const tplvm_gplvm *model, const tplv
    independent. */
 typedef struct tplvm_infer_desc {
   int T;                        /* frames, >= 1 */
-  const tplvm_real *y;          /* T x D, data units; NaN marks a missing channel (every frame
-                                   needs an observed one) */
+  const tplvm_real *y;          /* T x D, data units; NaN: missing (a frame needs one observed) */
   size_t ldy;                   /* >= D */
   int activity;                 /* >= 0: one sequence under that activity's dynamics; -1: none */
   const tplvm_real *x_start;    /* optional T x Q start (ld_start >= Q), tried with the others */
-  size_t ld_start;
+  size_t ld_start;              /* leading dimension of x_start, >= Q when it is given */
   const tplvm_lbfgs_param *param; /* NULL: defaults (1000 iterations at most) */
 } tplvm_infer_desc;
 
 /* The starts an inference weighs (the one with the lowest objective is optimised). */
 typedef enum tplvm_infer_start {
-  TPLVM_INFER_START_NEAREST,    /* each frame at the training point nearest in its observed
-                                   channels (GPmat's start) */
+  TPLVM_INFER_START_NEAREST,    /* each frame at the nearest training point (GPmat's start) */
   TPLVM_INFER_START_FRAMES,     /* the frames inferred one by one from there (sequences only) */
   TPLVM_INFER_START_GIVEN,      /* desc->x_start */
   TPLVM_INFER_START_COUNT
@@ -942,28 +963,31 @@ typedef enum tplvm_infer_start {
 typedef struct tplvm_infer_info {
   tplvm_lbfgs_info lbfgs;     /* the run from the chosen start */
   tplvm_infer_start start;      /* which start it was */
-  tplvm_real f_start[TPLVM_INFER_START_COUNT]; /* the objective at each start (NaN: not tried;
-                                   HUGE_VAL: not finite there) */
+  tplvm_real f_start[TPLVM_INFER_START_COUNT]; /* objective at each start; NaN: not tried */
   tplvm_real f;                 /* the objective at x: never above f_start[start] */
 } tplvm_infer_info;
 
-/* Infer: score every start, then L-BFGS from the best. x (out, T x Q); y_full (out,
-   optional, T x D): observed channels copied, missing ones the posterior mean at x; report
-   (optional). Errors (outputs untouched): NULL_ARGUMENT, INVALID_SIZE (T < 1),
-   INVALID_STRIDE, NO_DYNAMICS or INVALID_ACTIVITY, NOT_FINITE (Inf in y, NaN or Inf in
-   x_start), NO_OBSERVED (a frame with every channel missing), an invalid param's code,
-   OUT_OF_MEMORY. Returns the L-BFGS stop reason otherwise. Allocates once (O(T N) scratch). */
+/* Infer: score every start (NEAREST: the training point nearest in the frame's observed
+   channels; f_start HUGE_VAL where the objective is not finite), then L-BFGS from the best.
+   x (out, T x Q, ldx >= Q); y_full (out, optional, T x D, ldyf >= D): observed channels
+   copied, missing ones the posterior mean at x; report (optional). Errors (outputs
+   untouched): NULL_ARGUMENT, INVALID_SIZE (T < 1), INVALID_STRIDE, NO_DYNAMICS or
+   INVALID_ACTIVITY, NOT_FINITE (Inf in y, NaN or Inf in x_start), NO_OBSERVED (a frame with
+   every channel missing), an invalid param's code, OUT_OF_MEMORY. Returns the L-BFGS stop
+   reason otherwise. Allocates O(T N) scratch once from the model's context. */
 TPLVM_DEF tplvm_result tplvm_gplvm_infer_from(const tplvm_gplvm *model, const tplvm_infer_desc *desc,
                                               tplvm_real *x, size_t ldx, tplvm_real *y_full,
                                               size_t ldyf, tplvm_infer_info *report);
 /* The inference objective (the one above) at latent points x (T x Q): its value into *f and,
    with grad (optional, T x Q, ld Q), its gradient. Errors as tplvm_gplvm_infer_from's, and
-   NOT_FINITE when x or the objective is not finite. Allocates O(T N) scratch. */
+   NOT_FINITE when x or the objective is not finite. Allocates O(T N) scratch from the
+   model's context for the call. */
 TPLVM_DEF tplvm_result tplvm_gplvm_infer_objective(const tplvm_gplvm *model,
                                                    const tplvm_infer_desc *desc,
                                                    const tplvm_real *x, size_t ldx, tplvm_real *f,
                                                    tplvm_real *grad);
-/* tplvm_gplvm_infer_from with no caller's start and only the final run's report. */
+/* tplvm_gplvm_infer_from with a desc of T, y, ldy, activity and param (no caller's start)
+   and only the final run's report: same outputs, returns and allocation. */
 TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *model, int T, const tplvm_real *y,
                                          size_t ldy, int activity,
                                          const tplvm_lbfgs_param *param, tplvm_real *x,
@@ -1021,8 +1045,7 @@ typedef struct tplvm_motion {
   int n_joints, n_channels, n_frames;
   double frame_time;         /* seconds per frame (ASF/AMC: 1/120 unless told otherwise) */
   double length_unit;        /* ASF :units length (lengths are stored as in the file); 1 BVH */
-  double metres_per_unit;    /* metres in one length unit when known (ASF: 0.0254 / length,
-                                the CMU convention of inches over :units length), else 0 */
+  double metres_per_unit;    /* metres per unit, 0: unknown; ASF: 0.0254 / length (CMU inches) */
   tplvm_joint *joints;       /* n_joints */
   double *motion;            /* n_frames x n_channels */
 } tplvm_motion;
@@ -1032,12 +1055,15 @@ typedef struct tplvm_parse_info {
   const char *what;          /* a static description ("" with TPLVM_NO_STRINGS) */
 } tplvm_parse_info;
 
+/* Free a motion with the allocator that made it. NULL is fine. */
 TPLVM_DEF void tplvm_motion_destroy(tplvm_motion *motion);
 /* Index of the joint called name, or -1. */
 TPLVM_DEF int tplvm_motion_find_joint(const tplvm_motion *motion, const char *name);
 
-/* Parse len bytes of BVH text (need not be zero-terminated). err (optional) gets the line and
-   reason of a TPLVM_ERR_PARSE. *out untouched on failure. */
+/* Parse len bytes of BVH text (in; need not be zero-terminated) into a new motion *out (out,
+   allocated from ctx; untouched on failure). err (optional) gets the line and reason of a
+   TPLVM_ERR_PARSE. Also TPLVM_ERR_JOINT_NAME (a name not whole or not unique),
+   OUT_OF_MEMORY. */
 TPLVM_DEF tplvm_result tplvm_bvh_load(const tplvm_context *ctx, const char *text, size_t len,
                                        tplvm_motion **out, tplvm_parse_info *err);
 /* Acclaim skeleton (ASF): :units (length, angle deg or rad), :root (order, axis, position,
@@ -1049,7 +1075,9 @@ TPLVM_DEF tplvm_result tplvm_bvh_load(const tplvm_context *ctx, const char *text
    (axis defaults to 0 0 0 XYZ); bodymass and cofmass are skipped, other unknown keywords,
    dof l, names of 64 characters or more and more than TPLVM_MAX_JOINTS - 1 bones are parse
    errors. Translation dofs (tx ty tz) are applied in the parent's rest frame, not along the
-   bone's axis frame (CMU files have none). The result's motion buffer is allocated (empty). */
+   bone's axis frame (CMU files have none). The result's motion buffer is allocated (empty).
+   Returns TPLVM_OK, TPLVM_ERR_PARSE (err, optional, says where) or OUT_OF_MEMORY; *out (out)
+   is allocated from ctx, untouched on failure. */
 TPLVM_DEF tplvm_result tplvm_asf_load(const tplvm_context *ctx, const char *text, size_t len,
                                        tplvm_motion **out, tplvm_parse_info *err);
 /* Acclaim motion (AMC) for the skeleton of an ASF: frames numbered from 1 in order, each
@@ -1057,7 +1085,9 @@ TPLVM_DEF tplvm_result tplvm_asf_load(const tplvm_context *ctx, const char *text
    with the frames (frame_time 1/120 s, CMU's rate). Values are degrees unless a :RADIANS
    header says otherwise (whatever the ASF's unit); bones without dof may appear with no
    values; names are case sensitive. A skeleton that is not one tplvm_asf_load could make
-   returns TPLVM_ERR_INVALID_SIZE or TPLVM_ERR_NULL_ARGUMENT. */
+   returns TPLVM_ERR_INVALID_SIZE or TPLVM_ERR_NULL_ARGUMENT, one with two joints of one name
+   TPLVM_ERR_JOINT_NAME. Else TPLVM_ERR_PARSE (err, optional) or OUT_OF_MEMORY; *out (out) is
+   allocated from ctx, untouched on failure. */
 TPLVM_DEF tplvm_result tplvm_amc_load(const tplvm_context *ctx, const tplvm_motion *skeleton,
                                       const char *text, size_t len, tplvm_motion **out,
                                       tplvm_parse_info *err);
@@ -1075,14 +1105,19 @@ TPLVM_DEF tplvm_result tplvm_amc_load(const tplvm_context *ctx, const tplvm_moti
 enum { TPLVM_BVH_PORTABLE = 0, TPLVM_BVH_OWN_CHANNELS = 1 };
 
 /* Write BVH text (tab-indented hierarchy, %.17g numbers whatever the locale, so reading it
-   back gives the same motion, padded channels aside) with flags (TPLVM_BVH_*). Joints are written depth first
-   and frame values follow that order whatever the skeleton's storage order. *size gets the
-   bytes needed; buf NULL: size only; TPLVM_ERR_BUFFER_TOO_SMALL when cap < *size. Refused: a
-   motion whose joints have an axis frame or reversed order (ASF: TPLVM_ERR_NOT_BVH_READY;
-   convert it with tplvm_motion_to_bvh first), a joint name BVH cannot carry
-   (TPLVM_ERR_JOINT_NAME), nesting deeper than 256 (TPLVM_ERR_TOO_DEEP). No allocation. */
+   back gives the same motion, padded channels aside) with flags (TPLVM_BVH_*, else
+   TPLVM_ERR_INVALID_ENUM). Joints are written depth first and frame values follow that order
+   whatever the skeleton's storage order. *size gets the bytes needed; buf NULL: size only;
+   TPLVM_ERR_BUFFER_TOO_SMALL when cap < *size. Refused: a motion whose joints have an axis
+   frame or reversed order (ASF: TPLVM_ERR_NOT_BVH_READY; convert it with tplvm_motion_to_bvh
+   first), a joint name BVH cannot carry (TPLVM_ERR_JOINT_NAME), a repeated axis (PORTABLE:
+   TPLVM_ERR_REPEATED_AXIS), nesting deeper than 256 (TPLVM_ERR_TOO_DEEP), a malformed
+   skeleton (TPLVM_ERR_INVALID_SKELETON). No allocation. */
 TPLVM_DEF tplvm_result tplvm_bvh_save(const tplvm_motion *bvh, unsigned flags, char *buf,
                                        size_t cap, size_t *size);
+/* File forms (NAMES): as the memory forms, plus TPLVM_ERR_IO. _load_file reads the file
+   whole into a buffer from ctx (s + 1 bytes); bvh_save_file builds the text in one buffer
+   from the motion's context. */
 #ifndef TPLVM_NO_STDIO
 TPLVM_DEF tplvm_result tplvm_bvh_load_file(const tplvm_context *ctx, const char *path,
                                            tplvm_motion **out, tplvm_parse_info *err);
@@ -1108,28 +1143,35 @@ typedef enum tplvm_length_unit {
    axis get their position channels then Zrotation Yrotation Xrotation (E = Rz Ry Rx) with
    angles continuous along the motion, giving the same world rotations and positions in every
    frame. Offsets, end sites and position channels are scaled to unit; converted, the copy's
-   length_unit is 1 and its metres_per_unit says what that unit is (1 or 0.01). */
+   length_unit is 1 and its metres_per_unit says what that unit is (1 or 0.01). *out (out) is
+   allocated from ctx. Errors: INVALID_ENUM (unit), UNKNOWN_UNIT, INVALID_SKELETON,
+   OUT_OF_MEMORY. */
 TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_context *ctx, const tplvm_motion *motion,
                                            tplvm_length_unit unit, tplvm_motion **out);
 
-/* A motion with the skeleton of `skeleton` and T frames of channels (T x n_channels, ld ldc),
-   for writing with tplvm_bvh_save. */
+/* A motion *out (out, allocated from ctx) with a copy of the skeleton of `skeleton` and T >= 1
+   frames of channels (in, T x n_channels, ldc >= n_channels, finite), for writing with
+   tplvm_bvh_save. Errors: INVALID_SIZE, INVALID_STRIDE, NOT_FINITE, INVALID_FRAME_TIME
+   (frame_time must be > 0, finite), INVALID_SKELETON, OUT_OF_MEMORY. */
 TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_context *ctx, const tplvm_motion *skeleton,
                                            int T, const tplvm_real *channels, size_t ldc,
                                            double frame_time, tplvm_motion **out);
 
-/* Forward kinematics of one frame (n_channels values): world positions pos (n_joints x 3) and
-   rotations rot (n_joints x 9, row-major R_j). No allocation. */
+/* Forward kinematics of one frame (in, n_channels finite values): world positions pos (out,
+   n_joints x 3) and rotations rot (out, n_joints x 9, row-major R_j), both required.
+   Errors: INVALID_SKELETON, NOT_FINITE. No allocation. */
 TPLVM_DEF tplvm_result tplvm_fk(const tplvm_motion *skeleton, const tplvm_real *frame,
                                 tplvm_real *pos, tplvm_real *rot);
 /* World position of joint j's end site (its tip) given pos and rot from tplvm_fk.
-   TPLVM_ERR_NO_SUCH_JOINT when j has none. */
+   end (out, 3). TPLVM_ERR_NO_SUCH_JOINT when j is out of range or has none;
+   INVALID_SKELETON. No allocation. */
 TPLVM_DEF tplvm_result tplvm_fk_end(const tplvm_motion *skeleton, const tplvm_real *pos,
                                     const tplvm_real *rot, int j, tplvm_real *end);
 /* Jacobian of the world positions of n_sel joints (sel) with respect to the channels at a
    frame, given that frame's pos and rot from tplvm_fk: J is (3 n_sel) x n_channels (ld ldj),
    rows x, y, z of sel[0] first; per degree for rotation channels, per length unit for
-   position channels. No allocation. */
+   position channels. Errors: INVALID_SIZE (n_sel < 1), NO_SUCH_JOINT (sel), INVALID_STRIDE
+   (ldj < n_channels), NOT_FINITE (frame), INVALID_SKELETON. No allocation. */
 TPLVM_DEF tplvm_result tplvm_fk_jacobian(const tplvm_motion *skeleton, const tplvm_real *frame,
                                          const tplvm_real *pos, const tplvm_real *rot,
                                          int n_sel, const int *sel, tplvm_real *jac,
@@ -1157,7 +1199,7 @@ typedef enum tplvm_up_axis { TPLVM_UP_Y = 0, TPLVM_UP_Z, TPLVM_UP_X, TPLVM_UP_CO
 typedef struct tplvm_features_desc {
   tplvm_up_axis up;               /* default TPLVM_UP_Y (BVH, CMU ASF) */
   int absolute_root;              /* 1: root channels kept as they are; default 0 */
-  const unsigned char *drop;      /* n_channels flags, 1: leave the channel out; NULL: keep all */
+  const unsigned char *drop;      /* n_channels 0/1 flags, 1: leave out (not the root's); NULL */
   int no_normalise;               /* 1: features in channel units; default 0 */
 } tplvm_features_desc;
 
@@ -1170,24 +1212,29 @@ typedef struct tplvm_root_state {
   tplvm_real heading;
 } tplvm_root_state;
 
-/* Build the mapping for n_motions motions of one skeleton (TPLVM_ERR_SKELETON_MISMATCH if
-   their joints or channels differ), computing the normalisation over all their frames. */
+/* Build the mapping *out (out, allocated from ctx) from desc (in, required) for n_motions >= 1
+   motions of one skeleton (TPLVM_ERR_SKELETON_MISMATCH if their joints or channels differ),
+   computing the normalisation over all their frames. Also INVALID_ENUM (up), INVALID_FLAG,
+   INVALID_DROP, ROOT_CHANNELS, INVALID_SIZE, INVALID_SKELETON, NOT_FINITE, OUT_OF_MEMORY. */
 TPLVM_DEF tplvm_result tplvm_features_create(const tplvm_context *ctx,
                                              const tplvm_features_desc *desc, int n_motions,
                                              const tplvm_motion *const *motions,
                                              tplvm_features **out);
+/* Free a mapping with the allocator that made it. NULL is fine. */
 TPLVM_DEF void tplvm_features_destroy(tplvm_features *f);
-/* Number of features per frame. */
+/* Number of features per frame (0 for NULL). */
 TPLVM_DEF int tplvm_features_dim(const tplvm_features *f);
-/* Mean and scale of each feature (dim entries each): feature = (raw - mean) / scale. */
+/* Mean and scale (out, dim entries each) of each feature: feature = (raw - mean) / scale.
+   No allocation. */
 TPLVM_DEF tplvm_result tplvm_features_normalisation(const tplvm_features *f, tplvm_real *mean,
                                                     tplvm_real *scale);
 /* Save the mapping (its channel layout, root description and normalisation; the skeleton's
    joints are not kept: a runtime file can carry them) to a checksummed file of its own, and
    load it back, checked like the other tplvm files (TPLVM_ERR_BAD_MAGIC, _TRUNCATED,
    _BAD_VERSION, _CHECKSUM, _CORRUPT, _OUT_OF_MEMORY). A loaded mapping encodes and decodes
-   bit for bit as the saved one (loading takes at most 2 s + 1 KiB for s bytes). *size gets
-   the bytes needed; buf NULL: size only. */
+   bit for bit as the saved one (loading takes at most 2 s + 1 KiB for s bytes, from ctx).
+   save: *size gets the bytes needed; buf NULL: size only; TPLVM_ERR_BUFFER_TOO_SMALL when
+   cap < *size; no allocation. File forms as in >>motion. */
 TPLVM_DEF tplvm_result tplvm_features_save(const tplvm_features *f, void *buf, size_t cap,
                                            size_t *size);
 TPLVM_DEF tplvm_result tplvm_features_load(const tplvm_context *ctx, const void *buf,
@@ -1197,16 +1244,19 @@ TPLVM_DEF tplvm_result tplvm_features_save_file(const tplvm_features *f, const c
 TPLVM_DEF tplvm_result tplvm_features_load_file(const tplvm_context *ctx, const char *path,
                                                 tplvm_features **out);
 #endif
-/* Features of every frame of a motion (n_frames x dim, ld ldy). */
+/* Features of every frame of a motion m (in) into y (out, n_frames x dim, ldy >= dim).
+   Errors: SKELETON_MISMATCH, INVALID_STRIDE, INVALID_SIZE (no frames). No allocation. */
 TPLVM_DEF tplvm_result tplvm_features_encode(const tplvm_features *f, const tplvm_motion *m,
                                              tplvm_real *y, size_t ldy);
 /* The root state of a motion at a frame, the start a decode needs to give the motion back.
-   TPLVM_ERR_ROOT_CHANNELS for absolute_root features. */
+   TPLVM_ERR_ROOT_CHANNELS for absolute_root features, INVALID_SIZE for a frame outside
+   [0, n_frames), SKELETON_MISMATCH. No allocation. */
 TPLVM_DEF tplvm_result tplvm_features_root_state(const tplvm_features *f, const tplvm_motion *m,
                                                  int frame, tplvm_root_state *state);
 /* Channels of T frames (T x n_channels, ld ldc) from their features, the root starting at
    start (NULL: at the origin, heading 0). Root Euler angles are chosen continuous along the
-   sequence. No allocation. */
+   sequence. y (in, T x dim, ldy >= dim). Errors: INVALID_SIZE (T < 1), INVALID_STRIDE,
+   NOT_FINITE (start). No allocation. */
 TPLVM_DEF tplvm_result tplvm_features_decode(const tplvm_features *f, int T, const tplvm_real *y,
                                              size_t ldy, const tplvm_root_state *start,
                                              tplvm_real *channels, size_t ldc);
@@ -1223,19 +1273,13 @@ TPLVM_DEF tplvm_result tplvm_features_decode(const tplvm_features *f, int T, con
    z_t the frame's features in the model's normalised units, mu and s^2 the pose GP's
    prediction, mu_a and s_a^2 the one-step prediction of the chosen activity's dynamics,
    sigma_j^2 the training variance of feature j, f the forward kinematics of the decoded
-   frame (root integrated from the start along the sequence). The constraints are enforced by
-   an augmented Lagrangian: rounds of L-BFGS on the objective + sum_k lambda_k.r_k +
-   mu/2 sum_k |r_k|^2, the multipliers updated and mu raised (x10 when the largest residual
-   has not fallen by 4; at most 1e10 / size^2, size the skeleton's reach) until every
-   residual |r_k| is at most the tolerance. The round with the smallest largest residual is returned.
-   Start (as in the paper): the model is simulated (mixture mean) for T frames from training
-   latent points; besides, every window of T consecutive training frames (poses and latent
-   points) is a candidate. Each is rigidly placed (heading and horizontal shift, in closed
-   form) to best fit the constraints, and the closest one starts the optimisation.
+   frame (root integrated from the start along the
+   sequence). Solved by an augmented Lagrangian from the best of several starts (NOTES:
+   animation solve).
    ============================================================================================ */
 
 typedef struct tplvm_constraint {
-  int frame;                 /* 0 .. T-1 */
+  int frame;                 /* 0 .. T-1 (else TPLVM_ERR_INVALID_CONSTRAINT, as every field) */
   int joint;                 /* joint index in the skeleton */
   int end_site;              /* 1: the joint's end site (its tip) rather than the joint */
   tplvm_real target[3];      /* world position, skeleton units */
@@ -1247,17 +1291,16 @@ typedef struct tplvm_animate_desc {
   const tplvm_features *features;  /* heading-invariant (not absolute_root) */
   const tplvm_motion *skeleton;    /* the skeleton the features were made for */
   int T;                           /* frames to make, >= 2 */
-  int activity;                    /* whose dynamics give L_dyn; default 0 */
+  int activity;                    /* whose dynamics give L_dyn; default 0; [0, M) */
   int n_constraints;               /* >= 1 */
   const tplvm_constraint *constraints;
-  tplvm_real units_per_metre;      /* skeleton length units in a metre; 0 means 1 */
-  tplvm_real tolerance;            /* largest residual allowed, skeleton units; 0: 1 mm */
-  tplvm_real smooth_sigma2;        /* sigma_s^2 of L_smooth; 0 means 1 */
-  int max_rounds;                  /* augmented-Lagrangian rounds; 0 means 15 */
-  int max_starts;                  /* training points simulated from; 0: every one */
+  tplvm_real units_per_metre;      /* skeleton length units in a metre; 0 means 1; >= 0 */
+  tplvm_real tolerance;            /* largest residual allowed, skeleton units; 0: 1 mm; >= 0 */
+  tplvm_real smooth_sigma2;        /* sigma_s^2 of L_smooth; 0 means 1; >= 0 */
+  int max_rounds;                  /* augmented-Lagrangian rounds; 0 means 15; >= 0 */
+  int max_starts;                  /* training points simulated from; 0: every one; >= 0 */
   const tplvm_lbfgs_param *param;  /* each round's optimiser; NULL: defaults, 500 iterations */
-  tplvm_progress_fn progress;      /* optional, called by every round's optimiser; a nonzero
-                                      return stops the solve (TPLVM_CANCELLED) */
+  tplvm_progress_fn progress;      /* optional, each round's; nonzero stops (TPLVM_CANCELLED) */
   void *user;                      /* passed to progress */
 } tplvm_animate_desc;
 
@@ -1266,8 +1309,7 @@ typedef struct tplvm_animate_info {
   tplvm_real l_pose, l_dyn, l_smooth; /* the objective's terms at the result */
   int rounds, evaluations;
   int start_frame;                 /* the training frame the chosen start begins at */
-  int start_window;                /* 1: the start is a window of training frames, 0: a
-                                      simulation */
+  int start_window;                /* 1: a window of training frames; 0: a simulation */
   tplvm_real start_residual;       /* its largest residual after the rigid placement */
 } tplvm_animate_info;
 
@@ -1275,12 +1317,14 @@ typedef struct tplvm_animate_info {
    and *start), x (optional out, T x Q latent points), start (out, the root at frame 0),
    report (optional). Returns TPLVM_OK when every residual is within the tolerance,
    TPLVM_STOP_RESIDUAL when the rounds ran out first (the best round is returned all the
-   same), TPLVM_CANCELLED when progress asked to stop (likewise), or an error with the outputs untouched: TPLVM_ERR_NO_DYNAMICS,
-   TPLVM_ERR_INVALID_CONSTRAINT, TPLVM_ERR_SKELETON_MISMATCH (features of another skeleton, or
-   a dimension other than the model's), TPLVM_ERR_ROOT_CHANNELS (absolute-root features), ...
-   Allocates its workspace once, and for each simulated start the scratch of
-   tplvm_gplvm_simulate and tplvm_gplvm_predict: 1 + 2S allocations for S simulated starts
-   (max_starts, or every training point). */
+   same), TPLVM_CANCELLED when progress asked to stop (likewise), or an error with the outputs
+   untouched: TPLVM_ERR_NO_DYNAMICS, TPLVM_ERR_INVALID_CONSTRAINT, TPLVM_ERR_SKELETON_MISMATCH
+   (features of another skeleton, or a dimension other than the model's),
+   TPLVM_ERR_ROOT_CHANNELS (absolute-root features), INVALID_SIZE (T < 2), INVALID_ACTIVITY,
+   INVALID_ANIMATE_SCALE, INVALID_COUNT, INVALID_FLAG, INVALID_STRIDE, a bad param field's
+   code, OUT_OF_MEMORY. Allocates from the model's context its workspace once, and for each
+   simulated start the scratch of tplvm_gplvm_simulate and tplvm_gplvm_predict: 1 + 2S
+   allocations for S simulated starts (max_starts, or every training point). */
 TPLVM_DEF tplvm_result tplvm_animate(const tplvm_animate_desc *desc, tplvm_real *y, size_t ldy,
                                      tplvm_real *x, size_t ldx, tplvm_root_state *start,
                                      tplvm_animate_info *report);
@@ -1288,8 +1332,9 @@ TPLVM_DEF tplvm_result tplvm_animate(const tplvm_animate_desc *desc, tplvm_real 
 /* The objective tplvm_animate minimises, at packed v = [Y (T x D features, row-major), X
    (T x Q), start (horizontal position along the axis after up, then the next, then heading in
    degrees)]: L_pose + L_dyn + L_smooth + mu/2 sum_k |r_k|^2 (multipliers zero), its value in
-   *f and, when grad is not NULL, its gradient. For comparing terms and checking gradients;
-   allocates scratch from the model's allocator. */
+   *f and, when grad is not NULL, its gradient. For comparing terms and checking gradients.
+   Errors: desc's as tplvm_animate's, INVALID_PENALTY (mu < 0 or not finite), NOT_FINITE (v);
+   allocates scratch from the model's context for the call. */
 TPLVM_DEF tplvm_result tplvm_animate_objective(const tplvm_animate_desc *desc, const tplvm_real *v,
                                                tplvm_real mu, tplvm_real *f, tplvm_real *grad);
 
@@ -1333,19 +1378,22 @@ typedef struct tplvm_runtime_info {
 /* Runtime of a fitted model with dynamics (TPLVM_ERR_NO_DYNAMICS otherwise); desc may be NULL.
    Errors: a skeleton without features (TPLVM_ERR_NO_FEATURES), features of another dimension
    or a skeleton they do not describe (TPLVM_ERR_SKELETON_MISMATCH), a bad frame time or name
-   (TPLVM_ERR_INVALID_FRAME_TIME, TPLVM_ERR_INVALID_NAME). Allocates the runtime and copies of features and skeleton. */
+   (TPLVM_ERR_INVALID_FRAME_TIME, TPLVM_ERR_INVALID_NAME), OUT_OF_MEMORY. *out (out) is
+   allocated from ctx, with copies of features and skeleton; untouched on failure. */
 TPLVM_DEF tplvm_result tplvm_runtime_create(const tplvm_context *ctx, const tplvm_gplvm *model,
                                             const tplvm_runtime_desc *desc, tplvm_runtime **out);
-/* tplvm_runtime_create with no optional parts. */
+/* tplvm_runtime_create with no optional parts: same returns and allocation. */
 TPLVM_DEF tplvm_result tplvm_runtime_from_model(const tplvm_context *ctx,
                                                 const tplvm_gplvm *model, tplvm_runtime **out);
+/* Free a runtime with the allocator that made it. NULL is fine. */
 TPLVM_DEF void tplvm_runtime_destroy(tplvm_runtime *rt);
 /* Serialise into buf (capacity cap bytes). *size gets the bytes needed; with buf NULL only the
    size is computed; TPLVM_ERR_BUFFER_TOO_SMALL when cap < *size. No allocation. */
 TPLVM_DEF tplvm_result tplvm_runtime_save(const tplvm_runtime *rt, void *buf, size_t cap,
                                           size_t *size);
 /* Load from size bytes at buf: TPLVM_ERR_BAD_MAGIC, _TRUNCATED, _BAD_VERSION, _CHECKSUM,
-   _CORRUPT (sizes or values out of range) or _OUT_OF_MEMORY; *out untouched on failure. */
+   _CORRUPT (sizes or values out of range) or _OUT_OF_MEMORY; *out untouched on failure.
+   Allocates *out from ctx (at most 3 s + 32 KiB). File forms as in >>motion. */
 TPLVM_DEF tplvm_result tplvm_runtime_load(const tplvm_context *ctx, const void *buf, size_t size,
                                           tplvm_runtime **out);
 #ifndef TPLVM_NO_STDIO
@@ -1355,6 +1403,7 @@ TPLVM_DEF tplvm_result tplvm_runtime_load_file(const tplvm_context *ctx, const c
 #endif
 /* Number of training points N; q, d, m (optional) get Q, D and the number of activities. */
 TPLVM_DEF int tplvm_runtime_dims(const tplvm_runtime *rt, int *q, int *d, int *m);
+/* Everything tplvm_runtime_info holds, into info (out). No allocation. */
 TPLVM_DEF tplvm_result tplvm_runtime_query(const tplvm_runtime *rt, tplvm_runtime_info *info);
 /* The activity's name ("" when none was given), NULL for an index out of range. */
 TPLVM_DEF const char *tplvm_runtime_activity_name(const tplvm_runtime *rt, int activity);
@@ -1364,7 +1413,8 @@ TPLVM_DEF const tplvm_features *tplvm_runtime_features(const tplvm_runtime *rt);
 TPLVM_DEF const tplvm_motion *tplvm_runtime_skeleton(const tplvm_runtime *rt);
 /* A start latent point (Q) for an activity: the first point of its training sequence number
    sequence (0, 1, ... in file order; TPLVM_ERR_INVALID_SEQUENCE past the last), or with
-   sequence -1 the mean of the activity's training points. */
+   sequence -1 the mean of the activity's training points, into x (out). INVALID_ACTIVITY
+   outside [0, M). No allocation. */
 TPLVM_DEF tplvm_result tplvm_runtime_start_state(const tplvm_runtime *rt, int activity,
                                                  int sequence, tplvm_real *x);
 
@@ -1374,42 +1424,131 @@ TPLVM_DEF tplvm_result tplvm_runtime_start_state(const tplvm_runtime *rt, int ac
 TPLVM_DEF size_t tplvm_runtime_state_size(const tplvm_runtime *rt);
 /* Lay a state out in size bytes at mem (any alignment; TPLVM_ERR_BUFFER_TOO_SMALL below
    tplvm_runtime_state_size). It starts at activity 0's mean, the root at the origin, frame
-   0 the pose there. No
-   allocation; the memory stays the caller's (no destroy). A state belongs to the runtime
-   it was made for (TPLVM_ERR_STATE_MISMATCH with another). */
+   0 the pose there; *out (out) points into mem. No allocation; the memory stays the
+   caller's (no destroy). A state belongs to the runtime it was made for (every function
+   given it returns TPLVM_ERR_STATE_MISMATCH with another). */
 TPLVM_DEF tplvm_result tplvm_runtime_state_init(const tplvm_runtime *rt, void *mem, size_t size,
                                                 tplvm_runtime_state **out);
 /* Restart a character at latent point x (Q) with its root at root (NULL: the origin, heading
-   0); its frame 0 is the pose there. */
+   0); its frame 0 is the pose there. NOT_FINITE (x, root), STATE_MISMATCH. No allocation. */
 TPLVM_DEF tplvm_result tplvm_runtime_state_start(const tplvm_runtime *rt, tplvm_runtime_state *st,
                                                  const tplvm_real *x, const tplvm_root_state *root);
 /* One frame: x <- sum_a w_a mu_a(x), the mixture mean of the activities' dynamics (weights as
    tplvm_gplvm_mixture_weights), the pose GP's mean there and, with a feature mapping, its
    joint channels with the root carried on from the previous frame. No allocation;
    O(N (Q + D)) for the means and O(M 64^2) for the weights. TPLVM_ERR_NOT_FINITE (the state
-   unchanged) if the step leaves the finite numbers. */
+   unchanged) if the step leaves the finite numbers; STATE_MISMATCH. */
 TPLVM_DEF tplvm_result tplvm_runtime_advance(const tplvm_runtime *rt, tplvm_runtime_state *st);
 /* The state's frame, each output optional: latent point (Q), the weights of the step that led
    there (M; uniform after a start), pose features (D, the model's data units), joint channels
-   (n_channels; TPLVM_ERR_NO_FEATURES without a mapping) and the root. */
+   (n_channels; TPLVM_ERR_NO_FEATURES without a mapping) and the root. STATE_MISMATCH.
+   No allocation. */
 TPLVM_DEF tplvm_result tplvm_runtime_state_frame(const tplvm_runtime *rt,
                                                  const tplvm_runtime_state *st, tplvm_real *x,
                                                  tplvm_real *weights, tplvm_real *features,
                                                  tplvm_real *channels, tplvm_root_state *root);
 /* World positions (n_joints x 3) and rotations (n_joints x 9) of the state's frame
-   (TPLVM_ERR_NO_SKELETON without one). No allocation. */
+   (TPLVM_ERR_NO_SKELETON without one; STATE_MISMATCH). No allocation. */
 TPLVM_DEF tplvm_result tplvm_runtime_state_fk(const tplvm_runtime *rt,
                                               const tplvm_runtime_state *st, tplvm_real *pos,
                                               tplvm_real *rot);
 /* Stateless forms for callers that keep latent points themselves; st is scratch only (its
    frame is left alone). step: x_next (Q) from x, weights (optional, M), pose (optional, D) at
    x_next. pose: the pose GP's mean at x. TPLVM_ERR_NOT_FINITE, outputs untouched, when a
-   result leaves the finite numbers. No allocation. */
+   result leaves the finite numbers; STATE_MISMATCH. No allocation. */
 TPLVM_DEF tplvm_result tplvm_runtime_step(const tplvm_runtime *rt, tplvm_runtime_state *st,
                                           const tplvm_real *x, tplvm_real *x_next,
                                           tplvm_real *weights, tplvm_real *pose);
 TPLVM_DEF tplvm_result tplvm_runtime_pose(const tplvm_runtime *rt, tplvm_runtime_state *st,
                                           const tplvm_real *x, tplvm_real *pose);
+
+/* ============================================================================================
+   >>notes    the longer explanations that the API's one-line comments point to
+   ============================================================================================ */
+
+/* transition covariances (tplvm_cov_type; paper Sec. 4.1, Eq. 6)
+     TRANSITION is Eq. 6 literally: 1 - delta_jl exp(-beta (t_j - t_l)^2) does not depend on
+     i, so C_jj = 0 for every transition frame j and SUM moves every point's neighbourhood (not
+     only the transition frames') towards the transition frames.
+     TRANSITION_CENTRED reads Eq. 6 as a distance centred at i like Eq. 4:
+     kappa_ii - kappa_ij - kappa_il + kappa_jl, kappa_ab = exp(-beta (t_a - t_b)^2) when a and
+     b are in the same set, else 0. C_jj(i) is then ~0 for i's set partners, 1 for a
+     non-member neighbour of a transition frame i, and the term is 0 on the neighbourhoods of
+     frames outside every set (their weights keep the other terms').
+
+   LLE regulariser (tplvm_lle_weights, reg = r)
+     The weights solve (C + (r/K + 1e-14) tr(C) I) w = 1 (by pivoted elimination, as a
+     transition term need not keep C positive definite; when tr(C) <= 0, K max|C_jl| stands in
+     for tr(C)) and are rescaled to sum to one. r is the regulariser (default 1e-3, needed when
+     K exceeds the feature dimension or C is singular); the fixed 1e-14 tr(C) keeps r = 0
+     solvable. scikit-learn's LocallyLinearEmbedding adds reg tr(C): its reg is r = K reg
+     here, the two then differing by the fixed 1e-14 tr(C) alone (1e-11 of the default's
+     regularisation).
+
+   back-constraints (tplvm_gplvm_desc.bc_k; paper Eq. 3, Sec. 4.2)
+     Latent dimension c becomes a kernel regression of fixed inputs,
+     x_ic = sum_m a_cm k_c(i, m) + a_c0. bc_k is an array of q pointers to n x n symmetric
+     matrices k_c (copied; a NULL entry: a free dimension), for instance tplvm_kernel_matrix of
+     an RBF on Y, or of an RBF on cos or on sin of the phase (the cylinder of Sec. 4.2), or
+     tplvm_transition_similarity (Eq. 9), added or multiplied element-wise (Sec. 4.3); for
+     transitions, K_Y o tplvm_transition_gate + K_trans (K_Y + K_trans alone cannot move
+     transition frames together: transition gate, below). The optimiser then works on a_c and
+     a_c0 instead of x_c; they start at the least-squares fit to the PCA (or x_init) column.
+     Refused: a matrix that is not symmetric (TPLVM_ERR_NOT_SYMMETRIC, beyond 1e-12 of its
+     largest entry, as the gradient uses K_c = K_c^T) or not finite (TPLVM_ERR_NOT_FINITE); a
+     bc_k of NULL entries only, without a phase dimension (TPLVM_ERR_NO_DIMENSION).
+
+   learnable phase (tplvm_gplvm_desc.bc_phase, phase, n_phase, phase_gamma)
+     Beyond the paper, whose footnote 4 leaves it open. bc_phase is an array of q entries,
+     TPLVM_PHASE_NONE, TPLVM_PHASE_COS or TPLVM_PHASE_SIN (else TPLVM_ERR_INVALID_ENUM). A
+     dimension marked COS (SIN) is back-constrained, as in Sec. 4.2, by the RBF
+       k(i, m) = exp(-phase_gamma/2 (cos phi_i - cos phi_m)^2)     (sin for SIN)
+     of a per-frame phase phi that is optimised with the model: phase (n entries, radians) is
+     its start, and the packed vector gets n more entries at its end, phi_1 .. phi_n, after the
+     biases. Its bc_k entry must be NULL (TPLVM_ERR_PHASE_WITH_MATRIX); phase_gamma > 0 and
+     finite (TPLVM_ERR_INVALID_HYPERPARAMETER); n_phase, the number of entries in phase, must
+     be n (TPLVM_ERR_PHASE_LENGTH otherwise, before phase is read); a bc_phase marking no
+     dimension is TPLVM_ERR_NO_DIMENSION.
+
+   transition gate (tplvm_transition_gate)
+     In a sum K_Y + K_trans (Sec. 4.3) two frames i, j of one transition set have equal K_trans
+     rows, so x_i - x_j = (K_Y row i - K_Y row j) a whatever Eq. 9 adds: the transition term
+     cannot bring them together. With K = K_Y o G + K_trans (o: element-wise product) the pose
+     part vanishes at the transition frames, their latent positions come from K_trans alone,
+     and the frames of one set share a position whichever activity they belong to (up to the
+     tails of the other sets' RBFs, e^(-gamma/2 d^2) at distance d). G = v v^T, v = 1 - w, so
+     K_Y o G = diag(v) K_Y diag(v) stays positive semi-definite.
+
+   noise floor (tplvm_dynamics_desc.noise_floor)
+     MAP fits of the dynamics terms let the dynamics noise collapse (its variance falls towards
+     0 and the one-step predictions become overconfident: on real motion 2e-8 from a start of
+     1e-2), which makes sequence inference under the dynamics ill-posed. The floor guards
+     against it: for each WHITE leaf of a learnt dynamics kernel with precision theta above
+     1/floor, the objective adds k/2 (ln theta + ln floor)^2 with k = 10 Q max(1, pairs of the
+     activity), a stiff one-sided prior (the variance settles within a few percent of the
+     floor when the data push it down). noise_floor 0 means 1e-3; < 0, no floor (plain MAP, as
+     GPmat); not finite, TPLVM_ERR_INVALID_FLOOR.
+
+   mixture weights (tplvm_gplvm_mixture_weights, simulation, runtime step)
+     Paper Sec. 4.4 leaves the rule open. Each activity's one-step predictive density is
+     evaluated at its own mean, w_a ~ (2 pi s_a^2(x))^(-Q/2), normalised: an activity whose
+     training states lie near x predicts with small variance and dominates. Far from all data
+     the weights reflect each activity's kernel rather than proximity (an RBF-only kernel
+     tends to its prior variance; a linear term keeps the variance its data leave along the
+     linear trend), so they need not even out. s_a^2 is the predictive variance of the
+     activity's dynamics GP restricted to at most 64 of its pairs' inputs, the pairs
+     floor(k n_a / 64) in frame order (so a frame costs O(64^2) whatever N).
+
+   animation solve (tplvm_animate)
+     The constraints are enforced by an augmented Lagrangian: rounds of L-BFGS on the
+     objective + sum_k lambda_k.r_k + mu/2 sum_k |r_k|^2, the multipliers updated and mu raised
+     (x10 when the largest residual has not fallen by 4; at most 1e10 / size^2, size the
+     skeleton's reach) until every residual |r_k| is at most the tolerance. The round with the
+     smallest largest residual is returned. Start (as in the paper): the model is simulated
+     (mixture mean) for T frames from training latent points; besides, every window of T
+     consecutive training frames (poses and latent points) is a candidate. Each is rigidly
+     placed (heading and horizontal shift, in closed form) to best fit the constraints, and
+     the closest one starts the optimisation. */
 
 /* ============================================================================================
    >>deprecated  the names of 0.9.0, kept for one version (gone in 0.11.0)
@@ -1427,6 +1566,7 @@ typedef tplvm_infer_info tplvm_infer_report TPLVM__DEPRECATED("tplvm_infer_info"
 typedef tplvm_animate_info tplvm_animate_report TPLVM__DEPRECATED("tplvm_animate_info");
 typedef tplvm_gradient_info tplvm_gradient_check TPLVM__DEPRECATED("tplvm_gradient_info");
 typedef tplvm_parse_info tplvm_parse_error TPLVM__DEPRECATED("tplvm_parse_info");
+/* Each forwards to the function its attribute names: same arguments, returns and allocation. */
 TPLVM_DEF tplvm_result tplvm_bvh_parse(const tplvm_context *ctx, const char *text, size_t len,
                                        tplvm_motion **out, tplvm_parse_info *err)
     TPLVM__DEPRECATED("tplvm_bvh_load");
