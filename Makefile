@@ -34,6 +34,9 @@ DATA    ?= ../shared/data
 BUILD   := build
 OUT     ?= out
 BLAS_LIBS := -lopenblas
+# The OpenBLAS leg lowers the order from which TPLVM_BACKEND_DEFAULT uses OpenBLAS (4000 in the
+# header) so that its models and calls, all smaller, exercise both sides of the size rule.
+BLAS_TEST_MIN_N := -DTPLVM_OPENBLAS_MIN_N=64
 
 TEST_SRC := $(wildcard tests/test_*.c) tests/main.c tests/impl.c
 EXAMPLES := $(patsubst examples/%.c,$(BUILD)/%,$(wildcard examples/*.c))
@@ -59,7 +62,7 @@ $(BUILD)/tests-builtin: $(TEST_SRC) tests/common.h tests/ref.h tests/gait_motion
 	$(CC) -std=c99 $(WARN) $(CFLAGS) -I. $(TEST_SRC) -o $@ -lcmocka -lm -pthread
 
 $(BUILD)/tests-openblas: $(TEST_SRC) tests/common.h tests/ref.h tests/gait_motion.h tplvm.h | $(BUILD)
-	$(CC) -std=c99 $(WARN) $(CFLAGS) -DTPLVM_USE_OPENBLAS -I. $(TEST_SRC) -o $@ -lcmocka $(BLAS_LIBS) -lm -pthread
+	$(CC) -std=c99 $(WARN) $(CFLAGS) -DTPLVM_USE_OPENBLAS $(BLAS_TEST_MIN_N) -I. $(TEST_SRC) -o $@ -lcmocka $(BLAS_LIBS) -lm -pthread
 
 test-builtin: deps $(BUILD)/tests-builtin
 	@echo "== test leg: built-in linear algebra =="
@@ -76,7 +79,7 @@ sanitize: deps deps-openblas | $(BUILD)
 	  -I. $(TEST_SRC) -o $(BUILD)/tests-asan -lcmocka -lm -pthread
 	TPLVM_DATA=$(DATA) TPLVM_QUICK=1 ./$(BUILD)/tests-asan
 	$(CC) -std=c99 $(WARN) -O1 -g -fsanitize=address,undefined -fno-sanitize-recover=all \
-	  -DTPLVM_USE_OPENBLAS -I. $(TEST_SRC) -o $(BUILD)/tests-asan-blas -lcmocka $(BLAS_LIBS) -lm -pthread
+	  -DTPLVM_USE_OPENBLAS $(BLAS_TEST_MIN_N) -I. $(TEST_SRC) -o $(BUILD)/tests-asan-blas -lcmocka $(BLAS_LIBS) -lm -pthread
 	TPLVM_DATA=$(DATA) TPLVM_QUICK=1 OPENBLAS_NUM_THREADS=1 ./$(BUILD)/tests-asan-blas
 
 tsan: deps | $(BUILD)

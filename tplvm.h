@@ -57,6 +57,7 @@
      TPLVM_FREE(p,ctx)       free(p)      implementation; ctx is the allocator's user_data
      TPLVM_ASSERT(x)         assert(x)    implementation: programmer errors only
      TPLVM_USE_OPENBLAS      off          implementation: linear algebra through CBLAS/LAPACK
+     TPLVM_OPENBLAS_MIN_N    4000         implementation: order from which DEFAULT uses OpenBLAS
      TPLVM_NO_SIMD           off          implementation: never use intrinsics (plain C only)
      TPLVM_NO_STDIO          off          implementation: no file functions (the BVH writer stays)
      TPLVM_NO_STRINGS        off          implementation: tplvm_result_string returns ""
@@ -300,9 +301,11 @@ typedef struct tplvm_logger {
   void *user_data;
 } tplvm_logger;
 
-/* Linear-algebra backend. DEFAULT is OpenBLAS when compiled with TPLVM_USE_OPENBLAS, else the
-   built-in code (with SIMD micro-kernels where the compiler targets them). PLAINC forces the
-   built-in code without intrinsics, which is always compiled. */
+/* Linear-algebra backend. DEFAULT is the built-in code (with SIMD micro-kernels where the
+   compiler targets them); compiled with TPLVM_USE_OPENBLAS, it is OpenBLAS for matrices of
+   order TPLVM_OPENBLAS_MIN_N (4000) and more (a model's N decides for all its work) and the
+   built-in code below, where it is as fast or faster. PLAINC forces the built-in code without
+   intrinsics, which is always compiled. */
 typedef enum tplvm_backend {
   TPLVM_BACKEND_DEFAULT = 0,
   TPLVM_BACKEND_BUILTIN,
@@ -639,8 +642,7 @@ TPLVM_DEF tplvm_result tplvm_lle_weights(const tplvm_context *ctx, int n,
    2 pi f t + phi0 in [0, 2 pi), phi0 such that the strongest channel's fundamental peaks at
    phase 0. phase (out, t entries); period (optional) gets 1/f in frames. t >= 4 frames, y is
    t x d (in, ldy >= d). TPLVM_ERR_NOT_PERIODIC for a constant sequence; INVALID_SIZE,
-   INVALID_STRIDE, NOT_FINITE, OUT_OF_MEMORY. No context: allocates d doubles with TPLVM_MALLOC
-   (the default allocator) for the call, and errors are not logged. */
+   INVALID_STRIDE, NOT_FINITE. No allocation (so no context; errors are not logged). */
 TPLVM_DEF tplvm_result tplvm_phase_fourier(int t, int d, const tplvm_real *y, size_t ldy,
                                            tplvm_real *phase, tplvm_real *period);
 /* Phase by interpolation between key frames (e.g. the left-foot contacts): keys[0..n_keys)
@@ -2517,13 +2519,25 @@ typedef struct tplvm__la {
 } tplvm__la;
 #define TPLVM__LA_COVERS(la, d) TPLVM_ASSERT((la)->backend == TPLVM_BACKEND_OPENBLAS || (d) <= (la)->dim)
 
-static tplvm_result tplvm__resolve_backend(const tplvm_context *c, tplvm_backend *out) {
+/* DEFAULT with OpenBLAS compiled in: OpenBLAS from matrices of this order up, the built-in
+   code below it. On one thread the built-in objective is as fast as OpenBLAS's at every order
+   measured (make bench: 0.85-0.95 of its time at N = 500-2000), so OpenBLAS pays only through
+   its threads, and they cost more than they give until the matrices are large: at its default
+   two threads its objective took 3.8x the built-in's time at N = 100, 2.0x at 500 and 1.24x
+   at 2000 on a machine with other work running (0.75x at 2000 on an idle one). */
+#ifndef TPLVM_OPENBLAS_MIN_N
+#define TPLVM_OPENBLAS_MIN_N 4000
+#endif
+
+/* The backend for matrices of order n (the largest a model or call factors). */
+static tplvm_result tplvm__resolve_backend(const tplvm_context *c, int n, tplvm_backend *out) {
   tplvm_backend b = c ? c->backend : TPLVM_BACKEND_DEFAULT;
   if ((int)b < 0 || b >= TPLVM_BACKEND_COUNT) return TPLVM_ERR_INVALID_BACKEND;
   if (b == TPLVM_BACKEND_DEFAULT) {
 #ifdef TPLVM_USE_OPENBLAS
-    b = TPLVM_BACKEND_OPENBLAS;
+    b = n >= TPLVM_OPENBLAS_MIN_N ? TPLVM_BACKEND_OPENBLAS : TPLVM_BACKEND_BUILTIN;
 #else
+    (void)n;
     b = TPLVM_BACKEND_BUILTIN;
 #endif
   }
@@ -3513,7 +3527,7 @@ static void tplvm__la_syrk(const tplvm__la *la, int n, int k, double alpha, cons
 /* ---- public wrappers: validate, take workspace from the context ---- */
 
 static tplvm_result tplvm__la_open(const tplvm_context *ctx, int n, tplvm__la *la) {
-  tplvm_result r = tplvm__resolve_backend(ctx, &la->backend);
+  tplvm_result r = tplvm__resolve_backend(ctx, n, &la->backend);
   la->work = NULL;
   la->dim = n;
   if (r < 0) return TPLVM__FAIL(ctx, r, "linalg: backend not available");
@@ -3534,7 +3548,7 @@ static tplvm_result tplvm__check_square(const tplvm_context *ctx, int n, const v
   if (!a) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "linalg: matrix is NULL");
   if (n < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "linalg: n < 1");
   if (lda < (size_t)n) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "linalg: lda < n");
-  if (!tplvm__size_ok((size_t)n, lda, 1)) return TPLVM_ERR_INVALID_SIZE;
+  if (!tplvm__size_ok((size_t)n, lda, 1)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "linalg: n x lda too large");
   return TPLVM_OK;
 }
 
@@ -3610,7 +3624,7 @@ static tplvm_result tplvm__check_rect(const tplvm_context *ctx, int rows, int co
   if (rows < 1 || cols < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "linalg: size < 1");
   if (lda < (size_t)cols)
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "linalg: leading dimension too small");
-  if (!tplvm__size_ok((size_t)rows, lda, 1)) return TPLVM_ERR_INVALID_SIZE;
+  if (!tplvm__size_ok((size_t)rows, lda, 1)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "linalg: rows x lda too large");
   return TPLVM_OK;
 }
 
@@ -5090,16 +5104,25 @@ static double tplvm__wrap_2pi(double a) {
   return a < 0.0 ? a + tp : a;
 }
 
-/* Power at frequency f (cycles per frame) summed over channels; the complex coefficient of the
+/* Mean of t values at stride ld (the channel means are recomputed, not stored: the phase
+   estimate allocates nothing and so needs no context). */
+static double tplvm__column_mean(int t, const double *y, size_t ld) {
+  double sacc = 0.0;
+  int k;
+  for (k = 0; k < t; ++k) sacc += y[(size_t)k * ld];
+  return sacc / t;
+}
+
+/* Power at frequency f (cycles per frame) summed over channels (each less its mean); the complex coefficient of the
    strongest channel in (re, im) and its index in *best when best is not NULL. */
-static double tplvm__fourier_power(int t, int d, const double *y, size_t ldy, const double *mu,
-                                   double f, double *re, double *im, int *best) {
+static double tplvm__fourier_power(int t, int d, const double *y, size_t ldy, double f,
+                                   double *re, double *im, int *best) {
   double tot = 0.0, top = -1.0;
   int c, k;
   for (c = 0; c < d; ++c) {
-    double a = 0.0, b = 0.0, pw;
+    double a = 0.0, b = 0.0, pw, mu = tplvm__column_mean(t, y + c, ldy);
     for (k = 0; k < t; ++k) {
-      double v = y[(size_t)k * ldy + c] - mu[c], w = 6.283185307179586477 * f * k;
+      double v = y[(size_t)k * ldy + c] - mu, w = 6.283185307179586477 * f * k;
       a += v * cos(w);
       b -= v * sin(w);
     }
@@ -5117,43 +5140,35 @@ static double tplvm__fourier_power(int t, int d, const double *y, size_t ldy, co
 
 TPLVM_DEF tplvm_result tplvm_phase_fourier(int t, int d, const tplvm_real *y, size_t ldy,
                                            tplvm_real *phase, tplvm_real *period) {
-  double *mu, fbest = 0.0, pbest = -1.0, fl, fh, df, re = 0.0, im = 0.0, var = 0.0, phi0;
+  double fbest = 0.0, pbest = -1.0, fl, fh, df, re = 0.0, im = 0.0, var = 0.0, phi0;
   int c, k, steps, i, best = 0;
   if (!y || !phase) return TPLVM_ERR_NULL_ARGUMENT;
   if (t < 4 || d < 1) return TPLVM_ERR_INVALID_SIZE;
   if (ldy < (size_t)d) return TPLVM_ERR_INVALID_STRIDE;
   if (!tplvm__all_finite_2d(y, t, d, ldy)) return TPLVM_ERR_NOT_FINITE;
-  mu = (double *)tplvm__alloc(NULL, (size_t)d * sizeof(double));
-  if (!mu) return TPLVM_ERR_OUT_OF_MEMORY;
   for (c = 0; c < d; ++c) {
-    double sacc = 0.0;
-    for (k = 0; k < t; ++k) sacc += y[(size_t)k * ldy + c];
-    mu[c] = sacc / t;
-    for (k = 0; k < t; ++k) var += (y[(size_t)k * ldy + c] - mu[c]) * (y[(size_t)k * ldy + c] - mu[c]);
+    double mu = tplvm__column_mean(t, y + c, ldy);
+    for (k = 0; k < t; ++k) var += (y[(size_t)k * ldy + c] - mu) * (y[(size_t)k * ldy + c] - mu);
   }
-  if (!(var > 1e-300)) {
-    tplvm__free(NULL, mu);
-    return TPLVM_ERR_NOT_PERIODIC;
-  }
+  if (!(var > 1e-300)) return TPLVM_ERR_NOT_PERIODIC;
   fl = 1.5 / t; /* at least one and a half cycles, at most one per two frames */
   fh = 0.5;
   df = 0.25 / t;
   steps = (int)((fh - fl) / df) + 1;
   for (i = 0; i < steps; ++i) {
-    double f = fl + i * df, pw = tplvm__fourier_power(t, d, y, ldy, mu, f, NULL, NULL, NULL);
+    double f = fl + i * df, pw = tplvm__fourier_power(t, d, y, ldy, f, NULL, NULL, NULL);
     if (pw > pbest) { pbest = pw; fbest = f; }
   }
   { /* parabola through the peak and its neighbours */
-    double pm = tplvm__fourier_power(t, d, y, ldy, mu, fbest - df, NULL, NULL, NULL);
-    double pp = tplvm__fourier_power(t, d, y, ldy, mu, fbest + df, NULL, NULL, NULL);
+    double pm = tplvm__fourier_power(t, d, y, ldy, fbest - df, NULL, NULL, NULL);
+    double pp = tplvm__fourier_power(t, d, y, ldy, fbest + df, NULL, NULL, NULL);
     double den = pm - 2.0 * pbest + pp;
     if (den < 0.0) {
       double off = 0.5 * (pm - pp) / den;
       if (off > -1.0 && off < 1.0) fbest += off * df;
     }
   }
-  tplvm__fourier_power(t, d, y, ldy, mu, fbest, &re, &im, &best);
-  tplvm__free(NULL, mu);
+  tplvm__fourier_power(t, d, y, ldy, fbest, &re, &im, &best);
   /* y_best ~ A cos(2 pi f t + arg(re + i im)): phase zero at the channel's peak */
   phi0 = atan2(im, re);
   for (k = 0; k < t; ++k) phase[k] = tplvm__wrap_2pi(6.283185307179586477 * fbest * k + phi0);
@@ -6017,7 +6032,7 @@ static tplvm_result tplvm__gplvm_validate(const tplvm_context *ctx, const tplvm_
     return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "gplvm: x_init has NaN or Inf");
   if (desc->kernel && (r = tplvm_kernel_validate(desc->kernel)) < 0)
     return TPLVM__FAIL(ctx, r, "gplvm: invalid kernel");
-  if ((r = tplvm__resolve_backend(ctx, backend)) < 0)
+  if ((r = tplvm__resolve_backend(ctx, desc->n, backend)) < 0)
     return TPLVM__FAIL(ctx, r, "gplvm: backend not available");
   if ((r = tplvm__dyn_validate(ctx, desc)) < 0) return r;
   if ((r = tplvm__ll_validate(ctx, desc)) < 0) return r;

@@ -6,7 +6,7 @@
    central differences (n = joints), and decoding one frame of features. Only the public API.
    The built-in code (with and without SIMD micro-kernels) and OpenBLAS (1 thread and its
    default) run in the same process on the same inputs. Each line:
-     bench case=<name> impl=<builtin|builtin-plainc|openblas> threads=<t> n=<N> ms=<median> gflops=<g or ->
+     bench case=<name> impl=<builtin|builtin-plainc|openblas|default> threads=<t> n=<N> ms=<median> gflops=<g or ->
    followed by the ratios the targets are stated in. Build: make bench (needs OpenBLAS).
    Optional arguments: the sizes to run (default all five). The first line names the OpenBLAS
    kernel compared against (unset OPENBLAS_CORETYPE for the machine's native one). */
@@ -115,7 +115,7 @@ typedef struct impl {
 
 /* results kept for the ratio summary: [impl][case][size] */
 enum { C_CHOL, C_INV, C_GRAD, C_COUNT };
-static double result[4][C_COUNT][8];
+static double result[5][C_COUNT][8];
 static double paired[8][3]; /* per n: openblas-1t, openblas-default, builtin vs openblas-1t */
 
 /* The targets' ratios from interleaved pairs: each round times OpenBLAS's dpotrf + dpotri on
@@ -188,8 +188,8 @@ done:
 
 int main(int argc, char **argv) {
   int sizes[8] = {100, 250, 500, 1000, 2000}, ns = 5, si, ii, i, j;
-  impl impls[4];
-  int nimpl = 4, def_threads;
+  impl impls[5];
+  int nimpl = 5, def_threads;
   unsigned long long seed = 42;
   double infer_ratio = 0.0;
   if (argc > 1) {
@@ -204,6 +204,9 @@ int main(int argc, char **argv) {
   impls[1].name = "builtin-plainc"; impls[1].backend = TPLVM_BACKEND_PLAINC; impls[1].threads = 1;
   impls[2].name = "openblas"; impls[2].backend = TPLVM_BACKEND_OPENBLAS; impls[2].threads = 1;
   impls[3].name = "openblas"; impls[3].backend = TPLVM_BACKEND_OPENBLAS; impls[3].threads = def_threads;
+  /* what a caller gets without choosing: TPLVM_BACKEND_DEFAULT, OpenBLAS at its default
+     threads where the size rule sends a problem to it */
+  impls[4].name = "default"; impls[4].backend = TPLVM_BACKEND_DEFAULT; impls[4].threads = def_threads;
   memset(result, 0, sizeof result);
 
   for (si = 0; si < ns; ++si) {
@@ -498,6 +501,9 @@ int main(int argc, char **argv) {
   }
 
   printf("# ratios (same run)\n");
+  for (si = 0; si < ns; ++si) /* the size rule's check: DEFAULT against the built-in code */
+    printf("# n=%d default backend (%s below n = %d) objective time / builtin: %.2f\n", sizes[si],
+           "built-in", TPLVM_OPENBLAS_MIN_N, result[4][C_GRAD][si] / result[0][C_GRAD][si]);
   for (si = 0; si < ns; ++si) {
     double ob1c = result[2][C_CHOL][si], ob1i = result[2][C_INV][si];
     double obdc = result[3][C_CHOL][si], obdi = result[3][C_INV][si];

@@ -527,6 +527,45 @@ static void test_backend_selection(void **state) {
   expect_backend((tplvm_backend)-1, TPLVM_ERR_INVALID_BACKEND);
 }
 
+/* The size rule of TPLVM_BACKEND_DEFAULT: with OpenBLAS compiled in, the built-in code below
+   TPLVM_OPENBLAS_MIN_N (the test leg sets it to 64 so that both sides are small) and OpenBLAS
+   from it: DEFAULT's factor is bitwise the built-in's at n = MIN_N - 1 and OpenBLAS's at MIN_N
+   (the two differ in rounding there, or the test could not tell them apart). */
+static void factor_with(tplvm_backend b, int n, const double *a, double *l) {
+  tplvm_context c = ctx_for(b);
+  memcpy(l, a, (size_t)n * n * sizeof(double));
+  assert_int_equal(tplvm_chol_factor(&c, n, l, (size_t)n, NULL), TPLVM_OK);
+}
+
+static void test_default_by_size(void **state) {
+#if defined(TPLVM_USE_OPENBLAS) && defined(TPLVM_OPENBLAS_MIN_N)
+  int s;
+  (void)state;
+  for (s = 0; s < 2; ++s) {
+    int n = TPLVM_OPENBLAS_MIN_N - 1 + s, i, j, differ = 0;
+    double *a = dalloc((size_t)n * n), *ld = dalloc((size_t)n * n), *lb = dalloc((size_t)n * n),
+           *lo = dalloc((size_t)n * n);
+    test_rng r = {0xb5ull + (unsigned long long)s};
+    for (i = 0; i < n; ++i)
+      for (j = 0; j <= i; ++j) a[i * n + j] = a[j * n + i] = test_normal(&r) / n + (i == j);
+    factor_with(TPLVM_BACKEND_DEFAULT, n, a, ld);
+    factor_with(TPLVM_BACKEND_BUILTIN, n, a, lb);
+    factor_with(TPLVM_BACKEND_OPENBLAS, n, a, lo);
+    for (i = 0; i < n; ++i)
+      for (j = 0; j <= i; ++j) differ |= lb[i * n + j] != lo[i * n + j];
+    assert_true(differ);
+    for (i = 0; i < n; ++i)
+      for (j = 0; j <= i; ++j) assert_true(ld[i * n + j] == (s ? lo : lb)[i * n + j]);
+    free(a); free(ld); free(lb); free(lo);
+  }
+  printf("  DEFAULT: built-in at n = %d, OpenBLAS at n = %d (TPLVM_OPENBLAS_MIN_N)\n",
+         TPLVM_OPENBLAS_MIN_N - 1, TPLVM_OPENBLAS_MIN_N);
+#else
+  (void)state;
+  printf("  built-in linear algebra only: DEFAULT is the built-in code at every size\n");
+#endif
+}
+
 /* ---- failures ---------------------------------------------------------------------------- */
 
 static void test_chol_not_pd(void **state) {
@@ -716,6 +755,7 @@ int tplvm_test_linalg(void) {
     cmocka_unit_test(test_syrk_tight),
     cmocka_unit_test(test_syrk_padded),
     cmocka_unit_test(test_backend_selection),
+    cmocka_unit_test(test_default_by_size),
     cmocka_unit_test(test_chol_not_pd),
     cmocka_unit_test(test_chol_jitter_singular),
     cmocka_unit_test(test_chol_jitter_indefinite),
