@@ -187,24 +187,30 @@ typedef double tplvm_real;
   X(TPLVM_STOP_GRADIENT, 1, "stopped: gradient norm below epsilon") \
   X(TPLVM_STOP_DECREASE, 2, "stopped: relative decrease of the objective below delta") \
   X(TPLVM_STOP_MAX_ITERATIONS, 3, "stopped: maximum number of iterations reached") \
-  X(TPLVM_STOP_LINESEARCH, 4, "stopped: the line search could not decrease the objective (rounding near a minimum, or a wrong gradient)") \
+  X(TPLVM_STOP_LINESEARCH, 4, \
+    "stopped: the line search could not decrease the objective (rounding near a minimum, " \
+    "or a wrong gradient)") \
   X(TPLVM_ALREADY_MINIMIZED, 5, "the starting point already satisfies the gradient test") \
   X(TPLVM_CANCELLED, 6, "cancelled by the progress callback") \
-  X(TPLVM_STOP_RESIDUAL, 7, "stopped: the constraint residual is still above the tolerance (best point kept)") \
-  X(TPLVM_STOP_MAX_EVALUATIONS, 8, "stopped: maximum number of objective evaluations reached (best point kept)") \
+  X(TPLVM_STOP_RESIDUAL, 7, \
+    "stopped: the constraint residual is still above the tolerance (best point kept)") \
+  X(TPLVM_STOP_MAX_EVALUATIONS, 8, \
+    "stopped: maximum number of objective evaluations reached (best point kept)") \
   X(TPLVM_ERR_NULL_ARGUMENT, -1, "a required pointer argument is NULL") \
   X(TPLVM_ERR_OUT_OF_MEMORY, -2, "the allocator returned NULL") \
   X(TPLVM_ERR_INVALID_SIZE, -3, "a size argument is negative, zero or too large") \
   X(TPLVM_ERR_INVALID_STRIDE, -4, "a leading dimension is smaller than the number of columns") \
   X(TPLVM_ERR_TOO_FEW_POINTS, -5, "at least two data points are needed") \
-  X(TPLVM_ERR_INVALID_LATENT_DIM, -6, "the latent dimension must satisfy 1 <= Q <= D and Q <= TPLVM_MAX_LATENT (64)") \
+  X(TPLVM_ERR_INVALID_LATENT_DIM, -6, \
+    "the latent dimension must satisfy 1 <= Q <= D and Q <= TPLVM_MAX_LATENT (64)") \
   X(TPLVM_ERR_NOT_FINITE, -7, "the data or parameters contain NaN or Inf") \
   X(TPLVM_ERR_NOT_PD, -8, "the matrix is not positive definite") \
   X(TPLVM_ERR_INVALID_KERNEL, -9, "the kernel description is malformed") \
   X(TPLVM_ERR_KERNEL_FULL, -10, "the kernel has no room for another node or parameter") \
   X(TPLVM_ERR_INVALID_HYPERPARAMETER, -11, "a kernel hyperparameter is not positive and finite") \
   X(TPLVM_ERR_INVALID_BACKEND, -12, "the requested linear-algebra backend is not compiled in") \
-  X(TPLVM_ERR_INVALID_OPTION, -13, "an option is out of range (0.9.0 and before; now each cause has its code)") \
+  X(TPLVM_ERR_INVALID_OPTION, -13, \
+    "an option is out of range (0.9.0 and before; now each cause has its code)") \
   X(TPLVM_ERR_INVALID_MAX_EVALUATIONS, -19, "lbfgs: max_evaluations must be >= 0") \
   X(TPLVM_ERR_INVALID_M, -20, "lbfgs: m must be >= 1") \
   X(TPLVM_ERR_INVALID_EPSILON, -21, "lbfgs: epsilon must be >= 0") \
@@ -218,7 +224,8 @@ typedef double tplvm_real;
   X(TPLVM_ERR_INVALID_WOLFE, -29, "lbfgs: wolfe must satisfy ftol < wolfe < 1") \
   X(TPLVM_ERR_INVALID_STEP, -30, "gradient check: step must be > 0 and finite") \
   X(TPLVM_ERR_OBJECTIVE_NOT_FINITE, -31, "the objective is NaN or Inf at the starting point") \
-  X(TPLVM_ERR_INVALID_SEQUENCE, -32, "sequence lengths must be >= 2 and sum to the number of frames") \
+  X(TPLVM_ERR_INVALID_SEQUENCE, -32, \
+    "sequence lengths must be >= 2 and sum to the number of frames") \
   X(TPLVM_ERR_INVALID_ACTIVITY, -33, "an activity index or count is out of range") \
   X(TPLVM_ERR_NO_DYNAMICS, -34, "the model has no dynamics") \
   X(TPLVM_ERR_NO_OBSERVED, -35, "a frame has no observed channel (all NaN)") \
@@ -231,41 +238,65 @@ typedef double tplvm_real;
   X(TPLVM_ERR_IO, -42, "a file could not be opened, read or written") \
   X(TPLVM_ERR_INVALID_NEIGHBOURS, -43, "the number of neighbours must satisfy 1 <= K < N") \
   X(TPLVM_ERR_INVALID_COVARIANCE, -44, "the LLE covariance description is malformed") \
-  X(TPLVM_ERR_DUPLICATE_POINTS, -45, "a point coincides with its neighbours in the covariance's metric") \
+  X(TPLVM_ERR_DUPLICATE_POINTS, -45, \
+    "a point coincides with its neighbours in the covariance's metric") \
   X(TPLVM_ERR_NOT_PERIODIC, -46, "the sequence has no periodic component to take a phase from") \
-  X(TPLVM_ERR_INVALID_KEYFRAMES, -47, "key frames must be at least two, increasing, inside the sequence") \
+  X(TPLVM_ERR_INVALID_KEYFRAMES, -47, \
+    "key frames must be at least two, increasing, inside the sequence") \
   X(TPLVM_ERR_PARSE, -48, "motion file: malformed (see the error's line and reason)") \
   X(TPLVM_ERR_SKELETON_MISMATCH, -49, "the motions do not share one skeleton and channel layout") \
   X(TPLVM_ERR_NO_SUCH_JOINT, -50, "a joint index or name is not in the skeleton") \
-  X(TPLVM_ERR_ROOT_CHANNELS, -51, "heading-invariant features need a root with 3 position and 3 distinct rotation channels") \
-  X(TPLVM_ERR_INVALID_CONSTRAINT, -52, "a constraint's frame, joint or target is out of range or not finite") \
-  X(TPLVM_ERR_INVALID_SKELETON, -53, "the skeleton is malformed (parent order, channel layout, axis or offsets)") \
+  X(TPLVM_ERR_ROOT_CHANNELS, -51, \
+    "heading-invariant features need a root with 3 position and 3 distinct rotation channels") \
+  X(TPLVM_ERR_INVALID_CONSTRAINT, -52, \
+    "a constraint's frame, joint or target is out of range or not finite") \
+  X(TPLVM_ERR_INVALID_SKELETON, -53, \
+    "the skeleton is malformed (parent order, channel layout, axis or offsets)") \
   X(TPLVM_ERR_PHASE_LENGTH, -54, "the phase array's stated length is not the number of frames") \
-  X(TPLVM_ERR_JOINT_NAME, -55, "a joint name is empty or holds white space or braces (portable BVH: also quotes, backslashes or another joint's name)") \
-  X(TPLVM_ERR_TOO_DEEP, -56, "the joint hierarchy is nested deeper than BVH readers take (256 levels)") \
-  X(TPLVM_ERR_REPEATED_AXIS, -57, "a joint repeats a rotation or position axis: portable BVH needs distinct ones (convert with tplvm_motion_to_bvh)") \
-  X(TPLVM_ERR_UNKNOWN_UNIT, -58, "the motion's length unit is not known, so it cannot be converted to metres") \
-  X(TPLVM_ERR_NO_FEATURES, -59, "the runtime has no feature mapping (give one to tplvm_runtime_create)") \
+  X(TPLVM_ERR_JOINT_NAME, -55, \
+    "a joint name is empty or holds white space or braces (portable BVH: also quotes, " \
+    "backslashes or another joint's name)") \
+  X(TPLVM_ERR_TOO_DEEP, -56, \
+    "the joint hierarchy is nested deeper than BVH readers take (256 levels)") \
+  X(TPLVM_ERR_REPEATED_AXIS, -57, \
+    "a joint repeats a rotation or position axis: portable BVH needs distinct ones " \
+    "(convert with tplvm_motion_to_bvh)") \
+  X(TPLVM_ERR_UNKNOWN_UNIT, -58, \
+    "the motion's length unit is not known, so it cannot be converted to metres") \
+  X(TPLVM_ERR_NO_FEATURES, -59, \
+    "the runtime has no feature mapping (give one to tplvm_runtime_create)") \
   X(TPLVM_ERR_NO_SKELETON, -60, "the runtime has no skeleton (give one to tplvm_runtime_create)") \
-  X(TPLVM_ERR_DATA_RANGE, -61, "a data value's magnitude exceeds 1e300 (its differences and squares would overflow)") \
+  X(TPLVM_ERR_DATA_RANGE, -61, \
+    "a data value's magnitude exceeds 1e300 (its differences and squares would overflow)") \
   X(TPLVM_ERR_INVALID_FLAG, -62, "a flag field or argument is neither 0 nor 1") \
-  X(TPLVM_ERR_INVALID_ENUM, -63, "an enumerated option (axis, unit, phase kind, BVH flags) is not one of its values") \
-  X(TPLVM_ERR_INVALID_TRANSPOSE, -64, "a transpose argument is neither 0 (as is) nor 1 (transposed)") \
+  X(TPLVM_ERR_INVALID_ENUM, -63, \
+    "an enumerated option (axis, unit, phase kind, BVH flags) is not one of its values") \
+  X(TPLVM_ERR_INVALID_TRANSPOSE, -64, \
+    "a transpose argument is neither 0 (as is) nor 1 (transposed)") \
   X(TPLVM_ERR_INVALID_MAX_TRIES, -65, "chol: max_tries must be >= 1") \
-  X(TPLVM_ERR_INVALID_FLOOR, -66, "a floor (gradient check floor >= 0, dynamics noise_floor) is not finite or out of range") \
+  X(TPLVM_ERR_INVALID_FLOOR, -66, \
+    "a floor (gradient check floor >= 0, dynamics noise_floor) is not finite or out of range") \
   X(TPLVM_ERR_INVALID_REGULARISER, -67, "lle: the regulariser is not finite") \
-  X(TPLVM_ERR_INVALID_CONTACT_PARAM, -68, "contacts: level must lie in (0, 1] and half_window be >= 1") \
-  X(TPLVM_ERR_INVALID_VARIANCE, -69, "a variance or precision option (ll_sigma2 > 0, x_prior_precision >= 0) is out of range") \
+  X(TPLVM_ERR_INVALID_CONTACT_PARAM, -68, \
+    "contacts: level must lie in (0, 1] and half_window be >= 1") \
+  X(TPLVM_ERR_INVALID_VARIANCE, -69, \
+    "a variance or precision option (ll_sigma2 > 0, x_prior_precision >= 0) is out of range") \
   X(TPLVM_ERR_INVALID_TRANSITION_SET, -70, "a transition set index is outside [0, n_trans)") \
   X(TPLVM_ERR_NOT_SYMMETRIC, -71, "a back-constraint kernel matrix is not symmetric") \
-  X(TPLVM_ERR_PHASE_WITH_MATRIX, -72, "a dimension has both a phase back-constraint and a bc_k matrix") \
-  X(TPLVM_ERR_NO_DIMENSION, -73, "a per-dimension option (bc_k, bc_phase, ll_nbr and ll_w) marks no latent dimension") \
-  X(TPLVM_ERR_NOT_BVH_READY, -74, "a joint has an axis frame or ASF rotation order: convert with tplvm_motion_to_bvh first") \
-  X(TPLVM_ERR_INVALID_DROP, -75, "features: the root's channels cannot be dropped, nor every channel") \
-  X(TPLVM_ERR_INVALID_ANIMATE_SCALE, -76, "animate: units_per_metre, tolerance and smooth_sigma2 must be >= 0 and finite") \
+  X(TPLVM_ERR_PHASE_WITH_MATRIX, -72, \
+    "a dimension has both a phase back-constraint and a bc_k matrix") \
+  X(TPLVM_ERR_NO_DIMENSION, -73, \
+    "a per-dimension option (bc_k, bc_phase, ll_nbr and ll_w) marks no latent dimension") \
+  X(TPLVM_ERR_NOT_BVH_READY, -74, \
+    "a joint has an axis frame or ASF rotation order: convert with tplvm_motion_to_bvh first") \
+  X(TPLVM_ERR_INVALID_DROP, -75, \
+    "features: the root's channels cannot be dropped, nor every channel") \
+  X(TPLVM_ERR_INVALID_ANIMATE_SCALE, -76, \
+    "animate: units_per_metre, tolerance and smooth_sigma2 must be >= 0 and finite") \
   X(TPLVM_ERR_INVALID_COUNT, -77, "a count option (max_rounds, max_starts) is negative") \
   X(TPLVM_ERR_INVALID_PENALTY, -78, "animate: the penalty weight mu must be >= 0 and finite") \
-  X(TPLVM_ERR_INVALID_FRAME_TIME, -79, "the frame time must be finite and in its range (> 0; runtime: 0 to 3600 s)") \
+  X(TPLVM_ERR_INVALID_FRAME_TIME, -79, \
+    "the frame time must be finite and in its range (> 0; runtime: 0 to 3600 s)") \
   X(TPLVM_ERR_INVALID_NAME, -80, "a name is NULL or longer than TPLVM_NAME_MAX - 1 bytes") \
   X(TPLVM_ERR_STATE_MISMATCH, -81, "the runtime state was made for another runtime")
 
@@ -273,7 +304,7 @@ typedef enum tplvm_result {
 #define TPLVM__ENUM(name, value, text) name = value,
   TPLVM__RESULTS(TPLVM__ENUM)
 #undef TPLVM__ENUM
-  TPLVM_RESULT_MIN = -82
+      TPLVM_RESULT_MIN = -82
 } tplvm_result;
 
 /* Text for a result code ("" with TPLVM_NO_STRINGS, "unknown result" for foreign values). */
@@ -290,7 +321,10 @@ typedef struct tplvm_allocator {
 } tplvm_allocator;
 
 typedef enum tplvm_log_level {
-  TPLVM_LOG_ERROR, TPLVM_LOG_WARN, TPLVM_LOG_INFO, TPLVM_LOG_LEVEL_COUNT
+  TPLVM_LOG_ERROR,
+  TPLVM_LOG_WARN,
+  TPLVM_LOG_INFO,
+  TPLVM_LOG_LEVEL_COUNT
 } tplvm_log_level;
 
 /* Optional logger: called with a level, the result code concerned (or TPLVM_OK), a message
@@ -335,9 +369,9 @@ typedef struct tplvm_context {
 
 /* Details of a Cholesky factorisation. */
 typedef struct tplvm_chol_info {
-  int failed_pivot;     /* 0-based index of the first non-positive pivot, -1 on success */
-  int tries;            /* factorisations attempted (1 without jitter) */
-  tplvm_real jitter;    /* value added to the diagonal in the successful try (0 if none) */
+  int failed_pivot;  /* 0-based index of the first non-positive pivot, -1 on success */
+  int tries;         /* factorisations attempted (1 without jitter) */
+  tplvm_real jitter; /* value added to the diagonal in the successful try (0 if none) */
 } tplvm_chol_info;
 
 /* In-place Cholesky factorisation A = L L^T of the n x n SPD matrix a (lower triangle read,
@@ -346,8 +380,8 @@ typedef struct tplvm_chol_info {
    Returns: TPLVM_OK; TPLVM_ERR_NOT_PD (a holds partial work, info->failed_pivot says where);
    INVALID_SIZE, INVALID_STRIDE, INVALID_BACKEND, OUT_OF_MEMORY leave a untouched.
    Allocates the packing workspace from ctx. Distinct a may be factored concurrently. */
-TPLVM_DEF tplvm_result tplvm_chol_factor(const tplvm_context *ctx, int n, tplvm_real *a,
-                                         size_t lda, tplvm_chol_info *info);
+TPLVM_DEF tplvm_result tplvm_chol_factor(const tplvm_context *ctx, int n, tplvm_real *a, size_t lda,
+                                         tplvm_chol_info *info);
 
 /* As tplvm_chol_factor, but on failure retries with jitter added to the diagonal: first
    1e-10 * mean|a_ii|, then ten times more each try, up to max_tries tries in all (>= 1, else
@@ -355,23 +389,20 @@ TPLVM_DEF tplvm_result tplvm_chol_factor(const tplvm_context *ctx, int n, tplvm_
    the tries, the jitter used (0 on failure) and the last failed pivot. Allocates from ctx the
    packing workspace and an n x n copy of a; a success with jitter is logged at LOG_WARN. */
 TPLVM_DEF tplvm_result tplvm_chol_factor_jitter(const tplvm_context *ctx, int n, tplvm_real *a,
-                                                size_t lda, int max_tries,
-                                                tplvm_chol_info *info);
+                                                size_t lda, int max_tries, tplvm_chol_info *info);
 
 /* Solve L X = B (trans = 0) or L^T X = B (trans = 1) in place. l (in, n x n, ldl >= n) holds
    L in its lower triangle; b (in/out, n x m, ldb >= m) is overwritten by X; n, m >= 1.
    Returns TPLVM_OK or INVALID_SIZE, INVALID_STRIDE, INVALID_TRANSPOSE, INVALID_BACKEND,
    OUT_OF_MEMORY (b untouched). Allocates the packing workspace from ctx. */
 TPLVM_DEF tplvm_result tplvm_trsm_lower(const tplvm_context *ctx, int trans, int n, int m,
-                                        const tplvm_real *l, size_t ldl, tplvm_real *b,
-                                        size_t ldb);
+                                        const tplvm_real *l, size_t ldl, tplvm_real *b, size_t ldb);
 
 /* Solve A X = B given the Cholesky factor of A: l (in, n x n, ldl >= n, L in its lower
    triangle), b (in/out, n x m, ldb >= m) overwritten by X. Errors as tplvm_trsm_lower's
    (but no transpose). Allocates the packing workspace from ctx. */
-TPLVM_DEF tplvm_result tplvm_chol_solve(const tplvm_context *ctx, int n, int m,
-                                        const tplvm_real *l, size_t ldl, tplvm_real *b,
-                                        size_t ldb);
+TPLVM_DEF tplvm_result tplvm_chol_solve(const tplvm_context *ctx, int n, int m, const tplvm_real *l,
+                                        size_t ldl, tplvm_real *b, size_t ldb);
 
 /* ln|A| = 2 sum ln L_ii from the factor l (in, n x n, ldl >= n) into *logdet (out).
    TPLVM_ERR_NOT_PD if a diagonal entry is <= 0 or Inf; INVALID_SIZE, INVALID_STRIDE.
@@ -390,17 +421,17 @@ TPLVM_DEF tplvm_result tplvm_chol_inverse(const tplvm_context *ctx, int n, tplvm
    or 1 (else TPLVM_ERR_INVALID_TRANSPOSE); each ld >= its stored matrix's columns (a: k, or m
    when transposed). With beta = 0, C is not read (it may hold NaN). INVALID_SIZE (a size < 1),
    INVALID_STRIDE, INVALID_BACKEND, OUT_OF_MEMORY. Allocates the packing workspace from ctx. */
-TPLVM_DEF tplvm_result tplvm_gemm(const tplvm_context *ctx, int transa, int transb, int m,
-                                  int n, int k, tplvm_real alpha, const tplvm_real *a,
-                                  size_t lda, const tplvm_real *b, size_t ldb, tplvm_real beta,
-                                  tplvm_real *c, size_t ldc);
+TPLVM_DEF tplvm_result tplvm_gemm(const tplvm_context *ctx, int transa, int transb, int m, int n,
+                                  int k, tplvm_real alpha, const tplvm_real *a, size_t lda,
+                                  const tplvm_real *b, size_t ldb, tplvm_real beta, tplvm_real *c,
+                                  size_t ldc);
 
 /* Lower triangle of C = alpha A A^T + beta C, a (in, n x k, lda >= k), c (in/out, n x n,
    ldc >= n); the strict upper triangle untouched. INVALID_SIZE, INVALID_STRIDE,
    INVALID_BACKEND, OUT_OF_MEMORY. Allocates the packing workspace from ctx. */
-TPLVM_DEF tplvm_result tplvm_syrk_lower(const tplvm_context *ctx, int n, int k,
-                                        tplvm_real alpha, const tplvm_real *a, size_t lda,
-                                        tplvm_real beta, tplvm_real *c, size_t ldc);
+TPLVM_DEF tplvm_result tplvm_syrk_lower(const tplvm_context *ctx, int n, int k, tplvm_real alpha,
+                                        const tplvm_real *a, size_t lda, tplvm_real beta,
+                                        tplvm_real *c, size_t ldc);
 
 /* ============================================================================================
    >>kernels
@@ -433,8 +464,8 @@ typedef enum tplvm_kernel_type {
 
 typedef struct tplvm_kernel_node {
   tplvm_kernel_type type;
-  int a, b;       /* children (SUM, PRODUCT), earlier node indices; -1 for leaves */
-  int param;      /* first index in log_params (leaves), -1 for binary nodes */
+  int a, b;  /* children (SUM, PRODUCT), earlier node indices; -1 for leaves */
+  int param; /* first index in log_params (leaves), -1 for binary nodes */
 } tplvm_kernel_node;
 
 typedef struct tplvm_kernel {
@@ -470,30 +501,29 @@ TPLVM_DEF tplvm_result tplvm_kernel_validate(const tplvm_kernel *k);
    points x (in, n x q, ldx >= q; n, q >= 1). Errors: the kernel's (INVALID_KERNEL, NOT_FINITE),
    INVALID_SIZE, INVALID_STRIDE, NOT_FINITE (x), OUT_OF_MEMORY. Allocates (q + 2 n_nodes + 4) n
    doubles of scratch from ctx for the call. */
-TPLVM_DEF tplvm_result tplvm_kernel_matrix(const tplvm_context *ctx, const tplvm_kernel *k,
-                                           int n, int q, const tplvm_real *x, size_t ldx,
-                                           tplvm_real *kmat, size_t ldk);
+TPLVM_DEF tplvm_result tplvm_kernel_matrix(const tplvm_context *ctx, const tplvm_kernel *k, int n,
+                                           int q, const tplvm_real *x, size_t ldx, tplvm_real *kmat,
+                                           size_t ldk);
 /* K(X,X*) into kmat (out, n x m, ldk >= m); white contributes nothing. x (in, n x q,
    ldx >= q), xs (in, m x q, ldxs >= q). Errors as tplvm_kernel_matrix's. Allocates
    (q + 2 n_nodes + 4) m doubles of scratch from ctx. */
-TPLVM_DEF tplvm_result tplvm_kernel_cross(const tplvm_context *ctx, const tplvm_kernel *k,
-                                          int n, int m, int q, const tplvm_real *x, size_t ldx,
+TPLVM_DEF tplvm_result tplvm_kernel_cross(const tplvm_context *ctx, const tplvm_kernel *k, int n,
+                                          int m, int q, const tplvm_real *x, size_t ldx,
                                           const tplvm_real *xs, size_t ldxs, tplvm_real *kmat,
                                           size_t ldk);
 /* diag K(X*,X*) into d (out, n): k(x,x) for each of the n rows of x (in, n x q, ldx >= q);
    include_white nonzero adds the white terms. Errors as tplvm_kernel_matrix's, unlogged (no
    context); no allocation. */
-TPLVM_DEF tplvm_result tplvm_kernel_diag(const tplvm_kernel *k, int n, int q,
-                                         const tplvm_real *x, size_t ldx, int include_white,
-                                         tplvm_real *d);
+TPLVM_DEF tplvm_result tplvm_kernel_diag(const tplvm_kernel *k, int n, int q, const tplvm_real *x,
+                                         size_t ldx, int include_white, tplvm_real *d);
 /* Gradient contractions of K = K(X,X) with a given n x n matrix G (any, not only symmetric):
      dx[i*lddx + c] = sum_ij G_ij dK_ij / dX_ic       (optional, n x q)
      dtheta[p]      = sum_ij G_ij dK_ij / d ln(theta_p) (optional, k->n_params)
    x (in, n x q, ldx >= q), g (in, n x n, ldg >= n, finite), dx with lddx >= q. Outputs are
    overwritten, not accumulated. Errors as tplvm_kernel_matrix's, NOT_FINITE also for G.
    O(n^2 q) time; allocates (2 q + 2 n_nodes + 4) n doubles of scratch from ctx. */
-TPLVM_DEF tplvm_result tplvm_kernel_gradient(const tplvm_context *ctx, const tplvm_kernel *k,
-                                             int n, int q, const tplvm_real *x, size_t ldx,
+TPLVM_DEF tplvm_result tplvm_kernel_gradient(const tplvm_context *ctx, const tplvm_kernel *k, int n,
+                                             int q, const tplvm_real *x, size_t ldx,
                                              const tplvm_real *g, size_t ldg, tplvm_real *dx,
                                              size_t lddx, tplvm_real *dtheta);
 
@@ -508,8 +538,8 @@ typedef tplvm_real (*tplvm_evaluate_fn)(void *user, const tplvm_real *x, tplvm_r
 typedef struct tplvm_lbfgs_progress {
   const tplvm_real *x, *g; /* current iterate and its gradient (n entries) */
   int n;
-  int iteration;           /* 1-based count of completed iterations */
-  int evaluations;         /* objective evaluations so far */
+  int iteration;   /* 1-based count of completed iterations */
+  int evaluations; /* objective evaluations so far */
   tplvm_real fx, xnorm, gnorm, step;
 } tplvm_lbfgs_progress;
 
@@ -518,17 +548,17 @@ typedef int (*tplvm_progress_fn)(void *user, const tplvm_lbfgs_progress *p);
 
 /* Fill with tplvm_lbfgs_param_init; every field is validated (one error code per field). */
 typedef struct tplvm_lbfgs_param {
-  int m;                 /* corrections kept; default 8; 1..1024 */
-  tplvm_real epsilon;    /* stop when |g| <= epsilon max(1,|x|); default 1e-5; >= 0 */
-  int past;              /* distance for the decrease test, 0 disables it; default 5; 0..64 */
-  tplvm_real delta;      /* stop when f[k-past]-f[k] <= delta max(1,|f[k]|); 1e-10; >= 0 */
-  int max_iterations;    /* 0 means no limit; default 1000; >= 0 */
-  int max_linesearch;    /* evaluations per line search; default 40; >= 1 */
-  tplvm_real min_step;   /* smallest step; default 1e-20; > 0 */
-  tplvm_real max_step;   /* largest step; default 1e20; > min_step */
-  tplvm_real ftol;       /* sufficient decrease (Armijo) constant c1; default 1e-4; (0, 0.5) */
-  tplvm_real wolfe;      /* curvature constant c2 (strong Wolfe); default 0.9; (ftol, 1) */
-  int max_evaluations;   /* objective evaluations in all, 0 means no limit; default 0; >= 0 */
+  int m;               /* corrections kept; default 8; 1..1024 */
+  tplvm_real epsilon;  /* stop when |g| <= epsilon max(1,|x|); default 1e-5; >= 0 */
+  int past;            /* distance for the decrease test, 0 disables it; default 5; 0..64 */
+  tplvm_real delta;    /* stop when f[k-past]-f[k] <= delta max(1,|f[k]|); 1e-10; >= 0 */
+  int max_iterations;  /* 0 means no limit; default 1000; >= 0 */
+  int max_linesearch;  /* evaluations per line search; default 40; >= 1 */
+  tplvm_real min_step; /* smallest step; default 1e-20; > 0 */
+  tplvm_real max_step; /* largest step; default 1e20; > min_step */
+  tplvm_real ftol;     /* sufficient decrease (Armijo) constant c1; default 1e-4; (0, 0.5) */
+  tplvm_real wolfe;    /* curvature constant c2 (strong Wolfe); default 0.9; (ftol, 1) */
+  int max_evaluations; /* objective evaluations in all, 0 means no limit; default 0; >= 0 */
 } tplvm_lbfgs_param;
 
 /* What a run did. */
@@ -557,10 +587,9 @@ TPLVM_DEF size_t tplvm_lbfgs_workspace_size(int n, int m);
    or an error: INVALID_SIZE (n < 1 or too large), the bad param field's code, NOT_FINITE (x0),
    TPLVM_ERR_OBJECTIVE_NOT_FINITE (f or g at x0; report filled), OUT_OF_MEMORY.
    Allocates nothing when work is given, else the workspace from ctx once at the start. */
-TPLVM_DEF tplvm_result tplvm_lbfgs(const tplvm_context *ctx, int n, tplvm_real *x,
-                                   tplvm_real *fx, tplvm_evaluate_fn evaluate,
-                                   tplvm_progress_fn progress, void *user,
-                                   const tplvm_lbfgs_param *param, void *work,
+TPLVM_DEF tplvm_result tplvm_lbfgs(const tplvm_context *ctx, int n, tplvm_real *x, tplvm_real *fx,
+                                   tplvm_evaluate_fn evaluate, tplvm_progress_fn progress,
+                                   void *user, const tplvm_lbfgs_param *param, void *work,
                                    tplvm_lbfgs_info *report);
 
 typedef struct tplvm_gradient_info {
@@ -607,13 +636,13 @@ typedef enum tplvm_cov_type {
 
 typedef struct tplvm_cov_node {
   tplvm_cov_type type;
-  int a, b;                /* SUM, PRODUCT: children, earlier node indices */
-  const tplvm_real *f;     /* EUCLIDEAN: n x dim features with leading dimension ldf */
-  size_t ldf;              /* EUCLIDEAN: >= dim */
-  int dim;                 /* EUCLIDEAN: feature columns, >= 1 */
-  const tplvm_real *t;     /* TRANSITION: frame time of each point (n) */
-  const int *set;          /* TRANSITION: transition set of each point, -1 for none (n) */
-  tplvm_real beta;         /* TRANSITION: > 0 */
+  int a, b;            /* SUM, PRODUCT: children, earlier node indices */
+  const tplvm_real *f; /* EUCLIDEAN: n x dim features with leading dimension ldf */
+  size_t ldf;          /* EUCLIDEAN: >= dim */
+  int dim;             /* EUCLIDEAN: feature columns, >= 1 */
+  const tplvm_real *t; /* TRANSITION: frame time of each point (n) */
+  const int *set;      /* TRANSITION: transition set of each point, -1 for none (n) */
+  tplvm_real beta;     /* TRANSITION: > 0 */
 } tplvm_cov_node;
 
 /* Nodes are given child-first; the last one is the root. Zero-initialise, then fill. */
@@ -631,9 +660,8 @@ typedef struct tplvm_lle_cov {
    INVALID_SIZE; outputs untouched then. Neighbours tied in C_jj(i) are taken in index
    order (a transition term alone gives every set member C_jj = 0). O(n^2 (dim + k) + n k^3);
    allocates O(n k) scratch from ctx for the call. */
-TPLVM_DEF tplvm_result tplvm_lle_weights(const tplvm_context *ctx, int n,
-                                         const tplvm_lle_cov *cov, int k, tplvm_real reg,
-                                         int *nbr, tplvm_real *w);
+TPLVM_DEF tplvm_result tplvm_lle_weights(const tplvm_context *ctx, int n, const tplvm_lle_cov *cov,
+                                         int k, tplvm_real reg, int *nbr, tplvm_real *w);
 
 /* Phase of a periodic sequence (paper Sec. 4.1 and footnote 4), for the phase covariances and
    kernels above. By Fourier analysis: the fundamental frequency is the maximum over
@@ -650,8 +678,8 @@ TPLVM_DEF tplvm_result tplvm_phase_fourier(int t, int d, const tplvm_real *y, si
    extrapolated with the nearest interval's rate; phase (out, t entries) in [0, 2 pi).
    TPLVM_ERR_INVALID_KEYFRAMES (fewer than two, not increasing, outside [0, t)), INVALID_SIZE
    (t < 1), NOT_FINITE (phase0). No context, no allocation. */
-TPLVM_DEF tplvm_result tplvm_phase_keyframes(int t, int n_keys, const int *keys,
-                                             tplvm_real phase0, tplvm_real *phase);
+TPLVM_DEF tplvm_result tplvm_phase_keyframes(int t, int n_keys, const int *keys, tplvm_real phase0,
+                                             tplvm_real *phase);
 /* Foot contacts from a height signal (e.g. a heel's height above the ground, one value per
    frame at height[k * stride]): contact[k] = 1 at the frames where the height comes down
    through min + level (max - min) (the strike: below it, the frame before above it), ignoring
@@ -673,8 +701,7 @@ TPLVM_DEF tplvm_result tplvm_detect_contacts(int t, const tplvm_real *height, si
    no allocation. */
 TPLVM_DEF tplvm_result tplvm_transition_similarity(int n, const tplvm_real *t, int n_trans,
                                                    const tplvm_real *s, const int *set,
-                                                   tplvm_real gamma, tplvm_real *kmat,
-                                                   size_t ldk);
+                                                   tplvm_real gamma, tplvm_real *kmat, size_t ldk);
 /* Transition gate (beyond the paper): G_ij = (1 - w_i)(1 - w_j), w_i = max_m
    exp(-gamma/2 (t_i - s_m)^2) over the n_trans transition frames s, so G is 0 on the rows and
    columns of the transition frames and near 1 away from them; use K_Y o G + K_trans as a
@@ -682,8 +709,8 @@ TPLVM_DEF tplvm_result tplvm_transition_similarity(int n, const tplvm_real *t, i
    ldg >= n). gamma > 0 and finite (else TPLVM_ERR_INVALID_HYPERPARAMETER); t, s finite
    (TPLVM_ERR_NOT_FINITE); INVALID_SIZE, INVALID_STRIDE. No context, no allocation. */
 TPLVM_DEF tplvm_result tplvm_transition_gate(int n, const tplvm_real *t, int n_trans,
-                                             const tplvm_real *s, tplvm_real gamma,
-                                             tplvm_real *g, size_t ldg);
+                                             const tplvm_real *s, tplvm_real gamma, tplvm_real *g,
+                                             size_t ldg);
 
 /* ============================================================================================
    >>dynamics the GPDM prior a model can carry (paper Eq. 2), over sequences and activities
@@ -707,16 +734,16 @@ TPLVM_DEF tplvm_result tplvm_transition_gate(int n, const tplvm_real *t, int n_t
    tplvm_gplvm_create: INVALID_SEQUENCE, INVALID_ACTIVITY, INVALID_FLAG, INVALID_FLOOR and the
    kernel's codes. */
 typedef struct tplvm_dynamics_desc {
-  int n_sequences;          /* 0: no dynamics (a plain GP-LVM); else >= 1 */
-  const int *seq_length;    /* frames of each sequence (>= 2), summing to n, in row order */
-  const int *seq_activity;  /* activity of each sequence in [0, n_activities); NULL: all 0 */
-  int n_activities;         /* 0 means 1; 1 .. TPLVM_MAX_ACTIVITIES (8) */
+  int n_sequences;            /* 0: no dynamics (a plain GP-LVM); else >= 1 */
+  const int *seq_length;      /* frames of each sequence (>= 2), summing to n, in row order */
+  const int *seq_activity;    /* activity of each sequence in [0, n_activities); NULL: all 0 */
+  int n_activities;           /* 0 means 1; 1 .. TPLVM_MAX_ACTIVITIES (8) */
   const tplvm_kernel *kernel; /* every activity's start; NULL: RBF(1,1)+LINEAR(1)+WHITE(100) */
-  int differences;          /* 1: dynamics of x_t+1 - x_t; default 0: of x_t+1 */
-  int fix_hyperparameters;  /* 1: alpha fixed, left out of the packed vector; default 0 */
-  int balanced;             /* 1: weight the dynamics terms by D/Q (Wang); default 0: by 1 */
-  tplvm_real noise_floor;   /* finite; 0: 1e-3; < 0: none, plain MAP (NOTES: noise floor) */
-  int no_first_prior;       /* 1: drop 1/2 |x_s1|^2 (GPmat's default); default 0: keep it */
+  int differences;            /* 1: dynamics of x_t+1 - x_t; default 0: of x_t+1 */
+  int fix_hyperparameters;    /* 1: alpha fixed, left out of the packed vector; default 0 */
+  int balanced;               /* 1: weight the dynamics terms by D/Q (Wang); default 0: by 1 */
+  tplvm_real noise_floor;     /* finite; 0: 1e-3; < 0: none, plain MAP (NOTES: noise floor) */
+  int no_first_prior;         /* 1: drop 1/2 |x_s1|^2 (GPmat's default); default 0: keep it */
 } tplvm_dynamics_desc;
 
 /* ============================================================================================
@@ -750,26 +777,26 @@ typedef struct tplvm_gplvm tplvm_gplvm;
    given, each dimension with its own neighbourhood (Sec. 4.1); with dynamics, the LL-GPDM.
    Back-constraints (Eq. 3, Sec. 4.2) and the learnable phase: NOTES. */
 typedef struct tplvm_gplvm_desc {
-  int n, d, q;              /* frames >= 2, data dimensions >= 1, latent 1 <= q <= min(d, 64) */
-  const tplvm_real *y;      /* n x d data, copied; finite, |Y| <= 1e300 (else DATA_RANGE) */
-  size_t ldy;               /* leading dimension of y; 0 means d; else >= d */
-  const tplvm_kernel *kernel; /* pose kernel, copied; NULL: RBF + white (defaults below) */
-  const tplvm_real *x_init; /* n x q starting latent positions (ld q), finite; NULL: PCA */
+  int n, d, q;                  /* frames >= 2, data dimensions >= 1, latent 1 <= q <= min(d, 64) */
+  const tplvm_real *y;          /* n x d data, copied; finite, |Y| <= 1e300 (else DATA_RANGE) */
+  size_t ldy;                   /* leading dimension of y; 0 means d; else >= d */
+  const tplvm_kernel *kernel;   /* pose kernel, copied; NULL: RBF + white (defaults below) */
+  const tplvm_real *x_init;     /* n x q starting latent positions (ld q), finite; NULL: PCA */
   tplvm_real x_prior_precision; /* lambda of a Gaussian prior on X; 0: none; >= 0, finite */
-  int scale_data;           /* 1: divide each channel by its std (tplvm_gplvm_normalisation); 0 */
-  int no_hyper_prior;       /* 1: drop sum ln theta (GPy's convention); default 0: keep it */
-  int no_centre;            /* 1: keep Y's mean (GPy; scales are then RMS about 0); 0: centre */
-  int include_constants;    /* 1: add the Gaussian normalising constants; default 0 */
+  int scale_data;        /* 1: divide each channel by its std (tplvm_gplvm_normalisation); 0 */
+  int no_hyper_prior;    /* 1: drop sum ln theta (GPy's convention); default 0: keep it */
+  int no_centre;         /* 1: keep Y's mean (GPy; scales are then RMS about 0); 0: centre */
+  int include_constants; /* 1: add the Gaussian normalising constants; default 0 */
   tplvm_dynamics_desc dynamics; /* the GPDM prior (>>dynamics); zero: none */
   const int *const *ll_nbr; /* LL prior: q pointers (NULL: none there) to n x ll_k; NULL: none */
   const tplvm_real *const *ll_w; /* its weights, n x ll_k, non-NULL exactly where ll_nbr is */
-  int ll_k;                 /* neighbours per point, 1 <= ll_k < n, when the prior is used */
-  tplvm_real ll_sigma2;     /* sigma^2 of the LL prior; > 0 and finite when it is used */
+  int ll_k;                      /* neighbours per point, 1 <= ll_k < n, when the prior is used */
+  tplvm_real ll_sigma2;          /* sigma^2 of the LL prior; > 0 and finite when it is used */
   const tplvm_real *const *bc_k; /* q n x n or NULL; NULL: none (NOTES: back-constraints) */
-  const int *bc_phase;      /* q TPLVM_PHASE_*; NULL: no learnable phase (NOTES: learnable phase) */
-  const tplvm_real *phase;  /* with bc_phase: the n starting phases, radians, finite */
-  int n_phase;              /* with bc_phase: the entries in phase, must be n */
-  tplvm_real phase_gamma;   /* with bc_phase: the phase RBF's gamma, > 0 and finite */
+  const int *bc_phase;     /* q TPLVM_PHASE_*; NULL: no learnable phase (NOTES: learnable phase) */
+  const tplvm_real *phase; /* with bc_phase: the n starting phases, radians, finite */
+  int n_phase;             /* with bc_phase: the entries in phase, must be n */
+  tplvm_real phase_gamma;  /* with bc_phase: the phase RBF's gamma, > 0 and finite */
 } tplvm_gplvm_desc;
 
 enum { TPLVM_PHASE_NONE = 0, TPLVM_PHASE_COS = 1, TPLVM_PHASE_SIN = 2 };
@@ -806,8 +833,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_set_params(tplvm_gplvm *model, const tplvm_re
    Does not change the model's parameters; uses the model's workspace: no allocation, not to be
    called on one model from two threads at once. TPLVM_ERR_NOT_PD when K(X,X) is not PD at p,
    TPLVM_ERR_NOT_FINITE for a non-finite p; *f and grad untouched then. */
-TPLVM_DEF tplvm_result tplvm_gplvm_objective(tplvm_gplvm *model, const tplvm_real *p,
-                                             tplvm_real *f, tplvm_real *grad);
+TPLVM_DEF tplvm_result tplvm_gplvm_objective(tplvm_gplvm *model, const tplvm_real *p, tplvm_real *f,
+                                             tplvm_real *grad);
 
 /* Fit by L-BFGS on X and ln theta from the current parameters (PCA after create). The best
    point found is kept whatever the stop reason; report (optional) says why it stopped.
@@ -840,8 +867,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_save(const tplvm_gplvm *model, void *buf, siz
    tplvm_gplvm_file_info's load_bytes first; the load allocates at most that. */
 typedef struct tplvm_model_info {
   int n, d, q, n_activities, n_sequences; /* frames, data and latent dims, dynamics (0: none) */
-  unsigned version;                      /* of the file */
-  size_t load_bytes;                     /* tplvm_gplvm_load's peak; SIZE_MAX: would not fit */
+  unsigned version;                       /* of the file */
+  size_t load_bytes;                      /* tplvm_gplvm_load's peak; SIZE_MAX: would not fit */
 } tplvm_model_info;
 /* What a model file (buf, size bytes) holds into info (out), checked as tplvm_gplvm_load
    checks the file (same codes), without allocating; no context (errors not logged). */
@@ -945,28 +972,28 @@ TPLVM_DEF tplvm_result tplvm_gplvm_simulate(const tplvm_gplvm *model, const tplv
    (w = D/Q for a balanced model, else 1; no prior on the first frame); with -1 the frames are
    independent. */
 typedef struct tplvm_infer_desc {
-  int T;                        /* frames, >= 1 */
-  const tplvm_real *y;          /* T x D, data units; NaN: missing (a frame needs one observed) */
-  size_t ldy;                   /* >= D */
-  int activity;                 /* >= 0: one sequence under that activity's dynamics; -1: none */
-  const tplvm_real *x_start;    /* optional T x Q start (ld_start >= Q), tried with the others */
-  size_t ld_start;              /* leading dimension of x_start, >= Q when it is given */
+  int T;                          /* frames, >= 1 */
+  const tplvm_real *y;            /* T x D, data units; NaN: missing (a frame needs one observed) */
+  size_t ldy;                     /* >= D */
+  int activity;                   /* >= 0: one sequence under that activity's dynamics; -1: none */
+  const tplvm_real *x_start;      /* optional T x Q start (ld_start >= Q), tried with the others */
+  size_t ld_start;                /* leading dimension of x_start, >= Q when it is given */
   const tplvm_lbfgs_param *param; /* NULL: defaults (1000 iterations at most) */
 } tplvm_infer_desc;
 
 /* The starts an inference weighs (the one with the lowest objective is optimised). */
 typedef enum tplvm_infer_start {
-  TPLVM_INFER_START_NEAREST,    /* each frame at the nearest training point (GPmat's start) */
-  TPLVM_INFER_START_FRAMES,     /* the frames inferred one by one from there (sequences only) */
-  TPLVM_INFER_START_GIVEN,      /* desc->x_start */
+  TPLVM_INFER_START_NEAREST, /* each frame at the nearest training point (GPmat's start) */
+  TPLVM_INFER_START_FRAMES,  /* the frames inferred one by one from there (sequences only) */
+  TPLVM_INFER_START_GIVEN,   /* desc->x_start */
   TPLVM_INFER_START_COUNT
 } tplvm_infer_start;
 
 typedef struct tplvm_infer_info {
-  tplvm_lbfgs_info lbfgs;     /* the run from the chosen start */
-  tplvm_infer_start start;      /* which start it was */
+  tplvm_lbfgs_info lbfgs;                      /* the run from the chosen start */
+  tplvm_infer_start start;                     /* which start it was */
   tplvm_real f_start[TPLVM_INFER_START_COUNT]; /* objective at each start; NaN: not tried */
-  tplvm_real f;                 /* the objective at x: never above f_start[start] */
+  tplvm_real f;                                /* the objective at x: never above f_start[start] */
 } tplvm_infer_info;
 
 /* Infer: score every start (NEAREST: the training point nearest in the frame's observed
@@ -977,9 +1004,10 @@ typedef struct tplvm_infer_info {
    INVALID_ACTIVITY, NOT_FINITE (Inf in y, NaN or Inf in x_start), NO_OBSERVED (a frame with
    every channel missing), an invalid param's code, OUT_OF_MEMORY. Returns the L-BFGS stop
    reason otherwise. Allocates O(T N) scratch once from the model's context. */
-TPLVM_DEF tplvm_result tplvm_gplvm_infer_from(const tplvm_gplvm *model, const tplvm_infer_desc *desc,
-                                              tplvm_real *x, size_t ldx, tplvm_real *y_full,
-                                              size_t ldyf, tplvm_infer_info *report);
+TPLVM_DEF tplvm_result tplvm_gplvm_infer_from(const tplvm_gplvm *model,
+                                              const tplvm_infer_desc *desc, tplvm_real *x,
+                                              size_t ldx, tplvm_real *y_full, size_t ldyf,
+                                              tplvm_infer_info *report);
 /* The inference objective (the one above) at latent points x (T x Q): its value into *f and,
    with grad (optional, T x Q, ld Q), its gradient. Errors as tplvm_gplvm_infer_from's, and
    NOT_FINITE when x or the objective is not finite. Allocates O(T N) scratch from the
@@ -991,9 +1019,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer_objective(const tplvm_gplvm *model,
 /* tplvm_gplvm_infer_from with a desc of T, y, ldy, activity and param (no caller's start)
    and only the final run's report: same outputs, returns and allocation. */
 TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *model, int T, const tplvm_real *y,
-                                         size_t ldy, int activity,
-                                         const tplvm_lbfgs_param *param, tplvm_real *x,
-                                         size_t ldx, tplvm_real *y_full, size_t ldyf,
+                                         size_t ldy, int activity, const tplvm_lbfgs_param *param,
+                                         tplvm_real *x, size_t ldx, tplvm_real *y_full, size_t ldyf,
                                          tplvm_lbfgs_info *report);
 
 /* ============================================================================================
@@ -1024,37 +1051,42 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *model, int T, const 
 #define TPLVM_JOINT_NAME 64
 
 typedef enum tplvm_channel {
-  TPLVM_CH_XPOS, TPLVM_CH_YPOS, TPLVM_CH_ZPOS, TPLVM_CH_XROT, TPLVM_CH_YROT, TPLVM_CH_ZROT,
+  TPLVM_CH_XPOS,
+  TPLVM_CH_YPOS,
+  TPLVM_CH_ZPOS,
+  TPLVM_CH_XROT,
+  TPLVM_CH_YROT,
+  TPLVM_CH_ZROT,
   TPLVM_CH_COUNT
 } tplvm_channel;
 
 typedef struct tplvm_joint {
   char name[TPLVM_JOINT_NAME];
-  int parent;                /* -1 for the root */
-  double offset[3];          /* o_j: from the parent joint, in the parent's rest frame */
-  int n_channels;            /* 0..6 */
-  tplvm_channel channel[6];  /* in data order */
-  int first_channel;         /* index of its first channel in a motion row */
-  int rot_reversed;          /* 0: E = R1 R2 R3 in listed order (BVH); 1: E = R3 R2 R1 (ASF) */
-  double axis[9];            /* C_j, row-major; identity for BVH */
-  double limits[6][2];       /* ASF limits of each channel (min, max); 0 0 when none given */
-  int has_end;               /* 1: an End Site follows (BVH), or a leaf bone's tip (ASF) */
+  int parent;               /* -1 for the root */
+  double offset[3];         /* o_j: from the parent joint, in the parent's rest frame */
+  int n_channels;           /* 0..6 */
+  tplvm_channel channel[6]; /* in data order */
+  int first_channel;        /* index of its first channel in a motion row */
+  int rot_reversed;         /* 0: E = R1 R2 R3 in listed order (BVH); 1: E = R3 R2 R1 (ASF) */
+  double axis[9];           /* C_j, row-major; identity for BVH */
+  double limits[6][2];      /* ASF limits of each channel (min, max); 0 0 when none given */
+  int has_end;              /* 1: an End Site follows (BVH), or a leaf bone's tip (ASF) */
   double end_offset[3];
 } tplvm_joint;
 
 typedef struct tplvm_motion {
-  tplvm_context ctx;         /* the allocator that made it */
+  tplvm_context ctx; /* the allocator that made it */
   int n_joints, n_channels, n_frames;
-  double frame_time;         /* seconds per frame (ASF/AMC: 1/120 unless told otherwise) */
-  double length_unit;        /* ASF :units length (lengths are stored as in the file); 1 BVH */
-  double metres_per_unit;    /* metres per unit, 0: unknown; ASF: 0.0254 / length (CMU inches) */
-  tplvm_joint *joints;       /* n_joints */
-  double *motion;            /* n_frames x n_channels */
+  double frame_time;      /* seconds per frame (ASF/AMC: 1/120 unless told otherwise) */
+  double length_unit;     /* ASF :units length (lengths are stored as in the file); 1 BVH */
+  double metres_per_unit; /* metres per unit, 0: unknown; ASF: 0.0254 / length (CMU inches) */
+  tplvm_joint *joints;    /* n_joints */
+  double *motion;         /* n_frames x n_channels */
 } tplvm_motion;
 
 typedef struct tplvm_parse_info {
-  int line;                  /* 1-based line of the problem, 0 if none */
-  const char *what;          /* a static description ("" with TPLVM_NO_STRINGS) */
+  int line;         /* 1-based line of the problem, 0 if none */
+  const char *what; /* a static description ("" with TPLVM_NO_STRINGS) */
 } tplvm_parse_info;
 
 /* Free a motion with the allocator that made it. NULL is fine. */
@@ -1067,7 +1099,7 @@ TPLVM_DEF int tplvm_motion_find_joint(const tplvm_motion *motion, const char *na
    TPLVM_ERR_PARSE. Also TPLVM_ERR_JOINT_NAME (a name not whole or not unique),
    OUT_OF_MEMORY. */
 TPLVM_DEF tplvm_result tplvm_bvh_load(const tplvm_context *ctx, const char *text, size_t len,
-                                       tplvm_motion **out, tplvm_parse_info *err);
+                                      tplvm_motion **out, tplvm_parse_info *err);
 /* Acclaim skeleton (ASF): :units (length, angle deg or rad), :root (order, axis, position,
    orientation), :bonedata (id, name, direction, length, axis with its order, dof, limits),
    :hierarchy. The result has the skeleton and no frames; one joint per bone plus the root, in
@@ -1081,7 +1113,7 @@ TPLVM_DEF tplvm_result tplvm_bvh_load(const tplvm_context *ctx, const char *text
    Returns TPLVM_OK, TPLVM_ERR_PARSE (err, optional, says where) or OUT_OF_MEMORY; *out (out)
    is allocated from ctx, untouched on failure. */
 TPLVM_DEF tplvm_result tplvm_asf_load(const tplvm_context *ctx, const char *text, size_t len,
-                                       tplvm_motion **out, tplvm_parse_info *err);
+                                      tplvm_motion **out, tplvm_parse_info *err);
 /* Acclaim motion (AMC) for the skeleton of an ASF: frames numbered from 1 in order, each
    naming every bone with dof once, values in dof order. The result is a copy of the skeleton
    with the frames (frame_time 1/120 s, CMU's rate). Values are degrees unless a :RADIANS
@@ -1116,7 +1148,7 @@ enum { TPLVM_BVH_PORTABLE = 0, TPLVM_BVH_OWN_CHANNELS = 1 };
    TPLVM_ERR_REPEATED_AXIS), nesting deeper than 256 (TPLVM_ERR_TOO_DEEP), a malformed
    skeleton (TPLVM_ERR_INVALID_SKELETON). No allocation. */
 TPLVM_DEF tplvm_result tplvm_bvh_save(const tplvm_motion *bvh, unsigned flags, char *buf,
-                                       size_t cap, size_t *size);
+                                      size_t cap, size_t *size);
 /* File forms (NAMES): as the memory forms, plus TPLVM_ERR_IO. _load_file reads the file
    whole into a buffer from ctx (s + 1 bytes); bvh_save_file builds the text in one buffer
    from the motion's context. */
@@ -1175,9 +1207,8 @@ TPLVM_DEF tplvm_result tplvm_fk_end(const tplvm_motion *skeleton, const tplvm_re
    position channels. Errors: INVALID_SIZE (n_sel < 1), NO_SUCH_JOINT (sel), INVALID_STRIDE
    (ldj < n_channels), NOT_FINITE (frame), INVALID_SKELETON. No allocation. */
 TPLVM_DEF tplvm_result tplvm_fk_jacobian(const tplvm_motion *skeleton, const tplvm_real *frame,
-                                         const tplvm_real *pos, const tplvm_real *rot,
-                                         int n_sel, const int *sel, tplvm_real *jac,
-                                         size_t ldj);
+                                         const tplvm_real *pos, const tplvm_real *rot, int n_sel,
+                                         const int *sel, tplvm_real *jac, size_t ldj);
 
 /* ============================================================================================
    >>features feature vectors for learning, one per frame, and back to joint channels
@@ -1199,10 +1230,10 @@ TPLVM_DEF tplvm_result tplvm_fk_jacobian(const tplvm_motion *skeleton, const tpl
 typedef enum tplvm_up_axis { TPLVM_UP_Y = 0, TPLVM_UP_Z, TPLVM_UP_X, TPLVM_UP_COUNT } tplvm_up_axis;
 
 typedef struct tplvm_features_desc {
-  tplvm_up_axis up;               /* default TPLVM_UP_Y (BVH, CMU ASF) */
-  int absolute_root;              /* 1: root channels kept as they are; default 0 */
-  const unsigned char *drop;      /* n_channels 0/1 flags, 1: leave out (not the root's); NULL */
-  int no_normalise;               /* 1: features in channel units; default 0 */
+  tplvm_up_axis up;          /* default TPLVM_UP_Y (BVH, CMU ASF) */
+  int absolute_root;         /* 1: root channels kept as they are; default 0 */
+  const unsigned char *drop; /* n_channels 0/1 flags, 1: leave out (not the root's); NULL */
+  int no_normalise;          /* 1: features in channel units; default 0 */
 } tplvm_features_desc;
 
 typedef struct tplvm_features tplvm_features;
@@ -1239,8 +1270,8 @@ TPLVM_DEF tplvm_result tplvm_features_normalisation(const tplvm_features *f, tpl
    cap < *size; no allocation. File forms as in >>motion. */
 TPLVM_DEF tplvm_result tplvm_features_save(const tplvm_features *f, void *buf, size_t cap,
                                            size_t *size);
-TPLVM_DEF tplvm_result tplvm_features_load(const tplvm_context *ctx, const void *buf,
-                                           size_t size, tplvm_features **out);
+TPLVM_DEF tplvm_result tplvm_features_load(const tplvm_context *ctx, const void *buf, size_t size,
+                                           tplvm_features **out);
 #ifndef TPLVM_NO_STDIO
 TPLVM_DEF tplvm_result tplvm_features_save_file(const tplvm_features *f, const char *path);
 TPLVM_DEF tplvm_result tplvm_features_load_file(const tplvm_context *ctx, const char *path,
@@ -1281,38 +1312,38 @@ TPLVM_DEF tplvm_result tplvm_features_decode(const tplvm_features *f, int T, con
    ============================================================================================ */
 
 typedef struct tplvm_constraint {
-  int frame;                 /* 0 .. T-1 (else TPLVM_ERR_INVALID_CONSTRAINT, as every field) */
-  int joint;                 /* joint index in the skeleton */
-  int end_site;              /* 1: the joint's end site (its tip) rather than the joint */
-  tplvm_real target[3];      /* world position, skeleton units */
+  int frame;            /* 0 .. T-1 (else TPLVM_ERR_INVALID_CONSTRAINT, as every field) */
+  int joint;            /* joint index in the skeleton */
+  int end_site;         /* 1: the joint's end site (its tip) rather than the joint */
+  tplvm_real target[3]; /* world position, skeleton units */
 } tplvm_constraint;
 
 /* Zero-initialise, then set model, features, skeleton, T and the constraints. */
 typedef struct tplvm_animate_desc {
-  const tplvm_gplvm *model;        /* with dynamics, fitted on features of this mapping */
-  const tplvm_features *features;  /* heading-invariant (not absolute_root) */
-  const tplvm_motion *skeleton;    /* the skeleton the features were made for */
-  int T;                           /* frames to make, >= 2 */
-  int activity;                    /* whose dynamics give L_dyn; default 0; [0, M) */
-  int n_constraints;               /* >= 1 */
+  const tplvm_gplvm *model;       /* with dynamics, fitted on features of this mapping */
+  const tplvm_features *features; /* heading-invariant (not absolute_root) */
+  const tplvm_motion *skeleton;   /* the skeleton the features were made for */
+  int T;                          /* frames to make, >= 2 */
+  int activity;                   /* whose dynamics give L_dyn; default 0; [0, M) */
+  int n_constraints;              /* >= 1 */
   const tplvm_constraint *constraints;
-  tplvm_real units_per_metre;      /* skeleton length units in a metre; 0 means 1; >= 0 */
-  tplvm_real tolerance;            /* largest residual allowed, skeleton units; 0: 1 mm; >= 0 */
-  tplvm_real smooth_sigma2;        /* sigma_s^2 of L_smooth; 0 means 1; >= 0 */
-  int max_rounds;                  /* augmented-Lagrangian rounds; 0 means 15; >= 0 */
-  int max_starts;                  /* training points simulated from; 0: every one; >= 0 */
-  const tplvm_lbfgs_param *param;  /* each round's optimiser; NULL: defaults, 500 iterations */
-  tplvm_progress_fn progress;      /* optional, each round's; nonzero stops (TPLVM_CANCELLED) */
-  void *user;                      /* passed to progress */
+  tplvm_real units_per_metre;     /* skeleton length units in a metre; 0 means 1; >= 0 */
+  tplvm_real tolerance;           /* largest residual allowed, skeleton units; 0: 1 mm; >= 0 */
+  tplvm_real smooth_sigma2;       /* sigma_s^2 of L_smooth; 0 means 1; >= 0 */
+  int max_rounds;                 /* augmented-Lagrangian rounds; 0 means 15; >= 0 */
+  int max_starts;                 /* training points simulated from; 0: every one; >= 0 */
+  const tplvm_lbfgs_param *param; /* each round's optimiser; NULL: defaults, 500 iterations */
+  tplvm_progress_fn progress;     /* optional, each round's; nonzero stops (TPLVM_CANCELLED) */
+  void *user;                     /* passed to progress */
 } tplvm_animate_desc;
 
 typedef struct tplvm_animate_info {
-  tplvm_real max_residual;         /* largest |f(y) - u| at the result, skeleton units */
+  tplvm_real max_residual;            /* largest |f(y) - u| at the result, skeleton units */
   tplvm_real l_pose, l_dyn, l_smooth; /* the objective's terms at the result */
   int rounds, evaluations;
-  int start_frame;                 /* the training frame the chosen start begins at */
-  int start_window;                /* 1: a window of training frames; 0: a simulation */
-  tplvm_real start_residual;       /* its largest residual after the rigid placement */
+  int start_frame;           /* the training frame the chosen start begins at */
+  int start_window;          /* 1: a window of training frames; 0: a simulation */
+  tplvm_real start_residual; /* its largest residual after the rigid placement */
 } tplvm_animate_info;
 
 /* Solve for the sequence: y (out, T x D features, ld ldy; decode with tplvm_features_decode
@@ -1357,24 +1388,24 @@ TPLVM_DEF tplvm_result tplvm_animate_objective(const tplvm_animate_desc *desc, c
    states and skeletons) still load.
    ============================================================================================ */
 
-#define TPLVM_NAME_MAX 32          /* bytes of an activity name, its terminating zero included */
+#define TPLVM_NAME_MAX 32 /* bytes of an activity name, its terminating zero included */
 
 typedef struct tplvm_runtime tplvm_runtime;
 typedef struct tplvm_runtime_state tplvm_runtime_state;
 
 /* Optional parts of a runtime: zero-initialise, set what you have. */
 typedef struct tplvm_runtime_desc {
-  const tplvm_features *features;       /* the mapping the model's data came from (dim = D) */
-  const tplvm_motion *skeleton;         /* its skeleton (needs features); frames not kept */
-  tplvm_real frame_time;                /* seconds per frame; 0: the skeleton's, or unknown */
-  const char *const *activity_names;    /* M names shorter than TPLVM_NAME_MAX; NULL: none */
+  const tplvm_features *features;    /* the mapping the model's data came from (dim = D) */
+  const tplvm_motion *skeleton;      /* its skeleton (needs features); frames not kept */
+  tplvm_real frame_time;             /* seconds per frame; 0: the skeleton's, or unknown */
+  const char *const *activity_names; /* M names shorter than TPLVM_NAME_MAX; NULL: none */
 } tplvm_runtime_desc;
 
 typedef struct tplvm_runtime_info {
   int n, d, q, n_activities, n_sequences; /* training points, data and latent dims, starts */
   int has_features, has_skeleton, n_joints, n_channels;
   tplvm_real frame_time;
-  size_t state_bytes;                   /* tplvm_runtime_state_size */
+  size_t state_bytes; /* tplvm_runtime_state_size */
 } tplvm_runtime_info;
 
 /* Runtime of a fitted model with dynamics (TPLVM_ERR_NO_DYNAMICS otherwise); desc may be NULL.
@@ -1385,8 +1416,8 @@ typedef struct tplvm_runtime_info {
 TPLVM_DEF tplvm_result tplvm_runtime_create(const tplvm_context *ctx, const tplvm_gplvm *model,
                                             const tplvm_runtime_desc *desc, tplvm_runtime **out);
 /* tplvm_runtime_create with no optional parts: same returns and allocation. */
-TPLVM_DEF tplvm_result tplvm_runtime_from_model(const tplvm_context *ctx,
-                                                const tplvm_gplvm *model, tplvm_runtime **out);
+TPLVM_DEF tplvm_result tplvm_runtime_from_model(const tplvm_context *ctx, const tplvm_gplvm *model,
+                                                tplvm_runtime **out);
 /* Free a runtime with the allocator that made it. NULL is fine. */
 TPLVM_DEF void tplvm_runtime_destroy(tplvm_runtime *rt);
 /* Serialise into buf (capacity cap bytes). *size gets the bytes needed; with buf NULL only the
@@ -1576,8 +1607,8 @@ TPLVM_DEF tplvm_result tplvm_asf_parse(const tplvm_context *ctx, const char *tex
                                        tplvm_motion **out, tplvm_parse_info *err)
     TPLVM__DEPRECATED("tplvm_asf_load");
 /* with the skeleton's context, as in 0.9.0 */
-TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *skeleton, const char *text,
-                                       size_t len, tplvm_motion **out, tplvm_parse_info *err)
+TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *skeleton, const char *text, size_t len,
+                                       tplvm_motion **out, tplvm_parse_info *err)
     TPLVM__DEPRECATED("tplvm_amc_load");
 TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *bvh, unsigned flags, char *buf,
                                        size_t cap, size_t *size)
@@ -1660,7 +1691,9 @@ TPLVM_DEF const char *tplvm_result_string(tplvm_result r) {
   return "";
 #else
   switch (r) {
-#define TPLVM__CASE(name, value, text) case name: return text;
+#define TPLVM__CASE(name, value, text) \
+  case name: \
+    return text;
     TPLVM__RESULTS(TPLVM__CASE)
 #undef TPLVM__CASE
     default: return "unknown result";
@@ -1709,10 +1742,16 @@ static tplvm_result tplvm__log_item(const tplvm_context *c, tplvm_result code, c
   size_t n = 0, k = 0;
   unsigned long u = item < 0 ? 0ul - (unsigned long)item : (unsigned long)item;
   if (!c || !c->logger.func) return code;
-  while (message[n] && n < sizeof buf - 26) { buf[n] = message[n]; ++n; }
+  while (message[n] && n < sizeof buf - 26) {
+    buf[n] = message[n];
+    ++n;
+  }
   buf[n++] = ' ';
   if (item < 0) buf[n++] = '-';
-  do { dig[k++] = (char)('0' + (int)(u % 10u)); u /= 10u; } while (u);
+  do {
+    dig[k++] = (char)('0' + (int)(u % 10u));
+    u /= 10u;
+  } while (u);
   while (k) buf[n++] = dig[--k];
   buf[n] = 0;
   return tplvm__log(c, TPLVM_LOG_ERROR, code, buf, line);
@@ -1721,7 +1760,8 @@ static tplvm_result tplvm__log_item(const tplvm_context *c, tplvm_result code, c
   return tplvm__log(c, TPLVM_LOG_ERROR, code, message, line);
 #endif
 }
-#define TPLVM__FAILI(ctx, code, msg, item) tplvm__log_item((ctx), (code), (msg), (long)(item), __LINE__)
+#define TPLVM__FAILI(ctx, code, msg, item) \
+  tplvm__log_item((ctx), (code), (msg), (long)(item), __LINE__)
 
 static int tplvm__flag_ok(int v) { return v == 0 || v == 1; }
 
@@ -1785,11 +1825,11 @@ static int *tplvm__take_ints(tplvm__carve *c, size_t n) {
    allocated for a file that is not sound and what is allocated is bounded by its size; then,
    once the object is allocated with the sizes read, a pass that stores. */
 typedef struct tplvm__io {
-  unsigned char *w;          /* writing: the output, NULL to count bytes only */
-  const unsigned char *r;    /* reading: the input */
-  size_t at, size;           /* position; bytes of input when reading */
+  unsigned char *w;       /* writing: the output, NULL to count bytes only */
+  const unsigned char *r; /* reading: the input */
+  size_t at, size;        /* position; bytes of input when reading */
   int reading;
-  tplvm_result err;          /* reading: the first failure (TRUNCATED or CORRUPT) */
+  tplvm_result err; /* reading: the first failure (TRUNCATED or CORRUPT) */
 } tplvm__io;
 
 static void tplvm__io_writer(tplvm__io *io, void *buf) {
@@ -1921,8 +1961,10 @@ static void tplvm__io_real(tplvm__io *io, double *v, double lo, double hi) {
   tplvm__io_f64s(io, &t, 1, 1);
   if (!io->reading) return;
   *v = 0.0;
-  if (io->err == TPLVM_OK && !(t >= lo && t <= hi)) tplvm__io_bad(io, TPLVM_ERR_CORRUPT);
-  else if (io->err == TPLVM_OK) *v = t;
+  if (io->err == TPLVM_OK && !(t >= lo && t <= hi))
+    tplvm__io_bad(io, TPLVM_ERR_CORRUPT);
+  else if (io->err == TPLVM_OK)
+    *v = t;
 }
 /* A string of fewer than cap bytes with no NUL: u32 length, then the bytes; always stored. */
 static void tplvm__io_str(tplvm__io *io, char *s, size_t cap) {
@@ -2038,7 +2080,7 @@ static tplvm_result tplvm__io_open(tplvm__io *io, const void *buf, size_t size,
   tail.at = size - 8;
   tplvm__io_u64(&tail, &stored);
   if (stored != tplvm__fnv1a(io->r, size - 8)) { /* cut short, or changed? */
-    if (*version >= sectioned_from) { /* cut short when a section runs past the end */
+    if (*version >= sectioned_from) {            /* cut short when a section runs past the end */
       tplvm__io walk, sec;
       unsigned tag;
       tplvm__io_reader(&walk, buf, size - 8); /* the sections must end where the sum starts */
@@ -2157,15 +2199,27 @@ TPLVM__INLINE __m512d tplvm__exp8(__m512d x) {
   const __m512d log2e = _mm512_set1_pd(1.4426950408889634);
   const __m512d ln2hi = _mm512_set1_pd(6.93147180369123816490e-01);
   const __m512d ln2lo = _mm512_set1_pd(1.90821492927058770002e-10);
-  static const double c[14] = {1.0, 1.0, 0.5, 1.0 / 6.0, 1.0 / 24.0, 1.0 / 120.0, 1.0 / 720.0,
-                               1.0 / 5040.0, 1.0 / 40320.0, 1.0 / 362880.0, 1.0 / 3628800.0,
-                               1.0 / 39916800.0, 1.0 / 479001600.0, 1.0 / 6227020800.0};
+  static const double c[14] = {1.0,
+                               1.0,
+                               0.5,
+                               1.0 / 6.0,
+                               1.0 / 24.0,
+                               1.0 / 120.0,
+                               1.0 / 720.0,
+                               1.0 / 5040.0,
+                               1.0 / 40320.0,
+                               1.0 / 362880.0,
+                               1.0 / 3628800.0,
+                               1.0 / 39916800.0,
+                               1.0 / 479001600.0,
+                               1.0 / 6227020800.0};
   __mmask8 under = _mm512_cmp_pd_mask(x, lo, _CMP_LT_OQ);
   __m512d xc = _mm512_mask_blend_pd(_mm512_cmp_pd_mask(x, hi, _CMP_GT_OQ), x, hi);
   __m512d k, r, r2, r4, p01, p23, p45, p67, p89, pab, pcd, p;
   xc = _mm512_mask_blend_pd(under, xc, lo); /* blends, not min/max (g++ 12 warnings) */
   k = _mm512_mul_pd(xc, log2e); /* masked forms: the unmasked ones trip g++ 12 warnings */
-  k = _mm512_mask_roundscale_pd(k, (__mmask8)0xFF, k, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  k = _mm512_mask_roundscale_pd(k, (__mmask8)0xFF, k,
+                                _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
   r = _mm512_fnmadd_pd(k, ln2lo, _mm512_fnmadd_pd(k, ln2hi, xc));
   /* Estrin's scheme: depth 5 instead of 13 dependent multiply-adds */
   r2 = _mm512_mul_pd(r, r);
@@ -2194,7 +2248,8 @@ static void tplvm__exp_scaled(const double *in, double h, double s, double *v, i
 #ifdef TPLVM__SIMD_AVX512
   const __m512d vh = _mm512_set1_pd(h), vs = _mm512_set1_pd(s);
   for (; j + 8 <= m; j += 8)
-    _mm512_storeu_pd(v + j, _mm512_mul_pd(vs, tplvm__exp8(_mm512_mul_pd(vh, _mm512_loadu_pd(in + j)))));
+    _mm512_storeu_pd(v + j,
+                     _mm512_mul_pd(vs, tplvm__exp8(_mm512_mul_pd(vh, _mm512_loadu_pd(in + j)))));
 #endif
   for (; j < m; ++j) v[j] = s * exp(h * in[j]);
 }
@@ -2323,8 +2378,14 @@ static double tplvm__scale10(double v, int k) {
 static int tplvm__cmp_dec_bin(const tplvm__big *D, int E, uint64_t K, int s) {
   tplvm__big a = *D, b;
   tplvm__big_set(&b, K);
-  if (E >= 0) tplvm__big_pow10(&a, E); else tplvm__big_pow10(&b, -E);
-  if (s >= 0) tplvm__big_shl(&b, s); else tplvm__big_shl(&a, -s);
+  if (E >= 0)
+    tplvm__big_pow10(&a, E);
+  else
+    tplvm__big_pow10(&b, -E);
+  if (s >= 0)
+    tplvm__big_shl(&b, s);
+  else
+    tplvm__big_shl(&a, -s);
   return tplvm__big_cmp(&a, &b);
 }
 
@@ -2343,17 +2404,26 @@ static int tplvm__parse_double(const char *t, size_t n, double *out) {
     any = 1;
     if (!nd && *p == '0') continue;
     tplvm__big_muladd(&D, 10u, (uint32_t)(*p - '0'));
-    if (nd19 < 19) { m19 = m19 * 10u + (uint64_t)(*p - '0'); nd19++; }
+    if (nd19 < 19) {
+      m19 = m19 * 10u + (uint64_t)(*p - '0');
+      nd19++;
+    }
     nd++;
   }
   if (p < end && *p == '.') {
     ++p;
     for (; p < end && *p >= '0' && *p <= '9'; ++p) {
       any = 1;
-      if (!nd && *p == '0') { E--; continue; }
+      if (!nd && *p == '0') {
+        E--;
+        continue;
+      }
       tplvm__big_muladd(&D, 10u, (uint32_t)(*p - '0'));
       E--;
-      if (nd19 < 19) { m19 = m19 * 10u + (uint64_t)(*p - '0'); nd19++; }
+      if (nd19 < 19) {
+        m19 = m19 * 10u + (uint64_t)(*p - '0');
+        nd19++;
+      }
       nd++;
     }
   }
@@ -2367,11 +2437,17 @@ static int tplvm__parse_double(const char *t, size_t n, double *out) {
     if (!digits) return 0;
   }
   if (p != end) return 0;
-  if (!nd) { *out = neg ? -0.0 : 0.0; return 1; }
+  if (!nd) {
+    *out = neg ? -0.0 : 0.0;
+    return 1;
+  }
   E += esign * ee;
   /* D 10^E, D of nd digits: beyond 10^309 it overflows, below 10^-344 it rounds to 0 */
   if (nd + E > 310) return 0;
-  if (nd + E < -345) { *out = neg ? -0.0 : 0.0; return 1; }
+  if (nd + E < -345) {
+    *out = neg ? -0.0 : 0.0;
+    return 1;
+  }
   z = tplvm__scale10((double)m19, E + (nd - nd19)); /* within a few units */
   if (!(z <= DBL_MAX)) z = DBL_MAX;
   for (;;) { /* move z by one unit until D 10^E lies within half a unit of it */
@@ -2386,11 +2462,21 @@ static int tplvm__parse_double(const char *t, size_t n, double *out) {
     }
     tplvm__dbl_split(z, &f, &e);
     c = tplvm__cmp_dec_bin(&D, E, 2u * f + 1u, e - 1);
-    if (c > 0 || (c == 0 && (f & 1u))) { z = nextafter(z, HUGE_VAL); if (c == 0) break; continue; }
+    if (c > 0 || (c == 0 && (f & 1u))) {
+      z = nextafter(z, HUGE_VAL);
+      if (c == 0) break;
+      continue;
+    }
     if (c == 0) break;
-    if (f == ((uint64_t)1 << 52) && e > -1074) c = tplvm__cmp_dec_bin(&D, E, 4u * f - 1u, e - 2);
-    else c = tplvm__cmp_dec_bin(&D, E, 2u * f - 1u, e - 1);
-    if (c < 0 || (c == 0 && (f & 1u))) { z = nextafter(z, 0.0); if (c == 0) break; continue; }
+    if (f == ((uint64_t)1 << 52) && e > -1074)
+      c = tplvm__cmp_dec_bin(&D, E, 4u * f - 1u, e - 2);
+    else
+      c = tplvm__cmp_dec_bin(&D, E, 2u * f - 1u, e - 1);
+    if (c < 0 || (c == 0 && (f & 1u))) {
+      z = nextafter(z, 0.0);
+      if (c == 0) break;
+      continue;
+    }
     break;
   }
   if (!(z <= DBL_MAX)) return 0;
@@ -2407,18 +2493,31 @@ static int tplvm__format_g(double v, int p, char *out) {
   if (v != v || fabs(v) > DBL_MAX || p < 1 || p > 17) return 0;
   for (i = 1; i < p; ++i) P16 *= 10u; /* 10^(p-1) <= q < 10^p */
   P17 = P16 * 10u;
-  if (v < 0.0 || (v == 0.0 && 1.0 / v < 0.0)) { out[len++] = '-'; v = -v; }
-  if (v == 0.0) { out[len++] = '0'; out[len] = 0; return len; }
+  if (v < 0.0 || (v == 0.0 && 1.0 / v < 0.0)) {
+    out[len++] = '-';
+    v = -v;
+  }
+  if (v == 0.0) {
+    out[len++] = '0';
+    out[len] = 0;
+    return len;
+  }
   tplvm__dbl_split(v, &f, &e);
   k = (int)floor(log10(v)); /* decimal exponent, corrected below */
-  for (;;) { /* q = round(v 10^(p-1-k)) exactly: v 10^(p-1-k) = P / Q */
+  for (;;) {                /* q = round(v 10^(p-1-k)) exactly: v 10^(p-1-k) = P / Q */
     tplvm__big P, Q, T;
     double qd = tplvm__scale10(v, p - 1 - k);
     int c;
     tplvm__big_set(&P, f);
     tplvm__big_set(&Q, 1u);
-    if (e >= 0) tplvm__big_shl(&P, e); else tplvm__big_shl(&Q, -e);
-    if (p - 1 - k >= 0) tplvm__big_pow10(&P, p - 1 - k); else tplvm__big_pow10(&Q, k - p + 1);
+    if (e >= 0)
+      tplvm__big_shl(&P, e);
+    else
+      tplvm__big_shl(&Q, -e);
+    if (p - 1 - k >= 0)
+      tplvm__big_pow10(&P, p - 1 - k);
+    else
+      tplvm__big_pow10(&Q, k - p + 1);
     q = qd < 1.0 ? 0u : qd >= 1.8e19 ? (uint64_t)1.8e19 : (uint64_t)qd;
     tplvm__big_mul64(&T, &Q, q);
     while (tplvm__big_cmp(&T, &P) > 0) { /* the estimate is at most a few units high */
@@ -2430,17 +2529,29 @@ static int tplvm__format_g(double v, int p, char *out) {
       tplvm__big_sub(&P, &Q);
       ++q;
     }
-    if (q < P16) { --k; continue; }
-    if (q >= P17) { ++k; continue; }
+    if (q < P16) {
+      --k;
+      continue;
+    }
+    if (q >= P17) {
+      ++k;
+      continue;
+    }
     tplvm__big_shl(&P, 1); /* round: 2 r against Q, ties to even */
     c = tplvm__big_cmp(&P, &Q);
     if (c > 0 || (c == 0 && (q & 1u))) ++q;
-    if (q == P17) { q = P16; ++k; }
+    if (q == P17) {
+      q = P16;
+      ++k;
+    }
     break;
   }
-  for (i = p - 1; i >= 0; --i) { dg[i] = (char)('0' + q % 10u); q /= 10u; }
+  for (i = p - 1; i >= 0; --i) {
+    dg[i] = (char)('0' + q % 10u);
+    q /= 10u;
+  }
   for (nz = p; nz > 1 && dg[nz - 1] == '0'; --nz) {} /* significant digits kept */
-  if (k < -4 || k >= p) { /* d.ddde+XX */
+  if (k < -4 || k >= p) {                            /* d.ddde+XX */
     int a = k < 0 ? -k : k;
     char ex[8];
     int ne = 0;
@@ -2451,7 +2562,10 @@ static int tplvm__format_g(double v, int p, char *out) {
     }
     out[len++] = 'e';
     out[len++] = k < 0 ? '-' : '+';
-    do { ex[ne++] = (char)('0' + a % 10); a /= 10; } while (a);
+    do {
+      ex[ne++] = (char)('0' + a % 10);
+      a /= 10;
+    } while (a);
     if (ne < 2) ex[ne++] = '0';
     while (ne) out[len++] = ex[--ne];
   } else if (k >= 0) { /* ddd.ddd */
@@ -2495,7 +2609,10 @@ static void tplvm__sb_int(tplvm__sb *sb, int v) { /* v >= 0 */
   char t[16];
   int n = 15;
   t[n] = 0;
-  do { t[--n] = (char)('0' + v % 10); v /= 10; } while (v && n > 0);
+  do {
+    t[--n] = (char)('0' + v % 10);
+    v /= 10;
+  } while (v && n > 0);
   tplvm__sb_put(sb, t + n);
 }
 
@@ -2504,7 +2621,6 @@ static void tplvm__sb_g(tplvm__sb *sb, double v, int p) {
   tplvm__format_g(v, p, t);
   tplvm__sb_put(sb, t);
 }
-
 
 /* ============================================================================================
    >>impl-linalg
@@ -2517,7 +2633,8 @@ typedef struct tplvm__la {
   double *work;          /* tplvm__la_work_size(dim) doubles, or NULL for OpenBLAS */
   int dim;               /* largest matrix dimension the work buffer covers */
 } tplvm__la;
-#define TPLVM__LA_COVERS(la, d) TPLVM_ASSERT((la)->backend == TPLVM_BACKEND_OPENBLAS || (d) <= (la)->dim)
+#define TPLVM__LA_COVERS(la, d) \
+  TPLVM_ASSERT((la)->backend == TPLVM_BACKEND_OPENBLAS || (d) <= (la)->dim)
 
 /* DEFAULT with OpenBLAS compiled in: OpenBLAS from matrices of this order up, the built-in
    code below it. On one thread the built-in objective is as fast as OpenBLAS's at every order
@@ -2608,36 +2725,35 @@ static tplvm_result tplvm__resolve_backend(const tplvm_context *c, int n, tplvm_
 #define TPLVM__MAX(a, b) ((a) > (b) ? (a) : (b))
 #define TPLVM__RUP(x, m) ((((x) + (m)-1) / (m)) * (m))
 
-typedef void (*tplvm__ukr_fn)(int kc, const double *ap, const double *bp, double *c,
-                              size_t ldc, double alpha, double beta);
+typedef void (*tplvm__ukr_fn)(int kc, const double *ap, const double *bp, double *c, size_t ldc,
+                              double alpha, double beta);
 
 typedef struct tplvm__ws_s {
-    tplvm__ukr_fn ukr; /* micro-kernel and its tile */
-    int mr, nr;
-    double *ap;   /* packed A block  (MC x KC) */
-    double *bp;   /* packed B panel  (KC x NC) */
-    double *tile; /* MR x NR temp tile */
-    double *scr;  /* scratch for base cases */
+  tplvm__ukr_fn ukr; /* micro-kernel and its tile */
+  int mr, nr;
+  double *ap;   /* packed A block  (MC x KC) */
+  double *bp;   /* packed B panel  (KC x NC) */
+  double *tile; /* MR x NR temp tile */
+  double *scr;  /* scratch for base cases */
 } tplvm__ws;
 
-static size_t tplvm__ws_parts(int n, size_t *ap, size_t *bp, size_t *tile,
-                              size_t *scr)
-{
-    size_t N = (size_t)(n < 1 ? 1 : n);
-    size_t kc = TPLVM__MIN(N, (size_t)TPLVM__KC);
-    *ap = TPLVM__RUP(TPLVM__RUP(TPLVM__MIN(N, (size_t)TPLVM__MC), (size_t)TPLVM__MR_MAX) * kc, (size_t)8);
-    *bp = TPLVM__RUP(TPLVM__RUP(TPLVM__MIN(N, (size_t)TPLVM__NC), (size_t)TPLVM__NR_MAX) * kc, (size_t)8);
-    *tile = TPLVM__RUP((size_t)(TPLVM__MR_MAX * TPLVM__NR_MAX), (size_t)8);
-    *scr = TPLVM__RUP((size_t)TPLVM__SCR_SIZE, (size_t)8);
-    return *ap + *bp + *tile + *scr;
+static size_t tplvm__ws_parts(int n, size_t *ap, size_t *bp, size_t *tile, size_t *scr) {
+  size_t N = (size_t)(n < 1 ? 1 : n);
+  size_t kc = TPLVM__MIN(N, (size_t)TPLVM__KC);
+  *ap = TPLVM__RUP(TPLVM__RUP(TPLVM__MIN(N, (size_t)TPLVM__MC), (size_t)TPLVM__MR_MAX) * kc,
+                   (size_t)8);
+  *bp = TPLVM__RUP(TPLVM__RUP(TPLVM__MIN(N, (size_t)TPLVM__NC), (size_t)TPLVM__NR_MAX) * kc,
+                   (size_t)8);
+  *tile = TPLVM__RUP((size_t)(TPLVM__MR_MAX * TPLVM__NR_MAX), (size_t)8);
+  *scr = TPLVM__RUP((size_t)TPLVM__SCR_SIZE, (size_t)8);
+  return *ap + *bp + *tile + *scr;
 }
 
 /* Number of doubles of workspace needed by the routines for problems whose
    dimensions are all <= n.  Includes 64-byte alignment slack. */
-static size_t tplvm__la_work_size(int n)
-{
-    size_t a, b, t, s;
-    return tplvm__ws_parts(n, &a, &b, &t, &s) + 8;
+static size_t tplvm__la_work_size(int n) {
+  size_t a, b, t, s;
+  return tplvm__ws_parts(n, &a, &b, &t, &s) + 8;
 }
 
 /* ------------------------------------------------------------------ */
@@ -2659,213 +2775,242 @@ static size_t tplvm__la_work_size(int n)
 #if TPLVM__MR_C != 4 && TPLVM__MR_C != 6 && TPLVM__MR_C != 8
 #error "TPLVM__MR_C must be 4, 6 or 8"
 #endif
-#define TPLVM__CST(r, cr)                                                 \
-    do {                                                                  \
-        double *TPLVM__RESTRICT o_ = c + (size_t)(r) * ldc;                      \
-        if (beta == 0.0)                                                  \
-            for (j = 0; j < TPLVM__NR_C; ++j) o_[j] = alpha * cr[j];      \
-        else                                                              \
-            for (j = 0; j < TPLVM__NR_C; ++j)                             \
-                o_[j] = alpha * cr[j] + beta * o_[j];                     \
-    } while (0)
-static void tplvm__ukr_c(int kc, const double *TPLVM__RESTRICT ap,
-                             const double *TPLVM__RESTRICT bp, double *TPLVM__RESTRICT c,
-                             size_t ldc, double alpha, double beta)
-{
-    double c0[TPLVM__NR_C], c1[TPLVM__NR_C], c2[TPLVM__NR_C], c3[TPLVM__NR_C];
+#define TPLVM__CST(r, cr) \
+  do { \
+    double *TPLVM__RESTRICT o_ = c + (size_t)(r)*ldc; \
+    if (beta == 0.0) \
+      for (j = 0; j < TPLVM__NR_C; ++j) o_[j] = alpha * cr[j]; \
+    else \
+      for (j = 0; j < TPLVM__NR_C; ++j) o_[j] = alpha * cr[j] + beta * o_[j]; \
+  } while (0)
+static void tplvm__ukr_c(int kc, const double *TPLVM__RESTRICT ap, const double *TPLVM__RESTRICT bp,
+                         double *TPLVM__RESTRICT c, size_t ldc, double alpha, double beta) {
+  double c0[TPLVM__NR_C], c1[TPLVM__NR_C], c2[TPLVM__NR_C], c3[TPLVM__NR_C];
 #if TPLVM__MR_C > 4
-    double c4[TPLVM__NR_C], c5[TPLVM__NR_C];
+  double c4[TPLVM__NR_C], c5[TPLVM__NR_C];
 #endif
 #if TPLVM__MR_C > 6
-    double c6[TPLVM__NR_C], c7[TPLVM__NR_C];
+  double c6[TPLVM__NR_C], c7[TPLVM__NR_C];
 #endif
-    int j, p;
+  int j, p;
+  for (j = 0; j < TPLVM__NR_C; ++j) {
+    c0[j] = 0.0;
+    c1[j] = 0.0;
+    c2[j] = 0.0;
+    c3[j] = 0.0;
+#if TPLVM__MR_C > 4
+    c4[j] = 0.0;
+    c5[j] = 0.0;
+#endif
+#if TPLVM__MR_C > 6
+    c6[j] = 0.0;
+    c7[j] = 0.0;
+#endif
+  }
+  for (p = 0; p < kc; ++p) {
+    const double *TPLVM__RESTRICT b = bp + (size_t)p * TPLVM__NR_C;
+    const double *TPLVM__RESTRICT a = ap + (size_t)p * TPLVM__MR_C;
+    double a0 = a[0], a1 = a[1], a2 = a[2], a3 = a[3];
+#if TPLVM__MR_C > 4
+    double a4 = a[4], a5 = a[5];
+#endif
+#if TPLVM__MR_C > 6
+    double a6 = a[6], a7 = a[7];
+#endif
     for (j = 0; j < TPLVM__NR_C; ++j) {
-        c0[j] = 0.0; c1[j] = 0.0; c2[j] = 0.0; c3[j] = 0.0;
+      double bj = b[j];
+      c0[j] = TPLVM__MADD(a0, bj, c0[j]);
+      c1[j] = TPLVM__MADD(a1, bj, c1[j]);
+      c2[j] = TPLVM__MADD(a2, bj, c2[j]);
+      c3[j] = TPLVM__MADD(a3, bj, c3[j]);
 #if TPLVM__MR_C > 4
-        c4[j] = 0.0; c5[j] = 0.0;
+      c4[j] = TPLVM__MADD(a4, bj, c4[j]);
+      c5[j] = TPLVM__MADD(a5, bj, c5[j]);
 #endif
 #if TPLVM__MR_C > 6
-        c6[j] = 0.0; c7[j] = 0.0;
+      c6[j] = TPLVM__MADD(a6, bj, c6[j]);
+      c7[j] = TPLVM__MADD(a7, bj, c7[j]);
 #endif
     }
-    for (p = 0; p < kc; ++p) {
-        const double *TPLVM__RESTRICT b = bp + (size_t)p * TPLVM__NR_C;
-        const double *TPLVM__RESTRICT a = ap + (size_t)p * TPLVM__MR_C;
-        double a0 = a[0], a1 = a[1], a2 = a[2], a3 = a[3];
+  }
+  TPLVM__CST(0, c0);
+  TPLVM__CST(1, c1);
+  TPLVM__CST(2, c2);
+  TPLVM__CST(3, c3);
 #if TPLVM__MR_C > 4
-        double a4 = a[4], a5 = a[5];
+  TPLVM__CST(4, c4);
+  TPLVM__CST(5, c5);
 #endif
 #if TPLVM__MR_C > 6
-        double a6 = a[6], a7 = a[7];
-#endif
-        for (j = 0; j < TPLVM__NR_C; ++j) {
-            double bj = b[j];
-            c0[j] = TPLVM__MADD(a0, bj, c0[j]);
-            c1[j] = TPLVM__MADD(a1, bj, c1[j]);
-            c2[j] = TPLVM__MADD(a2, bj, c2[j]);
-            c3[j] = TPLVM__MADD(a3, bj, c3[j]);
-#if TPLVM__MR_C > 4
-            c4[j] = TPLVM__MADD(a4, bj, c4[j]);
-            c5[j] = TPLVM__MADD(a5, bj, c5[j]);
-#endif
-#if TPLVM__MR_C > 6
-            c6[j] = TPLVM__MADD(a6, bj, c6[j]);
-            c7[j] = TPLVM__MADD(a7, bj, c7[j]);
-#endif
-        }
-    }
-    TPLVM__CST(0, c0); TPLVM__CST(1, c1); TPLVM__CST(2, c2); TPLVM__CST(3, c3);
-#if TPLVM__MR_C > 4
-    TPLVM__CST(4, c4); TPLVM__CST(5, c5);
-#endif
-#if TPLVM__MR_C > 6
-    TPLVM__CST(6, c6); TPLVM__CST(7, c7);
+  TPLVM__CST(6, c6);
+  TPLVM__CST(7, c7);
 #endif
 }
 
 #if defined(TPLVM__SIMD_AVX512)
 /* 8 x 24 tile: 24 zmm accumulators, 3 B vectors, A broadcast from memory */
-#define TPLVM__K512_ROW(i)                                   \
-    do {                                                     \
-        __m512d a_ = _mm512_set1_pd(ap[i]);                  \
-        c##i##0 = _mm512_fmadd_pd(a_, b0, c##i##0);          \
-        c##i##1 = _mm512_fmadd_pd(a_, b1, c##i##1);          \
-        c##i##2 = _mm512_fmadd_pd(a_, b2, c##i##2);          \
-    } while (0)
-#define TPLVM__K512_STEP                                     \
-    do {                                                     \
-        __m512d b0 = _mm512_load_pd(bp);                     \
-        __m512d b1 = _mm512_load_pd(bp + 8);                 \
-        __m512d b2 = _mm512_load_pd(bp + 16);                \
-        TPLVM__K512_ROW(0); TPLVM__K512_ROW(1);              \
-        TPLVM__K512_ROW(2); TPLVM__K512_ROW(3);              \
-        TPLVM__K512_ROW(4); TPLVM__K512_ROW(5);              \
-        TPLVM__K512_ROW(6); TPLVM__K512_ROW(7);              \
-        ap += 8; bp += 24;                                   \
-    } while (0)
-#define TPLVM__K512_ST(i)                                                     \
-    do {                                                                      \
-        double *r_ = c + (size_t)(i) * ldc;                                   \
-        if (bz) {                                                             \
-            _mm512_storeu_pd(r_, _mm512_mul_pd(va, c##i##0));                 \
-            _mm512_storeu_pd(r_ + 8, _mm512_mul_pd(va, c##i##1));             \
-            _mm512_storeu_pd(r_ + 16, _mm512_mul_pd(va, c##i##2));            \
-        } else {                                                              \
-            _mm512_storeu_pd(r_, _mm512_fmadd_pd(va, c##i##0,                 \
-                             _mm512_mul_pd(vb, _mm512_loadu_pd(r_))));        \
-            _mm512_storeu_pd(r_ + 8, _mm512_fmadd_pd(va, c##i##1,             \
-                             _mm512_mul_pd(vb, _mm512_loadu_pd(r_ + 8))));    \
-            _mm512_storeu_pd(r_ + 16, _mm512_fmadd_pd(va, c##i##2,            \
-                             _mm512_mul_pd(vb, _mm512_loadu_pd(r_ + 16))));   \
-        }                                                                     \
-    } while (0)
+#define TPLVM__K512_ROW(i) \
+  do { \
+    __m512d a_ = _mm512_set1_pd(ap[i]); \
+    c##i##0 = _mm512_fmadd_pd(a_, b0, c##i##0); \
+    c##i##1 = _mm512_fmadd_pd(a_, b1, c##i##1); \
+    c##i##2 = _mm512_fmadd_pd(a_, b2, c##i##2); \
+  } while (0)
+#define TPLVM__K512_STEP \
+  do { \
+    __m512d b0 = _mm512_load_pd(bp); \
+    __m512d b1 = _mm512_load_pd(bp + 8); \
+    __m512d b2 = _mm512_load_pd(bp + 16); \
+    TPLVM__K512_ROW(0); \
+    TPLVM__K512_ROW(1); \
+    TPLVM__K512_ROW(2); \
+    TPLVM__K512_ROW(3); \
+    TPLVM__K512_ROW(4); \
+    TPLVM__K512_ROW(5); \
+    TPLVM__K512_ROW(6); \
+    TPLVM__K512_ROW(7); \
+    ap += 8; \
+    bp += 24; \
+  } while (0)
+#define TPLVM__K512_ST(i) \
+  do { \
+    double *r_ = c + (size_t)(i)*ldc; \
+    if (bz) { \
+      _mm512_storeu_pd(r_, _mm512_mul_pd(va, c##i##0)); \
+      _mm512_storeu_pd(r_ + 8, _mm512_mul_pd(va, c##i##1)); \
+      _mm512_storeu_pd(r_ + 16, _mm512_mul_pd(va, c##i##2)); \
+    } else { \
+      _mm512_storeu_pd(r_, _mm512_fmadd_pd(va, c##i##0, _mm512_mul_pd(vb, _mm512_loadu_pd(r_)))); \
+      _mm512_storeu_pd(r_ + 8, \
+                       _mm512_fmadd_pd(va, c##i##1, _mm512_mul_pd(vb, _mm512_loadu_pd(r_ + 8)))); \
+      _mm512_storeu_pd(r_ + 16, \
+                       _mm512_fmadd_pd(va, c##i##2, _mm512_mul_pd(vb, _mm512_loadu_pd(r_ + 16)))); \
+    } \
+  } while (0)
 
 static void tplvm__ukr_avx512(int kc, const double *TPLVM__RESTRICT ap,
                               const double *TPLVM__RESTRICT bp, double *TPLVM__RESTRICT c,
-                              size_t ldc, double alpha, double beta)
-{
-    __m512d c00 = _mm512_setzero_pd(), c01 = c00, c02 = c00;
-    __m512d c10 = c00, c11 = c00, c12 = c00;
-    __m512d c20 = c00, c21 = c00, c22 = c00;
-    __m512d c30 = c00, c31 = c00, c32 = c00;
-    __m512d c40 = c00, c41 = c00, c42 = c00;
-    __m512d c50 = c00, c51 = c00, c52 = c00;
-    __m512d c60 = c00, c61 = c00, c62 = c00;
-    __m512d c70 = c00, c71 = c00, c72 = c00;
-    __m512d va, vb;
-    int p, bz = (beta == 0.0);
-    int i;
-    for (i = 0; i < 8; ++i) {
-        _mm_prefetch((const char *)(c + (size_t)i * ldc), _MM_HINT_T0);
-        _mm_prefetch((const char *)(c + (size_t)i * ldc + 23), _MM_HINT_T0);
-    }
-    for (p = 0; p + 4 <= kc; p += 4) {
-        TPLVM__K512_STEP;
-        TPLVM__K512_STEP;
-        TPLVM__K512_STEP;
-        TPLVM__K512_STEP;
-    }
-    for (; p < kc; ++p) TPLVM__K512_STEP;
-    va = _mm512_set1_pd(alpha);
-    vb = _mm512_set1_pd(beta);
-    TPLVM__K512_ST(0); TPLVM__K512_ST(1); TPLVM__K512_ST(2); TPLVM__K512_ST(3);
-    TPLVM__K512_ST(4); TPLVM__K512_ST(5); TPLVM__K512_ST(6); TPLVM__K512_ST(7);
+                              size_t ldc, double alpha, double beta) {
+  __m512d c00 = _mm512_setzero_pd(), c01 = c00, c02 = c00;
+  __m512d c10 = c00, c11 = c00, c12 = c00;
+  __m512d c20 = c00, c21 = c00, c22 = c00;
+  __m512d c30 = c00, c31 = c00, c32 = c00;
+  __m512d c40 = c00, c41 = c00, c42 = c00;
+  __m512d c50 = c00, c51 = c00, c52 = c00;
+  __m512d c60 = c00, c61 = c00, c62 = c00;
+  __m512d c70 = c00, c71 = c00, c72 = c00;
+  __m512d va, vb;
+  int p, bz = (beta == 0.0);
+  int i;
+  for (i = 0; i < 8; ++i) {
+    _mm_prefetch((const char *)(c + (size_t)i * ldc), _MM_HINT_T0);
+    _mm_prefetch((const char *)(c + (size_t)i * ldc + 23), _MM_HINT_T0);
+  }
+  for (p = 0; p + 4 <= kc; p += 4) {
+    TPLVM__K512_STEP;
+    TPLVM__K512_STEP;
+    TPLVM__K512_STEP;
+    TPLVM__K512_STEP;
+  }
+  for (; p < kc; ++p) TPLVM__K512_STEP;
+  va = _mm512_set1_pd(alpha);
+  vb = _mm512_set1_pd(beta);
+  TPLVM__K512_ST(0);
+  TPLVM__K512_ST(1);
+  TPLVM__K512_ST(2);
+  TPLVM__K512_ST(3);
+  TPLVM__K512_ST(4);
+  TPLVM__K512_ST(5);
+  TPLVM__K512_ST(6);
+  TPLVM__K512_ST(7);
 }
 
 #elif defined(TPLVM__SIMD_AVX2)
 /* 6 x 8 tile: 12 ymm accumulators */
-#define TPLVM__K256_ROW(i)                                   \
-    do {                                                     \
-        __m256d a_ = _mm256_broadcast_sd(ap + i);            \
-        c##i##0 = _mm256_fmadd_pd(a_, b0, c##i##0);          \
-        c##i##1 = _mm256_fmadd_pd(a_, b1, c##i##1);          \
-    } while (0)
-#define TPLVM__K256_STEP                                     \
-    do {                                                     \
-        __m256d b0 = _mm256_load_pd(bp);                     \
-        __m256d b1 = _mm256_load_pd(bp + 4);                 \
-        TPLVM__K256_ROW(0); TPLVM__K256_ROW(1);              \
-        TPLVM__K256_ROW(2); TPLVM__K256_ROW(3);              \
-        TPLVM__K256_ROW(4); TPLVM__K256_ROW(5);              \
-        ap += 6; bp += 8;                                    \
-    } while (0)
-#define TPLVM__K256_ST(i)                                                     \
-    do {                                                                      \
-        double *r_ = c + (size_t)(i) * ldc;                                   \
-        if (bz) {                                                             \
-            _mm256_storeu_pd(r_, _mm256_mul_pd(va, c##i##0));                 \
-            _mm256_storeu_pd(r_ + 4, _mm256_mul_pd(va, c##i##1));             \
-        } else {                                                              \
-            _mm256_storeu_pd(r_, _mm256_fmadd_pd(va, c##i##0,                 \
-                             _mm256_mul_pd(vb, _mm256_loadu_pd(r_))));        \
-            _mm256_storeu_pd(r_ + 4, _mm256_fmadd_pd(va, c##i##1,             \
-                             _mm256_mul_pd(vb, _mm256_loadu_pd(r_ + 4))));    \
-        }                                                                     \
-    } while (0)
+#define TPLVM__K256_ROW(i) \
+  do { \
+    __m256d a_ = _mm256_broadcast_sd(ap + i); \
+    c##i##0 = _mm256_fmadd_pd(a_, b0, c##i##0); \
+    c##i##1 = _mm256_fmadd_pd(a_, b1, c##i##1); \
+  } while (0)
+#define TPLVM__K256_STEP \
+  do { \
+    __m256d b0 = _mm256_load_pd(bp); \
+    __m256d b1 = _mm256_load_pd(bp + 4); \
+    TPLVM__K256_ROW(0); \
+    TPLVM__K256_ROW(1); \
+    TPLVM__K256_ROW(2); \
+    TPLVM__K256_ROW(3); \
+    TPLVM__K256_ROW(4); \
+    TPLVM__K256_ROW(5); \
+    ap += 6; \
+    bp += 8; \
+  } while (0)
+#define TPLVM__K256_ST(i) \
+  do { \
+    double *r_ = c + (size_t)(i)*ldc; \
+    if (bz) { \
+      _mm256_storeu_pd(r_, _mm256_mul_pd(va, c##i##0)); \
+      _mm256_storeu_pd(r_ + 4, _mm256_mul_pd(va, c##i##1)); \
+    } else { \
+      _mm256_storeu_pd(r_, _mm256_fmadd_pd(va, c##i##0, _mm256_mul_pd(vb, _mm256_loadu_pd(r_)))); \
+      _mm256_storeu_pd(r_ + 4, \
+                       _mm256_fmadd_pd(va, c##i##1, _mm256_mul_pd(vb, _mm256_loadu_pd(r_ + 4)))); \
+    } \
+  } while (0)
 static void tplvm__ukr_avx2(int kc, const double *TPLVM__RESTRICT ap,
-                            const double *TPLVM__RESTRICT bp, double *TPLVM__RESTRICT c,
-                            size_t ldc, double alpha, double beta)
-{
-    __m256d c00 = _mm256_setzero_pd(), c01 = c00;
-    __m256d c10 = c00, c11 = c00, c20 = c00, c21 = c00;
-    __m256d c30 = c00, c31 = c00, c40 = c00, c41 = c00;
-    __m256d c50 = c00, c51 = c00;
-    __m256d va, vb;
-    int p, bz = (beta == 0.0);
-    for (p = 0; p + 2 <= kc; p += 2) {
-        TPLVM__K256_STEP;
-        TPLVM__K256_STEP;
-    }
-    for (; p < kc; ++p) TPLVM__K256_STEP;
-    va = _mm256_set1_pd(alpha);
-    vb = _mm256_set1_pd(beta);
-    TPLVM__K256_ST(0); TPLVM__K256_ST(1); TPLVM__K256_ST(2);
-    TPLVM__K256_ST(3); TPLVM__K256_ST(4); TPLVM__K256_ST(5);
+                            const double *TPLVM__RESTRICT bp, double *TPLVM__RESTRICT c, size_t ldc,
+                            double alpha, double beta) {
+  __m256d c00 = _mm256_setzero_pd(), c01 = c00;
+  __m256d c10 = c00, c11 = c00, c20 = c00, c21 = c00;
+  __m256d c30 = c00, c31 = c00, c40 = c00, c41 = c00;
+  __m256d c50 = c00, c51 = c00;
+  __m256d va, vb;
+  int p, bz = (beta == 0.0);
+  for (p = 0; p + 2 <= kc; p += 2) {
+    TPLVM__K256_STEP;
+    TPLVM__K256_STEP;
+  }
+  for (; p < kc; ++p) TPLVM__K256_STEP;
+  va = _mm256_set1_pd(alpha);
+  vb = _mm256_set1_pd(beta);
+  TPLVM__K256_ST(0);
+  TPLVM__K256_ST(1);
+  TPLVM__K256_ST(2);
+  TPLVM__K256_ST(3);
+  TPLVM__K256_ST(4);
+  TPLVM__K256_ST(5);
 }
 #endif
 
-static tplvm__ws tplvm__ws_init(double *work, int n, int plain)
-{
-    tplvm__ws w;
-    size_t a, b, t, s;
-    double *p = (double *)(((uintptr_t)work + 63u) & ~(uintptr_t)63u);
-    tplvm__ws_parts(n, &a, &b, &t, &s);
-    w.ukr = tplvm__ukr_c;
-    w.mr = TPLVM__MR_C;
-    w.nr = TPLVM__NR_C;
+static tplvm__ws tplvm__ws_init(double *work, int n, int plain) {
+  tplvm__ws w;
+  size_t a, b, t, s;
+  double *p = (double *)(((uintptr_t)work + 63u) & ~(uintptr_t)63u);
+  tplvm__ws_parts(n, &a, &b, &t, &s);
+  w.ukr = tplvm__ukr_c;
+  w.mr = TPLVM__MR_C;
+  w.nr = TPLVM__NR_C;
 #if defined(TPLVM__SIMD_AVX512)
-    if (!plain) { w.ukr = tplvm__ukr_avx512; w.mr = TPLVM__MR_S; w.nr = TPLVM__NR_S; }
+  if (!plain) {
+    w.ukr = tplvm__ukr_avx512;
+    w.mr = TPLVM__MR_S;
+    w.nr = TPLVM__NR_S;
+  }
 #elif defined(TPLVM__SIMD_AVX2)
-    if (!plain) { w.ukr = tplvm__ukr_avx2; w.mr = TPLVM__MR_S; w.nr = TPLVM__NR_S; }
+  if (!plain) {
+    w.ukr = tplvm__ukr_avx2;
+    w.mr = TPLVM__MR_S;
+    w.nr = TPLVM__NR_S;
+  }
 #else
-    (void)plain;
+  (void)plain;
 #endif
-    w.ap = p;
-    w.tile = p + a;
-    w.scr = w.tile + t;
-    w.bp = w.scr + s;
-    return w;
+  w.ap = p;
+  w.tile = p + a;
+  w.scr = w.tile + t;
+  w.bp = w.scr + s;
+  return w;
 }
 
 /* ------------------------------------------------------------------ */
@@ -2873,216 +3018,197 @@ static tplvm__ws tplvm__ws_init(double *work, int n, int plain)
 /* ------------------------------------------------------------------ */
 /* op(A)(i,p), i<mc, p<kc  ->  slivers of MR rows, k-major */
 static void tplvm__pack_a(int MRv, int ta, int mc, int kc, const double *TPLVM__RESTRICT a,
-                          size_t lda, double *TPLVM__RESTRICT ap)
-{
-    int i0, i, p;
-    for (i0 = 0; i0 < mc; i0 += MRv) {
-        int mr = TPLVM__MIN(MRv, mc - i0);
-        if (!ta) {
-            if (mr == MRv) {
-                const double *TPLVM__RESTRICT r = a + (size_t)i0 * lda;
-                for (p = 0; p < kc; ++p)
-                    for (i = 0; i < MRv; ++i)
-                        ap[(size_t)p * MRv + i] = r[(size_t)i * lda + p];
-            } else {
-                const double *TPLVM__RESTRICT r = a + (size_t)i0 * lda;
-                for (p = 0; p < kc; ++p) {
-                    for (i = 0; i < mr; ++i)
-                        ap[(size_t)p * MRv + i] = r[(size_t)i * lda + p];
-                    for (; i < MRv; ++i) ap[(size_t)p * MRv + i] = 0.0;
-                }
-            }
-        } else {
-            for (p = 0; p < kc; ++p) {
-                const double *TPLVM__RESTRICT s = a + (size_t)p * lda + i0;
-                if (mr == MRv) {
-                    for (i = 0; i < MRv; ++i) ap[(size_t)p * MRv + i] = s[i];
-                } else {
-                    for (i = 0; i < mr; ++i) ap[(size_t)p * MRv + i] = s[i];
-                    for (; i < MRv; ++i) ap[(size_t)p * MRv + i] = 0.0;
-                }
-            }
+                          size_t lda, double *TPLVM__RESTRICT ap) {
+  int i0, i, p;
+  for (i0 = 0; i0 < mc; i0 += MRv) {
+    int mr = TPLVM__MIN(MRv, mc - i0);
+    if (!ta) {
+      if (mr == MRv) {
+        const double *TPLVM__RESTRICT r = a + (size_t)i0 * lda;
+        for (p = 0; p < kc; ++p)
+          for (i = 0; i < MRv; ++i) ap[(size_t)p * MRv + i] = r[(size_t)i * lda + p];
+      } else {
+        const double *TPLVM__RESTRICT r = a + (size_t)i0 * lda;
+        for (p = 0; p < kc; ++p) {
+          for (i = 0; i < mr; ++i) ap[(size_t)p * MRv + i] = r[(size_t)i * lda + p];
+          for (; i < MRv; ++i) ap[(size_t)p * MRv + i] = 0.0;
         }
-        ap += (size_t)MRv * kc;
+      }
+    } else {
+      for (p = 0; p < kc; ++p) {
+        const double *TPLVM__RESTRICT s = a + (size_t)p * lda + i0;
+        if (mr == MRv) {
+          for (i = 0; i < MRv; ++i) ap[(size_t)p * MRv + i] = s[i];
+        } else {
+          for (i = 0; i < mr; ++i) ap[(size_t)p * MRv + i] = s[i];
+          for (; i < MRv; ++i) ap[(size_t)p * MRv + i] = 0.0;
+        }
+      }
     }
+    ap += (size_t)MRv * kc;
+  }
 }
 
 /* op(B)(p,j), p<kc, j<nc  ->  slivers of NR columns, k-major */
 static void tplvm__pack_b(int NRv, int tb, int kc, int nc, const double *TPLVM__RESTRICT b,
-                          size_t ldb, double *TPLVM__RESTRICT bp)
-{
-    int j0, j, p;
-    for (j0 = 0; j0 < nc; j0 += NRv) {
-        int nr = TPLVM__MIN(NRv, nc - j0);
-        if (!tb) {
-            for (p = 0; p < kc; ++p) {
-                const double *TPLVM__RESTRICT s = b + (size_t)p * ldb + j0;
-                if (nr == NRv) {
-                    for (j = 0; j < NRv; ++j) bp[(size_t)p * NRv + j] = s[j];
-                } else {
-                    for (j = 0; j < nr; ++j) bp[(size_t)p * NRv + j] = s[j];
-                    for (; j < NRv; ++j) bp[(size_t)p * NRv + j] = 0.0;
-                }
-            }
+                          size_t ldb, double *TPLVM__RESTRICT bp) {
+  int j0, j, p;
+  for (j0 = 0; j0 < nc; j0 += NRv) {
+    int nr = TPLVM__MIN(NRv, nc - j0);
+    if (!tb) {
+      for (p = 0; p < kc; ++p) {
+        const double *TPLVM__RESTRICT s = b + (size_t)p * ldb + j0;
+        if (nr == NRv) {
+          for (j = 0; j < NRv; ++j) bp[(size_t)p * NRv + j] = s[j];
         } else {
-            const double *TPLVM__RESTRICT r = b + (size_t)j0 * ldb;
-            if (nr == NRv) {
-                for (p = 0; p < kc; ++p)
-                    for (j = 0; j < NRv; ++j)
-                        bp[(size_t)p * NRv + j] = r[(size_t)j * ldb + p];
-            } else {
-                for (p = 0; p < kc; ++p) {
-                    for (j = 0; j < nr; ++j)
-                        bp[(size_t)p * NRv + j] = r[(size_t)j * ldb + p];
-                    for (; j < NRv; ++j) bp[(size_t)p * NRv + j] = 0.0;
-                }
-            }
+          for (j = 0; j < nr; ++j) bp[(size_t)p * NRv + j] = s[j];
+          for (; j < NRv; ++j) bp[(size_t)p * NRv + j] = 0.0;
         }
-        bp += (size_t)NRv * kc;
+      }
+    } else {
+      const double *TPLVM__RESTRICT r = b + (size_t)j0 * ldb;
+      if (nr == NRv) {
+        for (p = 0; p < kc; ++p)
+          for (j = 0; j < NRv; ++j) bp[(size_t)p * NRv + j] = r[(size_t)j * ldb + p];
+      } else {
+        for (p = 0; p < kc; ++p) {
+          for (j = 0; j < nr; ++j) bp[(size_t)p * NRv + j] = r[(size_t)j * ldb + p];
+          for (; j < NRv; ++j) bp[(size_t)p * NRv + j] = 0.0;
+        }
+      }
     }
+    bp += (size_t)NRv * kc;
+  }
 }
 
 /* ------------------------------------------------------------------ */
 /* GEMM driver                                                         */
 /*   C = alpha op(A) op(B) + beta C ;  lower!=0: only C(i,j), j<=i     */
 /* ------------------------------------------------------------------ */
-static void tplvm__scale(int m, int n, double beta, double *c, size_t ldc,
-                         int lower)
-{
-    int i, j;
-    if (beta == 1.0) return;
-    for (i = 0; i < m; ++i) {
-        double *r = c + (size_t)i * ldc;
-        int je = lower ? TPLVM__MIN(n, i + 1) : n;
-        if (beta == 0.0)
-            for (j = 0; j < je; ++j) r[j] = 0.0;
-        else
-            for (j = 0; j < je; ++j) r[j] *= beta;
-    }
+static void tplvm__scale(int m, int n, double beta, double *c, size_t ldc, int lower) {
+  int i, j;
+  if (beta == 1.0) return;
+  for (i = 0; i < m; ++i) {
+    double *r = c + (size_t)i * ldc;
+    int je = lower ? TPLVM__MIN(n, i + 1) : n;
+    if (beta == 0.0)
+      for (j = 0; j < je; ++j) r[j] = 0.0;
+    else
+      for (j = 0; j < je; ++j) r[j] *= beta;
+  }
 }
 
 /* split total into nearly equal blocks of at most bmax, multiple of q */
-static int tplvm__blk(int total, int bmax, int q)
-{
-    int nb, b;
-    if (total <= bmax) return total;
-    nb = (total + bmax - 1) / bmax;
-    b = (total + nb - 1) / nb;
-    b = TPLVM__RUP(b, q);
-    return TPLVM__MIN(b, bmax);
+static int tplvm__blk(int total, int bmax, int q) {
+  int nb, b;
+  if (total <= bmax) return total;
+  nb = (total + bmax - 1) / bmax;
+  b = (total + nb - 1) / nb;
+  b = TPLVM__RUP(b, q);
+  return TPLVM__MIN(b, bmax);
 }
 
-static void tplvm__gemm_core(const tplvm__ws *ws, int ta, int tb, int m,
-                             int n, int k, double alpha, const double *a,
-                             size_t lda, const double *b, size_t ldb,
-                             double beta, double *c, size_t ldc, int lower)
-{
-    int jc, pc, ic, jr, ir;
-    int kcb, mcb, ncb;
-    double *TPLVM__RESTRICT ap = ws->ap;
-    double *TPLVM__RESTRICT bp = ws->bp;
-    double *TPLVM__RESTRICT tile = ws->tile;
-    const int MRv = ws->mr, NRv = ws->nr;
-    const tplvm__ukr_fn ukr = ws->ukr;
-    if (m <= 0 || n <= 0) return;
-    if (k <= 0 || alpha == 0.0) {
-        tplvm__scale(m, n, beta, c, ldc, lower);
-        return;
-    }
-    kcb = tplvm__blk(k, TPLVM__KC, 4);
-    mcb = tplvm__blk(m, TPLVM__MC, MRv);
-    ncb = tplvm__blk(n, TPLVM__NC, NRv);
-    for (jc = 0; jc < n; jc += ncb) {
-        int nc = TPLVM__MIN(ncb, n - jc);
-        if (lower && jc > m - 1) break;
-        for (pc = 0; pc < k; pc += kcb) {
-            int kc = TPLVM__MIN(kcb, k - pc);
-            double bet = (pc == 0) ? beta : 1.0;
-            const double *bsrc = tb ? b + (size_t)jc * ldb + pc
-                                    : b + (size_t)pc * ldb + jc;
-            tplvm__pack_b(NRv, tb, kc, nc, bsrc, ldb, bp);
-            for (ic = 0; ic < m; ic += mcb) {
-                int mc = TPLVM__MIN(mcb, m - ic);
-                const double *asrc;
-                int jend;
-                if (lower && ic + mc - 1 < jc) continue;
-                asrc = ta ? a + (size_t)pc * lda + ic : a + (size_t)ic * lda + pc;
-                tplvm__pack_a(MRv, ta, mc, kc, asrc, lda, ap);
-                /* columns needed by this row block */
-                jend = lower ? TPLVM__MIN(nc, ic + mc - jc) : nc;
-                for (jr = 0; jr < jend; jr += NRv) {
-                    int nr = TPLVM__MIN(NRv, nc - jr);
-                    const double *bpp = bp + (size_t)jr * kc;
-                    int gj = jc + jr;
-                    ir = 0;
-                    if (lower && gj > ic) ir = ((gj - ic) / MRv) * MRv;
-                    for (; ir < mc; ir += MRv) {
-                        int mr = TPLVM__MIN(MRv, mc - ir);
-                        int gi = ic + ir;
-                        double *cc = c + (size_t)gi * ldc + gj;
-                        int straddle = lower && (gi < gj + nr - 1);
-                        if (lower && gi + mr - 1 < gj) continue;
-                        if (mr == MRv && nr == NRv && !straddle) {
-                            ukr(kc, ap + (size_t)ir * kc, bpp, cc, ldc,
-                                       alpha, bet);
-                        } else {
-                            int i, j;
-                            ukr(kc, ap + (size_t)ir * kc, bpp, tile,
-                                       NRv, 1.0, 0.0);
-                            for (i = 0; i < mr; ++i) {
-                                double *cr = cc + (size_t)i * ldc;
-                                const double *tr = tile + (size_t)i * NRv;
-                                int je = nr;
-                                if (lower) je = TPLVM__MIN(nr, gi + i - gj + 1);
-                                if (bet == 0.0)
-                                    for (j = 0; j < je; ++j) cr[j] = alpha * tr[j];
-                                else if (bet == 1.0)
-                                    for (j = 0; j < je; ++j) cr[j] += alpha * tr[j];
-                                else
-                                    for (j = 0; j < je; ++j)
-                                        cr[j] = alpha * tr[j] + bet * cr[j];
-                            }
-                        }
-                    }
-                }
+static void tplvm__gemm_core(const tplvm__ws *ws, int ta, int tb, int m, int n, int k, double alpha,
+                             const double *a, size_t lda, const double *b, size_t ldb, double beta,
+                             double *c, size_t ldc, int lower) {
+  int jc, pc, ic, jr, ir;
+  int kcb, mcb, ncb;
+  double *TPLVM__RESTRICT ap = ws->ap;
+  double *TPLVM__RESTRICT bp = ws->bp;
+  double *TPLVM__RESTRICT tile = ws->tile;
+  const int MRv = ws->mr, NRv = ws->nr;
+  const tplvm__ukr_fn ukr = ws->ukr;
+  if (m <= 0 || n <= 0) return;
+  if (k <= 0 || alpha == 0.0) {
+    tplvm__scale(m, n, beta, c, ldc, lower);
+    return;
+  }
+  kcb = tplvm__blk(k, TPLVM__KC, 4);
+  mcb = tplvm__blk(m, TPLVM__MC, MRv);
+  ncb = tplvm__blk(n, TPLVM__NC, NRv);
+  for (jc = 0; jc < n; jc += ncb) {
+    int nc = TPLVM__MIN(ncb, n - jc);
+    if (lower && jc > m - 1) break;
+    for (pc = 0; pc < k; pc += kcb) {
+      int kc = TPLVM__MIN(kcb, k - pc);
+      double bet = (pc == 0) ? beta : 1.0;
+      const double *bsrc = tb ? b + (size_t)jc * ldb + pc : b + (size_t)pc * ldb + jc;
+      tplvm__pack_b(NRv, tb, kc, nc, bsrc, ldb, bp);
+      for (ic = 0; ic < m; ic += mcb) {
+        int mc = TPLVM__MIN(mcb, m - ic);
+        const double *asrc;
+        int jend;
+        if (lower && ic + mc - 1 < jc) continue;
+        asrc = ta ? a + (size_t)pc * lda + ic : a + (size_t)ic * lda + pc;
+        tplvm__pack_a(MRv, ta, mc, kc, asrc, lda, ap);
+        /* columns needed by this row block */
+        jend = lower ? TPLVM__MIN(nc, ic + mc - jc) : nc;
+        for (jr = 0; jr < jend; jr += NRv) {
+          int nr = TPLVM__MIN(NRv, nc - jr);
+          const double *bpp = bp + (size_t)jr * kc;
+          int gj = jc + jr;
+          ir = 0;
+          if (lower && gj > ic) ir = ((gj - ic) / MRv) * MRv;
+          for (; ir < mc; ir += MRv) {
+            int mr = TPLVM__MIN(MRv, mc - ir);
+            int gi = ic + ir;
+            double *cc = c + (size_t)gi * ldc + gj;
+            int straddle = lower && (gi < gj + nr - 1);
+            if (lower && gi + mr - 1 < gj) continue;
+            if (mr == MRv && nr == NRv && !straddle) {
+              ukr(kc, ap + (size_t)ir * kc, bpp, cc, ldc, alpha, bet);
+            } else {
+              int i, j;
+              ukr(kc, ap + (size_t)ir * kc, bpp, tile, NRv, 1.0, 0.0);
+              for (i = 0; i < mr; ++i) {
+                double *cr = cc + (size_t)i * ldc;
+                const double *tr = tile + (size_t)i * NRv;
+                int je = nr;
+                if (lower) je = TPLVM__MIN(nr, gi + i - gj + 1);
+                if (bet == 0.0)
+                  for (j = 0; j < je; ++j) cr[j] = alpha * tr[j];
+                else if (bet == 1.0)
+                  for (j = 0; j < je; ++j) cr[j] += alpha * tr[j];
+                else
+                  for (j = 0; j < je; ++j) cr[j] = alpha * tr[j] + bet * cr[j];
+              }
             }
+          }
         }
+      }
     }
+  }
 }
 
 /* ------------------------------------------------------------------ */
 /* small helpers                                                       */
 /* ------------------------------------------------------------------ */
-static double tplvm__dot(int n, const double *TPLVM__RESTRICT x,
-                         const double *TPLVM__RESTRICT y)
-{
-    double s[8] = {0, 0, 0, 0, 0, 0, 0, 0};
-    double r;
-    int i = 0, j;
-    for (; i + 8 <= n; i += 8)
-        for (j = 0; j < 8; ++j) s[j] += x[i + j] * y[i + j];
-    r = ((s[0] + s[4]) + (s[1] + s[5])) + ((s[2] + s[6]) + (s[3] + s[7]));
-    for (; i < n; ++i) r += x[i] * y[i];
-    return r;
+static double tplvm__dot(int n, const double *TPLVM__RESTRICT x, const double *TPLVM__RESTRICT y) {
+  double s[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+  double r;
+  int i = 0, j;
+  for (; i + 8 <= n; i += 8)
+    for (j = 0; j < 8; ++j) s[j] += x[i + j] * y[i + j];
+  r = ((s[0] + s[4]) + (s[1] + s[5])) + ((s[2] + s[6]) + (s[3] + s[7]));
+  for (; i < n; ++i) r += x[i] * y[i];
+  return r;
 }
 
 static void tplvm__axpy(int n, double al, const double *TPLVM__RESTRICT x,
-                        double *TPLVM__RESTRICT y)
-{
-    int i;
-    for (i = 0; i < n; ++i) y[i] += al * x[i];
+                        double *TPLVM__RESTRICT y) {
+  int i;
+  for (i = 0; i < n; ++i) y[i] += al * x[i];
 }
 
-static int tplvm__split(int n)
-{
-    int n1;
-    if (n >= 16) {
-        n1 = ((n + 8) / 16) * 8;
-    } else {
-        n1 = n / 2;
-    }
-    if (n1 < 1) n1 = 1;
-    return n1;
+static int tplvm__split(int n) {
+  int n1;
+  if (n >= 16) {
+    n1 = ((n + 8) / 16) * 8;
+  } else {
+    n1 = n / 2;
+  }
+  if (n1 < 1) n1 = 1;
+  return n1;
 }
 
 /* ------------------------------------------------------------------ */
@@ -3093,291 +3219,275 @@ static int tplvm__split(int n)
 #define TPLVM__TW 16 /* column strip kept in registers */
 static void tplvm__tri_left_base(int trans, int solve, int nt, int m,
                                  const double *TPLVM__RESTRICT t, size_t ldt,
-                                 double *TPLVM__RESTRICT x, size_t ldx)
-{
-    int c0, ii, j, l;
-    /* rows processed ascending for (notrans,solve) and (trans,mult),
+                                 double *TPLVM__RESTRICT x, size_t ldx) {
+  int c0, ii, j, l;
+  /* rows processed ascending for (notrans,solve) and (trans,mult),
        descending otherwise; row i combines rows j<i (notrans) or j>i (trans) */
-    int asc = (trans == !solve);
-    for (c0 = 0; c0 < m; c0 += TPLVM__TW) {
-        int w = TPLVM__MIN(TPLVM__TW, m - c0);
-        double *TPLVM__RESTRICT xc = x + c0;
-        for (ii = 0; ii < nt; ++ii) {
-            int i = asc ? ii : nt - 1 - ii;
-            int jb = trans ? i + 1 : 0, je = trans ? nt : i;
-            double dg = t[(size_t)i * ldt + i];
-            double sc = solve ? 1.0 : dg;
-            double sg = solve ? -1.0 : 1.0;
-            double *TPLVM__RESTRICT xi = xc + (size_t)i * ldx;
-            if (w == TPLVM__TW) {
-                double s[TPLVM__TW];
-                for (l = 0; l < TPLVM__TW; ++l) s[l] = sc * xi[l];
-                for (j = jb; j < je; ++j) {
-                    double tij = sg * (trans ? t[(size_t)j * ldt + i] : t[(size_t)i * ldt + j]);
-                    const double *TPLVM__RESTRICT xj = xc + (size_t)j * ldx;
-                    for (l = 0; l < TPLVM__TW; ++l) s[l] = TPLVM__MADD(tij, xj[l], s[l]);
-                }
-                if (solve) {
-                    double d = 1.0 / dg;
-                    for (l = 0; l < TPLVM__TW; ++l) xi[l] = s[l] * d;
-                } else {
-                    for (l = 0; l < TPLVM__TW; ++l) xi[l] = s[l];
-                }
-            } else {
-                double s[TPLVM__TW];
-                for (l = 0; l < w; ++l) s[l] = sc * xi[l];
-                for (j = jb; j < je; ++j) {
-                    double tij = sg * (trans ? t[(size_t)j * ldt + i] : t[(size_t)i * ldt + j]);
-                    const double *TPLVM__RESTRICT xj = xc + (size_t)j * ldx;
-                    for (l = 0; l < w; ++l) s[l] = TPLVM__MADD(tij, xj[l], s[l]);
-                }
-                if (solve) {
-                    double d = 1.0 / dg;
-                    for (l = 0; l < w; ++l) xi[l] = s[l] * d;
-                } else {
-                    for (l = 0; l < w; ++l) xi[l] = s[l];
-                }
-            }
+  int asc = (trans == !solve);
+  for (c0 = 0; c0 < m; c0 += TPLVM__TW) {
+    int w = TPLVM__MIN(TPLVM__TW, m - c0);
+    double *TPLVM__RESTRICT xc = x + c0;
+    for (ii = 0; ii < nt; ++ii) {
+      int i = asc ? ii : nt - 1 - ii;
+      int jb = trans ? i + 1 : 0, je = trans ? nt : i;
+      double dg = t[(size_t)i * ldt + i];
+      double sc = solve ? 1.0 : dg;
+      double sg = solve ? -1.0 : 1.0;
+      double *TPLVM__RESTRICT xi = xc + (size_t)i * ldx;
+      if (w == TPLVM__TW) {
+        double s[TPLVM__TW];
+        for (l = 0; l < TPLVM__TW; ++l) s[l] = sc * xi[l];
+        for (j = jb; j < je; ++j) {
+          double tij = sg * (trans ? t[(size_t)j * ldt + i] : t[(size_t)i * ldt + j]);
+          const double *TPLVM__RESTRICT xj = xc + (size_t)j * ldx;
+          for (l = 0; l < TPLVM__TW; ++l) s[l] = TPLVM__MADD(tij, xj[l], s[l]);
         }
+        if (solve) {
+          double d = 1.0 / dg;
+          for (l = 0; l < TPLVM__TW; ++l) xi[l] = s[l] * d;
+        } else {
+          for (l = 0; l < TPLVM__TW; ++l) xi[l] = s[l];
+        }
+      } else {
+        double s[TPLVM__TW];
+        for (l = 0; l < w; ++l) s[l] = sc * xi[l];
+        for (j = jb; j < je; ++j) {
+          double tij = sg * (trans ? t[(size_t)j * ldt + i] : t[(size_t)i * ldt + j]);
+          const double *TPLVM__RESTRICT xj = xc + (size_t)j * ldx;
+          for (l = 0; l < w; ++l) s[l] = TPLVM__MADD(tij, xj[l], s[l]);
+        }
+        if (solve) {
+          double d = 1.0 / dg;
+          for (l = 0; l < w; ++l) xi[l] = s[l] * d;
+        } else {
+          for (l = 0; l < w; ++l) xi[l] = s[l];
+        }
+      }
     }
+  }
 }
 
 /* right side: X (m x nt) <- X op(T) or X op(T)^{-1}; via transposed chunks */
-static void tplvm__tri_right_base(const tplvm__ws *ws, int trans, int solve,
-                                  int nt, int m, const double *t, size_t ldt,
-                                  double *x, size_t ldx)
-{
-    double *y = ws->scr;
-    int r0, r, j;
-    for (r0 = 0; r0 < m; r0 += TPLVM__RCH) {
-        int rw = TPLVM__MIN(TPLVM__RCH, m - r0);
-        for (r = 0; r < rw; ++r) {
-            const double *xr = x + (size_t)(r0 + r) * ldx;
-            for (j = 0; j < nt; ++j) y[(size_t)j * TPLVM__RCH + r] = xr[j];
-        }
-        tplvm__tri_left_base(!trans, solve, nt, rw, t, ldt, y, TPLVM__RCH);
-        for (r = 0; r < rw; ++r) {
-            double *xr = x + (size_t)(r0 + r) * ldx;
-            for (j = 0; j < nt; ++j) xr[j] = y[(size_t)j * TPLVM__RCH + r];
-        }
+static void tplvm__tri_right_base(const tplvm__ws *ws, int trans, int solve, int nt, int m,
+                                  const double *t, size_t ldt, double *x, size_t ldx) {
+  double *y = ws->scr;
+  int r0, r, j;
+  for (r0 = 0; r0 < m; r0 += TPLVM__RCH) {
+    int rw = TPLVM__MIN(TPLVM__RCH, m - r0);
+    for (r = 0; r < rw; ++r) {
+      const double *xr = x + (size_t)(r0 + r) * ldx;
+      for (j = 0; j < nt; ++j) y[(size_t)j * TPLVM__RCH + r] = xr[j];
     }
+    tplvm__tri_left_base(!trans, solve, nt, rw, t, ldt, y, TPLVM__RCH);
+    for (r = 0; r < rw; ++r) {
+      double *xr = x + (size_t)(r0 + r) * ldx;
+      for (j = 0; j < nt; ++j) xr[j] = y[(size_t)j * TPLVM__RCH + r];
+    }
+  }
 }
 
 /* recursive triangular multiply / solve.
    side=0: X is nt x m, X <- op(T)^{(-1)} X
    side=1: X is m x nt, X <- X op(T)^{(-1)} */
-static void tplvm__tri(const tplvm__ws *ws, int side, int trans, int solve,
-                       int nt, int m, const double *t, size_t ldt, double *x,
-                       size_t ldx)
-{
-    int n1, n2;
-    const double *t11, *t21, *t22;
-    double *x1, *x2;
-    if (nt <= 0 || m <= 0) return;
-    if (nt <= TPLVM__NB_TRI) {
-        if (side == 0)
-            tplvm__tri_left_base(trans, solve, nt, m, t, ldt, x, ldx);
-        else
-            tplvm__tri_right_base(ws, trans, solve, nt, m, t, ldt, x, ldx);
-        return;
-    }
-    n1 = tplvm__split(nt);
-    n2 = nt - n1;
-    t11 = t;
-    t21 = t + (size_t)n1 * ldt;
-    t22 = t21 + n1;
-    x1 = x;
-    x2 = side == 0 ? x + (size_t)n1 * ldx : x + n1;
-    if (side == 0) {
-        if (!trans && !solve) {
-            tplvm__tri(ws, 0, 0, 0, n2, m, t22, ldt, x2, ldx);
-            tplvm__gemm_core(ws, 0, 0, n2, m, n1, 1.0, t21, ldt, x1, ldx, 1.0, x2, ldx, 0);
-            tplvm__tri(ws, 0, 0, 0, n1, m, t11, ldt, x1, ldx);
-        } else if (!trans && solve) {
-            tplvm__tri(ws, 0, 0, 1, n1, m, t11, ldt, x1, ldx);
-            tplvm__gemm_core(ws, 0, 0, n2, m, n1, -1.0, t21, ldt, x1, ldx, 1.0, x2, ldx, 0);
-            tplvm__tri(ws, 0, 0, 1, n2, m, t22, ldt, x2, ldx);
-        } else if (trans && !solve) {
-            tplvm__tri(ws, 0, 1, 0, n1, m, t11, ldt, x1, ldx);
-            tplvm__gemm_core(ws, 1, 0, n1, m, n2, 1.0, t21, ldt, x2, ldx, 1.0, x1, ldx, 0);
-            tplvm__tri(ws, 0, 1, 0, n2, m, t22, ldt, x2, ldx);
-        } else {
-            tplvm__tri(ws, 0, 1, 1, n2, m, t22, ldt, x2, ldx);
-            tplvm__gemm_core(ws, 1, 0, n1, m, n2, -1.0, t21, ldt, x2, ldx, 1.0, x1, ldx, 0);
-            tplvm__tri(ws, 0, 1, 1, n1, m, t11, ldt, x1, ldx);
-        }
+static void tplvm__tri(const tplvm__ws *ws, int side, int trans, int solve, int nt, int m,
+                       const double *t, size_t ldt, double *x, size_t ldx) {
+  int n1, n2;
+  const double *t11, *t21, *t22;
+  double *x1, *x2;
+  if (nt <= 0 || m <= 0) return;
+  if (nt <= TPLVM__NB_TRI) {
+    if (side == 0)
+      tplvm__tri_left_base(trans, solve, nt, m, t, ldt, x, ldx);
+    else
+      tplvm__tri_right_base(ws, trans, solve, nt, m, t, ldt, x, ldx);
+    return;
+  }
+  n1 = tplvm__split(nt);
+  n2 = nt - n1;
+  t11 = t;
+  t21 = t + (size_t)n1 * ldt;
+  t22 = t21 + n1;
+  x1 = x;
+  x2 = side == 0 ? x + (size_t)n1 * ldx : x + n1;
+  if (side == 0) {
+    if (!trans && !solve) {
+      tplvm__tri(ws, 0, 0, 0, n2, m, t22, ldt, x2, ldx);
+      tplvm__gemm_core(ws, 0, 0, n2, m, n1, 1.0, t21, ldt, x1, ldx, 1.0, x2, ldx, 0);
+      tplvm__tri(ws, 0, 0, 0, n1, m, t11, ldt, x1, ldx);
+    } else if (!trans && solve) {
+      tplvm__tri(ws, 0, 0, 1, n1, m, t11, ldt, x1, ldx);
+      tplvm__gemm_core(ws, 0, 0, n2, m, n1, -1.0, t21, ldt, x1, ldx, 1.0, x2, ldx, 0);
+      tplvm__tri(ws, 0, 0, 1, n2, m, t22, ldt, x2, ldx);
+    } else if (trans && !solve) {
+      tplvm__tri(ws, 0, 1, 0, n1, m, t11, ldt, x1, ldx);
+      tplvm__gemm_core(ws, 1, 0, n1, m, n2, 1.0, t21, ldt, x2, ldx, 1.0, x1, ldx, 0);
+      tplvm__tri(ws, 0, 1, 0, n2, m, t22, ldt, x2, ldx);
     } else {
-        if (!trans && !solve) {
-            tplvm__tri(ws, 1, 0, 0, n1, m, t11, ldt, x1, ldx);
-            tplvm__gemm_core(ws, 0, 0, m, n1, n2, 1.0, x2, ldx, t21, ldt, 1.0, x1, ldx, 0);
-            tplvm__tri(ws, 1, 0, 0, n2, m, t22, ldt, x2, ldx);
-        } else if (!trans && solve) {
-            tplvm__tri(ws, 1, 0, 1, n2, m, t22, ldt, x2, ldx);
-            tplvm__gemm_core(ws, 0, 0, m, n1, n2, -1.0, x2, ldx, t21, ldt, 1.0, x1, ldx, 0);
-            tplvm__tri(ws, 1, 0, 1, n1, m, t11, ldt, x1, ldx);
-        } else if (trans && !solve) {
-            tplvm__tri(ws, 1, 1, 0, n2, m, t22, ldt, x2, ldx);
-            tplvm__gemm_core(ws, 0, 1, m, n2, n1, 1.0, x1, ldx, t21, ldt, 1.0, x2, ldx, 0);
-            tplvm__tri(ws, 1, 1, 0, n1, m, t11, ldt, x1, ldx);
-        } else {
-            tplvm__tri(ws, 1, 1, 1, n1, m, t11, ldt, x1, ldx);
-            tplvm__gemm_core(ws, 0, 1, m, n2, n1, -1.0, x1, ldx, t21, ldt, 1.0, x2, ldx, 0);
-            tplvm__tri(ws, 1, 1, 1, n2, m, t22, ldt, x2, ldx);
-        }
+      tplvm__tri(ws, 0, 1, 1, n2, m, t22, ldt, x2, ldx);
+      tplvm__gemm_core(ws, 1, 0, n1, m, n2, -1.0, t21, ldt, x2, ldx, 1.0, x1, ldx, 0);
+      tplvm__tri(ws, 0, 1, 1, n1, m, t11, ldt, x1, ldx);
     }
+  } else {
+    if (!trans && !solve) {
+      tplvm__tri(ws, 1, 0, 0, n1, m, t11, ldt, x1, ldx);
+      tplvm__gemm_core(ws, 0, 0, m, n1, n2, 1.0, x2, ldx, t21, ldt, 1.0, x1, ldx, 0);
+      tplvm__tri(ws, 1, 0, 0, n2, m, t22, ldt, x2, ldx);
+    } else if (!trans && solve) {
+      tplvm__tri(ws, 1, 0, 1, n2, m, t22, ldt, x2, ldx);
+      tplvm__gemm_core(ws, 0, 0, m, n1, n2, -1.0, x2, ldx, t21, ldt, 1.0, x1, ldx, 0);
+      tplvm__tri(ws, 1, 0, 1, n1, m, t11, ldt, x1, ldx);
+    } else if (trans && !solve) {
+      tplvm__tri(ws, 1, 1, 0, n2, m, t22, ldt, x2, ldx);
+      tplvm__gemm_core(ws, 0, 1, m, n2, n1, 1.0, x1, ldx, t21, ldt, 1.0, x2, ldx, 0);
+      tplvm__tri(ws, 1, 1, 0, n1, m, t11, ldt, x1, ldx);
+    } else {
+      tplvm__tri(ws, 1, 1, 1, n1, m, t11, ldt, x1, ldx);
+      tplvm__gemm_core(ws, 0, 1, m, n2, n1, -1.0, x1, ldx, t21, ldt, 1.0, x2, ldx, 0);
+      tplvm__tri(ws, 1, 1, 1, n2, m, t22, ldt, x2, ldx);
+    }
+  }
 }
 
 /* ------------------------------------------------------------------ */
 /* Cholesky                                                            */
 /* ------------------------------------------------------------------ */
-static int tplvm__chol_base(int n, double *a, size_t lda)
-{
-    int i, j;
-    for (i = 0; i < n; ++i) {
-        double *ai = a + (size_t)i * lda;
-        double d;
-        for (j = 0; j < i; ++j) {
-            const double *aj = a + (size_t)j * lda;
-            ai[j] = (ai[j] - tplvm__dot(j, ai, aj)) / aj[j];
-        }
-        d = ai[i] - tplvm__dot(i, ai, ai);
-        if (!(d > 0.0 && d <= DBL_MAX)) return i + 1;
-        ai[i] = sqrt(d);
+static int tplvm__chol_base(int n, double *a, size_t lda) {
+  int i, j;
+  for (i = 0; i < n; ++i) {
+    double *ai = a + (size_t)i * lda;
+    double d;
+    for (j = 0; j < i; ++j) {
+      const double *aj = a + (size_t)j * lda;
+      ai[j] = (ai[j] - tplvm__dot(j, ai, aj)) / aj[j];
     }
-    return 0;
+    d = ai[i] - tplvm__dot(i, ai, ai);
+    if (!(d > 0.0 && d <= DBL_MAX)) return i + 1;
+    ai[i] = sqrt(d);
+  }
+  return 0;
 }
 
-static int tplvm__chol_rec(const tplvm__ws *ws, int n, double *a, size_t lda)
-{
-    int n1, n2, info;
-    double *a21, *a22;
-    if (n <= TPLVM__NB_CHOL) return tplvm__chol_base(n, a, lda);
-    n1 = tplvm__split(n);
-    n2 = n - n1;
-    a21 = a + (size_t)n1 * lda;
-    a22 = a21 + n1;
-    info = tplvm__chol_rec(ws, n1, a, lda);
-    if (info) return info;
-    /* A21 <- A21 L11^{-T} */
-    tplvm__tri(ws, 1, 1, 1, n1, n2, a, lda, a21, lda);
-    /* A22 <- A22 - A21 A21^T (lower) */
-    tplvm__gemm_core(ws, 0, 1, n2, n2, n1, -1.0, a21, lda, a21, lda, 1.0, a22, lda, 1);
-    info = tplvm__chol_rec(ws, n2, a22, lda);
-    return info ? info + n1 : 0;
+static int tplvm__chol_rec(const tplvm__ws *ws, int n, double *a, size_t lda) {
+  int n1, n2, info;
+  double *a21, *a22;
+  if (n <= TPLVM__NB_CHOL) return tplvm__chol_base(n, a, lda);
+  n1 = tplvm__split(n);
+  n2 = n - n1;
+  a21 = a + (size_t)n1 * lda;
+  a22 = a21 + n1;
+  info = tplvm__chol_rec(ws, n1, a, lda);
+  if (info) return info;
+  /* A21 <- A21 L11^{-T} */
+  tplvm__tri(ws, 1, 1, 1, n1, n2, a, lda, a21, lda);
+  /* A22 <- A22 - A21 A21^T (lower) */
+  tplvm__gemm_core(ws, 0, 1, n2, n2, n1, -1.0, a21, lda, a21, lda, 1.0, a22, lda, 1);
+  info = tplvm__chol_rec(ws, n2, a22, lda);
+  return info ? info + n1 : 0;
 }
 
-static int tplvm__chol_lower(int n, double *a, size_t lda, double *work, int plain)
-{
-    tplvm__ws ws;
-    if (n <= 0) return 0;
-    ws = tplvm__ws_init(work, n, plain);
-    return tplvm__chol_rec(&ws, n, a, lda);
+static int tplvm__chol_lower(int n, double *a, size_t lda, double *work, int plain) {
+  tplvm__ws ws;
+  if (n <= 0) return 0;
+  ws = tplvm__ws_init(work, n, plain);
+  return tplvm__chol_rec(&ws, n, a, lda);
 }
 
 /* ------------------------------------------------------------------ */
 /* inverse from Cholesky factor                                        */
 /* ------------------------------------------------------------------ */
 /* in-place inverse of small lower-triangular matrix */
-static void tplvm__trtri_base(const tplvm__ws *ws, int n, double *a, size_t lda)
-{
-    double *tmp = ws->scr;
-    int i, p, j;
-    for (i = 0; i < n; ++i) {
-        double *ai = a + (size_t)i * lda;
-        double d = 1.0 / ai[i];
-        for (j = 0; j < i; ++j) tmp[j] = 0.0;
-        for (p = 0; p < i; ++p)
-            tplvm__axpy(p + 1, ai[p], a + (size_t)p * lda, tmp);
-        for (j = 0; j < i; ++j) ai[j] = -d * tmp[j];
-        ai[i] = d;
-    }
+static void tplvm__trtri_base(const tplvm__ws *ws, int n, double *a, size_t lda) {
+  double *tmp = ws->scr;
+  int i, p, j;
+  for (i = 0; i < n; ++i) {
+    double *ai = a + (size_t)i * lda;
+    double d = 1.0 / ai[i];
+    for (j = 0; j < i; ++j) tmp[j] = 0.0;
+    for (p = 0; p < i; ++p) tplvm__axpy(p + 1, ai[p], a + (size_t)p * lda, tmp);
+    for (j = 0; j < i; ++j) ai[j] = -d * tmp[j];
+    ai[i] = d;
+  }
 }
 
-static void tplvm__trtri_rec(const tplvm__ws *ws, int n, double *a, size_t lda)
-{
-    int n1, n2, i, j;
-    double *a21, *a22;
-    if (n <= TPLVM__NB_INV) {
-        tplvm__trtri_base(ws, n, a, lda);
-        return;
-    }
-    n1 = tplvm__split(n);
-    n2 = n - n1;
-    a21 = a + (size_t)n1 * lda;
-    a22 = a21 + n1;
-    tplvm__trtri_rec(ws, n1, a, lda);
-    /* A21 <- -L22^{-1} A21 W11 */
-    tplvm__tri(ws, 1, 0, 0, n1, n2, a, lda, a21, lda);
-    tplvm__tri(ws, 0, 0, 1, n2, n1, a22, lda, a21, lda);
-    for (i = 0; i < n2; ++i) {
-        double *r = a21 + (size_t)i * lda;
-        for (j = 0; j < n1; ++j) r[j] = -r[j];
-    }
-    tplvm__trtri_rec(ws, n2, a22, lda);
+static void tplvm__trtri_rec(const tplvm__ws *ws, int n, double *a, size_t lda) {
+  int n1, n2, i, j;
+  double *a21, *a22;
+  if (n <= TPLVM__NB_INV) {
+    tplvm__trtri_base(ws, n, a, lda);
+    return;
+  }
+  n1 = tplvm__split(n);
+  n2 = n - n1;
+  a21 = a + (size_t)n1 * lda;
+  a22 = a21 + n1;
+  tplvm__trtri_rec(ws, n1, a, lda);
+  /* A21 <- -L22^{-1} A21 W11 */
+  tplvm__tri(ws, 1, 0, 0, n1, n2, a, lda, a21, lda);
+  tplvm__tri(ws, 0, 0, 1, n2, n1, a22, lda, a21, lda);
+  for (i = 0; i < n2; ++i) {
+    double *r = a21 + (size_t)i * lda;
+    for (j = 0; j < n1; ++j) r[j] = -r[j];
+  }
+  tplvm__trtri_rec(ws, n2, a22, lda);
 }
 
 /* lower <- W^T W for small lower-triangular W, in place */
-static void tplvm__lauum_base(const tplvm__ws *ws, int n, double *a, size_t lda)
-{
-    double *tmp = ws->scr;
-    int i, p, j;
-    for (i = 0; i < n; ++i) {
-        double *ai = a + (size_t)i * lda;
-        double d = ai[i];
-        for (j = 0; j <= i; ++j) tmp[j] = d * ai[j];
-        for (p = i + 1; p < n; ++p) {
-            const double *ap = a + (size_t)p * lda;
-            tplvm__axpy(i + 1, ap[i], ap, tmp);
-        }
-        for (j = 0; j <= i; ++j) ai[j] = tmp[j];
+static void tplvm__lauum_base(const tplvm__ws *ws, int n, double *a, size_t lda) {
+  double *tmp = ws->scr;
+  int i, p, j;
+  for (i = 0; i < n; ++i) {
+    double *ai = a + (size_t)i * lda;
+    double d = ai[i];
+    for (j = 0; j <= i; ++j) tmp[j] = d * ai[j];
+    for (p = i + 1; p < n; ++p) {
+      const double *ap = a + (size_t)p * lda;
+      tplvm__axpy(i + 1, ap[i], ap, tmp);
     }
+    for (j = 0; j <= i; ++j) ai[j] = tmp[j];
+  }
 }
 
-static void tplvm__lauum_rec(const tplvm__ws *ws, int n, double *a, size_t lda)
-{
-    int n1, n2;
-    double *a21, *a22;
-    if (n <= TPLVM__NB_INV) {
-        tplvm__lauum_base(ws, n, a, lda);
-        return;
-    }
-    n1 = tplvm__split(n);
-    n2 = n - n1;
-    a21 = a + (size_t)n1 * lda;
-    a22 = a21 + n1;
-    tplvm__lauum_rec(ws, n1, a, lda);
-    /* A11 += A21^T A21 (lower) */
-    tplvm__gemm_core(ws, 1, 0, n1, n1, n2, 1.0, a21, lda, a21, lda, 1.0, a, lda, 1);
-    /* A21 <- W22^T A21 */
-    tplvm__tri(ws, 0, 1, 0, n2, n1, a22, lda, a21, lda);
-    tplvm__lauum_rec(ws, n2, a22, lda);
+static void tplvm__lauum_rec(const tplvm__ws *ws, int n, double *a, size_t lda) {
+  int n1, n2;
+  double *a21, *a22;
+  if (n <= TPLVM__NB_INV) {
+    tplvm__lauum_base(ws, n, a, lda);
+    return;
+  }
+  n1 = tplvm__split(n);
+  n2 = n - n1;
+  a21 = a + (size_t)n1 * lda;
+  a22 = a21 + n1;
+  tplvm__lauum_rec(ws, n1, a, lda);
+  /* A11 += A21^T A21 (lower) */
+  tplvm__gemm_core(ws, 1, 0, n1, n1, n2, 1.0, a21, lda, a21, lda, 1.0, a, lda, 1);
+  /* A21 <- W22^T A21 */
+  tplvm__tri(ws, 0, 1, 0, n2, n1, a22, lda, a21, lda);
+  tplvm__lauum_rec(ws, n2, a22, lda);
 }
 
-static void tplvm__mirror_lower(int n, double *a, size_t lda)
-{
-    int i0, j0, i, j;
-    const int B = 32;
-    for (i0 = 0; i0 < n; i0 += B) {
-        int ie = TPLVM__MIN(n, i0 + B);
-        for (j0 = 0; j0 <= i0; j0 += B) {
-            int je = TPLVM__MIN(n, j0 + B);
-            for (j = j0; j < je; ++j) {
-                double *dst = a + (size_t)j * lda;
-                for (i = TPLVM__MAX(i0, j + 1); i < ie; ++i)
-                    dst[i] = a[(size_t)i * lda + j];
-            }
-        }
+static void tplvm__mirror_lower(int n, double *a, size_t lda) {
+  int i0, j0, i, j;
+  const int B = 32;
+  for (i0 = 0; i0 < n; i0 += B) {
+    int ie = TPLVM__MIN(n, i0 + B);
+    for (j0 = 0; j0 <= i0; j0 += B) {
+      int je = TPLVM__MIN(n, j0 + B);
+      for (j = j0; j < je; ++j) {
+        double *dst = a + (size_t)j * lda;
+        for (i = TPLVM__MAX(i0, j + 1); i < ie; ++i) dst[i] = a[(size_t)i * lda + j];
+      }
     }
+  }
 }
 
-static void tplvm__chol_inverse(int n, double *a, size_t lda, double *work, int plain)
-{
-    tplvm__ws ws;
-    if (n <= 0) return;
-    ws = tplvm__ws_init(work, n, plain);
-    tplvm__trtri_rec(&ws, n, a, lda);
-    tplvm__lauum_rec(&ws, n, a, lda);
-    tplvm__mirror_lower(n, a, lda);
+static void tplvm__chol_inverse(int n, double *a, size_t lda, double *work, int plain) {
+  tplvm__ws ws;
+  if (n <= 0) return;
+  ws = tplvm__ws_init(work, n, plain);
+  tplvm__trtri_rec(&ws, n, a, lda);
+  tplvm__lauum_rec(&ws, n, a, lda);
+  tplvm__mirror_lower(n, a, lda);
 }
 
 /* ------------------------------------------------------------------ */
@@ -3385,42 +3495,35 @@ static void tplvm__chol_inverse(int n, double *a, size_t lda, double *work, int 
 /* ------------------------------------------------------------------ */
 /* L X = B (trans=0) or L^T X = B (trans=1); L n x n lower, B n x m.
    work: tplvm__la_work_size(max(n, m)) doubles. */
-static void tplvm__trsm_lower(int n, int m, const double *l, size_t ldl,
-                                  double *b, size_t ldb, int trans,
-                                  double *work, int plain)
-{
-    tplvm__ws ws;
-    if (n <= 0 || m <= 0) return;
-    ws = tplvm__ws_init(work, TPLVM__MAX(n, m), plain);
-    tplvm__tri(&ws, 0, trans ? 1 : 0, 1, n, m, l, ldl, b, ldb);
+static void tplvm__trsm_lower(int n, int m, const double *l, size_t ldl, double *b, size_t ldb,
+                              int trans, double *work, int plain) {
+  tplvm__ws ws;
+  if (n <= 0 || m <= 0) return;
+  ws = tplvm__ws_init(work, TPLVM__MAX(n, m), plain);
+  tplvm__tri(&ws, 0, trans ? 1 : 0, 1, n, m, l, ldl, b, ldb);
 }
 
 /* C = alpha op(A) op(B) + beta C; op(A) m x k, op(B) k x n.
    work: tplvm__la_work_size(max(m, n, k)) doubles. */
-static void tplvm__gemm(int transa, int transb, int m, int n, int k,
-                            double alpha, const double *a, size_t lda,
-                            const double *b, size_t ldb, double beta,
-                            double *c, size_t ldc, double *work, int plain)
-{
-    tplvm__ws ws;
-    if (m <= 0 || n <= 0) return;
-    ws = tplvm__ws_init(work, TPLVM__MAX(TPLVM__MAX(m, n), k), plain);
-    tplvm__gemm_core(&ws, transa ? 1 : 0, transb ? 1 : 0, m, n, k, alpha, a,
-                     lda, b, ldb, beta, c, ldc, 0);
+static void tplvm__gemm(int transa, int transb, int m, int n, int k, double alpha, const double *a,
+                        size_t lda, const double *b, size_t ldb, double beta, double *c, size_t ldc,
+                        double *work, int plain) {
+  tplvm__ws ws;
+  if (m <= 0 || n <= 0) return;
+  ws = tplvm__ws_init(work, TPLVM__MAX(TPLVM__MAX(m, n), k), plain);
+  tplvm__gemm_core(&ws, transa ? 1 : 0, transb ? 1 : 0, m, n, k, alpha, a, lda, b, ldb, beta, c,
+                   ldc, 0);
 }
 
 /* lower(C) = alpha A A^T + beta lower(C); A n x k.
    work: tplvm__la_work_size(max(n, k)) doubles. */
-static void tplvm__syrk_lower(int n, int k, double alpha, const double *a,
-                                  size_t lda, double beta, double *c,
-                                  size_t ldc, double *work, int plain)
-{
-    tplvm__ws ws;
-    if (n <= 0) return;
-    ws = tplvm__ws_init(work, TPLVM__MAX(n, k), plain);
-    tplvm__gemm_core(&ws, 0, 1, n, n, k, alpha, a, lda, a, lda, beta, c, ldc, 1);
+static void tplvm__syrk_lower(int n, int k, double alpha, const double *a, size_t lda, double beta,
+                              double *c, size_t ldc, double *work, int plain) {
+  tplvm__ws ws;
+  if (n <= 0) return;
+  ws = tplvm__ws_init(work, TPLVM__MAX(n, k), plain);
+  tplvm__gemm_core(&ws, 0, 1, n, n, k, alpha, a, lda, a, lda, beta, c, ldc, 1);
 }
-
 
 /* ---- dispatch ---- */
 
@@ -3465,9 +3568,9 @@ static void tplvm__la_trsm(const tplvm__la *la, int trans, int n, int m, const d
   tplvm__trsm_lower(n, m, l, ldl, b, ldb, trans, la->work, la->backend == TPLVM_BACKEND_PLAINC);
 }
 
-static void tplvm__la_gemm(const tplvm__la *la, int ta, int tb, int m, int n, int k,
-                           double alpha, const double *a, size_t lda, const double *b,
-                           size_t ldb, double beta, double *c, size_t ldc) {
+static void tplvm__la_gemm(const tplvm__la *la, int ta, int tb, int m, int n, int k, double alpha,
+                           const double *a, size_t lda, const double *b, size_t ldb, double beta,
+                           double *c, size_t ldc) {
 #ifdef TPLVM_USE_OPENBLAS
   if (la->backend == TPLVM_BACKEND_OPENBLAS) {
     if (beta == 0.0) { /* BLAS may read C when beta = 0 on some builds: never let NaN in */
@@ -3475,8 +3578,8 @@ static void tplvm__la_gemm(const tplvm__la *la, int ta, int tb, int m, int n, in
       for (i = 0; i < m; ++i)
         for (j = 0; j < n; ++j) c[(size_t)i * ldc + j] = 0.0;
     }
-    cblas_dgemm(CblasRowMajor, ta ? CblasTrans : CblasNoTrans, tb ? CblasTrans : CblasNoTrans,
-                m, n, k, alpha, a, (int)lda, b, (int)ldb, beta, c, (int)ldc);
+    cblas_dgemm(CblasRowMajor, ta ? CblasTrans : CblasNoTrans, tb ? CblasTrans : CblasNoTrans, m, n,
+                k, alpha, a, (int)lda, b, (int)ldb, beta, c, (int)ldc);
     return;
   }
 #endif
@@ -3548,12 +3651,13 @@ static tplvm_result tplvm__check_square(const tplvm_context *ctx, int n, const v
   if (!a) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "linalg: matrix is NULL");
   if (n < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "linalg: n < 1");
   if (lda < (size_t)n) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "linalg: lda < n");
-  if (!tplvm__size_ok((size_t)n, lda, 1)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "linalg: n x lda too large");
+  if (!tplvm__size_ok((size_t)n, lda, 1))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "linalg: n x lda too large");
   return TPLVM_OK;
 }
 
-TPLVM_DEF tplvm_result tplvm_chol_factor(const tplvm_context *ctx, int n, tplvm_real *a,
-                                         size_t lda, tplvm_chol_info *info) {
+TPLVM_DEF tplvm_result tplvm_chol_factor(const tplvm_context *ctx, int n, tplvm_real *a, size_t lda,
+                                         tplvm_chol_info *info) {
   tplvm__la la;
   int piv;
   tplvm_result r = tplvm__check_square(ctx, n, a, lda);
@@ -3571,8 +3675,7 @@ TPLVM_DEF tplvm_result tplvm_chol_factor(const tplvm_context *ctx, int n, tplvm_
 }
 
 TPLVM_DEF tplvm_result tplvm_chol_factor_jitter(const tplvm_context *ctx, int n, tplvm_real *a,
-                                                size_t lda, int max_tries,
-                                                tplvm_chol_info *info) {
+                                                size_t lda, int max_tries, tplvm_chol_info *info) {
   tplvm__la la;
   double *copy, mean_diag = 0.0, jitter = 0.0;
   int i, j, t, piv = 0;
@@ -3618,13 +3721,14 @@ TPLVM_DEF tplvm_result tplvm_chol_factor_jitter(const tplvm_context *ctx, int n,
   return TPLVM_OK;
 }
 
-static tplvm_result tplvm__check_rect(const tplvm_context *ctx, int rows, int cols,
-                                      const void *a, size_t lda) {
+static tplvm_result tplvm__check_rect(const tplvm_context *ctx, int rows, int cols, const void *a,
+                                      size_t lda) {
   if (!a) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "linalg: matrix is NULL");
   if (rows < 1 || cols < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "linalg: size < 1");
   if (lda < (size_t)cols)
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "linalg: leading dimension too small");
-  if (!tplvm__size_ok((size_t)rows, lda, 1)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "linalg: rows x lda too large");
+  if (!tplvm__size_ok((size_t)rows, lda, 1))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "linalg: rows x lda too large");
   return TPLVM_OK;
 }
 
@@ -3635,16 +3739,16 @@ TPLVM_DEF tplvm_result tplvm_trsm_lower(const tplvm_context *ctx, int trans, int
   tplvm_result r;
   if ((r = tplvm__check_square(ctx, n, l, ldl)) < 0) return r;
   if ((r = tplvm__check_rect(ctx, n, m, b, ldb)) < 0) return r;
-  if (trans != 0 && trans != 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_TRANSPOSE, "trsm: trans must be 0 or 1");
+  if (trans != 0 && trans != 1)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_TRANSPOSE, "trsm: trans must be 0 or 1");
   if ((r = tplvm__la_open(ctx, n > m ? n : m, &la)) < 0) return r;
   tplvm__la_trsm(&la, trans, n, m, l, ldl, b, ldb);
   tplvm__la_close(ctx, &la);
   return TPLVM_OK;
 }
 
-TPLVM_DEF tplvm_result tplvm_chol_solve(const tplvm_context *ctx, int n, int m,
-                                        const tplvm_real *l, size_t ldl, tplvm_real *b,
-                                        size_t ldb) {
+TPLVM_DEF tplvm_result tplvm_chol_solve(const tplvm_context *ctx, int n, int m, const tplvm_real *l,
+                                        size_t ldl, tplvm_real *b, size_t ldb) {
   tplvm__la la;
   tplvm_result r;
   if ((r = tplvm__check_square(ctx, n, l, ldl)) < 0) return r;
@@ -3694,10 +3798,10 @@ TPLVM_DEF tplvm_result tplvm_chol_inverse(const tplvm_context *ctx, int n, tplvm
   return TPLVM_OK;
 }
 
-TPLVM_DEF tplvm_result tplvm_gemm(const tplvm_context *ctx, int transa, int transb, int m,
-                                  int n, int k, tplvm_real alpha, const tplvm_real *a,
-                                  size_t lda, const tplvm_real *b, size_t ldb, tplvm_real beta,
-                                  tplvm_real *c, size_t ldc) {
+TPLVM_DEF tplvm_result tplvm_gemm(const tplvm_context *ctx, int transa, int transb, int m, int n,
+                                  int k, tplvm_real alpha, const tplvm_real *a, size_t lda,
+                                  const tplvm_real *b, size_t ldb, tplvm_real beta, tplvm_real *c,
+                                  size_t ldc) {
   tplvm__la la;
   tplvm_result r;
   if ((transa != 0 && transa != 1) || (transb != 0 && transb != 1))
@@ -3711,9 +3815,9 @@ TPLVM_DEF tplvm_result tplvm_gemm(const tplvm_context *ctx, int transa, int tran
   return TPLVM_OK;
 }
 
-TPLVM_DEF tplvm_result tplvm_syrk_lower(const tplvm_context *ctx, int n, int k,
-                                        tplvm_real alpha, const tplvm_real *a, size_t lda,
-                                        tplvm_real beta, tplvm_real *c, size_t ldc) {
+TPLVM_DEF tplvm_result tplvm_syrk_lower(const tplvm_context *ctx, int n, int k, tplvm_real alpha,
+                                        const tplvm_real *a, size_t lda, tplvm_real beta,
+                                        tplvm_real *c, size_t ldc) {
   tplvm__la la;
   tplvm_result r;
   if ((r = tplvm__check_rect(ctx, n, k, a, lda)) < 0) return r;
@@ -3757,8 +3861,8 @@ static tplvm_result tplvm__kernel_add(tplvm_kernel *k, tplvm_kernel_type type, i
     if (a < 0 || b < 0 || a >= k->n_nodes || b >= k->n_nodes || a == b)
       return TPLVM_ERR_INVALID_KERNEL;
     for (i = 0; i < k->n_nodes; ++i) /* each node feeds one parent only */
-      if ((k->node[i].a == a || k->node[i].b == a || k->node[i].a == b ||
-           k->node[i].b == b) && k->node[i].param < 0)
+      if ((k->node[i].a == a || k->node[i].b == a || k->node[i].a == b || k->node[i].b == b) &&
+          k->node[i].param < 0)
         return TPLVM_ERR_INVALID_KERNEL;
   }
   idx = k->n_nodes;
@@ -3883,9 +3987,9 @@ static size_t tplvm__kernel_scratch(const tplvm_kernel *k) { return 2u * (size_t
    one, is zero off the diagonal, so it is kept as a single value (bit t of diag_only, value
    dval[t]) and never written out, except at the root. */
 typedef struct tplvm__krow {
-  double *val;       /* n_nodes x m: node t at val + t*m */
-  double *r2, *dot;  /* m each: squared distances, dot products */
-  int m, diag;       /* columns; the column of x_i itself (-1: none) */
+  double *val;      /* n_nodes x m: node t at val + t*m */
+  double *r2, *dot; /* m each: squared distances, dot products */
+  int m, diag;      /* columns; the column of x_i itself (-1: none) */
   unsigned diag_only;
   double dval[TPLVM_KERNEL_MAX_NODES];
   const double *vp[TPLVM_KERNEL_MAX_NODES]; /* node t's values: its own row, or a child's row
@@ -3893,9 +3997,8 @@ typedef struct tplvm__krow {
 } tplvm__krow;
 
 /* Fill row->val for point xi (coordinate c at xi[c*xs]) against columns yt[c*ldt + j]. */
-static void tplvm__kernel_row(const tplvm_kernel *k, const tplvm__kplan *p, int q,
-                              const double *xi, size_t xs, const double *yt, size_t ldt,
-                              tplvm__krow *row) {
+static void tplvm__kernel_row(const tplvm_kernel *k, const tplvm__kplan *p, int q, const double *xi,
+                              size_t xs, const double *yt, size_t ldt, tplvm__krow *row) {
   int t, c, j, m = row->m, dg = row->diag >= 0 && row->diag < m ? row->diag : -1;
   double *TPLVM__RESTRICT r2 = row->r2, *TPLVM__RESTRICT dot = row->dot;
   row->diag_only = 0;
@@ -3932,9 +4035,7 @@ static void tplvm__kernel_row(const tplvm_kernel *k, const tplvm__kplan *p, int 
     const double *th = nd->param >= 0 ? p->theta + nd->param : NULL;
     row->vp[t] = v;
     switch (nd->type) {
-      case TPLVM_KERNEL_RBF:
-        tplvm__exp_scaled(r2, -0.5 * th[1], th[0], v, m);
-        break;
+      case TPLVM_KERNEL_RBF: tplvm__exp_scaled(r2, -0.5 * th[1], th[0], v, m); break;
       case TPLVM_KERNEL_WHITE:
         row->diag_only |= 1u << t;
         row->dval[t] = dg >= 0 ? 1.0 / th[0] : 0.0;
@@ -4017,8 +4118,7 @@ static void tplvm__rbfw_row(const tplvm__kplan *p, int n, int q, const double *x
 
 /* Lower triangle of K(X,X) (and the mirror when full); xt is q x n. */
 static void tplvm__kernel_sym(const tplvm_kernel *k, const tplvm__kplan *p, int n, int q,
-                              const double *xt, double *kmat, size_t ldk, int full,
-                              double *scr) {
+                              const double *xt, double *kmat, size_t ldk, int full, double *scr) {
   int i, j;
   tplvm__krow row;
   if (p->rbfw) {
@@ -4189,8 +4289,8 @@ static double tplvm__pair_contract(int m, const double *TPLVM__RESTRICT a, doubl
 /* g symmetric (lower triangle read), dxt given, q <= 4: one pass over each row, everything in
    registers. */
 static void tplvm__rbfw_rows_fused(const tplvm__kplan *p, int n, int q, const double *xt,
-                                   const double *g, size_t ldg, double *dxt, double *s0,
-                                   double *s1, double *sdiag) {
+                                   const double *g, size_t ldg, double *dxt, double *s0, double *s1,
+                                   double *sdiag) {
   const double th2 = p->theta[p->rbf_p + 1];
   const __m512d vh = _mm512_set1_pd(-0.5 * th2), v1 = _mm512_set1_pd(p->theta[p->rbf_p]);
   const __m512d m2 = _mm512_set1_pd(-2.0 * th2), two = _mm512_set1_pd(2.0);
@@ -4240,8 +4340,8 @@ static void tplvm__rbfw_rows_blocked(const tplvm__kplan *p, int n, int q, const 
                                      const double *g, size_t ldg, int lower_sym, double *dxt,
                                      double *s0, double *s1, double *sdiag, double *scr) {
   const double th1 = p->theta[p->rbf_p], th2 = p->theta[p->rbf_p + 1];
-  double *TPLVM__RESTRICT r2 = scr,
-         *TPLVM__RESTRICT wv = scr + (n < TPLVM__RBFW_BLOCK ? n : TPLVM__RBFW_BLOCK);
+  double *TPLVM__RESTRICT r2 = scr, *TPLVM__RESTRICT wv =
+                                        scr + (n < TPLVM__RBFW_BLOCK ? n : TPLVM__RBFW_BLOCK);
   int i, j0, b, u, c;
   for (i = 0; i < n; ++i) {
     const double *gi = g + (size_t)i * ldg;
@@ -4272,8 +4372,8 @@ static void tplvm__rbfw_rows_blocked(const tplvm__kplan *p, int n, int q, const 
       for (b = 0; b < nb; ++b) wv[b] *= -th2; /* d k_ij / d x_i = -theta2 (x_i - x_j) k_ij */
       for (c = 0; c < q; ++c) {
         double *TPLVM__RESTRICT dc = dxt + (size_t)c * n;
-        dc[i] += tplvm__pair_contract(nb, wv, xt[(size_t)c * n + i], xt + (size_t)c * n + j0,
-                                      dc + j0);
+        dc[i] +=
+            tplvm__pair_contract(nb, wv, xt[(size_t)c * n + i], xt + (size_t)c * n + j0, dc + j0);
       }
     }
     *sdiag += gi[i];
@@ -4411,8 +4511,8 @@ static void tplvm__kernel_cross_rows(const tplvm_kernel *k, const tplvm__kplan *
   }
 }
 
-static tplvm_result tplvm__check_points(const tplvm_context *ctx, int n, int q,
-                                        const double *x, size_t ldx) {
+static tplvm_result tplvm__check_points(const tplvm_context *ctx, int n, int q, const double *x,
+                                        size_t ldx) {
   if (!x) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "kernel: points are NULL");
   if (n < 1 || q < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "kernel: size < 1");
   if (ldx < (size_t)q) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "kernel: ldx < q");
@@ -4423,9 +4523,9 @@ static tplvm_result tplvm__check_points(const tplvm_context *ctx, int n, int q,
   return TPLVM_OK;
 }
 
-TPLVM_DEF tplvm_result tplvm_kernel_matrix(const tplvm_context *ctx, const tplvm_kernel *k,
-                                           int n, int q, const tplvm_real *x, size_t ldx,
-                                           tplvm_real *kmat, size_t ldk) {
+TPLVM_DEF tplvm_result tplvm_kernel_matrix(const tplvm_context *ctx, const tplvm_kernel *k, int n,
+                                           int q, const tplvm_real *x, size_t ldx, tplvm_real *kmat,
+                                           size_t ldk) {
   tplvm__kplan plan;
   double *scr;
   tplvm_result r;
@@ -4441,8 +4541,8 @@ TPLVM_DEF tplvm_result tplvm_kernel_matrix(const tplvm_context *ctx, const tplvm
   return TPLVM_OK;
 }
 
-TPLVM_DEF tplvm_result tplvm_kernel_cross(const tplvm_context *ctx, const tplvm_kernel *k,
-                                          int n, int m, int q, const tplvm_real *x, size_t ldx,
+TPLVM_DEF tplvm_result tplvm_kernel_cross(const tplvm_context *ctx, const tplvm_kernel *k, int n,
+                                          int m, int q, const tplvm_real *x, size_t ldx,
                                           const tplvm_real *xs, size_t ldxs, tplvm_real *kmat,
                                           size_t ldk) {
   tplvm__kplan plan;
@@ -4478,9 +4578,8 @@ static void tplvm__kernel_diag(const tplvm_kernel *k, const tplvm__kplan *p, int
   }
 }
 
-TPLVM_DEF tplvm_result tplvm_kernel_diag(const tplvm_kernel *k, int n, int q,
-                                         const tplvm_real *x, size_t ldx, int include_white,
-                                         tplvm_real *d) {
+TPLVM_DEF tplvm_result tplvm_kernel_diag(const tplvm_kernel *k, int n, int q, const tplvm_real *x,
+                                         size_t ldx, int include_white, tplvm_real *d) {
   tplvm__kplan plan;
   tplvm_result r;
   if ((r = tplvm_kernel_validate(k)) < 0) return r;
@@ -4491,8 +4590,8 @@ TPLVM_DEF tplvm_result tplvm_kernel_diag(const tplvm_kernel *k, int n, int q,
   return TPLVM_OK;
 }
 
-TPLVM_DEF tplvm_result tplvm_kernel_gradient(const tplvm_context *ctx, const tplvm_kernel *k,
-                                             int n, int q, const tplvm_real *x, size_t ldx,
+TPLVM_DEF tplvm_result tplvm_kernel_gradient(const tplvm_context *ctx, const tplvm_kernel *k, int n,
+                                             int q, const tplvm_real *x, size_t ldx,
                                              const tplvm_real *g, size_t ldg, tplvm_real *dx,
                                              size_t lddx, tplvm_real *dtheta) {
   tplvm__kplan plan;
@@ -4504,8 +4603,8 @@ TPLVM_DEF tplvm_result tplvm_kernel_gradient(const tplvm_context *ctx, const tpl
   if (dx && lddx < (size_t)q) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "kernel: lddx");
   if (!tplvm__all_finite_2d(g, n, n, ldg))
     return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "kernel: G not finite");
-  scr = (double *)tplvm__alloc(
-      ctx, (2u * (size_t)q + tplvm__kernel_scratch(k)) * n * sizeof(double));
+  scr =
+      (double *)tplvm__alloc(ctx, (2u * (size_t)q + tplvm__kernel_scratch(k)) * n * sizeof(double));
   if (!scr) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "kernel: scratch");
   tplvm__kernel_plan(k, &plan);
   dxt = scr + (size_t)q * n;
@@ -4608,8 +4707,7 @@ static double tplvm__ls_eval(tplvm__ls *ls, double a, double *dphi) {
 
 /* Minimiser of the cubic through (a, fa, da) and (b, fb, db), kept inside the middle 80% of
    the interval; bisection when the cubic has no usable minimiser. */
-static double tplvm__cubic_step(double a, double fa, double da, double b, double fb,
-                                double db) {
+static double tplvm__cubic_step(double a, double fa, double da, double b, double fb, double db) {
   double lo = a < b ? a : b, hi = a < b ? b : a, w = hi - lo, t;
   double d1 = da + db - 3.0 * (fa - fb) / (a - b);
   double disc = d1 * d1 - da * db;
@@ -4647,8 +4745,12 @@ static int tplvm__line_search(tplvm__ls *ls, double a, double max_step, double *
       f_armijo = f;
     }
     if (f > ls->f0 + ls->c1 * a * ls->dg0 || (!first && f >= f_prev)) {
-      lo = a_prev; f_lo = f_prev; d_lo = d_prev;
-      hi = a; f_hi = f; d_hi = dphi;
+      lo = a_prev;
+      f_lo = f_prev;
+      d_lo = d_prev;
+      hi = a;
+      f_hi = f;
+      d_hi = dphi;
       break;
     }
     if (fabs(dphi) <= -ls->c2 * ls->dg0) {
@@ -4657,12 +4759,18 @@ static int tplvm__line_search(tplvm__ls *ls, double a, double max_step, double *
       return 1;
     }
     if (dphi >= 0.0) {
-      lo = a; f_lo = f; d_lo = dphi;
-      hi = a_prev; f_hi = f_prev; d_hi = d_prev;
+      lo = a;
+      f_lo = f;
+      d_lo = dphi;
+      hi = a_prev;
+      f_hi = f_prev;
+      d_hi = d_prev;
       break;
     }
     first = 0;
-    a_prev = a; f_prev = f; d_prev = dphi;
+    a_prev = a;
+    f_prev = f;
+    d_prev = dphi;
     if (a >= max_step) goto fail;
     a = 4.0 * a < max_step ? 4.0 * a : max_step;
   }
@@ -4678,7 +4786,9 @@ static int tplvm__line_search(tplvm__ls *ls, double a, double max_step, double *
       f_armijo = f;
     }
     if (f > ls->f0 + ls->c1 * t * ls->dg0 || f >= f_lo) {
-      hi = t; f_hi = f; d_hi = dphi;
+      hi = t;
+      f_hi = f;
+      d_hi = dphi;
     } else {
       if (fabs(dphi) <= -ls->c2 * ls->dg0) {
         *step = t;
@@ -4686,9 +4796,13 @@ static int tplvm__line_search(tplvm__ls *ls, double a, double max_step, double *
         return 1;
       }
       if (dphi * (hi - lo) >= 0.0) {
-        hi = lo; f_hi = f_lo; d_hi = d_lo;
+        hi = lo;
+        f_hi = f_lo;
+        d_hi = d_lo;
       }
-      lo = t; f_lo = f; d_lo = dphi;
+      lo = t;
+      f_lo = f;
+      d_lo = dphi;
     }
   }
 fail:
@@ -4697,10 +4811,9 @@ fail:
   return 0;
 }
 
-TPLVM_DEF tplvm_result tplvm_lbfgs(const tplvm_context *ctx, int n, tplvm_real *x,
-                                   tplvm_real *fx, tplvm_evaluate_fn evaluate,
-                                   tplvm_progress_fn progress, void *user,
-                                   const tplvm_lbfgs_param *param, void *work,
+TPLVM_DEF tplvm_result tplvm_lbfgs(const tplvm_context *ctx, int n, tplvm_real *x, tplvm_real *fx,
+                                   tplvm_evaluate_fn evaluate, tplvm_progress_fn progress,
+                                   void *user, const tplvm_lbfgs_param *param, void *work,
                                    tplvm_lbfgs_info *report) {
   tplvm_lbfgs_param p;
   void *owned = NULL;
@@ -4712,7 +4825,10 @@ TPLVM_DEF tplvm_result tplvm_lbfgs(const tplvm_context *ctx, int n, tplvm_real *
   size_t bytes;
   if (!x || !evaluate) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "lbfgs: x or evaluate");
   if (n < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "lbfgs: n < 1");
-  if (param) p = *param; else tplvm_lbfgs_param_init(&p);
+  if (param)
+    p = *param;
+  else
+    tplvm_lbfgs_param_init(&p);
   if ((status = tplvm_lbfgs_param_validate(&p)) < 0)
     return TPLVM__FAIL(ctx, status, "lbfgs: invalid parameter");
   m = p.m;
@@ -4726,8 +4842,13 @@ TPLVM_DEF tplvm_result tplvm_lbfgs(const tplvm_context *ctx, int n, tplvm_real *
     work = owned;
   }
   g = tplvm__align64(work);
-  d = g + n; xt = d + n; gt = xt + n;
-  s = gt + n; y = s + (size_t)m * n; rho = y + (size_t)m * n; alf = rho + m;
+  d = g + n;
+  xt = d + n;
+  gt = xt + n;
+  s = gt + n;
+  y = s + (size_t)m * n;
+  rho = y + (size_t)m * n;
+  alf = rho + m;
 
   f = evaluate(user, x, g, n);
   ls.evaluations = 1;
@@ -4782,9 +4903,15 @@ TPLVM_DEF tplvm_result tplvm_lbfgs(const tplvm_context *ctx, int n, tplvm_real *
     }
     if (!ok) { /* take the best sufficient-decrease point, if any, else x stays the best */
       double dphi;
-      if (step <= 0.0) { status = TPLVM_STOP_LINESEARCH; goto done; }
+      if (step <= 0.0) {
+        status = TPLVM_STOP_LINESEARCH;
+        goto done;
+      }
       fnew = tplvm__ls_eval(&ls, step, &dphi); /* again, for its gradient */
-      if (fnew > DBL_MAX || !(fnew < f)) { status = TPLVM_STOP_LINESEARCH; goto done; }
+      if (fnew > DBL_MAX || !(fnew < f)) {
+        status = TPLVM_STOP_LINESEARCH;
+        goto done;
+      }
     }
     /* s = step d, y = gt - g, then move */
     {
@@ -4810,11 +4937,24 @@ TPLVM_DEF tplvm_result tplvm_lbfgs(const tplvm_context *ctx, int n, tplvm_real *
     gnorm = sqrt(tplvm__dot(n, g, g));
     if (progress) {
       tplvm_lbfgs_progress pr;
-      pr.x = x; pr.g = g; pr.n = n; pr.iteration = k; pr.evaluations = ls.evaluations;
-      pr.fx = f; pr.xnorm = xnorm; pr.gnorm = gnorm; pr.step = step;
-      if (progress(user, &pr)) { status = TPLVM_CANCELLED; goto done; }
+      pr.x = x;
+      pr.g = g;
+      pr.n = n;
+      pr.iteration = k;
+      pr.evaluations = ls.evaluations;
+      pr.fx = f;
+      pr.xnorm = xnorm;
+      pr.gnorm = gnorm;
+      pr.step = step;
+      if (progress(user, &pr)) {
+        status = TPLVM_CANCELLED;
+        goto done;
+      }
     }
-    if (gnorm <= p.epsilon * (xnorm > 1.0 ? xnorm : 1.0)) { status = TPLVM_STOP_GRADIENT; goto done; }
+    if (gnorm <= p.epsilon * (xnorm > 1.0 ? xnorm : 1.0)) {
+      status = TPLVM_STOP_GRADIENT;
+      goto done;
+    }
     if (p.past > 0 && k >= p.past) {
       double old = pf[k % p.past];
       if (old - f <= p.delta * (fabs(f) > 1.0 ? fabs(f) : 1.0)) {
@@ -4822,7 +4962,10 @@ TPLVM_DEF tplvm_result tplvm_lbfgs(const tplvm_context *ctx, int n, tplvm_real *
         goto done;
       }
     }
-    if (p.max_iterations > 0 && k >= p.max_iterations) { status = TPLVM_STOP_MAX_ITERATIONS; goto done; }
+    if (p.max_iterations > 0 && k >= p.max_iterations) {
+      status = TPLVM_STOP_MAX_ITERATIONS;
+      goto done;
+    }
     if (p.max_evaluations > 0 && ls.evaluations >= p.max_evaluations) {
       status = TPLVM_STOP_MAX_EVALUATIONS;
       goto done;
@@ -4875,7 +5018,8 @@ TPLVM_DEF tplvm_result tplvm_check_gradient(const tplvm_context *ctx, tplvm_eval
   if (step == 0.0) step = 1e-4;
   if (!(step > 0.0) || step > DBL_MAX)
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STEP, "check_gradient: step");
-  if (!(floor >= 0.0) || floor > DBL_MAX) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLOOR, "gradient check: floor");
+  if (!(floor >= 0.0) || floor > DBL_MAX)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLOOR, "gradient check: floor");
   if (!tplvm__all_finite(x, (size_t)n))
     return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "check_gradient: x not finite");
   g = (double *)tplvm__alloc(ctx, 2u * (size_t)n * sizeof(double));
@@ -4892,10 +5036,14 @@ TPLVM_DEF tplvm_result tplvm_check_gradient(const tplvm_context *ctx, tplvm_eval
   for (i = 0; i < n; ++i) {
     double xi = x[i], h = step * (fabs(xi) > 1.0 ? fabs(xi) : 1.0), fp1, fm1, fp2, fm2, fd, e, r,
            den;
-    x[i] = xi + h; fp1 = evaluate(user, x, tmp, n);
-    x[i] = xi - h; fm1 = evaluate(user, x, tmp, n);
-    x[i] = xi + 2.0 * h; fp2 = evaluate(user, x, tmp, n);
-    x[i] = xi - 2.0 * h; fm2 = evaluate(user, x, tmp, n);
+    x[i] = xi + h;
+    fp1 = evaluate(user, x, tmp, n);
+    x[i] = xi - h;
+    fm1 = evaluate(user, x, tmp, n);
+    x[i] = xi + 2.0 * h;
+    fp2 = evaluate(user, x, tmp, n);
+    x[i] = xi - 2.0 * h;
+    fm2 = evaluate(user, x, tmp, n);
     x[i] = xi;
     fd = (8.0 * (fp1 - fm1) - (fp2 - fm2)) / (12.0 * h);
     e = fabs(fd - g[i]);
@@ -4904,7 +5052,10 @@ TPLVM_DEF tplvm_result tplvm_check_gradient(const tplvm_context *ctx, tplvm_eval
     if (den < floor) den = floor;
     r = den > 0.0 ? e / den : (e > 0.0 ? HUGE_VAL : 0.0);
     if (e > emax) emax = e;
-    if (r > rmax || r != r) { rmax = r; worst = i; }
+    if (r > rmax || r != r) {
+      rmax = r;
+      worst = i;
+    }
   }
   out->max_error = gmax > 0.0 ? emax / gmax : emax;
   out->max_rel_error = rmax;
@@ -4928,7 +5079,8 @@ static tplvm_result tplvm__cov_validate(int n, const tplvm_lle_cov *c) {
       case TPLVM_COV_EUCLIDEAN:
         if (!nd->f || nd->dim < 1 || nd->ldf < (size_t)nd->dim) return TPLVM_ERR_INVALID_COVARIANCE;
         for (j = 0; j < n; ++j)
-          if (!tplvm__all_finite(nd->f + (size_t)j * nd->ldf, (size_t)nd->dim)) return TPLVM_ERR_NOT_FINITE;
+          if (!tplvm__all_finite(nd->f + (size_t)j * nd->ldf, (size_t)nd->dim))
+            return TPLVM_ERR_NOT_FINITE;
         break;
       case TPLVM_COV_TRANSITION:
       case TPLVM_COV_TRANSITION_CENTRED:
@@ -4960,7 +5112,10 @@ static int tplvm__solve_small(int k, double *a, double *b, double tiny) {
     double best = fabs(a[(size_t)i * k + i]), t;
     piv = i;
     for (r = i + 1; r < k; ++r)
-      if (fabs(a[(size_t)r * k + i]) > best) { best = fabs(a[(size_t)r * k + i]); piv = r; }
+      if (fabs(a[(size_t)r * k + i]) > best) {
+        best = fabs(a[(size_t)r * k + i]);
+        piv = r;
+      }
     if (!(best > tiny)) return 1;
     if (piv != i) {
       for (j = 0; j < k; ++j) {
@@ -4968,7 +5123,9 @@ static int tplvm__solve_small(int k, double *a, double *b, double tiny) {
         a[(size_t)i * k + j] = a[(size_t)piv * k + j];
         a[(size_t)piv * k + j] = t;
       }
-      t = b[i]; b[i] = b[piv]; b[piv] = t;
+      t = b[i];
+      b[i] = b[piv];
+      b[piv] = t;
     }
     for (r = i + 1; r < k; ++r) {
       double f = a[(size_t)r * k + i] / a[(size_t)i * k + i];
@@ -5023,23 +5180,24 @@ static double tplvm__cov_eval(const tplvm_lle_cov *c, int i, int j, int l, doubl
   return val[c->n_nodes - 1];
 }
 
-TPLVM_DEF tplvm_result tplvm_lle_weights(const tplvm_context *ctx, int n,
-                                         const tplvm_lle_cov *cov, int k, tplvm_real reg,
-                                         int *nbr, tplvm_real *w) {
+TPLVM_DEF tplvm_result tplvm_lle_weights(const tplvm_context *ctx, int n, const tplvm_lle_cov *cov,
+                                         int k, tplvm_real reg, int *nbr, tplvm_real *w) {
   double val[TPLVM_COV_MAX_NODES], *scr, *dist, *cm, *wi;
   int i, j, a, b;
   tplvm_result r;
   if (!cov || !nbr || !w) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "lle: NULL argument");
   if (n < 2) return TPLVM__FAIL(ctx, TPLVM_ERR_TOO_FEW_POINTS, "lle: n < 2");
-  if (k < 1 || k >= n) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_NEIGHBOURS, "lle: need 1 <= K < N");
+  if (k < 1 || k >= n)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_NEIGHBOURS, "lle: need 1 <= K < N");
   if (reg < 0.0) reg = 1e-3;
   if (!(reg <= DBL_MAX)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_REGULARISER, "lle: regulariser");
   if ((r = tplvm__cov_validate(n, cov)) < 0) return TPLVM__FAIL(ctx, r, "lle: covariance");
   if (!tplvm__size_ok((size_t)n, (size_t)k, 2) || !tplvm__size_ok((size_t)k, (size_t)k, 2))
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "lle_weights");
   /* scratch: distances n, C k x k, weights k, candidate order n (ints), results n k x 2 */
-  scr = (double *)tplvm__alloc(ctx, ((size_t)n + (size_t)k * k + k + (size_t)n * k) * sizeof(double) +
-                                        ((size_t)n + (size_t)n * k) * sizeof(int));
+  scr =
+      (double *)tplvm__alloc(ctx, ((size_t)n + (size_t)k * k + k + (size_t)n * k) * sizeof(double) +
+                                      ((size_t)n + (size_t)n * k) * sizeof(int));
   if (!scr) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "lle: scratch");
   dist = scr;
   cm = dist + n;
@@ -5056,7 +5214,10 @@ TPLVM_DEF tplvm_result tplvm_lle_weights(const tplvm_context *ctx, int n,
           int pos = cnt < k ? cnt : k;
           if (cnt >= k && !(dj < dist[k - 1])) continue;
           while (pos > 0 && dj < dist[pos - 1]) {
-            if (pos < k) { dist[pos] = dist[pos - 1]; order[pos] = order[pos - 1]; }
+            if (pos < k) {
+              dist[pos] = dist[pos - 1];
+              order[pos] = order[pos - 1];
+            }
             --pos;
           }
           dist[pos] = dj;
@@ -5065,7 +5226,8 @@ TPLVM_DEF tplvm_result tplvm_lle_weights(const tplvm_context *ctx, int n,
         }
       for (a = 0; a < k; ++a) /* the local covariance of Eq. 4 */
         for (b = 0; b <= a; ++b)
-          cm[(size_t)a * k + b] = cm[(size_t)b * k + a] = tplvm__cov_eval(cov, i, order[a], order[b], val);
+          cm[(size_t)a * k + b] = cm[(size_t)b * k + a] =
+              tplvm__cov_eval(cov, i, order[a], order[b], val);
       for (a = 0; a < k; ++a) tr += cm[(size_t)a * k + a];
       if (!(tr > 0.0)) /* not a Gram matrix (a transition term alone): scale by its entries */
         for (a = 0; a < k * k; ++a) tr = fabs(cm[a]) * k > tr ? fabs(cm[a]) * k : tr;
@@ -5113,10 +5275,11 @@ static double tplvm__column_mean(int t, const double *y, size_t ld) {
   return sacc / t;
 }
 
-/* Power at frequency f (cycles per frame) summed over channels (each less its mean); the complex coefficient of the
-   strongest channel in (re, im) and its index in *best when best is not NULL. */
-static double tplvm__fourier_power(int t, int d, const double *y, size_t ldy, double f,
-                                   double *re, double *im, int *best) {
+/* Power at frequency f (cycles per frame) summed over channels (each less its mean); the
+   complex coefficient of the strongest channel in (re, im) and its index in *best when best
+   is not NULL. */
+static double tplvm__fourier_power(int t, int d, const double *y, size_t ldy, double f, double *re,
+                                   double *im, int *best) {
   double tot = 0.0, top = -1.0;
   int c, k;
   for (c = 0; c < d; ++c) {
@@ -5157,7 +5320,10 @@ TPLVM_DEF tplvm_result tplvm_phase_fourier(int t, int d, const tplvm_real *y, si
   steps = (int)((fh - fl) / df) + 1;
   for (i = 0; i < steps; ++i) {
     double f = fl + i * df, pw = tplvm__fourier_power(t, d, y, ldy, f, NULL, NULL, NULL);
-    if (pw > pbest) { pbest = pw; fbest = f; }
+    if (pw > pbest) {
+      pbest = pw;
+      fbest = f;
+    }
   }
   { /* parabola through the peak and its neighbours */
     double pm = tplvm__fourier_power(t, d, y, ldy, fbest - df, NULL, NULL, NULL);
@@ -5176,8 +5342,8 @@ TPLVM_DEF tplvm_result tplvm_phase_fourier(int t, int d, const tplvm_real *y, si
   return TPLVM_OK;
 }
 
-TPLVM_DEF tplvm_result tplvm_phase_keyframes(int t, int n_keys, const int *keys,
-                                             tplvm_real phase0, tplvm_real *phase) {
+TPLVM_DEF tplvm_result tplvm_phase_keyframes(int t, int n_keys, const int *keys, tplvm_real phase0,
+                                             tplvm_real *phase) {
   int k, j;
   if (!keys || !phase) return TPLVM_ERR_NULL_ARGUMENT;
   if (t < 1) return TPLVM_ERR_INVALID_SIZE;
@@ -5226,8 +5392,7 @@ TPLVM_DEF tplvm_result tplvm_detect_contacts(int t, const tplvm_real *height, si
 
 TPLVM_DEF tplvm_result tplvm_transition_similarity(int n, const tplvm_real *t, int n_trans,
                                                    const tplvm_real *s, const int *set,
-                                                   tplvm_real gamma, tplvm_real *kmat,
-                                                   size_t ldk) {
+                                                   tplvm_real gamma, tplvm_real *kmat, size_t ldk) {
   int i, j, m, ns = 0;
   if (!t || !s || !set || !kmat) return TPLVM_ERR_NULL_ARGUMENT;
   if (n < 1 || n_trans < 1) return TPLVM_ERR_INVALID_SIZE;
@@ -5260,8 +5425,8 @@ TPLVM_DEF tplvm_result tplvm_transition_similarity(int n, const tplvm_real *t, i
 }
 
 TPLVM_DEF tplvm_result tplvm_transition_gate(int n, const tplvm_real *t, int n_trans,
-                                             const tplvm_real *s, tplvm_real gamma,
-                                             tplvm_real *g, size_t ldg) {
+                                             const tplvm_real *s, tplvm_real gamma, tplvm_real *g,
+                                             size_t ldg) {
   int i, j, m;
   if (!t || !s || !g) return TPLVM_ERR_NULL_ARGUMENT;
   if (n < 1 || n_trans < 1) return TPLVM_ERR_INVALID_SIZE;
@@ -5279,8 +5444,8 @@ TPLVM_DEF tplvm_result tplvm_transition_gate(int n, const tplvm_real *t, int n_t
   }
   for (i = 0; i < n; ++i)
     for (j = 0; j < i; ++j)
-      g[(size_t)i * ldg + j] = g[(size_t)j * ldg + i] =
-          g[(size_t)i * ldg + i] * g[(size_t)j * ldg + j];
+      g[(size_t)i * ldg + j] = g[(size_t)j * ldg + i] = g[(size_t)i * ldg + i] *
+                                                        g[(size_t)j * ldg + j];
   for (i = 0; i < n; ++i) g[(size_t)i * ldg + i] *= g[(size_t)i * ldg + i];
   return TPLVM_OK;
 }
@@ -5360,23 +5525,23 @@ struct tplvm_gplvm {
   int n, d, q;
   int scale_data, hyper_prior, constants;
   double lambda;
-  tplvm_kernel kernel;   /* current hyperparameters */
-  double *block;         /* every array below lives in this one allocation */
-  double *y;             /* n x d, centred (and scaled) */
-  double *mean, *scale;  /* d each */
-  double *x;             /* n x q, current latent positions */
-  double *w;             /* n x n: K, its factor, K^-1, then dL/dK (the objective's buffer) */
-  double *alpha;         /* n x d: K^-1 Y in the objective */
-  double *xt, *dxt;      /* q x n each */
-  double *kscr;          /* kernel row scratch */
-  double *post_l;        /* n x n: Cholesky factor of K at the current parameters */
-  double *post_alpha;    /* n x d: K^-1 Y at the current parameters */
+  tplvm_kernel kernel;  /* current hyperparameters */
+  double *block;        /* every array below lives in this one allocation */
+  double *y;            /* n x d, centred (and scaled) */
+  double *mean, *scale; /* d each */
+  double *x;            /* n x q, current latent positions */
+  double *w;            /* n x n: K, its factor, K^-1, then dL/dK (the objective's buffer) */
+  double *alpha;        /* n x d: K^-1 Y in the objective */
+  double *xt, *dxt;     /* q x n each */
+  double *kscr;         /* kernel row scratch */
+  double *post_l;       /* n x n: Cholesky factor of K at the current parameters */
+  double *post_alpha;   /* n x d: K^-1 Y at the current parameters */
   double post_jitter;
   /* dynamics (n_act == 0: none) */
   int n_act, n_seq, diff, fix_dyn, n_dyn_params;
-  double dyn_w;                          /* D/Q when balanced, else 1 */
-  double dyn_floor;                      /* dynamics noise floor (variance), 0: none */
-  int first_prior;                       /* 1/2 |x_s1|^2 on each sequence's first frame */
+  double dyn_w;     /* D/Q when balanced, else 1 */
+  double dyn_floor; /* dynamics noise floor (variance), 0: none */
+  int first_prior;  /* 1/2 |x_s1|^2 on each sequence's first frame */
   tplvm_kernel dkern[TPLVM_MAX_ACTIVITIES];
   int act_off[TPLVM_MAX_ACTIVITIES + 1]; /* pairs of activity a: pair_in[act_off[a]..a+1) */
   int *ib;                               /* integer allocation: the arrays below */
@@ -5397,19 +5562,19 @@ struct tplvm_gplvm {
   double dyn_gth[TPLVM_KERNEL_MAX_PARAMS]; /* one activity's kernel-gradient contraction */
   /* locally linear prior (ll_k == 0: none) */
   int ll_k;
-  double ll_inv_s2;                      /* 1 / sigma^2 */
-  unsigned char *ll_on;                  /* q flags: dimension c carries the prior */
-  int *ll_nbr;                           /* q x n x ll_k (rows of unused dimensions unset) */
-  double *ll_w;                          /* q x n x ll_k */
-  double *ll_r;                          /* n residuals */
+  double ll_inv_s2;     /* 1 / sigma^2 */
+  unsigned char *ll_on; /* q flags: dimension c carries the prior */
+  int *ll_nbr;          /* q x n x ll_k (rows of unused dimensions unset) */
+  double *ll_w;         /* q x n x ll_k */
+  double *ll_r;         /* n residuals */
   /* back-constraints (n_bc == 0: none) */
   int n_bc;
-  double *bc_k;                          /* per back-constrained dimension, n x n, in order */
-  int bc_slot[TPLVM_MAX_LATENT];         /* dimension c -> its slot in bc_k, -1: free */
-  double *bc_x;                          /* n x q latent positions from the parameters */
-  double *u;                             /* packed parameters of the latent block + biases
+  double *bc_k;                             /* per back-constrained dimension, n x n, in order */
+  int bc_slot[TPLVM_MAX_LATENT];            /* dimension c -> its slot in bc_k, -1: free */
+  double *bc_x;                             /* n x q latent positions from the parameters */
+  double *u;                                /* packed parameters of the latent block + biases
                                             (+ the n phases when learnt) */
-  int n_ph;                              /* n with a learnable phase, else 0 */
+  int n_ph;                                 /* n with a learnable phase, else 0 */
   unsigned char bc_phase[TPLVM_MAX_LATENT]; /* dimension c -> TPLVM_PHASE_* of its kernel */
   double ph_gamma;
 };
@@ -5417,8 +5582,8 @@ struct tplvm_gplvm {
 /* Principal components of the centred n x d data y into x (n x q), each column scaled to unit
    variance, signs fixed so the largest loading is positive. Dimensions beyond the data's rank
    get small fixed values (1e-2 scale), not rounding noise blown up to unit variance. */
-static tplvm_result tplvm__pca(const tplvm_context *ctx, const tplvm__la *la, int n, int d,
-                               int q, const double *y, double *x) {
+static tplvm_result tplvm__pca(const tplvm_context *ctx, const tplvm__la *la, int n, int d, int q,
+                               const double *y, double *x) {
   int mm = d <= n ? d : n, i, c, j;
   double *a = (double *)tplvm__alloc(ctx, (2u * (size_t)mm * mm + mm) * sizeof(double));
   double *v, *w;
@@ -5517,7 +5682,8 @@ static tplvm_result tplvm__dyn_objective(tplvm_gplvm *m, const double *x, const 
           val += dk[a].log_params[i];
           if (gt) gt[i] = 1.0;
         }
-      if (m->dyn_floor > 0.0) val += tplvm__noise_floor(&dk[a], m->dyn_floor, 10.0 * q * (na > 1 ? na : 1), gt);
+      if (m->dyn_floor > 0.0)
+        val += tplvm__noise_floor(&dk[a], m->dyn_floor, 10.0 * q * (na > 1 ? na : 1), gt);
     }
     if (!na) continue;
     tplvm__kernel_plan(&dk[a], &plan);
@@ -5655,7 +5821,8 @@ static tplvm_result tplvm__dyn_posterior(tplvm_gplvm *m, const double *x, const 
       int sn = na < TPLVM__MIX_MAX ? na : TPLVM__MIX_MAX, k, c;
       double *mx = m->mix_xt + (size_t)a * TPLVM__MIX_MAX * q;
       for (k = 0; k < sn; ++k)
-        for (c = 0; c < q; ++c) mx[(size_t)c * sn + k] = m->zt[(size_t)c * na + (size_t)k * na / sn];
+        for (c = 0; c < q; ++c)
+          mx[(size_t)c * sn + k] = m->zt[(size_t)c * na + (size_t)k * na / sn];
       tplvm__kernel_sym(&dk[a], &plan, sn, q, mx, m->kx, (size_t)sn, 0, m->kscr);
       if (tplvm__chol_escalate(&m->la, sn, m->kx, m->mix_tmp) < 0.0)
         return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_PD, "gpdm: mixture subset not PD");
@@ -5688,7 +5855,8 @@ static tplvm_result tplvm__ll_validate(const tplvm_context *ctx, const tplvm_gpl
     if (!tplvm__all_finite(desc->ll_w[c], (size_t)desc->n * desc->ll_k))
       return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "ll prior: weights");
   }
-  return any ? TPLVM_OK : TPLVM__FAIL(ctx, TPLVM_ERR_NO_DIMENSION, "ll prior: ll_nbr marks no dimension");
+  return any ? TPLVM_OK
+             : TPLVM__FAIL(ctx, TPLVM_ERR_NO_DIMENSION, "ll prior: ll_nbr marks no dimension");
 }
 
 /* Copies of the prior's weights (one allocation for the neighbour table). */
@@ -5719,7 +5887,8 @@ static void tplvm__ll_objective(const tplvm_gplvm *m, const double *x, double *f
     if (!m->ll_on[c]) continue;
     for (i = 0; i < n; ++i) { /* r_i = x_ic - sum_j w_ij x_jc */
       double rec = 0.0;
-      for (a = 0; a < k; ++a) rec += w[(size_t)i * k + a] * x[(size_t)nb[(size_t)i * k + a] * q + c];
+      for (a = 0; a < k; ++a)
+        rec += w[(size_t)i * k + a] * x[(size_t)nb[(size_t)i * k + a] * q + c];
       m->ll_r[i] = x[(size_t)i * q + c] - rec;
       val += m->ll_r[i] * m->ll_r[i];
     }
@@ -5737,8 +5906,7 @@ static void tplvm__ll_objective(const tplvm_gplvm *m, const double *x, double *f
 
 /* Latent positions from the packed latent block u (n x q) and the biases: free columns as
    they are, back-constrained ones x_c = K_c a_c + a_c0. */
-static void tplvm__bc_latent(const tplvm_gplvm *m, const double *u, const double *bias,
-                             double *x) {
+static void tplvm__bc_latent(const tplvm_gplvm *m, const double *u, const double *bias, double *x) {
   int c, i, j, n = m->n, q = m->q;
   for (c = 0; c < q; ++c) {
     int sl = m->bc_slot[c];
@@ -5837,7 +6005,8 @@ static tplvm_result tplvm__bc_init(tplvm_gplvm *m) {
     md = md > 0.0 ? md / n : 1.0;
     bias[sl] = mu;
     for (i = 0; i < n; ++i) { /* lower triangle of K_c + eps I into w, factor with jitter */
-      memcpy(m->w + (size_t)i * n, m->bc_k + ((size_t)sl * n + i) * n, ((size_t)i + 1) * sizeof(double));
+      memcpy(m->w + (size_t)i * n, m->bc_k + ((size_t)sl * n + i) * n,
+             ((size_t)i + 1) * sizeof(double));
       m->w[(size_t)i * n + i] += 1e-2 * md;
     }
     if (tplvm__chol_escalate(&m->la, n, m->w, m->post_l) < 0.0)
@@ -5869,11 +6038,14 @@ static tplvm_result tplvm__dyn_validate(const tplvm_context *ctx, const tplvm_gp
   }
   if (total != desc->n)
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SEQUENCE, "gpdm: lengths do not sum to n");
-  if (!tplvm__flag_ok(dd->differences)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gpdm: differences");
+  if (!tplvm__flag_ok(dd->differences))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gpdm: differences");
   if (!tplvm__flag_ok(dd->fix_hyperparameters))
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gpdm: fix_hyperparameters");
-  if (!tplvm__flag_ok(dd->balanced)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gpdm: balanced");
-  if (!tplvm__flag_ok(dd->no_first_prior)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gpdm: no_first_prior");
+  if (!tplvm__flag_ok(dd->balanced))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gpdm: balanced");
+  if (!tplvm__flag_ok(dd->no_first_prior))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gpdm: no_first_prior");
   if (dd->noise_floor != dd->noise_floor || fabs(dd->noise_floor) > DBL_MAX)
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLOOR, "gpdm: noise_floor not finite");
   if (dd->kernel && (r = tplvm_kernel_validate(dd->kernel)) < 0)
@@ -5930,8 +6102,8 @@ static tplvm_result tplvm__dyn_setup(tplvm_gplvm *m, const tplvm_gplvm_desc *des
 
 /* Posterior at latent x with pose kernel k (and dynamics kernels dk): K(X,X) into w, its
    factor with escalating jitter into post_l, post_alpha = K^-1 Y; then the dynamics. */
-static tplvm_result tplvm__gplvm_posterior(tplvm_gplvm *m, const double *x,
-                                           const tplvm_kernel *k, const tplvm_kernel *dk) {
+static tplvm_result tplvm__gplvm_posterior(tplvm_gplvm *m, const double *x, const tplvm_kernel *k,
+                                           const tplvm_kernel *dk) {
   int n = m->n;
   tplvm__kplan plan;
   double jitter;
@@ -5967,28 +6139,36 @@ static tplvm_result tplvm__bc_validate(const tplvm_context *ctx, const tplvm_gpl
       const double *kc = desc->bc_k[i];
       double big = 0.0;
       if (!kc) continue;
-      if (!tplvm__all_finite(kc, n * n)) return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "bc: kernel matrix");
+      if (!tplvm__all_finite(kc, n * n))
+        return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "bc: kernel matrix");
       for (a = 0; a < n * n; ++a) big = fabs(kc[a]) > big ? fabs(kc[a]) : big;
       for (a = 0; a < n; ++a)
         for (b = 0; b < a; ++b)
           if (fabs(kc[a * n + b] - kc[b * n + a]) > 1e-12 * big)
-            return TPLVM__FAILI(ctx, TPLVM_ERR_NOT_SYMMETRIC, "bc: kernel matrix not symmetric, dimension", i);
+            return TPLVM__FAILI(ctx, TPLVM_ERR_NOT_SYMMETRIC,
+                                "bc: kernel matrix not symmetric, dimension", i);
       ++*nbc;
     }
-    if (!*nbc && !desc->bc_phase) return TPLVM__FAIL(ctx, TPLVM_ERR_NO_DIMENSION, "bc: bc_k marks no dimension");
+    if (!*nbc && !desc->bc_phase)
+      return TPLVM__FAIL(ctx, TPLVM_ERR_NO_DIMENSION, "bc: bc_k marks no dimension");
   }
   if (!desc->bc_phase) return TPLVM_OK;
   for (i = 0; i < desc->q; ++i) {
     if (desc->bc_phase[i] < TPLVM_PHASE_NONE || desc->bc_phase[i] > TPLVM_PHASE_SIN)
       return TPLVM__FAILI(ctx, TPLVM_ERR_INVALID_ENUM, "bc: bc_phase of dimension", i);
     if (desc->bc_phase[i] && desc->bc_k && desc->bc_k[i])
-      return TPLVM__FAILI(ctx, TPLVM_ERR_PHASE_WITH_MATRIX, "bc: bc_phase and bc_k of dimension", i);
-    if (desc->bc_phase[i]) { ++*nbc; *nph = n; }
+      return TPLVM__FAILI(ctx, TPLVM_ERR_PHASE_WITH_MATRIX, "bc: bc_phase and bc_k of dimension",
+                          i);
+    if (desc->bc_phase[i]) {
+      ++*nbc;
+      *nph = n;
+    }
   }
   if (!*nph) return TPLVM__FAIL(ctx, TPLVM_ERR_NO_DIMENSION, "bc: bc_phase marks no dimension");
   if (!desc->phase) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bc: phase");
   if (desc->n_phase != desc->n) return TPLVM__FAIL(ctx, TPLVM_ERR_PHASE_LENGTH, "bc: n_phase != n");
-  if (!tplvm__all_finite(desc->phase, n)) return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "bc: phase");
+  if (!tplvm__all_finite(desc->phase, n))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "bc: phase");
   if (!(desc->phase_gamma > 0.0) || desc->phase_gamma > DBL_MAX)
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_HYPERPARAMETER, "bc: phase_gamma");
   return TPLVM_OK;
@@ -6011,18 +6191,25 @@ static tplvm_result tplvm__gplvm_validate(const tplvm_context *ctx, const tplvm_
   if (desc->n < 2) return TPLVM__FAIL(ctx, TPLVM_ERR_TOO_FEW_POINTS, "gplvm: n < 2");
   if (desc->d < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "gplvm: d < 1");
   if (desc->q < 1 || desc->q > desc->d || desc->q > TPLVM_MAX_LATENT)
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_LATENT_DIM, "gplvm: q must be in [1, min(d, TPLVM_MAX_LATENT)]");
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_LATENT_DIM,
+                       "gplvm: q must be in [1, min(d, TPLVM_MAX_LATENT)]");
   ldy = desc->ldy ? desc->ldy : (size_t)desc->d;
   if (ldy < (size_t)desc->d) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "gplvm: ldy < d");
-  if (!tplvm__flag_ok(desc->scale_data)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gplvm: scale_data");
-  if (!tplvm__flag_ok(desc->no_hyper_prior)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gplvm: no_hyper_prior");
+  if (!tplvm__flag_ok(desc->scale_data))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gplvm: scale_data");
+  if (!tplvm__flag_ok(desc->no_hyper_prior))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gplvm: no_hyper_prior");
   if (!tplvm__flag_ok(desc->include_constants))
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gplvm: include_constants");
-  if (!tplvm__flag_ok(desc->no_centre)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gplvm: no_centre");
+  if (!tplvm__flag_ok(desc->no_centre))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "gplvm: no_centre");
   if (!(desc->x_prior_precision >= 0.0) || desc->x_prior_precision > DBL_MAX)
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_VARIANCE, "gplvm: x_prior_precision");
-  s->n = (size_t)desc->n; s->d = (size_t)desc->d; s->q = (size_t)desc->q;
-  if (!tplvm__size_ok(s->n, ldy, 1) || !tplvm__size_ok(s->n, s->n, 3) || !tplvm__size_ok(s->n, s->d, 4))
+  s->n = (size_t)desc->n;
+  s->d = (size_t)desc->d;
+  s->q = (size_t)desc->q;
+  if (!tplvm__size_ok(s->n, ldy, 1) || !tplvm__size_ok(s->n, s->n, 3) ||
+      !tplvm__size_ok(s->n, s->d, 4))
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "gplvm: too large");
   if (!tplvm__all_finite_2d(desc->y, desc->n, desc->d, ldy))
     return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "gplvm: Y has NaN or Inf");
@@ -6062,7 +6249,8 @@ static size_t tplvm__gplvm_layout(tplvm_gplvm *m, const tplvm__gshape *s, double
   m->xt = tplvm__take(&c, q * n);
   m->dxt = tplvm__take(&c, q * n);
   m->kscr = tplvm__take(&c, (2u * TPLVM_KERNEL_MAX_NODES + 4u) * n);
-  m->gbuf = tplvm__take(&c, n * q + (size_t)TPLVM_KERNEL_MAX_PARAMS * (1 + TPLVM_MAX_ACTIVITIES) + 64);
+  m->gbuf =
+      tplvm__take(&c, n * q + (size_t)TPLVM_KERNEL_MAX_PARAMS * (1 + TPLVM_MAX_ACTIVITIES) + 64);
   m->post_xt = tplvm__take(&c, n * q);
   if (s->nbc) {
     m->bc_k = tplvm__take(&c, s->nbc * n * n);
@@ -6099,7 +6287,8 @@ static void tplvm__bc_setup(tplvm_gplvm *m, const tplvm_gplvm_desc *desc, const 
     int fixed = desc->bc_k && desc->bc_k[i], ph = desc->bc_phase && desc->bc_phase[i];
     m->bc_slot[i] = fixed || ph ? slot++ : -1;
     m->bc_phase[i] = (unsigned char)(ph ? desc->bc_phase[i] : 0);
-    if (fixed) memcpy(m->bc_k + (size_t)m->bc_slot[i] * n * n, desc->bc_k[i], n * n * sizeof(double));
+    if (fixed)
+      memcpy(m->bc_k + (size_t)m->bc_slot[i] * n * n, desc->bc_k[i], n * n * sizeof(double));
   }
   if (s->nph) {
     m->n_ph = (int)s->nph;
@@ -6123,7 +6312,8 @@ static void tplvm__gplvm_normalise(tplvm_gplvm *m, const tplvm_gplvm_desc *desc)
   int e;
   for (j = 0; j < d; ++j) { /* m->y: (y - mean) / s_j, m->scale: the std, for now */
     double big = 0.0, mu = 0.0, ss = 0.0, s;
-    for (i = 0; i < n; ++i) big = fabs(desc->y[i * ldy + j]) > big ? fabs(desc->y[i * ldy + j]) : big;
+    for (i = 0; i < n; ++i)
+      big = fabs(desc->y[i * ldy + j]) > big ? fabs(desc->y[i * ldy + j]) : big;
     (void)frexp(big, &e);
     s = big > 0.0 ? ldexp(1.0, e) : 1.0; /* |y / s| < 1 */
     for (i = 0; i < n && !desc->no_centre; ++i) mu += desc->y[i * ldy + j] / s;
@@ -6175,7 +6365,7 @@ static tplvm_result tplvm__gplvm_start(tplvm_gplvm *m, const tplvm_gplvm_desc *d
 TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_gplvm_desc *desc,
                                           tplvm_gplvm **out) {
   tplvm__gshape s;
-  tplvm_backend backend;
+  tplvm_backend backend = TPLVM_BACKEND_BUILTIN; /* set by validate (quiets -O1) */
   tplvm_gplvm *m;
   tplvm_result r;
   if (!out) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "gplvm: out");
@@ -6185,7 +6375,9 @@ TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_
   memset(m, 0, sizeof *m);
   if (ctx) m->ctx = *ctx;
   m->ctx.backend = m->la.backend = backend;
-  m->n = desc->n; m->d = desc->d; m->q = desc->q;
+  m->n = desc->n;
+  m->d = desc->d;
+  m->q = desc->q;
   m->scale_data = desc->scale_data;
   m->hyper_prior = !desc->no_hyper_prior;
   m->constants = desc->include_constants;
@@ -6197,7 +6389,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_
   }
   tplvm__gplvm_layout(m, &s, m->block);
   if (s.nbc) tplvm__bc_setup(m, desc, &s);
-  if ((s.ll_k && (r = tplvm__ll_setup(m, desc)) < 0) || (s.dyn && (r = tplvm__dyn_setup(m, desc)) < 0)) {
+  if ((s.ll_k && (r = tplvm__ll_setup(m, desc)) < 0) ||
+      (s.dyn && (r = tplvm__dyn_setup(m, desc)) < 0)) {
     tplvm_gplvm_destroy(m);
     return r;
   }
@@ -6314,9 +6507,13 @@ TPLVM_DEF tplvm_result tplvm_gplvm_objective(tplvm_gplvm *m, const tplvm_real *p
   if (!m || !p || !f)
     return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_objective: m or p or f NULL");
   g = grad ? m->gbuf : NULL; /* the caller's grad is written only on success */
-  n = m->n; d = m->d; q = m->q;
-  nn = (size_t)n; nq = nn * q;
-  if ((r = tplvm__gplvm_unpack(m, p, &k, dk)) < 0) return TPLVM__FAIL(TPLVM__CTX(m), r, "gplvm_objective: parameters");
+  n = m->n;
+  d = m->d;
+  q = m->q;
+  nn = (size_t)n;
+  nq = nn * q;
+  if ((r = tplvm__gplvm_unpack(m, p, &k, dk)) < 0)
+    return TPLVM__FAIL(TPLVM__CTX(m), r, "gplvm_objective: parameters");
   x = tplvm__gplvm_latent_of(m, p); /* back-constraints: Eq. 3 */
   tplvm__kernel_plan(&k, &plan);
   /* Eq. 1: K = K_Y(X, X), lower triangle, factor in place */
@@ -6405,11 +6602,15 @@ TPLVM_DEF tplvm_result tplvm_gplvm_fit(tplvm_gplvm *m, const tplvm_lbfgs_param *
   void *work;
   size_t wbytes;
   if (!m) return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_fit: m NULL");
-  if (param) prm = *param; else tplvm_lbfgs_param_init(&prm);
+  if (param)
+    prm = *param;
+  else
+    tplvm_lbfgs_param_init(&prm);
   if ((r = tplvm_lbfgs_param_validate(&prm)) < 0) return TPLVM__FAIL(&m->ctx, r, "fit: param");
   np = tplvm_gplvm_num_params(m);
   wbytes = tplvm_lbfgs_workspace_size(np, prm.m);
-  if (!wbytes) return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_SIZE, "gplvm_fit: workspace size");
+  if (!wbytes)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_SIZE, "gplvm_fit: workspace size");
   p = (double *)tplvm__alloc(&m->ctx, wbytes + (size_t)np * sizeof(double));
   if (!p) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "fit: workspace");
   work = p + np;
@@ -6424,8 +6625,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_fit(tplvm_gplvm *m, const tplvm_lbfgs_param *
   fp.model = m;
   fp.fn = progress;
   fp.user = user;
-  r = tplvm_lbfgs(&m->ctx, np, p, NULL, tplvm__fit_eval, tplvm__fit_progress_cb, &fp, &prm,
-                  work, report);
+  r = tplvm_lbfgs(&m->ctx, np, p, NULL, tplvm__fit_eval, tplvm__fit_progress_cb, &fp, &prm, work,
+                  report);
   if (r >= 0 && (r2 = tplvm_gplvm_set_params(m, p)) < 0) r = r2;
   tplvm__free(&m->ctx, p);
   return r;
@@ -6452,11 +6653,13 @@ TPLVM_DEF tplvm_result tplvm_gplvm_kernel(const tplvm_gplvm *m, tplvm_kernel *k)
 TPLVM_DEF tplvm_result tplvm_gplvm_dynamics_kernel(const tplvm_gplvm *m, int activity,
                                                    tplvm_kernel *k) {
   if (!m || !k)
-    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_dynamics_kernel: m or k NULL");
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT,
+                       "gplvm_dynamics_kernel: m or k NULL");
   if (!m->n_act)
     return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NO_DYNAMICS, "gplvm_dynamics_kernel: no dynamics");
   if (activity < 0 || activity >= m->n_act)
-    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_ACTIVITY, "gplvm_dynamics_kernel: activity");
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_ACTIVITY,
+                       "gplvm_dynamics_kernel: activity");
   *k = m->dkern[activity];
   return TPLVM_OK;
 }
@@ -6464,12 +6667,12 @@ TPLVM_DEF tplvm_result tplvm_gplvm_dynamics_kernel(const tplvm_gplvm *m, int act
 TPLVM_DEF tplvm_result tplvm_gplvm_normalisation(const tplvm_gplvm *m, tplvm_real *mean,
                                                  tplvm_real *scale) {
   if (!m || (!mean && !scale))
-    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_normalisation: m or mean or scale NULL");
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT,
+                       "gplvm_normalisation: m or mean or scale NULL");
   if (mean) memcpy(mean, m->mean, (size_t)m->d * sizeof(double));
   if (scale) memcpy(scale, m->scale, (size_t)m->d * sizeof(double));
   return TPLVM_OK;
 }
-
 
 /* ---- summary ---- */
 
@@ -6533,7 +6736,8 @@ static void tplvm__summary_text(const tplvm_gplvm *m, tplvm__sb *sb) {
   tplvm__sb_put(sb, "  data: ");
   tplvm__sb_put(sb, centred ? "centred" : "not centred");
   tplvm__sb_put(sb, m->scale_data ? ", each channel divided by its std\n"
-                                  : scaled ? ", divided by a power of two (far from unit scale)\n" : "\n");
+                    : scaled      ? ", divided by a power of two (far from unit scale)\n"
+                                  : "\n");
   tplvm__sb_put(sb, "  pose kernel: ");
   tplvm__sum_kernel(sb, &m->kernel, m->kernel.n_nodes - 1, 0);
   tplvm__sb_put(sb, "\n  objective: D/2 ln|K| + 1/2 tr(K^-1 Y Y^T)");
@@ -6557,7 +6761,8 @@ static void tplvm__summary_text(const tplvm_gplvm *m, tplvm__sb *sb) {
       tplvm__sb_put(sb, ", noise floor ");
       tplvm__sb_g(sb, m->dyn_floor, 6);
     }
-    tplvm__sb_put(sb, m->first_prior ? ", unit prior on first frames\n" : ", no first-frame prior\n");
+    tplvm__sb_put(sb,
+                  m->first_prior ? ", unit prior on first frames\n" : ", no first-frame prior\n");
     for (a = 0; a < m->n_act; ++a) {
       tplvm__sum_line(sb, "    activity ", a, ": ");
       tplvm__sum_line(sb, "", m->act_off[a + 1] - m->act_off[a], " pairs, ");
@@ -6577,9 +6782,10 @@ static void tplvm__summary_text(const tplvm_gplvm *m, tplvm__sb *sb) {
     tplvm__sb_put(sb, "  back-constraints (Eq. 3):");
     for (c = 0, any = 0; c < m->q; ++c) {
       if (m->bc_slot[c] < 0) continue;
-      tplvm__sum_line(sb, any++ ? "; " : " ", c, m->bc_phase[c] == TPLVM_PHASE_COS ? " cos of the phase"
-                                                   : m->bc_phase[c] == TPLVM_PHASE_SIN ? " sin of the phase"
-                                                                                       : " a kernel matrix");
+      tplvm__sum_line(sb, any++ ? "; " : " ", c,
+                      m->bc_phase[c] == TPLVM_PHASE_COS   ? " cos of the phase"
+                      : m->bc_phase[c] == TPLVM_PHASE_SIN ? " sin of the phase"
+                                                          : " a kernel matrix");
     }
     if (m->n_ph) {
       tplvm__sb_put(sb, "; the phase learnt, gamma ");
@@ -6601,7 +6807,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_summary(const tplvm_gplvm *m, char *buf, size
   *size = sb.len;
   if (!buf) return TPLVM_OK;
   if (cap < sb.len + 1)
-    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_BUFFER_TOO_SMALL, "gplvm_summary: cap < sb.len + 1");
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_BUFFER_TOO_SMALL,
+                       "gplvm_summary: cap < sb.len + 1");
   sb.buf = buf;
   sb.cap = cap;
   sb.len = 0;
@@ -6620,11 +6827,15 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
   size_t kscr;
   tplvm_result r;
   if (!m) return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_predict: m NULL");
-  n = m->n; d = m->d; q = m->q;
+  n = m->n;
+  d = m->d;
+  q = m->q;
   if ((r = tplvm__check_points(&m->ctx, count, q, xs, ldxs)) < 0) return r;
   if (!mean && !var) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NULL_ARGUMENT, "predict: no output");
-  if (mean && ldmean < (size_t)d) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_STRIDE, "predict: ldmean");
-  if (!tplvm__flag_ok(include_noise)) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_FLAG, "predict: include_noise");
+  if (mean && ldmean < (size_t)d)
+    return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_STRIDE, "predict: ldmean");
+  if (!tplvm__flag_ok(include_noise))
+    return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_FLAG, "predict: include_noise");
   b = count < 64 ? count : 64;
   lad = TPLVM__MAX(TPLVM__MAX(n, d), b); /* packing buffers cover every dimension used */
   kscr = tplvm__kernel_scratch(&m->kernel);
@@ -6632,16 +6843,19 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
     return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_SIZE, "gplvm_predict: count too large");
   /* the results are staged (count x d means, count variances) and handed out only when all
      are finite, so a failure leaves the caller's arrays untouched */
-  scr = (double *)tplvm__alloc(&m->ctx, ((size_t)n * b + (size_t)q * b + kscr * b +
-                                         (size_t)b * d + b + tplvm__la_work_size(lad) +
-                                         (size_t)count * ((mean ? d : 0) + (var ? 1 : 0))) *
-                                            sizeof(double) + 64u);
+  scr = (double *)tplvm__alloc(
+      &m->ctx, ((size_t)n * b + (size_t)q * b + kscr * b + (size_t)b * d + b +
+                tplvm__la_work_size(lad) + (size_t)count * ((mean ? d : 0) + (var ? 1 : 0))) *
+                       sizeof(double) +
+                   64u);
   if (!scr) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "predict: scratch");
   la.backend = m->la.backend;
   la.work = tplvm__align64(scr); /* the model is const here: its own buffers stay untouched */
   la.dim = lad;
   kst = la.work + tplvm__la_work_size(lad);
-  xst = kst + (size_t)n * b; ks = xst + (size_t)q * b; mb = ks + kscr * b;
+  xst = kst + (size_t)n * b;
+  ks = xst + (size_t)q * b;
+  mb = ks + kscr * b;
   smean = mb + (size_t)b * d + b;
   svar = smean + (mean ? (size_t)count * d : 0);
   tplvm__kernel_plan(&m->kernel, &plan);
@@ -6651,11 +6865,11 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
     double *vb = mb + (size_t)bb * d;
     tplvm__transpose(bb, q, xb, ldxs, xst, (size_t)bb);
     /* k* for the block: n x bb, rows over training points */
-    tplvm__kernel_cross_rows(&m->kernel, &plan, n, bb, q, m->x, (size_t)q, xst, kst,
-                             (size_t)bb, ks);
+    tplvm__kernel_cross_rows(&m->kernel, &plan, n, bb, q, m->x, (size_t)q, xst, kst, (size_t)bb,
+                             ks);
     if (mean) {
-      tplvm__la_gemm(&la, 1, 0, bb, d, n, 1.0, kst, (size_t)bb, m->post_alpha, (size_t)d, 0.0,
-                     mb, (size_t)d);
+      tplvm__la_gemm(&la, 1, 0, bb, d, n, 1.0, kst, (size_t)bb, m->post_alpha, (size_t)d, 0.0, mb,
+                     (size_t)d);
       for (i = 0; i < bb; ++i)
         for (c = 0; c < d; ++c)
           smean[(size_t)(start + i) * d + c] = mb[(size_t)i * d + c] * m->scale[c] + m->mean[c];
@@ -6668,7 +6882,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
       for (j = 0; j < bb; ++j) svar[start + j] = vb[j] > 0.0 ? vb[j] : 0.0;
     }
   }
-  if ((mean && !tplvm__all_finite(smean, (size_t)count * d)) || (var && !tplvm__all_finite(svar, (size_t)count))) {
+  if ((mean && !tplvm__all_finite(smean, (size_t)count * d)) ||
+      (var && !tplvm__all_finite(svar, (size_t)count))) {
     tplvm__free(&m->ctx, scr);
     return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_FINITE, "predict: a mean or variance overflows");
   }
@@ -6707,20 +6922,20 @@ typedef struct tplvm__mimg {
   tplvm_kernel kernel;
   double *y, *mean, *scale, *params;
   int n_seq, n_act, diff, fix_dyn, balanced;
-  unsigned version;    /* of the file being read (writing: the current one) */
-  double dyn_floor;    /* 0: none */
-  int first_prior;     /* version 1: always 1 */
+  unsigned version; /* of the file being read (writing: the current one) */
+  double dyn_floor; /* 0: none */
+  int first_prior;  /* version 1: always 1 */
   int *seq_len, *seq_act;
   tplvm_kernel dkern[TPLVM_MAX_ACTIVITIES];
   int ll_k, n_ll;
   double ll_inv_s2;
   unsigned char ll_on[TPLVM_MAX_LATENT];
   int *ll_nbr;
-  double *ll_w;               /* n_ll x n x ll_k, the dimensions with the prior in order */
-  int n_bcm;                  /* dimensions back-constrained by a kernel matrix */
+  double *ll_w; /* n_ll x n x ll_k, the dimensions with the prior in order */
+  int n_bcm;    /* dimensions back-constrained by a kernel matrix */
   unsigned char bc_kind[TPLVM_MAX_LATENT]; /* 0 free, 1 matrix, 1 + TPLVM_PHASE_COS/SIN */
   double ph_gamma;
-  double *bc_k;               /* n_bcm x n x n */
+  double *bc_k; /* n_bcm x n x n */
   double *block;
 } tplvm__mimg;
 
@@ -6794,19 +7009,29 @@ static void tplvm__md_image(const tplvm_gplvm *m, tplvm__mimg *g, double *params
   int c;
   memset(g, 0, sizeof *g);
   g->version = TPLVM__MD_VERSION;
-  g->n = m->n; g->d = m->d; g->q = m->q;
-  g->scale_data = m->scale_data; g->hyper_prior = m->hyper_prior; g->constants = m->constants;
+  g->n = m->n;
+  g->d = m->d;
+  g->q = m->q;
+  g->scale_data = m->scale_data;
+  g->hyper_prior = m->hyper_prior;
+  g->constants = m->constants;
   g->lambda = m->lambda;
   g->kernel = m->kernel;
-  g->y = m->y; g->mean = m->mean; g->scale = m->scale;
+  g->y = m->y;
+  g->mean = m->mean;
+  g->scale = m->scale;
   g->np = tplvm_gplvm_num_params(m);
   g->params = params;
   if (m->n_act) {
-    g->n_seq = m->n_seq; g->n_act = m->n_act; g->diff = m->diff; g->fix_dyn = m->fix_dyn;
+    g->n_seq = m->n_seq;
+    g->n_act = m->n_act;
+    g->diff = m->diff;
+    g->fix_dyn = m->fix_dyn;
     g->balanced = m->dyn_w != 1.0;
     g->dyn_floor = m->dyn_floor;
     g->first_prior = m->first_prior;
-    g->seq_len = m->seq_len; g->seq_act = m->seq_act;
+    g->seq_len = m->seq_len;
+    g->seq_act = m->seq_act;
     memcpy(g->dkern, m->dkern, sizeof g->dkern);
   }
   if (m->ll_k) {
@@ -6815,7 +7040,9 @@ static void tplvm__md_image(const tplvm_gplvm *m, tplvm__mimg *g, double *params
     for (c = 0; c < m->q; ++c) g->ll_on[c] = m->ll_on[c];
   }
   for (c = 0; c < m->q && m->n_bc; ++c)
-    g->bc_kind[c] = (unsigned char)(m->bc_slot[c] < 0 ? 0 : m->bc_phase[c] ? 1 + m->bc_phase[c] : 1);
+    g->bc_kind[c] = (unsigned char)(m->bc_slot[c] < 0 ? 0
+                                    : m->bc_phase[c]  ? 1 + m->bc_phase[c]
+                                                      : 1);
   g->ph_gamma = m->ph_gamma;
 }
 
@@ -6849,8 +7076,12 @@ static void tplvm__md_put_bc(tplvm__io *io, void *obj) {
   for (c = 0; c < m->q; ++c)
     if (s->g.bc_kind[c] == 1) tplvm__io_f64s(io, m->bc_k + (size_t)m->bc_slot[c] * nn, nn, 1);
 }
-static void tplvm__md_put_core(tplvm__io *io, void *obj) { tplvm__md_io_core(io, &((tplvm__md_src *)obj)->g); }
-static void tplvm__md_put_dyn(tplvm__io *io, void *obj) { tplvm__md_io_dyn(io, &((tplvm__md_src *)obj)->g); }
+static void tplvm__md_put_core(tplvm__io *io, void *obj) {
+  tplvm__md_io_core(io, &((tplvm__md_src *)obj)->g);
+}
+static void tplvm__md_put_dyn(tplvm__io *io, void *obj) {
+  tplvm__md_io_dyn(io, &((tplvm__md_src *)obj)->g);
+}
 
 static void tplvm__md_write(tplvm__io *io, const void *obj) {
   tplvm__md_src *s = (tplvm__md_src *)(uintptr_t)obj;
@@ -6872,8 +7103,7 @@ static tplvm_result tplvm__md_source(const tplvm_gplvm *m, tplvm__md_src *s) {
   return TPLVM_OK;
 }
 
-TPLVM_DEF tplvm_result tplvm_gplvm_save(const tplvm_gplvm *m, void *buf, size_t cap,
-                                        size_t *size) {
+TPLVM_DEF tplvm_result tplvm_gplvm_save(const tplvm_gplvm *m, void *buf, size_t cap, size_t *size) {
   tplvm__md_src s;
   tplvm_result r;
   if (!m || !size)
@@ -6922,7 +7152,9 @@ static tplvm_result tplvm__md_build(const tplvm_context *ctx, const tplvm__mimg 
   tplvm_result r;
   double *xinit;
   memset(&desc, 0, sizeof desc);
-  desc.n = g->n; desc.d = g->d; desc.q = g->q;
+  desc.n = g->n;
+  desc.d = g->d;
+  desc.q = g->q;
   desc.y = g->y;
   desc.kernel = &g->kernel;
   desc.x_prior_precision = g->lambda;
@@ -6931,8 +7163,10 @@ static tplvm_result tplvm__md_build(const tplvm_context *ctx, const tplvm__mimg 
   desc.include_constants = g->constants;
   if (g->n_seq) {
     for (a = 1; a < g->n_act; ++a) /* one structure for every activity (create's rule) */
-      if (g->dkern[a].n_nodes != g->dkern[0].n_nodes || g->dkern[a].n_params != g->dkern[0].n_params ||
-          memcmp(g->dkern[a].node, g->dkern[0].node, (size_t)g->dkern[0].n_nodes * sizeof(tplvm_kernel_node)))
+      if (g->dkern[a].n_nodes != g->dkern[0].n_nodes ||
+          g->dkern[a].n_params != g->dkern[0].n_params ||
+          memcmp(g->dkern[a].node, g->dkern[0].node,
+                 (size_t)g->dkern[0].n_nodes * sizeof(tplvm_kernel_node)))
         return TPLVM_ERR_CORRUPT;
     desc.dynamics.n_sequences = g->n_seq;
     desc.dynamics.seq_length = g->seq_len;
@@ -7031,13 +7265,21 @@ TPLVM_DEF tplvm_result tplvm_gplvm_file_info(const void *buf, size_t size, tplvm
   if (!buf || !info) return TPLVM_ERR_NULL_ARGUMENT;
   if ((r = tplvm__md_dry(NULL, buf, size, &g, sec, have)) < 0) return r;
   memset(&s, 0, sizeof s);
-  s.n = (size_t)g.n; s.d = (size_t)g.d; s.q = (size_t)g.q;
+  s.n = (size_t)g.n;
+  s.d = (size_t)g.d;
+  s.q = (size_t)g.q;
   s.dyn = have[1];
   s.nact = have[1] ? (size_t)g.n_act : 0;
   s.ll_k = have[2] ? (size_t)g.ll_k : 0;
   for (c = 0; have[3] && c < g.q; ++c)
-    if (g.bc_kind[c]) { s.nbc++; if (g.bc_kind[c] > 1) s.nph = s.n; }
-  info->n = g.n; info->d = g.d; info->q = g.q; info->version = g.version;
+    if (g.bc_kind[c]) {
+      s.nbc++;
+      if (g.bc_kind[c] > 1) s.nph = s.n;
+    }
+  info->n = g.n;
+  info->d = g.d;
+  info->q = g.q;
+  info->version = g.version;
   info->n_activities = have[1] ? g.n_act : 0;
   info->n_sequences = have[1] ? g.n_seq : 0;
   info->load_bytes = (size_t)-1;
@@ -7084,7 +7326,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_save_file(const tplvm_gplvm *m, const char *p
 }
 
 static tplvm_result tplvm__gplvm_load_any(const tplvm_context *ctx, const void *buf, size_t len,
-                                      void *out) {
+                                          void *out) {
   return tplvm_gplvm_load(ctx, buf, len, (tplvm_gplvm **)out);
 }
 
@@ -7180,8 +7422,8 @@ static tplvm_result tplvm__check_dyn(const tplvm_gplvm *m) {
   return TPLVM_OK;
 }
 
-TPLVM_DEF tplvm_result tplvm_gplvm_dynamics_predict(const tplvm_gplvm *m, int activity,
-                                                    int count, const tplvm_real *x, size_t ldx,
+TPLVM_DEF tplvm_result tplvm_gplvm_dynamics_predict(const tplvm_gplvm *m, int activity, int count,
+                                                    const tplvm_real *x, size_t ldx,
                                                     tplvm_real *mean, size_t ldmean,
                                                     tplvm_real *var) {
   double *scr, mu[TPLVM_MAX_LATENT], *mp, vv;
@@ -7190,12 +7432,15 @@ TPLVM_DEF tplvm_result tplvm_gplvm_dynamics_predict(const tplvm_gplvm *m, int ac
   if ((r = tplvm__check_dyn(m)) < 0) return r;
   q = m->q;
   if (activity < 0 || activity >= m->n_act)
-    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_ACTIVITY, "gplvm_dynamics_predict: activity");
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_ACTIVITY,
+                       "gplvm_dynamics_predict: activity");
   if ((r = tplvm__check_points(&m->ctx, count, q, x, ldx)) < 0) return r;
   if (!mean && !var)
-    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_dynamics_predict: mean or var NULL");
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT,
+                       "gplvm_dynamics_predict: mean or var NULL");
   if (mean && ldmean < (size_t)q)
-    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_STRIDE, "gplvm_dynamics_predict: ldmean < q");
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_STRIDE,
+                       "gplvm_dynamics_predict: ldmean < q");
   scr = (double *)tplvm__alloc(&m->ctx, (tplvm__dyn_scratch(m) + (size_t)q) * sizeof(double));
   if (!scr) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "dynamics_predict: scratch");
   mp = mu;
@@ -7210,8 +7455,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_dynamics_predict(const tplvm_gplvm *m, int ac
 
 /* Mixture weights from the activities' predictive variances at x (see the API note); also
    returns each activity's mean (M x q) and variance when mu/s2 are given. */
-static void tplvm__mixture(const tplvm_gplvm *m, const double *x, double *w, double *mu,
-                           double *s2, double *scr) {
+static void tplvm__mixture(const tplvm_gplvm *m, const double *x, double *w, double *mu, double *s2,
+                           double *scr) {
   int a, q = m->q;
   for (a = 0; a < m->n_act; ++a) {
     tplvm__kplan plan;
@@ -7231,11 +7476,12 @@ TPLVM_DEF tplvm_result tplvm_gplvm_mixture_weights(const tplvm_gplvm *m, const t
   tplvm_result r;
   if ((r = tplvm__check_dyn(m)) < 0) return r;
   if (!x || !w)
-    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_mixture_weights: x or w NULL");
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT,
+                       "gplvm_mixture_weights: x or w NULL");
   if (!tplvm__all_finite(x, (size_t)m->q))
     return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NOT_FINITE, "gplvm_mixture_weights: x not finite");
-  scr = (double *)tplvm__alloc(&m->ctx, (tplvm__dyn_scratch(m) + (size_t)m->n_act * (m->q + 2)) *
-                                            sizeof(double));
+  scr = (double *)tplvm__alloc(
+      &m->ctx, (tplvm__dyn_scratch(m) + (size_t)m->n_act * (m->q + 2)) * sizeof(double));
   if (!scr) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "mixture_weights: scratch");
   {
     double *mu = scr + tplvm__dyn_scratch(m), *s2 = mu + (size_t)m->n_act * m->q,
@@ -7247,9 +7493,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_mixture_weights(const tplvm_gplvm *m, const t
   return TPLVM_OK;
 }
 
-TPLVM_DEF tplvm_result tplvm_gplvm_simulate(const tplvm_gplvm *m, const tplvm_real *x0,
-                                            int steps, tplvm_rng *rng, tplvm_real *xs,
-                                            tplvm_real *weights) {
+TPLVM_DEF tplvm_result tplvm_gplvm_simulate(const tplvm_gplvm *m, const tplvm_real *x0, int steps,
+                                            tplvm_rng *rng, tplvm_real *xs, tplvm_real *weights) {
   double *scr, *mu, *s2, *w;
   int t, a, c, q, na;
   tplvm_result r;
@@ -7262,8 +7507,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_simulate(const tplvm_gplvm *m, const tplvm_re
   na = m->n_act;
   if (!tplvm__all_finite(x0, (size_t)q))
     return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NOT_FINITE, "gplvm_simulate: x0 not finite");
-  scr = (double *)tplvm__alloc(&m->ctx, (tplvm__dyn_scratch(m) + (size_t)na * (q + 2)) *
-                                            sizeof(double));
+  scr = (double *)tplvm__alloc(&m->ctx,
+                               (tplvm__dyn_scratch(m) + (size_t)na * (q + 2)) * sizeof(double));
   if (!scr) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "simulate: scratch");
   mu = scr + tplvm__dyn_scratch(m);
   s2 = mu + (size_t)na * q;
@@ -7299,14 +7544,14 @@ TPLVM_DEF tplvm_result tplvm_gplvm_simulate(const tplvm_gplvm *m, const tplvm_re
 typedef struct tplvm__inf {
   const tplvm_gplvm *m;
   int T, act;
-  const double *y;    /* T x d normalised, NaN = missing */
+  const double *y;                      /* T x d normalised, NaN = missing */
   double *row_val, *adj, *ca, *cb, *dx; /* scratch for one row */
   /* every frame at once: kernel rows (T x n), solves (n x T), weights (T x n), means then
      their adjoints and the gradients in the targets (T x max(d, q) each), and per frame
      k(x,x), s^2, dL/ds^2 */
   double *bk, *bv, *bw, *bmu, *bgz, *bs2;
-  double *gd;         /* T x q: the dynamics gradient before its balanced weight (infer) */
-  tplvm__la la;       /* the batch's products, with their own workspace: the model stays const */
+  double *gd;   /* T x q: the dynamics gradient before its balanced weight (infer) */
+  tplvm__la la; /* the batch's products, with their own workspace: the model stays const */
   tplvm__kplan pplan, dplan;
 } tplvm__inf;
 
@@ -7348,7 +7593,8 @@ static double tplvm__gp_nll_batch(tplvm__inf *in, const tplvm_kernel *k, const t
                                   const double *wts, int dw, int add_x, const double *z,
                                   double *gx) {
   int q = in->m->q, t, j, c;
-  double f = 0.0, *kxx = in->bs2, *s2 = kxx + T, *gs2 = s2 + T, *gz = in->bgz, sdp[TPLVM_MAX_LATENT];
+  double f = 0.0, *kxx = in->bs2, *s2 = kxx + T, *gs2 = s2 + T, *gz = in->bgz,
+         sdp[TPLVM_MAX_LATENT];
   tplvm__krow row;
   tplvm__gp_means(in, k, p, x, T, xt, m, wts, dw, kxx);
   tplvm__inf_row(in, &row);
@@ -7388,8 +7634,8 @@ static double tplvm__gp_nll_batch(tplvm__inf *in, const tplvm_kernel *k, const t
     const double *xq = x + (size_t)t * q;
     row.diag = -1;
     tplvm__kernel_row(k, p, q, xq, 1, xt, (size_t)m, &row);
-    tplvm__kernel_cross_grad(k, p, q, xq, xt, &row, in->bw + (size_t)t * m, in->adj, in->ca,
-                             in->cb, in->dx);
+    tplvm__kernel_cross_grad(k, p, q, xq, xt, &row, in->bw + (size_t)t * m, in->adj, in->ca, in->cb,
+                             in->dx);
     tplvm__kernel_self_grad(k, p, q, xq, sdp);
     for (c = 0; c < q; ++c)
       gx[(size_t)t * q + c] += in->dx[c] + gs2[t] * sdp[c] - (add_x ? gz[(size_t)t * dw + c] : 0.0);
@@ -7400,7 +7646,8 @@ static double tplvm__gp_nll_batch(tplvm__inf *in, const tplvm_kernel *k, const t
 /* -ln p(z_t | x_t) of T frames under the pose GP (normalised units; NaN channels are
    missing), with the model's lambda/2 |x|^2: returns it, adds its gradient in x to gx (T x q)
    and leaves the gradient in z in in->bgz (T x d). */
-static double tplvm__pose_nll(tplvm__inf *in, const double *xs, int T, const double *z, double *gx) {
+static double tplvm__pose_nll(tplvm__inf *in, const double *xs, int T, const double *z,
+                              double *gx) {
   const tplvm_gplvm *m = in->m;
   int q = m->q, t, c;
   double f = tplvm__gp_nll_batch(in, &m->kernel, &in->pplan, xs, T, m->post_xt, m->n, m->post_l,
@@ -7450,17 +7697,28 @@ static size_t tplvm__inf_scratch(const tplvm_gplvm *m, int T) {
 static void tplvm__inf_carve(tplvm__inf *in, double *p, int T) {
   const tplvm_gplvm *m = in->m;
   size_t n = (size_t)m->n, w = (size_t)TPLVM__MAX(m->d, m->q);
-  in->row_val = p; p += (TPLVM_KERNEL_MAX_NODES + 2u) * n;
-  in->adj = p; p += (size_t)TPLVM_KERNEL_MAX_NODES * n;
-  in->ca = p; p += n;
-  in->cb = p; p += n;
-  in->dx = p; p += 2u * m->q + 64u;
-  in->bk = p; p += (size_t)T * n;
-  in->bv = p; p += (size_t)T * n;
-  in->bw = p; p += (size_t)T * n;
-  in->bmu = p; p += (size_t)T * w;
-  in->bgz = p; p += (size_t)T * w;
-  in->bs2 = p; p += 3u * (size_t)T;
+  in->row_val = p;
+  p += (TPLVM_KERNEL_MAX_NODES + 2u) * n;
+  in->adj = p;
+  p += (size_t)TPLVM_KERNEL_MAX_NODES * n;
+  in->ca = p;
+  p += n;
+  in->cb = p;
+  p += n;
+  in->dx = p;
+  p += 2u * m->q + 64u;
+  in->bk = p;
+  p += (size_t)T * n;
+  in->bv = p;
+  p += (size_t)T * n;
+  in->bw = p;
+  p += (size_t)T * n;
+  in->bmu = p;
+  p += (size_t)T * w;
+  in->bgz = p;
+  p += (size_t)T * w;
+  in->bs2 = p;
+  p += 3u * (size_t)T;
   in->la.backend = m->la.backend;
   in->la.dim = (int)tplvm__inf_dim(m, T);
   in->la.work = p;
@@ -7506,7 +7764,10 @@ static tplvm_result tplvm__infer_check(const tplvm_gplvm *m, const tplvm_infer_d
   }
   if (d->x_start && !tplvm__all_finite_2d(d->x_start, d->T, m->q, d->ld_start))
     return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_FINITE, "infer: x_start");
-  if (d->param) *prm = *d->param; else tplvm_lbfgs_param_init(prm);
+  if (d->param)
+    *prm = *d->param;
+  else
+    tplvm_lbfgs_param_init(prm);
   if ((r = tplvm_lbfgs_param_validate(prm)) < 0) return TPLVM__FAIL(&m->ctx, r, "infer: param");
   if (!tplvm__size_ok((size_t)d->T, (size_t)m->d + 4u * m->q, 2))
     return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_SIZE, "infer: T too large");
@@ -7527,7 +7788,8 @@ static tplvm_result tplvm__infer_open(const tplvm_gplvm *m, const tplvm_infer_de
   double *p;
   int t, c;
   wbytes = tplvm_lbfgs_workspace_size((int)nv, prm->m);
-  if (!wbytes || nv > (size_t)0x7fffffff) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_SIZE, "infer: too large");
+  if (!wbytes || nv > (size_t)0x7fffffff)
+    return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_SIZE, "infer: too large");
   scr_n = tplvm__inf_scratch(m, d->T);
   w->blk = (double *)tplvm__alloc(&m->ctx, (T * m->d + 3 * nv + scr_n) * sizeof(double) + wbytes);
   if (!w->blk) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "infer: workspace");
@@ -7565,7 +7827,10 @@ static void tplvm__infer_nearest(const tplvm_gplvm *m, int T, const double *yn, 
         double v = yn[(size_t)t * d + c];
         if (v == v) dist += (v - m->y[(size_t)i * d + c]) * (v - m->y[(size_t)i * d + c]);
       }
-      if (dist < best) { best = dist; bi = i; }
+      if (dist < best) {
+        best = dist;
+        bi = i;
+      }
     }
     memcpy(xs + (size_t)t * q, m->x + (size_t)bi * q, (size_t)q * sizeof(double));
   }
@@ -7580,14 +7845,17 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer_objective(const tplvm_gplvm *m, const t
   double v;
   int t, q;
   if (!m || !d || !x || !f)
-    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_infer_objective: m or d or x or f NULL");
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT,
+                       "gplvm_infer_objective: m or d or x or f NULL");
   if ((r = tplvm__infer_check(m, d, &prm)) < 0) return r;
   q = m->q;
-  if (ldx < (size_t)q) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_STRIDE, "infer objective: ldx");
+  if (ldx < (size_t)q)
+    return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_STRIDE, "infer objective: ldx");
   if (!tplvm__all_finite_2d(x, d->T, q, ldx))
     return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_FINITE, "infer objective: x");
   if ((r = tplvm__infer_open(m, d, &prm, &w)) < 0) return r;
-  for (t = 0; t < d->T; ++t) memcpy(w.xs + (size_t)t * q, x + (size_t)t * ldx, (size_t)q * sizeof(double));
+  for (t = 0; t < d->T; ++t)
+    memcpy(w.xs + (size_t)t * q, x + (size_t)t * ldx, (size_t)q * sizeof(double));
   v = tplvm__infer_eval(&w.in, w.xs, w.xc, d->T * q);
   if (v != v || fabs(v) > DBL_MAX || !tplvm__all_finite(w.xc, (size_t)d->T * q)) {
     tplvm__free(&m->ctx, w.blk);
@@ -7610,7 +7878,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer_from(const tplvm_gplvm *m, const tplvm_
   int t, c, k, q, nv, best = TPLVM_INFER_START_NEAREST;
   size_t bytes;
   if (!m || !d || !x)
-    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_infer_from: m or d or x NULL");
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT,
+                       "gplvm_infer_from: m or d or x NULL");
   if ((r = tplvm__infer_check(m, d, &prm)) < 0) return r;
   q = m->q;
   if (ldx < (size_t)q || (y_full && ldyf < (size_t)m->d))
@@ -7634,7 +7903,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer_from(const tplvm_gplvm *m, const tplvm_
     } else {
       if (!d->x_start) continue;
       for (t = 0; t < d->T; ++t)
-        memcpy(w.xc + (size_t)t * q, d->x_start + (size_t)t * d->ld_start, (size_t)q * sizeof(double));
+        memcpy(w.xc + (size_t)t * q, d->x_start + (size_t)t * d->ld_start,
+               (size_t)q * sizeof(double));
     }
     v = tplvm__infer_eval(&w.in, w.xc, (double *)w.work, nv); /* the workspace is free here */
     fs[k] = v == v && fabs(v) <= DBL_MAX ? v : HUGE_VAL;
@@ -7644,18 +7914,22 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer_from(const tplvm_gplvm *m, const tplvm_
       memcpy(w.xs, w.xc, bytes);
     }
   }
-  if (r >= 0) r = tplvm_lbfgs(&m->ctx, nv, w.xs, &fend, tplvm__infer_eval, NULL, &w.in, &prm, w.work, &lr);
+  if (r >= 0)
+    r = tplvm_lbfgs(&m->ctx, nv, w.xs, &fend, tplvm__infer_eval, NULL, &w.in, &prm, w.work, &lr);
   if (r < 0) {
     tplvm__free(&m->ctx, w.blk);
     return r;
   }
-  for (t = 0; t < d->T; ++t) memcpy(x + (size_t)t * ldx, w.xs + (size_t)t * q, (size_t)q * sizeof(double));
+  for (t = 0; t < d->T; ++t)
+    memcpy(x + (size_t)t * ldx, w.xs + (size_t)t * q, (size_t)q * sizeof(double));
   if (y_full) { /* observed channels as given, missing ones the posterior mean at x */
-    tplvm__gp_means(&w.in, &m->kernel, &w.in.pplan, w.xs, d->T, m->post_xt, m->n, m->post_alpha, m->d, NULL);
+    tplvm__gp_means(&w.in, &m->kernel, &w.in.pplan, w.xs, d->T, m->post_xt, m->n, m->post_alpha,
+                    m->d, NULL);
     for (t = 0; t < d->T; ++t)
       for (c = 0; c < m->d; ++c) {
         double v = d->y[(size_t)t * d->ldy + c];
-        y_full[(size_t)t * ldyf + c] = v == v ? v : w.in.bmu[(size_t)t * m->d + c] * m->scale[c] + m->mean[c];
+        y_full[(size_t)t * ldyf + c] =
+            v == v ? v : w.in.bmu[(size_t)t * m->d + c] * m->scale[c] + m->mean[c];
       }
   }
   if (report) {
@@ -7669,9 +7943,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer_from(const tplvm_gplvm *m, const tplvm_
 }
 
 TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *m, int T, const tplvm_real *y,
-                                         size_t ldy, int activity,
-                                         const tplvm_lbfgs_param *param, tplvm_real *x,
-                                         size_t ldx, tplvm_real *y_full, size_t ldyf,
+                                         size_t ldy, int activity, const tplvm_lbfgs_param *param,
+                                         tplvm_real *x, size_t ldx, tplvm_real *y_full, size_t ldyf,
                                          tplvm_lbfgs_info *report) {
   tplvm_infer_desc d;
   tplvm_infer_info rep;
@@ -7679,7 +7952,11 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *m, int T, const tplv
   if (!m || !y || !x)
     return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_infer: m or y or x NULL");
   memset(&d, 0, sizeof d);
-  d.T = T; d.y = y; d.ldy = ldy; d.activity = activity; d.param = param;
+  d.T = T;
+  d.y = y;
+  d.ldy = ldy;
+  d.activity = activity;
+  d.param = param;
   r = tplvm_gplvm_infer_from(m, &d, x, ldx, y_full, ldyf, &rep);
   if (r >= 0 && report) *report = rep.lbfgs;
   return r;
@@ -7691,10 +7968,10 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer(const tplvm_gplvm *m, int T, const tplv
 
 typedef struct tplvm__tok {
   const char *p, *end;
-  int line;           /* line of the read position */
-  const char *t;      /* current token */
+  int line;      /* line of the read position */
+  const char *t; /* current token */
   size_t n;
-  int tline;          /* line of the current token */
+  int tline; /* line of the current token */
 } tplvm__tok;
 
 static int tplvm__tok_next(tplvm__tok *k) {
@@ -7771,7 +8048,8 @@ static tplvm_result tplvm__skel_check(const tplvm_motion *m) {
         !tplvm__all_finite(jt->axis, 9) || (jt->has_end && !tplvm__offset_ok(jt->end_offset)))
       return TPLVM_ERR_INVALID_SKELETON;
     for (c = 0; c < jt->n_channels; ++c)
-      if ((int)jt->channel[c] < 0 || (int)jt->channel[c] >= TPLVM_CH_COUNT) return TPLVM_ERR_INVALID_SKELETON;
+      if ((int)jt->channel[c] < 0 || (int)jt->channel[c] >= TPLVM_CH_COUNT)
+        return TPLVM_ERR_INVALID_SKELETON;
     next += jt->n_channels;
   }
   return next == m->n_channels ? TPLVM_OK : TPLVM_ERR_INVALID_SKELETON;
@@ -7850,15 +8128,18 @@ static tplvm_result tplvm__bvh_joint(tplvm__bvhp *P, int parent, int depth) {
   j = &b->joints[idx];
   tplvm__joint_init(j, parent);
   j->first_channel = b->n_channels; /* where a CHANNELS line will put them, if any */
-  if (!tplvm__bvh_want(P) || tplvm__tok_is(&P->k, "{")) return tplvm__bvh_fail(P, "joint name missing");
-  if (P->k.n >= TPLVM_JOINT_NAME) return tplvm__bvh_fail(P, "a joint name is longer than 63 characters");
+  if (!tplvm__bvh_want(P) || tplvm__tok_is(&P->k, "{"))
+    return tplvm__bvh_fail(P, "joint name missing");
+  if (P->k.n >= TPLVM_JOINT_NAME)
+    return tplvm__bvh_fail(P, "a joint name is longer than 63 characters");
   memcpy(j->name, P->k.t, P->k.n);
   for (c = 0; c < idx; ++c) /* names are keys (tools address joints by them): each once */
     if (strcmp(b->joints[c].name, j->name) == 0) {
       tplvm__bvh_fail(P, "two joints have one name");
       return TPLVM_ERR_JOINT_NAME;
     }
-  if (!tplvm__bvh_want(P) || !tplvm__tok_is(&P->k, "{")) return tplvm__bvh_fail(P, "'{' expected after the joint name");
+  if (!tplvm__bvh_want(P) || !tplvm__tok_is(&P->k, "{"))
+    return tplvm__bvh_fail(P, "'{' expected after the joint name");
   for (;;) {
     if (!tplvm__bvh_want(P)) return tplvm__bvh_fail(P, "unexpected end inside a joint");
     j = &b->joints[idx]; /* the array may have moved */
@@ -7884,13 +8165,17 @@ static tplvm_result tplvm__bvh_joint(tplvm__bvhp *P, int parent, int depth) {
     } else if (tplvm__tok_is(&P->k, "JOINT")) {
       if ((r = tplvm__bvh_joint(P, idx, depth + 1)) < 0) return r;
     } else if (tplvm__tok_is(&P->k, "End")) {
-      if (!tplvm__bvh_want(P) || !tplvm__tok_is(&P->k, "Site")) return tplvm__bvh_fail(P, "'End Site' expected");
-      if (!tplvm__bvh_want(P) || !tplvm__tok_is(&P->k, "{")) return tplvm__bvh_fail(P, "'{' expected after End Site");
-      if (!tplvm__bvh_want(P) || !tplvm__tok_is(&P->k, "OFFSET")) return tplvm__bvh_fail(P, "OFFSET expected in End Site");
+      if (!tplvm__bvh_want(P) || !tplvm__tok_is(&P->k, "Site"))
+        return tplvm__bvh_fail(P, "'End Site' expected");
+      if (!tplvm__bvh_want(P) || !tplvm__tok_is(&P->k, "{"))
+        return tplvm__bvh_fail(P, "'{' expected after End Site");
+      if (!tplvm__bvh_want(P) || !tplvm__tok_is(&P->k, "OFFSET"))
+        return tplvm__bvh_fail(P, "OFFSET expected in End Site");
       if (j->has_end) return tplvm__bvh_fail(P, "a second End Site");
       if ((r = tplvm__bvh_offset(P, j->end_offset)) < 0) return r;
       j->has_end = 1;
-      if (!tplvm__bvh_want(P) || !tplvm__tok_is(&P->k, "}")) return tplvm__bvh_fail(P, "'}' expected after the End Site");
+      if (!tplvm__bvh_want(P) || !tplvm__tok_is(&P->k, "}"))
+        return tplvm__bvh_fail(P, "'}' expected after the End Site");
     } else {
       return tplvm__bvh_fail(P, "OFFSET, CHANNELS, JOINT, End Site or '}' expected");
     }
@@ -7898,7 +8183,7 @@ static tplvm_result tplvm__bvh_joint(tplvm__bvhp *P, int parent, int depth) {
 }
 
 TPLVM_DEF tplvm_result tplvm_bvh_load(const tplvm_context *ctx, const char *text, size_t len,
-                                       tplvm_motion **out, tplvm_parse_info *err) {
+                                      tplvm_motion **out, tplvm_parse_info *err) {
   tplvm__bvhp P;
   tplvm_result r;
   double nf, ft;
@@ -7915,13 +8200,19 @@ TPLVM_DEF tplvm_result tplvm_bvh_load(const tplvm_context *ctx, const char *text
   if (ctx) P.b->ctx = *ctx;
   P.b->length_unit = 1.0;
   r = TPLVM_OK;
-  if (!tplvm__tok_next(&P.k) || !tplvm__tok_is(&P.k, "HIERARCHY")) r = tplvm__bvh_fail(&P, "HIERARCHY expected");
-  else if (!tplvm__tok_next(&P.k) || !tplvm__tok_is(&P.k, "ROOT")) r = tplvm__bvh_fail(&P, "ROOT expected");
-  else r = tplvm__bvh_joint(&P, -1, 0);
+  if (!tplvm__tok_next(&P.k) || !tplvm__tok_is(&P.k, "HIERARCHY"))
+    r = tplvm__bvh_fail(&P, "HIERARCHY expected");
+  else if (!tplvm__tok_next(&P.k) || !tplvm__tok_is(&P.k, "ROOT"))
+    r = tplvm__bvh_fail(&P, "ROOT expected");
+  else
+    r = tplvm__bvh_joint(&P, -1, 0);
   if (r == TPLVM_OK) {
-    if (!tplvm__tok_next(&P.k) || !tplvm__tok_is(&P.k, "MOTION")) r = tplvm__bvh_fail(&P, "MOTION expected after the hierarchy");
-    else if (!tplvm__tok_next(&P.k) || !tplvm__tok_is(&P.k, "Frames:")) r = tplvm__bvh_fail(&P, "'Frames:' expected");
-    else if (!tplvm__tok_next(&P.k) || !tplvm__tok_number(&P.k, &nf) || nf < 0 || nf != floor(nf) || nf > 1e9)
+    if (!tplvm__tok_next(&P.k) || !tplvm__tok_is(&P.k, "MOTION"))
+      r = tplvm__bvh_fail(&P, "MOTION expected after the hierarchy");
+    else if (!tplvm__tok_next(&P.k) || !tplvm__tok_is(&P.k, "Frames:"))
+      r = tplvm__bvh_fail(&P, "'Frames:' expected");
+    else if (!tplvm__tok_next(&P.k) || !tplvm__tok_number(&P.k, &nf) || nf < 0 || nf != floor(nf) ||
+             nf > 1e9)
       r = tplvm__bvh_fail(&P, "a frame count expected");
     else if (!tplvm__tok_next(&P.k) || !tplvm__tok_is(&P.k, "Frame") || !tplvm__tok_next(&P.k) ||
              !tplvm__tok_is(&P.k, "Time:"))
@@ -7933,18 +8224,23 @@ TPLVM_DEF tplvm_result tplvm_bvh_load(const tplvm_context *ctx, const char *text
     P.b->n_frames = (int)nf;
     P.b->frame_time = ft;
     total = (size_t)P.b->n_frames * (size_t)P.b->n_channels;
-    if (P.b->n_channels && total / P.b->n_channels != (size_t)P.b->n_frames) r = tplvm__bvh_fail(&P, "too many frames");
+    if (P.b->n_channels && total / P.b->n_channels != (size_t)P.b->n_frames)
+      r = tplvm__bvh_fail(&P, "too many frames");
     else if (!P.b->n_channels && (size_t)P.b->n_frames > len) /* memory bounded by the input */
       r = tplvm__bvh_fail(&P, "more frames than the file has bytes");
-    else if (total > len / 2 + 1) r = tplvm__bvh_fail(&P, "fewer values than the frame count needs");
+    else if (total > len / 2 + 1)
+      r = tplvm__bvh_fail(&P, "fewer values than the frame count needs");
     else {
       P.b->motion = (double *)tplvm__alloc(ctx, (total ? total : 1) * sizeof(double));
       if (!P.b->motion) r = TPLVM_ERR_OUT_OF_MEMORY;
       for (i = 0; r == TPLVM_OK && i < total; ++i) {
-        if (!tplvm__tok_next(&P.k)) r = tplvm__bvh_fail(&P, "the motion ends early");
-        else if (!tplvm__tok_number(&P.k, &P.b->motion[i])) r = tplvm__bvh_fail(&P, "a number expected in the motion");
+        if (!tplvm__tok_next(&P.k))
+          r = tplvm__bvh_fail(&P, "the motion ends early");
+        else if (!tplvm__tok_number(&P.k, &P.b->motion[i]))
+          r = tplvm__bvh_fail(&P, "a number expected in the motion");
       }
-      if (r == TPLVM_OK && tplvm__tok_next(&P.k)) r = tplvm__bvh_fail(&P, "more values than the frame count");
+      if (r == TPLVM_OK && tplvm__tok_next(&P.k))
+        r = tplvm__bvh_fail(&P, "more values than the frame count");
     }
   }
   if (r < 0) {
@@ -7952,11 +8248,13 @@ TPLVM_DEF tplvm_result tplvm_bvh_load(const tplvm_context *ctx, const char *text
     tplvm_motion_destroy(P.b);
     return TPLVM__FAIL(ctx, r, "bvh: parse");
   }
-  if (err) { err->line = 0; err->what = ""; }
+  if (err) {
+    err->line = 0;
+    err->what = "";
+  }
   *out = P.b;
   return TPLVM_OK;
 }
-
 
 /* A joint's channels as written: type, source channel (-1: none) and a value added to it.
    Portable: the position channels as three (when any, always at the root) carrying the
@@ -8010,8 +8308,8 @@ static int tplvm__bvh_name_ok(const char *name, unsigned flags) {
   size_t i;
   if (!name[0] || !memchr(name, 0, TPLVM_JOINT_NAME)) return 0;
   for (i = 0; name[i]; ++i)
-    if (name[i] == ' ' || name[i] == '\t' || name[i] == '\r' || name[i] == '\n' ||
-        name[i] == '{' || name[i] == '}' ||
+    if (name[i] == ' ' || name[i] == '\t' || name[i] == '\r' || name[i] == '\n' || name[i] == '{' ||
+        name[i] == '}' ||
         (!(flags & TPLVM_BVH_OWN_CHANNELS) && (name[i] == '"' || name[i] == '\\')))
       return 0;
   return 1;
@@ -8069,14 +8367,19 @@ static void tplvm__bvh_write_hierarchy(const tplvm_motion *b, unsigned flags, co
     tplvm__sb_put(sb, "OFFSET"); /* 0 when position channels carry it (portable) */
     for (c = 0; c < 3; ++c) {
       tplvm__sb_put(sb, " ");
-      tplvm__sb_num(sb, n > 0 && ch[0] == TPLVM_CH_XPOS && !(flags & TPLVM_BVH_OWN_CHANNELS) ? 0.0 : j->offset[c]);
+      tplvm__sb_num(sb, n > 0 && ch[0] == TPLVM_CH_XPOS && !(flags & TPLVM_BVH_OWN_CHANNELS)
+                            ? 0.0
+                            : j->offset[c]);
     }
     tplvm__sb_put(sb, "\n");
     if (n > 0 || j->parent < 0 || !(flags & TPLVM_BVH_OWN_CHANNELS)) {
       tplvm__sb_indent(sb, d + 1);
       tplvm__sb_put(sb, "CHANNELS ");
       tplvm__sb_int(sb, n);
-      for (c = 0; c < n; ++c) { tplvm__sb_put(sb, " "); tplvm__sb_put(sb, names[ch[c]]); }
+      for (c = 0; c < n; ++c) {
+        tplvm__sb_put(sb, " ");
+        tplvm__sb_put(sb, names[ch[c]]);
+      }
       tplvm__sb_put(sb, "\n");
     }
     for (k = d; k >= next; --k) { /* the walk leaves joints: end sites, closing braces */
@@ -8101,8 +8404,8 @@ static void tplvm__bvh_write_hierarchy(const tplvm_motion *b, unsigned flags, co
   }
 }
 
-TPLVM_DEF tplvm_result tplvm_bvh_save(const tplvm_motion *b, unsigned flags, char *buf,
-                                       size_t cap, size_t *size) {
+TPLVM_DEF tplvm_result tplvm_bvh_save(const tplvm_motion *b, unsigned flags, char *buf, size_t cap,
+                                      size_t *size) {
   tplvm__sb sb;
   int f, i, c, n, order[TPLVM_MAX_JOINTS], depth[TPLVM_MAX_JOINTS], stack[TPLVM_MAX_JOINTS];
   tplvm_channel ch[6];
@@ -8112,11 +8415,13 @@ TPLVM_DEF tplvm_result tplvm_bvh_save(const tplvm_motion *b, unsigned flags, cha
   if (!b || !size)
     return TPLVM__FAIL(TPLVM__CTX(b), TPLVM_ERR_NULL_ARGUMENT, "bvh_save: b or size NULL");
   if ((r = tplvm__skel_check(b)) < 0) return TPLVM__FAIL(TPLVM__CTX(b), r, "bvh_save: skeleton");
-  if (flags > TPLVM_BVH_OWN_CHANNELS) return TPLVM__FAIL(&b->ctx, TPLVM_ERR_INVALID_ENUM, "bvh: flags");
+  if (flags > TPLVM_BVH_OWN_CHANNELS)
+    return TPLVM__FAIL(&b->ctx, TPLVM_ERR_INVALID_ENUM, "bvh: flags");
   if (b->n_frames > 0 && !b->motion)
     return TPLVM__FAIL(TPLVM__CTX(b), TPLVM_ERR_NULL_ARGUMENT, "bvh_save: motion NULL");
   for (i = 0; i < b->n_joints; ++i) {
-    if (!tplvm__joint_plain(&b->joints[i])) return TPLVM__FAILI(&b->ctx, TPLVM_ERR_NOT_BVH_READY, "bvh: joint", i);
+    if (!tplvm__joint_plain(&b->joints[i]))
+      return TPLVM__FAILI(&b->ctx, TPLVM_ERR_NOT_BVH_READY, "bvh: joint", i);
     if (!tplvm__bvh_name_ok(b->joints[i].name, flags))
       return TPLVM__FAILI(TPLVM__CTX(b), TPLVM_ERR_JOINT_NAME, "bvh_save: name of joint", i);
     if (tplvm__bvh_layout(&b->joints[i], flags, ch, src, add) < 0)
@@ -8124,9 +8429,11 @@ TPLVM_DEF tplvm_result tplvm_bvh_save(const tplvm_motion *b, unsigned flags, cha
     if (!(flags & TPLVM_BVH_OWN_CHANNELS)) /* importers key joints by name */
       for (c = 0; c < i; ++c)
         if (!strcmp(b->joints[c].name, b->joints[i].name))
-          return TPLVM__FAILI(TPLVM__CTX(b), TPLVM_ERR_JOINT_NAME, "bvh_save: name repeated by joint", i);
+          return TPLVM__FAILI(TPLVM__CTX(b), TPLVM_ERR_JOINT_NAME,
+                              "bvh_save: name repeated by joint", i);
   }
-  if ((r = tplvm__bvh_order(b, order, depth, stack)) < 0) return TPLVM__FAIL(TPLVM__CTX(b), r, "bvh_save: hierarchy");
+  if ((r = tplvm__bvh_order(b, order, depth, stack)) < 0)
+    return TPLVM__FAIL(TPLVM__CTX(b), r, "bvh_save: hierarchy");
   sb.buf = NULL;
   sb.cap = 0;
   sb.len = 0;
@@ -8171,7 +8478,8 @@ TPLVM_DEF tplvm_result tplvm_bvh_load_file(const tplvm_context *ctx, const char 
   tplvm_result r;
   if (!path || !out)
     return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "bvh_load_file: path or out NULL");
-  if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, "bvh: read file");
+  if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0)
+    return TPLVM__FAIL(ctx, r, "bvh: read file");
   r = tplvm_bvh_load(ctx, buf, len, out, err);
   tplvm__free(ctx, buf);
   return r;
@@ -8241,7 +8549,8 @@ static void tplvm__m3mul_bt(const double *a, const double *b, double *c) { /* c 
   int i, j;
   for (i = 0; i < 3; ++i)
     for (j = 0; j < 3; ++j)
-      t[i * 3 + j] = a[i * 3] * b[j * 3] + a[i * 3 + 1] * b[j * 3 + 1] + a[i * 3 + 2] * b[j * 3 + 2];
+      t[i * 3 + j] = a[i * 3] * b[j * 3] + a[i * 3 + 1] * b[j * 3 + 1] +
+                     a[i * 3 + 2] * b[j * 3 + 2];
   memcpy(c, t, sizeof t);
 }
 
@@ -8289,8 +8598,7 @@ static int tplvm__asf_word(tplvm__tok *k, int paren) {
   if (paren && (*k->p == '(' || *k->p == ')')) {
     k->p++;
   } else {
-    while (k->p < k->end && !tplvm__asf_space(*k->p) &&
-           !(paren && (*k->p == '(' || *k->p == ')')))
+    while (k->p < k->end && !tplvm__asf_space(*k->p) && !(paren && (*k->p == '(' || *k->p == ')')))
       k->p++;
   }
   k->n = (size_t)(k->p - k->t);
@@ -8397,9 +8705,18 @@ static void tplvm__asf_axis(const double *ang, const int *ord, int rad, double *
 /* ---- ASF ---------------------------------------------------------------------------------- */
 
 enum {
-  TPLVM__ASF_ID = 1, TPLVM__ASF_NAME = 2, TPLVM__ASF_DIR = 4, TPLVM__ASF_LEN = 8,
-  TPLVM__ASF_AXIS = 16, TPLVM__ASF_DOF = 32, TPLVM__ASF_LIM = 64, TPLVM__ASF_MASS = 128,
-  TPLVM__ASF_COF = 256, TPLVM__ASF_ORDER = 512, TPLVM__ASF_POS = 1024, TPLVM__ASF_ORIENT = 2048
+  TPLVM__ASF_ID = 1,
+  TPLVM__ASF_NAME = 2,
+  TPLVM__ASF_DIR = 4,
+  TPLVM__ASF_LEN = 8,
+  TPLVM__ASF_AXIS = 16,
+  TPLVM__ASF_DOF = 32,
+  TPLVM__ASF_LIM = 64,
+  TPLVM__ASF_MASS = 128,
+  TPLVM__ASF_COF = 256,
+  TPLVM__ASF_ORDER = 512,
+  TPLVM__ASF_POS = 1024,
+  TPLVM__ASF_ORIENT = 2048
 };
 
 typedef struct tplvm__asf_bone {
@@ -8409,7 +8726,7 @@ typedef struct tplvm__asf_bone {
   int ord[3];         /* their order, ord[0] applied first */
   int parent, child, last, next, out; /* the tree (-1: none); out: index in the result */
   int n_limits, line, lim_line;       /* line: of the name, for errors about the bone */
-  unsigned seen;      /* keywords met */
+  unsigned seen;                      /* keywords met */
 } tplvm__asf_bone;
 
 typedef struct tplvm__asfp {
@@ -8417,8 +8734,8 @@ typedef struct tplvm__asfp {
   tplvm__asf_rd R;
   tplvm__asf_bone *b; /* b[0] the root, then the bones in :bonedata order */
   int nb, cap;
-  int *slot;          /* name index over b[].j.name */
-  int rad;            /* :units angle rad */
+  int *slot; /* name index over b[].j.name */
+  int rad;   /* :units angle rad */
   double unit, pos[3];
   tplvm_parse_info err;
 } tplvm__asfp;
@@ -8426,7 +8743,8 @@ typedef struct tplvm__asfp {
 #define TPLVM__ASF_FAIL(P, what) tplvm__asf_fail(&(P)->err, (P)->R.k.tline, (what))
 
 static int tplvm__asf_find_bone(const tplvm__asfp *P, const tplvm__tok *k, int *where) {
-  const char *names = (const char *)P->b + offsetof(tplvm__asf_bone, j) + offsetof(tplvm_joint, name);
+  const char *names = (const char *)P->b + offsetof(tplvm__asf_bone, j) +
+                      offsetof(tplvm_joint, name);
   return tplvm__asf_find(P->slot, names, sizeof(tplvm__asf_bone), k->t, k->n, where);
 }
 
@@ -8456,9 +8774,8 @@ static tplvm_result tplvm__asf_channels(tplvm__asfp *P, tplvm_joint *j) {
   while (tplvm__asf_word(k, 0)) {
     int c = tplvm__asf_channel(k);
     if (c < 0)
-      return TPLVM__ASF_FAIL(P, tplvm__asf_is_ci(k, "l")
-                                    ? "dof l (bone stretch) is not supported"
-                                    : "unknown channel (tx ty tz rx ry rz)");
+      return TPLVM__ASF_FAIL(P, tplvm__asf_is_ci(k, "l") ? "dof l (bone stretch) is not supported"
+                                                         : "unknown channel (tx ty tz rx ry rz)");
     if (used & (1u << c)) return TPLVM__ASF_FAIL(P, "a channel is listed twice");
     used |= 1u << c;
     j->channel[j->n_channels++] = (tplvm_channel)c;
@@ -8518,9 +8835,12 @@ static tplvm_result tplvm__asf_units(tplvm__asfp *P) {
     P->unit = v;
   } else if (tplvm__tok_is(k, "angle")) {
     if (!tplvm__asf_word(k, 0)) return TPLVM__ASF_FAIL(P, "angle needs deg or rad");
-    if (tplvm__asf_is_ci(k, "deg")) P->rad = 0;
-    else if (tplvm__asf_is_ci(k, "rad")) P->rad = 1;
-    else return TPLVM__ASF_FAIL(P, "angle needs deg or rad");
+    if (tplvm__asf_is_ci(k, "deg"))
+      P->rad = 0;
+    else if (tplvm__asf_is_ci(k, "rad"))
+      P->rad = 1;
+    else
+      return TPLVM__ASF_FAIL(P, "angle needs deg or rad");
     if (tplvm__asf_word(k, 0)) return TPLVM__ASF_FAIL(P, "unexpected text after the values");
   } else if (tplvm__tok_is(k, "mass")) {
     return tplvm__asf_nums(P, &v, 1, "mass needs a number");
@@ -8532,11 +8852,16 @@ static tplvm_result tplvm__asf_root(tplvm__asfp *P) {
   tplvm__tok *k = &P->R.k;
   tplvm__asf_bone *rt = &P->b[0];
   unsigned bit;
-  if (tplvm__tok_is(k, "order")) bit = TPLVM__ASF_ORDER;
-  else if (tplvm__tok_is(k, "axis")) bit = TPLVM__ASF_AXIS;
-  else if (tplvm__tok_is(k, "position")) bit = TPLVM__ASF_POS;
-  else if (tplvm__tok_is(k, "orientation")) bit = TPLVM__ASF_ORIENT;
-  else return TPLVM__ASF_FAIL(P, "unknown keyword in :root (order, axis, position, orientation)");
+  if (tplvm__tok_is(k, "order"))
+    bit = TPLVM__ASF_ORDER;
+  else if (tplvm__tok_is(k, "axis"))
+    bit = TPLVM__ASF_AXIS;
+  else if (tplvm__tok_is(k, "position"))
+    bit = TPLVM__ASF_POS;
+  else if (tplvm__tok_is(k, "orientation"))
+    bit = TPLVM__ASF_ORIENT;
+  else
+    return TPLVM__ASF_FAIL(P, "unknown keyword in :root (order, axis, position, orientation)");
   if (rt->seen & bit) return TPLVM__ASF_FAIL(P, "a keyword is given twice in :root");
   rt->seen |= bit;
   switch (bit) {
@@ -8544,7 +8869,8 @@ static tplvm_result tplvm__asf_root(tplvm__asfp *P) {
     case TPLVM__ASF_AXIS: return tplvm__asf_ord(P, rt->ord, "root axis needs an order such as XYZ");
     case TPLVM__ASF_POS: {
       tplvm_result r = tplvm__asf_nums(P, P->pos, 3, "position needs three numbers");
-      if (r == TPLVM_OK && !tplvm__offset_ok(P->pos)) return TPLVM__ASF_FAIL(P, "the root position exceeds 1e300");
+      if (r == TPLVM_OK && !tplvm__offset_ok(P->pos))
+        return TPLVM__ASF_FAIL(P, "the root position exceeds 1e300");
       return r;
     }
     default: return tplvm__asf_nums(P, rt->ang, 3, "orientation needs three numbers");
@@ -8553,8 +8879,8 @@ static tplvm_result tplvm__asf_root(tplvm__asfp *P) {
 
 /* one line of :bonedata; *cur the bone being read (0: between bones) */
 static tplvm_result tplvm__asf_bone_line(tplvm__asfp *P, int *cur) {
-  static const char *const kw[9] = {"id", "name", "direction", "length", "axis", "dof",
-                                    "limits", "bodymass", "cofmass"};
+  static const char *const kw[9] = {"id",  "name",   "direction", "length", "axis",
+                                    "dof", "limits", "bodymass",  "cofmass"};
   tplvm__tok *k = &P->R.k;
   tplvm__asf_bone *bn;
   unsigned bit = 0;
@@ -8599,7 +8925,8 @@ static tplvm_result tplvm__asf_bone_line(tplvm__asfp *P, int *cur) {
   for (i = 0; i < 9; ++i)
     if (tplvm__tok_is(k, kw[i])) bit = 1u << i;
   if (!bit)
-    return TPLVM__ASF_FAIL(P, "unknown keyword in a bone (id, name, direction, length, axis, dof, limits)");
+    return TPLVM__ASF_FAIL(
+        P, "unknown keyword in a bone (id, name, direction, length, axis, dof, limits)");
   if (bn->seen & bit) return TPLVM__ASF_FAIL(P, "a keyword is given twice in one bone");
   bn->seen |= bit;
   switch (bit) {
@@ -8609,10 +8936,11 @@ static tplvm_result tplvm__asf_bone_line(tplvm__asfp *P, int *cur) {
     }
     case TPLVM__ASF_NAME:
       if (!tplvm__asf_word(k, 0)) return TPLVM__ASF_FAIL(P, "name needs a name");
-      if (k->n >= TPLVM_JOINT_NAME) return TPLVM__ASF_FAIL(P, "a bone name is longer than 63 characters");
+      if (k->n >= TPLVM_JOINT_NAME)
+        return TPLVM__ASF_FAIL(P, "a bone name is longer than 63 characters");
       if (tplvm__asf_find_bone(P, k, &where) >= 0)
         return TPLVM__ASF_FAIL(P, tplvm__tok_is(k, "root") ? "a bone may not be called root"
-                                                             : "two bones have one name");
+                                                           : "two bones have one name");
       memcpy(bn->j.name, k->t, k->n);
       P->slot[where] = *cur + 1;
       bn->line = k->tline;
@@ -8640,7 +8968,8 @@ static tplvm_result tplvm__asf_hier_line(tplvm__asfp *P, int *h) {
   int parent, child, a, n = 0;
   if (*h == 3) return TPLVM__ASF_FAIL(P, "text after the hierarchy's 'end'");
   if (*h == 1 || tplvm__tok_is(k, "end")) {
-    if (*h == 1 && !tplvm__tok_is(k, "begin")) return TPLVM__ASF_FAIL(P, "'begin' expected after :hierarchy");
+    if (*h == 1 && !tplvm__tok_is(k, "begin"))
+      return TPLVM__ASF_FAIL(P, "'begin' expected after :hierarchy");
     if (tplvm__asf_word(k, 0)) return TPLVM__ASF_FAIL(P, "unexpected text after 'begin' or 'end'");
     ++*h;
     return TPLVM_OK;
@@ -8657,8 +8986,10 @@ static tplvm_result tplvm__asf_hier_line(tplvm__asfp *P, int *h) {
     for (a = parent; a >= 0; a = P->b[a].parent) /* no cycle so far: this ends */
       if (a == child) return TPLVM__ASF_FAIL(P, "the hierarchy has a cycle");
     c->parent = parent;
-    if (P->b[parent].last < 0) P->b[parent].child = child;
-    else P->b[P->b[parent].last].next = child;
+    if (P->b[parent].last < 0)
+      P->b[parent].child = child;
+    else
+      P->b[P->b[parent].last].next = child;
     P->b[parent].last = child;
     n++;
   }
@@ -8666,8 +8997,14 @@ static tplvm_result tplvm__asf_hier_line(tplvm__asfp *P, int *h) {
   return TPLVM_OK;
 }
 
-enum { TPLVM__ASF_S_NONE, TPLVM__ASF_S_SKIP, TPLVM__ASF_S_UNITS, TPLVM__ASF_S_ROOT,
-       TPLVM__ASF_S_BONES, TPLVM__ASF_S_HIER };
+enum {
+  TPLVM__ASF_S_NONE,
+  TPLVM__ASF_S_SKIP,
+  TPLVM__ASF_S_UNITS,
+  TPLVM__ASF_S_ROOT,
+  TPLVM__ASF_S_BONES,
+  TPLVM__ASF_S_HIER
+};
 
 static tplvm_result tplvm__asf_run(tplvm__asfp *P) {
   tplvm__tok *k = &P->R.k;
@@ -8723,7 +9060,8 @@ static tplvm_result tplvm__asf_run(tplvm__asfp *P) {
     int c;
     for (c = 0; c < 3; ++c) o[c] = P->b[i].dir[c] * P->b[i].len;
     if (!tplvm__offset_ok(o))
-      return tplvm__asf_fail(&P->err, P->b[i].line, "a bone's direction times its length exceeds 1e300");
+      return tplvm__asf_fail(&P->err, P->b[i].line,
+                             "a bone's direction times its length exceeds 1e300");
   }
   return TPLVM_OK;
 }
@@ -8752,9 +9090,12 @@ static tplvm_result tplvm__asf_build(tplvm__asfp *P, tplvm_motion **out) {
     *jt = bn->j;
     jt->parent = bn->parent < 0 ? -1 : P->b[bn->parent].out;
     for (c = 0; c < 3; ++c) {
-      if (i == 0) jt->offset[c] = P->pos[c];
-      else if (bn->parent == 0) jt->offset[c] = 0.0;
-      else jt->offset[c] = P->b[bn->parent].dir[c] * P->b[bn->parent].len;
+      if (i == 0)
+        jt->offset[c] = P->pos[c];
+      else if (bn->parent == 0)
+        jt->offset[c] = 0.0;
+      else
+        jt->offset[c] = P->b[bn->parent].dir[c] * P->b[bn->parent].len;
     }
     tplvm__asf_axis(bn->ang, bn->ord, P->rad, jt->axis);
     jt->rot_reversed = 1;
@@ -8785,7 +9126,7 @@ static tplvm_result tplvm__asf_build(tplvm__asfp *P, tplvm_motion **out) {
 }
 
 TPLVM_DEF tplvm_result tplvm_asf_load(const tplvm_context *ctx, const char *text, size_t len,
-                                       tplvm_motion **out, tplvm_parse_info *err) {
+                                      tplvm_motion **out, tplvm_parse_info *err) {
   tplvm__asfp P;
   tplvm_motion *m = NULL;
   tplvm_result r;
@@ -8838,9 +9179,9 @@ TPLVM_DEF tplvm_result tplvm_asf_load(const tplvm_context *ctx, const char *text
 typedef struct tplvm__amcp {
   const tplvm_motion *s;
   tplvm__asf_rd R;
-  int *slot, *stamp;  /* name index over s->joints; per joint the last frame naming it */
-  double *v;          /* fcap frames x n_channels */
-  size_t fcap, maxf;  /* maxf: more frames than the input can hold values for */
+  int *slot, *stamp;             /* name index over s->joints; per joint the last frame naming it */
+  double *v;                     /* fcap frames x n_channels */
+  size_t fcap, maxf;             /* maxf: more frames than the input can hold values for */
   int nf, rad, need, got, fline; /* joints with channels, named so far in the current frame */
   tplvm_parse_info err;
 } tplvm__amcp;
@@ -8865,7 +9206,8 @@ static tplvm_result tplvm__amc_frame(tplvm__amcp *P, long num) {
   size_t nch = (size_t)P->s->n_channels;
   if (P->nf && P->got < P->need)
     return tplvm__asf_fail(&P->err, P->fline, "a frame lacks a bone that has dof");
-  if (num != (long)P->nf + 1) return TPLVM__AMC_FAIL(P, "frames must be numbered 1, 2, 3, ... in order");
+  if (num != (long)P->nf + 1)
+    return TPLVM__AMC_FAIL(P, "frames must be numbered 1, 2, 3, ... in order");
   if (nch && (size_t)P->nf >= P->fcap) { /* grow by doubling, bounded by the input */
     size_t nc = P->fcap ? 2 * P->fcap : 16;
     double *nv;
@@ -8919,8 +9261,10 @@ static tplvm_result tplvm__amc_run(tplvm__amcp *P) {
   while (r == TPLVM_OK && tplvm__asf_line(&P->R)) {
     if (k->t[0] == ':') {
       if (P->nf) return TPLVM__AMC_FAIL(P, "a ':' keyword after the first frame");
-      if (tplvm__asf_is_ci(k, ":RADIANS")) P->rad = 1;
-      else if (tplvm__asf_is_ci(k, ":DEGREES")) P->rad = 0;
+      if (tplvm__asf_is_ci(k, ":RADIANS"))
+        P->rad = 1;
+      else if (tplvm__asf_is_ci(k, ":DEGREES"))
+        P->rad = 0;
       /* others (:FULLY-SPECIFIED, ...) are not used */
     } else if (tplvm__amc_frame_line(k, &num)) {
       r = tplvm__amc_frame(P, num);
@@ -8940,7 +9284,8 @@ TPLVM_DEF tplvm_result tplvm_amc_load(const tplvm_context *ctx, const tplvm_moti
   tplvm_motion *m = NULL;
   tplvm_result r = TPLVM_OK;
   int j, c;
-  if (!s || !text || !out || !s->joints) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "amc: skeleton, text or out");
+  if (!s || !text || !out || !s->joints)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "amc: skeleton, text or out");
   if (s->n_joints < 1 || s->n_joints > TPLVM_MAX_JOINTS || s->n_channels < 0 ||
       s->n_channels > 6 * TPLVM_MAX_JOINTS)
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "amc: skeleton sizes");
@@ -9029,7 +9374,8 @@ TPLVM_DEF tplvm_result tplvm_asf_load_file(const tplvm_context *ctx, const char 
   tplvm_result r;
   if (!path || !out)
     return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "asf_load_file: path or out NULL");
-  if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, "asf: read file");
+  if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0)
+    return TPLVM__FAIL(ctx, r, "asf: read file");
   r = tplvm_asf_load(ctx, buf, len, out, err);
   tplvm__free(ctx, buf);
   return r;
@@ -9041,8 +9387,10 @@ TPLVM_DEF tplvm_result tplvm_amc_load_file(const tplvm_context *ctx, const tplvm
   char *buf = NULL;
   size_t len = 0;
   tplvm_result r;
-  if (!skeleton || !path || !out) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "amc: skeleton, path or out");
-  if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0) return TPLVM__FAIL(ctx, r, "amc: read file");
+  if (!skeleton || !path || !out)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "amc: skeleton, path or out");
+  if ((r = tplvm__read_file(ctx, path, &buf, &len)) < 0)
+    return TPLVM__FAIL(ctx, r, "amc: read file");
   r = tplvm_amc_load(ctx, skeleton, buf, len, out, err);
   tplvm__free(ctx, buf);
   return r;
@@ -9064,8 +9412,12 @@ static int tplvm__joint_rots(const tplvm_joint *j, int *ax, int *at) {
     }
   if (j->rot_reversed)
     for (c = 0; c < n / 2; ++c) {
-      int t = ax[c]; ax[c] = ax[n - 1 - c]; ax[n - 1 - c] = t;
-      t = at[c]; at[c] = at[n - 1 - c]; at[n - 1 - c] = t;
+      int t = ax[c];
+      ax[c] = ax[n - 1 - c];
+      ax[n - 1 - c] = t;
+      t = at[c];
+      at[c] = at[n - 1 - c];
+      at[n - 1 - c] = t;
     }
   return n;
 }
@@ -9175,14 +9527,14 @@ static void tplvm__fk_jac_joint(const tplvm_motion *m, const tplvm_real *frame,
 }
 
 TPLVM_DEF tplvm_result tplvm_fk_jacobian(const tplvm_motion *m, const tplvm_real *frame,
-                                         const tplvm_real *pos, const tplvm_real *rot,
-                                         int n_sel, const int *sel, tplvm_real *jac,
-                                         size_t ldj) {
+                                         const tplvm_real *pos, const tplvm_real *rot, int n_sel,
+                                         const int *sel, tplvm_real *jac, size_t ldj) {
   int s, a, k;
   tplvm_result r = tplvm__skel_check(m);
   if (r < 0) return TPLVM__FAIL(TPLVM__CTX(m), r, "fk_jacobian: skeleton");
   if (!frame || !pos || !rot || !sel || !jac)
-    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "fk_jacobian: frame or pos or rot or sel or jac NULL");
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT,
+                       "fk_jacobian: frame or pos or rot or sel or jac NULL");
   if (n_sel < 1)
     return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_SIZE, "fk_jacobian: n_sel < 1");
   if (ldj < (size_t)m->n_channels)
@@ -9206,7 +9558,8 @@ TPLVM_DEF tplvm_result tplvm_fk_jacobian(const tplvm_motion *m, const tplvm_real
    the solution nearest ref (when not NULL) among the two and their 360-degree shifts. */
 static void tplvm__euler(const double *r, const int *ax, const double *ref, double *e) {
   int i = ax[0], j = ax[1], k = ax[2], s, b, c;
-  double sg = ((j - i + 3) % 3 == 1) ? 1.0 : -1.0, v = sg * r[i * 3 + k], sol[2][3], best = HUGE_VAL;
+  double sg = ((j - i + 3) % 3 == 1) ? 1.0 : -1.0, v = sg * r[i * 3 + k], sol[2][3],
+         best = HUGE_VAL;
   double cm = hypot(r[i * 3 + i], r[i * 3 + j]); /* |cos e1|, accurate near the lock */
   b = 0;
   sol[0][1] = atan2(v, cm) / TPLVM__DEG;
@@ -9227,7 +9580,10 @@ static void tplvm__euler(const double *r, const int *ax, const double *ref, doub
       sol[s][c] -= 360.0 * floor((sol[s][c] - base) / 360.0 + 0.5);
       dist += (sol[s][c] - base) * (sol[s][c] - base);
     }
-    if (dist < best) { best = dist; b = s; }
+    if (dist < best) {
+      best = dist;
+      b = s;
+    }
   }
   if (!ref) b = 0;
   memcpy(e, sol[b], 3 * sizeof(double));
@@ -9249,8 +9605,10 @@ TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_context *ctx, const tplvm
   int j, c, nc = 0, f;
   double sc = 1.0;
   if (r < 0) return TPLVM__FAIL(ctx, r, "to_bvh: motion");
-  if (!out || (m->n_frames > 0 && !m->motion)) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "to_bvh: out or motion");
-  if ((int)unit < 0 || unit >= TPLVM_UNIT_COUNT) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_ENUM, "to_bvh: unit");
+  if (!out || (m->n_frames > 0 && !m->motion))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "to_bvh: out or motion");
+  if ((int)unit < 0 || unit >= TPLVM_UNIT_COUNT)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_ENUM, "to_bvh: unit");
   if (unit != TPLVM_UNIT_KEEP) {
     if (!(m->metres_per_unit > 0.0) || !(m->metres_per_unit <= DBL_MAX))
       return TPLVM__FAIL(ctx, TPLVM_ERR_UNKNOWN_UNIT, "to_bvh: length unit");
@@ -9259,7 +9617,10 @@ TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_context *ctx, const tplvm
   b = (tplvm_motion *)tplvm__alloc(ctx, sizeof *b);
   if (!b) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "to_bvh: object");
   *b = *m;
-  if (ctx) b->ctx = *ctx; else memset(&b->ctx, 0, sizeof b->ctx);
+  if (ctx)
+    b->ctx = *ctx;
+  else
+    memset(&b->ctx, 0, sizeof b->ctx);
   b->motion = NULL;
   b->joints = (tplvm_joint *)tplvm__alloc(ctx, (size_t)m->n_joints * sizeof(tplvm_joint));
   if (!b->joints) {
@@ -9278,8 +9639,10 @@ TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_context *ctx, const tplvm
     if (!tplvm__joint_bvh_ready(s)) {
       int npos = 0;
       for (c = 0; c < s->n_channels; ++c) {
-        if (s->channel[c] <= TPLVM_CH_ZPOS) npos = 3; /* any position: all three, summed */
-        else nrot++;
+        if (s->channel[c] <= TPLVM_CH_ZPOS)
+          npos = 3; /* any position: all three, summed */
+        else
+          nrot++;
       }
       for (c = 0; c < npos; ++c) d->channel[k++] = (tplvm_channel)(TPLVM_CH_XPOS + c);
       if (nrot)
@@ -9309,8 +9672,8 @@ TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_context *ctx, const tplvm
       int k = 0;
       if (tplvm__joint_bvh_ready(s)) {
         for (c = 0; c < s->n_channels; ++c)
-          dst[d->first_channel + c] =
-              src[s->first_channel + c] * (s->channel[c] <= TPLVM_CH_ZPOS ? sc : 1.0);
+          dst[d->first_channel + c] = src[s->first_channel + c] *
+                                      (s->channel[c] <= TPLVM_CH_ZPOS ? sc : 1.0);
         continue;
       }
       tplvm__joint_local(s, src, l, t);
@@ -9337,7 +9700,8 @@ TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_context *ctx, const tplvm
   if (r < 0) return TPLVM__FAIL(ctx, r, "motion: skeleton");
   if (!ch || !out) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "motion: channels or out");
   if (T < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "motion: T < 1");
-  if (ldc < (size_t)sk->n_channels) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "motion: ldc < n_channels");
+  if (ldc < (size_t)sk->n_channels)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "motion: ldc < n_channels");
   if (!(frame_time > 0.0) || !tplvm__all_finite(&frame_time, 1))
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FRAME_TIME, "motion: frame_time");
   for (t = 0; t < T; ++t)
@@ -9348,7 +9712,10 @@ TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_context *ctx, const tplvm
   b = (tplvm_motion *)tplvm__alloc(ctx, sizeof *b);
   if (!b) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "motion: object");
   *b = *sk;
-  if (ctx) b->ctx = *ctx; else memset(&b->ctx, 0, sizeof b->ctx);
+  if (ctx)
+    b->ctx = *ctx;
+  else
+    memset(&b->ctx, 0, sizeof b->ctx);
   b->n_frames = T;
   b->frame_time = frame_time;
   b->joints = (tplvm_joint *)tplvm__alloc(ctx, (size_t)sk->n_joints * sizeof(tplvm_joint));
@@ -9361,7 +9728,8 @@ TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_context *ctx, const tplvm
   }
   memcpy(b->joints, sk->joints, (size_t)sk->n_joints * sizeof(tplvm_joint));
   for (t = 0; t < T; ++t)
-    memcpy(b->motion + (size_t)t * sk->n_channels, ch + (size_t)t * ldc, (size_t)sk->n_channels * sizeof(double));
+    memcpy(b->motion + (size_t)t * sk->n_channels, ch + (size_t)t * ldc,
+           (size_t)sk->n_channels * sizeof(double));
   *out = b;
   return TPLVM_OK;
 }
@@ -9373,16 +9741,16 @@ TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_context *ctx, const tplvm
 struct tplvm_features {
   tplvm_context ctx;
   int n_joints, n_channels, dim, absolute, u;
-  unsigned long long frames_fp;  /* fingerprint of the joints' axis frames and orders */
+  unsigned long long frames_fp; /* fingerprint of the joints' axis frames and orders */
   int pos_at[3];                /* data index of the root's x, y, z position channels */
   int rot_ax[3], rot_at[3];     /* the root's rotation channels in composition order */
   double root_axis[9], root_offset[3];
-  int *parent;                  /* n_joints, to recognise the skeleton */
-  unsigned char *kind;          /* per channel: 0 dropped, 1 kept, 2 kept and unwrapped, 3 root */
-  unsigned char *ctype;         /* per channel: its tplvm_channel */
-  int *fidx;                    /* per channel: feature index of kinds 1 and 2 */
-  double *drop_value;           /* per channel: training mean, for dropped channels */
-  double *mean, *scale;         /* dim */
+  int *parent;          /* n_joints, to recognise the skeleton */
+  unsigned char *kind;  /* per channel: 0 dropped, 1 kept, 2 kept and unwrapped, 3 root */
+  unsigned char *ctype; /* per channel: its tplvm_channel */
+  int *fidx;            /* per channel: feature index of kinds 1 and 2 */
+  double *drop_value;   /* per channel: training mean, for dropped channels */
+  double *mean, *scale; /* dim */
 };
 
 #define TPLVM__FEAT_ROOT 7 /* d_fwd, d_side, height, d_heading, tilt x3 */
@@ -9407,7 +9775,8 @@ static tplvm_result tplvm__feat_match(const tplvm_features *f, const tplvm_motio
   int j, c;
   tplvm_result r = tplvm__skel_check(m);
   if (r < 0) return r;
-  if (m->n_joints != f->n_joints || m->n_channels != f->n_channels || tplvm__frames_fp(m) != f->frames_fp)
+  if (m->n_joints != f->n_joints || m->n_channels != f->n_channels ||
+      tplvm__frames_fp(m) != f->frames_fp)
     return TPLVM_ERR_SKELETON_MISMATCH;
   for (j = 0; j < m->n_joints; ++j) {
     const tplvm_joint *jt = &m->joints[j];
@@ -9419,14 +9788,15 @@ static tplvm_result tplvm__feat_match(const tplvm_features *f, const tplvm_motio
         return TPLVM_ERR_SKELETON_MISMATCH;
   }
   if (m->n_frames > 0 && !m->motion) return TPLVM_ERR_NULL_ARGUMENT;
-  if (!tplvm__all_finite(m->motion, (size_t)m->n_frames * m->n_channels)) return TPLVM_ERR_NOT_FINITE;
+  if (!tplvm__all_finite(m->motion, (size_t)m->n_frames * m->n_channels))
+    return TPLVM_ERR_NOT_FINITE;
   return TPLVM_OK;
 }
 
 /* World rotation of the root at a frame, and its heading (degrees): the yaw of its forward
    axis (the axis after up) about up. */
-static double tplvm__feat_heading(const tplvm_features *f, const tplvm_motion *m,
-                                  const double *fr, double *rroot) {
+static double tplvm__feat_heading(const tplvm_features *f, const tplvm_motion *m, const double *fr,
+                                  double *rroot) {
   double t[3];
   int fw = (f->u + 1) % 3, sd = (f->u + 2) % 3;
   tplvm__joint_local(&m->joints[0], fr, rroot, t);
@@ -9444,8 +9814,8 @@ static void tplvm__feat_raw(const tplvm_features *f, const tplvm_motion *m, doub
       double rr[9], ru[9], et[9], p[3], h;
       h = tplvm__feat_heading(f, m, fr, rr);
       tplvm__rot1(f->u, -h, ru);
-      tplvm__m3mul(ru, rr, et);                /* R_tilt = R_up(-h) R_root */
-      tplvm__m3mul(et, f->root_axis, et);      /* E_tilt = C^T R_tilt C */
+      tplvm__m3mul(ru, rr, et);           /* R_tilt = R_up(-h) R_root */
+      tplvm__m3mul(et, f->root_axis, et); /* E_tilt = C^T R_tilt C */
       tplvm__m3tmul(f->root_axis, et, et);
       tplvm__euler(et, f->rot_ax, t ? row - ldy + 4 : NULL, row + 4);
       for (c = 0; c < 3; ++c) p[c] = f->root_offset[c] + fr[f->pos_at[c]];
@@ -9463,15 +9833,21 @@ static void tplvm__feat_raw(const tplvm_features *f, const tplvm_motion *m, doub
     for (c = 0; c < f->n_channels; ++c) {
       double v = fr[c];
       int k = f->fidx[c];
-      if (f->kind[c] == 1) row[k] = v;
+      if (f->kind[c] == 1)
+        row[k] = v;
       else if (f->kind[c] == 2)
-        row[k] = t ? v - 360.0 * floor((v - row[k - (ptrdiff_t)ldy]) / 360.0 + 0.5) : tplvm__wrap180(v);
+        row[k] = t ? v - 360.0 * floor((v - row[k - (ptrdiff_t)ldy]) / 360.0 + 0.5)
+                   : tplvm__wrap180(v);
     }
   }
   if (!f->absolute && m->n_frames > 0) { /* the first frame repeats the second's differences */
     double *r0 = y;
-    if (m->n_frames > 1) { r0[0] = y[ldy]; r0[1] = y[ldy + 1]; r0[3] = y[ldy + 3]; }
-    else r0[0] = r0[1] = r0[3] = 0.0;
+    if (m->n_frames > 1) {
+      r0[0] = y[ldy];
+      r0[1] = y[ldy + 1];
+      r0[3] = y[ldy + 3];
+    } else
+      r0[0] = r0[1] = r0[3] = 0.0;
   }
 }
 
@@ -9487,19 +9863,25 @@ TPLVM_DEF void tplvm_features_destroy(tplvm_features *f) {
 static tplvm_result tplvm__feat_alloc(const tplvm_context *ctx, const tplvm_features *tmp,
                                       tplvm_features **out) {
   size_t nc = (size_t)tmp->n_channels, nj = (size_t)tmp->n_joints, dim = (size_t)tmp->dim;
-  size_t bytes = ((sizeof(tplvm_features) + 15) & ~(size_t)15) +
-                 (2 * dim + nc) * sizeof(double) + (nc + nj) * sizeof(int) + 2 * nc + 16;
+  size_t bytes = ((sizeof(tplvm_features) + 15) & ~(size_t)15) + (2 * dim + nc) * sizeof(double) +
+                 (nc + nj) * sizeof(int) + 2 * nc + 16;
   unsigned char *mem = (unsigned char *)tplvm__alloc(ctx, bytes);
   tplvm_features *f = (tplvm_features *)mem;
   double *d;
   if (!mem) return TPLVM_ERR_OUT_OF_MEMORY;
   memset(mem, 0, bytes);
   *f = *tmp;
-  if (ctx) f->ctx = *ctx; else memset(&f->ctx, 0, sizeof f->ctx);
+  if (ctx)
+    f->ctx = *ctx;
+  else
+    memset(&f->ctx, 0, sizeof f->ctx);
   d = (double *)(mem + ((sizeof *f + 15) & ~(size_t)15)); /* doubles, ints, then bytes */
-  f->mean = d; d += dim;
-  f->scale = d; d += dim;
-  f->drop_value = d; d += nc;
+  f->mean = d;
+  d += dim;
+  f->scale = d;
+  d += dim;
+  f->drop_value = d;
+  d += nc;
   f->fidx = (int *)d;
   f->parent = f->fidx + nc;
   f->kind = (unsigned char *)(f->parent + nj);
@@ -9521,19 +9903,23 @@ TPLVM_DEF tplvm_result tplvm_features_create(const tplvm_context *ctx,
   size_t nc, total = 0;
   double *buf, *s1, *s2, *cm;
   if (!desc || !motions || !out)
-    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "features_create: desc or motions or out NULL");
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT,
+                       "features_create: desc or motions or out NULL");
   if (n_motions < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "features: n_motions");
   if ((int)desc->up < 0 || (int)desc->up >= TPLVM_UP_COUNT)
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_ENUM, "features: up");
-  if (!tplvm__flag_ok(desc->absolute_root)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "features: absolute_root");
-  if (!tplvm__flag_ok(desc->no_normalise)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "features: no_normalise");
+  if (!tplvm__flag_ok(desc->absolute_root))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "features: absolute_root");
+  if (!tplvm__flag_ok(desc->no_normalise))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "features: no_normalise");
   for (i = 0; i < n_motions; ++i)
     if (!motions[i])
       return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "features_create: motions[i] NULL");
   m0 = motions[0];
   if ((r = tplvm__skel_check(m0)) < 0) return TPLVM__FAIL(ctx, r, "features: skeleton");
   root = &m0->joints[0];
-  if (root->parent != -1) return TPLVM__FAIL(ctx, TPLVM_ERR_SKELETON_MISMATCH, "features: joint 0 is not the root");
+  if (root->parent != -1)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_SKELETON_MISMATCH, "features: joint 0 is not the root");
   memset(&tmp, 0, sizeof tmp);
   tmp.absolute = desc->absolute_root;
   tmp.u = upax[desc->up];
@@ -9543,27 +9929,36 @@ TPLVM_DEF tplvm_result tplvm_features_create(const tplvm_context *ctx,
   if (!tmp.absolute) { /* the root needs x, y, z position and three distinct rotations */
     int seen[6] = {0, 0, 0, 0, 0, 0};
     for (c = 0; c < root->n_channels; ++c) {
-      if (seen[root->channel[c]]++) return TPLVM__FAIL(ctx, TPLVM_ERR_ROOT_CHANNELS, "features: repeated root channel");
-      if (root->channel[c] <= TPLVM_CH_ZPOS) { tmp.pos_at[root->channel[c]] = root->first_channel + c; npos++; }
+      if (seen[root->channel[c]]++)
+        return TPLVM__FAIL(ctx, TPLVM_ERR_ROOT_CHANNELS, "features: repeated root channel");
+      if (root->channel[c] <= TPLVM_CH_ZPOS) {
+        tmp.pos_at[root->channel[c]] = root->first_channel + c;
+        npos++;
+      }
     }
     nrot = tplvm__joint_rots(root, tmp.rot_ax, tmp.rot_at);
-    if (npos != 3 || nrot != 3) return TPLVM__FAIL(ctx, TPLVM_ERR_ROOT_CHANNELS, "features: root channels");
+    if (npos != 3 || nrot != 3)
+      return TPLVM__FAIL(ctx, TPLVM_ERR_ROOT_CHANNELS, "features: root channels");
     memcpy(tmp.root_axis, root->axis, sizeof tmp.root_axis);
     memcpy(tmp.root_offset, root->offset, sizeof tmp.root_offset);
   }
   nc = (size_t)m0->n_channels;
   dim = tmp.absolute ? 0 : TPLVM__FEAT_ROOT;
   for (c = 0; c < (int)nc; ++c)
-    if (!(desc->drop && desc->drop[c]) || (!tmp.absolute && c >= root->first_channel &&
-                                           c < root->first_channel + root->n_channels)) dim++;
+    if (!(desc->drop && desc->drop[c]) ||
+        (!tmp.absolute && c >= root->first_channel && c < root->first_channel + root->n_channels))
+      dim++;
   if (!tmp.absolute && desc->drop)
     for (c = 0; c < root->n_channels; ++c)
       if (desc->drop[root->first_channel + c])
-        return TPLVM__FAILI(ctx, TPLVM_ERR_INVALID_DROP, "features: the root's channel cannot be dropped:", root->first_channel + c);
+        return TPLVM__FAILI(
+            ctx, TPLVM_ERR_INVALID_DROP,
+            "features: the root's channel cannot be dropped:", root->first_channel + c);
   if (!tmp.absolute) dim -= root->n_channels;
   if (dim < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_DROP, "features: every channel dropped");
   tmp.dim = dim;
-  if (tplvm__feat_alloc(ctx, &tmp, &f) < 0) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "features: object");
+  if (tplvm__feat_alloc(ctx, &tmp, &f) < 0)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "features: object");
   for (j = 0; j < m0->n_joints; ++j) {
     const tplvm_joint *jt = &m0->joints[j];
     f->parent[j] = jt->parent;
@@ -9573,8 +9968,10 @@ TPLVM_DEF tplvm_result tplvm_features_create(const tplvm_context *ctx,
   dim = f->absolute ? 0 : TPLVM__FEAT_ROOT;
   for (c = 0; c < (int)nc; ++c) {
     f->fidx[c] = -1;
-    if (!f->absolute && c >= root->first_channel && c < root->first_channel + root->n_channels) f->kind[c] = 3;
-    else if (desc->drop && desc->drop[c]) f->kind[c] = 0;
+    if (!f->absolute && c >= root->first_channel && c < root->first_channel + root->n_channels)
+      f->kind[c] = 3;
+    else if (desc->drop && desc->drop[c])
+      f->kind[c] = 0;
     else {
       f->kind[c] = f->ctype[c] >= TPLVM_CH_XROT ? 2 : 1;
       f->fidx[c] = dim++;
@@ -9624,7 +10021,10 @@ TPLVM_DEF tplvm_result tplvm_features_create(const tplvm_context *ctx,
   for (c = 0; c < f->dim; ++c) {
     double sd = sqrt(s2[c] / (double)total);
     f->scale[c] = sd > 1e-9 * (1.0 + fabs(f->mean[c])) ? sd : 1.0;
-    if (desc->no_normalise) { f->mean[c] = 0.0; f->scale[c] = 1.0; }
+    if (desc->no_normalise) {
+      f->mean[c] = 0.0;
+      f->scale[c] = 1.0;
+    }
   }
   tplvm__free(ctx, buf);
   *out = f;
@@ -9636,7 +10036,8 @@ TPLVM_DEF int tplvm_features_dim(const tplvm_features *f) { return f ? f->dim : 
 TPLVM_DEF tplvm_result tplvm_features_normalisation(const tplvm_features *f, tplvm_real *mean,
                                                     tplvm_real *scale) {
   if (!f || !mean || !scale)
-    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT, "features_normalisation: f or mean or scale NULL");
+    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT,
+                       "features_normalisation: f or mean or scale NULL");
   memcpy(mean, f->mean, (size_t)f->dim * sizeof(double));
   memcpy(scale, f->scale, (size_t)f->dim * sizeof(double));
   return TPLVM_OK;
@@ -9650,12 +10051,14 @@ TPLVM_DEF tplvm_result tplvm_features_encode(const tplvm_features *f, const tplv
     return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT, "features_encode: f or m or y NULL");
   if (ldy < (size_t)f->dim)
     return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_INVALID_STRIDE, "features_encode: ldy < dim");
-  if ((r = tplvm__feat_match(f, m)) < 0) return TPLVM__FAIL(TPLVM__CTX(f), r, "features_encode: motion of another skeleton");
+  if ((r = tplvm__feat_match(f, m)) < 0)
+    return TPLVM__FAIL(TPLVM__CTX(f), r, "features_encode: motion of another skeleton");
   if (m->n_frames < 1)
     return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_INVALID_SIZE, "features_encode: n_frames < 1");
   tplvm__feat_raw(f, m, y, ldy);
   for (t = 0; t < m->n_frames; ++t)
-    for (c = 0; c < f->dim; ++c) y[(size_t)t * ldy + c] = (y[(size_t)t * ldy + c] - f->mean[c]) / f->scale[c];
+    for (c = 0; c < f->dim; ++c)
+      y[(size_t)t * ldy + c] = (y[(size_t)t * ldy + c] - f->mean[c]) / f->scale[c];
   return TPLVM_OK;
 }
 
@@ -9666,8 +10069,10 @@ TPLVM_DEF tplvm_result tplvm_features_root_state(const tplvm_features *f, const 
   double rr[9];
   int c;
   if (!f || !m || !s)
-    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT, "features_root_state: f or m or s NULL");
-  if ((r = tplvm__feat_match(f, m)) < 0) return TPLVM__FAIL(TPLVM__CTX(f), r, "features_root_state: motion of another skeleton");
+    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT,
+                       "features_root_state: f or m or s NULL");
+  if ((r = tplvm__feat_match(f, m)) < 0)
+    return TPLVM__FAIL(TPLVM__CTX(f), r, "features_root_state: motion of another skeleton");
   if (f->absolute)
     return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_ROOT_CHANNELS, "features_root_state: absolute");
   if (frame < 0 || frame >= m->n_frames)
@@ -9696,7 +10101,6 @@ static void tplvm__feat_root_step(const tplvm_features *f, int t, const double *
   }
   p[f->u] = raw[2];
 }
-
 
 /* ---- saving and loading the mapping and skeletons ---- */
 
@@ -9842,11 +10246,14 @@ static tplvm_result tplvm__skel_copy(const tplvm_context *ctx, const tplvm_motio
 #define TPLVM__FT_VERSION 1u
 static const unsigned char tplvm__ft_magic[8] = {'T', 'P', 'L', 'V', 'M', 'F', 'T', 0};
 
-static void tplvm__feat_body(tplvm__io *io, void *obj) { tplvm__feat_io(io, (tplvm_features *)obj); }
+static void tplvm__feat_body(tplvm__io *io, void *obj) {
+  tplvm__feat_io(io, (tplvm_features *)obj);
+}
 
 static void tplvm__feat_write(tplvm__io *io, const void *obj) {
   tplvm__io_put_head(io, tplvm__ft_magic, TPLVM__FT_VERSION);
-  tplvm__io_put_section(io, TPLVM__TAG('F', 'E', 'A', 'T'), tplvm__feat_body, (void *)(uintptr_t)obj);
+  tplvm__io_put_section(io, TPLVM__TAG('F', 'E', 'A', 'T'), tplvm__feat_body,
+                        (void *)(uintptr_t)obj);
   tplvm__io_put_checksum(io);
 }
 
@@ -9857,8 +10264,8 @@ TPLVM_DEF tplvm_result tplvm_features_save(const tplvm_features *f, void *buf, s
   return tplvm__io_save(tplvm__feat_write, f, buf, cap, size);
 }
 
-TPLVM_DEF tplvm_result tplvm_features_load(const tplvm_context *ctx, const void *buf,
-                                           size_t size, tplvm_features **out) {
+TPLVM_DEF tplvm_result tplvm_features_load(const tplvm_context *ctx, const void *buf, size_t size,
+                                           tplvm_features **out) {
   tplvm__io io, sec;
   tplvm_features dry, *f = NULL;
   unsigned ver = 0, tag = 0;
@@ -9871,7 +10278,8 @@ TPLVM_DEF tplvm_result tplvm_features_load(const tplvm_context *ctx, const void 
   if (tag != TPLVM__TAG('F', 'E', 'A', 'T') || io.at != io.size)
     return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "features: sections");
   memset(&dry, 0, sizeof dry);
-  if ((r = tplvm__io_run(&sec, tplvm__feat_body, &dry)) < 0) return TPLVM__FAIL(ctx, r, "features: layout");
+  if ((r = tplvm__io_run(&sec, tplvm__feat_body, &dry)) < 0)
+    return TPLVM__FAIL(ctx, r, "features: layout");
   if ((r = tplvm__feat_alloc(ctx, &dry, &f)) < 0) return TPLVM__FAIL(ctx, r, "features: object");
   r = tplvm__io_run(&sec, tplvm__feat_body, f);
   if (r == TPLVM_OK) r = tplvm__feat_check(f);
@@ -9886,12 +10294,13 @@ TPLVM_DEF tplvm_result tplvm_features_load(const tplvm_context *ctx, const void 
 #ifndef TPLVM_NO_STDIO
 TPLVM_DEF tplvm_result tplvm_features_save_file(const tplvm_features *f, const char *path) {
   if (!f || !path)
-    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT, "features_save_file: f or path NULL");
+    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT,
+                       "features_save_file: f or path NULL");
   return tplvm__io_save_file(&f->ctx, tplvm__feat_write, f, path);
 }
 
 static tplvm_result tplvm__features_load_any(const tplvm_context *ctx, const void *buf, size_t len,
-                                      void *out) {
+                                             void *out) {
   return tplvm_features_load(ctx, buf, len, (tplvm_features **)out);
 }
 
@@ -9915,8 +10324,10 @@ static void tplvm__feat_decode_frame(const tplvm_features *f, int follow, const 
     for (c = 0; c < 3; ++c) ref[c] = prev[f->rot_at[c]]; /* before out is written */
   for (c = 0; c < f->n_channels; ++c) {
     k = f->fidx[c];
-    if (f->kind[c] == 0) out[c] = f->drop_value[c];
-    else if (f->kind[c] != 3) out[c] = yr[k] * f->scale[k] + f->mean[k];
+    if (f->kind[c] == 0)
+      out[c] = f->drop_value[c];
+    else if (f->kind[c] != 3)
+      out[c] = yr[k] * f->scale[k] + f->mean[k];
   }
   if (!f->absolute) {
     double raw[TPLVM__FEAT_ROOT], et[9], ru[9], e[3], p[3], h;
@@ -9948,17 +10359,19 @@ TPLVM_DEF tplvm_result tplvm_features_decode(const tplvm_features *f, int T, con
   int t, c;
   tplvm_root_state rs;
   if (!f || !y || !ch)
-    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT, "features_decode: f or y or ch NULL");
+    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT,
+                       "features_decode: f or y or ch NULL");
   if (T < 1) return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_INVALID_SIZE, "features_decode: T < 1");
   if (ldy < (size_t)f->dim || ldc < (size_t)f->n_channels)
-    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_INVALID_STRIDE, "features_decode: ldy < dim or ldc < n_channels");
-  if ((start && (!tplvm__all_finite(start->position, 3) ||
-                                             !tplvm__all_finite(&start->heading, 1))))
+    return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_INVALID_STRIDE,
+                       "features_decode: ldy < dim or ldc < n_channels");
+  if ((start && (!tplvm__all_finite(start->position, 3) || !tplvm__all_finite(&start->heading, 1))))
     return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NOT_FINITE, "features_decode");
   for (t = 0; t < T; ++t)
     for (c = 0; c < f->dim; ++c)
       if (!tplvm__all_finite(y + (size_t)t * ldy + c, 1))
-        return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NOT_FINITE, "features_decode: y + t * ldy + c not finite");
+        return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NOT_FINITE,
+                           "features_decode: y + t * ldy + c not finite");
   memset(&rs, 0, sizeof rs);
   if (start) rs = *start;
   for (t = 0; t < T; ++t)
@@ -9972,20 +10385,20 @@ TPLVM_DEF tplvm_result tplvm_features_decode(const tplvm_features *f, int T, con
    ============================================================================================ */
 
 typedef struct tplvm__anim {
-  tplvm__inf in;              /* the pose and dynamics terms */
+  tplvm__inf in; /* the pose and dynamics terms */
   const tplvm_features *f;
   const tplvm_motion *sk;
   const tplvm_constraint *k;
-  const int *order;           /* constraints by frame */
+  const int *order; /* constraints by frame */
   int T, D, Q, nk;
   double inv_s2s, mu;
-  double *var;                /* D: training variance of each normalised feature */
-  double *z;                  /* T x D: the frames in the model's normalised units */
-  double *ph, *gph;           /* T x 4: root position and heading of each frame, their gradients */
+  double *var;      /* D: training variance of each normalised feature */
+  double *z;        /* T x D: the frames in the model's normalised units */
+  double *ph, *gph; /* T x 4: root position and heading of each frame, their gradients */
   double *q, *gq, *pos, *rot, *jac; /* local channels of a frame, FK, Jacobian rows (3 x nc) */
-  double *lam, *res;          /* nk x 3 multipliers and residuals */
-  double *gtmp;               /* a gradient's worth of scratch */
-  double lp, ld, ls;          /* the terms at the last evaluation */
+  double *lam, *res;                /* nk x 3 multipliers and residuals */
+  double *gtmp;                     /* a gradient's worth of scratch */
+  double lp, ld, ls;                /* the terms at the last evaluation */
   int evals;
   tplvm_progress_fn progress; /* the caller's, and its user pointer */
   void *puser;
@@ -10002,8 +10415,10 @@ static void tplvm__anim_local(const tplvm_features *f, const double *yt, double 
   int c, fw = (f->u + 1) % 3, sd = (f->u + 2) % 3;
   for (c = 0; c < f->n_channels; ++c) {
     int k = f->fidx[c];
-    if (f->kind[c] == 0) q[c] = f->drop_value[c];
-    else if (f->kind[c] != 3) q[c] = yt[k] * f->scale[k] + f->mean[k];
+    if (f->kind[c] == 0)
+      q[c] = f->drop_value[c];
+    else if (f->kind[c] != 3)
+      q[c] = yt[k] * f->scale[k] + f->mean[k];
   }
   q[f->pos_at[f->u]] = yt[2] * f->scale[2] + f->mean[2] - f->root_offset[f->u];
   q[f->pos_at[fw]] = -f->root_offset[fw];
@@ -10013,8 +10428,10 @@ static void tplvm__anim_local(const tplvm_features *f, const double *yt, double 
 
 /* The constrained point of constraint c in the local frame (pos, rot of its frame). */
 static void tplvm__anim_point(const tplvm__anim *A, const tplvm_constraint *c, double *p) {
-  if (c->end_site) tplvm__fk_end_run(A->sk, A->pos, A->rot, c->joint, p);
-  else memcpy(p, A->pos + 3 * c->joint, 3 * sizeof(double));
+  if (c->end_site)
+    tplvm__fk_end_run(A->sk, A->pos, A->rot, c->joint, p);
+  else
+    memcpy(p, A->pos + 3 * c->joint, 3 * sizeof(double));
 }
 
 /* World position p of a local point pl at frame t: P_t + R_up(h_t) pl. */
@@ -10059,7 +10476,7 @@ static double tplvm__anim_constraints(tplvm__anim *A, const double *y, const dou
   for (i = 0; i < A->nk; ++i) {
     const tplvm_constraint *ck = &A->k[A->order[i]];
     double pl[3], pw[3], gw[3], gl[3], ru[9], *r = A->res + 3 * A->order[i],
-                                               *lam = A->lam + 3 * A->order[i];
+                                              *lam = A->lam + 3 * A->order[i];
     int a;
     if (ck->frame != t) {
       t = ck->frame;
@@ -10090,7 +10507,8 @@ static double tplvm__anim_constraints(tplvm__anim *A, const double *y, const dou
     memset(A->jac, 0, 3u * nc * sizeof(double));
     for (a = ck->joint; a >= 0; a = sk->joints[a].parent)
       tplvm__fk_jac_joint(sk, A->q, A->pos, A->rot, a, pl, A->jac, A->jac + nc, A->jac + 2 * nc);
-    for (c = 0; c < nc; ++c) A->gq[c] = gl[0] * A->jac[c] + gl[1] * A->jac[nc + c] + gl[2] * A->jac[2 * nc + c];
+    for (c = 0; c < nc; ++c)
+      A->gq[c] = gl[0] * A->jac[c] + gl[1] * A->jac[nc + c] + gl[2] * A->jac[2 * nc + c];
     { /* channels back to the frame's features */
       double *gt = g + (size_t)t * A->D;
       for (c = 0; c < nc; ++c)
@@ -10136,9 +10554,10 @@ static tplvm_real tplvm__anim_eval(void *user, const tplvm_real *v, tplvm_real *
     }
   lp = tplvm__pose_nll(&A->in, xs, A->T, A->z, gx); /* L_pose */
   for (t = 0; t < A->T; ++t)
-    for (c = 0; c < A->D; ++c) gy[(size_t)t * A->D + c] += A->in.bgz[(size_t)t * A->D + c] / m->scale[c];
+    for (c = 0; c < A->D; ++c)
+      gy[(size_t)t * A->D + c] += A->in.bgz[(size_t)t * A->D + c] / m->scale[c];
   ld = tplvm__dyn_nll(&A->in, xs, A->T, gx); /* L_dyn */
-  for (t = 0; t + 1 < A->T; ++t) /* L_smooth */
+  for (t = 0; t + 1 < A->T; ++t)             /* L_smooth */
     for (c = 0; c < A->D; ++c) {
       double dz = (y[(size_t)(t + 1) * A->D + c] - y[(size_t)t * A->D + c]) / m->scale[c],
              w = A->inv_s2s / A->var[c];
@@ -10159,7 +10578,8 @@ static tplvm_result tplvm__anim_check(const tplvm_animate_desc *d) {
   const tplvm_features *f;
   int i;
   tplvm_result r;
-  if (!d || !d->model || !d->features || !d->skeleton || !d->constraints) return TPLVM_ERR_NULL_ARGUMENT;
+  if (!d || !d->model || !d->features || !d->skeleton || !d->constraints)
+    return TPLVM_ERR_NULL_ARGUMENT;
   m = d->model;
   f = d->features;
   if (!m->n_act) return TPLVM_ERR_NO_DYNAMICS;
@@ -10182,8 +10602,7 @@ static tplvm_result tplvm__anim_check(const tplvm_animate_desc *d) {
     const tplvm_constraint *c = &d->constraints[i];
     if (c->frame < 0 || c->frame >= d->T || c->joint < 0 || c->joint >= d->skeleton->n_joints ||
         (c->end_site != 0 && c->end_site != 1) ||
-        (c->end_site && !d->skeleton->joints[c->joint].has_end) ||
-        !tplvm__all_finite(c->target, 3))
+        (c->end_site && !d->skeleton->joints[c->joint].has_end) || !tplvm__all_finite(c->target, 3))
       return TPLVM_ERR_INVALID_CONSTRAINT;
   }
   return TPLVM_OK;
@@ -10219,19 +10638,32 @@ static double *tplvm__anim_setup(tplvm__anim *A, const tplvm_animate_desc *d, do
   A->Q = m->q;
   A->nk = d->n_constraints;
   A->inv_s2s = 1.0 / (d->smooth_sigma2 > 0.0 ? d->smooth_sigma2 : 1.0);
-  A->var = p; p += A->D;
-  A->z = p; p += (size_t)A->T * A->D;
-  A->ph = p; p += 4 * (size_t)A->T;
-  A->gph = p; p += 4 * (size_t)A->T;
-  A->q = p; p += nc;
-  A->gq = p; p += nc;
-  A->jac = p; p += 3 * (size_t)nc;
-  A->pos = p; p += 3 * (size_t)nj;
-  A->rot = p; p += 9 * (size_t)nj;
-  A->lam = p; p += 3 * (size_t)A->nk;
-  A->res = p; p += 3 * (size_t)A->nk;
-  order = (int *)p; p += A->nk; /* an int fits in a double's room */
-  A->gtmp = p; p += (size_t)A->T * (A->D + A->Q) + 3;
+  A->var = p;
+  p += A->D;
+  A->z = p;
+  p += (size_t)A->T * A->D;
+  A->ph = p;
+  p += 4 * (size_t)A->T;
+  A->gph = p;
+  p += 4 * (size_t)A->T;
+  A->q = p;
+  p += nc;
+  A->gq = p;
+  p += nc;
+  A->jac = p;
+  p += 3 * (size_t)nc;
+  A->pos = p;
+  p += 3 * (size_t)nj;
+  A->rot = p;
+  p += 9 * (size_t)nj;
+  A->lam = p;
+  p += 3 * (size_t)A->nk;
+  A->res = p;
+  p += 3 * (size_t)A->nk;
+  order = (int *)p;
+  p += A->nk; /* an int fits in a double's room */
+  A->gtmp = p;
+  p += (size_t)A->T * (A->D + A->Q) + 3;
   for (c = 0; c < A->D; ++c) { /* sigma_j^2 of L_smooth, floored at 1e-6 of the mean */
     double s2 = 0.0;
     for (i = 0; i < m->n; ++i) s2 += m->y[(size_t)i * A->D + c] * m->y[(size_t)i * A->D + c];
@@ -10263,8 +10695,10 @@ static int tplvm__anim_try(tplvm__anim *A, const double *ys, const double *xs, d
   tplvm__anim_constraints(A, ys, zero, NULL, NULL); /* residuals at start 0: positions - u */
   for (k = 0; k < A->nk; ++k) {
     const double *u = A->k[k].target, *rk = A->res + 3 * k;
-    ca[0] += (rk[fw] + u[fw]) / A->nk; ca[1] += (rk[sd] + u[sd]) / A->nk;
-    cb[0] += u[fw] / A->nk; cb[1] += u[sd] / A->nk;
+    ca[0] += (rk[fw] + u[fw]) / A->nk;
+    ca[1] += (rk[sd] + u[sd]) / A->nk;
+    cb[0] += u[fw] / A->nk;
+    cb[1] += u[sd] / A->nk;
   }
   for (k = 0; k < A->nk; ++k) {
     const double *u = A->k[k].target, *rk = A->res + 3 * k;
@@ -10274,7 +10708,8 @@ static int tplvm__anim_try(tplvm__anim *A, const double *ys, const double *xs, d
     scr += a0 * b1 - a1 * b0;
   }
   phi = (sdot == 0.0 && scr == 0.0) ? 0.0 : atan2(scr, sdot);
-  cp = cos(phi); sp = sin(phi);
+  cp = cos(phi);
+  sp = sin(phi);
   tr[0] = cb[0] - (cp * ca[0] - sp * ca[1]);
   tr[1] = cb[1] - (sp * ca[0] + cp * ca[1]);
   for (k = 0; k < A->nk; ++k) {
@@ -10308,9 +10743,14 @@ static tplvm_result tplvm__anim_start(tplvm__anim *A, const tplvm_animate_desc *
   tplvm_result r;
   stride = (n + starts - 1) / starts;
   for (i = 0; i < n; i += stride) {
-    if ((r = tplvm_gplvm_simulate(m, m->x + (size_t)i * m->q, A->T - 1, NULL, xs, NULL)) < 0) return r;
-    if ((r = tplvm_gplvm_predict(m, A->T, xs, (size_t)m->q, ys, (size_t)A->D, NULL, 0)) < 0) return r;
-    if (tplvm__anim_try(A, ys, xs, v, &best, best_res)) { *best_frame = i; *window = 0; }
+    if ((r = tplvm_gplvm_simulate(m, m->x + (size_t)i * m->q, A->T - 1, NULL, xs, NULL)) < 0)
+      return r;
+    if ((r = tplvm_gplvm_predict(m, A->T, xs, (size_t)m->q, ys, (size_t)A->D, NULL, 0)) < 0)
+      return r;
+    if (tplvm__anim_try(A, ys, xs, v, &best, best_res)) {
+      *best_frame = i;
+      *window = 0;
+    }
   }
   for (s = 0; s < m->n_seq; ++s)
     for (i = m->seq_start[s]; i + A->T <= m->seq_start[s] + m->seq_len[s]; ++i) {
@@ -10318,7 +10758,10 @@ static tplvm_result tplvm__anim_start(tplvm__anim *A, const tplvm_animate_desc *
         for (c = 0; c < A->D; ++c)
           ys[(size_t)t * A->D + c] = m->y[(size_t)(i + t) * A->D + c] * m->scale[c] + m->mean[c];
       memcpy(xs, m->x + (size_t)i * m->q, (size_t)A->T * m->q * sizeof(double));
-      if (tplvm__anim_try(A, ys, xs, v, &best, best_res)) { *best_frame = i; *window = 1; }
+      if (tplvm__anim_try(A, ys, xs, v, &best, best_res)) {
+        *best_frame = i;
+        *window = 1;
+      }
     }
   return best < HUGE_VAL ? TPLVM_OK : TPLVM_ERR_NOT_FINITE;
 }
@@ -10357,7 +10800,7 @@ TPLVM_DEF tplvm_result tplvm_animate(const tplvm_animate_desc *d, tplvm_real *y,
   tplvm_result r;
   size_t nv, wbytes, nd;
   double *blk, *v, *vb, *xs, *ys, tol, prev = HUGE_VAL, res = HUGE_VAL, bres = HUGE_VAL, size,
-         mu_max, bl[3] = {0, 0, 0};
+                                       mu_max, bl[3] = {0, 0, 0};
   int t, c, round, rounds, best_frame = 0, window = 0, fw, sd;
   double start_res = 0.0;
   void *work;
@@ -10365,7 +10808,8 @@ TPLVM_DEF tplvm_result tplvm_animate(const tplvm_animate_desc *d, tplvm_real *y,
   if (!y || !start) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "animate: y or start");
   if (ldy < (size_t)d->model->d || (x && ldx < (size_t)d->model->q))
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "animate: leading dimension");
-  if (d->param) prm = *d->param;
+  if (d->param)
+    prm = *d->param;
   else {
     tplvm_lbfgs_param_init(&prm);
     prm.max_iterations = 500;
@@ -10387,7 +10831,8 @@ TPLVM_DEF tplvm_result tplvm_animate(const tplvm_animate_desc *d, tplvm_real *y,
   A.puser = d->user;
   r = tplvm__anim_start(&A, d, v, xs, ys, &best_frame, &window, &start_res);
   memcpy(vb, v, nv * sizeof(double));
-  tol = d->tolerance > 0.0 ? d->tolerance : 1e-3 * (d->units_per_metre > 0.0 ? d->units_per_metre : 1.0);
+  tol = d->tolerance > 0.0 ? d->tolerance
+                           : 1e-3 * (d->units_per_metre > 0.0 ? d->units_per_metre : 1.0);
   rounds = d->max_rounds > 0 ? d->max_rounds : 15;
   size = tplvm__anim_size(&A);
   A.mu = 1e4 / (size * size);
@@ -10402,9 +10847,14 @@ TPLVM_DEF tplvm_result tplvm_animate(const tplvm_animate_desc *d, tplvm_real *y,
     if (res < bres) { /* keep the best round */
       bres = res;
       memcpy(vb, v, nv * sizeof(double));
-      bl[0] = A.lp; bl[1] = A.ld; bl[2] = A.ls;
+      bl[0] = A.lp;
+      bl[1] = A.ld;
+      bl[2] = A.ls;
     }
-    if (r == TPLVM_CANCELLED || res <= tol) { ++round; break; }
+    if (r == TPLVM_CANCELLED || res <= tol) {
+      ++round;
+      break;
+    }
     for (c = 0; c < 3 * A.nk; ++c) A.lam[c] += A.mu * A.res[c];
     /* capped: past it the penalty only makes the problem stiff (rounds cut short by their
        iteration limit would otherwise raise it without end) */
@@ -10417,7 +10867,9 @@ TPLVM_DEF tplvm_result tplvm_animate(const tplvm_animate_desc *d, tplvm_real *y,
   }
   for (t = 0; t < d->T; ++t) {
     memcpy(y + (size_t)t * ldy, vb + (size_t)t * A.D, (size_t)A.D * sizeof(double));
-    if (x) memcpy(x + (size_t)t * ldx, vb + (size_t)d->T * A.D + (size_t)t * A.Q, (size_t)A.Q * sizeof(double));
+    if (x)
+      memcpy(x + (size_t)t * ldx, vb + (size_t)d->T * A.D + (size_t)t * A.Q,
+             (size_t)A.Q * sizeof(double));
   }
   v = vb;
   res = bres;
@@ -10449,9 +10901,11 @@ TPLVM_DEF tplvm_result tplvm_animate_objective(const tplvm_animate_desc *d, cons
   tplvm_result r;
   size_t nv, nd;
   double *blk, val;
-  if ((r = tplvm__anim_check(d)) < 0) return TPLVM__FAIL(d && d->model ? &d->model->ctx : NULL, r, "animate_objective: desc");
+  if ((r = tplvm__anim_check(d)) < 0)
+    return TPLVM__FAIL(d && d->model ? &d->model->ctx : NULL, r, "animate_objective: desc");
   if (!v || !f) return TPLVM_ERR_NULL_ARGUMENT;
-  if (!(mu >= 0.0) || !tplvm__all_finite(&mu, 1)) return TPLVM__FAIL(&d->model->ctx, TPLVM_ERR_INVALID_PENALTY, "animate: mu");
+  if (!(mu >= 0.0) || !tplvm__all_finite(&mu, 1))
+    return TPLVM__FAIL(&d->model->ctx, TPLVM_ERR_INVALID_PENALTY, "animate: mu");
   nv = (size_t)d->T * (d->model->d + d->model->q) + 3;
   if (!tplvm__all_finite(v, nv)) return TPLVM_ERR_NOT_FINITE;
   nd = tplvm__anim_doubles(d);
@@ -10478,24 +10932,24 @@ struct tplvm_runtime {
   int mix_n[TPLVM_MAX_ACTIVITIES];
   size_t mix_xo[TPLVM_MAX_ACTIVITIES], mix_lo[TPLVM_MAX_ACTIVITIES]; /* each activity's tables */
   double *block;
-  double *mean, *scale, *x, *dxt, *da;        /* saved */
-  double *mix_xt, *mix_linv;                   /* saved: the mixture subsets (q x mix_n[a] and
+  double *mean, *scale, *x, *dxt, *da;            /* saved */
+  double *mix_xt, *mix_linv;                      /* saved: the mixture subsets (q x mix_n[a] and
                                                   packed rows of L^-1 each, at mix_xo, mix_lo) */
-  double *xt, *dat;                            /* derived: X^T, (K_a^-1 Z_a)^T */
-  double *alpha_p;                             /* saved: K^-1 Y, rows padded to dp (zeros) */
+  double *xt, *dat;                               /* derived: X^T, (K_a^-1 Z_a)^T */
+  double *alpha_p;                                /* saved: K^-1 Y, rows padded to dp (zeros) */
   tplvm__kplan plan, dplan[TPLVM_MAX_ACTIVITIES]; /* derived: natural hyperparameters */
-  int dp;                                      /* row stride of alpha_p: D, or from 8 on D
+  int dp;                                         /* row stride of alpha_p: D, or from 8 on D
                                                   rounded up to a multiple of 8 (AVX-512) */
-  size_t scr;                                  /* derived: doubles of step scratch */
+  size_t scr;                                     /* derived: doubles of step scratch */
   /* start states: the first latent point of each training sequence, each activity's mean */
   int n_seq;
-  int *seq_act;                                /* n_seq */
-  double *seq_x0, *act_mean;                   /* n_seq x q, n_act x q */
+  int *seq_act;              /* n_seq */
+  double *seq_x0, *act_mean; /* n_seq x q, n_act x q */
   /* optional: what an engine needs to drive a skeleton from the file alone */
-  double frame_time;                           /* seconds per frame, 0 when not known */
+  double frame_time; /* seconds per frame, 0 when not known */
   char names[TPLVM_MAX_ACTIVITIES][TPLVM_NAME_MAX];
-  tplvm_features *feat;                        /* feature mapping, NULL when none */
-  tplvm_motion *skel;                          /* skeleton (no frames), NULL when none */
+  tplvm_features *feat; /* feature mapping, NULL when none */
+  tplvm_motion *skel;   /* skeleton (no frames), NULL when none */
 };
 
 struct tplvm_runtime_state {
@@ -10541,7 +10995,8 @@ static size_t tplvm__rt_scratch(const tplvm_runtime *rt) {
   int a, nodes = rt->kernel.n_nodes;
   for (a = 0; a < rt->n_act; ++a)
     if (rt->dkern[a].n_nodes > nodes) nodes = rt->dkern[a].n_nodes;
-  return (size_t)(nodes + 2) * (TPLVM__RT_BLOCK > TPLVM__MIX_MAX ? TPLVM__RT_BLOCK : TPLVM__MIX_MAX) +
+  return (size_t)(nodes + 2) *
+             (TPLVM__RT_BLOCK > TPLVM__MIX_MAX ? TPLVM__RT_BLOCK : TPLVM__MIX_MAX) +
          (size_t)rt->dp + 8u;
 }
 
@@ -10652,9 +11107,7 @@ static void tplvm__rt_means(tplvm_runtime *rt, const tplvm_gplvm *m) {
   }
 }
 
-static int tplvm__name_ok(const char *s) {
-  return s && memchr(s, 0, TPLVM_NAME_MAX) != NULL;
-}
+static int tplvm__name_ok(const char *s) { return s && memchr(s, 0, TPLVM_NAME_MAX) != NULL; }
 
 TPLVM_DEF tplvm_result tplvm_runtime_create(const tplvm_context *ctx, const tplvm_gplvm *m,
                                             const tplvm_runtime_desc *desc, tplvm_runtime **out) {
@@ -10666,9 +11119,11 @@ TPLVM_DEF tplvm_result tplvm_runtime_create(const tplvm_context *ctx, const tplv
   if (!m->n_act) return TPLVM__FAIL(ctx, TPLVM_ERR_NO_DYNAMICS, "runtime: model has no dynamics");
   if (desc) {
     if (desc->skeleton && !desc->features)
-      return TPLVM__FAIL(ctx, TPLVM_ERR_NO_FEATURES, "runtime: a skeleton needs its feature mapping");
+      return TPLVM__FAIL(ctx, TPLVM_ERR_NO_FEATURES,
+                         "runtime: a skeleton needs its feature mapping");
     if (desc->features && desc->features->dim != m->d)
-      return TPLVM__FAIL(ctx, TPLVM_ERR_SKELETON_MISMATCH, "runtime: features are not the model's data");
+      return TPLVM__FAIL(ctx, TPLVM_ERR_SKELETON_MISMATCH,
+                         "runtime: features are not the model's data");
     if (desc->skeleton && (r = tplvm__feat_match(desc->features, desc->skeleton)) < 0)
       return TPLVM__FAIL(ctx, r, "runtime: skeleton and features");
     if (!(desc->frame_time >= 0.0 && desc->frame_time <= 3600.0))
@@ -10683,7 +11138,11 @@ TPLVM_DEF tplvm_result tplvm_runtime_create(const tplvm_context *ctx, const tplv
   if (!rt) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "runtime: object");
   memset(rt, 0, sizeof *rt);
   if (ctx) rt->ctx = *ctx;
-  rt->n = m->n; rt->d = m->d; rt->q = q; rt->n_act = m->n_act; rt->diff = m->diff;
+  rt->n = m->n;
+  rt->d = m->d;
+  rt->q = q;
+  rt->n_act = m->n_act;
+  rt->diff = m->diff;
   rt->n_seq = m->n_seq;
   memcpy(rt->act_off, m->act_off, sizeof rt->act_off);
   memcpy(rt->mix_n, m->mix_n, sizeof rt->mix_n); /* sizes the mixture tables */
@@ -10702,18 +11161,21 @@ TPLVM_DEF tplvm_result tplvm_runtime_create(const tplvm_context *ctx, const tplv
   memcpy(rt->scale, m->scale, (size_t)m->d * sizeof(double));
   memcpy(rt->x, m->x, (size_t)m->n * q * sizeof(double));
   for (a = 0; a < m->n; ++a)
-    memcpy(rt->alpha_p + (size_t)a * rt->dp, m->post_alpha + (size_t)a * m->d, (size_t)m->d * sizeof(double));
+    memcpy(rt->alpha_p + (size_t)a * rt->dp, m->post_alpha + (size_t)a * m->d,
+           (size_t)m->d * sizeof(double));
   memcpy(rt->dxt, m->dpost_xt, np * q * sizeof(double));
   memcpy(rt->da, m->dpost_a, np * q * sizeof(double));
   for (a = 0; a < m->n_act; ++a) {
     size_t sn = (size_t)m->mix_n[a];
-    memcpy(rt->mix_xt + rt->mix_xo[a], m->mix_xt + (size_t)a * TPLVM__MIX_MAX * q, sn * q * sizeof(double));
+    memcpy(rt->mix_xt + rt->mix_xo[a], m->mix_xt + (size_t)a * TPLVM__MIX_MAX * q,
+           sn * q * sizeof(double));
     memcpy(rt->mix_linv + rt->mix_lo[a], m->mix_linv + (size_t)a * TPLVM__MIX_PACKED,
            sn * (sn + 1) / 2 * sizeof(double));
   }
   for (s = 0; s < m->n_seq; ++s) {
     rt->seq_act[s] = m->seq_act[s];
-    memcpy(rt->seq_x0 + (size_t)s * q, m->x + (size_t)m->seq_start[s] * q, (size_t)q * sizeof(double));
+    memcpy(rt->seq_x0 + (size_t)s * q, m->x + (size_t)m->seq_start[s] * q,
+           (size_t)q * sizeof(double));
   }
   tplvm__rt_means(rt, m);
   if (desc) {
@@ -10727,8 +11189,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_create(const tplvm_context *ctx, const tplv
   return TPLVM_OK;
 }
 
-TPLVM_DEF tplvm_result tplvm_runtime_from_model(const tplvm_context *ctx,
-                                                const tplvm_gplvm *m, tplvm_runtime **out) {
+TPLVM_DEF tplvm_result tplvm_runtime_from_model(const tplvm_context *ctx, const tplvm_gplvm *m,
+                                                tplvm_runtime **out) {
   return tplvm_runtime_create(ctx, m, NULL, out);
 }
 
@@ -10765,7 +11227,8 @@ static void tplvm__rt_io_core(tplvm__io *io, void *obj) {
     tplvm__io_int(io, &sn, na ? 1 : 0, na < TPLVM__MIX_MAX ? na : TPLVM__MIX_MAX);
     rt->mix_n[a] = sn;
     tplvm__io_f64s(io, rt->mix_xt ? rt->mix_xt + rt->mix_xo[a] : NULL, (size_t)sn * rt->q, 1);
-    tplvm__io_f64s(io, rt->mix_linv ? rt->mix_linv + rt->mix_lo[a] : NULL, (size_t)sn * (sn + 1) / 2, 1);
+    tplvm__io_f64s(io, rt->mix_linv ? rt->mix_linv + rt->mix_lo[a] : NULL,
+                   (size_t)sn * (sn + 1) / 2, 1);
   }
 }
 
@@ -10788,9 +11251,7 @@ static void tplvm__rt_io_meta(tplvm__io *io, void *obj) {
 static void tplvm__rt_io_feat(tplvm__io *io, void *obj) {
   tplvm__feat_io(io, (tplvm_features *)obj);
 }
-static void tplvm__rt_io_skel(tplvm__io *io, void *obj) {
-  tplvm__skel_io(io, (tplvm_motion *)obj);
-}
+static void tplvm__rt_io_skel(tplvm__io *io, void *obj) { tplvm__skel_io(io, (tplvm_motion *)obj); }
 
 static void tplvm__rt_write(tplvm__io *io, const void *obj) {
   tplvm_runtime *rt = (tplvm_runtime *)(uintptr_t)obj; /* the writer only reads it */
@@ -10844,7 +11305,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_load(const tplvm_context *ctx, const void *
   } else {
     if ((r = tplvm__io_sections(&io, tags, 5, sec, have)) < 0)
       return TPLVM__FAIL(ctx, r, "runtime: sections (CORE first, each once)");
-    if (have[4] && !have[3]) return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "runtime: skeleton without features");
+    if (have[4] && !have[3])
+      return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "runtime: skeleton without features");
   }
   /* the dry pass: every section checked before anything is allocated */
   memset(&dry, 0, sizeof dry);
@@ -10865,7 +11327,10 @@ TPLVM_DEF tplvm_result tplvm_runtime_load(const tplvm_context *ctx, const void *
   if (!rt) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "runtime: load");
   memset(rt, 0, sizeof *rt);
   if (ctx) rt->ctx = *ctx;
-  rt->n = dry.n; rt->d = dry.d; rt->q = dry.q; rt->n_act = dry.n_act;
+  rt->n = dry.n;
+  rt->d = dry.d;
+  rt->q = dry.q;
+  rt->n_act = dry.n_act;
   memcpy(rt->act_off, dry.act_off, sizeof rt->act_off);
   memcpy(rt->mix_n, dry.mix_n, sizeof rt->mix_n); /* sizes the mixture tables */
   rt->n_seq = have[1] ? dry.n_seq : 0;
@@ -10897,12 +11362,13 @@ TPLVM_DEF tplvm_result tplvm_runtime_load(const tplvm_context *ctx, const void *
 #ifndef TPLVM_NO_STDIO
 TPLVM_DEF tplvm_result tplvm_runtime_save_file(const tplvm_runtime *rt, const char *path) {
   if (!rt || !path)
-    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_save_file: rt or path NULL");
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT,
+                       "runtime_save_file: rt or path NULL");
   return tplvm__io_save_file(&rt->ctx, tplvm__rt_write, rt, path);
 }
 
 static tplvm_result tplvm__runtime_load_any(const tplvm_context *ctx, const void *buf, size_t len,
-                                      void *out) {
+                                            void *out) {
   return tplvm_runtime_load(ctx, buf, len, (tplvm_runtime **)out);
 }
 
@@ -10955,7 +11421,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_start_state(const tplvm_runtime *rt, int ac
                                                  int sequence, tplvm_real *x) {
   int s, k = 0;
   if (!rt || !x)
-    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_start_state: rt or x NULL");
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT,
+                       "runtime_start_state: rt or x NULL");
   if (activity < 0 || activity >= rt->n_act)
     return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_INVALID_ACTIVITY, "runtime_start_state: activity");
   if (sequence < 0) {
@@ -10979,8 +11446,7 @@ static void tplvm__rt_pose(const tplvm_runtime *rt, double *scr, const double *x
   double *TPLVM__RESTRICT acc = tplvm__rt_acc(rt, scr);
 #ifdef TPLVM__SIMD_AVX512
   const int vec = d >= 8 && d <= 64, nv = dp / 8; /* the weights stream once, in 8 registers */
-  __m512d a0 = _mm512_setzero_pd(), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0, a6 = a0,
-          a7 = a0;
+  __m512d a0 = _mm512_setzero_pd(), a1 = a0, a2 = a0, a3 = a0, a4 = a0, a5 = a0, a6 = a0, a7 = a0;
 #endif
   for (c = 0; c < d; ++c) acc[c] = 0.0;
   for (j0 = 0; j0 < n; j0 += TPLVM__RT_BLOCK) {
@@ -11037,8 +11503,8 @@ static void tplvm__rt_pose(const tplvm_runtime *rt, double *scr, const double *x
 }
 
 /* x_next and the weights from x: each activity's dynamics mean and subset variance. */
-static void tplvm__rt_step(const tplvm_runtime *rt, double *scr, const double *x,
-                           double *x_next, double *lw) {
+static void tplvm__rt_step(const tplvm_runtime *rt, double *scr, const double *x, double *x_next,
+                           double *lw) {
   double mu[TPLVM_MAX_ACTIVITIES * TPLVM_MAX_LATENT];
   int a, q = rt->q, c, j0;
   for (a = 0; a < rt->n_act; ++a) {
@@ -11054,8 +11520,8 @@ static void tplvm__rt_step(const tplvm_runtime *rt, double *scr, const double *x
       tplvm__krow_init(&rt->dkern[a], nb, scr, &row);
       row.m = nb;
       row.diag = -1;
-      tplvm__kernel_row(&rt->dkern[a], plan, q, x, 1, rt->dxt + (size_t)off * q + j0,
-                        (size_t)na, &row);
+      tplvm__kernel_row(&rt->dkern[a], plan, q, x, 1, rt->dxt + (size_t)off * q + j0, (size_t)na,
+                        &row);
       ks = tplvm__krow_root(&rt->dkern[a], &row);
       for (c = 0; c < q; ++c) m[c] += tplvm__dot(nb, ks, za + (size_t)c * na + j0);
     }
@@ -11136,24 +11602,30 @@ TPLVM_DEF tplvm_result tplvm_runtime_state_init(const tplvm_runtime *rt, void *m
   tplvm_runtime_state *st;
   tplvm_result r;
   if (!rt || !mem || !out)
-    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_state_init: rt or mem or out NULL");
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT,
+                       "runtime_state_init: rt or mem or out NULL");
   if (size < tplvm_runtime_state_size(rt))
-    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_BUFFER_TOO_SMALL, "runtime_state_init: size < tplvm_runtime_state_size(rt)");
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_BUFFER_TOO_SMALL,
+                       "runtime_state_init: size < tplvm_runtime_state_size(rt)");
   st = (tplvm_runtime_state *)(void *)tplvm__align64(mem);
   memset(st, 0, sizeof *st);
   st->rt = rt;
   tplvm__rts_layout(rt, st, tplvm__align64((unsigned char *)st + sizeof *st));
   memcpy(st->x, rt->act_mean, (size_t)rt->q * sizeof(double)); /* activity 0's mean */
-  if ((r = tplvm__rts_begin(rt, st, st->x, NULL, 0)) < 0) return TPLVM__FAIL(TPLVM__CTX(rt), r, "runtime_state_init");
+  if ((r = tplvm__rts_begin(rt, st, st->x, NULL, 0)) < 0)
+    return TPLVM__FAIL(TPLVM__CTX(rt), r, "runtime_state_init");
   *out = st;
   return TPLVM_OK;
 }
 
 TPLVM_DEF tplvm_result tplvm_runtime_state_start(const tplvm_runtime *rt, tplvm_runtime_state *st,
-                                                 const tplvm_real *x, const tplvm_root_state *root) {
+                                                 const tplvm_real *x,
+                                                 const tplvm_root_state *root) {
   if (!rt || !st || !x)
-    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_state_start: rt or st or x NULL");
-  if (st->rt != rt) return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT,
+                       "runtime_state_start: rt or st or x NULL");
+  if (st->rt != rt)
+    return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
   if (!tplvm__all_finite(x, (size_t)rt->q) ||
       (root && (!tplvm__all_finite(root->position, 3) || !tplvm__all_finite(&root->heading, 1))))
     return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NOT_FINITE, "runtime_state_start");
@@ -11166,7 +11638,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_advance(const tplvm_runtime *rt, tplvm_runt
   int ok;
   if (!rt || !st)
     return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_advance: rt or st NULL");
-  if (st->rt != rt) return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
+  if (st->rt != rt)
+    return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
   tplvm__rt_step(rt, st->scr, st->x, xn, w);
   tplvm__rt_pose(rt, st->scr, xn, st->pose);
   ok = tplvm__all_finite(xn, (size_t)rt->q) && tplvm__all_finite(st->pose, (size_t)rt->d);
@@ -11199,10 +11672,13 @@ TPLVM_DEF tplvm_result tplvm_runtime_state_frame(const tplvm_runtime *rt,
                                                  tplvm_real *weights, tplvm_real *features,
                                                  tplvm_real *channels, tplvm_root_state *root) {
   if (!rt || !st)
-    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_state_frame: rt or st NULL");
-  if (st->rt != rt) return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT,
+                       "runtime_state_frame: rt or st NULL");
+  if (st->rt != rt)
+    return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
   if (channels && !rt->feat)
-    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NO_FEATURES, "runtime_state_frame: channels without a feature mapping");
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NO_FEATURES,
+                       "runtime_state_frame: channels without a feature mapping");
   if (x) memcpy(x, st->x, (size_t)rt->q * sizeof(double));
   if (weights) memcpy(weights, st->w, (size_t)rt->n_act * sizeof(double));
   if (features) memcpy(features, st->pose, (size_t)rt->d * sizeof(double));
@@ -11218,8 +11694,10 @@ TPLVM_DEF tplvm_result tplvm_runtime_state_fk(const tplvm_runtime *rt,
                                               const tplvm_runtime_state *st, tplvm_real *pos,
                                               tplvm_real *rot) {
   if (!rt || !st || !pos || !rot)
-    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_state_fk: rt or st or pos or rot NULL");
-  if (st->rt != rt) return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT,
+                       "runtime_state_fk: rt or st or pos or rot NULL");
+  if (st->rt != rt)
+    return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
   if (!rt->skel)
     return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NO_SKELETON, "runtime_state_fk: no skeleton");
   tplvm__fk_run(rt->skel, st->ch, pos, rot); /* the skeleton was checked at load */
@@ -11229,8 +11707,10 @@ TPLVM_DEF tplvm_result tplvm_runtime_state_fk(const tplvm_runtime *rt,
 TPLVM_DEF tplvm_result tplvm_runtime_pose(const tplvm_runtime *rt, tplvm_runtime_state *st,
                                           const tplvm_real *x, tplvm_real *pose) {
   if (!rt || !st || !x || !pose)
-    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_pose: rt or st or x or pose NULL");
-  if (st->rt != rt) return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT,
+                       "runtime_pose: rt or st or x or pose NULL");
+  if (st->rt != rt)
+    return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
   if (!tplvm__all_finite(x, (size_t)rt->q))
     return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NOT_FINITE, "runtime_pose: x not finite");
   tplvm__rt_pose(rt, st->scr, x, st->spare);
@@ -11245,8 +11725,10 @@ TPLVM_DEF tplvm_result tplvm_runtime_step(const tplvm_runtime *rt, tplvm_runtime
                                           tplvm_real *weights, tplvm_real *pose) {
   double lw[TPLVM_MAX_ACTIVITIES], xn[TPLVM_MAX_LATENT];
   if (!rt || !st || !x || !x_next)
-    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_step: rt or st or x or x_next NULL");
-  if (st->rt != rt) return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT,
+                       "runtime_step: rt or st or x or x_next NULL");
+  if (st->rt != rt)
+    return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
   if (!tplvm__all_finite(x, (size_t)rt->q))
     return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NOT_FINITE, "runtime_step: x not finite");
   tplvm__rt_step(rt, st->scr, x, xn, lw);
@@ -11255,7 +11737,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_step(const tplvm_runtime *rt, tplvm_runtime
   if (pose) { /* into the spare row first: outputs are written only when all are finite */
     tplvm__rt_pose(rt, st->scr, xn, st->spare);
     if (!tplvm__all_finite(st->spare, (size_t)rt->d))
-      return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NOT_FINITE, "runtime_step: st->spare not finite");
+      return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NOT_FINITE,
+                         "runtime_step: st->spare not finite");
     memcpy(pose, st->spare, (size_t)rt->d * sizeof(double));
   }
   memcpy(x_next, xn, (size_t)rt->q * sizeof(double));
@@ -11275,8 +11758,8 @@ TPLVM_DEF tplvm_result tplvm_asf_parse(const tplvm_context *ctx, const char *tex
                                        tplvm_motion **out, tplvm_parse_info *err) {
   return tplvm_asf_load(ctx, text, len, out, err);
 }
-TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *skeleton, const char *text,
-                                       size_t len, tplvm_motion **out, tplvm_parse_info *err) {
+TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *skeleton, const char *text, size_t len,
+                                       tplvm_motion **out, tplvm_parse_info *err) {
   return tplvm_amc_load(skeleton ? &skeleton->ctx : NULL, skeleton, text, len, out, err);
 }
 TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *bvh, unsigned flags, char *buf,
