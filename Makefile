@@ -55,10 +55,10 @@ deps-openblas:
 	@sh tests/setup.sh openblas
 
 # ---- tests -------------------------------------------------------------------------------
-$(BUILD)/tests-builtin: $(TEST_SRC) tests/common.h tests/ref.h tests/gait_motion.h tplvm.h | $(BUILD)
+$(BUILD)/tests-builtin: $(TEST_SRC) tests/common.h tests/ref.h tests/gait_motion.h tplvm.h examples/plot.h | $(BUILD)
 	$(CC) -std=c99 $(WARN) $(CFLAGS) -I. $(TEST_SRC) -o $@ -lcmocka -lm -pthread
 
-$(BUILD)/tests-openblas: $(TEST_SRC) tests/common.h tests/ref.h tests/gait_motion.h tplvm.h | $(BUILD)
+$(BUILD)/tests-openblas: $(TEST_SRC) tests/common.h tests/ref.h tests/gait_motion.h tplvm.h examples/plot.h | $(BUILD)
 	$(CC) -std=c99 $(WARN) $(CFLAGS) -DTPLVM_USE_OPENBLAS -I. $(TEST_SRC) -o $@ -lcmocka $(BLAS_LIBS) -lm -pthread
 
 test-builtin: deps $(BUILD)/tests-builtin

@@ -49,6 +49,34 @@ for cxx in g++ clang++; do
   run $cxx -std=c++11 $W -O2 -march=native -I. "$B/impl.cc" -o "$B/t_${cxx}_native" -lm
   run $cxx -std=c++11 $W -O2 -DTPLVM_USE_OPENBLAS -I. "$B/impl.cc" -o "$B/t_${cxx}_blas" -lopenblas -lm
 done
+# examples/plot.h, the examples' plotting layer: C99 and C++11 with both compilers
+cat > "$B/plot.c" <<'X'
+#include "plot.h"
+int main(void) {
+  plot_canvas c;
+  plot_axes a;
+  double v[4] = {0, 1, 2, 3}, x[2] = {0, 1};
+  plot_legend_item it = {"a", "#000000", 1.0, NULL, PLOT_CIRCLE, NULL};
+  if (!plot_open(&c, "build/matrix/plot.svg", 200, 200)) return 1;
+  plot_axes_init(&a, &c, 30, 30, 100, 100, 0, 1, 0, 1);
+  plot_equal_aspect(&a);
+  plot_raster(&a, 2, 2, v, 0, 3, plot_viridis);
+  plot_polyline(&a, 2, x, 1, x, 1, "#1f77b4", 1.0, "3,2", 1.0, 0.5);
+  plot_marker(&a, 0.5, 0.5, PLOT_DIAMOND, 8, "#ff7f0e", "black");
+  plot_axes_frame(&a, "x", "y", "t");
+  plot_colorbar(&c, 150, 30, 10, 100, 0, 3, plot_viridis_r, "v");
+  plot_legend(&c, 0, 150, 200, &it, 1, 10);
+  plot_text_wrap(&c, 0, 190, 200, 10, 12, PLOT_START, NULL, "a b c");
+  return plot_close(&c) ? 0 : 1;
+}
+X
+cp "$B/plot.c" "$B/plot.cc"
+for cc in gcc clang; do
+  run $cc -std=c99 $W -O2 -Iexamples "$B/plot.c" -o "$B/t_${cc}_plot" -lm
+done
+for cxx in g++ clang++; do
+  run $cxx -std=c++11 $W -O2 -Iexamples "$B/plot.cc" -o "$B/t_${cxx}_plot" -lm
+done
 for t in "$B"/t_*; do "$t" || { echo "tplvm: $t failed at run time"; exit 1; }; done
 # 32-bit: skipped, not failed, where gcc -m32 cannot be had (sh tests/setup.sh m32 installs it)
 if sh tests/setup.sh m32; then

@@ -3,6 +3,7 @@
 int tplvm_test_membound(void); /* tests/test_membound.c */
 int tplvm_test_infer_cmu(void); /* tests/test_infer_cmu.c */
 int tplvm_test_numtext(void); /* tests/test_numtext.c */
+int tplvm_test_plot(void); /* tests/test_plot.c: examples/plot.h */
 
 int main(void) {
   int failed = 0;
@@ -28,6 +29,7 @@ int main(void) {
   failed += tplvm_test_modelfile();
   failed += tplvm_test_membound();
   failed += tplvm_test_numtext();
+  failed += tplvm_test_plot();
   printf("tplvm: %d test group failure(s)\n", failed);
   return failed ? 1 : 0;
 }
