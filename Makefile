@@ -3,7 +3,8 @@
 #                        on procedural walks and runs, walks animated from foot contacts and
 #                        trajectories (Figs. 5-6) written as BVH, then a GPDM on a skeleton's
 #                        features saved as a runtime model, and a crowd stepped on that file
-#                        alone (engine_crowd: characters written as BVH)
+#                        alone (engine_crowd: characters written as BVH); $(OUT)/index.html
+#                        shows every figure with its caption and the measures printed
 #   make demo-topology   the Fig. 2 part alone (demo-topology-cmu: on CMU subject 35, the
 #                        hybrid on the CMU BVH walks and runs, from
 #                        $(DATA));  make demo-animate: the animation part alone
@@ -106,7 +107,7 @@ EX_Q := $(if $(V),,@)
 ex_what = $(if $(shell grep -l TPLVM_IMPLEMENTATION $< 2>/dev/null),$< with the whole of \
   tplvm.h at $(CFLAGS) (10-15 s),$< (a second))
 
-$(BUILD)/%: examples/%.c tplvm.h examples/gait.h examples/report.h | $(BUILD)
+$(BUILD)/%: examples/%.c tplvm.h examples/gait.h examples/report.h examples/plot.h | $(BUILD)
 	@$(if $(V),:,echo "CC $@: $(ex_what)")
 	$(EX_Q)$(CC) -std=c99 $(WARN) $(CFLAGS) -I. -Iexamples $< -o $@ -lm
 
@@ -117,7 +118,7 @@ examples: $(EXAMPLES)
 # their outputs in $(OUT) have distinct names.
 DEMO_BINS := $(BUILD)/topology_fig2 $(BUILD)/animate_walk $(BUILD)/gpdm_walk_run $(BUILD)/engine_crowd
 
-demo-programs: $(DEMO_BINS)
+demo-programs: $(DEMO_BINS) $(BUILD)/report_page
 	@:
 
 demo_par = $(if $(filter -j%,$(MAKEFLAGS)),,; make -j2 demo compiles two at once)
@@ -130,24 +131,28 @@ demo:
 	./$(BUILD)/animate_walk --out $(OUT)
 	./$(BUILD)/gpdm_walk_run --out $(OUT)
 	./$(BUILD)/engine_crowd --out $(OUT)
+	./$(BUILD)/report_page --out $(OUT)
 
 demo-topology: $(BUILD)/topology_fig2
 	./$(BUILD)/topology_fig2 --out $(OUT)
 
-demo-topology-cmu: $(BUILD)/topology_fig2
+demo-topology-cmu: $(BUILD)/topology_fig2 $(BUILD)/report_page
 	./$(BUILD)/topology_fig2 --cmu $(DATA) --out $(OUT)
+	./$(BUILD)/report_page --out $(OUT)
 
 demo-animate: $(BUILD)/animate_walk
 	./$(BUILD)/animate_walk --out $(OUT)
 
-demo-animate-cmu: $(BUILD)/animate_walk
+demo-animate-cmu: $(BUILD)/animate_walk $(BUILD)/report_page
 	./$(BUILD)/animate_walk --cmu $(DATA) --out $(OUT)
+	./$(BUILD)/report_page --out $(OUT)
 
 demo-gpdm: $(BUILD)/gpdm_walk_run
 	./$(BUILD)/gpdm_walk_run --out $(OUT)
 
-demo-gpdm-cmu: $(BUILD)/gpdm_walk_run
+demo-gpdm-cmu: $(BUILD)/gpdm_walk_run $(BUILD)/report_page
 	./$(BUILD)/gpdm_walk_run --cmu $(DATA) --out $(OUT)
+	./$(BUILD)/report_page --out $(OUT)
 
 demo-gplvm: $(BUILD)/gplvm_fit
 	./$(BUILD)/gplvm_fit --out $(OUT)

@@ -16,11 +16,20 @@
                                 iteration cap (cap_note, optional, says what sets the cap),
                                 the iterations used, the objective and how much it fell over
                                 the last FIT_LOG_WINDOW iterations (absolute, and relative to
-                                max(1, |objective|) as in the decrease test), the wall time */
+                                max(1, |objective|) as in the decrease test), the wall time
+   The report page (examples/report_page.c assembles DIR/index.html) reads two small files an
+   example writes beside its outputs:
+     report_open(&rf, dir, name)  DIR/NAME.measures.tsv and DIR/NAME.figures.tsv, truncated
+     report_measure(&rf, label, fmt, ...)
+                                one row "label<TAB>value" of the measures table
+     report_figure(&rf, file, title, caption)
+                                one figure (file relative to DIR) with what to look for in it
+     report_close(&rf)          1 when both files were written */
 #ifndef TPLVM_EXAMPLES_REPORT_H
 #define TPLVM_EXAMPLES_REPORT_H
 
 #include <math.h>
+#include <stdarg.h>
 #include <stdio.h>
 #include <time.h>
 
@@ -95,6 +104,60 @@ static inline void fit_log_summary(const fit_log *log, tplvm_result r,
            fall, 100.0 * rel, span);
   }
   printf(" (%.1f s)\n", wall_seconds() - log->start);
+}
+
+/* ---- the report page's inputs ------------------------------------------------------------ */
+
+typedef struct report_files {
+  FILE *measures, *figures;
+  int failed;
+} report_files;
+
+static inline int report_open(report_files *rf, const char *dir, const char *name) {
+  char path[1024];
+  snprintf(path, sizeof path, "%s/%s.measures.tsv", dir, name);
+  rf->measures = fopen(path, "w");
+  snprintf(path, sizeof path, "%s/%s.figures.tsv", dir, name);
+  rf->figures = fopen(path, "w");
+  rf->failed = !rf->measures || !rf->figures;
+  return !rf->failed;
+}
+
+/* tabs and newlines inside a field would break the row: written as spaces */
+static inline void report_i_field(FILE *f, const char *s) {
+  for (; s && *s; ++s) fputc(*s == '\t' || *s == '\n' ? ' ' : *s, f);
+}
+
+static inline void report_measure(report_files *rf, const char *label, const char *fmt, ...) {
+  char v[512];
+  va_list ap;
+  if (!rf->measures) return;
+  va_start(ap, fmt);
+  vsnprintf(v, sizeof v, fmt, ap);
+  va_end(ap);
+  report_i_field(rf->measures, label);
+  fputc('\t', rf->measures);
+  report_i_field(rf->measures, v);
+  fputc('\n', rf->measures);
+}
+
+static inline void report_figure(report_files *rf, const char *file, const char *title,
+                                 const char *caption) {
+  if (!rf->figures) return;
+  report_i_field(rf->figures, file);
+  fputc('\t', rf->figures);
+  report_i_field(rf->figures, title);
+  fputc('\t', rf->figures);
+  report_i_field(rf->figures, caption);
+  fputc('\n', rf->figures);
+}
+
+static inline int report_close(report_files *rf) {
+  int ok = !rf->failed;
+  if (rf->measures && (ferror(rf->measures) | fclose(rf->measures))) ok = 0;
+  if (rf->figures && (ferror(rf->figures) | fclose(rf->figures))) ok = 0;
+  rf->measures = rf->figures = NULL;
+  return ok;
 }
 
 #endif /* TPLVM_EXAMPLES_REPORT_H */
