@@ -46,7 +46,7 @@
    instead, and the fitted dynamics keep inverse widths near 1. The fitted model is simulated (tplvm_gplvm_simulate, mixture mean, G_STEPS steps) from a walk frame
    and from a run frame; the mixture weights along the way, the activities visited and the
    activity of the training frame nearest the final point are printed, and the trajectories
-   drawn on DIR/fig2_g_hybrid.svg.
+   drawn in the last panel of DIR/fig2.svg.
    For each model the program prints how its fit ended (examples/report.h: converged, or
    stopped at the --iters cap, and how much the objective fell over the last 10 iterations;
    wall-clock time); for (g) also its objective split into the locally linear prior on x3 and
@@ -57,7 +57,11 @@
    scaled by its standard deviation: the eccentric angle of a loop that is an ellipse along the
    axes; the raw angle's figure is printed beside it) and the phase, and the mean distance
    between contact points of the walks and of the runs (same foot) relative to the latent
-   spread, and writes DIR/fig2_<model>.svg with the contacts coloured.
+   spread. It writes DIR/fig2.svg (examples/plot.h): a panel per model, and one more for (g)'s
+   simulations, each showing the latent points as x1-x2 beside x1-x3 over the log variance of
+   the pose GP (tplvm_gplvm_predict on a grid over the view, the third coordinate at the
+   data's mean), the contacts marked and the two measures printed in the panel; and, for the
+   report page (examples/report_page.c), DIR/topology_fig2.measures.tsv and .figures.tsv.
    --cmu DIR (the data folder, e.g. ../shared/data): the same seven models and settings on CMU
    subject 35, Lawrence's 30 Hz set (DIR/cmu/lawrence-preprocessed/text, one lbls column per
    sequence): for Fig. 2 walks 35_01, 35_02 and jogs 35_17, 35_19, the first 60 frames of
@@ -79,12 +83,13 @@
    floor (bvh_make). --g-lawrence: (g) on Lawrence's walks 35_01..35_09 and the set's nine jogs
    (35_17, 35_19..35_26) instead, the first 60 frames of each (jogs have 35-42). Prints each
    sequence's frames, Fourier period and strikes, then the same lines and table; writes
-   DIR/fig2_cmu_<model>.svg. */
+   DIR/fig2_cmu.svg and DIR/topology_fig2_cmu.{measures,figures}.tsv. */
 #define _POSIX_C_SOURCE 199309L /* clock_gettime (report.h), mkdir */
 #define TPLVM_IMPLEMENTATION
 #include "tplvm.h"
 #include "gait.h"
 #include "report.h"
+#include "plot.h"
 
 #include <errno.h>
 #include <stdio.h>
@@ -586,69 +591,174 @@ static figures measure(const double *x) {
   return fg;
 }
 
-/* x1-x2 plot: each sequence a polyline (walks blue, runs red), contacts as dots; ntraj
-   simulated trajectories (steps + 1 points each, Q per point) dashed, a square at the start. */
-static int write_svg(const char *path, const char *title, const double *x, int ntraj,
-                     const double *const *traj, int steps) {
-  static const char *tcol[2] = {"#6a3d9a", "#111111"};
-  const double W = 520.0;
-  double lo[2] = {1e300, 1e300}, hi[2] = {-1e300, -1e300};
-  int i, s, c, t;
-  FILE *f = fopen(path, "w");
-  if (!f) return 0;
-  for (i = 0; i < N; ++i)
-    for (c = 0; c < 2; ++c) {
-      if (x[i * Q + c] < lo[c]) lo[c] = x[i * Q + c];
-      if (x[i * Q + c] > hi[c]) hi[c] = x[i * Q + c];
-    }
-  for (t = 0; t < ntraj; ++t)
-    for (i = 0; i <= steps; ++i)
-      for (c = 0; c < 2; ++c) {
-        if (traj[t][i * Q + c] < lo[c]) lo[c] = traj[t][i * Q + c];
-        if (traj[t][i * Q + c] > hi[c]) hi[c] = traj[t][i * Q + c];
+/* ---- the figure: DIR/fig2.svg ----------------------------------------------------------- */
+#define VG 80 /* variance grid of a view: VG x VG points */
+
+/* What a panel of the figure shows, kept when its model is fitted ((g) changes the data). */
+typedef struct panel {
+  const char *title;
+  int n, nseq, first[SEQ_MAX], lens[SEQ_MAX], act[SEQ_MAX];
+  double x[NMAX * Q];
+  int tset[NMAX], act_of[NMAX];
+  double lo[Q], hi[Q], mean[Q]; /* view ranges (one scale on every axis) and the data mean */
+  double var[2][VG * VG];       /* log10 variance: view 0 over (x1, x2), view 1 over (x1, x3) */
+  double vmin, vmax;
+  figures fg;
+  int ntraj;                    /* (g) simulated: the two trajectories */
+  const double *traj[2];
+  int traj_act[2];              /* activity of the training frame nearest each end point */
+  int walk_steps[2];            /* steps at which the walk dynamics' weight was above 0.5 */
+} panel;
+
+/* The panel of the model just fitted (latent points x): the data layout, the view ranges, and
+   the pose GP's variance over both views (tplvm_gplvm_predict, the third coordinate at the
+   data's mean). */
+static int make_panel(panel *p, const tplvm_gplvm *model, const char *title, const double *x,
+                      figures fg, int ntraj, const double *const *traj, int steps) {
+  static double grid[VG * VG * Q];
+  double span;
+  int i, j, c, v, t;
+  p->title = title;
+  p->n = N;
+  p->nseq = nseq;
+  memcpy(p->first, first, sizeof first);
+  memcpy(p->lens, lens, sizeof lens);
+  memcpy(p->act, seq_act, sizeof seq_act);
+  memcpy(p->x, x, sizeof(double) * N * Q);
+  memcpy(p->tset, tset, sizeof(int) * N);
+  memcpy(p->act_of, act_of, sizeof(int) * N);
+  p->fg = fg;
+  p->ntraj = ntraj;
+  for (c = 0; c < Q; ++c) {
+    p->lo[c] = HUGE_VAL;
+    p->hi[c] = -HUGE_VAL;
+    plot_range(N, x + c, Q, &p->lo[c], &p->hi[c]);
+    for (t = 0; t < ntraj; ++t) plot_range(steps + 1, traj[t] + c, Q, &p->lo[c], &p->hi[c]);
+    for (i = 0, p->mean[c] = 0.0; i < N; ++i) p->mean[c] += x[i * Q + c] / N;
+  }
+  for (t = 0; t < ntraj; ++t) p->traj[t] = traj[t];
+  /* x1 and x2 on one scale (the loop's shape), x3 on its own (its ticks say how tall) */
+  span = (p->hi[0] - p->lo[0] > p->hi[1] - p->lo[1] ? p->hi[0] - p->lo[0] : p->hi[1] - p->lo[1]);
+  span = span * 1.12 + 1e-9;
+  for (c = 0; c < Q; ++c) {
+    double m = 0.5 * (p->lo[c] + p->hi[c]), sc = c < 2 ? span : (p->hi[c] - p->lo[c]) * 1.12 + 1e-9;
+    p->lo[c] = m - 0.5 * sc;
+    p->hi[c] = m + 0.5 * sc;
+  }
+  p->vmin = HUGE_VAL;
+  p->vmax = -HUGE_VAL;
+  for (v = 0; v < 2; ++v) {
+    int cy = v ? 2 : 1, fixed = v ? 1 : 2; /* the vertical axis; the coordinate held fixed */
+    for (i = 0; i < VG; ++i)
+      for (j = 0; j < VG; ++j) {
+        double *g = grid + (i * VG + j) * Q;
+        g[0] = p->lo[0] + (j + 0.5) * (p->hi[0] - p->lo[0]) / VG;
+        g[cy] = p->hi[cy] - (i + 0.5) * (p->hi[cy] - p->lo[cy]) / VG;
+        g[fixed] = p->mean[fixed];
       }
-  for (c = 0; c < 2; ++c) {
-    double pad = 0.08 * (hi[c] - lo[c]) + 1e-9;
-    lo[c] -= pad;
-    hi[c] += pad;
+    if (tplvm_gplvm_predict(model, VG * VG, grid, Q, NULL, 0, p->var[v], 0) != TPLVM_OK) {
+      fprintf(stderr, "topology_fig2: the variance map of %s could not be computed\n", title);
+      return 0;
+    }
+    for (i = 0; i < VG * VG; ++i) {
+      p->var[v][i] = log10(p->var[v][i] > 1e-300 ? p->var[v][i] : 1e-300);
+      if (p->var[v][i] < p->vmin) p->vmin = p->var[v][i];
+      if (p->var[v][i] > p->vmax) p->vmax = p->var[v][i];
+    }
   }
-#define PX(v) (((v) - lo[0]) / (hi[0] - lo[0]) * W)
-#define PY(v) ((hi[1] - (v)) / (hi[1] - lo[1]) * W)
-  fprintf(f, "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"%g\" height=\"%g\">\n", W,
-          W + (ntraj ? 52 : 36));
-  fprintf(f, "<rect width=\"%g\" height=\"%g\" fill=\"white\"/>\n", W, W + (ntraj ? 52 : 36));
-  for (s = 0; s < nseq; ++s) {
-    fprintf(f, "<polyline fill=\"none\" stroke=\"%s\" stroke-width=\"1.2\" points=\"",
-            seq_act[s] == 0 ? "#1f77b4" : "#d62728");
-    for (i = first[s]; i < first[s] + lens[s]; ++i)
-      fprintf(f, "%.1f,%.1f ", PX(x[i * Q]), PY(x[i * Q + 1]));
-    fprintf(f, "\"/>\n");
-  }
-  for (i = 0; i < N; ++i)
-    if (tset[i] >= 0)
-      fprintf(f, "<circle cx=\"%.1f\" cy=\"%.1f\" r=\"5\" fill=\"%s\" stroke=\"black\"/>\n",
-              PX(x[i * Q]), PY(x[i * Q + 1]), tset[i] == 0 ? "#2ca02c" : "#ff7f0e");
-  for (t = 0; t < ntraj; ++t) {
-    fprintf(f, "<polyline fill=\"none\" stroke=\"%s\" stroke-width=\"1.5\" "
-               "stroke-dasharray=\"4,3\" points=\"", tcol[t % 2]);
-    for (i = 0; i <= steps; ++i)
-      fprintf(f, "%.1f,%.1f ", PX(traj[t][i * Q]), PY(traj[t][i * Q + 1]));
-    fprintf(f, "\"/>\n");
-    fprintf(f, "<rect x=\"%.1f\" y=\"%.1f\" width=\"10\" height=\"10\" fill=\"%s\"/>\n",
-            PX(traj[t][0]) - 5, PY(traj[t][1]) - 5, tcol[t % 2]);
-  }
-  fprintf(f, "<text x=\"6\" y=\"%g\" font-family=\"sans-serif\" font-size=\"12\">%s: latent x1, x2; "
-             "walks blue, %ss red; left contacts green, right orange</text>\n", W + 22, title,
-          run_word);
-  if (ntraj)
-    fprintf(f, "<text x=\"6\" y=\"%g\" font-family=\"sans-serif\" font-size=\"12\">dashed: "
-               "simulated, mixture mean, %d steps, from a walk frame (purple), a %s frame "
-               "(black)</text>\n", W + 40, steps, run_word);
-  fprintf(f, "</svg>\n");
-  fclose(f);
   return 1;
-#undef PX
-#undef PY
+}
+
+#define WALK_COLOUR "#1f77b4"
+#define RUN_COLOUR "#d62728"
+#define LEFT_COLOUR "#2ca02c"
+#define RIGHT_COLOUR "#ff7f0e"
+#define SIM_WALK_COLOUR "#6a3d9a"
+#define SIM_RUN_COLOUR "#111111"
+#define PANEL_W 590.0
+#define PANEL_H 318.0
+#define AX 196.0 /* axes side, px */
+
+/* One panel at (cx, cy): title, measures, x1-x2 and x1-x3 over the variance map, colour bar. */
+static void draw_panel(plot_canvas *cv, const panel *p, double cx, double cy, int simulated) {
+  char line[256], lab[2][64];
+  int v, s, i, t;
+  plot_text_fit(cv, cx + 8, cy + 16, PANEL_W - 16, 13, PLOT_START, 1, NULL, p->title);
+  if (simulated)
+    snprintf(line, sizeof line, "walk weight > 0.5 at %d / %d of %d steps; end nearest a %s / "
+             "a %s frame (purple / black)", p->walk_steps[0], p->walk_steps[1], G_STEPS,
+             p->traj_act[0] ? run_word : "walk", p->traj_act[1] ? run_word : "walk");
+  else
+    snprintf(line, sizeof line, "circular correlation with the phase %.3f (raw angle %.3f); "
+             "walk-%s contact distance %.3f of the spread", p->fg.circ, p->fg.circ_raw,
+             run_word, p->fg.trans);
+  plot_text_fit(cv, cx + 8, cy + 33, PANEL_W - 16, 11, PLOT_START, 0, "#333333", line);
+  snprintf(lab[0], sizeof lab[0], "x1-x2, x3 fixed at %.2f (mean)", p->mean[2]);
+  snprintf(lab[1], sizeof lab[1], "x1-x3, x2 fixed at %.2f (mean)", p->mean[1]);
+  for (v = 0; v < 2; ++v) {
+    plot_axes a;
+    int cyv = v ? 2 : 1;
+    plot_axes_init(&a, cv, cx + 50 + v * (AX + 58), cy + 62, AX, AX, p->lo[0], p->hi[0],
+                   p->lo[cyv], p->hi[cyv]);
+    plot_raster(&a, VG, VG, p->var[v], p->vmin, p->vmax, plot_viridis_r);
+    for (s = 0; s < p->nseq; ++s)
+      plot_polyline(&a, p->lens[s], p->x + p->first[s] * Q, Q, p->x + p->first[s] * Q + cyv, Q,
+                    p->act[s] ? RUN_COLOUR : WALK_COLOUR, simulated ? 1.0 : 1.4, NULL,
+                    simulated ? 0.0 : 1.0, simulated ? 0.45 : 1.0);
+    if (!simulated)
+      for (i = 0; i < p->n; ++i)
+        if (p->tset[i] >= 0)
+          plot_marker(&a, p->x[i * Q], p->x[i * Q + cyv], p->act_of[i] ? PLOT_DIAMOND : PLOT_CIRCLE,
+                      p->act_of[i] ? 9.0 : 8.0, p->tset[i] == 0 ? LEFT_COLOUR : RIGHT_COLOUR, "black");
+    for (t = 0; t < p->ntraj; ++t) {
+      const double *tr = p->traj[t];
+      const char *col = t ? SIM_RUN_COLOUR : SIM_WALK_COLOUR;
+      plot_polyline(&a, G_STEPS + 1, tr, Q, tr + cyv, Q, col, 1.5, t ? "5,3" : NULL, 1.5, 1.0);
+      plot_marker(&a, tr[0], tr[cyv], PLOT_SQUARE, 10, col, "white");
+      plot_marker(&a, tr[G_STEPS * Q], tr[G_STEPS * Q + cyv], PLOT_CROSS, 10, col, NULL);
+    }
+    plot_axes_frame(&a, "x1", v ? "x3" : "x2", lab[v]);
+  }
+  plot_colorbar(cv, cx + 50 + 2 * AX + 58 + 12, cy + 62, 12, AX, p->vmin, p->vmax,
+                plot_viridis_r, "log10 pose variance");
+}
+
+/* DIR/fig2.svg: the eight panels ((a)-(f), (g), (g) simulated) in a 2 x 4 grid under a
+   legend. */
+static int write_figure(const char *path, const panel *p, int np) {
+  plot_canvas cv;
+  plot_legend_item it[9];
+  char rl[32], rc[2][40], rs[48];
+  double W = 2 * PANEL_W + 20, H, top = 40, lh;
+  int k;
+  snprintf(rl, sizeof rl, "%ss", run_word);
+  snprintf(rc[0], sizeof rc[0], "left contact, %s", run_word);
+  snprintf(rc[1], sizeof rc[1], "right contact, %s", run_word);
+  snprintf(rs, sizeof rs, "(g) simulated from a %s frame", run_word);
+  it[0].label = "walks"; it[0].colour = WALK_COLOUR; it[0].width = 2; it[0].dash = NULL; it[0].shape = -1; it[0].stroke = NULL;
+  it[1] = it[0]; it[1].label = rl; it[1].colour = RUN_COLOUR;
+  it[2].label = "left contact, walk"; it[2].colour = LEFT_COLOUR; it[2].width = 0; it[2].dash = NULL; it[2].shape = PLOT_CIRCLE; it[2].stroke = "black";
+  it[3] = it[2]; it[3].label = "right contact, walk"; it[3].colour = RIGHT_COLOUR;
+  it[4] = it[2]; it[4].label = rc[0]; it[4].shape = PLOT_DIAMOND;
+  it[5] = it[4]; it[5].label = rc[1]; it[5].colour = RIGHT_COLOUR;
+  it[6] = it[0]; it[6].label = "(g) simulated from a walk frame"; it[6].colour = SIM_WALK_COLOUR;
+  it[7] = it[6]; it[7].label = rs; it[7].colour = SIM_RUN_COLOUR; it[7].dash = "5,3";
+  it[8] = it[2]; it[8].label = "start (square), end (cross)"; it[8].colour = "#777777"; it[8].shape = PLOT_SQUARE; it[8].stroke = NULL;
+  lh = plot_legend(NULL, 10, top, W - 20, it, 9, 11);
+  H = top + lh + 8 + ((np + 1) / 2) * PANEL_H + 36;
+  if (!plot_open(&cv, path, W, H)) return 0;
+  plot_text_fit(&cv, 10, 24, W - 20, 15, PLOT_START, 1, NULL,
+                "Fig. 2: latent spaces of walks and runs, each beside its height x3, over the "
+                "pose GP's variance");
+  plot_legend(&cv, 10, top, W - 20, it, 9, 11);
+  for (k = 0; k < np; ++k)
+    draw_panel(&cv, &p[k], 10 + (k % 2) * PANEL_W, top + lh + 8 + (k / 2) * PANEL_H, k == 7);
+  plot_text_wrap(&cv, 10, H - 24, W - 20, 11, 14, PLOT_START, "#333333",
+                "Background: log10 of the pose GP's predictive variance (tplvm_gplvm_predict, "
+                "normalised units, without noise) over each view's plane, the third latent "
+                "coordinate fixed at the data's mean; yellow = certain. x1 and x2 share a scale; "
+                "x3 has its own.");
+  return plot_close(&cv);
 }
 
 /* Eq. 5's locally linear prior at latent points x, (1/sigma^2) sum_c |x_c - W_c x_c|^2 over
@@ -745,7 +855,7 @@ static int bc_dim(const double *feat, int dim, double inv_width, int with_trans,
    steps each activity dominated and the activity of the training frame nearest the final
    point. xs: (G_STEPS + 1) x Q. */
 static int simulate_g(const tplvm_gplvm *model, const double *x, double spread, int x0i,
-                      const char *label, double *xs) {
+                      const char *label, double *xs, int *final_act, int *walk_steps) {
   static double wts[G_STEPS * 2];
   int t, i, a, best = 0, dom[2] = {0, 0}, visit[2] = {0, 0}, first_[2] = {-1, -1};
   double bd = 1e300;
@@ -779,6 +889,8 @@ static int simulate_g(const tplvm_gplvm *model, const double *x, double spread, 
   printf("    final point %.3g %.3g %.3g: nearest training frame %d (%s, distance %.3g = %.3g of "
          "the spread)\n", xs[G_STEPS * Q], xs[G_STEPS * Q + 1], xs[G_STEPS * Q + 2], best,
          act_of[best] ? run_word : "walk", sqrt(bd), sqrt(bd) / spread);
+  *final_act = act_of[best];
+  *walk_steps = dom[0];
   return 1;
 }
 
@@ -797,8 +909,11 @@ int main(int argc, char **argv) {
   static const int cmu_cols[NSEQ] = {0, 1, 16, 17};
   static int cmu_cols_g[SEQ_MAX], cmu_acts_g[SEQ_MAX];
   static double x[NMAX * Q], xs[2][(G_STEPS + 1) * Q];
-  static char title_g[64];
-  const char *out = "out", *cmu = NULL, *prefix = "";
+  static char title_g[64], title_sim[128];
+  static panel panels[8];
+  report_files rf;
+  const char *report_name;
+  const char *out = "out", *cmu = NULL;
   int iters = 300, m_i, c, i, g_trans = 1, nseq_g = NSEQ_G, nwalk_g = 3, g_lawrence = 0;
   int *nbr[Q];
   double *w[Q], *bck[Q];
@@ -821,10 +936,14 @@ int main(int argc, char **argv) {
     fprintf(stderr, "topology_fig2: cannot create %s\n", out);
     return 1;
   }
+  report_name = cmu ? "topology_fig2_cmu" : "topology_fig2";
+  if (!report_open(&rf, out, report_name)) {
+    fprintf(stderr, "topology_fig2: cannot write the report files in %s\n", out);
+    return 1;
+  }
   if (cmu) {
     if (!cmu_load(cmu)) return 1;
     run_word = "jog";
-    prefix = "cmu_";
     nwalk_g = g_lawrence ? CMU_G_WALKS : BVH_G_WALKS;
     nseq_g = g_lawrence ? 2 * CMU_G_WALKS : BVH_G_SEQS;
     for (i = 0; i < nseq_g && g_lawrence; ++i) {
@@ -945,22 +1064,37 @@ int main(int argc, char **argv) {
     }
     printf("    circular correlation %.3f (raw angle %.3f), walk-%s contact distance %.3f of the "
            "spread\n", fig[m_i].circ, fig[m_i].circ_raw, run_word, fig[m_i].trans);
-    snprintf(path, sizeof path, "%s/fig2_%s%s.svg", out, prefix, names[m_i]);
+    report_measure(&rf, titles[m_i], "objective %.4g after %d iterations (%s)", rep.fx,
+                   rep.iterations, r == TPLVM_STOP_MAX_ITERATIONS ? "stopped at the cap"
+                                                                  : "converged");
+    report_measure(&rf, titles[m_i], "circular correlation %.3f (raw angle %.3f)", fig[m_i].circ,
+                   fig[m_i].circ_raw);
+    report_measure(&rf, titles[m_i], "walk-%s contact distance %.3f of the spread", run_word,
+                   fig[m_i].trans);
+    if (!make_panel(&panels[m_i], model, titles[m_i], x, fig[m_i], 0, NULL, 0)) return 1;
     if (hyb) { /* from a walk frame (the middle walk's first) and a run frame (the middle run's) */
       const double *tr[2];
       char lab[32];
+      int fa[2], ws[2];
       snprintf(lab, sizeof lab, "a %s frame", run_word);
-      if (!simulate_g(model, x, fig[m_i].spread, first[nwalk_g / 2], "a walk frame", xs[0]) ||
+      if (!simulate_g(model, x, fig[m_i].spread, first[nwalk_g / 2], "a walk frame", xs[0], &fa[0], &ws[0]) ||
           !simulate_g(model, x, fig[m_i].spread, first[nwalk_g + (nseq_g - nwalk_g) / 2], lab,
-                      xs[1]))
+                      xs[1], &fa[1], &ws[1]))
         return 1;
       tr[0] = xs[0];
       tr[1] = xs[1];
-      if (!write_svg(path, titles[m_i], x, 2, tr, G_STEPS)) return 1;
-    } else if (!write_svg(path, titles[m_i], x, 0, NULL, 0)) {
-      return 1;
+      snprintf(title_sim, sizeof title_sim, "%s, simulated from a walk frame and a %s frame",
+               titles[m_i], run_word);
+      if (!make_panel(&panels[7], model, title_sim, x, fig[m_i], 2, tr, G_STEPS)) return 1;
+      panels[7].traj_act[0] = fa[0];
+      panels[7].traj_act[1] = fa[1];
+      panels[7].walk_steps[0] = ws[0];
+      panels[7].walk_steps[1] = ws[1];
+      report_measure(&rf, title_sim, "from the walk frame: walk weight above 0.5 at %d of %d "
+                     "steps, ends nearest a %s frame; from the %s frame: %d steps, ends nearest "
+                     "a %s frame", ws[0], G_STEPS, fa[0] ? run_word : "walk", run_word, ws[1],
+                     fa[1] ? run_word : "walk");
     }
-    printf("    wrote %s\n", path);
     tplvm_gplvm_destroy(model);
   }
   printf("\nmodel                                      circular corr. (raw)  contact distance / spread\n");
@@ -969,6 +1103,31 @@ int main(int argc, char **argv) {
            fig[m_i].trans);
   printf("transitions shrink the walk-%s contact distance by %.1fx (LL) and %.1fx (BC)\n",
          run_word, fig[1].trans / (fig[2].trans + 1e-300), fig[4].trans / (fig[5].trans + 1e-300));
+  report_measure(&rf, "transitions shrink the walk-run contact distance", "%.1fx (LL), %.1fx (BC)",
+                 fig[1].trans / (fig[2].trans + 1e-300), fig[4].trans / (fig[5].trans + 1e-300));
+  snprintf(path, sizeof path, "%s/fig2%s%s.svg", out, cmu ? "_" : "", cmu ? "cmu" : "");
+  if (!write_figure(path, panels, 8)) {
+    fprintf(stderr, "topology_fig2: cannot write %s\n", path);
+    return 1;
+  }
+  printf("wrote %s (the eight panels; %s.figures.tsv, %s.measures.tsv for the report page)\n",
+         path, report_name, report_name);
+  snprintf(path, sizeof path, "fig2%s%s.svg", cmu ? "_" : "", cmu ? "cmu" : "");
+  report_figure(&rf, path, cmu ? "Fig. 2 on CMU subject 35 (and the BVH set for (g))"
+                               : "Fig. 2: the topology models, and the hybrid simulated",
+                "Each panel shows one model's latent space as x1-x2 beside x1-x3 (x1 and x2 on "
+                "one scale, x3 on its own: read its ticks), over the log variance of its pose GP (yellow: certain). "
+                "Topology (b, c, e, f) turns every sequence into a loop around the cylinder "
+                "(circular correlation near 1); transitions (c, f) bring the walks' contacts "
+                "(circles) onto the runs' (diamonds) of the same foot, also in height x3, so "
+                "the walk-run contact distance falls. (g) is the hybrid model on three walks and "
+                "three runs; below it, its simulations from a walk frame and a run frame follow "
+                "the cylinder and end on training frames (their activity in the panel's "
+                "second line).");
+  if (!report_close(&rf)) {
+    fprintf(stderr, "topology_fig2: cannot write the report files in %s\n", out);
+    return 1;
+  }
   printf("(%.1f s wall clock)\n", wall_seconds() - start);
   for (c = 0; c < Q; ++c) {
     free(nbr[c]);
