@@ -21,8 +21,12 @@
    channels, the held-out walk 35_29 loses every third channel, and the runtime carries the
    frame time and the activities' names but no skeleton.
    Writes, in DIR (default out):
-     gpdm_latent.svg        latent trajectories of the four sequences over the pose variance
-                            map, with the two simulated trajectories
+     gpdm_latent.svg        the four sequences and the two simulations as x1-x2 beside x1-x3
+                            over the log variance of the pose GP (tplvm_gplvm_predict on a
+                            grid, the third coordinate at the data's mean), and the walk
+                            dynamics' mixture weight along each simulation (examples/plot.h)
+     gpdm_walk_run.measures.tsv, .figures.tsv
+                            what it printed, and the figure's caption, for the report page
      gpdm_simulated.csv     the simulated trajectories with their mixture weights and poses:
                             the skeleton's channels decoded from the pose features (root from
                             the origin, heading 0), or the CMU channels
@@ -36,6 +40,7 @@
 #include "tplvm.h"
 #include "gait.h"
 #include "report.h"
+#include "plot.h"
 
 #include <errno.h>
 #include <stdio.h>
@@ -114,79 +119,126 @@ static void channel_name(const tplvm_motion *sk, int c, char *name, size_t cap) 
 static const char *seq_colour[NSEQ] = {"#1f77b4", "#6baed6", "#d62728", "#fc9272"};
 static const char *sim_colour[2] = {"#2ca02c", "#9467bd"};
 
+/* gpdm_latent.svg: the latent space as x1-x2 and x1-x3 over the pose GP's variance (the other
+   coordinate at the data's mean), the four training sequences and the two simulations, and
+   the walk dynamics' mixture weight along each simulation. */
 static int write_svg(const char *path, tplvm_gplvm *model, const double *x, int n,
-                     const int *lens, const double *sim, int steps) {
-  enum { G = 56 };
-  const double W = 640.0;
-  double lo[2] = {1e300, 1e300}, hi[2] = {-1e300, -1e300}, mid3 = 0.0, *grid, *var;
-  double vmin = 1e300, vmax = -1e300;
-  int i, j, c, s;
-  FILE *f;
-  for (i = 0; i < n; ++i) {
-    for (c = 0; c < 2; ++c) {
-      if (x[i * Q + c] < lo[c]) lo[c] = x[i * Q + c];
-      if (x[i * Q + c] > hi[c]) hi[c] = x[i * Q + c];
-    }
-    mid3 += x[i * Q + 2] / n;
+                     const int *lens, const double *sim, const double *wts, int steps,
+                     const char *run_word) {
+  enum { G = 90 };
+  const double AXS = 280.0, W = 1010.0, H = 470.0;
+  double lo[Q], hi[Q], mean[Q] = {0.0, 0.0, 0.0}, span, *grid, *var[2], vmin = HUGE_VAL,
+         vmax = -HUGE_VAL, *ts, *ws;
+  plot_canvas cv;
+  plot_axes a;
+  plot_legend_item it[8];
+  char lab[2][64], rl[2][48];
+  int i, j, c, s, v, t, ok;
+  for (c = 0; c < Q; ++c) {
+    lo[c] = HUGE_VAL;
+    hi[c] = -HUGE_VAL;
+    plot_range(n, x + c, Q, &lo[c], &hi[c]);
+    plot_range(2 * (steps + 1), sim + c, Q, &lo[c], &hi[c]);
+    for (i = 0; i < n; ++i) mean[c] += x[i * Q + c] / n;
   }
-  for (c = 0; c < 2; ++c) {
-    double pad = 0.15 * (hi[c] - lo[c]) + 1e-9;
-    lo[c] -= pad;
-    hi[c] += pad;
+  span = 1.12 * (hi[0] - lo[0] > hi[1] - lo[1] ? hi[0] - lo[0] : hi[1] - lo[1]) + 1e-9;
+  for (c = 0; c < Q; ++c) { /* x1, x2 on one scale; x3 on its own */
+    double m = 0.5 * (lo[c] + hi[c]), sc = c < 2 ? span : 1.12 * (hi[c] - lo[c]) + 1e-9;
+    lo[c] = m - 0.5 * sc;
+    hi[c] = m + 0.5 * sc;
   }
   grid = (double *)malloc(sizeof(double) * G * G * Q);
-  var = (double *)malloc(sizeof(double) * G * G);
-  if (!grid || !var) return 0;
-  for (i = 0; i < G; ++i)
-    for (j = 0; j < G; ++j) {
-      double *g = grid + (i * G + j) * Q;
-      g[0] = lo[0] + (j + 0.5) * (hi[0] - lo[0]) / G;
-      g[1] = hi[1] - (i + 0.5) * (hi[1] - lo[1]) / G;
-      g[2] = mid3;
-    }
-  if (tplvm_gplvm_predict(model, G * G, grid, Q, NULL, 0, var, 0) != TPLVM_OK) return 0;
-  for (i = 0; i < G * G; ++i) {
-    var[i] = log(var[i] + 1e-300);
-    if (var[i] < vmin) vmin = var[i];
-    if (var[i] > vmax) vmax = var[i];
+  var[0] = (double *)malloc(sizeof(double) * G * G * 2);
+  ts = (double *)malloc(sizeof(double) * 2 * (size_t)steps);
+  ws = ts + steps;
+  if (!grid || !var[0] || !ts) {
+    free(grid);
+    free(var[0]);
+    free(ts);
+    return 0;
   }
-  f = fopen(path, "w");
-  if (!f) return 0;
-  fprintf(f, "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"%g\" height=\"%g\">\n", W, W + 40);
-  for (i = 0; i < G; ++i)
-    for (j = 0; j < G; ++j) {
-      double t = vmax > vmin ? (var[i * G + j] - vmin) / (vmax - vmin) : 0.0;
-      int g = (int)(250.0 - 170.0 * t);
-      fprintf(f, "<rect x=\"%.2f\" y=\"%.2f\" width=\"%.2f\" height=\"%.2f\" fill=\"rgb(%d,%d,%d)\"/>\n",
-              j * W / G, i * W / G, W / G + 0.4, W / G + 0.4, g, g, g);
+  var[1] = var[0] + G * G;
+  for (v = 0; v < 2; ++v) { /* view 0: (x1, x2) at the mean x3; view 1: (x1, x3) at the mean x2 */
+    int cy = v ? 2 : 1, fixed = v ? 1 : 2;
+    for (i = 0; i < G; ++i)
+      for (j = 0; j < G; ++j) {
+        double *g = grid + (i * G + j) * Q;
+        g[0] = lo[0] + (j + 0.5) * (hi[0] - lo[0]) / G;
+        g[cy] = hi[cy] - (i + 0.5) * (hi[cy] - lo[cy]) / G;
+        g[fixed] = mean[fixed];
+      }
+    if (tplvm_gplvm_predict(model, G * G, grid, Q, NULL, 0, var[v], 0) != TPLVM_OK) {
+      free(grid);
+      free(var[0]);
+      free(ts);
+      return 0;
     }
-#define PX(v) (((v) - lo[0]) / (hi[0] - lo[0]) * W)
-#define PY(v) ((hi[1] - (v)) / (hi[1] - lo[1]) * W)
-  for (s = 0, j = 0; s < NSEQ; j += lens[s], ++s) {
-    fprintf(f, "<polyline fill=\"none\" stroke=\"%s\" stroke-width=\"1.5\" points=\"", seq_colour[s]);
-    for (i = j; i < j + lens[s]; ++i) fprintf(f, "%.1f,%.1f ", PX(x[i * Q]), PY(x[i * Q + 1]));
-    fprintf(f, "\"/>\n");
+    for (i = 0; i < G * G; ++i) {
+      var[v][i] = log10(var[v][i] > 1e-300 ? var[v][i] : 1e-300);
+      if (var[v][i] < vmin) vmin = var[v][i];
+      if (var[v][i] > vmax) vmax = var[v][i];
+    }
   }
+  if (!plot_open(&cv, path, W, H)) {
+    free(grid);
+    free(var[0]);
+    free(ts);
+    return 0;
+  }
+  plot_text_fit(&cv, 10, 22, W - 20, 15, PLOT_START, 1, NULL,
+                "Figs. 1(a), 3-4: a GPDM of walks and runs (no topology), simulated from near "
+                "the walks and from far away");
+  snprintf(rl[0], sizeof rl[0], "%ss", run_word);
+  it[0].label = "walks"; it[0].colour = seq_colour[0]; it[0].width = 2; it[0].dash = NULL; it[0].shape = -1; it[0].stroke = NULL;
+  it[1] = it[0]; it[1].label = rl[0]; it[1].colour = seq_colour[2];
+  it[2] = it[0]; it[2].label = "simulation 1: started near the walks"; it[2].colour = sim_colour[0]; it[2].width = 2.5;
+  it[3] = it[2]; it[3].label = "simulation 2: started far from them"; it[3].colour = sim_colour[1]; it[3].dash = "6,3";
+  it[4].label = "start (square), end (cross)"; it[4].colour = "#777777"; it[4].width = 0; it[4].dash = NULL; it[4].shape = PLOT_SQUARE; it[4].stroke = NULL;
+  plot_legend(&cv, 10, 30, W - 20, it, 5, 11);
+  snprintf(lab[0], sizeof lab[0], "x1-x2, x3 fixed at %.2f (mean)", mean[2]);
+  snprintf(lab[1], sizeof lab[1], "x1-x3, x2 fixed at %.2f (mean)", mean[1]);
+  for (v = 0; v < 2; ++v) {
+    int cy = v ? 2 : 1;
+    plot_axes_init(&a, &cv, 55 + v * (AXS + 62), 80, AXS, AXS, lo[0], hi[0], lo[cy], hi[cy]);
+    plot_raster(&a, G, G, var[v], vmin, vmax, plot_viridis_r);
+    for (s = 0; s < 2; ++s) { /* the simulations under the training curves */
+      const double *tr = sim + (size_t)s * (steps + 1) * Q;
+      plot_polyline(&a, steps + 1, tr, Q, tr + cy, Q, sim_colour[s], 2.0, s ? "6,3" : NULL, 0.0, 0.85);
+    }
+    for (s = 0, j = 0; s < NSEQ; j += lens[s], ++s)
+      plot_polyline(&a, lens[s], x + j * Q, Q, x + j * Q + cy, Q, seq_colour[s], 1.3, NULL, 0.8, 1.0);
+    for (s = 0; s < 2; ++s) {
+      const double *tr = sim + (size_t)s * (steps + 1) * Q;
+      plot_marker(&a, tr[0], tr[cy], PLOT_SQUARE, 11, sim_colour[s], "black");
+      plot_marker(&a, tr[steps * Q], tr[steps * Q + cy], PLOT_CROSS, 12, sim_colour[s], NULL);
+    }
+    plot_axes_frame(&a, "x1", v ? "x3" : "x2", lab[v]);
+  }
+  plot_colorbar(&cv, 55 + 2 * AXS + 62 + 10, 80, 12, AXS, vmin, vmax, plot_viridis_r,
+                "log10 pose variance");
+  /* the walk dynamics' mixture weight along each simulation */
+  plot_axes_init(&a, &cv, 805, 80, 190, AXS, 0.0, steps, -0.02, 1.02);
+  fprintf(cv.f, "<line x1=\"%.1f\" y1=\"%.1f\" x2=\"%.1f\" y2=\"%.1f\" stroke=\"#999999\" "
+                "stroke-dasharray=\"3,3\"/>\n", a.px, plot_sy(&a, 0.5), a.px + a.pw, plot_sy(&a, 0.5));
   for (s = 0; s < 2; ++s) {
-    const double *t = sim + (size_t)s * (steps + 1) * Q;
-    fprintf(f, "<polyline fill=\"none\" stroke=\"%s\" stroke-width=\"2.5\" stroke-dasharray=\"6,3\" points=\"",
-            sim_colour[s]);
-    for (i = 0; i <= steps; ++i) fprintf(f, "%.1f,%.1f ", PX(t[i * Q]), PY(t[i * Q + 1]));
-    fprintf(f, "\"/>\n<circle cx=\"%.1f\" cy=\"%.1f\" r=\"6\" fill=\"%s\" stroke=\"black\"/>\n",
-            PX(t[0]), PY(t[1]), sim_colour[s]);
+    for (t = 0; t < steps; ++t) {
+      ts[t] = t;
+      ws[t] = wts[(size_t)s * steps * 2 + 2 * t];
+    }
+    plot_polyline(&a, steps, ts, 1, ws, 1, sim_colour[s], 2.2, s ? "6,3" : NULL, 0.0, 1.0);
   }
-  fprintf(f, "<text x=\"8\" y=\"%g\" font-family=\"sans-serif\" font-size=\"12\">latent x1, x2 "
-             "(x3 at its mean). Walks blue, runs red; simulations dashed</text>\n", W + 16);
-  fprintf(f, "<text x=\"8\" y=\"%g\" font-family=\"sans-serif\" font-size=\"12\">(green: started "
-             "near the walks, purple: far from them). Grey: log pose variance, dark = uncertain"
-             "</text>\n", W + 32);
-  fprintf(f, "</svg>\n");
-  fclose(f);
+  plot_axes_frame(&a, "simulated step", "walk weight", "walk dynamics' weight");
+  plot_text_wrap(&cv, 10, 410, W - 20, 11, 14, PLOT_START, "#333333",
+                 "Background: log10 of the pose GP's predictive variance (tplvm_gplvm_predict, "
+                 "normalised units, without noise) over each view's plane, the third latent "
+                 "coordinate fixed at the data's mean; yellow = certain. x1 and x2 share a "
+                 "scale; x3 has its own. Right: the mixture weight of the walk dynamics at each "
+                 "simulated step (1: walking, 0: running).");
+  ok = plot_close(&cv);
   free(grid);
-  free(var);
-  return 1;
-#undef PX
-#undef PY
+  free(var[0]);
+  free(ts);
+  return ok;
 }
 
 /* Rows of a whitespace-separated text matrix; 0 when the file is missing or short. */
@@ -283,6 +335,7 @@ int main(int argc, char **argv) {
   tplvm_runtime *rt = NULL, *rt2 = NULL;
   tplvm_result r;
   fit_log flog;
+  report_files rf;
   char path[1024];
   FILE *f;
 
@@ -297,6 +350,14 @@ int main(int argc, char **argv) {
     }
   }
   if (steps < 1) steps = 1;
+  if (mkdir(out, 0777) != 0 && errno != EEXIST) {
+    fprintf(stderr, "gpdm_walk_run: cannot create %s\n", out);
+    return 1;
+  }
+  if (!report_open(&rf, out, cmu ? "gpdm_walk_run_cmu" : "gpdm_walk_run")) {
+    fprintf(stderr, "gpdm_walk_run: cannot write the report files in %s\n", out);
+    return 1;
+  }
   y = (double *)malloc(sizeof(double) * 2644 * DMAX);
   held = (double *)malloc(sizeof(double) * 169 * DMAX);
   sim = (double *)malloc(sizeof(double) * 2 * (steps + 1) * Q);
@@ -373,6 +434,8 @@ int main(int argc, char **argv) {
     return 1;
   }
   fit_log_summary(&flog, r, &rep, &prm, iters == 300 ? "the default; --iters K" : "--iters K");
+  report_measure(&rf, "GPDM fit", "objective %.4g after %d iterations (%s)", rep.fx,
+                 rep.iterations, r == TPLVM_STOP_MAX_ITERATIONS ? "stopped at the cap" : "converged");
   tplvm_gplvm_latent(model, x, Q);
 
   { /* starting points: near the walks (9/10 of the way from the run frame nearest to the walks
@@ -407,6 +470,10 @@ int main(int argc, char **argv) {
         printf("simulation 2, started at run frame %d (the farthest from the walks, distance "
                "%.2f):\n  walk weight %.3f at the start, %.3f after %d steps\n", far - nwalk,
                sqrt(df), w[0], w[(steps - 1) * 2], steps);
+      report_measure(&rf, s == 0 ? "simulation 1, started near the walks"
+                                 : "simulation 2, started far from the walks",
+                     "walk weight %.3f at the start, %.3f after %d steps", w[0],
+                     w[(steps - 1) * 2], steps);
     }
   }
 
@@ -467,6 +534,9 @@ int main(int argc, char **argv) {
            cmu ? "channel" : "feature column", sqrt(e[0] / cnt), its[0], sqrt(e[1] / cnt), its[1],
            why[1] == TPLVM_STOP_MAX_ITERATIONS ? ", the limit" : "", cmu ? "channel" : "column",
            sqrt(e[2] / cnt));
+    report_measure(&rf, "missing data: RMS error of the removed columns (training s.d.)",
+                   "frames independently %.3f, one sequence %.3f, nearest training frame %.3f",
+                   sqrt(e[0] / cnt), sqrt(e[1] / cnt), sqrt(e[2] / cnt));
     { /* why the sequence can do worse than the frames alone: the balanced GPDM's walk
          dynamics are close to deterministic, so the sequence has to follow them from its
          first frame at the training walks' cadence */
@@ -487,15 +557,15 @@ int main(int argc, char **argv) {
     if (cnt_a)
       printf("  the %d joint-angle columns among them, in degrees: %.2f, %.2f, nearest frame %.2f\n",
              cnt_a / held_len, sqrt(ea[0] / cnt_a), sqrt(ea[1] / cnt_a), sqrt(ea[2] / cnt_a));
+    if (cnt_a)
+      report_measure(&rf, "missing data: the joint-angle columns among them (degrees)",
+                     "%.2f, %.2f, nearest frame %.2f", sqrt(ea[0] / cnt_a), sqrt(ea[1] / cnt_a),
+                     sqrt(ea[2] / cnt_a));
     free(yq);
     free(yf);
     free(xq);
   }
 
-  if (mkdir(out, 0777) != 0 && errno != EEXIST) {
-    fprintf(stderr, "gpdm_walk_run: cannot create %s\n", out);
-    return 1;
-  }
   /* the skeleton's channels of each simulated frame: the pose features decoded, the root
      integrated from the origin (kept for simulation 1 to check the runtime against) */
   if (fe && !(chs = (double *)malloc(sizeof(double) * 2 * (steps + 1) * nc))) return 1;
@@ -535,11 +605,30 @@ int main(int argc, char **argv) {
   printf("wrote %s (simulated %s and mixture weights)\n", path,
          fe ? "skeleton channels, decoded from the pose features," : "poses");
   snprintf(path, sizeof path, "%s/gpdm_latent.svg", out);
-  if (!write_svg(path, model, x, n, lens, sim, steps)) {
+  if (!write_svg(path, model, x, n, lens, sim, wts, steps, cmu ? "jog" : "run")) {
     fprintf(stderr, "gpdm_walk_run: cannot write %s\n", path);
     return 1;
   }
   printf("wrote %s (latent trajectories over the variance map)\n", path);
+  {
+    const double *w1 = wts, *w2 = wts + (size_t)steps * 2;
+    char cap[1024];
+    double e1 = w1[(steps - 1) * 2];
+    snprintf(cap, sizeof cap, "A GPDM without topology on two walks and two %ss: each sequence a "
+             "loop of its own, x1-x2 beside x1-x3 over the log variance of the pose GP (yellow: "
+             "certain). Simulation 1 starts near the walks (nine tenths of the way from the %s "
+             "frame nearest them to its nearest walk frame): its walk weight (right) goes from "
+             "%.2f to %.2f in %d steps: %s. Simulation 2 starts at the %s frame farthest from "
+             "the walks; its walk weight goes from %.3f to %.3f: it stays a %s.",
+             cmu ? "jog" : "run", cmu ? "jog" : "run", w1[0], e1, steps,
+             e1 > 0.9 ? "it turns into a walk, as in the paper's Figs. 3-4"
+             : e1 > 0.5 ? "it ends mostly walking"
+                        : "it does not become a walk here but stays between the two activities "
+                          "(in the paper's Fig. 3 such a start turns into a walk)",
+             cmu ? "jog" : "run", w2[0], w2[(steps - 1) * 2], cmu ? "jog" : "run");
+    report_figure(&rf, "gpdm_latent.svg", "Figs. 1(a), 3-4: the GPDM of walks and runs, simulated",
+                  cap);
+  }
 
   { /* the fitted model to a file and back: the same objective and gradient, bit for bit */
     int np = tplvm_gplvm_num_params(model);
@@ -559,6 +648,8 @@ int main(int argc, char **argv) {
            "%d entries: %s)\n", path, f2, memcmp(&f1, &f2, sizeof f1) ? "DIFFERS from" :
            "equals bit for bit", f1, np, memcmp(p + 2 * np, p + 3 * np, sizeof(double) * np) ?
            "DIFFERS" : "equal bit for bit");
+    report_measure(&rf, "model file, loaded back", "objective %s the saved model's",
+                   memcmp(&f1, &f2, sizeof f1) ? "DIFFERS from" : "equals bit for bit");
     free(p);
     tplvm_gplvm_destroy(model2);
   }
@@ -611,6 +702,8 @@ int main(int argc, char **argv) {
            info.n_sequences, info.frame_time,
            info.has_skeleton ? "with the feature mapping and the skeleton" : "no skeleton",
            steps, dev, (wall_seconds() - t0) / reps * 1e6);
+    report_measure(&rf, "runtime model, loaded back", "%d steps match the simulation to %.1e",
+                   steps, dev);
     if (info.has_skeleton) {
       /* a character advanced from simulation 1's start: the runtime file alone gives the
          channels the model's poses decode to with the mapping (root from the origin) */
@@ -632,6 +725,10 @@ int main(int argc, char **argv) {
              (wall_seconds() - t0) / reps * 1e6);
     }
     free(smem);
+  }
+  if (!report_close(&rf)) {
+    fprintf(stderr, "gpdm_walk_run: cannot write the report files in %s\n", out);
+    return 1;
   }
   tplvm_runtime_destroy(rt);
   tplvm_runtime_destroy(rt2);
