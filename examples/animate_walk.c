@@ -35,12 +35,17 @@
    constraints), and the wall-clock time, and writes into DIR (default out):
      animate_<case>.bvh         the animated motion
      animate_<case>_truth.bvh   the held-out motion the constraints came from
+     animate_<case>.svg         stick figures (joint positions from tplvm_fk) of the animated
+                                motion over the held-out one, side on, at the constrained
+                                frames and a few free ones, the constraint targets marked
+     animate_walk.measures.tsv, .figures.tsv   what it printed, for the report page
    (ASF/AMC motions are written through tplvm_motion_to_bvh). */
 #define _POSIX_C_SOURCE 199309L /* clock_gettime (report.h), mkdir */
 #define TPLVM_IMPLEMENTATION
 #include "tplvm.h"
 #include "gait.h"
 #include "report.h"
+#include "plot.h"
 
 #include <errno.h>
 #include <stdio.h>
@@ -348,6 +353,140 @@ static void save_bvh(const tplvm_motion *sk, int T, const double *ch, const char
   tplvm_motion_destroy(m);
 }
 
+/* ---- the figure: stick figures at several frames ------------------------------------------ */
+
+static int is_left(const char *name) { /* Left*, lFoot (CMU BVH), lfemur (ASF), not lowerback */
+  return !strncmp(name, "Left", 4) || (name[0] == 'l' && strncmp(name, "lower", 5) != 0);
+}
+
+/* DIR/animate_<name>.svg: frames of the animated motion (colour) drawn over the same frames of
+   the held-out truth (grey), side on (the truth's direction of travel to the right, up up),
+   each frame in its own slot centred on the truth's root; the constraint targets of the frames
+   drawn marked. Joint world positions from tplvm_fk (end sites from tplvm_fk_end). */
+static int write_sticks(const char *path, const char *title, const trained *tr,
+                        const tplvm_motion *sk, int T, const double *anim, const double *truth,
+                        const tplvm_constraint *k, int nk, const result *res) {
+  enum { MAXF = 8 };
+  const double SLOT = 0.95, PXM = 150.0; /* slot width (m), pixels per metre */
+  int nj = sk->n_joints, up = tr->up, fw = (up + 1) % 3, sd = (up + 2) % 3, frames[MAXF], nf = 0;
+  int i, j, f, pass, used[4096];
+  double *P = (double *)malloc(sizeof(double) * 2 * (size_t)T * (2 * nj) * 3), rot[9 * MAXJ];
+  double dir[2], dl, floor_ = HUGE_VAL, top = -HUGE_VAL, W, H;
+  char line[320];
+  plot_canvas cv;
+  plot_axes a;
+  plot_legend_item it[5];
+  if (!P || nj > MAXJ || T > 4096) {
+    free(P);
+    return 0;
+  }
+  /* P[(m * T + t) * 2 nj + e]: joint e < nj, end site nj + e (the joint itself when it has none);
+     m 0 animated, 1 truth */
+  for (pass = 0; pass < 2; ++pass)
+    for (f = 0; f < T; ++f) {
+      double *q = P + ((size_t)pass * T + f) * 2 * nj * 3;
+      tplvm_fk(sk, (pass ? truth : anim) + (size_t)f * sk->n_channels, q, rot);
+      for (j = 0; j < nj; ++j)
+        if (sk->joints[j].has_end) tplvm_fk_end(sk, q, rot, j, q + 3 * (nj + j));
+        else memcpy(q + 3 * (nj + j), q + 3 * j, 3 * sizeof(double));
+    }
+  { /* direction of travel: the truth's root from first to last frame, on the ground */
+    const double *r0 = P + (size_t)T * 2 * nj * 3, *r1 = r0 + (size_t)(T - 1) * 2 * nj * 3;
+    dir[0] = r1[fw] - r0[fw];
+    dir[1] = r1[sd] - r0[sd];
+    dl = hypot(dir[0], dir[1]);
+    if (dl < 1e-9) { dir[0] = 1.0; dir[1] = 0.0; } else { dir[0] /= dl; dir[1] /= dl; }
+  }
+  /* frames: those with constraints (when at most 7 are), then evenly spaced ones at least 3
+     frames from any chosen, up to 7 in all, in order */
+  memset(used, 0, sizeof(int) * (size_t)T);
+  for (i = 0; i < nk; ++i) used[k[i].frame] = 1;
+  for (f = 0; f < T; ++f) nf += used[f];
+  if (nf > MAXF - 1) {
+    memset(used, 0, sizeof(int) * (size_t)T);
+    nf = 0;
+  }
+  for (i = 0; i < 13 && nf < MAXF - 1; ++i) {
+    int c = (int)floor(i * (T - 1) / 12.0 + 0.5), near = 0;
+    for (f = c - 2; f <= c + 2; ++f) near |= f >= 0 && f < T && used[f];
+    if (i % 2 == 0 && !near) { /* 0, 1/6, ..., 1 of the way; the odd twelfths */
+      used[c] = 2;
+      ++nf;
+    }
+  }
+  for (f = 0, nf = 0; f < T; ++f) if (used[f]) frames[nf++] = f;
+  for (pass = 0; pass < 2; ++pass)
+    for (f = 0; f < T; ++f)
+      for (j = 0; j < 2 * nj; ++j) {
+        double v = P[(((size_t)pass * T + f) * 2 * nj + j) * 3 + up] / tr->unit;
+        if (v < floor_) floor_ = v;
+        if (v > top) top = v;
+      }
+  W = 20 + nf * SLOT * PXM + 60;
+  H = 100 + (top - floor_ + 0.13) * PXM + 50;
+  if (!plot_open(&cv, path, W, H)) {
+    free(P);
+    return 0;
+  }
+  plot_text_fit(&cv, 10, 20, W - 20, 14, PLOT_START, 1, NULL, title);
+  snprintf(line, sizeof line, "constraints met to %.3f mm (max), %.3f mm (mean); joint angles %.2f "
+           "deg RMS from the truth, nearest-neighbour window %.2f deg", res->res_max, res->res_mean,
+           res->err, res->err_nn);
+  plot_text_fit(&cv, 10, 38, W - 20, 11, PLOT_START, 0, "#333333", line);
+  it[0].label = "animated, left side"; it[0].colour = "#1f77b4"; it[0].width = 2; it[0].dash = NULL; it[0].shape = -1; it[0].stroke = NULL;
+  it[1] = it[0]; it[1].label = "animated, right side"; it[1].colour = "#ff7f0e";
+  it[2] = it[0]; it[2].label = "held-out truth"; it[2].colour = "#b0b0b0"; it[2].width = 5;
+  it[3].label = "constraint target at that frame"; it[3].colour = "#d62728"; it[3].width = 0; it[3].dash = NULL; it[3].shape = PLOT_CROSS; it[3].stroke = NULL;
+  plot_legend(&cv, 10, 46, W - 20, it, 4, 11);
+  plot_axes_init(&a, &cv, 40, 100, nf * SLOT * PXM, (top - floor_ + 0.13) * PXM, -0.5 * SLOT,
+                 (nf - 0.5) * SLOT, floor_ - 0.05, top + 0.08);
+  fprintf(cv.f, "<line x1=\"%.1f\" y1=\"%.1f\" x2=\"%.1f\" y2=\"%.1f\" stroke=\"#8c6d31\" "
+                "stroke-width=\"1.5\"/>\n", a.px, plot_sy(&a, floor_), a.px + a.pw, plot_sy(&a, floor_));
+  for (i = 0; i < nf; ++i) {
+    const double *root = P + ((size_t)T + frames[i]) * 2 * nj * 3; /* the truth's root */
+    char lab[64];
+    int nt = 0;
+    for (pass = 1; pass >= 0; --pass) {
+      const double *q = P + ((size_t)pass * T + frames[i]) * 2 * nj * 3;
+      for (j = 0; j < nj; ++j) {
+        int pj = sk->joints[j].parent, e;
+        for (e = 0; e < 2; ++e) { /* the bone from the parent, then the end site's */
+          const double *p0 = e ? q + 3 * j : (pj >= 0 ? q + 3 * pj : NULL);
+          const double *p1 = e ? q + 3 * (nj + j) : q + 3 * j;
+          double xs[2], ys[2];
+          const char *col;
+          if (!p0 || (e && !sk->joints[j].has_end)) continue;
+          xs[0] = i * SLOT + ((p0[fw] - root[fw]) * dir[0] + (p0[sd] - root[sd]) * dir[1]) / tr->unit;
+          xs[1] = i * SLOT + ((p1[fw] - root[fw]) * dir[0] + (p1[sd] - root[sd]) * dir[1]) / tr->unit;
+          ys[0] = p0[up] / tr->unit;
+          ys[1] = p1[up] / tr->unit;
+          col = pass ? (is_left(sk->joints[j].name) ? "#9a9a9a" : "#c4c4c4")
+                     : (is_left(sk->joints[j].name) ? "#1f77b4" : "#ff7f0e");
+          plot_polyline(&a, 2, xs, 1, ys, 1, col, pass ? 5.0 : 1.8, NULL, 0.0, 1.0);
+        }
+      }
+    }
+    for (j = 0; j < nk; ++j)
+      if (k[j].frame == frames[i]) {
+        const double *t = k[j].target;
+        plot_marker(&a, i * SLOT + ((t[fw] - root[fw]) * dir[0] + (t[sd] - root[sd]) * dir[1]) / tr->unit,
+                    t[up] / tr->unit, PLOT_CROSS, 8, "#d62728", NULL);
+        ++nt;
+      }
+    snprintf(lab, sizeof lab, "frame %d%s", frames[i], nt ? "" : " (free)");
+    plot_text(&cv, plot_sx(&a, i * SLOT), a.py + a.ph + 16, 11, PLOT_MIDDLE, 0, NULL, 0.0, lab);
+  }
+  { /* a 1 m scale bar instead of axes: every slot has its own horizontal origin */
+    double y0 = a.py + a.ph + 34;
+    fprintf(cv.f, "<line x1=\"%.1f\" y1=\"%.1f\" x2=\"%.1f\" y2=\"%.1f\" stroke=\"black\" "
+                  "stroke-width=\"2\"/>\n", a.px, y0, a.px + PXM, y0);
+    plot_text(&cv, a.px + PXM + 6, y0 + 4, 11, PLOT_START, 0, NULL, 0.0,
+              "1 m; each frame side on, centred on the truth's root (travel to the right)");
+  }
+  free(P);
+  return plot_close(&cv);
+}
+
 static int animate_case(const trained *tr, const char *name, const char *title,
                         const tplvm_motion *truth, int T, const tplvm_constraint *k, int nk,
                         const char *out, result *res) {
@@ -403,6 +542,14 @@ static int animate_case(const trained *tr, const char *name, const char *title,
          res->err, bs + 1, bw, bw + T - 1, fit * mm, res->err_nn);
   save_bvh(truth, T, ch, out, name, "");
   save_bvh(truth, T, truth->motion, out, name, "_truth");
+  {
+    char path[1024];
+    snprintf(path, sizeof path, "%s/animate_%s.svg", out, name);
+    if (write_sticks(path, title, tr, truth, T, ch, truth->motion, k, nk, res))
+      printf("  wrote %s\n", path);
+    else
+      fprintf(stderr, "animate_walk: cannot write %s\n", path);
+  }
   free(y);
   free(ch);
   return 1;
@@ -635,5 +782,39 @@ int main(int argc, char **argv) {
            names[cmu != NULL][i], res[i].res_max, res[i].res_mean, res[i].err, res[i].err_nn,
            res[i].time);
   printf("total %.1f s (wall clock)\n", seconds(start));
+  { /* the report page's inputs */
+    static const char *files[2][4] = {{"contacts", "generalise", "trajectory", NULL},
+                                      {"cmu_contacts", "cmu_generalise", "cmu_jump", "cmu_heldout"}};
+    static const char *what[2][4] = {
+        {"Fig. 5: a walk from its foot contacts", "Fig. 5: a walk in a style not in training",
+         "Fig. 6: a walk from its foot trajectories", NULL},
+        {"CMU walk 07_03 from its foot contacts", "CMU walk 08_01 (another subject) from its contacts",
+         "CMU forward jump 13_32 from its foot trajectories", "CMU walk 07_11, held out, from its feet"}};
+    report_files rf;
+    char path[64];
+    if (!report_open(&rf, out, cmu ? "animate_walk_cmu" : "animate_walk")) {
+      fprintf(stderr, "animate_walk: cannot write the report files in %s\n", out);
+      return 1;
+    }
+    for (i = 0; i < (cmu ? 4 : 3); ++i) {
+      report_measure(&rf, names[cmu != NULL][i], "residual max %.3f mm, mean %.3f mm", res[i].res_max,
+                     res[i].res_mean);
+      report_measure(&rf, names[cmu != NULL][i], "joint angles %.2f deg RMS (nearest neighbour %.2f deg)",
+                     res[i].err, res[i].err_nn);
+      snprintf(path, sizeof path, "animate_%s.svg", files[cmu != NULL][i]);
+      report_figure(&rf, path, what[cmu != NULL][i],
+                    "The animated motion (blue left side, orange right side) over the held-out "
+                    "motion the constraints came from (grey), side on, at the constrained frames "
+                    "(or at seven frames when every frame is constrained); each frame centred on "
+                    "the truth's root. The red crosses are the constraint targets of that frame: "
+                    "the animated feet meet them (residuals in the table), while the rest of the "
+                    "body comes from the GPDM prior alone; how far it strays from the grey figure "
+                    "is the joint-angle error.");
+    }
+    if (!report_close(&rf)) {
+      fprintf(stderr, "animate_walk: cannot write the report files in %s\n", out);
+      return 1;
+    }
+  }
   return 0;
 }
