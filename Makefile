@@ -13,6 +13,10 @@
 #   make demo-gplvm      the 2-D GP-LVM example (make demo-oil: on the oil-flow data)
 #   make test            cmocka suite, built-in linear algebra and OpenBLAS legs (installs
 #                        libcmocka-dev and libopenblas-dev through apt-get when missing)
+#                        and, when chromium is installed, make check-report
+#   make check-report    the report page (index.html, as make demo writes it into $(OUT)) from
+#                        short runs of the figure programs, loaded in headless Chromium: every
+#                        image must load (tests/check_report.sh)
 #   make compile-matrix  C99/C11/C++11 with gcc and clang, -Werror, static TUs, link check
 #   make check-blender   Blender's importer on the BVH we write ($(OUT), CMU ASF/AMC), vs tplvm_fk
 #   make sanitize        the suite under ASan+UBSan;   make valgrind: under memcheck
@@ -41,7 +45,7 @@ EXAMPLES := $(patsubst examples/%.c,$(BUILD)/%,$(wildcard examples/*.c))
 
 .PHONY: all test test-builtin test-openblas deps deps-openblas compile-matrix sanitize valgrind \
         bench examples demo demo-programs demo-topology demo-topology-cmu demo-animate demo-animate-cmu demo-gpdm demo-gpdm-cmu \
-        demo-gplvm demo-oil fuzz-bvh fuzz-asf fuzz-runtime fuzz-model fuzz-all check-blender tsan clean
+        demo-gplvm demo-oil check-report check-report-optional fuzz-bvh fuzz-asf fuzz-runtime fuzz-model fuzz-all check-blender tsan clean
 
 all: examples
 
@@ -70,7 +74,7 @@ test-openblas: deps deps-openblas $(BUILD)/tests-openblas
 	@echo "== test leg: TPLVM_USE_OPENBLAS =="
 	TPLVM_DATA=$(DATA) OPENBLAS_NUM_THREADS=1 ./$(BUILD)/tests-openblas
 
-test: test-builtin test-openblas
+test: test-builtin test-openblas check-report-optional
 
 sanitize: deps deps-openblas | $(BUILD)
 	$(CC) -std=c99 $(WARN) -O1 -g -fsanitize=address,undefined -fno-sanitize-recover=all \
@@ -159,6 +163,31 @@ demo-gplvm: $(BUILD)/gplvm_fit
 
 demo-oil: $(BUILD)/gplvm_fit
 	./$(BUILD)/gplvm_fit --oil --n 1000 --out $(OUT) --data $(DATA)
+
+# ---- the report page in headless Chromium ------------------------------------------------
+# The three figure programs at REPORT_OPT (the fits are not under test here: they run with
+# --iters 30, into build/report-out), the page assembled, loaded from file:// in Chromium,
+# every image checked and a screenshot taken (tests/check_report.sh). Part of make test when
+# chromium is installed (sh tests/setup.sh chromium), skipped with a message when not.
+# -O1 -march=native: a few seconds to compile each, and animate_walk runs in seconds (without
+# -march=native, 30). No $(WARN) here: at -O1 gcc's -Wmaybe-uninitialized flags a variable of
+# tplvm.h that it does not at -O3; make examples builds the examples with the warnings.
+REPORT_OPT ?= -O1 -march=native
+REPORT_BIN := $(BUILD)/report
+REPORT_PROGS := $(addprefix $(REPORT_BIN)/,topology_fig2 gpdm_walk_run animate_walk report_page)
+
+$(REPORT_BIN)/%: examples/%.c tplvm.h examples/gait.h examples/report.h examples/plot.h
+	@mkdir -p $(REPORT_BIN)
+	@$(if $(V),:,echo "CC $@: $< at $(REPORT_OPT), for the report check")
+	$(EX_Q)$(CC) -std=c99 $(REPORT_OPT) -I. -Iexamples $< -o $@ -lm
+
+check-report: $(REPORT_PROGS)
+	sh tests/check_report.sh $(REPORT_BIN) $(BUILD)/report-out
+
+check-report-optional:
+	@if command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1; then \
+	  $(MAKE) --no-print-directory check-report; \
+	else echo "check-report: skipped (no chromium; sh tests/setup.sh chromium installs it)"; fi
 
 $(BUILD)/bench: bench/bench.c tplvm.h | $(BUILD)
 	$(CC) -std=c99 $(WARN) -O3 -march=native -DTPLVM_USE_OPENBLAS -I. $< -o $@ $(BLAS_LIBS) -lm

@@ -1,6 +1,6 @@
 #!/bin/sh
 # Install what the test suite needs on a Debian machine when it is missing.
-#   sh tests/setup.sh cmocka | openblas | fuzzer | m32 | locale
+#   sh tests/setup.sh cmocka | openblas | fuzzer | m32 | locale | chromium
 set -e
 need() { # $1 package, $2 file that shows it is installed
   if [ -e "$2" ]; then return 0; fi
@@ -36,5 +36,6 @@ case "$1" in
        $SUDO sed -i 's/^# *\(de_DE\.UTF-8 UTF-8\)/\1/' /etc/locale.gen
        grep -q '^de_DE\.UTF-8 UTF-8' /etc/locale.gen || echo 'de_DE.UTF-8 UTF-8' | $SUDO tee -a /etc/locale.gen >/dev/null
        $SUDO locale-gen >/dev/null ;;
-  *) echo "usage: setup.sh cmocka|openblas|fuzzer|m32|locale" >&2; exit 2 ;;
+  chromium) need chromium /usr/bin/chromium ;; # the report page check (tests/check_report.sh)
+  *) echo "usage: setup.sh cmocka|openblas|fuzzer|m32|locale|chromium" >&2; exit 2 ;;
 esac
