@@ -654,7 +654,7 @@ static inline void plot_i_num(char *buf, size_t cap, double v, int decimals) {
 static inline void plot_axes_frame(const plot_axes *a, const char *xlabel, const char *ylabel,
                                    const char *title) {
   FILE *f = a->c->f;
-  double first, step, t;
+  double first, step, t, lw = 0.0;
   int dec, k;
   char buf[32];
   fprintf(f, "<rect x=\"%.2f\" y=\"%.2f\" width=\"%.2f\" height=\"%.2f\" fill=\"none\" "
@@ -674,9 +674,12 @@ static inline void plot_axes_frame(const plot_axes *a, const char *xlabel, const
             a->px - 4, Y, a->px, Y);
     plot_i_num(buf, sizeof buf, t, dec);
     plot_text(a->c, a->px - 6, Y + 3.5, 10, PLOT_END, 0, "#333333", 0.0, buf);
+    if (plot_text_width(buf, 10) > lw) lw = plot_text_width(buf, 10);
   }
   if (xlabel) plot_text(a->c, a->px + 0.5 * a->pw, a->py + a->ph + 30, 11, PLOT_MIDDLE, 0, NULL, 0.0, xlabel);
-  if (ylabel) plot_text(a->c, a->px - 34, a->py + 0.5 * a->ph, 11, PLOT_MIDDLE, 0, NULL, -90.0, ylabel);
+  if (ylabel) /* clear of the widest tick label */
+    plot_text(a->c, a->px - 14 - (lw > 20 ? lw : 20), a->py + 0.5 * a->ph, 11, PLOT_MIDDLE, 0,
+              NULL, -90.0, ylabel);
   if (title) plot_text_fit(a->c, a->px + 0.5 * a->pw, a->py - 7, a->pw + 30, 12, PLOT_MIDDLE, 1, NULL, title);
 }
 
