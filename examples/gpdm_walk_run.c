@@ -132,7 +132,7 @@ static int write_svg(const char *path, tplvm_gplvm *model, const double *x, int 
   plot_canvas cv;
   plot_axes a;
   plot_legend_item it[8];
-  char lab[2][64], rl[2][48];
+  char lab[2][64], rl[2][128];
   int i, j, c, s, v, t, ok;
   for (c = 0; c < Q; ++c) {
     lo[c] = HUGE_VAL;
@@ -185,9 +185,9 @@ static int write_svg(const char *path, tplvm_gplvm *model, const double *x, int 
     free(ts);
     return 0;
   }
-  plot_text_fit(&cv, 10, 22, W - 20, 15, PLOT_START, 1, NULL,
-                "Figs. 1(a), 3-4: a GPDM of walks and runs (no topology), simulated from near "
-                "the walks and from far away");
+  snprintf(rl[1], sizeof rl[1], "Figs. 1(a), 3-4: a GPDM of walks and %ss (no topology), "
+           "simulated from near the walks and from far away", run_word);
+  plot_text_fit(&cv, 10, 22, W - 20, 15, PLOT_START, 1, NULL, rl[1]);
   snprintf(rl[0], sizeof rl[0], "%ss", run_word);
   it[0].label = "walks"; it[0].colour = seq_colour[0]; it[0].width = 2; it[0].dash = NULL; it[0].shape = -1; it[0].stroke = NULL;
   it[1] = it[0]; it[1].label = rl[0]; it[1].colour = seq_colour[2];

@@ -596,7 +596,7 @@ static figures measure(const double *x) {
 
 /* What a panel of the figure shows, kept when its model is fitted ((g) changes the data). */
 typedef struct panel {
-  const char *title;
+  const char *title, *run_word; /* the second activity's name when it was fitted */
   int n, nseq, first[SEQ_MAX], lens[SEQ_MAX], act[SEQ_MAX];
   double x[NMAX * Q];
   int tset[NMAX], act_of[NMAX];
@@ -619,6 +619,7 @@ static int make_panel(panel *p, const tplvm_gplvm *model, const char *title, con
   double span;
   int i, j, c, v, t;
   p->title = title;
+  p->run_word = run_word;
   p->n = N;
   p->nseq = nseq;
   memcpy(p->first, first, sizeof first);
@@ -687,11 +688,11 @@ static void draw_panel(plot_canvas *cv, const panel *p, double cx, double cy, in
   if (simulated)
     snprintf(line, sizeof line, "walk weight > 0.5 at %d / %d of %d steps; end nearest a %s / "
              "a %s frame (purple / black)", p->walk_steps[0], p->walk_steps[1], G_STEPS,
-             p->traj_act[0] ? run_word : "walk", p->traj_act[1] ? run_word : "walk");
+             p->traj_act[0] ? p->run_word : "walk", p->traj_act[1] ? p->run_word : "walk");
   else
     snprintf(line, sizeof line, "circular correlation with the phase %.3f (raw angle %.3f); "
              "walk-%s contact distance %.3f of the spread", p->fg.circ, p->fg.circ_raw,
-             run_word, p->fg.trans);
+             p->run_word, p->fg.trans);
   plot_text_fit(cv, cx + 8, cy + 33, PANEL_W - 16, 11, PLOT_START, 0, "#333333", line);
   snprintf(lab[0], sizeof lab[0], "x1-x2, x3 fixed at %.2f (mean)", p->mean[2]);
   snprintf(lab[1], sizeof lab[1], "x1-x3, x2 fixed at %.2f (mean)", p->mean[1]);
@@ -728,13 +729,14 @@ static void draw_panel(plot_canvas *cv, const panel *p, double cx, double cy, in
 static int write_figure(const char *path, const panel *p, int np) {
   plot_canvas cv;
   plot_legend_item it[9];
-  char rl[32], rc[2][40], rs[48];
+  char rl[32], rc[2][48], rs[48], head[160];
   double W = 2 * PANEL_W + 20, H, top = 40, lh;
   int k;
-  snprintf(rl, sizeof rl, "%ss", run_word);
-  snprintf(rc[0], sizeof rc[0], "left contact, %s", run_word);
-  snprintf(rc[1], sizeof rc[1], "right contact, %s", run_word);
-  snprintf(rs, sizeof rs, "(g) simulated from a %s frame", run_word);
+  const char *r0 = p[0].run_word, *rg = p[np - 1].run_word, *both = strcmp(r0, rg) ? "/" : "";
+  snprintf(rl, sizeof rl, "%ss%s%s%s", r0, both, *both ? rg : "", *both ? "s" : "");
+  snprintf(rc[0], sizeof rc[0], "left contact, %s%s%s", r0, both, *both ? rg : "");
+  snprintf(rc[1], sizeof rc[1], "right contact, %s%s%s", r0, both, *both ? rg : "");
+  snprintf(rs, sizeof rs, "(g) simulated from a %s frame", rg);
   it[0].label = "walks"; it[0].colour = WALK_COLOUR; it[0].width = 2; it[0].dash = NULL; it[0].shape = -1; it[0].stroke = NULL;
   it[1] = it[0]; it[1].label = rl; it[1].colour = RUN_COLOUR;
   it[2].label = "left contact, walk"; it[2].colour = LEFT_COLOUR; it[2].width = 0; it[2].dash = NULL; it[2].shape = PLOT_CIRCLE; it[2].stroke = "black";
@@ -747,9 +749,9 @@ static int write_figure(const char *path, const panel *p, int np) {
   lh = plot_legend(NULL, 10, top, W - 20, it, 9, 11);
   H = top + lh + 8 + ((np + 1) / 2) * PANEL_H + 36;
   if (!plot_open(&cv, path, W, H)) return 0;
-  plot_text_fit(&cv, 10, 24, W - 20, 15, PLOT_START, 1, NULL,
-                "Fig. 2: latent spaces of walks and runs, each beside its height x3, over the "
-                "pose GP's variance");
+  snprintf(head, sizeof head, "Fig. 2: latent spaces of walks and %s, each beside its height x3, "
+           "over the pose GP's variance", rl);
+  plot_text_fit(&cv, 10, 24, W - 20, 15, PLOT_START, 1, NULL, head);
   plot_legend(&cv, 10, top, W - 20, it, 9, 11);
   for (k = 0; k < np; ++k)
     draw_panel(&cv, &p[k], 10 + (k % 2) * PANEL_W, top + lh + 8 + (k / 2) * PANEL_H, k == 7);
