@@ -8,7 +8,8 @@
 # page's own script has marked #image-check with data-status ok / fail (every <img> complete
 # with naturalWidth > 0) and data-images (their number), and --screenshot (OUT/index.png).
 # Fails when an image did not load, when the page shows fewer images than the figure files
-# list, or when the screenshot is missing. --optional: says it skipped, and succeeds, when no
+# list, or when the screenshot is missing; and, where rsvg-convert is installed, when it
+# cannot render one of the figures (OUT/png/ gets them as PNG). --optional: says it skipped, and succeeds, when no
 # Chromium is installed (sh tests/setup.sh chromium installs Debian's).
 set -e
 optional=0
@@ -47,6 +48,17 @@ images=$(printf '%s\n' "$check" | sed -n 's/.*data-images="\([0-9]*\)".*/\1/p')
 rm -f "$OUT/index.png"
 timeout 120 "$CHROME" $flags --window-size=1280,6000 --screenshot="$(cd "$OUT" && pwd)/index.png" \
   "file://$page" > /dev/null 2>&1 || true
+rsvg=""
+if command -v rsvg-convert > /dev/null; then
+  mkdir -p "$OUT/png"
+  for svg in $(cut -f1 "$OUT"/*.figures.tsv); do
+    rsvg-convert "$OUT/$svg" -o "$OUT/png/${svg%.svg}.png" 2> "$OUT/png/rsvg.err" ||
+      { cat "$OUT/png/rsvg.err" >&2; echo "check-report: FAILED: rsvg-convert cannot render $OUT/$svg" >&2; exit 1; }
+  done
+  rsvg="; rsvg-convert rendered them all ($OUT/png)"
+else
+  rsvg="; rsvg-convert is not installed: not tried"
+fi
 if [ "$status" != ok ] || [ "${images:-0}" -lt "$want" ] || [ ! -s "$OUT/index.png" ]; then
   echo "check-report: FAILED: $page: $(printf '%s' "$check" | sed 's/<[^>]*>//g');" \
     "status '${status:-none}', ${images:-no} images shown of $want listed," \
@@ -54,4 +66,4 @@ if [ "$status" != ok ] || [ "${images:-0}" -lt "$want" ] || [ ! -s "$OUT/index.p
   exit 1
 fi
 echo "check-report: $page: all $images images loaded in $("$CHROME" --version 2>/dev/null | head -1);" \
-  "screenshot $OUT/index.png ($(($(date +%s) - start)) s)"
+  "screenshot $OUT/index.png$rsvg ($(($(date +%s) - start)) s)"
