@@ -612,15 +612,17 @@ int main(int argc, char **argv) {
   printf("wrote %s (latent trajectories over the variance map)\n", path);
   {
     const double *w1 = wts, *w2 = wts + (size_t)steps * 2;
-    char cap[1024];
+    char cap[1280];
     double e1 = w1[(steps - 1) * 2];
-    snprintf(cap, sizeof cap, "A GPDM without topology on two walks and two %ss: each sequence a "
-             "loop of its own, x1-x2 beside x1-x3 over the log variance of the pose GP (yellow: "
+    snprintf(cap, sizeof cap, "A GPDM without topology on two walks and two %ss (%s; not the "
+             "data of Fig. 2): each sequence a loop of its own, x1-x2 beside x1-x3 over the log variance of the pose GP (yellow: "
              "certain). Simulation 1 starts near the walks (nine tenths of the way from the %s "
              "frame nearest them to its nearest walk frame): its walk weight (right) goes from "
              "%.2f to %.2f in %d steps: %s. Simulation 2 starts at the %s frame farthest from "
              "the walks; its walk weight goes from %.3f to %.3f: it stays a %s.",
-             cmu ? "jog" : "run", cmu ? "jog" : "run", w1[0], e1, steps,
+             cmu ? "jog" : "run",
+             cmu ? "CMU subject 35's channels" : "the feature vectors of procedural BVH motion",
+             cmu ? "jog" : "run", w1[0], e1, steps,
              e1 > 0.9 ? "it turns into a walk, as in the paper's Figs. 3-4"
              : e1 > 0.5 ? "it ends mostly walking"
                         : "it does not become a walk here but stays between the two activities "
