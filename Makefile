@@ -176,8 +176,14 @@ REPORT_OPT ?= -O1 -march=native
 REPORT_BIN := $(BUILD)/report
 REPORT_PROGS := $(addprefix $(REPORT_BIN)/,topology_fig2 gpdm_walk_run animate_walk report_page)
 
-$(REPORT_BIN)/%: examples/%.c tplvm.h examples/gait.h examples/report.h examples/plot.h
+# the compiler and flags they were built with: another REPORT_OPT or CC rebuilds them
+$(REPORT_BIN)/flags: FORCE
 	@mkdir -p $(REPORT_BIN)
+	@echo '$(CC) $(REPORT_OPT)' | cmp -s - $@ 2>/dev/null || echo '$(CC) $(REPORT_OPT)' > $@
+
+FORCE:
+
+$(REPORT_BIN)/%: examples/%.c tplvm.h examples/gait.h examples/report.h examples/plot.h $(REPORT_BIN)/flags
 	@$(if $(V),:,echo "CC $@: $< at $(REPORT_OPT), for the report check")
 	$(EX_Q)$(CC) -std=c99 $(REPORT_OPT) -I. -Iexamples $< -o $@ -lm
 
