@@ -3,7 +3,8 @@
 #                        on procedural walks and runs, walks animated from foot contacts and
 #                        trajectories (Figs. 5-6) written as BVH, then a GPDM on a skeleton's
 #                        features saved as a runtime model, and a crowd stepped on that file
-#                        alone (engine_crowd: characters written as BVH)
+#                        alone (engine_crowd: characters written as BVH); $(OUT)/index.html
+#                        shows every figure with its caption and the measures printed
 #   make demo-topology   the Fig. 2 part alone (demo-topology-cmu: on CMU subject 35, the
 #                        hybrid on the CMU BVH walks and runs, from
 #                        $(DATA));  make demo-animate: the animation part alone
@@ -12,6 +13,10 @@
 #   make demo-gplvm      the 2-D GP-LVM example (make demo-oil: on the oil-flow data)
 #   make test            cmocka suite, built-in linear algebra and OpenBLAS legs (installs
 #                        libcmocka-dev and libopenblas-dev through apt-get when missing)
+#                        and, when chromium is installed, make check-report
+#   make check-report    the report page (index.html, as make demo writes it into $(OUT)) from
+#                        short runs of the figure programs, loaded in headless Chromium: every
+#                        image must load (tests/check_report.sh)
 #   make compile-matrix  C99/C11/C++11 with gcc and clang, -Werror, static TUs, link check
 #   make check-blender   Blender's importer on the BVH we write ($(OUT), CMU ASF/AMC), vs tplvm_fk
 #   make sanitize        the suite under ASan+UBSan;   make valgrind: under memcheck
@@ -43,7 +48,7 @@ EXAMPLES := $(patsubst examples/%.c,$(BUILD)/%,$(wildcard examples/*.c))
 
 .PHONY: all test test-builtin test-openblas deps deps-openblas compile-matrix sanitize valgrind \
         bench examples demo demo-programs demo-topology demo-topology-cmu demo-animate demo-animate-cmu demo-gpdm demo-gpdm-cmu \
-        demo-gplvm demo-oil fuzz-bvh fuzz-asf fuzz-runtime fuzz-model fuzz-all check-blender tsan clean
+        demo-gplvm demo-oil check-report check-report-optional fuzz-bvh fuzz-asf fuzz-runtime fuzz-model fuzz-all check-blender tsan clean
 
 all: examples
 
@@ -58,10 +63,10 @@ deps-openblas:
 	@sh tests/setup.sh openblas
 
 # ---- tests -------------------------------------------------------------------------------
-$(BUILD)/tests-builtin: $(TEST_SRC) tests/common.h tests/ref.h tests/gait_motion.h tplvm.h | $(BUILD)
+$(BUILD)/tests-builtin: $(TEST_SRC) tests/common.h tests/ref.h tests/gait_motion.h tplvm.h examples/plot.h | $(BUILD)
 	$(CC) -std=c99 $(WARN) $(CFLAGS) -I. $(TEST_SRC) -o $@ -lcmocka -lm -pthread
 
-$(BUILD)/tests-openblas: $(TEST_SRC) tests/common.h tests/ref.h tests/gait_motion.h tplvm.h | $(BUILD)
+$(BUILD)/tests-openblas: $(TEST_SRC) tests/common.h tests/ref.h tests/gait_motion.h tplvm.h examples/plot.h | $(BUILD)
 	$(CC) -std=c99 $(WARN) $(CFLAGS) -DTPLVM_USE_OPENBLAS $(BLAS_TEST_MIN_N) -I. $(TEST_SRC) -o $@ -lcmocka $(BLAS_LIBS) -lm -pthread
 
 test-builtin: deps $(BUILD)/tests-builtin
@@ -72,7 +77,7 @@ test-openblas: deps deps-openblas $(BUILD)/tests-openblas
 	@echo "== test leg: TPLVM_USE_OPENBLAS =="
 	TPLVM_DATA=$(DATA) OPENBLAS_NUM_THREADS=1 ./$(BUILD)/tests-openblas
 
-test: test-builtin test-openblas
+test: test-builtin test-openblas check-report-optional
 
 sanitize: deps deps-openblas | $(BUILD)
 	$(CC) -std=c99 $(WARN) -O1 -g -fsanitize=address,undefined -fno-sanitize-recover=all \
@@ -109,7 +114,7 @@ EX_Q := $(if $(V),,@)
 ex_what = $(if $(shell grep -l TPLVM_IMPLEMENTATION $< 2>/dev/null),$< with the whole of \
   tplvm.h at $(CFLAGS) (10-15 s),$< (a second))
 
-$(BUILD)/%: examples/%.c tplvm.h examples/gait.h examples/report.h | $(BUILD)
+$(BUILD)/%: examples/%.c tplvm.h examples/gait.h examples/report.h examples/plot.h | $(BUILD)
 	@$(if $(V),:,echo "CC $@: $(ex_what)")
 	$(EX_Q)$(CC) -std=c99 $(WARN) $(CFLAGS) -I. -Iexamples $< -o $@ -lm
 
@@ -120,7 +125,7 @@ examples: $(EXAMPLES)
 # their outputs in $(OUT) have distinct names.
 DEMO_BINS := $(BUILD)/topology_fig2 $(BUILD)/animate_walk $(BUILD)/gpdm_walk_run $(BUILD)/engine_crowd
 
-demo-programs: $(DEMO_BINS)
+demo-programs: $(DEMO_BINS) $(BUILD)/report_page
 	@:
 
 demo_par = $(if $(filter -j%,$(MAKEFLAGS)),,; make -j2 demo compiles two at once)
@@ -133,30 +138,65 @@ demo:
 	./$(BUILD)/animate_walk --out $(OUT)
 	./$(BUILD)/gpdm_walk_run --out $(OUT)
 	./$(BUILD)/engine_crowd --out $(OUT)
+	./$(BUILD)/report_page --out $(OUT)
 
 demo-topology: $(BUILD)/topology_fig2
 	./$(BUILD)/topology_fig2 --out $(OUT)
 
-demo-topology-cmu: $(BUILD)/topology_fig2
+demo-topology-cmu: $(BUILD)/topology_fig2 $(BUILD)/report_page
 	./$(BUILD)/topology_fig2 --cmu $(DATA) --out $(OUT)
+	./$(BUILD)/report_page --out $(OUT)
 
 demo-animate: $(BUILD)/animate_walk
 	./$(BUILD)/animate_walk --out $(OUT)
 
-demo-animate-cmu: $(BUILD)/animate_walk
+demo-animate-cmu: $(BUILD)/animate_walk $(BUILD)/report_page
 	./$(BUILD)/animate_walk --cmu $(DATA) --out $(OUT)
+	./$(BUILD)/report_page --out $(OUT)
 
 demo-gpdm: $(BUILD)/gpdm_walk_run
 	./$(BUILD)/gpdm_walk_run --out $(OUT)
 
-demo-gpdm-cmu: $(BUILD)/gpdm_walk_run
+demo-gpdm-cmu: $(BUILD)/gpdm_walk_run $(BUILD)/report_page
 	./$(BUILD)/gpdm_walk_run --cmu $(DATA) --out $(OUT)
+	./$(BUILD)/report_page --out $(OUT)
 
 demo-gplvm: $(BUILD)/gplvm_fit
 	./$(BUILD)/gplvm_fit --out $(OUT)
 
 demo-oil: $(BUILD)/gplvm_fit
 	./$(BUILD)/gplvm_fit --oil --n 1000 --out $(OUT) --data $(DATA)
+
+# ---- the report page in headless Chromium ------------------------------------------------
+# The three figure programs at REPORT_OPT (the fits are not under test here: they run with
+# --iters 30, into build/report-out), the page assembled, loaded from file:// in Chromium,
+# every image checked and a screenshot taken (tests/check_report.sh). Part of make test when
+# chromium is installed (sh tests/setup.sh chromium), skipped with a message when not.
+# -O1 -march=native: a few seconds to compile each, and animate_walk runs in seconds (without
+# -march=native, 30). No $(WARN) here: at -O1 gcc's -Wmaybe-uninitialized flags a variable of
+# tplvm.h that it does not at -O3; make examples builds the examples with the warnings.
+REPORT_OPT ?= -O1 -march=native
+REPORT_BIN := $(BUILD)/report
+REPORT_PROGS := $(addprefix $(REPORT_BIN)/,topology_fig2 gpdm_walk_run animate_walk report_page)
+
+# the compiler and flags they were built with: another REPORT_OPT or CC rebuilds them
+$(REPORT_BIN)/flags: FORCE
+	@mkdir -p $(REPORT_BIN)
+	@echo '$(CC) $(REPORT_OPT)' | cmp -s - $@ 2>/dev/null || echo '$(CC) $(REPORT_OPT)' > $@
+
+FORCE:
+
+$(REPORT_BIN)/%: examples/%.c tplvm.h examples/gait.h examples/report.h examples/plot.h $(REPORT_BIN)/flags
+	@$(if $(V),:,echo "CC $@: $< at $(REPORT_OPT), for the report check")
+	$(EX_Q)$(CC) -std=c99 $(REPORT_OPT) -I. -Iexamples $< -o $@ -lm
+
+check-report: $(REPORT_PROGS)
+	sh tests/check_report.sh $(REPORT_BIN) $(BUILD)/report-out
+
+check-report-optional:
+	@if command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1; then \
+	  $(MAKE) --no-print-directory check-report; \
+	else echo "check-report: skipped (no chromium; sh tests/setup.sh chromium installs it)"; fi
 
 $(BUILD)/bench: bench/bench.c tplvm.h | $(BUILD)
 	$(CC) -std=c99 $(WARN) -O3 -march=native -DTPLVM_USE_OPENBLAS -I. $< -o $@ $(BLAS_LIBS) -lm
