@@ -1557,9 +1557,10 @@ TPLVM_DEF tplvm_result tplvm_runtime_pose(const tplvm_runtime *rt, tplvm_runtime
      0 and the one-step predictions become overconfident: on real motion 2e-8 from a start of
      1e-2), which makes sequence inference under the dynamics ill-posed. The floor guards
      against it: for each WHITE leaf of a learnt dynamics kernel with precision theta above
-     1/floor, the objective adds k/2 (ln theta + ln floor)^2 with k = 10 Q max(1, pairs of the
-     activity), a stiff one-sided prior (the variance settles within a few percent of the
-     floor when the data push it down). noise_floor 0 means 1e-3; < 0, no floor (plain MAP, as
+     1/floor, the objective adds k/2 (ln theta + ln floor)^2 with k = 10 w Q max(1, pairs of
+     the activity), w the dynamics terms' weight (D/Q when balanced, else 1): a stiff one-sided
+     prior, as stiff against the weighted terms as against plain ones (the variance settles
+     within a few percent of the floor when the data push it down). noise_floor 0 means 1e-3; < 0, no floor (plain MAP, as
      GPmat); not finite, TPLVM_ERR_INVALID_FLOOR.
 
    mixture weights (tplvm_gplvm_mixture_weights, simulation, runtime step)
@@ -5683,7 +5684,7 @@ static tplvm_result tplvm__dyn_objective(tplvm_gplvm *m, const double *x, const 
           if (gt) gt[i] = 1.0;
         }
       if (m->dyn_floor > 0.0)
-        val += tplvm__noise_floor(&dk[a], m->dyn_floor, 10.0 * q * (na > 1 ? na : 1), gt);
+        val += tplvm__noise_floor(&dk[a], m->dyn_floor, 10.0 * q * (na > 1 ? na : 1) * w, gt);
     }
     if (!na) continue;
     tplvm__kernel_plan(&dk[a], &plan);

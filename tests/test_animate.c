@@ -735,6 +735,16 @@ static void test_heldout_real_walk(void **state) {
   assert_true(fr >= 0);
   printf("  GPDM on 9 subject-07 walks: N = %d, D = %d features, Q = %d, %.1f s\n", n, D, AN_Q,
          (double)(clock() - t0) / CLOCKS_PER_SEC);
+  { /* balanced dynamics on real motion: the default noise floor (1e-3) holds the white
+       variance within a few percent of it (the collapse it prevents goes to ~2e-8) */
+    tplvm_kernel dk;
+    double wv = 0.0;
+    assert_int_equal(tplvm_gplvm_dynamics_kernel(g, 0, &dk), TPLVM_OK);
+    for (i = 0; i < dk.n_nodes; ++i)
+      if (dk.node[i].type == TPLVM_KERNEL_WHITE) wv = exp(-dk.log_params[dk.node[i].param]);
+    printf("  dynamics white variance %.3g (noise floor 1e-3, balanced weighting)\n", wv);
+    CHECK_LE(1e-3 - wv, 0.1e-3, "white variance held near the floor");
+  }
   lf = an_joint(sk, "lfoot");
   rf = an_joint(sk, "rfoot");
   memset(k, 0, sizeof k);

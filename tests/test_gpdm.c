@@ -139,7 +139,7 @@ static double ref_gpdm(int n, int d, int q, const double *y, const double *p,
       for (i = 0; i < dk->n_nodes; ++i)
         if (dk->node[i].type == TPLVM_KERNEL_WHITE) {
           double e = lpa[dk->node[i].param] + log(o.floor > 0.0 ? o.floor : 1e-3);
-          if (e > 0.0) f += 0.5 * 10.0 * q * (m > 1 ? m : 1) * e * e;
+          if (e > 0.0) f += 0.5 * 10.0 * w * q * (m > 1 ? m : 1) * e * e; /* as stiff when balanced */
         }
     if (!m) continue;
     for (r = 0; r < m; ++r)
@@ -304,7 +304,7 @@ static void test_objective_reference(void **state) {
   static const char *NAMES[10] = {"positions", "differences", "balanced", "fixed alpha",
                                   "constants", "diff+balanced+constants+lambda+scaled",
                                   "no hyper prior", "activity 2 without sequences",
-                                  "noise floor 0.05 (active)", "no noise floor, differences"};
+                                  "noise floor 0.05 (active), balanced", "no noise floor, differences"};
   double y[SN * SD], x[SN * SQ];
   layout L = {3, S_LEN, S_ACT, 2};
   tplvm_kernel k, dk;
@@ -329,7 +329,7 @@ static void test_objective_reference(void **state) {
       if (cfg == 4) o.constants = 1;
       if (cfg == 5) { o.diff = 1; o.balanced = 1; o.constants = 1; o.lambda = 0.7; o.scale = 1; }
       if (cfg == 6) o.prior = 0;
-      if (cfg == 8) o.floor = 0.05; /* above the white variance 1/50: active */
+      if (cfg == 8) { o.floor = 0.05; o.balanced = 1; } /* above the white variance 1/50: active */
       if (cfg == 9) { o.floor = -1.0; o.diff = 1; }
       L.nact = cfg == 7 ? 3 : 2;
       m = make_gpdm(&c, SN, SD, SQ, y, x, &k, &L, &dk, o);
@@ -578,6 +578,7 @@ static void test_gradient_fd(void **state) {
     {"activity 2 has no sequence", 3, {6, 5, 7}, {0, 1, 0}, 3, 1, {0, 0, 0, 0, 1, 0, 0, 0.0, 0.0}},
     /* floors above the starting white variances 1/50, 1/100: the one-sided prior is active */
     {"noise floor 0.05", 3, {6, 5, 7}, {0, 1, 0}, 2, 0, {0, 0, 0, 0, 1, 0, 0, 0.0, 0.05}},
+    {"noise floor 0.05, balanced", 3, {6, 5, 7}, {0, 1, 0}, 2, 0, {0, 1, 0, 0, 1, 0, 0, 0.0, 0.05}},
     {"noise floor 0.05, default kernel", 3, {6, 5, 7}, {0, 1, 0}, 3, 1, {1, 0, 0, 0, 0, 0, 0, 0.0, 0.05}},
   };
   enum { NC = (int)(sizeof CASES / sizeof CASES[0]) };
