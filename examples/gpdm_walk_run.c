@@ -241,20 +241,6 @@ static int write_svg(const char *path, tplvm_gplvm *model, const double *x, int 
   return ok;
 }
 
-/* Rows of a whitespace-separated text matrix; 0 when the file is missing or short. */
-static int read_rows(const char *path, int rows, int cols, double *out) {
-  FILE *f = fopen(path, "r");
-  int i;
-  if (!f) return 0;
-  for (i = 0; i < rows * cols; ++i)
-    if (fscanf(f, "%lf", &out[i]) != 1) {
-      fclose(f);
-      return 0;
-    }
-  fclose(f);
-  return 1;
-}
-
 /* Ground-plane position (tx, tz) and heading (ry) of CMU rows as per-frame differences, so
    the model does not depend on where and which way the subject walks. */
 static void cmu_root_differences(double *y, int rows, int d) {
@@ -280,19 +266,19 @@ static int load_cmu35(const char *dir, double *y, int *lens, double *held, int *
   const char *sub = "cmu/lawrence-preprocessed/text";
   if (ok) {
     snprintf(path, sizeof path, "%s/%s/Y.txt", dir, sub);
-    ok = read_rows(path, NT, DMAX, all);
+    ok = read_numbers(path, NT * DMAX, all);
   }
   if (ok) {
     snprintf(path, sizeof path, "%s/%s/lbls.txt", dir, sub);
-    ok = read_rows(path, NT, NL, lb);
+    ok = read_numbers(path, NT * NL, lb);
   }
   if (ok) {
     snprintf(path, sizeof path, "%s/%s/Ytest.txt", dir, sub);
-    ok = read_rows(path, NTEST, DMAX, tst);
+    ok = read_numbers(path, NTEST * DMAX, tst);
   }
   if (ok) {
     snprintf(path, sizeof path, "%s/%s/lblstest.txt", dir, sub);
-    ok = read_rows(path, NTEST, 2, tl);
+    ok = read_numbers(path, NTEST * 2, tl);
   }
   if (!ok) fprintf(stderr, "gpdm_walk_run: cannot read the CMU subject-35 text files under %s/%s\n", dir, sub);
   for (s = 0; ok && s < NSEQ; ++s) {

@@ -70,19 +70,6 @@ static int make_arcs(dataset *ds, int n) {
   return 1;
 }
 
-static int read_matrix(const char *path, int rows, int cols, double *out) {
-  FILE *f = fopen(path, "r");
-  int i;
-  if (!f) return 0;
-  for (i = 0; i < rows * cols; ++i)
-    if (fscanf(f, "%lf", &out[i]) != 1) {
-      fclose(f);
-      return 0;
-    }
-  fclose(f);
-  return 1;
-}
-
 static int load_oil(dataset *ds, const char *dir, int n) {
   char path[1024];
   double *lab;
@@ -95,13 +82,13 @@ static int load_oil(dataset *ds, const char *dir, int n) {
   lab = (double *)malloc(sizeof(double) * 1000 * 3);
   if (!ds->y || !ds->label || !lab) return 0;
   snprintf(path, sizeof path, "%s/oil/DataTrn.txt", dir);
-  if (!read_matrix(path, 1000, 12, ds->y)) {
+  if (!read_numbers(path, 1000 * 12, ds->y)) {
     fprintf(stderr, "gplvm_fit: cannot read %s\n", path);
     free(lab);
     return 0;
   }
   snprintf(path, sizeof path, "%s/oil/DataTrnLbls.txt", dir);
-  if (!read_matrix(path, 1000, 3, lab)) {
+  if (!read_numbers(path, 1000 * 3, lab)) {
     fprintf(stderr, "gplvm_fit: cannot read %s\n", path);
     free(lab);
     return 0;

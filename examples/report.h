@@ -1,4 +1,5 @@
-/* report.h - what the tplvm examples say about their fits, and the clock they time them by.
+/* report.h - what the tplvm examples say about their fits, the clock they time them by, and
+   the one reader of the data folder's text matrices.
 
    Include it after tplvm.h. Its clock is CLOCK_MONOTONIC (clock_gettime, POSIX): the
    including file defines _POSIX_C_SOURCE 199309L before its first #include.
@@ -24,7 +25,11 @@
                                 one row "label<TAB>value" of the measures table
      report_figure(&rf, file, title, caption)
                                 one figure (file relative to DIR) with what to look for in it
-     report_close(&rf)          1 when both files were written */
+     report_close(&rf)          1 when both files were written
+     read_numbers(path, count, out)
+                                the first count whitespace-separated numbers of a text file
+                                (the data folder's matrices, row by row); 0 when the file is
+                                missing or holds fewer */
 #ifndef TPLVM_EXAMPLES_REPORT_H
 #define TPLVM_EXAMPLES_REPORT_H
 
@@ -158,6 +163,19 @@ static inline int report_close(report_files *rf) {
   if (rf->figures && (ferror(rf->figures) | fclose(rf->figures))) ok = 0;
   rf->measures = rf->figures = NULL;
   return ok;
+}
+
+static inline int read_numbers(const char *path, int count, double *out) {
+  FILE *f = fopen(path, "r");
+  int i;
+  if (!f) return 0;
+  for (i = 0; i < count; ++i)
+    if (fscanf(f, "%lf", &out[i]) != 1) {
+      fclose(f);
+      return 0;
+    }
+  fclose(f);
+  return 1;
 }
 
 #endif /* TPLVM_EXAMPLES_REPORT_H */

@@ -180,20 +180,6 @@ static int cmu_trial(int col) {
   return col < 17 ? col + 1 : col < 25 ? col + 2 : col == 25 ? 28 : col + 4;
 }
 
-/* Whitespace-separated numbers; 0 when the file is missing or short. */
-static int read_numbers(const char *path, int count, double *out) {
-  FILE *f = fopen(path, "r");
-  int i;
-  if (!f) return 0;
-  for (i = 0; i < count; ++i)
-    if (fscanf(f, "%lf", &out[i]) != 1) {
-      fclose(f);
-      return 0;
-    }
-  fclose(f);
-  return 1;
-}
-
 /* Reads Y, lbls (each column one contiguous run of rows) and channel_names under
    DIR/cmu/lawrence-preprocessed/text and the skeleton DIR/cmu/asf-amc/35/35.asf; maps every
    column of Y onto the skeleton's channel of that name; keeps the channels that vary (the
