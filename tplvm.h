@@ -2641,8 +2641,9 @@ typedef struct tplvm__la {
    code below it. On one thread the built-in objective is as fast as OpenBLAS's at every order
    measured (make bench: 0.85-0.95 of its time at N = 500-2000), so OpenBLAS pays only through
    its threads, and they cost more than they give until the matrices are large: at its default
-   two threads its objective took 3.8x the built-in's time at N = 100, 2.0x at 500 and 1.24x
-   at 2000 on a machine with other work running (0.75x at 2000 on an idle one). */
+   two threads its objective took 3.8x the built-in's time at N = 100, 2.0x at 500, and at
+   N = 2000 0.72x on an idle machine but 1.24x with other work running; 0.68x at 4000 (idle).
+   The rule gives up the idle machine's gain between 2000 and 4000 so as never to lose. */
 #ifndef TPLVM_OPENBLAS_MIN_N
 #define TPLVM_OPENBLAS_MIN_N 4000
 #endif
