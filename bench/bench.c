@@ -4,8 +4,9 @@
    runtime; the inference objective (value and gradient) of 40 frames together against 40
    one-frame objectives; forward kinematics of one frame with its analytic Jacobian against
    central differences (n = joints), and decoding one frame of features. Only the public API.
-   The built-in code (with and without SIMD micro-kernels) and OpenBLAS (1 thread and its
-   default) run in the same process on the same inputs. Each line:
+   The built-in code (with and without SIMD micro-kernels), OpenBLAS (1 thread and its
+   default) and TPLVM_BACKEND_DEFAULT (its size rule) run in the same process on the same
+   inputs. Each line:
      bench case=<name> impl=<builtin|builtin-plainc|openblas|default> threads=<t> n=<N> ms=<median> gflops=<g or ->
    followed by the ratios the targets are stated in. Build: make bench (needs OpenBLAS).
    Optional arguments: the sizes to run (default all five). The first line names the OpenBLAS
@@ -116,7 +117,8 @@ typedef struct impl {
 /* results kept for the ratio summary: [impl][case][size] */
 enum { C_CHOL, C_INV, C_GRAD, C_COUNT };
 static double result[5][C_COUNT][8];
-static double paired[8][3]; /* per n: openblas-1t, openblas-default, builtin vs openblas-1t */
+static double paired[8][4]; /* per n: openblas-1t, openblas-default, builtin vs openblas-1t,
+                               default backend vs builtin */
 
 /* The targets' ratios from interleaved pairs: each round times OpenBLAS's dpotrf + dpotri on
    a copy of K at 1 thread, then one OpenBLAS objective and one built-in objective, then the
@@ -143,9 +145,9 @@ static double time_objective(tplvm_gplvm *m, double *p, int np) {
 
 static int pair_ratios(int n, const double *k, double *a, const double *x, const double *y,
                        int def_threads, double *out) {
-  double rr[3][PAIR_ROUNDS];
-  tplvm_gplvm *mb = NULL, *mo = NULL;
-  tplvm_context cb, co;
+  double rr[4][PAIR_ROUNDS];
+  tplvm_gplvm *mb = NULL, *mo = NULL, *md = NULL;
+  tplvm_context cb, co, cd;
   tplvm_gplvm_desc desc;
   double *p = NULL;
   int np, r, c, ok = 0;
@@ -153,15 +155,18 @@ static int pair_ratios(int n, const double *k, double *a, const double *x, const
   cb.backend = TPLVM_BACKEND_BUILTIN;
   co = cb;
   co.backend = TPLVM_BACKEND_OPENBLAS;
+  cd = cb;
+  cd.backend = TPLVM_BACKEND_DEFAULT;
   memset(&desc, 0, sizeof desc);
   desc.n = n; desc.d = D; desc.q = Q; desc.y = y; desc.x_init = x;
-  if (tplvm_gplvm_create(&cb, &desc, &mb) != TPLVM_OK || tplvm_gplvm_create(&co, &desc, &mo) != TPLVM_OK)
+  if (tplvm_gplvm_create(&cb, &desc, &mb) != TPLVM_OK || tplvm_gplvm_create(&co, &desc, &mo) != TPLVM_OK ||
+      tplvm_gplvm_create(&cd, &desc, &md) != TPLVM_OK)
     goto done;
   np = tplvm_gplvm_num_params(mo);
   if (!(p = (double *)malloc(sizeof(double) * np * 2))) goto done;
   tplvm_gplvm_get_params(mo, p);
   for (r = 0; r < PAIR_ROUNDS; ++r) {
-    double tc1, to1, tb, tcd, tod;
+    double tc1, to1, tb, tcd, tod, td;
     openblas_set_num_threads(1);
     tc1 = time_chol_inverse(&co, n, k, a);
     to1 = time_objective(mo, p, np);
@@ -169,11 +174,13 @@ static int pair_ratios(int n, const double *k, double *a, const double *x, const
     openblas_set_num_threads(def_threads);
     tcd = time_chol_inverse(&co, n, k, a);
     tod = time_objective(mo, p, np);
+    td = time_objective(md, p, np); /* what a caller gets without choosing, beside tb */
     rr[0][r] = to1 / tc1;
     rr[1][r] = tod / tcd;
     rr[2][r] = tb / to1;
+    rr[3][r] = td / tb;
   }
-  for (c = 0; c < 3; ++c) {
+  for (c = 0; c < 4; ++c) {
     qsort(rr[c], PAIR_ROUNDS, sizeof(double), cmp_double);
     out[c] = rr[c][PAIR_ROUNDS / 2];
   }
@@ -183,6 +190,7 @@ done:
   free(p);
   tplvm_gplvm_destroy(mb);
   tplvm_gplvm_destroy(mo);
+  tplvm_gplvm_destroy(md);
   return ok;
 }
 
@@ -310,7 +318,7 @@ int main(int argc, char **argv) {
       free(p);
       tplvm_gplvm_destroy(model);
     }
-    if (n >= 500 && !pair_ratios(n, k, a, x, y, def_threads, paired[si])) return 1;
+    if (!pair_ratios(n, k, a, x, y, def_threads, paired[si])) return 1;
     free(x); free(y); free(k); free(a); free(l); free(g); free(dx);
   }
 
@@ -502,8 +510,10 @@ int main(int argc, char **argv) {
 
   printf("# ratios (same run)\n");
   for (si = 0; si < ns; ++si) /* the size rule's check: DEFAULT against the built-in code */
-    printf("# n=%d default backend (%s below n = %d) objective time / builtin: %.2f\n", sizes[si],
-           "built-in", TPLVM_OPENBLAS_MIN_N, result[4][C_GRAD][si] / result[0][C_GRAD][si]);
+    printf("# n=%d default backend (built-in below n = %d) objective time / builtin: %.2f "
+           "(medians of separate blocks), %.2f (median of %d interleaved pairs)\n", sizes[si],
+           TPLVM_OPENBLAS_MIN_N, result[4][C_GRAD][si] / result[0][C_GRAD][si], paired[si][3],
+           PAIR_ROUNDS);
   for (si = 0; si < ns; ++si) {
     double ob1c = result[2][C_CHOL][si], ob1i = result[2][C_INV][si];
     double obdc = result[3][C_CHOL][si], obdi = result[3][C_INV][si];
