@@ -114,7 +114,12 @@
             is no longer returned (21 codes from TPLVM_ERR_INVALID_FLAG to
             TPLVM_ERR_STATE_MISMATCH, and TPLVM_ERR_NO_DIMENSION where NULL_ARGUMENT stood);
             every error of a function with a context is logged, naming the item at fault.
-            _COUNT on every enum.
+            _COUNT on every enum. With TPLVM_USE_OPENBLAS, TPLVM_BACKEND_DEFAULT is the
+            built-in code below TPLVM_OPENBLAS_MIN_N (4000) and OpenBLAS from it. The noise
+            floor's stiffness carries the balanced weight D/Q (balanced fits held the variance
+            at 0.37x the floor; their objective changes, also for 0.9.0 files). The AMC
+            frames come from the context given, not the skeleton's; tplvm_phase_fourier
+            allocates nothing. A .clang-format, and the header formatted by it.
      0.9.0  Sequence inference from the best of three starts (tplvm_gplvm_infer_from, its
             objective tplvm_gplvm_infer_objective); a noise floor on learnt dynamics
             (noise_floor, default 1e-3: fits on real motion no longer collapse it);
@@ -362,7 +367,7 @@ typedef struct tplvm_context {
    backends, one packing workspace from it per call (17 KB for tiny matrices, 87 KB at 64
    rows, 0.95 MB at 256, 2.5 MB at 1024, 6.7 MB at 4096: it grows with the largest
    dimension; tplvm_chol_factor_jitter also an n x n copy) and frees it before returning; with
-   OpenBLAS nothing. TPLVM_ERR_OUT_OF_MEMORY when that allocation fails, nothing changed.
+   OpenBLAS only that copy. TPLVM_ERR_OUT_OF_MEMORY when that allocation fails, nothing changed.
    The models keep one such workspace of their own, so their objectives and steps do not
    allocate; call these for one-off work, not per frame.
    ============================================================================================ */
@@ -572,7 +577,7 @@ typedef struct tplvm_lbfgs_info {
 TPLVM_DEF void tplvm_lbfgs_param_init(tplvm_lbfgs_param *p);
 /* Check every field of p: TPLVM_OK, or the first bad field's own code (TPLVM_ERR_INVALID_M,
    _EPSILON, _PAST, _DELTA, _MAX_ITERATIONS, _MAX_LINESEARCH, _MIN_STEP, _MAX_STEP, _FTOL,
-   _WOLFE, _MAX_EVALUATIONS). No context (not logged), no allocation. */
+   _WOLFE, _MAX_EVALUATIONS; NULL_ARGUMENT for no p). No context (not logged), no allocation. */
 TPLVM_DEF tplvm_result tplvm_lbfgs_param_validate(const tplvm_lbfgs_param *p);
 /* Bytes of workspace tplvm_lbfgs needs for n variables and m corrections (0 when n < 1,
    m < 1 or the size overflows). */
@@ -921,7 +926,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *model, int m, cons
                                            tplvm_real *var, int include_noise);
 
 /* ============================================================================================
-   >>infer    dynamics prediction and simulation
+   >>infer    a fitted model's dynamics (prediction, mixture, simulation); missing data
    ============================================================================================ */
 
 /* Explicit random state (xorshift64*); seed it, pass it, no hidden globals. */
@@ -1353,11 +1358,12 @@ typedef struct tplvm_animate_info {
    same), TPLVM_CANCELLED when progress asked to stop (likewise), or an error with the outputs
    untouched: TPLVM_ERR_NO_DYNAMICS, TPLVM_ERR_INVALID_CONSTRAINT, TPLVM_ERR_SKELETON_MISMATCH
    (features of another skeleton, or a dimension other than the model's),
-   TPLVM_ERR_ROOT_CHANNELS (absolute-root features), INVALID_SIZE (T < 2), INVALID_ACTIVITY,
-   INVALID_ANIMATE_SCALE, INVALID_COUNT, INVALID_FLAG, INVALID_STRIDE, a bad param field's
-   code, OUT_OF_MEMORY. Allocates from the model's context its workspace once, and for each
-   simulated start the scratch of tplvm_gplvm_simulate and tplvm_gplvm_predict: 1 + 2S
-   allocations for S simulated starts (max_starts, or every training point). */
+   TPLVM_ERR_ROOT_CHANNELS (absolute-root features), INVALID_SKELETON, INVALID_SIZE (T < 2 or
+   above 2^24, no constraint), INVALID_ACTIVITY, INVALID_ANIMATE_SCALE, INVALID_COUNT,
+   INVALID_STRIDE, a bad param field's code, OUT_OF_MEMORY (a constraint's end_site neither
+   0 nor 1 is INVALID_CONSTRAINT). Allocates from the model's context its workspace once,
+   and for each simulated start the scratch of tplvm_gplvm_simulate and tplvm_gplvm_predict:
+   1 + 2S allocations for S simulated starts (max_starts, or every training point). */
 TPLVM_DEF tplvm_result tplvm_animate(const tplvm_animate_desc *desc, tplvm_real *y, size_t ldy,
                                      tplvm_real *x, size_t ldx, tplvm_root_state *start,
                                      tplvm_animate_info *report);
@@ -1560,8 +1566,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_pose(const tplvm_runtime *rt, tplvm_runtime
      1/floor, the objective adds k/2 (ln theta + ln floor)^2 with k = 10 w Q max(1, pairs of
      the activity), w the dynamics terms' weight (D/Q when balanced, else 1): a stiff one-sided
      prior, as stiff against the weighted terms as against plain ones (the variance settles
-     within a few percent of the floor when the data push it down). noise_floor 0 means 1e-3; < 0, no floor (plain MAP, as
-     GPmat); not finite, TPLVM_ERR_INVALID_FLOOR.
+     within a few percent of the floor when the data push it down). noise_floor 0 means 1e-3;
+     < 0, no floor (plain MAP, as GPmat); not finite, TPLVM_ERR_INVALID_FLOOR.
 
    mixture weights (tplvm_gplvm_mixture_weights, simulation, runtime step)
      Paper Sec. 4.4 leaves the rule open. Each activity's one-step predictive density is
@@ -2175,17 +2181,17 @@ static tplvm_result tplvm__io_load_file(const tplvm_context *ctx, const char *pa
 
 /* Save through fn into a buffer from ctx, then to path. */
 static tplvm_result tplvm__io_save_file(const tplvm_context *ctx, tplvm__io_file fn,
-                                        const void *obj, const char *path) {
+                                        const void *obj, const char *path, const char *what) {
   size_t size;
   void *buf;
   tplvm_result r;
   tplvm__io_save(fn, obj, NULL, 0, &size);
   buf = tplvm__alloc(ctx, size);
-  if (!buf) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "save: buffer");
+  if (!buf) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, what);
   r = tplvm__io_save(fn, obj, buf, size, &size);
   if (r == TPLVM_OK) r = tplvm__write_file(path, buf, size);
   tplvm__free(ctx, buf);
-  return r;
+  return r < 0 ? TPLVM__FAIL(ctx, r, what) : r;
 }
 #endif
 
@@ -3648,13 +3654,14 @@ static void tplvm__la_close(const tplvm_context *ctx, tplvm__la *la) {
   la->work = NULL;
 }
 
-static tplvm_result tplvm__check_square(const tplvm_context *ctx, int n, const void *a,
-                                        size_t lda) {
-  if (!a) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "linalg: matrix is NULL");
-  if (n < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "linalg: n < 1");
-  if (lda < (size_t)n) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "linalg: lda < n");
-  if (!tplvm__size_ok((size_t)n, lda, 1))
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "linalg: n x lda too large");
+/* Argument checks of the public calls; `what` names the call and the argument for the log (the
+   code says which test failed). */
+static tplvm_result tplvm__check_square(const tplvm_context *ctx, int n, const void *a, size_t lda,
+                                        const char *what) {
+  if (!a) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, what);
+  if (n < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, what);
+  if (lda < (size_t)n) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, what);
+  if (!tplvm__size_ok((size_t)n, lda, 1)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, what);
   return TPLVM_OK;
 }
 
@@ -3662,7 +3669,7 @@ TPLVM_DEF tplvm_result tplvm_chol_factor(const tplvm_context *ctx, int n, tplvm_
                                          tplvm_chol_info *info) {
   tplvm__la la;
   int piv;
-  tplvm_result r = tplvm__check_square(ctx, n, a, lda);
+  tplvm_result r = tplvm__check_square(ctx, n, a, lda, "chol_factor: a");
   if (r < 0) return r;
   if ((r = tplvm__la_open(ctx, n, &la)) < 0) return r;
   piv = tplvm__la_chol(&la, n, a, lda);
@@ -3681,7 +3688,7 @@ TPLVM_DEF tplvm_result tplvm_chol_factor_jitter(const tplvm_context *ctx, int n,
   tplvm__la la;
   double *copy, mean_diag = 0.0, jitter = 0.0;
   int i, j, t, piv = 0;
-  tplvm_result r = tplvm__check_square(ctx, n, a, lda);
+  tplvm_result r = tplvm__check_square(ctx, n, a, lda, "chol_factor_jitter: a");
   if (r < 0) return r;
   if (max_tries < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_MAX_TRIES, "chol: max_tries < 1");
   if ((r = tplvm__la_open(ctx, n, &la)) < 0) return r;
@@ -3724,13 +3731,11 @@ TPLVM_DEF tplvm_result tplvm_chol_factor_jitter(const tplvm_context *ctx, int n,
 }
 
 static tplvm_result tplvm__check_rect(const tplvm_context *ctx, int rows, int cols, const void *a,
-                                      size_t lda) {
-  if (!a) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "linalg: matrix is NULL");
-  if (rows < 1 || cols < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "linalg: size < 1");
-  if (lda < (size_t)cols)
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "linalg: leading dimension too small");
-  if (!tplvm__size_ok((size_t)rows, lda, 1))
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "linalg: rows x lda too large");
+                                      size_t lda, const char *what) {
+  if (!a) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, what);
+  if (rows < 1 || cols < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, what);
+  if (lda < (size_t)cols) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, what);
+  if (!tplvm__size_ok((size_t)rows, lda, 1)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, what);
   return TPLVM_OK;
 }
 
@@ -3739,8 +3744,8 @@ TPLVM_DEF tplvm_result tplvm_trsm_lower(const tplvm_context *ctx, int trans, int
                                         size_t ldb) {
   tplvm__la la;
   tplvm_result r;
-  if ((r = tplvm__check_square(ctx, n, l, ldl)) < 0) return r;
-  if ((r = tplvm__check_rect(ctx, n, m, b, ldb)) < 0) return r;
+  if ((r = tplvm__check_square(ctx, n, l, ldl, "trsm_lower: l")) < 0) return r;
+  if ((r = tplvm__check_rect(ctx, n, m, b, ldb, "trsm_lower: b")) < 0) return r;
   if (trans != 0 && trans != 1)
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_TRANSPOSE, "trsm: trans must be 0 or 1");
   if ((r = tplvm__la_open(ctx, n > m ? n : m, &la)) < 0) return r;
@@ -3753,8 +3758,8 @@ TPLVM_DEF tplvm_result tplvm_chol_solve(const tplvm_context *ctx, int n, int m, 
                                         size_t ldl, tplvm_real *b, size_t ldb) {
   tplvm__la la;
   tplvm_result r;
-  if ((r = tplvm__check_square(ctx, n, l, ldl)) < 0) return r;
-  if ((r = tplvm__check_rect(ctx, n, m, b, ldb)) < 0) return r;
+  if ((r = tplvm__check_square(ctx, n, l, ldl, "chol_solve: l")) < 0) return r;
+  if ((r = tplvm__check_rect(ctx, n, m, b, ldb, "chol_solve: b")) < 0) return r;
   if ((r = tplvm__la_open(ctx, n > m ? n : m, &la)) < 0) return r;
   tplvm__la_trsm(&la, 0, n, m, l, ldl, b, ldb);
   tplvm__la_trsm(&la, 1, n, m, l, ldl, b, ldb);
@@ -3772,7 +3777,7 @@ static double tplvm__logdet_factor(int n, const double *l, size_t ldl) {
 TPLVM_DEF tplvm_result tplvm_chol_logdet(int n, const tplvm_real *l, size_t ldl,
                                          tplvm_real *logdet) {
   int i;
-  tplvm_result r = tplvm__check_square(NULL, n, l, ldl);
+  tplvm_result r = tplvm__check_square(NULL, n, l, ldl, "chol_logdet: l");
   if (r < 0) return r;
   if (!logdet) return TPLVM_ERR_NULL_ARGUMENT;
   for (i = 0; i < n; ++i) {
@@ -3787,7 +3792,7 @@ TPLVM_DEF tplvm_result tplvm_chol_inverse(const tplvm_context *ctx, int n, tplvm
                                           size_t lda) {
   tplvm__la la;
   int i;
-  tplvm_result r = tplvm__check_square(ctx, n, a, lda);
+  tplvm_result r = tplvm__check_square(ctx, n, a, lda, "chol_inverse: a");
   if (r < 0) return r;
   for (i = 0; i < n; ++i) {
     double d = a[(size_t)i * lda + i];
@@ -3808,9 +3813,9 @@ TPLVM_DEF tplvm_result tplvm_gemm(const tplvm_context *ctx, int transa, int tran
   tplvm_result r;
   if ((transa != 0 && transa != 1) || (transb != 0 && transb != 1))
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_TRANSPOSE, "gemm: transa and transb must be 0 or 1");
-  if ((r = tplvm__check_rect(ctx, transa ? k : m, transa ? m : k, a, lda)) < 0) return r;
-  if ((r = tplvm__check_rect(ctx, transb ? n : k, transb ? k : n, b, ldb)) < 0) return r;
-  if ((r = tplvm__check_rect(ctx, m, n, c, ldc)) < 0) return r;
+  if ((r = tplvm__check_rect(ctx, transa ? k : m, transa ? m : k, a, lda, "gemm: a")) < 0) return r;
+  if ((r = tplvm__check_rect(ctx, transb ? n : k, transb ? k : n, b, ldb, "gemm: b")) < 0) return r;
+  if ((r = tplvm__check_rect(ctx, m, n, c, ldc, "gemm: c")) < 0) return r;
   if ((r = tplvm__la_open(ctx, TPLVM__MAX(TPLVM__MAX(m, n), k), &la)) < 0) return r;
   tplvm__la_gemm(&la, transa, transb, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc);
   tplvm__la_close(ctx, &la);
@@ -3822,8 +3827,8 @@ TPLVM_DEF tplvm_result tplvm_syrk_lower(const tplvm_context *ctx, int n, int k, 
                                         tplvm_real *c, size_t ldc) {
   tplvm__la la;
   tplvm_result r;
-  if ((r = tplvm__check_rect(ctx, n, k, a, lda)) < 0) return r;
-  if ((r = tplvm__check_square(ctx, n, c, ldc)) < 0) return r;
+  if ((r = tplvm__check_rect(ctx, n, k, a, lda, "syrk_lower: a")) < 0) return r;
+  if ((r = tplvm__check_square(ctx, n, c, ldc, "syrk_lower: c")) < 0) return r;
   if ((r = tplvm__la_open(ctx, n > k ? n : k, &la)) < 0) return r;
   tplvm__la_syrk(&la, n, k, alpha, a, lda, beta, c, ldc);
   tplvm__la_close(ctx, &la);
@@ -4514,14 +4519,13 @@ static void tplvm__kernel_cross_rows(const tplvm_kernel *k, const tplvm__kplan *
 }
 
 static tplvm_result tplvm__check_points(const tplvm_context *ctx, int n, int q, const double *x,
-                                        size_t ldx) {
-  if (!x) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "kernel: points are NULL");
-  if (n < 1 || q < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "kernel: size < 1");
-  if (ldx < (size_t)q) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "kernel: ldx < q");
+                                        size_t ldx, const char *what) {
+  if (!x) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, what);
+  if (n < 1 || q < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, what);
+  if (ldx < (size_t)q) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, what);
   if (!tplvm__size_ok((size_t)n, ldx, 1) || !tplvm__size_ok((size_t)n, (size_t)n, 4))
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "kernel: too large");
-  if (!tplvm__all_finite_2d(x, n, q, ldx))
-    return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "kernel: points not finite");
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, what);
+  if (!tplvm__all_finite_2d(x, n, q, ldx)) return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, what);
   return TPLVM_OK;
 }
 
@@ -4532,8 +4536,8 @@ TPLVM_DEF tplvm_result tplvm_kernel_matrix(const tplvm_context *ctx, const tplvm
   double *scr;
   tplvm_result r;
   if ((r = tplvm_kernel_validate(k)) < 0) return TPLVM__FAIL(ctx, r, "kernel: invalid");
-  if ((r = tplvm__check_points(ctx, n, q, x, ldx)) < 0) return r;
-  if ((r = tplvm__check_rect(ctx, n, n, kmat, ldk)) < 0) return r;
+  if ((r = tplvm__check_points(ctx, n, q, x, ldx, "kernel_matrix: x")) < 0) return r;
+  if ((r = tplvm__check_rect(ctx, n, n, kmat, ldk, "kernel_matrix: kmat")) < 0) return r;
   scr = (double *)tplvm__alloc(ctx, ((size_t)q + tplvm__kernel_scratch(k)) * n * sizeof(double));
   if (!scr) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "kernel: scratch");
   tplvm__kernel_plan(k, &plan);
@@ -4551,9 +4555,9 @@ TPLVM_DEF tplvm_result tplvm_kernel_cross(const tplvm_context *ctx, const tplvm_
   double *scr;
   tplvm_result r;
   if ((r = tplvm_kernel_validate(k)) < 0) return TPLVM__FAIL(ctx, r, "kernel: invalid");
-  if ((r = tplvm__check_points(ctx, n, q, x, ldx)) < 0) return r;
-  if ((r = tplvm__check_points(ctx, m, q, xs, ldxs)) < 0) return r;
-  if ((r = tplvm__check_rect(ctx, n, m, kmat, ldk)) < 0) return r;
+  if ((r = tplvm__check_points(ctx, n, q, x, ldx, "kernel_cross: x")) < 0) return r;
+  if ((r = tplvm__check_points(ctx, m, q, xs, ldxs, "kernel_cross: xs")) < 0) return r;
+  if ((r = tplvm__check_rect(ctx, n, m, kmat, ldk, "kernel_cross: kmat")) < 0) return r;
   scr = (double *)tplvm__alloc(ctx, ((size_t)q + tplvm__kernel_scratch(k)) * m * sizeof(double));
   if (!scr) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "kernel: scratch");
   tplvm__kernel_plan(k, &plan);
@@ -4585,7 +4589,7 @@ TPLVM_DEF tplvm_result tplvm_kernel_diag(const tplvm_kernel *k, int n, int q, co
   tplvm__kplan plan;
   tplvm_result r;
   if ((r = tplvm_kernel_validate(k)) < 0) return r;
-  if ((r = tplvm__check_points(NULL, n, q, x, ldx)) < 0) return r;
+  if ((r = tplvm__check_points(NULL, n, q, x, ldx, "kernel_diag: x")) < 0) return r;
   if (!d) return TPLVM_ERR_NULL_ARGUMENT;
   tplvm__kernel_plan(k, &plan);
   tplvm__kernel_diag(k, &plan, n, q, x, ldx, include_white, d);
@@ -4600,8 +4604,8 @@ TPLVM_DEF tplvm_result tplvm_kernel_gradient(const tplvm_context *ctx, const tpl
   double *scr, *dxt;
   tplvm_result r;
   if ((r = tplvm_kernel_validate(k)) < 0) return TPLVM__FAIL(ctx, r, "kernel: invalid");
-  if ((r = tplvm__check_points(ctx, n, q, x, ldx)) < 0) return r;
-  if ((r = tplvm__check_rect(ctx, n, n, g, ldg)) < 0) return r;
+  if ((r = tplvm__check_points(ctx, n, q, x, ldx, "kernel_gradient: x")) < 0) return r;
+  if ((r = tplvm__check_rect(ctx, n, n, g, ldg, "kernel_gradient: g")) < 0) return r;
   if (dx && lddx < (size_t)q) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "kernel: lddx");
   if (!tplvm__all_finite_2d(g, n, n, ldg))
     return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "kernel: G not finite");
@@ -4662,6 +4666,24 @@ TPLVM_DEF void tplvm_lbfgs_param_init(tplvm_lbfgs_param *p) {
   p->ftol = 1e-4;
   p->wolfe = 0.9;
   p->max_evaluations = 0;
+}
+
+/* The field a tplvm_lbfgs_param_validate code is about, for the log. */
+static const char *tplvm__lbfgs_field(tplvm_result r) {
+  switch (r) {
+    case TPLVM_ERR_INVALID_M: return "lbfgs param: m";
+    case TPLVM_ERR_INVALID_EPSILON: return "lbfgs param: epsilon";
+    case TPLVM_ERR_INVALID_PAST: return "lbfgs param: past";
+    case TPLVM_ERR_INVALID_DELTA: return "lbfgs param: delta";
+    case TPLVM_ERR_INVALID_MAX_ITERATIONS: return "lbfgs param: max_iterations";
+    case TPLVM_ERR_INVALID_MAX_LINESEARCH: return "lbfgs param: max_linesearch";
+    case TPLVM_ERR_INVALID_MIN_STEP: return "lbfgs param: min_step";
+    case TPLVM_ERR_INVALID_MAX_STEP: return "lbfgs param: max_step";
+    case TPLVM_ERR_INVALID_FTOL: return "lbfgs param: ftol";
+    case TPLVM_ERR_INVALID_WOLFE: return "lbfgs param: wolfe";
+    case TPLVM_ERR_INVALID_MAX_EVALUATIONS: return "lbfgs param: max_evaluations";
+    default: return "lbfgs param";
+  }
 }
 
 TPLVM_DEF tplvm_result tplvm_lbfgs_param_validate(const tplvm_lbfgs_param *p) {
@@ -4832,7 +4854,7 @@ TPLVM_DEF tplvm_result tplvm_lbfgs(const tplvm_context *ctx, int n, tplvm_real *
   else
     tplvm_lbfgs_param_init(&p);
   if ((status = tplvm_lbfgs_param_validate(&p)) < 0)
-    return TPLVM__FAIL(ctx, status, "lbfgs: invalid parameter");
+    return TPLVM__FAIL(ctx, status, tplvm__lbfgs_field(status));
   m = p.m;
   bytes = tplvm_lbfgs_workspace_size(n, m);
   if (!bytes) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "lbfgs: n too large");
@@ -5070,13 +5092,15 @@ TPLVM_DEF tplvm_result tplvm_check_gradient(const tplvm_context *ctx, tplvm_eval
    >>impl-priors
    ============================================================================================ */
 
-static tplvm_result tplvm__cov_validate(int n, const tplvm_lle_cov *c) {
+static tplvm_result tplvm__cov_validate(int n, const tplvm_lle_cov *c, int *node) {
   int used[TPLVM_COV_MAX_NODES], i, j;
+  *node = -1; /* the node at fault, for the message */
   if (!c) return TPLVM_ERR_NULL_ARGUMENT;
   if (c->n_nodes < 1 || c->n_nodes > TPLVM_COV_MAX_NODES) return TPLVM_ERR_INVALID_COVARIANCE;
   memset(used, 0, sizeof used);
   for (i = 0; i < c->n_nodes; ++i) {
     const tplvm_cov_node *nd = &c->node[i];
+    *node = i;
     switch (nd->type) {
       case TPLVM_COV_EUCLIDEAN:
         if (!nd->f || nd->dim < 1 || nd->ldf < (size_t)nd->dim) return TPLVM_ERR_INVALID_COVARIANCE;
@@ -5101,7 +5125,8 @@ static tplvm_result tplvm__cov_validate(int n, const tplvm_lle_cov *c) {
     }
   }
   for (i = 0; i < c->n_nodes - 1; ++i)
-    if (used[i] != 1) return TPLVM_ERR_INVALID_COVARIANCE;
+    if (used[i] != 1) return *node = i, TPLVM_ERR_INVALID_COVARIANCE;
+  *node = c->n_nodes - 1;
   return used[c->n_nodes - 1] ? TPLVM_ERR_INVALID_COVARIANCE : TPLVM_OK;
 }
 
@@ -5185,17 +5210,19 @@ static double tplvm__cov_eval(const tplvm_lle_cov *c, int i, int j, int l, doubl
 TPLVM_DEF tplvm_result tplvm_lle_weights(const tplvm_context *ctx, int n, const tplvm_lle_cov *cov,
                                          int k, tplvm_real reg, int *nbr, tplvm_real *w) {
   double val[TPLVM_COV_MAX_NODES], *scr, *dist, *cm, *wi;
-  int i, j, a, b;
+  int i, j, a, b, node;
   tplvm_result r;
-  if (!cov || !nbr || !w) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "lle: NULL argument");
+  if (!cov || !nbr || !w)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "lle_weights: cov, nbr or w NULL");
   if (n < 2) return TPLVM__FAIL(ctx, TPLVM_ERR_TOO_FEW_POINTS, "lle: n < 2");
   if (k < 1 || k >= n)
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_NEIGHBOURS, "lle: need 1 <= K < N");
   if (reg < 0.0) reg = 1e-3;
   if (!(reg <= DBL_MAX)) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_REGULARISER, "lle: regulariser");
-  if ((r = tplvm__cov_validate(n, cov)) < 0) return TPLVM__FAIL(ctx, r, "lle: covariance");
+  if ((r = tplvm__cov_validate(n, cov, &node)) < 0)
+    return TPLVM__FAILI(ctx, r, "lle_weights: covariance node", node);
   if (!tplvm__size_ok((size_t)n, (size_t)k, 2) || !tplvm__size_ok((size_t)k, (size_t)k, 2))
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "lle_weights");
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "lle_weights: n x k too large");
   /* scratch: distances n, C k x k, weights k, candidate order n (ints), results n k x 2 */
   scr =
       (double *)tplvm__alloc(ctx, ((size_t)n + (size_t)k * k + k + (size_t)n * k) * sizeof(double) +
@@ -5852,10 +5879,10 @@ static tplvm_result tplvm__ll_validate(const tplvm_context *ctx, const tplvm_gpl
     for (i = 0; i < desc->n * desc->ll_k; ++i) {
       t = desc->ll_nbr[c][i];
       if (t < 0 || t >= desc->n || t == i / desc->ll_k)
-        return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_NEIGHBOURS, "ll prior: neighbour index");
+        return TPLVM__FAILI(ctx, TPLVM_ERR_INVALID_NEIGHBOURS, "ll prior: ll_nbr of dimension", c);
     }
     if (!tplvm__all_finite(desc->ll_w[c], (size_t)desc->n * desc->ll_k))
-      return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "ll prior: weights");
+      return TPLVM__FAILI(ctx, TPLVM_ERR_NOT_FINITE, "ll prior: ll_w of dimension", c);
   }
   return any ? TPLVM_OK
              : TPLVM__FAIL(ctx, TPLVM_ERR_NO_DIMENSION, "ll prior: ll_nbr marks no dimension");
@@ -6033,10 +6060,10 @@ static tplvm_result tplvm__dyn_validate(const tplvm_context *ctx, const tplvm_gp
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_ACTIVITY, "gpdm: n_activities out of range");
   for (s = 0; s < dd->n_sequences; ++s) {
     if (dd->seq_length[s] < 2 || dd->seq_length[s] > desc->n - total)
-      return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SEQUENCE, "gpdm: sequence length");
+      return TPLVM__FAILI(ctx, TPLVM_ERR_INVALID_SEQUENCE, "gpdm: seq_length of sequence", s);
     total += dd->seq_length[s];
     if (dd->seq_activity && (dd->seq_activity[s] < 0 || dd->seq_activity[s] >= na))
-      return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_ACTIVITY, "gpdm: sequence activity");
+      return TPLVM__FAILI(ctx, TPLVM_ERR_INVALID_ACTIVITY, "gpdm: seq_activity of sequence", s);
   }
   if (total != desc->n)
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SEQUENCE, "gpdm: lengths do not sum to n");
@@ -6142,7 +6169,7 @@ static tplvm_result tplvm__bc_validate(const tplvm_context *ctx, const tplvm_gpl
       double big = 0.0;
       if (!kc) continue;
       if (!tplvm__all_finite(kc, n * n))
-        return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "bc: kernel matrix");
+        return TPLVM__FAILI(ctx, TPLVM_ERR_NOT_FINITE, "bc: bc_k of dimension", i);
       for (a = 0; a < n * n; ++a) big = fabs(kc[a]) > big ? fabs(kc[a]) : big;
       for (a = 0; a < n; ++a)
         for (b = 0; b < a; ++b)
@@ -6608,7 +6635,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_fit(tplvm_gplvm *m, const tplvm_lbfgs_param *
     prm = *param;
   else
     tplvm_lbfgs_param_init(&prm);
-  if ((r = tplvm_lbfgs_param_validate(&prm)) < 0) return TPLVM__FAIL(&m->ctx, r, "fit: param");
+  if ((r = tplvm_lbfgs_param_validate(&prm)) < 0)
+    return TPLVM__FAIL(&m->ctx, r, tplvm__lbfgs_field(r));
   np = tplvm_gplvm_num_params(m);
   wbytes = tplvm_lbfgs_workspace_size(np, prm.m);
   if (!wbytes)
@@ -6832,7 +6860,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
   n = m->n;
   d = m->d;
   q = m->q;
-  if ((r = tplvm__check_points(&m->ctx, count, q, xs, ldxs)) < 0) return r;
+  if ((r = tplvm__check_points(&m->ctx, count, q, xs, ldxs, "gplvm_predict: xs")) < 0) return r;
   if (!mean && !var) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NULL_ARGUMENT, "predict: no output");
   if (mean && ldmean < (size_t)d)
     return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_STRIDE, "predict: ldmean");
@@ -7322,7 +7350,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_save_file(const tplvm_gplvm *m, const char *p
   if (!m || !path)
     return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_save_file: m or path NULL");
   if ((r = tplvm__md_source(m, &s)) < 0) return r;
-  r = tplvm__io_save_file(&m->ctx, tplvm__md_write, &s, path);
+  r = tplvm__io_save_file(&m->ctx, tplvm__md_write, &s, path, "gplvm_save_file: path");
   tplvm__free(&m->ctx, s.g.params);
   return r;
 }
@@ -7418,9 +7446,9 @@ static void tplvm__dyn_predict_point(const tplvm_gplvm *m, int a, const double *
   *var = kxx > 1e-300 ? kxx : 1e-300;
 }
 
-static tplvm_result tplvm__check_dyn(const tplvm_gplvm *m) {
+static tplvm_result tplvm__check_dyn(const tplvm_gplvm *m, const char *what) {
   if (!m) return TPLVM_ERR_NULL_ARGUMENT;
-  if (!m->n_act) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NO_DYNAMICS, "model has no dynamics");
+  if (!m->n_act) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NO_DYNAMICS, what);
   return TPLVM_OK;
 }
 
@@ -7431,12 +7459,13 @@ TPLVM_DEF tplvm_result tplvm_gplvm_dynamics_predict(const tplvm_gplvm *m, int ac
   double *scr, mu[TPLVM_MAX_LATENT], *mp, vv;
   int i, q;
   tplvm_result r;
-  if ((r = tplvm__check_dyn(m)) < 0) return r;
+  if ((r = tplvm__check_dyn(m, "gplvm_dynamics_predict: model without dynamics")) < 0) return r;
   q = m->q;
   if (activity < 0 || activity >= m->n_act)
     return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_INVALID_ACTIVITY,
                        "gplvm_dynamics_predict: activity");
-  if ((r = tplvm__check_points(&m->ctx, count, q, x, ldx)) < 0) return r;
+  if ((r = tplvm__check_points(&m->ctx, count, q, x, ldx, "gplvm_dynamics_predict: x")) < 0)
+    return r;
   if (!mean && !var)
     return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT,
                        "gplvm_dynamics_predict: mean or var NULL");
@@ -7476,7 +7505,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_mixture_weights(const tplvm_gplvm *m, const t
                                                    tplvm_real *w) {
   double *scr;
   tplvm_result r;
-  if ((r = tplvm__check_dyn(m)) < 0) return r;
+  if ((r = tplvm__check_dyn(m, "gplvm_mixture_weights: model without dynamics")) < 0) return r;
   if (!x || !w)
     return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT,
                        "gplvm_mixture_weights: x or w NULL");
@@ -7500,7 +7529,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_simulate(const tplvm_gplvm *m, const tplvm_re
   double *scr, *mu, *s2, *w;
   int t, a, c, q, na;
   tplvm_result r;
-  if ((r = tplvm__check_dyn(m)) < 0) return r;
+  if ((r = tplvm__check_dyn(m, "gplvm_simulate: model without dynamics")) < 0) return r;
   if (!x0 || !xs)
     return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_simulate: x0 or xs NULL");
   if (steps < 1)
@@ -7759,10 +7788,13 @@ static tplvm_result tplvm__infer_check(const tplvm_gplvm *m, const tplvm_infer_d
     for (c = 0; c < m->d; ++c) {
       double v = d->y[(size_t)t * d->ldy + c];
       if (v != v) continue;
-      if (fabs(v) > DBL_MAX) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_FINITE, "infer: Inf in y");
+      if (fabs(v) > DBL_MAX)
+        return TPLVM__FAILI(&m->ctx, TPLVM_ERR_NOT_FINITE, "infer: Inf in y, frame", t);
       seen = 1;
     }
-    if (!seen) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NO_OBSERVED, "infer: frame all missing");
+    if (!seen)
+      return TPLVM__FAILI(&m->ctx, TPLVM_ERR_NO_OBSERVED, "infer: every channel missing in frame",
+                          t);
   }
   if (d->x_start && !tplvm__all_finite_2d(d->x_start, d->T, m->q, d->ld_start))
     return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_FINITE, "infer: x_start");
@@ -7770,7 +7802,8 @@ static tplvm_result tplvm__infer_check(const tplvm_gplvm *m, const tplvm_infer_d
     *prm = *d->param;
   else
     tplvm_lbfgs_param_init(prm);
-  if ((r = tplvm_lbfgs_param_validate(prm)) < 0) return TPLVM__FAIL(&m->ctx, r, "infer: param");
+  if ((r = tplvm_lbfgs_param_validate(prm)) < 0)
+    return TPLVM__FAIL(&m->ctx, r, tplvm__lbfgs_field(r));
   if (!tplvm__size_ok((size_t)d->T, (size_t)m->d + 4u * m->q, 2))
     return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_SIZE, "infer: T too large");
   return TPLVM_OK;
@@ -8248,7 +8281,7 @@ TPLVM_DEF tplvm_result tplvm_bvh_load(const tplvm_context *ctx, const char *text
   if (r < 0) {
     if (err) *err = P.err;
     tplvm_motion_destroy(P.b);
-    return TPLVM__FAIL(ctx, r, "bvh: parse");
+    return TPLVM__FAIL(ctx, r, r == TPLVM_ERR_PARSE ? "bvh_load: parse" : "bvh_load");
   }
   if (err) {
     err->line = 0;
@@ -8418,12 +8451,12 @@ TPLVM_DEF tplvm_result tplvm_bvh_save(const tplvm_motion *b, unsigned flags, cha
     return TPLVM__FAIL(TPLVM__CTX(b), TPLVM_ERR_NULL_ARGUMENT, "bvh_save: b or size NULL");
   if ((r = tplvm__skel_check(b)) < 0) return TPLVM__FAIL(TPLVM__CTX(b), r, "bvh_save: skeleton");
   if (flags > TPLVM_BVH_OWN_CHANNELS)
-    return TPLVM__FAIL(&b->ctx, TPLVM_ERR_INVALID_ENUM, "bvh: flags");
+    return TPLVM__FAIL(&b->ctx, TPLVM_ERR_INVALID_ENUM, "bvh_save: flags");
   if (b->n_frames > 0 && !b->motion)
     return TPLVM__FAIL(TPLVM__CTX(b), TPLVM_ERR_NULL_ARGUMENT, "bvh_save: motion NULL");
   for (i = 0; i < b->n_joints; ++i) {
     if (!tplvm__joint_plain(&b->joints[i]))
-      return TPLVM__FAILI(&b->ctx, TPLVM_ERR_NOT_BVH_READY, "bvh: joint", i);
+      return TPLVM__FAILI(&b->ctx, TPLVM_ERR_NOT_BVH_READY, "bvh_save: joint", i);
     if (!tplvm__bvh_name_ok(b->joints[i].name, flags))
       return TPLVM__FAILI(TPLVM__CTX(b), TPLVM_ERR_JOINT_NAME, "bvh_save: name of joint", i);
     if (tplvm__bvh_layout(&b->joints[i], flags, ch, src, add) < 0)
@@ -8494,13 +8527,13 @@ TPLVM_DEF tplvm_result tplvm_bvh_save_file(const tplvm_motion *b, unsigned flags
   tplvm_result r;
   if (!b || !path)
     return TPLVM__FAIL(TPLVM__CTX(b), TPLVM_ERR_NULL_ARGUMENT, "bvh_save_file: b or path NULL");
-  if ((r = tplvm_bvh_save(b, flags, NULL, 0, &size)) < 0) return r;
+  if ((r = tplvm_bvh_save(b, flags, NULL, 0, &size)) < 0) return r; /* logged there */
   buf = (char *)tplvm__alloc(&b->ctx, size ? size : 1);
   if (!buf) return TPLVM__FAIL(TPLVM__CTX(b), TPLVM_ERR_OUT_OF_MEMORY, "bvh_save_file: allocation");
   r = tplvm_bvh_save(b, flags, buf, size, &size);
   if (r == TPLVM_OK) r = tplvm__write_file(path, buf, size);
   tplvm__free(&b->ctx, buf);
-  return r;
+  return r < 0 ? TPLVM__FAIL(&b->ctx, r, "bvh_save_file: path") : r;
 }
 #endif
 
@@ -9180,6 +9213,7 @@ TPLVM_DEF tplvm_result tplvm_asf_load(const tplvm_context *ctx, const char *text
 
 typedef struct tplvm__amcp {
   const tplvm_motion *s;
+  const tplvm_context *ctx; /* the caller's: frames are the result's, allocated from it */
   tplvm__asf_rd R;
   int *slot, *stamp;             /* name index over s->joints; per joint the last frame naming it */
   double *v;                     /* fcap frames x n_channels */
@@ -9216,10 +9250,10 @@ static tplvm_result tplvm__amc_frame(tplvm__amcp *P, long num) {
     if (nc > P->maxf) nc = P->maxf;
     if (nc < (size_t)P->nf + 1) nc = (size_t)P->nf + 1;
     if (nc > (size_t)-1 / sizeof(double) / nch) return TPLVM_ERR_OUT_OF_MEMORY;
-    nv = (double *)tplvm__alloc(&P->s->ctx, nc * nch * sizeof(double));
+    nv = (double *)tplvm__alloc(P->ctx, nc * nch * sizeof(double));
     if (!nv) return TPLVM_ERR_OUT_OF_MEMORY;
     if (P->v) memcpy(nv, P->v, (size_t)P->nf * nch * sizeof(double));
-    tplvm__free(&P->s->ctx, P->v);
+    tplvm__free(P->ctx, P->v);
     P->v = nv;
     P->fcap = nc;
   }
@@ -9287,22 +9321,23 @@ TPLVM_DEF tplvm_result tplvm_amc_load(const tplvm_context *ctx, const tplvm_moti
   tplvm_result r = TPLVM_OK;
   int j, c;
   if (!s || !text || !out || !s->joints)
-    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "amc: skeleton, text or out");
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "amc_load: skeleton, text or out");
   if (s->n_joints < 1 || s->n_joints > TPLVM_MAX_JOINTS || s->n_channels < 0 ||
       s->n_channels > 6 * TPLVM_MAX_JOINTS)
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "amc: skeleton sizes");
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "amc_load: skeleton sizes");
   for (j = 0; j < s->n_joints; ++j) { /* the channel layout must be sound to write into */
     const tplvm_joint *jt = &s->joints[j];
     if (jt->n_channels < 0 || jt->n_channels > 6 || jt->first_channel < 0 ||
         jt->first_channel > s->n_channels - jt->n_channels ||
         !memchr(jt->name, 0, TPLVM_JOINT_NAME))
-      return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "amc: skeleton channel layout");
+      return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "amc_load: skeleton channel layout");
     for (c = 0; c < jt->n_channels; ++c)
       if ((int)jt->channel[c] < 0 || (int)jt->channel[c] >= TPLVM_CH_COUNT)
-        return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "amc: skeleton channel layout");
+        return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "amc_load: skeleton channel layout");
   }
   memset(&P, 0, sizeof P);
   P.s = s;
+  P.ctx = ctx;
   P.R.p = text;
   P.R.end = text + len;
   P.R.line = 1;
@@ -9319,7 +9354,8 @@ TPLVM_DEF tplvm_result tplvm_amc_load(const tplvm_context *ctx, const tplvm_moti
       int where = 0;
       if (tplvm__asf_find(P.slot, (const char *)s->joints + offsetof(tplvm_joint, name),
                           sizeof(tplvm_joint), nm, strlen(nm), &where) >= 0)
-        r = TPLVM__FAIL(ctx, TPLVM_ERR_JOINT_NAME, "amc: two joints of the skeleton have one name");
+        r = TPLVM__FAIL(ctx, TPLVM_ERR_JOINT_NAME,
+                        "amc_load: two joints of the skeleton have one name");
       P.slot[where] = j + 1;
       if (s->joints[j].n_channels) P.need++;
     }
@@ -9358,7 +9394,9 @@ TPLVM_DEF tplvm_result tplvm_amc_load(const tplvm_context *ctx, const tplvm_moti
   tplvm__free(ctx, P.v);
   if (r < 0) {
     if (err) *err = P.err;
-    return TPLVM__FAIL(ctx, r, "amc: parse");
+    return r == TPLVM_ERR_JOINT_NAME
+               ? r /* logged where found */
+               : TPLVM__FAIL(ctx, r, r == TPLVM_ERR_PARSE ? "amc_load: parse" : "amc_load");
   }
   if (err) {
     err->line = 0;
@@ -9606,18 +9644,18 @@ TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_context *ctx, const tplvm
   tplvm_result r = tplvm__skel_check(m);
   int j, c, nc = 0, f;
   double sc = 1.0;
-  if (r < 0) return TPLVM__FAIL(ctx, r, "to_bvh: motion");
+  if (r < 0) return TPLVM__FAIL(ctx, r, "motion_to_bvh: motion");
   if (!out || (m->n_frames > 0 && !m->motion))
-    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "to_bvh: out or motion");
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "motion_to_bvh: out or motion");
   if ((int)unit < 0 || unit >= TPLVM_UNIT_COUNT)
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_ENUM, "to_bvh: unit");
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_ENUM, "motion_to_bvh: unit");
   if (unit != TPLVM_UNIT_KEEP) {
     if (!(m->metres_per_unit > 0.0) || !(m->metres_per_unit <= DBL_MAX))
-      return TPLVM__FAIL(ctx, TPLVM_ERR_UNKNOWN_UNIT, "to_bvh: length unit");
+      return TPLVM__FAIL(ctx, TPLVM_ERR_UNKNOWN_UNIT, "motion_to_bvh: length unit");
     sc = m->metres_per_unit * (unit == TPLVM_UNIT_CENTIMETRES ? 100.0 : 1.0);
   }
   b = (tplvm_motion *)tplvm__alloc(ctx, sizeof *b);
-  if (!b) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "to_bvh: object");
+  if (!b) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "motion_to_bvh: object");
   *b = *m;
   if (ctx)
     b->ctx = *ctx;
@@ -9627,7 +9665,7 @@ TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_context *ctx, const tplvm
   b->joints = (tplvm_joint *)tplvm__alloc(ctx, (size_t)m->n_joints * sizeof(tplvm_joint));
   if (!b->joints) {
     tplvm__free(ctx, b);
-    return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "to_bvh: joints");
+    return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "motion_to_bvh: joints");
   }
   for (j = 0; j < m->n_joints; ++j) { /* position channels as they were, then Z Y X rotation */
     const tplvm_joint *s = &m->joints[j];
@@ -9663,7 +9701,7 @@ TPLVM_DEF tplvm_result tplvm_motion_to_bvh(const tplvm_context *ctx, const tplvm
   if (!b->motion) {
     tplvm__free(ctx, b->joints);
     tplvm__free(ctx, b);
-    return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "to_bvh: motion");
+    return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "motion_to_bvh: motion");
   }
   for (f = 0; f < m->n_frames; ++f) {
     const double *src = m->motion + (size_t)f * m->n_channels;
@@ -9699,20 +9737,21 @@ TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_context *ctx, const tplvm
   tplvm_motion *b;
   tplvm_result r = tplvm__skel_check(sk);
   int t;
-  if (r < 0) return TPLVM__FAIL(ctx, r, "motion: skeleton");
-  if (!ch || !out) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "motion: channels or out");
-  if (T < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "motion: T < 1");
+  if (r < 0) return TPLVM__FAIL(ctx, r, "motion_create: skeleton");
+  if (!ch || !out)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "motion_create: channels or out");
+  if (T < 1) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "motion_create: T < 1");
   if (ldc < (size_t)sk->n_channels)
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "motion: ldc < n_channels");
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "motion_create: ldc < n_channels");
   if (!(frame_time > 0.0) || !tplvm__all_finite(&frame_time, 1))
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FRAME_TIME, "motion: frame_time");
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FRAME_TIME, "motion_create: frame_time");
   for (t = 0; t < T; ++t)
     if (!tplvm__all_finite(ch + (size_t)t * ldc, (size_t)sk->n_channels))
-      return TPLVM__FAILI(ctx, TPLVM_ERR_NOT_FINITE, "motion: channels of frame", t);
+      return TPLVM__FAILI(ctx, TPLVM_ERR_NOT_FINITE, "motion_create: channels of frame", t);
   if (!tplvm__size_ok((size_t)T, (size_t)sk->n_channels + 1, sizeof(double)))
-    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "motion: too large");
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "motion_create: too large");
   b = (tplvm_motion *)tplvm__alloc(ctx, sizeof *b);
-  if (!b) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "motion: object");
+  if (!b) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "motion_create: object");
   *b = *sk;
   if (ctx)
     b->ctx = *ctx;
@@ -9726,7 +9765,7 @@ TPLVM_DEF tplvm_result tplvm_motion_create(const tplvm_context *ctx, const tplvm
     tplvm__free(ctx, b->joints);
     tplvm__free(ctx, b->motion);
     tplvm__free(ctx, b);
-    return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "motion: channels");
+    return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "motion_create: channels");
   }
   memcpy(b->joints, sk->joints, (size_t)sk->n_joints * sizeof(tplvm_joint));
   for (t = 0; t < T; ++t)
@@ -9985,10 +10024,13 @@ TPLVM_DEF tplvm_result tplvm_features_create(const tplvm_context *ctx,
     if (motions[i]->n_frames > maxf) maxf = motions[i]->n_frames;
     total += (size_t)(motions[i]->n_frames > 0 ? motions[i]->n_frames : 0);
   }
-  if (r == TPLVM_OK && total < 1) r = TPLVM_ERR_INVALID_SIZE;
   if (r < 0) {
     tplvm__free(ctx, f);
-    return TPLVM__FAIL(ctx, r, "features: motions");
+    return TPLVM__FAILI(ctx, r, "features_create: motion", i - 1);
+  }
+  if (total < 1) {
+    tplvm__free(ctx, f);
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "features_create: no frames in the motions");
   }
   buf = (double *)tplvm__alloc(ctx, ((size_t)maxf * f->dim + 2u * f->dim + nc) * sizeof(double));
   if (!buf) {
@@ -10053,8 +10095,7 @@ TPLVM_DEF tplvm_result tplvm_features_encode(const tplvm_features *f, const tplv
     return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT, "features_encode: f or m or y NULL");
   if (ldy < (size_t)f->dim)
     return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_INVALID_STRIDE, "features_encode: ldy < dim");
-  if ((r = tplvm__feat_match(f, m)) < 0)
-    return TPLVM__FAIL(TPLVM__CTX(f), r, "features_encode: motion of another skeleton");
+  if ((r = tplvm__feat_match(f, m)) < 0) return TPLVM__FAIL(TPLVM__CTX(f), r, "features_encode: m");
   if (m->n_frames < 1)
     return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_INVALID_SIZE, "features_encode: n_frames < 1");
   tplvm__feat_raw(f, m, y, ldy);
@@ -10074,7 +10115,7 @@ TPLVM_DEF tplvm_result tplvm_features_root_state(const tplvm_features *f, const 
     return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT,
                        "features_root_state: f or m or s NULL");
   if ((r = tplvm__feat_match(f, m)) < 0)
-    return TPLVM__FAIL(TPLVM__CTX(f), r, "features_root_state: motion of another skeleton");
+    return TPLVM__FAIL(TPLVM__CTX(f), r, "features_root_state: m");
   if (f->absolute)
     return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_ROOT_CHANNELS, "features_root_state: absolute");
   if (frame < 0 || frame >= m->n_frames)
@@ -10263,7 +10304,10 @@ TPLVM_DEF tplvm_result tplvm_features_save(const tplvm_features *f, void *buf, s
                                            size_t *size) {
   if (!f || !size)
     return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT, "features_save: f or size NULL");
-  return tplvm__io_save(tplvm__feat_write, f, buf, cap, size);
+  {
+    tplvm_result r = tplvm__io_save(tplvm__feat_write, f, buf, cap, size);
+    return r < 0 ? TPLVM__FAIL(&f->ctx, r, "features_save: cap") : r;
+  }
 }
 
 TPLVM_DEF tplvm_result tplvm_features_load(const tplvm_context *ctx, const void *buf, size_t size,
@@ -10298,7 +10342,7 @@ TPLVM_DEF tplvm_result tplvm_features_save_file(const tplvm_features *f, const c
   if (!f || !path)
     return TPLVM__FAIL(TPLVM__CTX(f), TPLVM_ERR_NULL_ARGUMENT,
                        "features_save_file: f or path NULL");
-  return tplvm__io_save_file(&f->ctx, tplvm__feat_write, f, path);
+  return tplvm__io_save_file(&f->ctx, tplvm__feat_write, f, path, "features_save_file: path");
 }
 
 static tplvm_result tplvm__features_load_any(const tplvm_context *ctx, const void *buf, size_t len,
@@ -10575,37 +10619,47 @@ static tplvm_real tplvm__anim_eval(void *user, const tplvm_real *v, tplvm_real *
   return lp + ld + ls + lc;
 }
 
-static tplvm_result tplvm__anim_check(const tplvm_animate_desc *d) {
+/* The description checked, each failure logged (to the model's context) naming its field or
+   the constraint's index; what names the caller. */
+static tplvm_result tplvm__anim_check(const tplvm_animate_desc *d, const char *what) {
+  const tplvm_context *ctx = d && d->model ? &d->model->ctx : NULL;
   const tplvm_gplvm *m;
   const tplvm_features *f;
   int i;
   tplvm_result r;
   if (!d || !d->model || !d->features || !d->skeleton || !d->constraints)
-    return TPLVM_ERR_NULL_ARGUMENT;
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, what); /* desc, model, features, ... */
   m = d->model;
   f = d->features;
-  if (!m->n_act) return TPLVM_ERR_NO_DYNAMICS;
-  if (d->activity < 0 || d->activity >= m->n_act) return TPLVM_ERR_INVALID_ACTIVITY;
-  if (d->T < 2 || d->n_constraints < 1 || d->T > (1 << 24)) return TPLVM_ERR_INVALID_SIZE;
-  if (f->absolute) return TPLVM_ERR_ROOT_CHANNELS;
-  if (f->dim != m->d) return TPLVM_ERR_SKELETON_MISMATCH;
-  if ((r = tplvm__skel_check(d->skeleton)) < 0) return r;
+  if (!m->n_act) return TPLVM__FAIL(ctx, TPLVM_ERR_NO_DYNAMICS, "animate: model without dynamics");
+  if (d->activity < 0 || d->activity >= m->n_act)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_ACTIVITY, "animate: activity");
+  if (d->T < 2 || d->n_constraints < 1 || d->T > (1 << 24))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "animate: T or n_constraints");
+  if (f->absolute)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_ROOT_CHANNELS, "animate: absolute-root features");
+  if (f->dim != m->d)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_SKELETON_MISMATCH, "animate: features of another dimension");
+  if ((r = tplvm__skel_check(d->skeleton)) < 0) return TPLVM__FAIL(ctx, r, "animate: skeleton");
   { /* the skeleton's layout must be the features' (its frames, if any, are not used) */
     tplvm_motion sk = *d->skeleton;
     sk.n_frames = 0;
-    if ((r = tplvm__feat_match(f, &sk)) < 0) return r;
+    if ((r = tplvm__feat_match(f, &sk)) < 0)
+      return TPLVM__FAIL(ctx, r, "animate: skeleton and features");
   }
   if (!(d->units_per_metre >= 0.0) || !(d->tolerance >= 0.0) || !(d->smooth_sigma2 >= 0.0) ||
       !tplvm__all_finite(&d->units_per_metre, 1) || !tplvm__all_finite(&d->tolerance, 1) ||
       !tplvm__all_finite(&d->smooth_sigma2, 1))
-    return TPLVM_ERR_INVALID_ANIMATE_SCALE;
-  if (d->max_rounds < 0 || d->max_starts < 0) return TPLVM_ERR_INVALID_COUNT;
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_ANIMATE_SCALE,
+                       "animate: units_per_metre, tolerance or smooth_sigma2");
+  if (d->max_rounds < 0 || d->max_starts < 0)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_COUNT, "animate: max_rounds or max_starts");
   for (i = 0; i < d->n_constraints; ++i) {
     const tplvm_constraint *c = &d->constraints[i];
     if (c->frame < 0 || c->frame >= d->T || c->joint < 0 || c->joint >= d->skeleton->n_joints ||
         (c->end_site != 0 && c->end_site != 1) ||
         (c->end_site && !d->skeleton->joints[c->joint].has_end) || !tplvm__all_finite(c->target, 3))
-      return TPLVM_ERR_INVALID_CONSTRAINT;
+      return TPLVM__FAILI(ctx, TPLVM_ERR_INVALID_CONSTRAINT, "animate: constraint", i);
   }
   return TPLVM_OK;
 }
@@ -10806,7 +10860,9 @@ TPLVM_DEF tplvm_result tplvm_animate(const tplvm_animate_desc *d, tplvm_real *y,
   int t, c, round, rounds, best_frame = 0, window = 0, fw, sd;
   double start_res = 0.0;
   void *work;
-  if ((r = tplvm__anim_check(d)) < 0) return TPLVM__FAIL(ctx, r, "animate: desc");
+  if ((r = tplvm__anim_check(d, "animate: desc, model, features, skeleton or constraints NULL")) <
+      0)
+    return r;
   if (!y || !start) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "animate: y or start");
   if (ldy < (size_t)d->model->d || (x && ldx < (size_t)d->model->q))
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "animate: leading dimension");
@@ -10816,7 +10872,7 @@ TPLVM_DEF tplvm_result tplvm_animate(const tplvm_animate_desc *d, tplvm_real *y,
     tplvm_lbfgs_param_init(&prm);
     prm.max_iterations = 500;
   }
-  if ((r = tplvm_lbfgs_param_validate(&prm)) < 0) return TPLVM__FAIL(ctx, r, "animate: param");
+  if ((r = tplvm_lbfgs_param_validate(&prm)) < 0) return TPLVM__FAIL(ctx, r, tplvm__lbfgs_field(r));
   nv = (size_t)d->T * (d->model->d + d->model->q) + 3;
   wbytes = tplvm_lbfgs_workspace_size((int)nv, prm.m);
   nd = tplvm__anim_doubles(d);
@@ -10903,16 +10959,20 @@ TPLVM_DEF tplvm_result tplvm_animate_objective(const tplvm_animate_desc *d, cons
   tplvm_result r;
   size_t nv, nd;
   double *blk, val;
-  if ((r = tplvm__anim_check(d)) < 0)
-    return TPLVM__FAIL(d && d->model ? &d->model->ctx : NULL, r, "animate_objective: desc");
-  if (!v || !f) return TPLVM_ERR_NULL_ARGUMENT;
+  if ((r = tplvm__anim_check(
+           d, "animate_objective: desc, model, features, skeleton or constraints NULL")) < 0)
+    return r;
+  if (!v || !f)
+    return TPLVM__FAIL(&d->model->ctx, TPLVM_ERR_NULL_ARGUMENT, "animate_objective: v or f NULL");
   if (!(mu >= 0.0) || !tplvm__all_finite(&mu, 1))
-    return TPLVM__FAIL(&d->model->ctx, TPLVM_ERR_INVALID_PENALTY, "animate: mu");
+    return TPLVM__FAIL(&d->model->ctx, TPLVM_ERR_INVALID_PENALTY, "animate_objective: mu");
   nv = (size_t)d->T * (d->model->d + d->model->q) + 3;
-  if (!tplvm__all_finite(v, nv)) return TPLVM_ERR_NOT_FINITE;
+  if (!tplvm__all_finite(v, nv))
+    return TPLVM__FAIL(&d->model->ctx, TPLVM_ERR_NOT_FINITE, "animate_objective: v not finite");
   nd = tplvm__anim_doubles(d);
   blk = (double *)tplvm__alloc(&d->model->ctx, (nd + nv) * sizeof(double));
-  if (!blk) return TPLVM_ERR_OUT_OF_MEMORY;
+  if (!blk)
+    return TPLVM__FAIL(&d->model->ctx, TPLVM_ERR_OUT_OF_MEMORY, "animate_objective: scratch");
   tplvm__anim_setup(&A, d, blk);
   A.mu = mu;
   memset(A.lam, 0, 3u * A.nk * sizeof(double));
@@ -11154,7 +11214,7 @@ TPLVM_DEF tplvm_result tplvm_runtime_create(const tplvm_context *ctx, const tplv
   if (r == TPLVM_OK && desc && desc->skeleton) r = tplvm__skel_copy(ctx, desc->skeleton, &rt->skel);
   if (r < 0) {
     tplvm_runtime_destroy(rt);
-    return TPLVM__FAIL(ctx, r, "runtime: model");
+    return TPLVM__FAIL(ctx, r, "runtime_create: arrays and copies");
   }
   np = (size_t)m->act_off[m->n_act];
   rt->kernel = m->kernel;
@@ -11366,7 +11426,7 @@ TPLVM_DEF tplvm_result tplvm_runtime_save_file(const tplvm_runtime *rt, const ch
   if (!rt || !path)
     return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT,
                        "runtime_save_file: rt or path NULL");
-  return tplvm__io_save_file(&rt->ctx, tplvm__rt_write, rt, path);
+  return tplvm__io_save_file(&rt->ctx, tplvm__rt_write, rt, path, "runtime_save_file: path");
 }
 
 static tplvm_result tplvm__runtime_load_any(const tplvm_context *ctx, const void *buf, size_t len,
@@ -11627,11 +11687,16 @@ TPLVM_DEF tplvm_result tplvm_runtime_state_start(const tplvm_runtime *rt, tplvm_
     return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT,
                        "runtime_state_start: rt or st or x NULL");
   if (st->rt != rt)
-    return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
+    return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH,
+                       "runtime_state_start: state of another runtime");
   if (!tplvm__all_finite(x, (size_t)rt->q) ||
       (root && (!tplvm__all_finite(root->position, 3) || !tplvm__all_finite(&root->heading, 1))))
-    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NOT_FINITE, "runtime_state_start");
-  return tplvm__rts_begin(rt, st, x, root, 1);
+    return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NOT_FINITE,
+                       "runtime_state_start: x or root not finite");
+  {
+    tplvm_result r = tplvm__rts_begin(rt, st, x, root, 1);
+    return r < 0 ? TPLVM__FAIL(&rt->ctx, r, "runtime_state_start: the pose at x") : r;
+  }
 }
 
 TPLVM_DEF tplvm_result tplvm_runtime_advance(const tplvm_runtime *rt, tplvm_runtime_state *st) {
@@ -11641,7 +11706,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_advance(const tplvm_runtime *rt, tplvm_runt
   if (!rt || !st)
     return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT, "runtime_advance: rt or st NULL");
   if (st->rt != rt)
-    return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
+    return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH,
+                       "runtime_advance: state of another runtime");
   tplvm__rt_step(rt, st->scr, st->x, xn, w);
   tplvm__rt_pose(rt, st->scr, xn, st->pose);
   ok = tplvm__all_finite(xn, (size_t)rt->q) && tplvm__all_finite(st->pose, (size_t)rt->d);
@@ -11677,7 +11743,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_state_frame(const tplvm_runtime *rt,
     return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT,
                        "runtime_state_frame: rt or st NULL");
   if (st->rt != rt)
-    return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
+    return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH,
+                       "runtime_state_frame: state of another runtime");
   if (channels && !rt->feat)
     return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NO_FEATURES,
                        "runtime_state_frame: channels without a feature mapping");
@@ -11699,7 +11766,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_state_fk(const tplvm_runtime *rt,
     return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT,
                        "runtime_state_fk: rt or st or pos or rot NULL");
   if (st->rt != rt)
-    return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
+    return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH,
+                       "runtime_state_fk: state of another runtime");
   if (!rt->skel)
     return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NO_SKELETON, "runtime_state_fk: no skeleton");
   tplvm__fk_run(rt->skel, st->ch, pos, rot); /* the skeleton was checked at load */
@@ -11712,7 +11780,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_pose(const tplvm_runtime *rt, tplvm_runtime
     return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT,
                        "runtime_pose: rt or st or x or pose NULL");
   if (st->rt != rt)
-    return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
+    return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH,
+                       "runtime_pose: state of another runtime");
   if (!tplvm__all_finite(x, (size_t)rt->q))
     return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NOT_FINITE, "runtime_pose: x not finite");
   tplvm__rt_pose(rt, st->scr, x, st->spare);
@@ -11730,7 +11799,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_step(const tplvm_runtime *rt, tplvm_runtime
     return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NULL_ARGUMENT,
                        "runtime_step: rt or st or x or x_next NULL");
   if (st->rt != rt)
-    return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH, "runtime: state of another runtime");
+    return TPLVM__FAIL(&rt->ctx, TPLVM_ERR_STATE_MISMATCH,
+                       "runtime_step: state of another runtime");
   if (!tplvm__all_finite(x, (size_t)rt->q))
     return TPLVM__FAIL(TPLVM__CTX(rt), TPLVM_ERR_NOT_FINITE, "runtime_step: x not finite");
   tplvm__rt_step(rt, st->scr, x, xn, lw);

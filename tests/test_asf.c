@@ -793,6 +793,28 @@ static void test_cmu_files(void **state) {
          lawrence ? "; 35_01 matches Lawrence's 90 preprocessed rows exactly" : "");
 }
 
+/* tplvm_amc_load allocates the whole result, frames included, from the context it is given,
+   not from the skeleton's: the skeleton's allocator sees no call, and destroying the result
+   returns every byte to the caller's. */
+static void test_amc_context(void **state) {
+  test_alloc as, am;
+  tplvm_context cs = test_context(&as, TPLVM_BACKEND_DEFAULT), cm = test_context(&am, TPLVM_BACKEND_DEFAULT);
+  tplvm_motion *s = NULL, *m = NULL;
+  long skel_calls;
+  (void)state;
+  assert_int_equal(tplvm_asf_load(&cs, ASF, strlen(ASF), &s, NULL), TPLVM_OK);
+  skel_calls = as.calls;
+  assert_int_equal(tplvm_amc_load(&cm, s, AMC, strlen(AMC), &m, NULL), TPLVM_OK);
+  assert_int_equal(as.calls, skel_calls);
+  assert_true(am.calls > 0);
+  assert_true(m->ctx.allocator.user_data == &am);
+  assert_int_equal(m->n_frames, 2);
+  tplvm_motion_destroy(m);
+  assert_int_equal(am.live, 0);
+  tplvm_motion_destroy(s);
+  assert_int_equal(as.live, 0);
+}
+
 /* The 0.9.0 names: tplvm_asf_parse and tplvm_amc_parse (with the skeleton's context) forward to
    the loaders and give the same motion. */
 #if defined(__GNUC__) || defined(__clang__)
@@ -837,6 +859,7 @@ int tplvm_test_asf(void) {
     cmocka_unit_test(test_alloc_sweep),
     cmocka_unit_test(test_bounded_memory),
     cmocka_unit_test(test_cmu_files),
+    cmocka_unit_test(test_amc_context),
     cmocka_unit_test(test_deprecated_names),
   };
   return cmocka_run_group_tests_name("asf", tests, NULL, NULL);
