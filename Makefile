@@ -20,7 +20,8 @@
 #   make compile-matrix  C99/C11/C++11 with gcc and clang, -Werror, static TUs, link check
 #   make check-blender   Blender's importer on the BVH we write ($(OUT), CMU ASF/AMC), vs tplvm_fk
 #   make sanitize        the suite under ASan+UBSan;   make valgrind: under memcheck
-#   make tsan            the runtime tests (threads stepping characters on one model) under TSan
+#   make tsan            the runtime tests (threads stepping characters on one model) and the
+#                        parallel tests (products split across the pthreads pool) under TSan
 #   make bench           linear-algebra and objective timings, built-in vs OpenBLAS
 #   make fuzz-bvh, fuzz-asf, fuzz-runtime, fuzz-model   libFuzzer + ASan on the loaders
 #                        (FUZZ_SECONDS=60); make fuzz-all: all four in turn, logs in build/;
@@ -89,7 +90,7 @@ sanitize: deps deps-openblas | $(BUILD)
 
 tsan: deps | $(BUILD)
 	@sh tests/setup.sh fuzzer
-	clang -std=c99 $(WARN) -O1 -g -fsanitize=thread -I. -Itests tests/test_runtime.c tests/tsan_main.c \
+	clang -std=c99 $(WARN) -O1 -g -fsanitize=thread -I. -Itests tests/test_runtime.c tests/test_parallel.c tests/tsan_main.c \
 	  tests/impl.c -o $(BUILD)/tests-tsan -lcmocka -lm -pthread
 	TPLVM_DATA=$(DATA) TSAN_OPTIONS=halt_on_error=1 ./$(BUILD)/tests-tsan
 
@@ -199,7 +200,7 @@ check-report-optional:
 	else echo "check-report: skipped (no chromium; sh tests/setup.sh chromium installs it)"; fi
 
 $(BUILD)/bench: bench/bench.c tplvm.h | $(BUILD)
-	$(CC) -std=c99 $(WARN) -O3 -march=native -DTPLVM_USE_OPENBLAS -I. $< -o $@ $(BLAS_LIBS) -lm
+	$(CC) -std=c99 $(WARN) -O3 -march=native -DTPLVM_USE_OPENBLAS -I. $< -o $@ $(BLAS_LIBS) -lm -pthread
 
 bench: deps-openblas $(BUILD)/bench
 	./$(BUILD)/bench

@@ -61,6 +61,7 @@
      TPLVM_NO_SIMD           off          implementation: never use intrinsics (plain C only)
      TPLVM_NO_STDIO          off          implementation: no file functions (the BVH writer stays)
      TPLVM_NO_STRINGS        off          implementation: tplvm_result_string returns ""
+     TPLVM_PTHREADS          off          every includer: tplvm_pthreads_create/_destroy (-pthread)
 
    CONVENTIONS
      Scalars are double (tplvm_real). Dense matrices are row-major with an explicit leading
@@ -119,7 +120,10 @@
             floor's stiffness carries the balanced weight D/Q (balanced fits held the variance
             at 0.37x the floor; their objective changes, also for 0.9.0 files). The AMC
             frames come from the context given, not the skeleton's; tplvm_phase_fourier
-            allocates nothing. A .clang-format, and the header formatted by it.
+            allocates nothing. A .clang-format, and the header formatted by it. Parallel work
+            through the context (tplvm_parallel: the caller's job system runs the tasks;
+            TPLVM_PTHREADS gives a pool, tplvm_pthreads_create): the built-in products split by
+            rows, bitwise the same results for any number of threads.
      0.9.0  Sequence inference from the best of three starts (tplvm_gplvm_infer_from, its
             objective tplvm_gplvm_infer_objective); a noise floor on learnt dynamics
             (noise_floor, default 1e-3: fits on real motion no longer collapse it);
@@ -355,11 +359,40 @@ typedef enum tplvm_backend {
 
 /* Passed by pointer to every function that allocates or logs; NULL means all defaults. Objects
    keep a copy of the context that made them. */
+/* Parallel work through the caller's threads (an engine's job system, or the pthreads pool
+   below). The library cuts a job into n_tasks independent tasks and calls run once; run calls
+   task(arg, i) for every i in [0, n_tasks), in any order on any threads, and returns when all
+   have finished. n_threads says how many tasks a job is cut into (at most 64; <= 1, or a NULL
+   run: serial). The built-in linear algebra splits its products by rows of the output, each
+   row computed as in the serial code, so results are bitwise the same for any n_threads.
+   Split today: GEMM and SYRK (and with them the blocked Cholesky, triangular solves and SPD
+   inverse) of the public calls and of a model's objective and fit; not yet the kernel and
+   gradient loops, prediction or inference. A model keeps the context, so the hook (and its
+   user_data) must outlive every object made with it; a model allocates one packing
+   workspace per task. */
+typedef void (*tplvm_task_fn)(void *arg, int task);
+typedef struct tplvm_parallel {
+  void (*run)(tplvm_task_fn task, void *arg, int n_tasks, void *user_data);
+  void *user_data;
+  int n_threads;
+} tplvm_parallel;
+
 typedef struct tplvm_context {
   tplvm_allocator allocator; /* default: TPLVM_MALLOC/TPLVM_FREE */
   tplvm_logger logger;       /* default: silent */
   tplvm_backend backend;     /* default: TPLVM_BACKEND_DEFAULT */
+  tplvm_parallel parallel;   /* default (zero): serial */
 } tplvm_context;
+
+#ifdef TPLVM_PTHREADS
+/* A pool of n_threads - 1 POSIX threads (the caller is the last) behind a tplvm_parallel, for
+   programs without a job system of their own. Allocates from ctx; TPLVM_ERR_INVALID_SIZE for
+   n_threads outside 1..64; the threads wait on a condition variable between jobs. Destroy
+   joins them. One pool runs one job at a time: share it between threads only with a lock. */
+TPLVM_DEF tplvm_result tplvm_pthreads_create(const tplvm_context *ctx, int n_threads,
+                                             tplvm_parallel *out);
+TPLVM_DEF void tplvm_pthreads_destroy(tplvm_parallel *p);
+#endif
 
 /* ============================================================================================
    >>linalg   row-major, lower-triangular factors: A = L L^T
@@ -1772,6 +1805,115 @@ static tplvm_result tplvm__log_item(const tplvm_context *c, tplvm_result code, c
 
 static int tplvm__flag_ok(int v) { return v == 0 || v == 1; }
 
+/* ---- the pthreads pool behind a tplvm_parallel (TPLVM_PTHREADS) ---- */
+#ifdef TPLVM_PTHREADS
+#include <pthread.h>
+
+typedef struct tplvm__pool {
+  tplvm_context ctx;
+  pthread_mutex_t mu;
+  pthread_cond_t go, done;
+  pthread_t th[64];
+  int n_workers, quit;
+  unsigned long gen;  /* bumped for each job */
+  tplvm_task_fn task; /* the job: tasks [0, n_tasks), handed out by next */
+  void *arg;
+  int n_tasks, next, finished;
+} tplvm__pool;
+
+/* Take and run tasks of the current job until none is left (mutex held on entry and exit). */
+static void tplvm__pool_drain(tplvm__pool *P) {
+  while (P->next < P->n_tasks) {
+    int t = P->next++;
+    pthread_mutex_unlock(&P->mu);
+    P->task(P->arg, t);
+    pthread_mutex_lock(&P->mu);
+    if (++P->finished == P->n_tasks) pthread_cond_broadcast(&P->done);
+  }
+}
+
+static void *tplvm__pool_worker(void *arg) {
+  tplvm__pool *P = (tplvm__pool *)arg;
+  unsigned long seen = 0;
+  pthread_mutex_lock(&P->mu);
+  for (;;) {
+    while (!P->quit && P->gen == seen) pthread_cond_wait(&P->go, &P->mu);
+    if (P->quit) break;
+    seen = P->gen;
+    tplvm__pool_drain(P);
+  }
+  pthread_mutex_unlock(&P->mu);
+  return NULL;
+}
+
+static void tplvm__pool_run(tplvm_task_fn task, void *arg, int n_tasks, void *user) {
+  tplvm__pool *P = (tplvm__pool *)user;
+  pthread_mutex_lock(&P->mu);
+  P->task = task;
+  P->arg = arg;
+  P->n_tasks = n_tasks;
+  P->next = P->finished = 0;
+  P->gen++;
+  pthread_cond_broadcast(&P->go);
+  tplvm__pool_drain(P); /* the caller works too */
+  while (P->finished < P->n_tasks) pthread_cond_wait(&P->done, &P->mu);
+  pthread_mutex_unlock(&P->mu);
+}
+
+static void tplvm__pool_stop(tplvm__pool *P, int started) {
+  int i;
+  pthread_mutex_lock(&P->mu);
+  P->quit = 1;
+  pthread_cond_broadcast(&P->go);
+  pthread_mutex_unlock(&P->mu);
+  for (i = 0; i < started; ++i) pthread_join(P->th[i], NULL);
+  pthread_cond_destroy(&P->done);
+  pthread_cond_destroy(&P->go);
+  pthread_mutex_destroy(&P->mu);
+}
+
+TPLVM_DEF tplvm_result tplvm_pthreads_create(const tplvm_context *ctx, int n_threads,
+                                             tplvm_parallel *out) {
+  tplvm__pool *P;
+  int i;
+  if (!out) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "pthreads_create: out NULL");
+  if (n_threads < 1 || n_threads > 64)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "pthreads_create: n_threads");
+  P = (tplvm__pool *)tplvm__alloc(ctx, sizeof *P);
+  if (!P) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "pthreads_create: pool");
+  memset(P, 0, sizeof *P);
+  if (ctx) P->ctx = *ctx;
+  P->ctx.parallel.run = NULL; /* the pool's own context never recurses into it */
+  if (pthread_mutex_init(&P->mu, NULL) || pthread_cond_init(&P->go, NULL) ||
+      pthread_cond_init(&P->done, NULL)) {
+    tplvm__free(ctx, P);
+    return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "pthreads_create: mutex");
+  }
+  for (i = 0; i < n_threads - 1; ++i)
+    if (pthread_create(&P->th[i], NULL, tplvm__pool_worker, P)) {
+      tplvm__pool_stop(P, i);
+      tplvm__free(ctx, P);
+      return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "pthreads_create: thread");
+    }
+  P->n_workers = n_threads - 1;
+  out->run = tplvm__pool_run;
+  out->user_data = P;
+  out->n_threads = n_threads;
+  return TPLVM_OK;
+}
+
+TPLVM_DEF void tplvm_pthreads_destroy(tplvm_parallel *p) {
+  tplvm__pool *P;
+  tplvm_context ctx;
+  if (!p || !p->user_data || p->run != tplvm__pool_run) return;
+  P = (tplvm__pool *)p->user_data;
+  ctx = P->ctx;
+  tplvm__pool_stop(P, P->n_workers);
+  tplvm__free(&ctx, P);
+  memset(p, 0, sizeof *p);
+}
+#endif
+
 /* a * b * c doubles fit in size_t bytes */
 static int tplvm__size_ok(size_t a, size_t b, size_t c) {
   size_t lim = (size_t)-1 / sizeof(double);
@@ -2636,9 +2778,11 @@ static void tplvm__sb_g(tplvm__sb *sb, double v, int p) {
    ============================================================================================ */
 
 typedef struct tplvm__la {
-  tplvm_backend backend; /* resolved: BUILTIN, PLAINC or OPENBLAS */
-  double *work;          /* tplvm__la_work_size(dim) doubles, or NULL for OpenBLAS */
-  int dim;               /* largest matrix dimension the work buffer covers */
+  tplvm_backend backend;     /* resolved: BUILTIN, PLAINC or OPENBLAS */
+  const tplvm_parallel *par; /* the context's, or NULL: serial */
+  int nws;                   /* workspaces in work (1 serial; one per task in parallel) */
+  double *work;              /* nws x tplvm__la_work_size(dim) doubles, or NULL for OpenBLAS */
+  int dim;                   /* largest matrix dimension the work buffer covers */
 } tplvm__la;
 #define TPLVM__LA_COVERS(la, d) \
   TPLVM_ASSERT((la)->backend == TPLVM_BACKEND_OPENBLAS || (d) <= (la)->dim)
@@ -2739,10 +2883,14 @@ typedef void (*tplvm__ukr_fn)(int kc, const double *ap, const double *bp, double
 typedef struct tplvm__ws_s {
   tplvm__ukr_fn ukr; /* micro-kernel and its tile */
   int mr, nr;
-  double *ap;   /* packed A block  (MC x KC) */
-  double *bp;   /* packed B panel  (KC x NC) */
-  double *tile; /* MR x NR temp tile */
-  double *scr;  /* scratch for base cases */
+  double *ap;                /* packed A block  (MC x KC) */
+  double *bp;                /* packed B panel  (KC x NC) */
+  double *tile;              /* MR x NR temp tile */
+  double *scr;               /* scratch for base cases */
+  const tplvm_parallel *par; /* products split across tasks when set (peers' workspaces below) */
+  double *peers;             /* nws - 1 more workspaces of wsz doubles each */
+  size_t wsz;
+  int nws, dim, plain;
 } tplvm__ws;
 
 static size_t tplvm__ws_parts(int n, size_t *ap, size_t *bp, size_t *tile, size_t *scr) {
@@ -3018,6 +3166,26 @@ static tplvm__ws tplvm__ws_init(double *work, int n, int plain) {
   w.tile = p + a;
   w.scr = w.tile + t;
   w.bp = w.scr + s;
+  w.par = NULL;
+  w.peers = NULL;
+  w.wsz = tplvm__la_work_size(n);
+  w.nws = 1;
+  w.dim = n;
+  w.plain = plain;
+  return w;
+}
+
+/* The workspace of la for problems of dimension <= n: its first slice, and the others as
+   peers for parallel products when la has a parallel hook and several slices. */
+static tplvm__ws tplvm__ws_la(const tplvm__la *la, int n) {
+  tplvm__ws w = tplvm__ws_init(la->work, n, la->backend == TPLVM_BACKEND_PLAINC);
+  if (la->par && la->par->run && la->nws > 1) {
+    w.wsz = tplvm__la_work_size(la->dim); /* slices are laid out for la's dimension */
+    w.par = la->par;
+    w.nws = la->nws;
+    w.peers = la->work + w.wsz;
+    w.dim = n;
+  }
   return w;
 }
 
@@ -3116,9 +3284,12 @@ static int tplvm__blk(int total, int bmax, int q) {
   return TPLVM__MIN(b, bmax);
 }
 
-static void tplvm__gemm_core(const tplvm__ws *ws, int ta, int tb, int m, int n, int k, double alpha,
+/* One task's rows of C: rows row0 .. row0 + m - 1 of the whole product, row0 a multiple of the
+   micro-kernel's MR, so that every element is computed exactly as the whole product would
+   compute it (the lower-triangle tests use the rows' place in the whole). */
+static void tplvm__gemm_rows(const tplvm__ws *ws, int ta, int tb, int m, int n, int k, double alpha,
                              const double *a, size_t lda, const double *b, size_t ldb, double beta,
-                             double *c, size_t ldc, int lower) {
+                             double *c, size_t ldc, int lower, int row0) {
   int jc, pc, ic, jr, ir;
   int kcb, mcb, ncb;
   double *TPLVM__RESTRICT ap = ws->ap;
@@ -3136,7 +3307,7 @@ static void tplvm__gemm_core(const tplvm__ws *ws, int ta, int tb, int m, int n, 
   ncb = tplvm__blk(n, TPLVM__NC, NRv);
   for (jc = 0; jc < n; jc += ncb) {
     int nc = TPLVM__MIN(ncb, n - jc);
-    if (lower && jc > m - 1) break;
+    if (lower && jc > row0 + m - 1) break;
     for (pc = 0; pc < k; pc += kcb) {
       int kc = TPLVM__MIN(kcb, k - pc);
       double bet = (pc == 0) ? beta : 1.0;
@@ -3146,23 +3317,23 @@ static void tplvm__gemm_core(const tplvm__ws *ws, int ta, int tb, int m, int n, 
         int mc = TPLVM__MIN(mcb, m - ic);
         const double *asrc;
         int jend;
-        if (lower && ic + mc - 1 < jc) continue;
+        if (lower && row0 + ic + mc - 1 < jc) continue;
         asrc = ta ? a + (size_t)pc * lda + ic : a + (size_t)ic * lda + pc;
         tplvm__pack_a(MRv, ta, mc, kc, asrc, lda, ap);
         /* columns needed by this row block */
-        jend = lower ? TPLVM__MIN(nc, ic + mc - jc) : nc;
+        jend = lower ? TPLVM__MIN(nc, row0 + ic + mc - jc) : nc;
         for (jr = 0; jr < jend; jr += NRv) {
           int nr = TPLVM__MIN(NRv, nc - jr);
           const double *bpp = bp + (size_t)jr * kc;
           int gj = jc + jr;
           ir = 0;
-          if (lower && gj > ic) ir = ((gj - ic) / MRv) * MRv;
+          if (lower && gj > row0 + ic) ir = ((gj - row0 - ic) / MRv) * MRv;
           for (; ir < mc; ir += MRv) {
             int mr = TPLVM__MIN(MRv, mc - ir);
-            int gi = ic + ir;
+            int gi = ic + ir, ga = row0 + gi; /* local and whole-product row */
             double *cc = c + (size_t)gi * ldc + gj;
-            int straddle = lower && (gi < gj + nr - 1);
-            if (lower && gi + mr - 1 < gj) continue;
+            int straddle = lower && (ga < gj + nr - 1);
+            if (lower && ga + mr - 1 < gj) continue;
             if (mr == MRv && nr == NRv && !straddle) {
               ukr(kc, ap + (size_t)ir * kc, bpp, cc, ldc, alpha, bet);
             } else {
@@ -3172,7 +3343,7 @@ static void tplvm__gemm_core(const tplvm__ws *ws, int ta, int tb, int m, int n, 
                 double *cr = cc + (size_t)i * ldc;
                 const double *tr = tile + (size_t)i * NRv;
                 int je = nr;
-                if (lower) je = TPLVM__MIN(nr, gi + i - gj + 1);
+                if (lower) je = TPLVM__MIN(nr, ga + i - gj + 1);
                 if (bet == 0.0)
                   for (j = 0; j < je; ++j) cr[j] = alpha * tr[j];
                 else if (bet == 1.0)
@@ -3186,6 +3357,83 @@ static void tplvm__gemm_core(const tplvm__ws *ws, int ta, int tb, int m, int n, 
       }
     }
   }
+}
+
+/* Products big enough to split: below this many multiply-adds waking the tasks and packing
+   B once per task cost more than they save (make bench, two threads, objective time against
+   one thread at N = 500 / 1000 / 2000: 1.23 / 1.13 / 0.83 splitting from 64^3, 1.06 / 1.04 /
+   0.80 from 4e6, 1.00 / 1.03 / 0.76 from 3e7). */
+#ifndef TPLVM__PAR_MIN_WORK
+#define TPLVM__PAR_MIN_WORK 3e7
+#endif
+
+typedef struct tplvm__gemm_job {
+  const tplvm__ws *ws;
+  int ta, tb, n, k, lower, bounds[65];
+  double alpha, beta;
+  const double *a, *b;
+  size_t lda, ldb, ldc;
+  double *c;
+} tplvm__gemm_job;
+
+static void tplvm__gemm_task(void *arg, int t) {
+  const tplvm__gemm_job *J = (const tplvm__gemm_job *)arg;
+  const tplvm__ws *ws = J->ws;
+  int r0 = J->bounds[t], rows = J->bounds[t + 1] - r0;
+  tplvm__ws own;
+  if (rows <= 0) return;
+  if (t == 0) {
+    own = *ws;
+  } else { /* this task's slice of the workspace */
+    own = tplvm__ws_init(ws->peers + (size_t)(t - 1) * ws->wsz, ws->dim, ws->plain);
+  }
+  own.par = NULL;
+  tplvm__gemm_rows(&own, J->ta, J->tb, rows, J->n, J->k, J->alpha,
+                   J->ta ? J->a + r0 : J->a + (size_t)r0 * J->lda, J->lda, J->b, J->ldb, J->beta,
+                   J->c + (size_t)r0 * J->ldc, J->ldc, J->lower, r0);
+}
+
+/* C = alpha op(A) op(B) + beta C (lower: only j <= i), split by rows of C across the tasks of
+   ws's parallel hook when it has one and the product is large: row blocks are multiples of MR
+   (the last takes the rest), of equal work (a lower triangle's rows weighted by their length),
+   so each element is computed as the serial code computes it. */
+static void tplvm__gemm_core(const tplvm__ws *ws, int ta, int tb, int m, int n, int k, double alpha,
+                             const double *a, size_t lda, const double *b, size_t ldb, double beta,
+                             double *c, size_t ldc, int lower) {
+  tplvm__gemm_job J;
+  int T, t, mr = ws->mr;
+  double work = (double)m * n * k * (lower ? 0.5 : 1.0);
+  T = ws->par ? TPLVM__MIN(TPLVM__MIN(ws->nws, ws->par->n_threads), 64) : 1;
+  if (T > m / mr) T = m / mr;
+  if (T < 2 || k <= 0 || alpha == 0.0 || work < TPLVM__PAR_MIN_WORK) {
+    tplvm__gemm_rows(ws, ta, tb, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc, lower, 0);
+    return;
+  }
+  J.bounds[0] = 0;
+  for (t = 1; t < T;
+       ++t) { /* equal work: rows for a rectangle, their square root's for a triangle */
+    double f = (double)t / T;
+    int r = (int)(m * (lower ? sqrt(f) : f));
+    r = r / mr * mr;
+    if (r < J.bounds[t - 1]) r = J.bounds[t - 1];
+    J.bounds[t] = r;
+  }
+  J.bounds[T] = m;
+  J.ws = ws;
+  J.ta = ta;
+  J.tb = tb;
+  J.n = n;
+  J.k = k;
+  J.lower = lower;
+  J.alpha = alpha;
+  J.beta = beta;
+  J.a = a;
+  J.b = b;
+  J.lda = lda;
+  J.ldb = ldb;
+  J.ldc = ldc;
+  J.c = c;
+  ws->par->run(tplvm__gemm_task, &J, T, ws->par->user_data);
 }
 
 /* ------------------------------------------------------------------ */
@@ -3393,10 +3641,10 @@ static int tplvm__chol_rec(const tplvm__ws *ws, int n, double *a, size_t lda) {
   return info ? info + n1 : 0;
 }
 
-static int tplvm__chol_lower(int n, double *a, size_t lda, double *work, int plain) {
+static int tplvm__chol_lower(int n, double *a, size_t lda, const tplvm__la *la) {
   tplvm__ws ws;
   if (n <= 0) return 0;
-  ws = tplvm__ws_init(work, n, plain);
+  ws = tplvm__ws_la(la, n);
   return tplvm__chol_rec(&ws, n, a, lda);
 }
 
@@ -3489,10 +3737,10 @@ static void tplvm__mirror_lower(int n, double *a, size_t lda) {
   }
 }
 
-static void tplvm__chol_inverse(int n, double *a, size_t lda, double *work, int plain) {
+static void tplvm__chol_inverse(int n, double *a, size_t lda, const tplvm__la *la) {
   tplvm__ws ws;
   if (n <= 0) return;
-  ws = tplvm__ws_init(work, n, plain);
+  ws = tplvm__ws_la(la, n);
   tplvm__trtri_rec(&ws, n, a, lda);
   tplvm__lauum_rec(&ws, n, a, lda);
   tplvm__mirror_lower(n, a, lda);
@@ -3504,10 +3752,10 @@ static void tplvm__chol_inverse(int n, double *a, size_t lda, double *work, int 
 /* L X = B (trans=0) or L^T X = B (trans=1); L n x n lower, B n x m.
    work: tplvm__la_work_size(max(n, m)) doubles. */
 static void tplvm__trsm_lower(int n, int m, const double *l, size_t ldl, double *b, size_t ldb,
-                              int trans, double *work, int plain) {
+                              int trans, const tplvm__la *la) {
   tplvm__ws ws;
   if (n <= 0 || m <= 0) return;
-  ws = tplvm__ws_init(work, TPLVM__MAX(n, m), plain);
+  ws = tplvm__ws_la(la, TPLVM__MAX(n, m));
   tplvm__tri(&ws, 0, trans ? 1 : 0, 1, n, m, l, ldl, b, ldb);
 }
 
@@ -3515,10 +3763,10 @@ static void tplvm__trsm_lower(int n, int m, const double *l, size_t ldl, double 
    work: tplvm__la_work_size(max(m, n, k)) doubles. */
 static void tplvm__gemm(int transa, int transb, int m, int n, int k, double alpha, const double *a,
                         size_t lda, const double *b, size_t ldb, double beta, double *c, size_t ldc,
-                        double *work, int plain) {
+                        const tplvm__la *la) {
   tplvm__ws ws;
   if (m <= 0 || n <= 0) return;
-  ws = tplvm__ws_init(work, TPLVM__MAX(TPLVM__MAX(m, n), k), plain);
+  ws = tplvm__ws_la(la, TPLVM__MAX(TPLVM__MAX(m, n), k));
   tplvm__gemm_core(&ws, transa ? 1 : 0, transb ? 1 : 0, m, n, k, alpha, a, lda, b, ldb, beta, c,
                    ldc, 0);
 }
@@ -3526,10 +3774,10 @@ static void tplvm__gemm(int transa, int transb, int m, int n, int k, double alph
 /* lower(C) = alpha A A^T + beta lower(C); A n x k.
    work: tplvm__la_work_size(max(n, k)) doubles. */
 static void tplvm__syrk_lower(int n, int k, double alpha, const double *a, size_t lda, double beta,
-                              double *c, size_t ldc, double *work, int plain) {
+                              double *c, size_t ldc, const tplvm__la *la) {
   tplvm__ws ws;
   if (n <= 0) return;
-  ws = tplvm__ws_init(work, TPLVM__MAX(n, k), plain);
+  ws = tplvm__ws_la(la, TPLVM__MAX(n, k));
   tplvm__gemm_core(&ws, 0, 1, n, n, k, alpha, a, lda, a, lda, beta, c, ldc, 1);
 }
 
@@ -3547,7 +3795,7 @@ static int tplvm__la_chol(const tplvm__la *la, int n, double *a, size_t lda) {
   }
 #endif
   TPLVM__LA_COVERS(la, n);
-  return tplvm__chol_lower(n, a, lda, la->work, la->backend == TPLVM_BACKEND_PLAINC);
+  return tplvm__chol_lower(n, a, lda, la);
 }
 
 static void tplvm__la_inverse(const tplvm__la *la, int n, double *a, size_t lda) {
@@ -3560,7 +3808,7 @@ static void tplvm__la_inverse(const tplvm__la *la, int n, double *a, size_t lda)
   }
 #endif
   TPLVM__LA_COVERS(la, n);
-  tplvm__chol_inverse(n, a, lda, la->work, la->backend == TPLVM_BACKEND_PLAINC);
+  tplvm__chol_inverse(n, a, lda, la);
 }
 
 static void tplvm__la_trsm(const tplvm__la *la, int trans, int n, int m, const double *l,
@@ -3573,7 +3821,7 @@ static void tplvm__la_trsm(const tplvm__la *la, int trans, int n, int m, const d
   }
 #endif
   TPLVM__LA_COVERS(la, TPLVM__MAX(n, m));
-  tplvm__trsm_lower(n, m, l, ldl, b, ldb, trans, la->work, la->backend == TPLVM_BACKEND_PLAINC);
+  tplvm__trsm_lower(n, m, l, ldl, b, ldb, trans, la);
 }
 
 static void tplvm__la_gemm(const tplvm__la *la, int ta, int tb, int m, int n, int k, double alpha,
@@ -3592,8 +3840,7 @@ static void tplvm__la_gemm(const tplvm__la *la, int ta, int tb, int m, int n, in
   }
 #endif
   TPLVM__LA_COVERS(la, TPLVM__MAX(TPLVM__MAX(m, n), k));
-  tplvm__gemm(ta, tb, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc, la->work,
-              la->backend == TPLVM_BACKEND_PLAINC);
+  tplvm__gemm(ta, tb, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc, la);
 }
 
 /* a holds the Cholesky factor of A (lower triangle): A^-1 into a and c = A^-1 b (b n x m).
@@ -3631,19 +3878,28 @@ static void tplvm__la_syrk(const tplvm__la *la, int n, int k, double alpha, cons
   }
 #endif
   TPLVM__LA_COVERS(la, TPLVM__MAX(n, k));
-  tplvm__syrk_lower(n, k, alpha, a, lda, beta, c, ldc, la->work,
-                    la->backend == TPLVM_BACKEND_PLAINC);
+  tplvm__syrk_lower(n, k, alpha, a, lda, beta, c, ldc, la);
 }
 
 /* ---- public wrappers: validate, take workspace from the context ---- */
+
+/* Workspaces a context's parallel hook asks for: one per task (at most 64), or one. */
+static int tplvm__ctx_nws(const tplvm_context *ctx) {
+  const tplvm_parallel *p = ctx ? &ctx->parallel : NULL;
+  if (!p || !p->run || p->n_threads <= 1) return 1;
+  return p->n_threads < 64 ? p->n_threads : 64;
+}
 
 static tplvm_result tplvm__la_open(const tplvm_context *ctx, int n, tplvm__la *la) {
   tplvm_result r = tplvm__resolve_backend(ctx, n, &la->backend);
   la->work = NULL;
   la->dim = n;
+  la->nws = tplvm__ctx_nws(ctx);
+  la->par = la->nws > 1 ? &ctx->parallel : NULL;
   if (r < 0) return TPLVM__FAIL(ctx, r, "linalg: backend not available");
   if (la->backend != TPLVM_BACKEND_OPENBLAS) {
-    la->work = (double *)tplvm__alloc(ctx, tplvm__la_work_size(n) * sizeof(double));
+    la->work =
+        (double *)tplvm__alloc(ctx, (size_t)la->nws * tplvm__la_work_size(n) * sizeof(double));
     if (!la->work) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "linalg: workspace");
   }
   return TPLVM_OK;
@@ -6266,7 +6522,9 @@ static size_t tplvm__gplvm_layout(tplvm_gplvm *m, const tplvm__gshape *s, double
   c.base = base;
   c.at = 0;
   m->la.dim = (int)TPLVM__MAX(n, d);
-  m->la.work = tplvm__take64(&c, tplvm__la_work_size(m->la.dim));
+  m->la.nws = tplvm__ctx_nws(&m->ctx); /* one workspace per task of the context's hook */
+  m->la.par = m->la.nws > 1 ? &m->ctx.parallel : NULL;
+  m->la.work = tplvm__take64(&c, (size_t)m->la.nws * tplvm__la_work_size(m->la.dim));
   m->w = tplvm__take(&c, n * n);
   m->post_l = tplvm__take(&c, n * n);
   m->y = tplvm__take(&c, n * d);
@@ -6882,6 +7140,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
   la.backend = m->la.backend;
   la.work = tplvm__align64(scr); /* the model is const here: its own buffers stay untouched */
   la.dim = lad;
+  la.nws = 1; /* one workspace of its own: serial */
+  la.par = NULL;
   kst = la.work + tplvm__la_work_size(lad);
   xst = kst + (size_t)n * b;
   ks = xst + (size_t)q * b;
@@ -7753,6 +8013,8 @@ static void tplvm__inf_carve(tplvm__inf *in, double *p, int T) {
   in->la.backend = m->la.backend;
   in->la.dim = (int)tplvm__inf_dim(m, T);
   in->la.work = p;
+  in->la.nws = 1; /* one workspace of its own: serial */
+  in->la.par = NULL;
 }
 
 static tplvm_real tplvm__infer_eval(void *user, const tplvm_real *xs, tplvm_real *g, int nv) {

@@ -13,6 +13,7 @@
    kernel compared against (unset OPENBLAS_CORETYPE for the machine's native one). */
 #define _POSIX_C_SOURCE 199309L
 #define TPLVM_IMPLEMENTATION
+#define TPLVM_PTHREADS /* the built-in code on two threads: tplvm_pthreads_create */
 #include "tplvm.h"
 
 #include <stdio.h>
@@ -116,9 +117,10 @@ typedef struct impl {
 
 /* results kept for the ratio summary: [impl][case][size] */
 enum { C_CHOL, C_INV, C_GRAD, C_COUNT };
-static double result[5][C_COUNT][8];
-static double paired[8][4]; /* per n: openblas-1t, openblas-default, builtin vs openblas-1t,
-                               default backend vs builtin */
+static double result[6][C_COUNT][8];
+static tplvm_parallel pool2; /* two threads for the built-in code */
+static double paired[8][6]; /* per n: openblas-1t, openblas-default, builtin vs openblas-1t,
+                               default backend vs builtin, builtin 2t vs 1t, 2t vs openblas 2t */
 
 /* The targets' ratios from interleaved pairs: each round times OpenBLAS's dpotrf + dpotri on
    a copy of K at 1 thread, then one OpenBLAS objective and one built-in objective, then the
@@ -145,9 +147,9 @@ static double time_objective(tplvm_gplvm *m, double *p, int np) {
 
 static int pair_ratios(int n, const double *k, double *a, const double *x, const double *y,
                        int def_threads, double *out) {
-  double rr[4][PAIR_ROUNDS];
-  tplvm_gplvm *mb = NULL, *mo = NULL, *md = NULL;
-  tplvm_context cb, co, cd;
+  double rr[6][PAIR_ROUNDS];
+  tplvm_gplvm *mb = NULL, *mo = NULL, *md = NULL, *m2 = NULL;
+  tplvm_context cb, co, cd, c2;
   tplvm_gplvm_desc desc;
   double *p = NULL;
   int np, r, c, ok = 0;
@@ -157,16 +159,18 @@ static int pair_ratios(int n, const double *k, double *a, const double *x, const
   co.backend = TPLVM_BACKEND_OPENBLAS;
   cd = cb;
   cd.backend = TPLVM_BACKEND_DEFAULT;
+  c2 = cb;
+  c2.parallel = pool2;
   memset(&desc, 0, sizeof desc);
   desc.n = n; desc.d = D; desc.q = Q; desc.y = y; desc.x_init = x;
   if (tplvm_gplvm_create(&cb, &desc, &mb) != TPLVM_OK || tplvm_gplvm_create(&co, &desc, &mo) != TPLVM_OK ||
-      tplvm_gplvm_create(&cd, &desc, &md) != TPLVM_OK)
+      tplvm_gplvm_create(&cd, &desc, &md) != TPLVM_OK || tplvm_gplvm_create(&c2, &desc, &m2) != TPLVM_OK)
     goto done;
   np = tplvm_gplvm_num_params(mo);
   if (!(p = (double *)malloc(sizeof(double) * np * 2))) goto done;
   tplvm_gplvm_get_params(mo, p);
   for (r = 0; r < PAIR_ROUNDS; ++r) {
-    double tc1, to1, tb, tcd, tod, td;
+    double tc1, to1, tb, tcd, tod, td, t2;
     openblas_set_num_threads(1);
     tc1 = time_chol_inverse(&co, n, k, a);
     to1 = time_objective(mo, p, np);
@@ -175,12 +179,15 @@ static int pair_ratios(int n, const double *k, double *a, const double *x, const
     tcd = time_chol_inverse(&co, n, k, a);
     tod = time_objective(mo, p, np);
     td = time_objective(md, p, np); /* what a caller gets without choosing, beside tb */
+    t2 = time_objective(m2, p, np); /* the built-in code on the two-thread pool */
     rr[0][r] = to1 / tc1;
     rr[1][r] = tod / tcd;
     rr[2][r] = tb / to1;
     rr[3][r] = td / tb;
+    rr[4][r] = t2 / tb;
+    rr[5][r] = t2 / tod;
   }
-  for (c = 0; c < 4; ++c) {
+  for (c = 0; c < 6; ++c) {
     qsort(rr[c], PAIR_ROUNDS, sizeof(double), cmp_double);
     out[c] = rr[c][PAIR_ROUNDS / 2];
   }
@@ -191,13 +198,14 @@ done:
   tplvm_gplvm_destroy(mb);
   tplvm_gplvm_destroy(mo);
   tplvm_gplvm_destroy(md);
+  tplvm_gplvm_destroy(m2);
   return ok;
 }
 
 int main(int argc, char **argv) {
   int sizes[8] = {100, 250, 500, 1000, 2000}, ns = 5, si, ii, i, j;
-  impl impls[5];
-  int nimpl = 5, def_threads;
+  impl impls[6];
+  int nimpl = 6, def_threads;
   unsigned long long seed = 42;
   double infer_ratio = 0.0;
   if (argc > 1) {
@@ -215,6 +223,9 @@ int main(int argc, char **argv) {
   /* what a caller gets without choosing: TPLVM_BACKEND_DEFAULT, OpenBLAS at its default
      threads where the size rule sends a problem to it */
   impls[4].name = "default"; impls[4].backend = TPLVM_BACKEND_DEFAULT; impls[4].threads = def_threads;
+  /* the built-in code with its products split across a two-thread pool (the context's hook) */
+  impls[5].name = "builtin"; impls[5].backend = TPLVM_BACKEND_BUILTIN; impls[5].threads = 2;
+  if (tplvm_pthreads_create(NULL, 2, &pool2) != TPLVM_OK) return 1;
   memset(result, 0, sizeof result);
 
   for (si = 0; si < ns; ++si) {
@@ -268,7 +279,9 @@ int main(int argc, char **argv) {
       double *p, f;
       int np;
       ctx.backend = im->backend;
-      openblas_set_num_threads(im->threads);
+      openblas_set_num_threads(ii == 5 ? 1 : im->threads);
+      if (ii == 5) ctx.parallel = pool2;
+      else memset(&ctx.parallel, 0, sizeof ctx.parallel);
       /* Cholesky: n^3/3 flops */
       memcpy(a, k, nn * sizeof(double));
       est = now_ms();
@@ -514,6 +527,10 @@ int main(int argc, char **argv) {
            "(medians of separate blocks), %.2f (median of %d interleaved pairs)\n", sizes[si],
            TPLVM_OPENBLAS_MIN_N, result[4][C_GRAD][si] / result[0][C_GRAD][si], paired[si][3],
            PAIR_ROUNDS);
+  for (si = 0; si < ns; ++si) /* the built-in code on two threads (interleaved pairs) */
+    printf("# n=%d builtin objective, 2 threads / 1 thread: %.2f; 2 threads / openblas-%dt "
+           "objective: %.2f (median of %d interleaved pairs)\n", sizes[si], paired[si][4],
+           def_threads, paired[si][5], PAIR_ROUNDS);
   for (si = 0; si < ns; ++si) {
     double ob1c = result[2][C_CHOL][si], ob1i = result[2][C_INV][si];
     double obdc = result[3][C_CHOL][si], obdi = result[3][C_INV][si];
@@ -529,5 +546,6 @@ int main(int argc, char **argv) {
            "builtin objective / openblas-1t objective %.2f\n", sizes[si], PAIR_ROUNDS,
            paired[si][0], def_threads, paired[si][1], paired[si][2]);
   }
+  tplvm_pthreads_destroy(&pool2);
   return 0;
 }

@@ -12,6 +12,9 @@
 #include <math.h>
 #include <stdio.h>
 #include <cmocka.h>
+#ifndef TPLVM_PTHREADS
+#define TPLVM_PTHREADS /* tplvm_pthreads_create for test_parallel.c */
+#endif
 #include "tplvm.h"
 
 /* Deterministic generator (xorshift64*), explicit state. */
@@ -181,6 +184,7 @@ static inline int test_quick(void) {
 }
 
 int tplvm_test_linalg(void);
+int tplvm_test_parallel(void); /* tests/test_parallel.c */
 int tplvm_test_kernels(void);
 int tplvm_test_optim(void);
 int tplvm_test_gplvm(void);

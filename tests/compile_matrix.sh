@@ -1,6 +1,6 @@
 #!/bin/sh
 # Compile matrix: every language level and compiler with -Werror, TPLVM_STATIC in two
-# translation units, OpenBLAS on and off, TPLVM_NO_SIMD, TPLVM_NO_STRINGS, TPLVM_NO_STDIO, 32-bit (i386:
+# translation units, OpenBLAS on and off, TPLVM_NO_SIMD, TPLVM_NO_STRINGS, TPLVM_NO_STDIO, TPLVM_PTHREADS, 32-bit (i386:
 # 32-bit size_t and long, x87 arithmetic) with gcc and clang when the multilib files install, and a
 # check that the default build links nothing but libc and libm.
 set -e
@@ -42,12 +42,14 @@ for cc in gcc clang; do
   done
   run $cc -std=c99 $W -O2 -march=native -DTPLVM_NO_SIMD -DTPLVM_NO_STRINGS -I. "$B/impl.c" -o "$B/t_${cc}_plain" -lm
   run $cc -std=c99 $W -O2 -DTPLVM_NO_STDIO -I. "$B/impl.c" -o "$B/t_${cc}_nostdio" -lm
+  run $cc -std=c99 $W -O2 -DTPLVM_PTHREADS -I. "$B/impl.c" -o "$B/t_${cc}_pthreads" -lm -pthread
   run $cc -std=c99 $W -O2 -I. "$B/static_a.c" "$B/static_b.c" -o "$B/t_${cc}_static" -lm
 done
 for cxx in g++ clang++; do
   run $cxx -std=c++11 $W -O2 -I. "$B/impl.cc" -o "$B/t_${cxx}" -lm
   run $cxx -std=c++11 $W -O2 -march=native -I. "$B/impl.cc" -o "$B/t_${cxx}_native" -lm
   run $cxx -std=c++11 $W -O2 -DTPLVM_USE_OPENBLAS -I. "$B/impl.cc" -o "$B/t_${cxx}_blas" -lopenblas -lm
+  run $cxx -std=c++11 $W -O2 -DTPLVM_PTHREADS -I. "$B/impl.cc" -o "$B/t_${cxx}_pthreads" -lm -pthread
 done
 # examples/plot.h, the examples' plotting layer: C99 and C++11 with both compilers
 cat > "$B/plot.c" <<'X'

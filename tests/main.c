@@ -8,6 +8,7 @@ int tplvm_test_plot(void); /* tests/test_plot.c: examples/plot.h */
 int main(void) {
   int failed = 0;
   failed += tplvm_test_linalg();
+  failed += tplvm_test_parallel();
   failed += tplvm_test_kernels();
   failed += tplvm_test_optim();
   failed += tplvm_test_gplvm();
