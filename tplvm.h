@@ -507,10 +507,10 @@ typedef struct tplvm_kernel_node {
 } tplvm_kernel_node;
 
 typedef struct tplvm_kernel {
-  int n_nodes;
-  int n_params;
+  int n_nodes;  /* nodes in use, 1..TPLVM_KERNEL_MAX_NODES; the last is the root */
+  int n_params; /* log hyperparameters in use, in node order */
   tplvm_kernel_node node[TPLVM_KERNEL_MAX_NODES];
-  tplvm_real log_params[TPLVM_KERNEL_MAX_PARAMS];
+  tplvm_real log_params[TPLVM_KERNEL_MAX_PARAMS]; /* natural logs, each |ln| < 700 */
 } tplvm_kernel;
 
 /* Empty kernel (no nodes). */
@@ -576,9 +576,12 @@ typedef tplvm_real (*tplvm_evaluate_fn)(void *user, const tplvm_real *x, tplvm_r
 typedef struct tplvm_lbfgs_progress {
   const tplvm_real *x, *g; /* current iterate and its gradient (n entries) */
   int n;
-  int iteration;   /* 1-based count of completed iterations */
-  int evaluations; /* objective evaluations so far */
-  tplvm_real fx, xnorm, gnorm, step;
+  int iteration;    /* 1-based count of completed iterations */
+  int evaluations;  /* objective evaluations so far */
+  tplvm_real fx;    /* the objective at x */
+  tplvm_real xnorm; /* |x|, Euclidean */
+  tplvm_real gnorm; /* |g|, Euclidean (the gradient test compares it with epsilon max(1, |x|)) */
+  tplvm_real step;  /* the step length the line search took to reach x */
 } tplvm_lbfgs_progress;
 
 /* Called after each iteration; return nonzero to stop the run with TPLVM_CANCELLED. */
@@ -1442,9 +1445,10 @@ typedef struct tplvm_runtime_desc {
 
 typedef struct tplvm_runtime_info {
   int n, d, q, n_activities, n_sequences; /* training points, data and latent dims, starts */
-  int has_features, has_skeleton, n_joints, n_channels;
-  tplvm_real frame_time;
-  size_t state_bytes; /* tplvm_runtime_state_size */
+  int has_features, has_skeleton;         /* 1 when the runtime carries them */
+  int n_joints, n_channels; /* the skeleton's joints, the mapping's channels; 0 without */
+  tplvm_real frame_time;    /* seconds per frame, 0 when unknown */
+  size_t state_bytes;       /* tplvm_runtime_state_size */
 } tplvm_runtime_info;
 
 /* Runtime of a fitted model with dynamics (TPLVM_ERR_NO_DYNAMICS otherwise); desc may be NULL.
