@@ -2793,7 +2793,7 @@ typedef struct tplvm__la {
 
 /* DEFAULT with OpenBLAS compiled in: OpenBLAS from matrices of this order up, the built-in
    code below it. On one thread the built-in objective is as fast as OpenBLAS's at every order
-   measured (make bench: 0.85-0.95 of its time at N = 500-2000), so OpenBLAS pays only through
+   measured (make bench: 0.75-0.91 of its time at N = 500-4000), so OpenBLAS pays only through
    its threads, and they cost more than they give until the matrices are large: at its default
    two threads its objective took 3.8x the built-in's time at N = 100, 2.0x at 500, and at
    N = 2000 0.72x on an idle machine but 1.24x with other work running; 0.68x at 4000 (idle).
@@ -4006,7 +4006,7 @@ TPLVM_DEF tplvm_result tplvm_trsm_lower(const tplvm_context *ctx, int trans, int
   tplvm_result r;
   if ((r = tplvm__check_square(ctx, n, l, ldl, "trsm_lower: l")) < 0) return r;
   if ((r = tplvm__check_rect(ctx, n, m, b, ldb, "trsm_lower: b")) < 0) return r;
-  if (trans != 0 && trans != 1)
+  if (!tplvm__flag_ok(trans))
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_TRANSPOSE, "trsm: trans must be 0 or 1");
   if ((r = tplvm__la_open(ctx, n > m ? n : m, &la)) < 0) return r;
   tplvm__la_trsm(&la, trans, n, m, l, ldl, b, ldb);
@@ -4071,7 +4071,7 @@ TPLVM_DEF tplvm_result tplvm_gemm(const tplvm_context *ctx, int transa, int tran
                                   size_t ldc) {
   tplvm__la la;
   tplvm_result r;
-  if ((transa != 0 && transa != 1) || (transb != 0 && transb != 1))
+  if (!tplvm__flag_ok(transa) || !tplvm__flag_ok(transb))
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_TRANSPOSE, "gemm: transa and transb must be 0 or 1");
   if ((r = tplvm__check_rect(ctx, transa ? k : m, transa ? m : k, a, lda, "gemm: a")) < 0) return r;
   if ((r = tplvm__check_rect(ctx, transb ? n : k, transb ? k : n, b, ldb, "gemm: b")) < 0) return r;
@@ -8345,7 +8345,7 @@ static tplvm_result tplvm__skel_check(const tplvm_motion *m) {
     const tplvm_joint *jt = &m->joints[j];
     if ((j == 0) != (jt->parent == -1) || jt->parent >= j || jt->parent < -1 ||
         jt->n_channels < 0 || jt->n_channels > 6 || jt->first_channel != next ||
-        (jt->rot_reversed != 0 && jt->rot_reversed != 1) || !tplvm__offset_ok(jt->offset) ||
+        !tplvm__flag_ok(jt->rot_reversed) || !tplvm__offset_ok(jt->offset) ||
         !tplvm__all_finite(jt->axis, 9) || (jt->has_end && !tplvm__offset_ok(jt->end_offset)))
       return TPLVM_ERR_INVALID_SKELETON;
     for (c = 0; c < jt->n_channels; ++c)
@@ -10923,8 +10923,8 @@ static tplvm_result tplvm__anim_check(const tplvm_animate_desc *d, const char *w
   for (i = 0; i < d->n_constraints; ++i) {
     const tplvm_constraint *c = &d->constraints[i];
     if (c->frame < 0 || c->frame >= d->T || c->joint < 0 || c->joint >= d->skeleton->n_joints ||
-        (c->end_site != 0 && c->end_site != 1) ||
-        (c->end_site && !d->skeleton->joints[c->joint].has_end) || !tplvm__all_finite(c->target, 3))
+        !tplvm__flag_ok(c->end_site) || (c->end_site && !d->skeleton->joints[c->joint].has_end) ||
+        !tplvm__all_finite(c->target, 3))
       return TPLVM__FAILI(ctx, TPLVM_ERR_INVALID_CONSTRAINT, "animate: constraint", i);
   }
   return TPLVM_OK;

@@ -649,51 +649,11 @@ static void test_result_strings(void **state) {
 
 /* ---- logger ------------------------------------------------------------------------------ */
 
-typedef struct log_rec {
-  int calls;
-  tplvm_log_level level;
-  tplvm_result code;
-  int has_message;
-} log_rec;
-
-static void logger(tplvm_log_level level, tplvm_result code, const char *message, int line,
-                   void *user) {
-  log_rec *lr = (log_rec *)user;
-  lr->calls++;
-  lr->level = level;
-  lr->code = code;
-  lr->has_message = message != NULL && *message != 0 && line > 0;
-}
-
-static void test_logger(void **state) {
-  double y[N * D], x[N * Q], a[4] = {1.0, 0.0, 2.0, 1.0};
-  tplvm_gplvm_desc desc;
-  tplvm_gplvm *m = SENTINEL_MODEL;
-  tplvm_context ctx;
-  log_rec lr;
-  (void)state;
-  make_data(y, x);
-  memset(&ctx, 0, sizeof ctx);
-  memset(&lr, 0, sizeof lr);
-  ctx.logger.func = logger;
-  ctx.logger.user_data = &lr;
-  base_desc(&desc, y);
-  desc.n = 1;
-  assert_int_equal(tplvm_gplvm_create(&ctx, &desc, &m), TPLVM_ERR_TOO_FEW_POINTS);
-  assert_true(lr.calls >= 1);
-  assert_int_equal(lr.level, TPLVM_LOG_ERROR);
-  assert_int_equal(lr.code, TPLVM_ERR_TOO_FEW_POINTS);
-  assert_true(lr.has_message);
-  lr.calls = 0;
-  assert_int_equal(tplvm_chol_factor(&ctx, 2, a, 2, NULL), TPLVM_ERR_NOT_PD);
-  assert_true(lr.calls >= 1);
-  assert_int_equal(lr.code, TPLVM_ERR_NOT_PD);
-}
-
-/* ---- one code per cause, each logged with the item at fault ------------------------------ */
-
+/* What a logger was told: the call count, and level, code, message and line of the first call
+   (the one at the point of failure). */
 typedef struct last_log {
-  int calls;
+  int calls, line;
+  tplvm_log_level level;
   tplvm_result code;
   char message[200];
 } last_log;
@@ -701,14 +661,41 @@ typedef struct last_log {
 static void last_logger(tplvm_log_level level, tplvm_result code, const char *message, int line,
                         void *user) {
   last_log *ll = (last_log *)user;
-  (void)level;
-  (void)line;
   ll->calls++;
-  if (ll->calls == 1) { /* the first message is the one at the point of failure */
+  if (ll->calls == 1) {
+    ll->level = level;
     ll->code = code;
+    ll->line = line;
     snprintf(ll->message, sizeof ll->message, "%s", message ? message : "");
   }
 }
+
+static void test_logger(void **state) {
+  double y[N * D], x[N * Q], a[4] = {1.0, 0.0, 2.0, 1.0};
+  tplvm_gplvm_desc desc;
+  tplvm_gplvm *m = SENTINEL_MODEL;
+  tplvm_context ctx;
+  last_log lr;
+  (void)state;
+  make_data(y, x);
+  memset(&ctx, 0, sizeof ctx);
+  memset(&lr, 0, sizeof lr);
+  ctx.logger.func = last_logger;
+  ctx.logger.user_data = &lr;
+  base_desc(&desc, y);
+  desc.n = 1;
+  assert_int_equal(tplvm_gplvm_create(&ctx, &desc, &m), TPLVM_ERR_TOO_FEW_POINTS);
+  assert_true(lr.calls >= 1);
+  assert_int_equal(lr.level, TPLVM_LOG_ERROR);
+  assert_int_equal(lr.code, TPLVM_ERR_TOO_FEW_POINTS);
+  assert_true(lr.message[0] != 0 && lr.line > 0);
+  memset(&lr, 0, sizeof lr);
+  assert_int_equal(tplvm_chol_factor(&ctx, 2, a, 2, NULL), TPLVM_ERR_NOT_PD);
+  assert_true(lr.calls >= 1);
+  assert_int_equal(lr.code, TPLVM_ERR_NOT_PD);
+}
+
+/* ---- one code per cause, each logged with the item at fault ------------------------------ */
 
 /* r must be want, logged once or more with want first and a message holding `item` */
 static void expect_logged(last_log *ll, tplvm_result r, tplvm_result want, const char *item,
