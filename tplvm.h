@@ -307,13 +307,18 @@ typedef double tplvm_real;
   X(TPLVM_ERR_INVALID_FRAME_TIME, -79, \
     "the frame time must be finite and in its range (> 0; runtime: 0 to 3600 s)") \
   X(TPLVM_ERR_INVALID_NAME, -80, "a name is NULL or longer than TPLVM_NAME_MAX - 1 bytes") \
-  X(TPLVM_ERR_STATE_MISMATCH, -81, "the runtime state was made for another runtime")
+  X(TPLVM_ERR_STATE_MISMATCH, -81, "the runtime state was made for another runtime") \
+  X(TPLVM_ERR_INVALID_INDUCING, -82, \
+    "sparse: an inducing count out of range, or given without a sparse type") \
+  X(TPLVM_ERR_SPARSE_KERNEL, -83, \
+    "sparse: the kernel must be a white-free kernel plus one WHITE leaf, at its root") \
+  X(TPLVM_ERR_INVALID_JITTER, -84, "sparse: the jitter must be finite")
 
 typedef enum tplvm_result {
 #define TPLVM__ENUM(name, value, text) name = value,
   TPLVM__RESULTS(TPLVM__ENUM)
 #undef TPLVM__ENUM
-      TPLVM_RESULT_MIN = -82
+      TPLVM_RESULT_MIN = -85
 } tplvm_result;
 
 /* Text for a result code ("" with TPLVM_NO_STRINGS, "unknown result" for foreign values). */
@@ -797,9 +802,12 @@ typedef struct tplvm_dynamics_desc {
    normalising constant is left out even with include_constants, as the paper does).
    With dynamics the objective adds L_dyn (below; the GPDM, L_GPLVM + L_dyn) and the constants
    then include (sum_a n_a + n_sequences) Q/2 ln(2 pi).
+   A sparse model (tplvm_sparse_desc) replaces the pose term's K by its DTC, FITC or VFE form
+   (NOTES: sparse approximations), and each sparse activity's term likewise.
    Packed parameter vector, length N*Q + n_params (+ M * n_dyn_params) (+ n_bc): X row-major
    (x_11 .. x_1Q, x_21 ..), then the pose kernel's log hyperparameters in node order, then
-   those of each activity's dynamics kernel (activity 0 first) unless they are fixed, then one
+   those of each activity's dynamics kernel (activity 0 first) unless they are fixed, then the
+   learnt inducing inputs (the pose GP's m x Q, then each sparse activity's, row-major), then one
    bias a_c0 per back-constrained dimension (then the n phases when the phase is learnt). For
    a back-constrained dimension c the entries
    (i, c) of the first block hold a_ci instead of x_ic. The gradient is with respect to that
@@ -811,6 +819,30 @@ typedef struct tplvm_gplvm tplvm_gplvm;
 /* The largest latent dimension Q any model or runtime takes (TPLVM_ERR_INVALID_LATENT_DIM
    above it); it sizes the fixed per-dimension arrays. */
 #define TPLVM_MAX_LATENT 64
+
+/* Sparse approximations of the pose GP and of each activity's dynamics GP, on inducing inputs
+   Z instead of all the frames (NOTES: sparse approximations): O(N M^2 + M^3) per evaluation,
+   O(N M) memory, and the model forms no N x N matrix (except the kernel matrices of
+   dimensions back-constrained by them, N x N each). The kernel must be a white-free kernel
+   plus one WHITE leaf at its root, the noise (TPLVM_ERR_SPARSE_KERNEL otherwise). Zero: exact. */
+typedef enum tplvm_sparse_type {
+  TPLVM_SPARSE_NONE, /* exact GPs */
+  TPLVM_SPARSE_DTC,  /* deterministic training conditional (projected process) */
+  TPLVM_SPARSE_FITC, /* fully independent training conditional (Snelson & Ghahramani 2006) */
+  TPLVM_SPARSE_VFE,  /* the variational bound of Titsias (2009): DTC plus a trace term */
+  TPLVM_SPARSE_TYPE_COUNT
+} tplvm_sparse_type;
+
+typedef struct tplvm_sparse_desc {
+  tplvm_sparse_type type; /* NONE (default): exact, and the fields below must be zero */
+  int m;                  /* pose GP inducing inputs, 1 <= m <= n; 0: the pose GP exact */
+  const tplvm_real *z;    /* m x q starting inputs (ld q), finite; NULL: latent points evenly
+                             spaced in row order */
+  int dyn_m;              /* each activity's dynamics GP: min(dyn_m, its pairs) inducing
+                             inputs, evenly spaced pair inputs; 0: exact dynamics; <= n */
+  int fix_inducing;       /* 1: every Z stays where it starts (out of the packed vector); 0 */
+  tplvm_real jitter;      /* on K_uu's diagonal, times its mean diagonal: 0: 1e-6; < 0: none */
+} tplvm_sparse_desc;
 
 /* What to make: zero-initialise, then set n, d, q, y, ldy; every other zero field means its
    default. Locally linear prior (paper Eq. 5): (1/ll_sigma2) sum_c sum_i (x_ic - sum_j w_cij
@@ -838,6 +870,7 @@ typedef struct tplvm_gplvm_desc {
   const tplvm_real *phase; /* with bc_phase: the n starting phases, radians, finite */
   int n_phase;             /* with bc_phase: the entries in phase, must be n */
   tplvm_real phase_gamma;  /* with bc_phase: the phase RBF's gamma, > 0 and finite */
+  tplvm_sparse_desc sparse; /* zero: exact GPs; else DTC, FITC or VFE (above) */
 } tplvm_gplvm_desc;
 
 enum { TPLVM_PHASE_NONE = 0, TPLVM_PHASE_COS = 1, TPLVM_PHASE_SIN = 2 };
@@ -930,6 +963,12 @@ TPLVM_DEF tplvm_result tplvm_gplvm_kernel(const tplvm_gplvm *model, tplvm_kernel
    INVALID_ACTIVITY outside [0, M). No allocation. */
 TPLVM_DEF tplvm_result tplvm_gplvm_dynamics_kernel(const tplvm_gplvm *model, int activity,
                                                    tplvm_kernel *k);
+/* The inducing inputs of one GP of a sparse model: gp -1 the pose GP, 0 .. M-1 an activity's
+   dynamics GP (TPLVM_ERR_INVALID_ACTIVITY otherwise, NO_DYNAMICS without dynamics). *m (out)
+   gets their number (0: that GP is exact), z (optional out, *m x Q, ldz >= Q) the inputs.
+   No allocation. */
+TPLVM_DEF tplvm_result tplvm_gplvm_inducing(const tplvm_gplvm *model, int gp, int *m,
+                                            tplvm_real *z, size_t ldz);
 /* Data mean (d entries) and scale (d entries) that normalise Y: the model describes
    (Y - mean) / scale. The scale is each channel's std with scale_data (1 for a channel whose
    spread is rounding noise next to its mean), else 1; except that when the largest channel std
@@ -1615,6 +1654,25 @@ TPLVM_DEF tplvm_result tplvm_runtime_pose(const tplvm_runtime *rt, tplvm_runtime
      linear trend), so they need not even out. s_a^2 is the predictive variance of the
      activity's dynamics GP restricted to at most 64 of its pairs' inputs, the pairs
      floor(k n_a / 64) in frame order (so a frame costs O(64^2) whatever N).
+
+   sparse approximations (tplvm_gplvm_desc.sparse)
+     A GP term D/2 ln|K| + 1/2 tr(K^-1 Y Y^T) on N inputs X (the pose term with Y; an
+     activity's dynamics term with its outputs and weight w) is replaced, with inducing inputs
+     Z (M x Q), the white-free part k_f of the kernel and its noise s^2 = 1/theta of the WHITE
+     leaf, by the same expression in C = Q_ff + Lambda:
+       Q_ff = K_fu K_uu^-1 K_uf,  K_uu = k_f(Z, Z) + eps I,  K_uf = k_f(Z, X)
+       DTC   Lambda = s^2 I
+       FITC  Lambda = s^2 I + diag(K_ff - Q_ff)
+       VFE   Lambda = s^2 I, and the objective adds D/(2 s^2) tr(K_ff - Q_ff)   (Titsias 2009)
+     (the negative of each method's log marginal likelihood, or of the bound). eps = jitter
+     times mean diag k_f(Z, Z), part of the model (its gradient included). Evaluated without
+     an N x N matrix: V = L_uu^-1 K_uf, A = I + V Lambda^-1 V^T, ln|C| = ln|A| + ln|Lambda|,
+     C^-1 = Lambda^-1 - Lambda^-1 V^T A^-1 V Lambda^-1 (Woodbury). With M = N, Z = X and no
+     jitter, DTC and FITC are the exact term and VFE's trace vanishes. Prediction at x*:
+     mean k_f(x*, Z) A_u^-1 K_uf Lambda^-1 Y, variance k(x*,x*) - k*^T (K_uu^-1 - A_u^-1) k*,
+     A_u = K_uu + K_uf Lambda^-1 K_fu; a runtime of the model steps on Z: O(M) per frame.
+     Inducing inputs start at latent points evenly spaced in row order (the pose GP) or at
+     evenly spaced pair inputs (each activity) and are learnt unless fix_inducing.
 
    animation solve (tplvm_animate)
      The constraints are enforced by an augmented Lagrangian: rounds of L-BFGS on the
