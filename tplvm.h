@@ -866,10 +866,10 @@ typedef struct tplvm_gplvm_desc {
   int ll_k;                      /* neighbours per point, 1 <= ll_k < n, when the prior is used */
   tplvm_real ll_sigma2;          /* sigma^2 of the LL prior; > 0 and finite when it is used */
   const tplvm_real *const *bc_k; /* q n x n or NULL; NULL: none (NOTES: back-constraints) */
-  const int *bc_phase;     /* q TPLVM_PHASE_*; NULL: no learnable phase (NOTES: learnable phase) */
-  const tplvm_real *phase; /* with bc_phase: the n starting phases, radians, finite */
-  int n_phase;             /* with bc_phase: the entries in phase, must be n */
-  tplvm_real phase_gamma;  /* with bc_phase: the phase RBF's gamma, > 0 and finite */
+  const int *bc_phase;      /* q TPLVM_PHASE_*; NULL: no learnable phase (NOTES: learnable phase) */
+  const tplvm_real *phase;  /* with bc_phase: the n starting phases, radians, finite */
+  int n_phase;              /* with bc_phase: the entries in phase, must be n */
+  tplvm_real phase_gamma;   /* with bc_phase: the phase RBF's gamma, > 0 and finite */
   tplvm_sparse_desc sparse; /* zero: exact GPs; else DTC, FITC or VFE (above) */
 } tplvm_gplvm_desc;
 
@@ -967,8 +967,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_dynamics_kernel(const tplvm_gplvm *model, int
    dynamics GP (TPLVM_ERR_INVALID_ACTIVITY otherwise, NO_DYNAMICS without dynamics). *m (out)
    gets their number (0: that GP is exact), z (optional out, *m x Q, ldz >= Q) the inputs.
    No allocation. */
-TPLVM_DEF tplvm_result tplvm_gplvm_inducing(const tplvm_gplvm *model, int gp, int *m,
-                                            tplvm_real *z, size_t ldz);
+TPLVM_DEF tplvm_result tplvm_gplvm_inducing(const tplvm_gplvm *model, int gp, int *m, tplvm_real *z,
+                                            size_t ldz);
 /* Data mean (d entries) and scale (d entries) that normalise Y: the model describes
    (Y - mean) / scale. The scale is each channel's std with scale_data (1 for a channel whose
    spread is rounding noise next to its mean), else 1; except that when the largest channel std
@@ -5866,6 +5866,17 @@ static void tplvm__jacobi_eig(int m, double *a, double *v, double *w) {
 #define TPLVM__MIX_MAX 64
 #define TPLVM__MIX_PACKED (TPLVM__MIX_MAX * (TPLVM__MIX_MAX + 1) / 2)
 
+/* The sparse terms' workspace, for n inputs, mx inducing inputs and dw outputs at most. */
+typedef struct tplvm__spw {
+  double *u, *h, *t;         /* mx x n each: K_uf then V = L_uu^-1 K_uf; H_U; scratch */
+  double *r;                 /* n x dw: Lambda^-1 Y, then R = C^-1 Y */
+  double *lk, *la, *ai, *mm; /* mx x mx each: L_uu, L_A, A^-1 then H_K, A then scratch */
+  double *gam;               /* mx x dw: A^-1 V Lambda^-1 Y */
+  double *lam, *kff, *glam;  /* n each: Lambda, diag K_ff (then v_i A^-1 v_i), dL/dLambda */
+  double *isq;               /* n: Lambda^-1/2 */
+  double *zt, *dzt, *gz;     /* q x mx each; gz: a fixed Z's unused gradient (mx x q) */
+} tplvm__spw;
+
 struct tplvm_gplvm {
   tplvm_context ctx;
   tplvm__la la;
@@ -5924,7 +5935,38 @@ struct tplvm_gplvm {
   int n_ph;                                 /* n with a learnable phase, else 0 */
   unsigned char bc_phase[TPLVM_MAX_LATENT]; /* dimension c -> TPLVM_PHASE_* of its kernel */
   double ph_gamma;
+  /* sparse approximations (sp_type 0: none): the pose GP on sp_m inducing inputs (0: exact),
+     activity a's on dz_m[a] (0: exact) */
+  int sp_type, sp_fix, sp_m;
+  double sp_jit;                        /* K_uu's relative jitter (0: none) */
+  int dz_m[TPLVM_MAX_ACTIVITIES];       /* inducing inputs of each activity */
+  int dz_off[TPLVM_MAX_ACTIVITIES + 1]; /* activity a's rows of dz */
+  double *z, *dz;                       /* sp_m x q; dz_off[n_act] x q: the current inputs */
+  double *post_la;                      /* sp_m x sp_m: the pose posterior's L_A */
+  int pb_n;                             /* the pose posterior's basis: n points, or sp_m */
+  int db_off[TPLVM_MAX_ACTIVITIES + 1]; /* each activity's posterior basis in dpost_xt, _a */
+  tplvm__spw spw;
 };
+
+/* Where the learnt inducing inputs start in the packed vector. */
+static size_t tplvm__zoff(const tplvm_gplvm *m) {
+  return (size_t)m->n * m->q + (size_t)m->kernel.n_params +
+         (m->fix_dyn ? 0u : (size_t)m->n_act * m->n_dyn_params);
+}
+
+/* Inducing inputs at packed parameters p: the pose GP's, activity a's (the model's own when
+   they are fixed). */
+static const double *tplvm__zp(const tplvm_gplvm *m, const double *p) {
+  return m->sp_fix ? m->z : p + tplvm__zoff(m);
+}
+static const double *tplvm__dzp(const tplvm_gplvm *m, const double *p, int a) {
+  return (m->sp_fix ? m->dz : p + tplvm__zoff(m) + (size_t)m->sp_m * m->q) +
+         (size_t)m->dz_off[a] * m->q;
+}
+/* Entries of the learnt inducing inputs in the packed vector. */
+static int tplvm__nz(const tplvm_gplvm *m) {
+  return m->sp_fix ? 0 : (m->sp_m + m->dz_off[m->n_act]) * m->q;
+}
 
 /* Principal components of the centred n x d data y into x (n x q), each column scaled to unit
    variance, signs fixed so the largest loading is positive. Dimensions beyond the data's rank
@@ -5973,6 +6015,313 @@ static tplvm_result tplvm__pca(const tplvm_context *ctx, const tplvm__la *la, in
   return TPLVM_OK;
 }
 
+/* ---- sparse GP terms (NOTES: sparse approximations) ---- */
+
+/* The white-free part kf of a kernel k whose root is SUM(subtree, WHITE leaf), either order:
+   the subtree's nodes renumbered in their order, map[i] the index in k->log_params of kf's
+   parameter i, *wp the WHITE's. TPLVM_ERR_SPARSE_KERNEL for any other form. */
+static tplvm_result tplvm__kernel_split_white(const tplvm_kernel *k, tplvm_kernel *kf, int *map,
+                                              int *wp) {
+  int in[TPLVM_KERNEL_MAX_NODES], idx[TPLVM_KERNEL_MAX_NODES], root = k->n_nodes - 1, a, b, t, i;
+  const tplvm_kernel_node *r = &k->node[root];
+  if (r->type != TPLVM_KERNEL_SUM) return TPLVM_ERR_SPARSE_KERNEL;
+  a = r->a;
+  b = r->b;
+  if (k->node[b].type != TPLVM_KERNEL_WHITE) {
+    int s = a;
+    a = b;
+    b = s;
+  }
+  if (k->node[b].type != TPLVM_KERNEL_WHITE) return TPLVM_ERR_SPARSE_KERNEL;
+  memset(in, 0, sizeof in);
+  in[a] = 1;
+  for (t = a; t >= 0; --t) /* children come before their parents */
+    if (in[t] && k->node[t].param < 0) in[k->node[t].a] = in[k->node[t].b] = 1;
+  tplvm_kernel_init(kf);
+  for (t = 0; t <= a; ++t) {
+    const tplvm_kernel_node *nd = &k->node[t];
+    tplvm_kernel_node *o;
+    if (!in[t]) continue;
+    if (nd->type == TPLVM_KERNEL_WHITE) return TPLVM_ERR_SPARSE_KERNEL;
+    idx[t] = kf->n_nodes;
+    o = &kf->node[kf->n_nodes++];
+    o->type = nd->type;
+    o->a = nd->param < 0 ? idx[nd->a] : -1;
+    o->b = nd->param < 0 ? idx[nd->b] : -1;
+    o->param = nd->param < 0 ? -1 : kf->n_params;
+    for (i = 0; nd->param >= 0 && i < tplvm__kernel_nparams(nd->type); ++i) {
+      map[kf->n_params] = nd->param + i;
+      kf->log_params[kf->n_params++] = k->log_params[nd->param + i];
+    }
+  }
+  *wp = k->node[b].param;
+  return TPLVM_OK;
+}
+
+static size_t tplvm__spw_layout(tplvm__spw *w, tplvm__carve *c, size_t n, size_t mx, size_t dw,
+                                size_t q) {
+  size_t at = c->at;
+  w->u = tplvm__take(c, mx * n);
+  w->h = tplvm__take(c, mx * n);
+  w->t = tplvm__take(c, mx * n);
+  w->r = tplvm__take(c, n * dw);
+  w->lk = tplvm__take(c, mx * mx);
+  w->la = tplvm__take(c, mx * mx);
+  w->ai = tplvm__take(c, mx * mx);
+  w->mm = tplvm__take(c, mx * mx);
+  w->gam = tplvm__take(c, mx * dw);
+  w->lam = tplvm__take(c, n);
+  w->kff = tplvm__take(c, n);
+  w->glam = tplvm__take(c, n);
+  w->isq = tplvm__take(c, n);
+  w->zt = tplvm__take(c, q * mx);
+  w->dzt = tplvm__take(c, q * mx);
+  w->gz = tplvm__take(c, q * mx);
+  return c->at - at;
+}
+
+/* One sparse GP term: kernel k (= kf + WHITE) on n inputs x (n x q; xt its transpose q x n)
+   with outputs y (n x dw) and inducing inputs z (mz x q). */
+typedef struct tplvm__sgp {
+  int type, n, q, mz, dw;
+  const double *x, *xt, *y, *z;
+  tplvm_kernel kf;
+  int map[TPLVM_KERNEL_MAX_PARAMS], wp;
+  tplvm__kplan plan;
+  double s2, eps, trace; /* noise variance, K_uu's jitter, tr(K_ff - Q_ff) */
+} tplvm__sgp;
+
+/* Factors and value of a term: L_uu, V, Lambda, L_A and gamma into w; returns the term,
+   dw/2 ln|C| + 1/2 tr(C^-1 Y Y^T) (+ dw/(2 s^2) tr(K_ff - Q_ff) for VFE), in *val. */
+static tplvm_result tplvm__sparse_core(tplvm_gplvm *m, tplvm__sgp *g, const tplvm_kernel *k,
+                                       tplvm__spw *w, double *val) {
+  int n = g->n, q = g->q, mz = g->mz, dw = g->dw, i, j, c;
+  size_t nn = (size_t)n;
+  double md = 0.0, logdet = 0.0, yly = 0.0, quad = 0.0;
+  tplvm__kplan full;
+  tplvm__kernel_split_white(k, &g->kf, g->map, &g->wp); /* the form is checked at create */
+  tplvm__kernel_plan(&g->kf, &g->plan);
+  tplvm__kernel_plan(k, &full);
+  g->s2 = 1.0 / full.theta[g->wp];
+  /* K_uu + eps I, eps = jitter x its mean diagonal; its factor */
+  tplvm__transpose(mz, q, g->z, (size_t)q, w->zt, (size_t)mz);
+  tplvm__kernel_cross_rows(&g->kf, &g->plan, mz, mz, q, g->z, (size_t)q, w->zt, w->lk, (size_t)mz,
+                           m->kscr);
+  for (i = 0; i < mz; ++i) md += w->lk[(size_t)i * mz + i];
+  g->eps = m->sp_jit * md / mz;
+  for (i = 0; i < mz; ++i) w->lk[(size_t)i * mz + i] += g->eps;
+  if (tplvm__la_chol(&m->la, mz, w->lk, (size_t)mz)) return TPLVM_ERR_NOT_PD;
+  /* V = L_uu^-1 K_uf */
+  tplvm__kernel_cross_rows(&g->kf, &g->plan, mz, n, q, g->z, (size_t)q, g->xt, w->u, nn, m->kscr);
+  tplvm__la_trsm(&m->la, 0, mz, n, w->lk, (size_t)mz, w->u, nn);
+  /* Lambda: s^2, plus diag(K_ff - Q_ff) for FITC; Q_ff's diagonal is |v_i|^2 */
+  g->trace = 0.0;
+  for (i = 0; i < n; ++i) w->lam[i] = g->s2;
+  if (g->type != TPLVM_SPARSE_DTC) {
+    tplvm__kernel_diag(&g->kf, &g->plan, n, q, g->x, (size_t)q, 0, w->kff);
+    for (i = 0; i < n; ++i) w->glam[i] = 0.0;
+    for (j = 0; j < mz; ++j) {
+      const double *vj = w->u + (size_t)j * nn;
+      for (i = 0; i < n; ++i) w->glam[i] += vj[i] * vj[i];
+    }
+    for (i = 0; i < n; ++i) {
+      double dif = w->kff[i] - w->glam[i];
+      if (g->type == TPLVM_SPARSE_FITC)
+        w->lam[i] += dif > 0.0 ? dif : 0.0; /* rounding can leave it a hair below zero */
+      else
+        g->trace += dif;
+    }
+  }
+  /* A = I + V Lambda^-1 V^T (kept in mm), its factor: ln|C| = ln|A| + ln|Lambda| */
+  for (i = 0; i < n; ++i) {
+    w->isq[i] = 1.0 / sqrt(w->lam[i]);
+    logdet += log(w->lam[i]);
+  }
+  for (j = 0; j < mz; ++j) {
+    const double *vj = w->u + (size_t)j * nn;
+    double *hj = w->h + (size_t)j * nn;
+    for (i = 0; i < n; ++i) hj[i] = vj[i] * w->isq[i];
+  }
+  tplvm__la_syrk(&m->la, mz, n, 1.0, w->h, nn, 0.0, w->la, (size_t)mz);
+  for (i = 0; i < mz; ++i) {
+    w->la[(size_t)i * mz + i] += 1.0;
+    memcpy(w->mm + (size_t)i * mz, w->la + (size_t)i * mz, ((size_t)i + 1) * sizeof(double));
+  }
+  if (tplvm__la_chol(&m->la, mz, w->la, (size_t)mz)) return TPLVM_ERR_NOT_PD;
+  logdet += tplvm__logdet_factor(mz, w->la, (size_t)mz);
+  /* tr(C^-1 Y Y^T) = sum y_i^2 / lambda_i - |L_A^-1 V Lambda^-1 Y|^2; gamma = A^-1 V Lambda^-1 Y */
+  for (i = 0; i < n; ++i)
+    for (c = 0; c < dw; ++c) {
+      double y = g->y[(size_t)i * dw + c], ry = y / w->lam[i];
+      w->r[(size_t)i * dw + c] = ry;
+      yly += y * ry;
+    }
+  tplvm__la_gemm(&m->la, 0, 0, mz, dw, n, 1.0, w->u, nn, w->r, (size_t)dw, 0.0, w->gam, (size_t)dw);
+  tplvm__la_trsm(&m->la, 0, mz, dw, w->la, (size_t)mz, w->gam, (size_t)dw);
+  for (i = 0; i < mz * dw; ++i) quad += w->gam[i] * w->gam[i];
+  tplvm__la_trsm(&m->la, 1, mz, dw, w->la, (size_t)mz, w->gam, (size_t)dw);
+  *val = 0.5 * dw * logdet + 0.5 * (yly - quad);
+  if (g->type == TPLVM_SPARSE_VFE) *val += 0.5 * dw * g->trace / g->s2;
+  return TPLVM_OK;
+}
+
+/* The gradient of a term after tplvm__sparse_core, times wt: added to dxt (q x n, the inputs)
+   and dth (k's log parameters); written to dz (mz x q) and dy (optional, n x dw, the outputs).
+   With C = Q_ff + Lambda and R = C^-1 Y, in terms of the factors (L = L_uu):
+     dL/dK_uf = L^-T [dw A^-1 V Lambda^-1 - gamma R^T] (+ FITC -2 V diag(g_lam), VFE -dw/s^2 V)
+     dL/dK_uu = L^-T [1/2 gamma gamma^T - dw/2 (I - A^-1)] L^-1 (+ FITC V diag(g_lam) V^T,
+                VFE dw/2 (A - I) between the same factors)
+     dL/dlambda_i = g_lam,i = 1/2 [dw (1/lambda_i - v_i^T A^-1 v_i / lambda_i^2) - |r_i|^2]
+   FITC's lambda_i = s^2 + k_ii - |v_i|^2 carries g_lam to K_ff, K_uf and K_uu (the terms in
+   brackets above); VFE adds its trace term's; both end in s^2 and the WHITE's parameter. */
+static void tplvm__sparse_grad(tplvm_gplvm *m, tplvm__sgp *g, const tplvm_kernel *k, tplvm__spw *w,
+                               double wt, double *dxt, double *dz, double *dy, double *dth) {
+  int n = g->n, q = g->q, mz = g->mz, dw = g->dw, i, j, c, nf = g->kf.n_params;
+  size_t nn = (size_t)n, mm2 = (size_t)mz * mz;
+  double gs2 = 0.0, dthf[TPLVM_KERNEL_MAX_PARAMS], dtk[TPLVM_KERNEL_MAX_PARAMS];
+  const int fitc = g->type == TPLVM_SPARSE_FITC, vfe = g->type == TPLVM_SPARSE_VFE;
+  tplvm__krow row;
+  double *adj, *ca, *cb;
+  (void)k;
+  /* R = Lambda^-1 (Y - V^T gamma) */
+  memcpy(w->r, g->y, nn * dw * sizeof(double));
+  tplvm__la_gemm(&m->la, 1, 0, n, dw, mz, -1.0, w->u, nn, w->gam, (size_t)dw, 1.0, w->r,
+                 (size_t)dw);
+  for (i = 0; i < n; ++i)
+    for (c = 0; c < dw; ++c) w->r[(size_t)i * dw + c] /= w->lam[i];
+  /* h = L_A^-1 V: v_i^T A^-1 v_i = |h_i|^2 (into kff), then h = A^-1 V */
+  memcpy(w->h, w->u, (size_t)mz * nn * sizeof(double));
+  tplvm__la_trsm(&m->la, 0, mz, n, w->la, (size_t)mz, w->h, nn);
+  for (i = 0; i < n; ++i) w->kff[i] = 0.0;
+  for (j = 0; j < mz; ++j) {
+    const double *hj = w->h + (size_t)j * nn;
+    for (i = 0; i < n; ++i) w->kff[i] += hj[i] * hj[i];
+  }
+  tplvm__la_trsm(&m->la, 1, mz, n, w->la, (size_t)mz, w->h, nn);
+  for (i = 0; i < n; ++i) {
+    double rr = 0.0, il = 1.0 / w->lam[i];
+    for (c = 0; c < dw; ++c) rr += w->r[(size_t)i * dw + c] * w->r[(size_t)i * dw + c];
+    w->glam[i] = 0.5 * (dw * (il - w->kff[i] * il * il) - rr);
+    gs2 += w->glam[i];
+  }
+  /* H_K (full, in ai) = dw/2 A^-1 - dw/2 I + 1/2 gamma gamma^T (+ FITC, VFE terms) */
+  memcpy(w->ai, w->la, mm2 * sizeof(double));
+  tplvm__la_inverse(&m->la, mz, w->ai, (size_t)mz);
+  for (i = 0; i < mz; ++i)
+    for (j = 0; j <= i; ++j) {
+      double v = 0.5 * dw * w->ai[(size_t)i * mz + j] - (i == j ? 0.5 * dw : 0.0);
+      if (vfe) v += 0.5 * dw * (w->mm[(size_t)i * mz + j] - (i == j ? 1.0 : 0.0));
+      w->ai[(size_t)i * mz + j] = w->ai[(size_t)j * mz + i] = v;
+    }
+  tplvm__la_gemm(&m->la, 0, 1, mz, mz, dw, 0.5, w->gam, (size_t)dw, w->gam, (size_t)dw, 1.0, w->ai,
+                 (size_t)mz);
+  if (fitc) { /* t = V diag(g_lam); H_K += t V^T */
+    for (j = 0; j < mz; ++j) {
+      const double *vj = w->u + (size_t)j * nn;
+      double *tj = w->t + (size_t)j * nn;
+      for (i = 0; i < n; ++i) tj[i] = vj[i] * w->glam[i];
+    }
+    tplvm__la_gemm(&m->la, 0, 1, mz, mz, n, 1.0, w->t, nn, w->u, nn, 1.0, w->ai, (size_t)mz);
+  }
+  /* H_U (in h) = dw A^-1 V Lambda^-1 - gamma R^T (- 2 t FITC, - dw/s^2 V VFE) */
+  for (j = 0; j < mz; ++j) {
+    double *hj = w->h + (size_t)j * nn;
+    const double *vj = w->u + (size_t)j * nn, *tj = w->t + (size_t)j * nn;
+    for (i = 0; i < n; ++i) hj[i] *= dw / w->lam[i];
+    if (fitc)
+      for (i = 0; i < n; ++i) hj[i] -= 2.0 * tj[i];
+    if (vfe)
+      for (i = 0; i < n; ++i) hj[i] -= dw / g->s2 * vj[i];
+  }
+  tplvm__la_gemm(&m->la, 0, 1, mz, n, dw, -1.0, w->gam, (size_t)dw, w->r, (size_t)dw, 1.0, w->h,
+                 nn);
+  /* G_U = L^-T H_U (times wt); G_K = L^-T H_K L^-1, symmetrised, plus the jitter's share */
+  tplvm__la_trsm(&m->la, 1, mz, n, w->lk, (size_t)mz, w->h, nn);
+  tplvm__la_trsm(&m->la, 1, mz, mz, w->lk, (size_t)mz, w->ai, (size_t)mz);
+  tplvm__transpose(mz, mz, w->ai, (size_t)mz, w->mm, (size_t)mz);
+  tplvm__la_trsm(&m->la, 1, mz, mz, w->lk, (size_t)mz, w->mm, (size_t)mz);
+  {
+    double tr = 0.0;
+    for (i = 0; i < mz; ++i)
+      for (j = 0; j <= i; ++j)
+        w->ai[(size_t)i * mz + j] = 0.5 * wt *
+                                    (w->mm[(size_t)i * mz + j] + w->mm[(size_t)j * mz + i]);
+    for (i = 0; i < mz; ++i) tr += w->ai[(size_t)i * mz + i];
+    for (i = 0; i < mz; ++i) w->ai[(size_t)i * mz + i] += m->sp_jit * tr / mz; /* d eps/dK_ii */
+  }
+  /* the noise: dL/ds^2, and d s^2 / d ln theta = -s^2 */
+  if (vfe) gs2 -= 0.5 * dw * g->trace / (g->s2 * g->s2);
+  dth[g->wp] += -wt * g->s2 * gs2;
+  /* contractions with the kernel: K_uf row by row (z_j against every x_i) */
+  memset(dthf, 0, sizeof dthf);
+  tplvm__krow_init(&g->kf, n, m->kscr, &row);
+  adj = m->kscr + (size_t)g->kf.n_nodes * nn;
+  row.r2 = adj + (size_t)g->kf.n_nodes * nn;
+  row.dot = row.r2 + nn;
+  ca = row.dot + nn;
+  cb = ca + nn;
+  row.m = n;
+  row.diag = -1;
+  for (j = 0; j < mz; ++j) {
+    const double *zj = g->z + (size_t)j * q;
+    double *root_adj = adj + (size_t)(g->kf.n_nodes - 1) * nn, *hj = w->h + (size_t)j * nn;
+    int has;
+    for (i = 0; i < n; ++i) root_adj[i] = wt * hj[i];
+    tplvm__kernel_row(&g->kf, &g->plan, q, zj, 1, g->xt, nn, &row);
+    has = tplvm__kernel_row_reverse(&g->kf, &g->plan, &row, root_adj, adj, ca, cb, dthf);
+    for (c = 0; c < q; ++c) {
+      const double *xc = g->xt + (size_t)c * nn;
+      double *dc = dxt + (size_t)c * nn, sacc = 0.0;
+      if (has & 1) sacc = tplvm__pair_contract(n, ca, zj[c], xc, dc);
+      if (has & 2)
+        for (i = 0; i < n; ++i) {
+          sacc += cb[i] * xc[i];
+          dc[i] += cb[i] * zj[c];
+        }
+      dz[(size_t)j * q + c] = sacc;
+    }
+  }
+  /* K_uu */
+  tplvm__kernel_grad_sym(&g->kf, &g->plan, mz, q, w->zt, w->ai, (size_t)mz, 1, w->dzt, dtk,
+                         m->kscr);
+  for (i = 0; i < nf; ++i) dthf[i] += dtk[i];
+  for (j = 0; j < mz; ++j)
+    for (c = 0; c < q; ++c) dz[(size_t)j * q + c] += w->dzt[(size_t)c * mz + j];
+  /* diag K_ff (FITC through Lambda, VFE through its trace term) */
+  if (fitc || vfe)
+    for (i = 0; i < n; ++i) {
+      double val[TPLVM_KERNEL_MAX_NODES], ad[TPLVM_KERNEL_MAX_NODES], r2, dot, a1, b1;
+      const double *xi = g->x + (size_t)i * q;
+      tplvm__krow one;
+      int has;
+      one.val = val;
+      one.r2 = &r2;
+      one.dot = &dot;
+      one.m = 1;
+      one.diag = -1;
+      tplvm__kernel_row(&g->kf, &g->plan, q, xi, 1, xi, 1, &one);
+      ad[g->kf.n_nodes - 1] = wt * (fitc ? w->glam[i] : 0.5 * dw / g->s2);
+      has = tplvm__kernel_row_reverse(&g->kf, &g->plan, &one, &ad[g->kf.n_nodes - 1], ad, &a1, &b1,
+                                      dthf);
+      if (has & 2)
+        for (c = 0; c < q; ++c) dxt[(size_t)c * nn + i] += 2.0 * b1 * xi[c];
+    }
+  for (i = 0; i < nf; ++i) dth[g->map[i]] += dthf[i];
+  if (dy)
+    for (i = 0; i < n * dw; ++i) dy[i] = wt * w->r[i];
+}
+
+/* After tplvm__sparse_core: the posterior a prediction needs, L_uu and L_A (mz x mz each) and
+   the weights beta = L_uu^-T gamma (mz x dw), mean(x*) = k_f(x*, Z) beta. */
+static void tplvm__sparse_keep(tplvm_gplvm *m, const tplvm__sgp *g, const tplvm__spw *w, double *l,
+                               double *la, double *beta) {
+  size_t mm2 = (size_t)g->mz * g->mz;
+  memcpy(l, w->lk, mm2 * sizeof(double));
+  memcpy(la, w->la, mm2 * sizeof(double));
+  memcpy(beta, w->gam, (size_t)g->mz * g->dw * sizeof(double));
+  tplvm__la_trsm(&m->la, 1, g->mz, g->dw, l, (size_t)g->mz, beta, (size_t)g->dw);
+}
+
 /* ---- dynamics (GPDM, paper Eq. 2) ---- */
 
 /* Gather activity a's pairs from x: inputs zin (na x q) and their transpose zt (q x na), and
@@ -6011,8 +6360,12 @@ static double tplvm__noise_floor(const tplvm_kernel *k, double floor, double sti
 /* Adds L_dyn at latent x with dynamics kernels dk to *f; with gx (n x q), adds its gradient
    with respect to x to gx and writes the hyperparameter gradient to gth (n_act blocks of
    n_dyn_params, only when the hyperparameters are learnt). */
-static tplvm_result tplvm__dyn_objective(tplvm_gplvm *m, const double *x, const tplvm_kernel *dk,
-                                         double *f, double *gx, double *gth) {
+static tplvm_result tplvm__dyn_sparse(tplvm_gplvm *m, int a, int na, const double *z,
+                                      const tplvm_kernel *dk, double *f, double *gx, double *gz);
+
+static tplvm_result tplvm__dyn_objective(tplvm_gplvm *m, const double *x, const double *p,
+                                         const tplvm_kernel *dk, double *f, double *gx, double *gth,
+                                         double *gzb) {
   static const double LN2PI = 1.8378770664093454836;
   int a, r, c, q = m->q, s;
   double val = 0.0, w = m->dyn_w;
@@ -6033,6 +6386,16 @@ static tplvm_result tplvm__dyn_objective(tplvm_gplvm *m, const double *x, const 
         val += tplvm__noise_floor(&dk[a], m->dyn_floor, 10.0 * q * (na > 1 ? na : 1) * w, gt);
     }
     if (!na) continue;
+    if (m->dz_m[a]) { /* the activity's sparse form, its gradient in its inducing inputs */
+      tplvm_result rs =
+          tplvm__dyn_sparse(m, a, na, tplvm__dzp(m, p, a), dk, &val, gx,
+                            gzb ? gzb + ((size_t)m->sp_m + m->dz_off[a]) * q : m->spw.gz);
+      if (rs < 0) return rs;
+      if (m->constants) val += 0.5 * (double)nq * LN2PI;
+      if (gx && !m->fix_dyn)
+        for (i = 0; i < dk[a].n_params; ++i) gth[(size_t)a * m->n_dyn_params + i] += m->dyn_gth[i];
+      continue;
+    }
     tplvm__kernel_plan(&dk[a], &plan);
     tplvm__kernel_sym(&dk[a], &plan, na, q, m->zt, m->kx, (size_t)na, 0, m->kscr);
     if (tplvm__la_chol(&m->la, na, m->kx, (size_t)na)) return TPLVM_ERR_NOT_PD;
@@ -6079,6 +6442,41 @@ static tplvm_result tplvm__dyn_objective(tplvm_gplvm *m, const double *x, const 
     if (m->constants) val += 0.5 * q * LN2PI;
   }
   *f += val;
+  return TPLVM_OK;
+}
+
+/* Activity a's term in its sparse form on its inducing inputs z, its na pairs gathered in
+   m->zin, zout, zt: adds w times it to *f; with gx, its gradient in the latent points to gx,
+   in the hyperparameters to m->dyn_gth (written), in z to gz. */
+static tplvm_result tplvm__dyn_sparse(tplvm_gplvm *m, int a, int na, const double *z,
+                                      const tplvm_kernel *dk, double *f, double *gx, double *gz) {
+  int off = m->act_off[a], q = m->q, r, c;
+  double tv, w = m->dyn_w;
+  tplvm__sgp sg;
+  tplvm_result res;
+  sg.type = m->sp_type;
+  sg.n = na;
+  sg.q = q;
+  sg.mz = m->dz_m[a];
+  sg.dw = q;
+  sg.x = m->zin;
+  sg.xt = m->zt;
+  sg.y = m->zout;
+  sg.z = z;
+  if ((res = tplvm__sparse_core(m, &sg, &dk[a], &m->spw, &tv)) < 0) return res;
+  *f += w * tv; /* Eq. 2's activity term, weighted by D/Q when balanced */
+  if (!gx) return TPLVM_OK;
+  memset(m->dxt, 0, (size_t)q * na * sizeof(double));
+  memset(m->dyn_gth, 0, sizeof m->dyn_gth);
+  tplvm__sparse_grad(m, &sg, &dk[a], &m->spw, w, m->dxt, gz, m->za, m->dyn_gth);
+  for (r = 0; r < na; ++r) { /* inputs x_t, outputs x_t+1 (or x_t+1 - x_t) */
+    double *g0 = gx + (size_t)m->pair_in[off + r] * q, *g1 = g0 + q;
+    for (c = 0; c < q; ++c) {
+      double gzo = m->za[(size_t)r * q + c];
+      g0[c] += m->dxt[(size_t)c * na + r] - (m->diff ? gzo : 0.0);
+      g1[c] += gzo;
+    }
+  }
   return TPLVM_OK;
 }
 
@@ -6146,36 +6544,72 @@ static void tplvm__normalise_log_weights(int n_act, double *w) {
   for (a = 0; a < n_act; ++a) w[a] /= tot;
 }
 
-/* Dynamics posterior at latent x: factor of each K_a (packed in dpost_l) and K_a^-1 Z_a. */
-static tplvm_result tplvm__dyn_posterior(tplvm_gplvm *m, const double *x, const tplvm_kernel *dk) {
+/* Activity a's posterior: its basis count *nb (pairs, or inducing inputs), the factor of K_a
+   (or of its K_uu) in dpost_l, and *l2 the sparse form's L_A after it (NULL when exact). */
+static const double *tplvm__dyn_fac(const tplvm_gplvm *m, int a, int *nb, const double **l2) {
+  size_t loff = 0, b;
+  int i;
+  for (i = 0; i < a; ++i) {
+    b = (size_t)(m->db_off[i + 1] - m->db_off[i]);
+    loff += (m->dz_m[i] ? 2u : 1u) * b * b;
+  }
+  *nb = m->db_off[a + 1] - m->db_off[a];
+  *l2 = m->dz_m[a] ? m->dpost_l + loff + (size_t)*nb * *nb : NULL;
+  return m->dpost_l + loff;
+}
+
+/* Dynamics posterior at latent x (inducing inputs at p, or the model's when p is NULL): per
+   activity its basis (pair inputs, or inducing inputs) transposed in dpost_xt, the factor of
+   K_a (packed in dpost_l; with the sparse form L_uu then L_A) and the weights in dpost_a
+   (K_a^-1 Z_a, or beta), and the mixture subset of its basis. */
+static tplvm_result tplvm__dyn_posterior(tplvm_gplvm *m, const double *x, const double *p,
+                                         const tplvm_kernel *dk) {
   int a, q = m->q;
-  size_t loff = 0;
   for (a = 0; a < m->n_act; ++a) {
     tplvm__kplan plan;
-    int na = tplvm__dyn_gather(m, a, x, m->zin, m->zout, m->zt);
-    double *l = m->dpost_l + loff, *za = m->dpost_a + (size_t)m->act_off[a] * q;
+    int na = tplvm__dyn_gather(m, a, x, m->zin, m->zout, m->zt), nb, k, c;
+    const double *l2;
+    double *l = (double *)(void *)tplvm__dyn_fac(m, a, &nb, &l2),
+           *za = m->dpost_a + (size_t)m->db_off[a] * q,
+           *bt = m->dpost_xt + (size_t)m->db_off[a] * q,
+           *mx = m->mix_xt + (size_t)a * TPLVM__MIX_MAX * q;
+    int sn = nb < TPLVM__MIX_MAX ? nb : TPLVM__MIX_MAX;
     if (!na) continue;
     tplvm__kernel_plan(&dk[a], &plan);
-    tplvm__kernel_sym(&dk[a], &plan, na, q, m->zt, m->kx, (size_t)na, 0, m->kscr);
-    if (tplvm__chol_escalate(&m->la, na, m->kx, l) < 0.0)
-      return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_PD, "gpdm: dynamics kernel not PD");
-    memcpy(m->dpost_xt + (size_t)m->act_off[a] * q, m->zt, (size_t)na * q * sizeof(double));
-    memcpy(za, m->zout, (size_t)na * q * sizeof(double));
-    tplvm__la_trsm(&m->la, 0, na, q, l, (size_t)na, za, (size_t)q);
-    tplvm__la_trsm(&m->la, 1, na, q, l, (size_t)na, za, (size_t)q);
-    loff += (size_t)na * na;
-    { /* the subset for the mixture weights: S evenly spaced inputs */
-      int sn = na < TPLVM__MIX_MAX ? na : TPLVM__MIX_MAX, k, c;
-      double *mx = m->mix_xt + (size_t)a * TPLVM__MIX_MAX * q;
-      for (k = 0; k < sn; ++k)
-        for (c = 0; c < q; ++c)
-          mx[(size_t)c * sn + k] = m->zt[(size_t)c * na + (size_t)k * na / sn];
-      tplvm__kernel_sym(&dk[a], &plan, sn, q, mx, m->kx, (size_t)sn, 0, m->kscr);
-      if (tplvm__chol_escalate(&m->la, sn, m->kx, m->mix_tmp) < 0.0)
-        return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_PD, "gpdm: mixture subset not PD");
-      tplvm__tri_inverse_packed(sn, m->mix_tmp, m->mix_linv + (size_t)a * TPLVM__MIX_PACKED);
-      m->mix_n[a] = sn;
+    if (m->dz_m[a]) {
+      tplvm__sgp sg;
+      double v;
+      const double *z = p ? tplvm__dzp(m, p, a) : m->dz + (size_t)m->dz_off[a] * q;
+      sg.type = m->sp_type;
+      sg.n = na;
+      sg.q = q;
+      sg.mz = nb;
+      sg.dw = q;
+      sg.x = m->zin;
+      sg.xt = m->zt;
+      sg.y = m->zout;
+      sg.z = z;
+      if (tplvm__sparse_core(m, &sg, &dk[a], &m->spw, &v) < 0)
+        return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_PD, "gpdm: sparse dynamics not PD");
+      tplvm__sparse_keep(m, &sg, &m->spw, l, (double *)(void *)l2, za);
+      tplvm__transpose(nb, q, z, (size_t)q, bt, (size_t)nb);
+    } else {
+      tplvm__kernel_sym(&dk[a], &plan, na, q, m->zt, m->kx, (size_t)na, 0, m->kscr);
+      if (tplvm__chol_escalate(&m->la, na, m->kx, l) < 0.0)
+        return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_PD, "gpdm: dynamics kernel not PD");
+      memcpy(bt, m->zt, (size_t)na * q * sizeof(double));
+      memcpy(za, m->zout, (size_t)na * q * sizeof(double));
+      tplvm__la_trsm(&m->la, 0, na, q, l, (size_t)na, za, (size_t)q);
+      tplvm__la_trsm(&m->la, 1, na, q, l, (size_t)na, za, (size_t)q);
     }
+    /* the subset for the mixture weights: S evenly spaced points of the basis */
+    for (k = 0; k < sn; ++k)
+      for (c = 0; c < q; ++c) mx[(size_t)c * sn + k] = bt[(size_t)c * nb + (size_t)k * nb / sn];
+    tplvm__kernel_sym(&dk[a], &plan, sn, q, mx, m->kx, (size_t)sn, 0, m->kscr);
+    if (tplvm__chol_escalate(&m->la, sn, m->kx, m->mix_tmp) < 0.0)
+      return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_PD, "gpdm: mixture subset not PD");
+    tplvm__tri_inverse_packed(sn, m->mix_tmp, m->mix_linv + (size_t)a * TPLVM__MIX_PACKED);
+    m->mix_n[a] = sn;
   }
   return TPLVM_OK;
 }
@@ -6449,22 +6883,44 @@ static tplvm_result tplvm__dyn_setup(tplvm_gplvm *m, const tplvm_gplvm_desc *des
 
 /* Posterior at latent x with pose kernel k (and dynamics kernels dk): K(X,X) into w, its
    factor with escalating jitter into post_l, post_alpha = K^-1 Y; then the dynamics. */
-static tplvm_result tplvm__gplvm_posterior(tplvm_gplvm *m, const double *x, const tplvm_kernel *k,
-                                           const tplvm_kernel *dk) {
+static tplvm_result tplvm__gplvm_posterior(tplvm_gplvm *m, const double *x, const double *p,
+                                           const tplvm_kernel *k, const tplvm_kernel *dk) {
   int n = m->n;
   tplvm__kplan plan;
   double jitter;
   tplvm__kernel_plan(k, &plan);
   tplvm__transpose(n, m->q, x, (size_t)m->q, m->xt, (size_t)n);
+  if (m->sp_m) { /* the sparse form: L_uu, L_A and beta on the inducing inputs */
+    tplvm__sgp sg;
+    double v;
+    const double *z = p ? tplvm__zp(m, p) : m->z;
+    sg.type = m->sp_type;
+    sg.n = n;
+    sg.q = m->q;
+    sg.mz = m->sp_m;
+    sg.dw = m->d;
+    sg.x = x;
+    sg.xt = m->xt;
+    sg.y = m->y;
+    sg.z = z;
+    if (tplvm__sparse_core(m, &sg, k, &m->spw, &v) < 0)
+      return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_PD, "gplvm: sparse posterior not PD");
+    tplvm__sparse_keep(m, &sg, &m->spw, m->post_l, m->post_la, m->post_alpha);
+    tplvm__transpose(m->sp_m, m->q, z, (size_t)m->q, m->post_xt, (size_t)m->sp_m);
+    m->post_jitter = sg.eps;
+    m->pb_n = m->sp_m;
+    return m->n_act ? tplvm__dyn_posterior(m, x, p, dk) : TPLVM_OK;
+  }
   tplvm__kernel_sym(k, &plan, n, m->q, m->xt, m->w, (size_t)n, 0, m->kscr);
   jitter = tplvm__chol_escalate(&m->la, n, m->w, m->post_l);
   if (jitter < 0.0) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_PD, "gplvm: posterior K not PD");
   m->post_jitter = jitter;
+  m->pb_n = n;
   memcpy(m->post_xt, m->xt, (size_t)n * m->q * sizeof(double));
   memcpy(m->post_alpha, m->y, (size_t)n * m->d * sizeof(double));
   tplvm__la_trsm(&m->la, 0, n, m->d, m->post_l, (size_t)n, m->post_alpha, (size_t)m->d);
   tplvm__la_trsm(&m->la, 1, n, m->d, m->post_l, (size_t)n, m->post_alpha, (size_t)m->d);
-  return m->n_act ? tplvm__dyn_posterior(m, x, dk) : TPLVM_OK;
+  return m->n_act ? tplvm__dyn_posterior(m, x, p, dk) : TPLVM_OK;
 }
 
 /* ---- creating a model: validate the description, lay out one block, normalise, start ---- */
@@ -6473,7 +6929,84 @@ static tplvm_result tplvm__gplvm_posterior(tplvm_gplvm *m, const double *x, cons
 typedef struct tplvm__gshape {
   size_t n, d, q, nbc, nph, ll_k, nact; /* nbc: back-constrained dimensions; nph: n or 0 */
   int dyn;
+  size_t sp_m, sp_dm; /* inducing inputs of the pose GP, of each activity (0: exact) */
 } tplvm__gshape;
+
+/* The sparse description: its fields, and the kernels' form (a white-free part + WHITE). */
+static tplvm_result tplvm__sparse_validate(const tplvm_context *ctx, const tplvm_gplvm_desc *desc,
+                                           tplvm__gshape *s) {
+  const tplvm_sparse_desc *sd = &desc->sparse;
+  tplvm_kernel kf;
+  int map[TPLVM_KERNEL_MAX_PARAMS], wp;
+  s->sp_m = s->sp_dm = 0;
+  if ((int)sd->type < 0 || sd->type >= TPLVM_SPARSE_TYPE_COUNT)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_ENUM, "sparse: type");
+  if (!tplvm__flag_ok(sd->fix_inducing))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLAG, "sparse: fix_inducing");
+  if (sd->jitter != sd->jitter || fabs(sd->jitter) > DBL_MAX)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_JITTER, "sparse: jitter");
+  if (sd->type == TPLVM_SPARSE_NONE) {
+    if (sd->m || sd->dyn_m || sd->z || sd->fix_inducing || sd->jitter != 0.0)
+      return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_INDUCING, "sparse: fields set without a type");
+    return TPLVM_OK;
+  }
+  if (sd->m < 0 || sd->m > desc->n)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_INDUCING, "sparse: m must be in [0, n]");
+  if (sd->dyn_m < 0 || sd->dyn_m > desc->n)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_INDUCING, "sparse: dyn_m must be in [0, n]");
+  if (!sd->m && !sd->dyn_m)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_INDUCING, "sparse: neither m nor dyn_m");
+  if (sd->dyn_m && desc->dynamics.n_sequences <= 0)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_INDUCING, "sparse: dyn_m without dynamics");
+  if (sd->z && !sd->m) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_INDUCING, "sparse: z without m");
+  if (sd->z && !tplvm__all_finite(sd->z, (size_t)sd->m * desc->q))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "sparse: z");
+  if (sd->m && desc->kernel && tplvm__kernel_split_white(desc->kernel, &kf, map, &wp) < 0)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_SPARSE_KERNEL, "sparse: pose kernel");
+  if (sd->dyn_m && desc->dynamics.kernel &&
+      tplvm__kernel_split_white(desc->dynamics.kernel, &kf, map, &wp) < 0)
+    return TPLVM__FAIL(ctx, TPLVM_ERR_SPARSE_KERNEL, "sparse: dynamics kernel");
+  s->sp_m = (size_t)sd->m;
+  s->sp_dm = (size_t)sd->dyn_m;
+  return TPLVM_OK;
+}
+
+/* The sparse parts of a model after its dynamics tables: counts and offsets of the inducing
+   inputs, and each activity's posterior basis (its pairs, or its inducing inputs). */
+static void tplvm__sparse_setup(tplvm_gplvm *m, const tplvm_gplvm_desc *desc) {
+  const tplvm_sparse_desc *sd = &desc->sparse;
+  int a;
+  m->sp_type = sd->type;
+  m->sp_fix = sd->fix_inducing;
+  m->sp_m = sd->m;
+  m->sp_jit = sd->jitter == 0.0 ? 1e-6 : sd->jitter > 0.0 ? sd->jitter : 0.0;
+  m->dz_off[0] = m->db_off[0] = 0;
+  for (a = 0; a < m->n_act; ++a) {
+    int na = m->act_off[a + 1] - m->act_off[a];
+    m->dz_m[a] = sd->dyn_m < na ? sd->dyn_m : na;
+    m->dz_off[a + 1] = m->dz_off[a] + m->dz_m[a];
+    m->db_off[a + 1] = m->db_off[a] + (m->dz_m[a] ? m->dz_m[a] : na);
+  }
+}
+
+/* Starting inducing inputs: given, or latent points evenly spaced in row order (the pose GP)
+   and pair inputs evenly spaced among each activity's pairs. */
+static void tplvm__sparse_start(tplvm_gplvm *m, const tplvm_gplvm_desc *desc) {
+  int k, a, q = m->q;
+  if (desc->sparse.z)
+    memcpy(m->z, desc->sparse.z, (size_t)m->sp_m * q * sizeof(double));
+  else
+    for (k = 0; k < m->sp_m; ++k)
+      memcpy(m->z + (size_t)k * q, m->x + (size_t)k * m->n / m->sp_m * q,
+             (size_t)q * sizeof(double));
+  for (a = 0; a < m->n_act; ++a) {
+    int na = m->act_off[a + 1] - m->act_off[a], ma = m->dz_m[a];
+    for (k = 0; k < ma; ++k)
+      memcpy(m->dz + ((size_t)m->dz_off[a] + k) * q,
+             m->x + (size_t)m->pair_in[m->act_off[a] + (size_t)k * na / ma] * q,
+             (size_t)q * sizeof(double));
+  }
+}
 
 /* Back-constraint kernels given as matrices: finite and symmetric; counts them into *nbc. */
 static tplvm_result tplvm__bc_validate(const tplvm_context *ctx, const tplvm_gplvm_desc *desc,
@@ -6555,8 +7088,12 @@ static tplvm_result tplvm__gplvm_validate(const tplvm_context *ctx, const tplvm_
   s->n = (size_t)desc->n;
   s->d = (size_t)desc->d;
   s->q = (size_t)desc->q;
-  if (!tplvm__size_ok(s->n, ldy, 1) || !tplvm__size_ok(s->n, s->n, 3) ||
-      !tplvm__size_ok(s->n, s->d, 4))
+  if ((r = tplvm__sparse_validate(ctx, desc, s)) < 0) return r;
+  if (!tplvm__size_ok(s->n, ldy, 1) || !tplvm__size_ok(s->n, s->d, 4) ||
+      !tplvm__size_ok(s->n, TPLVM__MAX(s->sp_m, s->sp_dm), 8) ||
+      ((!s->sp_m || (desc->dynamics.n_sequences > 0 && !s->sp_dm) || desc->bc_k ||
+        desc->bc_phase) &&
+       !tplvm__size_ok(s->n, s->n, 3))) /* the N x N matrices the exact parts need */
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "gplvm: too large");
   if (!tplvm__all_finite_2d(desc->y, desc->n, desc->d, ldy))
     return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "gplvm: Y has NaN or Inf");
@@ -6587,8 +7124,15 @@ static size_t tplvm__gplvm_layout(tplvm_gplvm *m, const tplvm__gshape *s, double
   m->la.nws = tplvm__ctx_nws(&m->ctx); /* one workspace per task of the context's hook */
   m->la.par = m->la.nws > 1 ? &m->ctx.parallel : NULL;
   m->la.work = tplvm__take64(&c, (size_t)m->la.nws * tplvm__la_work_size(m->la.dim));
-  m->w = tplvm__take(&c, n * n);
-  m->post_l = tplvm__take(&c, n * n);
+  if (!s->sp_m || s->nbc) m->w = tplvm__take(&c, n * n); /* K; scratch of the constraints' fit */
+  m->post_l = tplvm__take(&c, s->sp_m && !s->nbc ? s->sp_m * s->sp_m : n * n);
+  if (s->sp_m) m->post_la = tplvm__take(&c, s->sp_m * s->sp_m);
+  if (s->sp_m || s->sp_dm) {
+    size_t mx = TPLVM__MAX(s->sp_m, s->sp_dm);
+    tplvm__spw_layout(&m->spw, &c, n, mx, TPLVM__MAX(d, q), q);
+    m->z = tplvm__take(&c, s->sp_m * q);
+    m->dz = tplvm__take(&c, s->nact * s->sp_dm * q);
+  }
   m->y = tplvm__take(&c, n * d);
   m->alpha = tplvm__take(&c, n * d);
   m->post_alpha = tplvm__take(&c, n * d);
@@ -6598,8 +7142,8 @@ static size_t tplvm__gplvm_layout(tplvm_gplvm *m, const tplvm__gshape *s, double
   m->xt = tplvm__take(&c, q * n);
   m->dxt = tplvm__take(&c, q * n);
   m->kscr = tplvm__take(&c, (2u * TPLVM_KERNEL_MAX_NODES + 4u) * n);
-  m->gbuf =
-      tplvm__take(&c, n * q + (size_t)TPLVM_KERNEL_MAX_PARAMS * (1 + TPLVM_MAX_ACTIVITIES) + 64);
+  m->gbuf = tplvm__take(&c, n * q + (size_t)TPLVM_KERNEL_MAX_PARAMS * (1 + TPLVM_MAX_ACTIVITIES) +
+                                (s->sp_m + s->nact * s->sp_dm) * q + 64);
   m->post_xt = tplvm__take(&c, n * q);
   if (s->nbc) {
     m->bc_k = tplvm__take(&c, s->nbc * n * n);
@@ -6612,8 +7156,9 @@ static size_t tplvm__gplvm_layout(tplvm_gplvm *m, const tplvm__gshape *s, double
     m->ll_on = (unsigned char *)(void *)tplvm__take(&c, (q + 7) / 8);
   }
   if (s->dyn) {
-    m->kx = tplvm__take(&c, n * n);
-    m->dpost_l = tplvm__take(&c, n * n);
+    /* one activity's K (sparse: the mixture subset's), every activity's factors */
+    m->kx = tplvm__take(&c, s->sp_dm ? (size_t)TPLVM__MIX_MAX * TPLVM__MIX_MAX : n * n);
+    m->dpost_l = tplvm__take(&c, s->sp_dm ? 2u * s->nact * s->sp_dm * s->sp_dm : n * n);
     m->zin = tplvm__take(&c, n * q);
     m->zout = tplvm__take(&c, n * q);
     m->za = tplvm__take(&c, n * q);
@@ -6708,7 +7253,8 @@ static tplvm_result tplvm__gplvm_start(tplvm_gplvm *m, const tplvm_gplvm_desc *d
       return TPLVM__FAIL(&m->ctx, r, "gplvm: default kernel from the data's variance");
   }
   if (m->n_bc && (r = tplvm__bc_init(m)) < 0) return r;
-  return tplvm__gplvm_posterior(m, m->x, &m->kernel, m->dkern);
+  tplvm__sparse_start(m, desc);
+  return tplvm__gplvm_posterior(m, m->x, NULL, &m->kernel, m->dkern);
 }
 
 TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_gplvm_desc *desc,
@@ -6743,6 +7289,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_
     tplvm_gplvm_destroy(m);
     return r;
   }
+  tplvm__sparse_setup(m, desc);
   tplvm__gplvm_normalise(m, desc);
   if ((r = tplvm__gplvm_start(m, desc)) < 0) {
     tplvm_gplvm_destroy(m);
@@ -6765,7 +7312,7 @@ TPLVM_DEF void tplvm_gplvm_destroy(tplvm_gplvm *m) {
 TPLVM_DEF int tplvm_gplvm_num_params(const tplvm_gplvm *m) {
   if (!m) return 0;
   return m->n * m->q + m->kernel.n_params + (m->fix_dyn ? 0 : m->n_act * m->n_dyn_params) +
-         m->n_bc + m->n_ph;
+         tplvm__nz(m) + m->n_bc + m->n_ph;
 }
 
 TPLVM_DEF tplvm_result tplvm_gplvm_get_params(const tplvm_gplvm *m, tplvm_real *p) {
@@ -6780,6 +7327,11 @@ TPLVM_DEF tplvm_result tplvm_gplvm_get_params(const tplvm_gplvm *m, tplvm_real *
     int a;
     for (a = 0; a < m->n_act; ++a, p += m->n_dyn_params)
       memcpy(p, m->dkern[a].log_params, (size_t)m->n_dyn_params * sizeof(double));
+  }
+  if (tplvm__nz(m)) { /* the pose GP's inducing inputs, then each activity's */
+    memcpy(p, m->z, (size_t)m->sp_m * m->q * sizeof(double));
+    memcpy(p + (size_t)m->sp_m * m->q, m->dz, (size_t)m->dz_off[m->n_act] * m->q * sizeof(double));
+    p += tplvm__nz(m);
   }
   if (m->n_bc) memcpy(p, m->u + (size_t)m->n * m->q, (size_t)(m->n_bc + m->n_ph) * sizeof(double));
   return TPLVM_OK;
@@ -6828,11 +7380,16 @@ TPLVM_DEF tplvm_result tplvm_gplvm_set_params(tplvm_gplvm *m, const tplvm_real *
     return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_set_params: m or p NULL");
   if ((r = tplvm__gplvm_unpack(m, p, &k, dk)) < 0) return TPLVM__FAIL(&m->ctx, r, "gplvm: params");
   x = tplvm__gplvm_latent_of(m, p);
-  if ((r = tplvm__gplvm_posterior(m, x, &k, dk)) < 0) {
-    tplvm__gplvm_posterior(m, m->x, &m->kernel, m->dkern); /* restore the old posterior */
+  if ((r = tplvm__gplvm_posterior(m, x, p, &k, dk)) < 0) {
+    tplvm__gplvm_posterior(m, m->x, NULL, &m->kernel, m->dkern); /* restore the old posterior */
     return r;
   }
   memcpy(m->x, x, (size_t)m->n * m->q * sizeof(double));
+  if (tplvm__nz(m)) {
+    memcpy(m->z, tplvm__zp(m, p), (size_t)m->sp_m * m->q * sizeof(double));
+    memcpy(m->dz, p + tplvm__zoff(m) + (size_t)m->sp_m * m->q,
+           (size_t)m->dz_off[m->n_act] * m->q * sizeof(double));
+  }
   if (m->n_bc) {
     memcpy(m->u, p, (size_t)m->n * m->q * sizeof(double));
     memcpy(m->u + (size_t)m->n * m->q, p + (size_t)tplvm_gplvm_num_params(m) - m->n_bc - m->n_ph,
@@ -6843,15 +7400,68 @@ TPLVM_DEF tplvm_result tplvm_gplvm_set_params(tplvm_gplvm *m, const tplvm_real *
   return TPLVM_OK;
 }
 
+/* The pose term of Eq. 1, D/2 ln|K| + 1/2 tr(K^-1 Y Y^T), with kernel k at the latent points
+   whose transpose is in m->xt, into *val; with gth, its gradient: in X into m->dxt (q x n) and
+   in the log hyperparameters into gth. */
+static tplvm_result tplvm__exact_pose(tplvm_gplvm *m, const tplvm_kernel *k, double *val,
+                                      double *gth) {
+  int n = m->n, d = m->d, q = m->q, i;
+  size_t nn = (size_t)n;
+  double logdet, tr = 0.0;
+  tplvm__kplan plan;
+  tplvm__kernel_plan(k, &plan);
+  /* Eq. 1: K = K_Y(X, X), lower triangle, factor in place */
+  tplvm__kernel_sym(k, &plan, n, q, m->xt, m->w, nn, 0, m->kscr);
+  if (tplvm__la_chol(&m->la, n, m->w, nn)) return TPLVM_ERR_NOT_PD;
+  logdet = tplvm__logdet_factor(n, m->w, nn);
+  if (gth) { /* K^-1 is needed anyway: alpha = K^-1 Y by one product, tr = sum Y .* alpha */
+    tplvm__la_inverse_apply(&m->la, n, d, m->w, nn, m->y, (size_t)d, m->alpha, (size_t)d);
+    for (i = 0; i < n * d; ++i) tr += m->y[i] * m->alpha[i];
+  } else { /* tr(K^-1 Y Y^T) = |L^-1 Y|_F^2 */
+    memcpy(m->alpha, m->y, nn * d * sizeof(double));
+    tplvm__la_trsm(&m->la, 0, n, d, m->w, nn, m->alpha, (size_t)d);
+    for (i = 0; i < n * d; ++i) tr += m->alpha[i] * m->alpha[i];
+  }
+  /* Eq. 5 first terms: D/2 ln|K| + 1/2 tr(K^-1 Y Y^T) */
+  *val = 0.5 * d * logdet + 0.5 * tr;
+  if (!gth || *val != *val || fabs(*val) > DBL_MAX) return TPLVM_OK;
+  /* dL/dK = 1/2 (D K^-1 - K^-1 Y Y^T K^-1), lower triangle, by one rank-d update */
+  tplvm__la_syrk(&m->la, n, d, -0.5, m->alpha, (size_t)d, 0.5 * d, m->w, nn);
+  tplvm__kernel_grad_sym(k, &plan, n, q, m->xt, m->w, nn, 1, m->dxt, gth, m->kscr);
+  return TPLVM_OK;
+}
+
+/* The same term in its sparse form (NOTES: sparse approximations) on inducing inputs z; with
+   gth, the gradient in X into m->dxt, in the hyperparameters into gth, in z into gz. */
+static tplvm_result tplvm__sparse_pose(tplvm_gplvm *m, const tplvm_kernel *k, const double *x,
+                                       const double *z, double *val, double *gth, double *gz) {
+  tplvm__sgp sg;
+  tplvm_result r;
+  sg.type = m->sp_type;
+  sg.n = m->n;
+  sg.q = m->q;
+  sg.mz = m->sp_m;
+  sg.dw = m->d;
+  sg.x = x;
+  sg.xt = m->xt;
+  sg.y = m->y;
+  sg.z = z;
+  if ((r = tplvm__sparse_core(m, &sg, k, &m->spw, val)) < 0) return r;
+  if (!gth || *val != *val || fabs(*val) > DBL_MAX) return TPLVM_OK;
+  memset(m->dxt, 0, (size_t)m->q * m->n * sizeof(double));
+  memset(gth, 0, (size_t)k->n_params * sizeof(double));
+  tplvm__sparse_grad(m, &sg, k, &m->spw, 1.0, m->dxt, gz, NULL, gth);
+  return TPLVM_OK;
+}
+
 TPLVM_DEF tplvm_result tplvm_gplvm_objective(tplvm_gplvm *m, const tplvm_real *p, tplvm_real *f,
                                              tplvm_real *grad) {
   static const double LN2PI = 1.8378770664093454836;
   int n, d, q, i, c;
   size_t nn, nq;
   tplvm_kernel k, dk[TPLVM_MAX_ACTIVITIES];
-  tplvm__kplan plan;
   tplvm_result r;
-  double logdet, tr = 0.0, val, xx = 0.0, *g;
+  double val, xx = 0.0, *g;
   const double *x;
   if (!m || !p || !f)
     return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_objective: m or p or f NULL");
@@ -6864,23 +7474,14 @@ TPLVM_DEF tplvm_result tplvm_gplvm_objective(tplvm_gplvm *m, const tplvm_real *p
   if ((r = tplvm__gplvm_unpack(m, p, &k, dk)) < 0)
     return TPLVM__FAIL(TPLVM__CTX(m), r, "gplvm_objective: parameters");
   x = tplvm__gplvm_latent_of(m, p); /* back-constraints: Eq. 3 */
-  tplvm__kernel_plan(&k, &plan);
-  /* Eq. 1: K = K_Y(X, X), lower triangle, factor in place */
   tplvm__transpose(n, q, x, (size_t)q, m->xt, nn);
-  tplvm__kernel_sym(&k, &plan, n, q, m->xt, m->w, nn, 0, m->kscr);
-  if (tplvm__la_chol(&m->la, n, m->w, nn))
-    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NOT_PD, "gplvm_objective: K not positive definite");
-  logdet = tplvm__logdet_factor(n, m->w, nn);
-  if (g) { /* K^-1 is needed anyway: alpha = K^-1 Y by one product, tr = sum Y .* alpha */
-    tplvm__la_inverse_apply(&m->la, n, d, m->w, nn, m->y, (size_t)d, m->alpha, (size_t)d);
-    for (i = 0; i < n * d; ++i) tr += m->y[i] * m->alpha[i];
-  } else { /* tr(K^-1 Y Y^T) = |L^-1 Y|_F^2 */
-    memcpy(m->alpha, m->y, nn * d * sizeof(double));
-    tplvm__la_trsm(&m->la, 0, n, d, m->w, nn, m->alpha, (size_t)d);
-    for (i = 0; i < n * d; ++i) tr += m->alpha[i] * m->alpha[i];
+  if (m->sp_m) { /* Eq. 1 with K replaced by its sparse form */
+    if ((r = tplvm__sparse_pose(m, &k, x, tplvm__zp(m, p), &val, g ? g + nq : NULL,
+                                g ? (m->sp_fix ? m->spw.gz : g + tplvm__zoff(m)) : NULL)) < 0)
+      return TPLVM__FAIL(TPLVM__CTX(m), r, "gplvm_objective: sparse K_uu or A not PD");
+  } else if ((r = tplvm__exact_pose(m, &k, &val, g ? g + nq : NULL)) < 0) {
+    return TPLVM__FAIL(TPLVM__CTX(m), r, "gplvm_objective: K not positive definite");
   }
-  /* Eq. 5 first three terms: D/2 ln|K| + 1/2 tr(K^-1 Y Y^T) + sum ln theta */
-  val = 0.5 * d * logdet + 0.5 * tr;
   if (m->hyper_prior)
     for (i = 0; i < k.n_params; ++i) val += k.log_params[i];
   if (m->lambda > 0.0) {
@@ -6894,9 +7495,6 @@ TPLVM_DEF tplvm_result tplvm_gplvm_objective(tplvm_gplvm *m, const tplvm_real *p
   if (val != val || fabs(val) > DBL_MAX)
     return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NOT_FINITE, "gplvm_objective: value not finite");
   if (g) {
-    /* dL/dK = 1/2 (D K^-1 - K^-1 Y Y^T K^-1), lower triangle, by one rank-d update */
-    tplvm__la_syrk(&m->la, n, d, -0.5, m->alpha, (size_t)d, 0.5 * d, m->w, nn);
-    tplvm__kernel_grad_sym(&k, &plan, n, q, m->xt, m->w, nn, 1, m->dxt, g + nq, m->kscr);
     for (i = 0; i < n; ++i)
       for (c = 0; c < q; ++c)
         g[(size_t)i * q + c] = m->dxt[(size_t)c * nn + i] + m->lambda * x[(size_t)i * q + c];
@@ -6904,7 +7502,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_objective(tplvm_gplvm *m, const tplvm_real *p
       for (i = 0; i < k.n_params; ++i) g[nq + i] += 1.0;
   }
   if (m->ll_k) tplvm__ll_objective(m, x, &val, g);
-  if (m->n_act && (r = tplvm__dyn_objective(m, x, dk, &val, g, g ? g + nq + k.n_params : NULL)) < 0)
+  if (m->n_act && (r = tplvm__dyn_objective(m, x, p, dk, &val, g, g ? g + nq + k.n_params : NULL,
+                                            g && !m->sp_fix ? g + tplvm__zoff(m) : NULL)) < 0)
     return r;
   if (m->n_ph && g) /* through the kernels of the learnt phase, before g becomes dL/da */
     tplvm__ph_grad(m, p, g, g + (size_t)tplvm_gplvm_num_params(m) - m->n_ph);
@@ -6917,7 +7516,6 @@ TPLVM_DEF tplvm_result tplvm_gplvm_objective(tplvm_gplvm *m, const tplvm_real *p
   *f = val;
   return TPLVM_OK;
 }
-
 static tplvm_real tplvm__gplvm_eval_cb(void *user, const tplvm_real *x, tplvm_real *g, int n) {
   double f;
   (void)n;
@@ -7014,6 +7612,27 @@ TPLVM_DEF tplvm_result tplvm_gplvm_dynamics_kernel(const tplvm_gplvm *m, int act
   return TPLVM_OK;
 }
 
+TPLVM_DEF tplvm_result tplvm_gplvm_inducing(const tplvm_gplvm *m, int gp, int *count, tplvm_real *z,
+                                            size_t ldz) {
+  int nz, c;
+  const double *src;
+  if (!m || !count)
+    return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_inducing: m or m_out NULL");
+  if (gp >= 0 && !m->n_act)
+    return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NO_DYNAMICS, "gplvm_inducing: no dynamics");
+  if (gp < -1 || gp >= m->n_act)
+    return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_ACTIVITY, "gplvm_inducing: gp");
+  if (z && ldz < (size_t)m->q)
+    return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_STRIDE, "gplvm_inducing: ldz < q");
+  nz = gp < 0 ? m->sp_m : m->dz_m[gp];
+  src = gp < 0 ? m->z : m->dz + (size_t)m->dz_off[gp] * m->q;
+  if (z)
+    for (c = 0; c < nz; ++c)
+      memcpy(z + (size_t)c * ldz, src + (size_t)c * m->q, (size_t)m->q * sizeof(double));
+  *count = nz;
+  return TPLVM_OK;
+}
+
 TPLVM_DEF tplvm_result tplvm_gplvm_normalisation(const tplvm_gplvm *m, tplvm_real *mean,
                                                  tplvm_real *scale) {
   if (!m || (!mean && !scale))
@@ -7101,6 +7720,17 @@ static void tplvm__summary_text(const tplvm_gplvm *m, tplvm__sb *sb) {
   if (m->n_act) tplvm__sb_put(sb, " + L_dyn");
   if (m->constants) tplvm__sb_put(sb, " + constants");
   tplvm__sb_put(sb, "\n");
+  if (m->sp_type) {
+    static const char *const names[] = {"", "DTC", "FITC", "VFE (Titsias)"};
+    tplvm__sb_put(sb, "  sparse: ");
+    tplvm__sb_put(sb, names[m->sp_type]);
+    tplvm__sum_line(sb, ", pose GP on ", m->sp_m, " inducing inputs");
+    if (m->n_act && m->dz_off[m->n_act]) tplvm__sb_put(sb, ", dynamics on theirs (below)");
+    tplvm__sb_put(sb, m->sp_fix ? ", fixed" : ", learnt");
+    tplvm__sb_put(sb, ", jitter ");
+    tplvm__sb_g(sb, m->sp_jit, 6);
+    tplvm__sb_put(sb, "\n");
+  }
   if (m->n_act) {
     tplvm__sum_line(sb, "  dynamics: ", m->n_act, m->n_act == 1 ? " activity, " : " activities, ");
     tplvm__sum_line(sb, "", m->n_seq, m->n_seq == 1 ? " sequence, " : " sequences, ");
@@ -7116,6 +7746,7 @@ static void tplvm__summary_text(const tplvm_gplvm *m, tplvm__sb *sb) {
     for (a = 0; a < m->n_act; ++a) {
       tplvm__sum_line(sb, "    activity ", a, ": ");
       tplvm__sum_line(sb, "", m->act_off[a + 1] - m->act_off[a], " pairs, ");
+      if (m->dz_m[a]) tplvm__sum_line(sb, "", m->dz_m[a], " inducing inputs, ");
       tplvm__sum_kernel(sb, &m->dkern[a], m->dkern[a].n_nodes - 1, 0);
       tplvm__sb_put(sb, "\n");
     }
@@ -7173,7 +7804,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
   int n, d, q, b, i, j, c, start, lad;
   tplvm__kplan plan;
   tplvm__la la;
-  double *scr, *kst, *xst, *ks, *mb, *smean, *svar;
+  double *scr, *kst, *xst, *ks, *mb, *smean, *svar, *ks2;
   size_t kscr;
   tplvm_result r;
   if (!m) return TPLVM__FAIL(TPLVM__CTX(m), TPLVM_ERR_NULL_ARGUMENT, "gplvm_predict: m NULL");
@@ -7187,6 +7818,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
   if (!tplvm__flag_ok(include_noise))
     return TPLVM__FAIL(&m->ctx, TPLVM_ERR_INVALID_FLAG, "predict: include_noise");
   b = count < 64 ? count : 64;
+  n = m->pb_n; /* the posterior's basis: the N points, or the inducing inputs */
   lad = TPLVM__MAX(TPLVM__MAX(n, d), b); /* packing buffers cover every dimension used */
   kscr = tplvm__kernel_scratch(&m->kernel);
   if (!tplvm__size_ok((size_t)count, (size_t)d + 1, 2))
@@ -7194,10 +7826,11 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
   /* the results are staged (count x d means, count variances) and handed out only when all
      are finite, so a failure leaves the caller's arrays untouched */
   scr = (double *)tplvm__alloc(
-      &m->ctx, ((size_t)n * b + (size_t)q * b + kscr * b + (size_t)b * d + b +
-                tplvm__la_work_size(lad) + (size_t)count * ((mean ? d : 0) + (var ? 1 : 0))) *
-                       sizeof(double) +
-                   64u);
+      &m->ctx,
+      ((size_t)n * b + (size_t)q * b + kscr * b + (size_t)b * d + b + tplvm__la_work_size(lad) +
+       (size_t)count * ((mean ? d : 0) + (var ? 1 : 0)) + (m->sp_m ? (size_t)n * b : 0u)) *
+              sizeof(double) +
+          64u);
   if (!scr) return TPLVM__FAIL(&m->ctx, TPLVM_ERR_OUT_OF_MEMORY, "predict: scratch");
   la.backend = m->la.backend;
   la.work = tplvm__align64(scr); /* the model is const here: its own buffers stay untouched */
@@ -7210,6 +7843,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
   mb = ks + kscr * b;
   smean = mb + (size_t)b * d + b;
   svar = smean + (mean ? (size_t)count * d : 0);
+  ks2 = svar + (var ? (size_t)count : 0);
   tplvm__kernel_plan(&m->kernel, &plan);
   for (start = 0; start < count; start += b) {
     int bb = count - start < b ? count - start : b;
@@ -7217,8 +7851,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
     double *vb = mb + (size_t)bb * d;
     tplvm__transpose(bb, q, xb, ldxs, xst, (size_t)bb);
     /* k* for the block: n x bb, rows over training points */
-    tplvm__kernel_cross_rows(&m->kernel, &plan, n, bb, q, m->x, (size_t)q, xst, kst, (size_t)bb,
-                             ks);
+    tplvm__kernel_cross_rows(&m->kernel, &plan, n, bb, q, m->sp_m ? m->z : m->x, (size_t)q, xst,
+                             kst, (size_t)bb, ks);
     if (mean) {
       tplvm__la_gemm(&la, 1, 0, bb, d, n, 1.0, kst, (size_t)bb, m->post_alpha, (size_t)d, 0.0, mb,
                      (size_t)d);
@@ -7231,6 +7865,12 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
       tplvm__la_trsm(&la, 0, n, bb, m->post_l, (size_t)n, kst, (size_t)bb);
       for (i = 0; i < n; ++i)
         for (j = 0; j < bb; ++j) vb[j] -= kst[(size_t)i * bb + j] * kst[(size_t)i * bb + j];
+      if (m->sp_m) { /* the sparse form gives back k*^T A_u^-1 k* = |L_A^-1 L_uu^-1 k*|^2 */
+        memcpy(ks2, kst, (size_t)n * bb * sizeof(double));
+        tplvm__la_trsm(&la, 0, n, bb, m->post_la, (size_t)n, ks2, (size_t)bb);
+        for (i = 0; i < n; ++i)
+          for (j = 0; j < bb; ++j) vb[j] += ks2[(size_t)i * bb + j] * ks2[(size_t)i * bb + j];
+      }
       for (j = 0; j < bb; ++j) svar[start + j] = vb[j] > 0.0 ? vb[j] : 0.0;
     }
   }
@@ -7258,14 +7898,18 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
      LLPR  K, 1/sigma^2, per latent dimension a flag, then its neighbours and weights
      BCON  per latent dimension its kind (free, kernel matrix, cos or sin phase), the phase
            gamma, then each kernel matrix (n x n)
+     SPRS  (version 3, written only for sparse models) type, m, dyn_m, fix_inducing, the
+           jitter in use (f64, 0: none), the pose GP's inducing inputs (m x q), then the count
+           of the activities' inducing inputs and those (count x q)
    Loading rebuilds the model through tplvm_gplvm_create (which checks every part again), puts
    back the stored data, normalisation and kernels bit for bit, then the packed parameters. */
-#define TPLVM__MD_VERSION 2u
+#define TPLVM__MD_VERSION 3u
 static const unsigned char tplvm__md_magic[8] = {'T', 'P', 'L', 'V', 'M', 'M', 'D', 0};
 #define TPLVM__SEC_MODL TPLVM__TAG('M', 'O', 'D', 'L')
 #define TPLVM__SEC_DYNM TPLVM__TAG('D', 'Y', 'N', 'M')
 #define TPLVM__SEC_LLPR TPLVM__TAG('L', 'L', 'P', 'R')
 #define TPLVM__SEC_BCON TPLVM__TAG('B', 'C', 'O', 'N')
+#define TPLVM__SEC_SPRS TPLVM__TAG('S', 'P', 'R', 'S')
 
 /* What a model file holds, with its arrays in one block (reading) or in the model (writing). */
 typedef struct tplvm__mimg {
@@ -7287,7 +7931,10 @@ typedef struct tplvm__mimg {
   int n_bcm;    /* dimensions back-constrained by a kernel matrix */
   unsigned char bc_kind[TPLVM_MAX_LATENT]; /* 0 free, 1 matrix, 1 + TPLVM_PHASE_COS/SIN */
   double ph_gamma;
-  double *bc_k; /* n_bcm x n x n */
+  double *bc_k;                            /* n_bcm x n x n */
+  int sp_type, sp_m, sp_dm, sp_fix, sp_nd; /* sparse: sp_nd the activities' inducing inputs */
+  double sp_jit;
+  double *sp_z, *sp_dz; /* sp_m x q, sp_nd x q */
   double *block;
 } tplvm__mimg;
 
@@ -7354,6 +8001,20 @@ static void tplvm__md_io_bc(tplvm__io *io, void *obj) {
   tplvm__io_f64s(io, g->bc_k, (size_t)g->n_bcm * g->n * g->n, 1);
 }
 
+static void tplvm__md_io_sparse(tplvm__io *io, void *obj) {
+  tplvm__mimg *g = (tplvm__mimg *)obj;
+  tplvm__io_int(io, &g->sp_type, TPLVM_SPARSE_DTC, TPLVM_SPARSE_TYPE_COUNT - 1);
+  tplvm__io_int(io, &g->sp_m, 0, g->n);
+  tplvm__io_int(io, &g->sp_dm, 0, g->n);
+  tplvm__io_int(io, &g->sp_fix, 0, 1);
+  tplvm__io_real(io, &g->sp_jit, 0.0, DBL_MAX);
+  if (io->err != TPLVM_OK) return;
+  tplvm__io_f64s(io, g->sp_z, (size_t)g->sp_m * g->q, 1);
+  tplvm__io_int(io, &g->sp_nd, 0, g->n);
+  if (io->err != TPLVM_OK) return;
+  tplvm__io_f64s(io, g->sp_dz, (size_t)g->sp_nd * g->q, 1);
+}
+
 /* The image of a model for writing: sizes and pointers into the model's own arrays (the
    tables with holes, the LL rows of unused dimensions and the back-constraint slots, are
    packed by the writer functions below). */
@@ -7396,6 +8057,20 @@ static void tplvm__md_image(const tplvm_gplvm *m, tplvm__mimg *g, double *params
                                     : m->bc_phase[c]  ? 1 + m->bc_phase[c]
                                                       : 1);
   g->ph_gamma = m->ph_gamma;
+  if (m->sp_type) {
+    g->version = TPLVM__MD_VERSION; /* only sparse models need version 3 */
+    g->sp_type = m->sp_type;
+    g->sp_m = m->sp_m;
+    g->sp_dm = 0;
+    for (c = 0; c < m->n_act; ++c) g->sp_dm = m->dz_m[c] > g->sp_dm ? m->dz_m[c] : g->sp_dm;
+    g->sp_fix = m->sp_fix;
+    g->sp_jit = m->sp_jit;
+    g->sp_z = m->z;
+    g->sp_nd = m->n_act ? m->dz_off[m->n_act] : 0;
+    g->sp_dz = m->dz;
+  } else {
+    g->version = 2u;
+  }
 }
 
 typedef struct tplvm__md_src {
@@ -7434,14 +8109,18 @@ static void tplvm__md_put_core(tplvm__io *io, void *obj) {
 static void tplvm__md_put_dyn(tplvm__io *io, void *obj) {
   tplvm__md_io_dyn(io, &((tplvm__md_src *)obj)->g);
 }
+static void tplvm__md_put_sparse(tplvm__io *io, void *obj) {
+  tplvm__md_io_sparse(io, &((tplvm__md_src *)obj)->g);
+}
 
 static void tplvm__md_write(tplvm__io *io, const void *obj) {
   tplvm__md_src *s = (tplvm__md_src *)(uintptr_t)obj;
-  tplvm__io_put_head(io, tplvm__md_magic, TPLVM__MD_VERSION);
+  tplvm__io_put_head(io, tplvm__md_magic, s->g.version);
   tplvm__io_put_section(io, TPLVM__SEC_MODL, tplvm__md_put_core, s);
   if (s->m->n_act) tplvm__io_put_section(io, TPLVM__SEC_DYNM, tplvm__md_put_dyn, s);
   if (s->m->ll_k) tplvm__io_put_section(io, TPLVM__SEC_LLPR, tplvm__md_put_ll, s);
   if (s->m->n_bc) tplvm__io_put_section(io, TPLVM__SEC_BCON, tplvm__md_put_bc, s);
+  if (s->m->sp_type) tplvm__io_put_section(io, TPLVM__SEC_SPRS, tplvm__md_put_sparse, s);
   tplvm__io_put_checksum(io);
 }
 
@@ -7478,6 +8157,8 @@ static size_t tplvm__md_layout(tplvm__mimg *g, double *base) {
   g->params = tplvm__take(&c, (size_t)g->np);
   g->ll_w = tplvm__take(&c, nk);
   g->bc_k = tplvm__take(&c, (size_t)g->n_bcm * n * n);
+  g->sp_z = tplvm__take(&c, (size_t)g->sp_m * g->q);
+  g->sp_dz = tplvm__take(&c, (size_t)g->sp_nd * g->q);
   g->seq_len = tplvm__take_ints(&c, (size_t)g->n_seq);
   g->seq_act = tplvm__take_ints(&c, (size_t)g->n_seq);
   g->ll_nbr = tplvm__take_ints(&c, nk);
@@ -7555,6 +8236,14 @@ static tplvm_result tplvm__md_build(const tplvm_context *ctx, const tplvm__mimg 
     desc.n_phase = g->n;
     desc.phase_gamma = g->ph_gamma;
   }
+  if (g->sp_type) {
+    desc.sparse.type = (tplvm_sparse_type)g->sp_type;
+    desc.sparse.m = g->sp_m;
+    desc.sparse.z = g->sp_m ? g->sp_z : NULL;
+    desc.sparse.dyn_m = g->sp_dm;
+    desc.sparse.fix_inducing = g->sp_fix;
+    desc.sparse.jitter = g->sp_jit > 0.0 ? g->sp_jit : -1.0;
+  }
   /* the latent positions the parameters stand for start the model (no PCA) */
   xinit = (double *)tplvm__alloc(ctx, n * (size_t)g->q * sizeof(double));
   if (!xinit) return TPLVM_ERR_OUT_OF_MEMORY;
@@ -7563,10 +8252,11 @@ static tplvm_result tplvm__md_build(const tplvm_context *ctx, const tplvm__mimg 
   r = tplvm_gplvm_create(ctx, &desc, &m);
   tplvm__free(ctx, xinit);
   if (r < 0) return r == TPLVM_ERR_OUT_OF_MEMORY ? r : TPLVM_ERR_CORRUPT;
-  if (tplvm_gplvm_num_params(m) != g->np) {
+  if (tplvm_gplvm_num_params(m) != g->np || (m->n_act ? m->dz_off[m->n_act] : 0) != g->sp_nd) {
     tplvm_gplvm_destroy(m);
     return TPLVM_ERR_CORRUPT;
   }
+  if (g->sp_nd) memcpy(m->dz, g->sp_dz, (size_t)g->sp_nd * g->q * sizeof(double));
   memcpy(m->y, g->y, n * (size_t)g->d * sizeof(double));
   memcpy(m->mean, g->mean, (size_t)g->d * sizeof(double));
   memcpy(m->scale, g->scale, (size_t)g->d * sizeof(double));
@@ -7582,10 +8272,10 @@ static tplvm_result tplvm__md_build(const tplvm_context *ctx, const tplvm__mimg 
   return TPLVM_OK;
 }
 
-static const unsigned tplvm__md_tags[4] = {TPLVM__SEC_MODL, TPLVM__SEC_DYNM, TPLVM__SEC_LLPR,
-                                           TPLVM__SEC_BCON};
-static const tplvm__io_body tplvm__md_body[4] = {tplvm__md_io_core, tplvm__md_io_dyn,
-                                                 tplvm__md_io_ll, tplvm__md_io_bc};
+static const unsigned tplvm__md_tags[5] = {TPLVM__SEC_MODL, TPLVM__SEC_DYNM, TPLVM__SEC_LLPR,
+                                           TPLVM__SEC_BCON, TPLVM__SEC_SPRS};
+static const tplvm__io_body tplvm__md_body[5] = {
+    tplvm__md_io_core, tplvm__md_io_dyn, tplvm__md_io_ll, tplvm__md_io_bc, tplvm__md_io_sparse};
 
 /* Header, sections and the dry pass over them into g (nothing allocated). */
 static tplvm_result tplvm__md_dry(const tplvm_context *ctx, const void *buf, size_t size,
@@ -7596,22 +8286,23 @@ static tplvm_result tplvm__md_dry(const tplvm_context *ctx, const void *buf, siz
   tplvm_result r;
   if ((r = tplvm__io_open(&io, buf, size, tplvm__md_magic, TPLVM__MD_VERSION, 1, &ver)) < 0)
     return TPLVM__FAIL(ctx, r, "gplvm load: header");
-  if ((r = tplvm__io_sections(&io, tplvm__md_tags, 4, sec, have)) < 0)
+  if ((r = tplvm__io_sections(&io, tplvm__md_tags, 5, sec, have)) < 0)
     return TPLVM__FAIL(ctx, r, "gplvm load: sections (MODL first, each once)");
+  if (have[4] && ver < 3) return TPLVM__FAIL(ctx, TPLVM_ERR_CORRUPT, "gplvm load: SPRS before 3");
   memset(g, 0, sizeof *g);
   g->version = ver;
-  for (k = 0; k < 4; ++k)
+  for (k = 0; k < 5; ++k)
     if (have[k] && (r = tplvm__io_run(&sec[k], tplvm__md_body[k], g)) < 0)
       return TPLVM__FAIL(ctx, r, "gplvm load: layout");
   return TPLVM_OK;
 }
 
 TPLVM_DEF tplvm_result tplvm_gplvm_file_info(const void *buf, size_t size, tplvm_model_info *info) {
-  tplvm__io sec[4];
+  tplvm__io sec[5];
   tplvm__mimg g;
   tplvm__gshape s;
   tplvm_gplvm m;
-  int have[4] = {0, 0, 0, 0}, c;
+  int have[5] = {0, 0, 0, 0, 0}, c;
   size_t img, work, extra;
   tplvm_result r;
   if (!buf || !info) return TPLVM_ERR_NULL_ARGUMENT;
@@ -7628,6 +8319,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_file_info(const void *buf, size_t size, tplvm
       s.nbc++;
       if (g.bc_kind[c] > 1) s.nph = s.n;
     }
+  s.sp_m = have[4] ? (size_t)g.sp_m : 0;
+  s.sp_dm = have[4] ? (size_t)g.sp_dm : 0;
   info->n = g.n;
   info->d = g.d;
   info->q = g.q;
@@ -7637,7 +8330,9 @@ TPLVM_DEF tplvm_result tplvm_gplvm_file_info(const void *buf, size_t size, tplvm
   info->load_bytes = (size_t)-1;
   /* live at the peak: the image's arrays, the start's copy of X, the model and its block
      (sized as create sizes it), and its integer tables (neighbours, sequences and pairs) */
-  if (!tplvm__size_ok(s.n, s.n, 8u + s.nbc) || !tplvm__size_ok(s.n, s.d + s.q * (s.ll_k + 1), 8))
+  if (!tplvm__size_ok(s.n, s.sp_m && (!s.dyn || s.sp_dm) && !s.nbc ? 1u : s.n, 8u + s.nbc) ||
+      !tplvm__size_ok(s.n, s.d + s.q * (s.ll_k + 1), 8) ||
+      !tplvm__size_ok(s.n, TPLVM__MAX(s.sp_m, s.sp_dm), 8))
     return TPLVM_OK;
   memset(&m, 0, sizeof m);
   img = tplvm__md_layout(&g, NULL);
@@ -7649,14 +8344,14 @@ TPLVM_DEF tplvm_result tplvm_gplvm_file_info(const void *buf, size_t size, tplvm
 
 TPLVM_DEF tplvm_result tplvm_gplvm_load(const tplvm_context *ctx, const void *buf, size_t size,
                                         tplvm_gplvm **out) {
-  tplvm__io sec[4];
+  tplvm__io sec[5];
   tplvm__mimg g;
-  int have[4] = {0, 0, 0, 0}, k, c;
+  int have[5] = {0, 0, 0, 0, 0}, k, c;
   tplvm_result r;
   if (!buf || !out) return TPLVM__FAIL(ctx, TPLVM_ERR_NULL_ARGUMENT, "gplvm_load: buf or out NULL");
   if ((r = tplvm__md_dry(ctx, buf, size, &g, sec, have)) < 0) return r;
   if ((r = tplvm__md_alloc(ctx, &g)) < 0) return TPLVM__FAIL(ctx, r, "gplvm load: arrays");
-  for (k = 0, r = TPLVM_OK; k < 4 && r == TPLVM_OK; ++k)
+  for (k = 0, r = TPLVM_OK; k < 5 && r == TPLVM_OK; ++k)
     if (have[k]) r = tplvm__io_run(&sec[k], tplvm__md_body[k], &g);
   for (c = 0; c < g.d && r == TPLVM_OK; ++c)
     if (!(g.scale[c] > 0.0)) r = TPLVM_ERR_CORRUPT;
@@ -7729,17 +8424,13 @@ static size_t tplvm__dyn_scratch(const tplvm_gplvm *m) {
 /* Activity a's predictive mean (q) and variance at x, from the stored posterior. */
 static void tplvm__dyn_predict_point(const tplvm_gplvm *m, int a, const double *x, double *mean,
                                      double *var, double *scr) {
-  int off = m->act_off[a], na = m->act_off[a + 1] - off, q = m->q, r, c, i;
-  size_t loff = 0;
-  const double *xt = m->dpost_xt + (size_t)off * q, *za = m->dpost_a + (size_t)off * q, *l, *ks;
+  int off = m->db_off[a], na, q = m->q, r, c, i;
+  const double *xt = m->dpost_xt + (size_t)off * q, *za = m->dpost_a + (size_t)off * q, *l, *l2,
+               *ks;
   double kxx, *v = scr + (tplvm__kernel_scratch(&m->dkern[a]) + 1u) * (size_t)m->n;
   tplvm__kplan plan;
   tplvm__krow row;
-  for (i = 0; i < a; ++i) {
-    size_t nb = (size_t)(m->act_off[i + 1] - m->act_off[i]);
-    loff += nb * nb;
-  }
-  l = m->dpost_l + loff;
+  l = tplvm__dyn_fac(m, a, &na, &l2);
   if (na == 0) { /* no data: the prior, mean zero (or no change), variance k(x, x) */
     tplvm__kernel_plan(&m->dkern[a], &plan);
     for (c = 0; c < q; ++c) mean[c] = m->diff ? x[c] : 0.0;
@@ -7764,6 +8455,13 @@ static void tplvm__dyn_predict_point(const tplvm_gplvm *m, int a, const double *
     for (i = 0; i < r; ++i) sacc -= lr[i] * v[i];
     v[r] = sacc / lr[r];
     kxx -= v[r] * v[r];
+  }
+  for (r = 0; l2 && r < na; ++r) { /* sparse: + |L_A^-1 L_uu^-1 k*|^2, in place */
+    const double *lr = l2 + (size_t)r * na;
+    double sacc = v[r];
+    for (i = 0; i < r; ++i) sacc -= lr[i] * v[i];
+    v[r] = sacc / lr[r];
+    kxx += v[r] * v[r];
   }
   *var = kxx > 1e-300 ? kxx : 1e-300;
 }
@@ -7903,6 +8601,7 @@ typedef struct tplvm__inf {
      their adjoints and the gradients in the targets (T x max(d, q) each), and per frame
      k(x,x), s^2, dL/ds^2 */
   double *bk, *bv, *bw, *bmu, *bgz, *bs2;
+  double *bv2;  /* T x n: a sparse GP's second solve (NULL when every GP is exact) */
   double *gd;   /* T x q: the dynamics gradient before its balanced weight (infer) */
   tplvm__la la; /* the batch's products, with their own workspace: the model stays const */
   tplvm__kplan pplan, dplan;
@@ -7943,8 +8642,8 @@ static void tplvm__gp_means(tplvm__inf *in, const tplvm_kernel *k, const tplvm__
 
 static double tplvm__gp_nll_batch(tplvm__inf *in, const tplvm_kernel *k, const tplvm__kplan *p,
                                   const double *x, int T, const double *xt, int m, const double *l,
-                                  const double *wts, int dw, int add_x, const double *z,
-                                  double *gx) {
+                                  const double *l2, const double *wts, int dw, int add_x,
+                                  const double *z, double *gx) {
   int q = in->m->q, t, j, c;
   double f = 0.0, *kxx = in->bs2, *s2 = kxx + T, *gs2 = s2 + T, *gz = in->bgz,
          sdp[TPLVM_MAX_LATENT];
@@ -7958,7 +8657,17 @@ static double tplvm__gp_nll_batch(tplvm__inf *in, const tplvm_kernel *k, const t
   memcpy(s2, kxx, (size_t)T * sizeof(double));
   for (j = 0; j < m; ++j)
     for (t = 0; t < T; ++t) s2[t] -= in->bv[(size_t)j * T + t] * in->bv[(size_t)j * T + t];
+  if (l2) { /* sparse: s^2 += |L_A^-1 L^-1 k*|^2; bv2 = A_u^-1 K*^T */
+    memcpy(in->bv2, in->bv, (size_t)m * T * sizeof(double));
+    tplvm__la_trsm(&in->la, 0, m, T, l2, (size_t)m, in->bv2, (size_t)T);
+    for (j = 0; j < m; ++j)
+      for (t = 0; t < T; ++t) s2[t] += in->bv2[(size_t)j * T + t] * in->bv2[(size_t)j * T + t];
+    tplvm__la_trsm(&in->la, 1, m, T, l2, (size_t)m, in->bv2, (size_t)T);
+    tplvm__la_trsm(&in->la, 1, m, T, l, (size_t)m, in->bv2, (size_t)T);
+  }
   tplvm__la_trsm(&in->la, 1, m, T, l, (size_t)m, in->bv, (size_t)T); /* K^-1 K*^T */
+  if (l2) /* the variance's matrix: K_uu^-1 - A_u^-1 */
+    for (j = 0; j < m * T; ++j) in->bv[j] -= in->bv2[j];
   for (t = 0; t < T; ++t) {
     const double *zt = z + (size_t)t * dw, *xq = x + (size_t)t * q;
     double *mu = in->bmu + (size_t)t * dw, *gzt = gz + (size_t)t * dw, rr = 0.0, nobs = 0.0;
@@ -8003,8 +8712,8 @@ static double tplvm__pose_nll(tplvm__inf *in, const double *xs, int T, const dou
                               double *gx) {
   const tplvm_gplvm *m = in->m;
   int q = m->q, t, c;
-  double f = tplvm__gp_nll_batch(in, &m->kernel, &in->pplan, xs, T, m->post_xt, m->n, m->post_l,
-                                 m->post_alpha, m->d, 0, z, gx);
+  double f = tplvm__gp_nll_batch(in, &m->kernel, &in->pplan, xs, T, m->post_xt, m->pb_n, m->post_l,
+                                 m->sp_m ? m->post_la : NULL, m->post_alpha, m->d, 0, z, gx);
   if (m->lambda > 0.0)
     for (t = 0; t < T; ++t)
       for (c = 0; c < q; ++c) {
@@ -8019,17 +8728,13 @@ static double tplvm__pose_nll(tplvm__inf *in, const double *xs, int T, const dou
    mu_a(x_t)|^2 / (2 s_a^2(x_t)) + Q/2 ln s_a^2(x_t); adds its gradient to g (T x q). */
 static double tplvm__dyn_nll(tplvm__inf *in, const double *xs, int T, double *g) {
   const tplvm_gplvm *m = in->m;
-  int a = in->act, off = m->act_off[a], na = m->act_off[a + 1] - off, q = m->q, i, t, c;
-  size_t loff = 0;
+  int a = in->act, off = m->db_off[a], na, q = m->q, t, c;
+  const double *l, *l2;
   double f;
   if (T < 2) return 0.0;
-  for (i = 0; i < a; ++i) {
-    size_t nb = (size_t)(m->act_off[i + 1] - m->act_off[i]);
-    loff += nb * nb;
-  }
+  l = tplvm__dyn_fac(m, a, &na, &l2);
   f = tplvm__gp_nll_batch(in, &m->dkern[a], &in->dplan, xs, T - 1, m->dpost_xt + (size_t)off * q,
-                          na, m->dpost_l + loff, m->dpost_a + (size_t)off * q, q, m->diff, xs + q,
-                          g);
+                          na, l, l2, m->dpost_a + (size_t)off * q, q, m->diff, xs + q, g);
   for (t = 0; t + 1 < T; ++t)
     for (c = 0; c < q; ++c) g[(size_t)(t + 1) * q + c] += in->bgz[(size_t)t * q + c];
   return f;
@@ -8040,11 +8745,17 @@ static size_t tplvm__inf_dim(const tplvm_gplvm *m, int T) {
   return (size_t)TPLVM__MAX(TPLVM__MAX(m->n, T), TPLVM__MAX(m->d, m->q));
 }
 
+/* Whether a GP of the model is sparse: its predictive variance needs a second solve. */
+static int tplvm__inf_sparse(const tplvm_gplvm *m) {
+  return m->sp_m > 0 || (m->n_act && m->dz_off[m->n_act] > 0);
+}
+
 /* Scratch doubles of a tplvm__inf for model m and T frames, as tplvm__inf_carve lays them out. */
 static size_t tplvm__inf_scratch(const tplvm_gplvm *m, int T) {
   size_t n = (size_t)m->n, w = (size_t)TPLVM__MAX(m->d, m->q);
-  return (2u * TPLVM_KERNEL_MAX_NODES + 4u) * n + 2u * m->q + 64u + 3u * (size_t)T * n +
-         2u * (size_t)T * w + 3u * (size_t)T + tplvm__la_work_size((int)tplvm__inf_dim(m, T));
+  return (2u * TPLVM_KERNEL_MAX_NODES + 4u) * n + 2u * m->q + 64u +
+         (tplvm__inf_sparse(m) ? 4u : 3u) * (size_t)T * n + 2u * (size_t)T * w + 3u * (size_t)T +
+         tplvm__la_work_size((int)tplvm__inf_dim(m, T));
 }
 
 static void tplvm__inf_carve(tplvm__inf *in, double *p, int T) {
@@ -8066,6 +8777,11 @@ static void tplvm__inf_carve(tplvm__inf *in, double *p, int T) {
   p += (size_t)T * n;
   in->bw = p;
   p += (size_t)T * n;
+  in->bv2 = NULL;
+  if (tplvm__inf_sparse(m)) {
+    in->bv2 = p;
+    p += (size_t)T * n;
+  }
   in->bmu = p;
   p += (size_t)T * w;
   in->bgz = p;
@@ -8282,7 +8998,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_infer_from(const tplvm_gplvm *m, const tplvm_
   for (t = 0; t < d->T; ++t)
     memcpy(x + (size_t)t * ldx, w.xs + (size_t)t * q, (size_t)q * sizeof(double));
   if (y_full) { /* observed channels as given, missing ones the posterior mean at x */
-    tplvm__gp_means(&w.in, &m->kernel, &w.in.pplan, w.xs, d->T, m->post_xt, m->n, m->post_alpha,
+    tplvm__gp_means(&w.in, &m->kernel, &w.in.pplan, w.xs, d->T, m->post_xt, m->pb_n, m->post_alpha,
                     m->d, NULL);
     for (t = 0; t < d->T; ++t)
       for (c = 0; c < m->d; ++c) {
@@ -11370,6 +12086,9 @@ static const unsigned char tplvm__rt_magic[8] = {'T', 'P', 'L', 'V', 'M', 'R', '
 #define TPLVM__SEC_FEAT TPLVM__TAG('F', 'E', 'A', 'T')
 #define TPLVM__SEC_SKEL TPLVM__TAG('S', 'K', 'E', 'L')
 
+/* The most dynamics inputs a runtime file may describe (the file's length bounds them too). */
+#define TPLVM__RT_MAX_BASIS (1 << 26)
+
 /* Kernel rows are evaluated this many columns at a time, so a character's scratch does not
    grow with N: a crowd's states stay small and near the cache. */
 #define TPLVM__RT_BLOCK 64
@@ -11524,13 +12243,13 @@ TPLVM_DEF tplvm_result tplvm_runtime_create(const tplvm_context *ctx, const tplv
   if (!rt) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "runtime: object");
   memset(rt, 0, sizeof *rt);
   if (ctx) rt->ctx = *ctx;
-  rt->n = m->n;
+  rt->n = m->pb_n; /* the GPs' bases: training points, or a sparse model's inducing inputs */
   rt->d = m->d;
   rt->q = q;
   rt->n_act = m->n_act;
   rt->diff = m->diff;
   rt->n_seq = m->n_seq;
-  memcpy(rt->act_off, m->act_off, sizeof rt->act_off);
+  memcpy(rt->act_off, m->db_off, sizeof rt->act_off);
   memcpy(rt->mix_n, m->mix_n, sizeof rt->mix_n); /* sizes the mixture tables */
   r = tplvm__rt_alloc(rt);
   if (r == TPLVM_OK) r = tplvm__rt_alloc_starts(rt);
@@ -11540,13 +12259,13 @@ TPLVM_DEF tplvm_result tplvm_runtime_create(const tplvm_context *ctx, const tplv
     tplvm_runtime_destroy(rt);
     return TPLVM__FAIL(ctx, r, "runtime_create: arrays and copies");
   }
-  np = (size_t)m->act_off[m->n_act];
+  np = (size_t)m->db_off[m->n_act];
   rt->kernel = m->kernel;
   memcpy(rt->dkern, m->dkern, sizeof rt->dkern);
   memcpy(rt->mean, m->mean, (size_t)m->d * sizeof(double));
   memcpy(rt->scale, m->scale, (size_t)m->d * sizeof(double));
-  memcpy(rt->x, m->x, (size_t)m->n * q * sizeof(double));
-  for (a = 0; a < m->n; ++a)
+  memcpy(rt->x, m->sp_m ? m->z : m->x, (size_t)m->pb_n * q * sizeof(double));
+  for (a = 0; a < m->pb_n; ++a)
     memcpy(rt->alpha_p + (size_t)a * rt->dp, m->post_alpha + (size_t)a * m->d,
            (size_t)m->d * sizeof(double));
   memcpy(rt->dxt, m->dpost_xt, np * q * sizeof(double));
@@ -11596,8 +12315,8 @@ static void tplvm__rt_io_core(tplvm__io *io, void *obj) {
   tplvm__io_kernel(io, &rt->kernel);
   for (a = 0; a < rt->n_act; ++a) tplvm__io_kernel(io, &rt->dkern[a]);
   tplvm__io_int(io, &rt->act_off[0], 0, 0);
-  for (a = 1; a <= rt->n_act && io->err == TPLVM_OK; ++a) /* pairs: at most n - 1 */
-    tplvm__io_int(io, &rt->act_off[a], rt->act_off[a - 1], rt->n - 1);
+  for (a = 1; a <= rt->n_act && io->err == TPLVM_OK; ++a) /* pairs, or inducing inputs */
+    tplvm__io_int(io, &rt->act_off[a], rt->act_off[a - 1], TPLVM__RT_MAX_BASIS);
   if (io->err != TPLVM_OK) return;
   np = (size_t)rt->act_off[rt->n_act];
   tplvm__io_f64s(io, rt->mean, (size_t)rt->d, 1);

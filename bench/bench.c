@@ -2,7 +2,8 @@
    the full GP-LVM objective + gradient, for N in {100, 250, 500, 1000, 2000}, D = 62, Q = 3;
    the per-frame runtime step, for one character and for a crowd of 1000 characters on one
    runtime; the inference objective (value and gradient) of 40 frames together against 40
-   one-frame objectives; forward kinematics of one frame with its analytic Jacobian against
+   one-frame objectives; the sparse (FITC, M = 200) objective + gradient at N = 20000 on one and
+   two threads, its peak memory, and a sparse GPDM's runtime step; forward kinematics of one frame with its analytic Jacobian against
    central differences (n = joints), and decoding one frame of features. Only the public API.
    The built-in code (with and without SIMD micro-kernels), OpenBLAS (1 thread and its
    default) and TPLVM_BACKEND_DEFAULT (its size rule) run in the same process on the same
@@ -129,6 +130,26 @@ static double paired[8][6]; /* per n: openblas-1t, openblas-default, builtin vs 
    instead of one case's whole block. */
 #define PAIR_ROUNDS 15
 static int cmp_double(const void *a, const void *b);
+
+/* An allocator that counts the bytes live and their peak (8 bytes of header per block). */
+typedef struct bench_count { size_t live, peak; } bench_count;
+static void *bench_count_alloc(size_t size, void *user) {
+  bench_count *c = (bench_count *)user;
+  size_t *b = (size_t *)malloc(size + sizeof(size_t) * 2);
+  if (!b) return NULL;
+  b[0] = size;
+  c->live += size;
+  if (c->live > c->peak) c->peak = c->live;
+  return b + 2;
+}
+static void bench_count_free(void *ptr, void *user) {
+  bench_count *c = (bench_count *)user;
+  size_t *b;
+  if (!ptr) return;
+  b = (size_t *)ptr - 2;
+  c->live -= b[0];
+  free(b);
+}
 static double now_ms(void);
 static double time_chol_inverse(const tplvm_context *co, int n, const double *k, double *a) {
   double t0;
@@ -448,6 +469,96 @@ int main(int argc, char **argv) {
     tplvm_runtime_destroy(rt);
     free(smem);
     tplvm_gplvm_destroy(model);
+    free(y);
+  }
+
+  /* sparse GP-LVM (FITC, M = 200 inducing inputs) at N = 20000: objective + gradient with
+     one and two threads, the peak memory of create + one evaluation in N M doubles, and the
+     runtime step of a sparse GPDM (O(M) per frame) */
+  if (!getenv("TPLVM_BENCH_NO_SPARSE")) {
+    enum { SN = 20000, SM = 200, SR = 7 };
+    double *x = (double *)malloc(sizeof(double) * SN * Q), *y = (double *)malloc(sizeof(double) * SN * D);
+    double ts[2][SR], *p, f, *gr;
+    int len[2] = {SN / 2, SN / 2}, act[2] = {0, 1}, th, np, r;
+    bench_count cnt;
+    tplvm_gplvm_desc de;
+    tplvm_gplvm *sm;
+    tplvm_context sc;
+    if (!x || !y) return 1;
+    for (i = 0; i < SN; ++i) { /* two noisy loops, one per activity */
+      double ph = 0.05 * i, amp = i < SN / 2 ? 1.0 : 1.6;
+      x[i * Q] = amp * cos(ph);
+      x[i * Q + 1] = amp * sin(ph);
+      x[i * Q + 2] = 0.3 * sin(0.5 * ph) + 0.05 * (urand(&seed) - 0.5);
+      for (j = 0; j < D; ++j)
+        y[(size_t)i * D + j] = sin(ph * (1 + j % 3) + j) * amp + 0.05 * (urand(&seed) - 0.5);
+    }
+    memset(&de, 0, sizeof de);
+    de.n = SN; de.d = D; de.q = Q; de.y = y; de.x_init = x;
+    de.sparse.type = TPLVM_SPARSE_FITC;
+    de.sparse.m = SM;
+    for (th = 1; th <= 2; ++th) {
+      memset(&sc, 0, sizeof sc);
+      memset(&cnt, 0, sizeof cnt);
+      sc.allocator.alloc_fn = bench_count_alloc;
+      sc.allocator.free_fn = bench_count_free;
+      sc.allocator.user_data = &cnt;
+      sc.backend = TPLVM_BACKEND_BUILTIN;
+      if (th == 2) sc.parallel = pool2;
+      if (tplvm_gplvm_create(&sc, &de, &sm) != TPLVM_OK) return 1;
+      np = tplvm_gplvm_num_params(sm);
+      p = (double *)malloc(sizeof(double) * np);
+      gr = (double *)malloc(sizeof(double) * np);
+      tplvm_gplvm_get_params(sm, p);
+      for (r = 0; r < SR; ++r) {
+        double t0 = now_ms();
+        if (tplvm_gplvm_objective(sm, p, &f, gr) != TPLVM_OK) return 1;
+        ts[th - 1][r] = now_ms() - t0;
+      }
+      qsort(ts[th - 1], SR, sizeof(double), cmp_double);
+      printf("bench case=sparse_grad impl=builtin threads=%d n=%d m=%d ms=%.4f gflops=-\n", th, SN,
+             SM, ts[th - 1][SR / 2]);
+      if (th == 1)
+        printf("# sparse FITC n=%d m=%d d=%d q=%d: peak memory of create + one evaluation %.1f N M "
+               "doubles (%.0f MB; the exact model's N x N matrices alone: %.0f MB)\n", SN, SM, D, Q,
+               (double)cnt.peak / (8.0 * SN * SM), cnt.peak / 1e6, 2.0 * 8.0 * SN * SN / 1e6);
+      free(p);
+      free(gr);
+      tplvm_gplvm_destroy(sm);
+    }
+    printf("# sparse_grad n=%d m=%d: 2 threads / 1 thread %.2f\n", SN, SM,
+           ts[1][SR / 2] / ts[0][SR / 2]);
+    { /* the runtime of a sparse GPDM: steps on the inducing inputs alone */
+      tplvm_runtime *srt;
+      tplvm_runtime_state *st;
+      void *mem;
+      double xs[Q], xn[Q], tt[2001];
+      int k2;
+      memset(&sc, 0, sizeof sc);
+      de.dynamics.n_sequences = 2;
+      de.dynamics.seq_length = len;
+      de.dynamics.seq_activity = act;
+      de.dynamics.n_activities = 2;
+      de.sparse.dyn_m = SM / 2;
+      if (tplvm_gplvm_create(&sc, &de, &sm) != TPLVM_OK) return 1;
+      if (tplvm_runtime_from_model(&sc, sm, &srt) != TPLVM_OK) return 1;
+      mem = malloc(tplvm_runtime_state_size(srt));
+      tplvm_runtime_state_init(srt, mem, tplvm_runtime_state_size(srt), &st);
+      memcpy(xs, x, sizeof xs);
+      for (k2 = 0; k2 < 2001; ++k2) {
+        double t0 = now_ms();
+        tplvm_runtime_step(srt, st, xs, xn, NULL, NULL);
+        tt[k2] = now_ms() - t0;
+        memcpy(xs, xn, sizeof xs);
+      }
+      qsort(tt, 2001, sizeof tt[0], cmp_double);
+      printf("bench case=sparse_step impl=builtin threads=1 n=%d m=%d ms=%.6f gflops=-\n", SN, SM,
+             tt[1000]);
+      free(mem);
+      tplvm_runtime_destroy(srt);
+      tplvm_gplvm_destroy(sm);
+    }
+    free(x);
     free(y);
   }
 
