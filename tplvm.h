@@ -37,7 +37,6 @@
      >>notes     the longer explanations the API's one-line comments point to: LLE
                  regulariser, back-constraints, learnable phase, transition gate, noise floor,
                  mixture weights
-     >>deprecated  the names of 0.9.0, forwarding for one version
      >>impl-*    the implementation, in the same order (binary files and numbers in text in
                  >>impl-types, the text tokenizer in >>impl-motion, rotations in >>impl-rot);
                  no section calls a later one
@@ -81,8 +80,7 @@
      _load_file reads the file whole from ctx; both add TPLVM_ERR_IO). Structs a function
      fills through an out-pointer end in _info;
      structs a caller fills to describe what to make end in _desc. Every enum has a _COUNT after its
-     values (tplvm_result, a set of codes, has TPLVM_RESULT_MIN instead). Names of 0.9.0 that
-     broke these rules are kept for one version in >>deprecated.
+     values (tplvm_result, a set of codes, has TPLVM_RESULT_MIN instead).
 
    CONTEXTS AND ERRORS
      A function takes a context (first argument; NULL for the defaults) when it makes an
@@ -105,10 +103,20 @@
      tplvm_gplvm_destroy(model);
 
    HISTORY
+     0.11.0 Sparse GPs (tplvm_gplvm_desc.sparse, tplvm_sparse_desc): DTC, FITC and the
+            variational bound of Titsias for the pose GP and each activity's dynamics GP, on
+            inducing inputs learnt or fixed (tplvm_gplvm_inducing); prediction, inference,
+            animation, model files and runtimes take sparse models, and a sparse model's
+            runtime steps on its inducing inputs. Model files of sparse models are version 3
+            (SPRS); other models still write version 2. Runtime files may describe up to 2^26
+            dynamics inputs, not at most n - 1 (a sparse model's can outnumber its pose GP's).
+            Codes TPLVM_ERR_INVALID_INDUCING, TPLVM_ERR_SPARSE_KERNEL, TPLVM_ERR_INVALID_JITTER.
+            The names of 0.9.0 that forwarded for one version are gone (TPLVM_NO_DEPRECATED
+            with them).
      0.10.0 One naming rule (NAMES): tplvm_bvh_load, tplvm_asf_load, tplvm_amc_load and
             tplvm_bvh_save for the memory forms, out-structs in _info (tplvm_lbfgs_info,
             tplvm_infer_info, tplvm_animate_info, tplvm_gradient_info, tplvm_parse_info); the
-            old names forward for one version (>>deprecated). One rule for contexts: makers
+            old names forwarded for one version (gone in 0.11.0). One rule for contexts: makers
             take one, so tplvm_amc_load_file, tplvm_motion_create and tplvm_motion_to_bvh now
             take a context first (before: the source motion's), and tplvm_animate uses its
             model's (before: its own argument). One code per cause: TPLVM_ERR_INVALID_OPTION
@@ -162,9 +170,9 @@
 #define TPLVM_H_INCLUDED
 
 #define TPLVM_VERSION_MAJOR 0
-#define TPLVM_VERSION_MINOR 10
+#define TPLVM_VERSION_MINOR 11
 #define TPLVM_VERSION_PATCH 0
-#define TPLVM_VERSION_STRING "0.10.0"
+#define TPLVM_VERSION_STRING "0.11.0"
 
 #include <stddef.h>
 
@@ -1455,7 +1463,8 @@ TPLVM_DEF tplvm_result tplvm_animate_objective(const tplvm_animate_desc *desc, c
 /* ============================================================================================
    >>runtime  what an engine loads: the fitted dynamics and pose GP, stepped every frame
    A runtime model holds what stepping needs after training: the latent points, K^-1 Y of the
-   pose GP, each activity's dynamics inputs, K_a^-1 Z_a and its mixture subset, the start
+   pose GP, each activity's dynamics inputs, K_a^-1 Z_a and its mixture subset (of a sparse
+   model: the inducing inputs and the sparse posterior's weights instead), the start
    states (the first latent point of every training sequence, each activity's mean) and,
    optionally, what drives a skeleton from the file alone: the feature mapping, the skeleton,
    the frame time and the activities' names. It is immutable once made: many characters step
@@ -1483,7 +1492,8 @@ typedef struct tplvm_runtime_desc {
 } tplvm_runtime_desc;
 
 typedef struct tplvm_runtime_info {
-  int n, d, q, n_activities, n_sequences; /* training points, data and latent dims, starts */
+  int n, d, q, n_activities, n_sequences; /* pose basis (training points, or a sparse model's
+                                             inducing inputs), data and latent dims, starts */
   int has_features, has_skeleton;         /* 1 when the runtime carries them */
   int n_joints, n_channels; /* the skeleton's joints, the mapping's channels; 0 without */
   tplvm_real frame_time;    /* seconds per frame, 0 when unknown */
@@ -1551,7 +1561,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_state_start(const tplvm_runtime *rt, tplvm_
 /* One frame: x <- sum_a w_a mu_a(x), the mixture mean of the activities' dynamics (weights as
    tplvm_gplvm_mixture_weights), the pose GP's mean there and, with a feature mapping, its
    joint channels with the root carried on from the previous frame. No allocation;
-   O(N (Q + D)) for the means and O(M 64^2) for the weights. TPLVM_ERR_NOT_FINITE (the state
+   O(N (Q + D)) for the means (N the basis: training points, or a sparse model's inducing
+   inputs) and O(M 64^2) for the weights. TPLVM_ERR_NOT_FINITE (the state
    unchanged) if the step leaves the finite numbers; STATE_MISMATCH. */
 TPLVM_DEF tplvm_result tplvm_runtime_advance(const tplvm_runtime *rt, tplvm_runtime_state *st);
 /* The state's frame, each output optional: latent point (Q), the weights of the step that led
@@ -1684,38 +1695,6 @@ TPLVM_DEF tplvm_result tplvm_runtime_pose(const tplvm_runtime *rt, tplvm_runtime
      consecutive training frames (poses and latent points) is a candidate. Each is rigidly
      placed (heading and horizontal shift, in closed form) to best fit the constraints, and
      the closest one starts the optimisation. */
-
-/* ============================================================================================
-   >>deprecated  the names of 0.9.0, kept for one version (gone in 0.11.0)
-   They forward to the names of the NAMES rule (see CONVENTIONS). TPLVM_NO_DEPRECATED leaves
-   them out; GCC and clang warn where they are used.
-   ============================================================================================ */
-#ifndef TPLVM_NO_DEPRECATED
-#if defined(__GNUC__) || defined(__clang__)
-#define TPLVM__DEPRECATED(use) __attribute__((deprecated("use " use)))
-#else
-#define TPLVM__DEPRECATED(use)
-#endif
-typedef tplvm_lbfgs_info tplvm_lbfgs_report TPLVM__DEPRECATED("tplvm_lbfgs_info");
-typedef tplvm_infer_info tplvm_infer_report TPLVM__DEPRECATED("tplvm_infer_info");
-typedef tplvm_animate_info tplvm_animate_report TPLVM__DEPRECATED("tplvm_animate_info");
-typedef tplvm_gradient_info tplvm_gradient_check TPLVM__DEPRECATED("tplvm_gradient_info");
-typedef tplvm_parse_info tplvm_parse_error TPLVM__DEPRECATED("tplvm_parse_info");
-/* Each forwards to the function its attribute names: same arguments, returns and allocation. */
-TPLVM_DEF tplvm_result tplvm_bvh_parse(const tplvm_context *ctx, const char *text, size_t len,
-                                       tplvm_motion **out, tplvm_parse_info *err)
-    TPLVM__DEPRECATED("tplvm_bvh_load");
-TPLVM_DEF tplvm_result tplvm_asf_parse(const tplvm_context *ctx, const char *text, size_t len,
-                                       tplvm_motion **out, tplvm_parse_info *err)
-    TPLVM__DEPRECATED("tplvm_asf_load");
-/* with the skeleton's context, as in 0.9.0 */
-TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *skeleton, const char *text, size_t len,
-                                       tplvm_motion **out, tplvm_parse_info *err)
-    TPLVM__DEPRECATED("tplvm_amc_load");
-TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *bvh, unsigned flags, char *buf,
-                                       size_t cap, size_t *size)
-    TPLVM__DEPRECATED("tplvm_bvh_save");
-#endif
 
 #ifdef __cplusplus
 }
@@ -12860,28 +12839,6 @@ TPLVM_DEF tplvm_result tplvm_runtime_step(const tplvm_runtime *rt, tplvm_runtime
   if (weights) memcpy(weights, lw, (size_t)rt->n_act * sizeof(double));
   return TPLVM_OK;
 }
-
-/* ============================================================================================
-   >>impl-deprecated
-   ============================================================================================ */
-#ifndef TPLVM_NO_DEPRECATED
-TPLVM_DEF tplvm_result tplvm_bvh_parse(const tplvm_context *ctx, const char *text, size_t len,
-                                       tplvm_motion **out, tplvm_parse_info *err) {
-  return tplvm_bvh_load(ctx, text, len, out, err);
-}
-TPLVM_DEF tplvm_result tplvm_asf_parse(const tplvm_context *ctx, const char *text, size_t len,
-                                       tplvm_motion **out, tplvm_parse_info *err) {
-  return tplvm_asf_load(ctx, text, len, out, err);
-}
-TPLVM_DEF tplvm_result tplvm_amc_parse(const tplvm_motion *skeleton, const char *text, size_t len,
-                                       tplvm_motion **out, tplvm_parse_info *err) {
-  return tplvm_amc_load(skeleton ? &skeleton->ctx : NULL, skeleton, text, len, out, err);
-}
-TPLVM_DEF tplvm_result tplvm_bvh_write(const tplvm_motion *bvh, unsigned flags, char *buf,
-                                       size_t cap, size_t *size) {
-  return tplvm_bvh_save(bvh, flags, buf, cap, size);
-}
-#endif
 
 #endif /* TPLVM_IMPLEMENTATION_INCLUDED */
 #endif /* TPLVM_IMPLEMENTATION */

@@ -815,37 +815,6 @@ static void test_amc_context(void **state) {
   assert_int_equal(as.live, 0);
 }
 
-/* The 0.9.0 names: tplvm_asf_parse and tplvm_amc_parse (with the skeleton's context) forward to
-   the loaders and give the same motion. */
-#if defined(__GNUC__) || defined(__clang__)
-#pragma GCC diagnostic push
-#pragma GCC diagnostic ignored "-Wdeprecated-declarations"
-#endif
-static void test_deprecated_names(void **state) {
-  test_alloc al;
-  tplvm_context c = test_context(&al, TPLVM_BACKEND_DEFAULT);
-  tplvm_motion *s = NULL, *s2 = NULL, *m = NULL, *m2 = NULL;
-  (void)state;
-  assert_int_equal(tplvm_asf_parse(&c, ASF, strlen(ASF), &s, NULL), TPLVM_OK);
-  assert_int_equal(tplvm_asf_load(NULL, ASF, strlen(ASF), &s2, NULL), TPLVM_OK);
-  assert_int_equal(s->n_joints, s2->n_joints);
-  assert_memory_equal(s->joints, s2->joints, (size_t)s->n_joints * sizeof(tplvm_joint));
-  assert_int_equal(tplvm_amc_parse(s, AMC, strlen(AMC), &m, NULL), TPLVM_OK);
-  assert_true(m->ctx.allocator.user_data == &al); /* the skeleton's context, as before */
-  assert_int_equal(tplvm_amc_load(NULL, s2, AMC, strlen(AMC), &m2, NULL), TPLVM_OK);
-  assert_true(m2->ctx.allocator.user_data == NULL);
-  assert_int_equal(m->n_frames, m2->n_frames);
-  assert_memory_equal(m->motion, m2->motion, (size_t)m->n_frames * m->n_channels * sizeof(double));
-  tplvm_motion_destroy(m);
-  tplvm_motion_destroy(m2);
-  tplvm_motion_destroy(s);
-  tplvm_motion_destroy(s2);
-  assert_int_equal(al.live, 0);
-}
-#if defined(__GNUC__) || defined(__clang__)
-#pragma GCC diagnostic pop
-#endif
-
 int tplvm_test_asf(void) {
   const struct CMUnitTest tests[] = {
     cmocka_unit_test(test_asf_small),
@@ -860,7 +829,6 @@ int tplvm_test_asf(void) {
     cmocka_unit_test(test_bounded_memory),
     cmocka_unit_test(test_cmu_files),
     cmocka_unit_test(test_amc_context),
-    cmocka_unit_test(test_deprecated_names),
   };
   return cmocka_run_group_tests_name("asf", tests, NULL, NULL);
 }

@@ -815,39 +815,6 @@ static void test_codes_per_cause(void **state) {
   tplvm_motion_destroy(bvh);
 }
 
-/* The names of 0.9.0 still work for one version, forwarding to the new ones. */
-#if defined(__GNUC__) || defined(__clang__)
-#pragma GCC diagnostic push
-#pragma GCC diagnostic ignored "-Wdeprecated-declarations"
-#endif
-static void test_deprecated_names(void **state) {
-  tplvm_motion *a = NULL, *b = NULL;
-  tplvm_parse_error e; /* the old name of tplvm_parse_info */
-  tplvm_lbfgs_report rep;
-  size_t na = 0, nb = 0;
-  char *ta, *tb;
-  (void)state;
-  memset(&rep, 0, sizeof rep);
-  assert_int_equal(sizeof rep, sizeof(tplvm_lbfgs_info));
-  assert_int_equal(tplvm_bvh_parse(NULL, CAUSE_BVH, sizeof CAUSE_BVH - 1, &a, &e), TPLVM_OK);
-  assert_int_equal(tplvm_bvh_load(NULL, CAUSE_BVH, sizeof CAUSE_BVH - 1, &b, NULL), TPLVM_OK);
-  assert_int_equal(tplvm_bvh_write(a, TPLVM_BVH_PORTABLE, NULL, 0, &na), TPLVM_OK);
-  assert_int_equal(tplvm_bvh_save(b, TPLVM_BVH_PORTABLE, NULL, 0, &nb), TPLVM_OK);
-  assert_int_equal(na, nb);
-  ta = (char *)malloc(na);
-  tb = (char *)malloc(nb);
-  assert_int_equal(tplvm_bvh_write(a, TPLVM_BVH_PORTABLE, ta, na, &na), TPLVM_OK);
-  assert_int_equal(tplvm_bvh_save(b, TPLVM_BVH_PORTABLE, tb, nb, &nb), TPLVM_OK);
-  assert_memory_equal(ta, tb, na);
-  free(ta);
-  free(tb);
-  tplvm_motion_destroy(a);
-  tplvm_motion_destroy(b);
-}
-#if defined(__GNUC__) || defined(__clang__)
-#pragma GCC diagnostic pop
-#endif
-
 int tplvm_test_errors(void) {
   const struct CMUnitTest tests[] = {
     cmocka_unit_test(test_create_errors),
@@ -859,7 +826,6 @@ int tplvm_test_errors(void) {
     cmocka_unit_test(test_result_strings),
     cmocka_unit_test(test_logger),
     cmocka_unit_test(test_codes_per_cause),
-    cmocka_unit_test(test_deprecated_names),
   };
   return cmocka_run_group_tests_name("errors", tests, NULL, NULL);
 }
