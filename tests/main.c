@@ -4,6 +4,7 @@ int tplvm_test_membound(void); /* tests/test_membound.c */
 int tplvm_test_infer_cmu(void); /* tests/test_infer_cmu.c */
 int tplvm_test_numtext(void); /* tests/test_numtext.c */
 int tplvm_test_plot(void); /* tests/test_plot.c: examples/plot.h */
+int tplvm_test_sparse(void); /* tests/test_sparse.c */
 
 int main(void) {
   int failed = 0;
@@ -14,6 +15,7 @@ int main(void) {
   failed += tplvm_test_gplvm();
   failed += tplvm_test_errors();
   failed += tplvm_test_gpdm();
+  failed += tplvm_test_sparse();
   failed += tplvm_test_infer();
   failed += tplvm_test_infer_cmu();
   failed += tplvm_test_runtime();

@@ -130,6 +130,135 @@ static inline double ref_gp_point(const ref_gp *g, const double *x, double *mean
   return s2;
 }
 
+/* Sparse GP terms (header NOTES: sparse approximations), formed densely with N x N matrices:
+   K_uu = k_f(Z, Z) + eps I, K_uf = k_f(Z, X), Q_ff = K_fu K_uu^-1 K_uf, C = Q_ff + Lambda with
+   Lambda = s^2 I (DTC, VFE) or s^2 I + diag(K_ff - Q_ff) (FITC). k_f is the kernel without its
+   white noise (ref_k with same = 0), s^2 = k(x, x) - k_f(x, x) its noise. type: a
+   tplvm_sparse_type; jitter as in tplvm_sparse_desc (0: 1e-6, < 0: none), eps = jitter times
+   the mean of diag k_f(Z, Z). */
+static inline double ref_sparse_eps(const tplvm_kernel *k, int m, int q, const double *z,
+                                    double jitter) {
+  double s = 0.0;
+  int a;
+  if (jitter < 0.0) return 0.0;
+  for (a = 0; a < m; ++a) s += ref_k(k, q, z + a * q, z + a * q, 0);
+  return (jitter == 0.0 ? 1e-6 : jitter) * s / m;
+}
+static inline double ref_sparse_noise(const tplvm_kernel *k, int q, const double *x) {
+  return ref_k(k, q, x, x, 1) - ref_k(k, q, x, x, 0);
+}
+/* The dense parts: kuu (m x m, unfactored), luu (its Cholesky factor), kuf (m x n), qff
+   (n x n), lam (n, Lambda's diagonal); returns s^2, *dtr gets tr(K_ff - Q_ff). */
+static inline double ref_sparse_parts(const tplvm_kernel *k, int type, int n, int q,
+                                      const double *x, int m, const double *z, double jitter,
+                                      double *kuu, double *luu, double *kuf, double *qff,
+                                      double *lam, double *dtr) {
+  double eps = ref_sparse_eps(k, m, q, z, jitter), s2 = ref_sparse_noise(k, q, x);
+  double *vt = dalloc((size_t)n * m); /* row i: L_uu^-1 K_uf column i */
+  int a, b, i, j;
+  for (a = 0; a < m; ++a)
+    for (b = 0; b < m; ++b)
+      kuu[a * m + b] = ref_k(k, q, z + a * q, z + b * q, 0) + (a == b ? eps : 0.0);
+  memcpy(luu, kuu, (size_t)m * m * sizeof(double));
+  assert_int_equal(ref_chol(m, luu), 0);
+  for (a = 0; a < m; ++a)
+    for (i = 0; i < n; ++i) kuf[a * n + i] = ref_k(k, q, z + a * q, x + i * q, 0);
+  for (i = 0; i < n; ++i) {
+    for (a = 0; a < m; ++a) vt[i * m + a] = kuf[a * n + i];
+    ref_forward(m, luu, vt + i * m);
+  }
+  for (i = 0; i < n; ++i)
+    for (j = 0; j < n; ++j) {
+      double s = 0.0;
+      for (a = 0; a < m; ++a) s += vt[i * m + a] * vt[j * m + a];
+      qff[i * n + j] = s;
+    }
+  *dtr = 0.0;
+  for (i = 0; i < n; ++i) {
+    double di = ref_k(k, q, x + i * q, x + i * q, 0) - qff[i * n + i];
+    *dtr += di;
+    lam[i] = s2 + (type == TPLVM_SPARSE_FITC ? di : 0.0);
+  }
+  free(vt);
+  return s2;
+}
+/* weight [d/2 ln|C| + 1/2 tr(C^-1 Y Y^T) (+ VFE: d/(2 s^2) tr(K_ff - Q_ff))] for inputs x
+   (n x q), outputs y (n x d, ld d, already normalised), inducing inputs z (m x q) */
+static inline double ref_sparse_term(const tplvm_kernel *k, int type, int n, int q,
+                                     const double *x, int d, const double *y, int m,
+                                     const double *z, double jitter, double weight) {
+  double *kuu = dalloc((size_t)m * m), *luu = dalloc((size_t)m * m);
+  double *kuf = dalloc((size_t)m * n), *c = dalloc((size_t)n * n), *lam = dalloc((size_t)n);
+  double *v = dalloc((size_t)n), s2, dtr, logdet = 0.0, tr = 0.0, f;
+  int i, col;
+  s2 = ref_sparse_parts(k, type, n, q, x, m, z, jitter, kuu, luu, kuf, c, lam, &dtr);
+  for (i = 0; i < n; ++i) c[i * n + i] += lam[i];
+  assert_int_equal(ref_chol(n, c), 0);
+  for (i = 0; i < n; ++i) logdet += 2.0 * log(c[i * n + i]);
+  for (col = 0; col < d; ++col) {
+    for (i = 0; i < n; ++i) v[i] = y[i * d + col];
+    ref_forward(n, c, v);
+    for (i = 0; i < n; ++i) tr += v[i] * v[i];
+  }
+  f = 0.5 * d * logdet + 0.5 * tr;
+  if (type == TPLVM_SPARSE_VFE) f += 0.5 * d * dtr / s2;
+  free(kuu); free(luu); free(kuf); free(c); free(lam); free(v);
+  return weight * f;
+}
+/* The sparse posterior at xs (q entries): mean (d entries, normalised units) =
+   k_f(xs, Z) A_u^-1 K_uf Lambda^-1 Y, returned variance k_f(xs, xs) - k*^T (K_uu^-1 - A_u^-1) k*
+   (+ s^2 with include_noise), A_u = K_uu + K_uf Lambda^-1 K_fu. A_u is used through
+   A_u = L_uu B L_uu^T, B = I + V Lambda^-1 V^T, V = L_uu^-1 K_uf (L_uu the Cholesky factor of
+   K_uu): formed as the sum, A_u squares K_uu's conditioning, and after a fit (small noise,
+   wide kernels) the reference would lose more digits than the library. With w = L_uu^-1 k*:
+   k*^T K_uu^-1 k* = |w|^2, k*^T A_u^-1 k* = w^T B^-1 w, the mean w^T B^-1 V Lambda^-1 Y. */
+static inline double ref_sparse_predict(const tplvm_kernel *k, int type, int n, int q,
+                                        const double *x, int d, const double *y, int m,
+                                        const double *z, double jitter, const double *xs,
+                                        double *mean, int include_noise) {
+  double *kuu = dalloc((size_t)m * m), *luu = dalloc((size_t)m * m);
+  double *kuf = dalloc((size_t)m * n), *qff = dalloc((size_t)n * n), *lam = dalloc((size_t)n);
+  double *v = dalloc((size_t)m * n), *bm = dalloc((size_t)m * m), *w = dalloc((size_t)m);
+  double *b = dalloc((size_t)m), *t = dalloc((size_t)m), s2, dtr, var;
+  int a, c, i, col;
+  s2 = ref_sparse_parts(k, type, n, q, x, m, z, jitter, kuu, luu, kuf, qff, lam, &dtr);
+  for (i = 0; i < n; ++i) { /* V = L_uu^-1 K_uf, column by column */
+    for (a = 0; a < m; ++a) t[a] = kuf[a * n + i];
+    ref_forward(m, luu, t);
+    for (a = 0; a < m; ++a) v[a * n + i] = t[a];
+  }
+  for (a = 0; a < m; ++a)
+    for (c = 0; c < m; ++c) {
+      double s = a == c ? 1.0 : 0.0;
+      for (i = 0; i < n; ++i) s += v[a * n + i] * v[c * n + i] / lam[i];
+      bm[a * m + c] = s;
+    }
+  assert_int_equal(ref_chol(m, bm), 0);
+  for (a = 0; a < m; ++a) w[a] = ref_k(k, q, z + a * q, xs, 0);
+  ref_forward(m, luu, w);
+  for (col = 0; col < d && mean; ++col) {
+    double s = 0.0;
+    for (a = 0; a < m; ++a) {
+      double u = 0.0;
+      for (i = 0; i < n; ++i) u += v[a * n + i] * y[i * d + col] / lam[i];
+      b[a] = u;
+    }
+    ref_forward(m, bm, b);
+    ref_backward(m, bm, b);
+    for (a = 0; a < m; ++a) s += w[a] * b[a];
+    mean[col] = s;
+  }
+  var = ref_k(k, q, xs, xs, 0);
+  for (a = 0; a < m; ++a) var -= w[a] * w[a];
+  memcpy(b, w, (size_t)m * sizeof(double));
+  ref_forward(m, bm, b);
+  for (a = 0; a < m; ++a) var += b[a] * b[a];
+  if (include_noise) var += s2;
+  free(kuu); free(luu); free(kuf); free(qff); free(lam); free(v); free(bm); free(w); free(b);
+  free(t);
+  return var;
+}
+
 /* 3 x 3 rotations: row-major, column vectors, degrees */
 static inline void ref_rot3(int axis, double deg, double *r) { /* about x (0), y (1), z (2) */
   double c = cos(deg * 3.14159265358979323846 / 180.0), s = sin(deg * 3.14159265358979323846 / 180.0);
