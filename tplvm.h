@@ -832,7 +832,8 @@ typedef struct tplvm_gplvm tplvm_gplvm;
    Z instead of all the frames (NOTES: sparse approximations): O(N M^2 + M^3) per evaluation,
    O(N M) memory, and the model forms no N x N matrix (except the kernel matrices of
    dimensions back-constrained by them, N x N each). The kernel must be a white-free kernel
-   plus one WHITE leaf at its root, the noise (TPLVM_ERR_SPARSE_KERNEL otherwise). Zero: exact. */
+   plus one WHITE leaf at its root, in either order, the noise (TPLVM_ERR_SPARSE_KERNEL
+   otherwise). Zero: exact. */
 typedef enum tplvm_sparse_type {
   TPLVM_SPARSE_NONE, /* exact GPs */
   TPLVM_SPARSE_DTC,  /* deterministic training conditional (projected process) */
@@ -888,19 +889,22 @@ enum { TPLVM_PHASE_NONE = 0, TPLVM_PHASE_COS = 1, TPLVM_PHASE_SIN = 2 };
 /* Create a model *out (out) from desc (in; its arrays are copied): validates desc, copies and
    centres Y, initialises X (PCA, each latent dimension scaled to unit variance, or x_init),
    and allocates all its memory from ctx (N x N buffers for the objective and the posterior
-   factor, more with dynamics and back-constraints); objectives and fits reuse it.
+   factor, more with dynamics and back-constraints; a sparse model's are M x N instead);
+   objectives and fits reuse it.
    Return: TPLVM_OK, or with *out untouched and nothing left allocated: TOO_FEW_POINTS,
    INVALID_SIZE, INVALID_LATENT_DIM, INVALID_STRIDE, INVALID_FLAG, INVALID_VARIANCE
    (x_prior_precision, ll_sigma2), NOT_FINITE, DATA_RANGE, the kernels' codes, INVALID_BACKEND,
    the dynamics' codes (>>dynamics), INVALID_NEIGHBOURS, NO_DIMENSION, NOT_SYMMETRIC,
-   INVALID_ENUM, PHASE_WITH_MATRIX, PHASE_LENGTH, INVALID_HYPERPARAMETER, NOT_PD, OUT_OF_MEMORY. */
+   INVALID_ENUM, PHASE_WITH_MATRIX, PHASE_LENGTH, INVALID_HYPERPARAMETER, the sparse
+   description's INVALID_INDUCING, SPARSE_KERNEL, INVALID_JITTER, NOT_PD, OUT_OF_MEMORY. */
 TPLVM_DEF tplvm_result tplvm_gplvm_create(const tplvm_context *ctx, const tplvm_gplvm_desc *desc,
                                           tplvm_gplvm **out);
 /* Free the model with the allocator that made it. NULL is fine. */
 TPLVM_DEF void tplvm_gplvm_destroy(tplvm_gplvm *model);
 
 /* Length of the packed parameter vector: N*Q + n_params (+ M * n_dyn_params with learnt
-   dynamics hyperparameters) (+ one bias per back-constrained dimension). */
+   dynamics hyperparameters) (+ Q per learnt inducing input) (+ one bias per back-constrained
+   dimension) (+ N with a learnt phase). */
 TPLVM_DEF int tplvm_gplvm_num_params(const tplvm_gplvm *model);
 /* Copy the model's current packed parameters into p (out, tplvm_gplvm_num_params entries).
    No allocation. */
@@ -999,6 +1003,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_summary(const tplvm_gplvm *model, char *buf, 
      mean (optional, m x D, in data units: mean and scale restored) = k*^T K^-1 Y
      var  (optional, m entries, normalised units) = k(x*,x*) - k*^T K^-1 k*  [+ 1/theta3 noise
            when include_noise]; multiply by scale_d^2 for channel d in data units.
+   A sparse model predicts from its inducing inputs (NOTES: sparse approximations).
    This is the variance map of the paper's Fig. 1(a) when evaluated over a grid. Allocates
    O(min(m,64) N + m D) scratch from the model's allocator. A mean or variance that is not
    finite (a model loaded from a file whose values overflow, a linear kernel far out) gives
@@ -1526,7 +1531,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_save_file(const tplvm_runtime *rt, const ch
 TPLVM_DEF tplvm_result tplvm_runtime_load_file(const tplvm_context *ctx, const char *path,
                                                tplvm_runtime **out);
 #endif
-/* Number of training points N; q, d, m (optional) get Q, D and the number of activities. */
+/* The pose GP's basis N (training points; a sparse model's inducing inputs); q, d, m (optional)
+   get Q, D and the number of activities. */
 TPLVM_DEF int tplvm_runtime_dims(const tplvm_runtime *rt, int *q, int *d, int *m);
 /* Everything tplvm_runtime_info holds, into info (out). No allocation. */
 TPLVM_DEF tplvm_result tplvm_runtime_query(const tplvm_runtime *rt, tplvm_runtime_info *info);
@@ -1664,7 +1670,8 @@ TPLVM_DEF tplvm_result tplvm_runtime_pose(const tplvm_runtime *rt, tplvm_runtime
      tends to its prior variance; a linear term keeps the variance its data leave along the
      linear trend), so they need not even out. s_a^2 is the predictive variance of the
      activity's dynamics GP restricted to at most 64 of its pairs' inputs, the pairs
-     floor(k n_a / 64) in frame order (so a frame costs O(64^2) whatever N).
+     floor(k n_a / 64) in frame order (so a frame costs O(64^2) whatever N); of a sparse
+     activity, of its inducing inputs likewise.
 
    sparse approximations (tplvm_gplvm_desc.sparse)
      A GP term D/2 ln|K| + 1/2 tr(K^-1 Y Y^T) on N inputs X (the pose term with Y; an
@@ -1683,7 +1690,21 @@ TPLVM_DEF tplvm_result tplvm_runtime_pose(const tplvm_runtime *rt, tplvm_runtime
      mean k_f(x*, Z) A_u^-1 K_uf Lambda^-1 Y, variance k(x*,x*) - k*^T (K_uu^-1 - A_u^-1) k*,
      A_u = K_uu + K_uf Lambda^-1 K_fu; a runtime of the model steps on Z: O(M) per frame.
      Inducing inputs start at latent points evenly spaced in row order (the pose GP) or at
-     evenly spaced pair inputs (each activity) and are learnt unless fix_inducing.
+     evenly spaced pair inputs (each activity) and are learnt unless fix_inducing (then they
+     stay where they start; GPmat's fixInducing instead ties them to latent points that move).
+     FITC's diag(K_ff - Q_ff) is taken as 0 where rounding leaves it below. A sparse
+     activity's mixture weights use at most 64 of its inducing inputs, its noise floor still
+     counts its pairs. Other libraries, as ours = minus their log marginal (or bound):
+       GPmat gp/fgplvm approx 'dtc' = DTC (no trace term), 'dtcvar' = VFE, 'fitc' = FITC; its
+         beta (a precision) = our WHITE theta; its kernel's own 'white' is not ours (it adds
+         to K_uu and K_ff's diagonal, not to K_uf): compare {rbf, bias} + beta with
+         SUM(SUM(RBF, BIAS), WHITE). Set include_constants = 1, no_hyper_prior = 1, with
+         dynamics no_first_prior = 1 (its GP-LVM: x_prior_precision = 1).
+       GPy SparseGPLVM / SparseGPRegression (VarDTC) = VFE, FITC inference = FITC;
+         Gaussian_noise.variance = 1/theta; its normaliser is off: no_centre = 1, with
+         include_constants = 1 and no_hyper_prior = 1.
+       Both add an absolute jitter (1e-6, GPy's VarDTC 1e-8) that is not differentiated and
+       pick random inducing subsets: compare at jitter < 0 and the same given z.
 
    animation solve (tplvm_animate)
      The constraints are enforced by an augmented Lagrangian: rounds of L-BFGS on the
