@@ -111,6 +111,9 @@
             (SPRS); other models still write version 2. Runtime files may describe up to 2^26
             dynamics inputs, not at most n - 1 (a sparse model's can outnumber its pose GP's).
             Codes TPLVM_ERR_INVALID_INDUCING, TPLVM_ERR_SPARSE_KERNEL, TPLVM_ERR_INVALID_JITTER.
+            An ARD RBF kernel leaf (TPLVM_KERNEL_RBF_ARD, tplvm_kernel_add_rbf_ard: one inverse
+            width per input dimension) wherever kernels go; tplvm_kernel_node gains dims, and
+            TPLVM_ERR_KERNEL_DIMS when its dimensions are not its inputs'.
             The names of 0.9.0 that forwarded for one version are gone (TPLVM_NO_DEPRECATED
             with them).
      0.10.0 One naming rule (NAMES): tplvm_bvh_load, tplvm_asf_load, tplvm_amc_load and
@@ -320,13 +323,14 @@ typedef double tplvm_real;
     "sparse: an inducing count out of range, or given without a sparse type") \
   X(TPLVM_ERR_SPARSE_KERNEL, -83, \
     "sparse: the kernel must be a white-free kernel plus one WHITE leaf, at its root") \
-  X(TPLVM_ERR_INVALID_JITTER, -84, "sparse: the jitter must be finite")
+  X(TPLVM_ERR_INVALID_JITTER, -84, "sparse: the jitter must be finite") \
+  X(TPLVM_ERR_KERNEL_DIMS, -85, "an RBF_ARD leaf's dimensions differ from its inputs'")
 
 typedef enum tplvm_result {
 #define TPLVM__ENUM(name, value, text) name = value,
   TPLVM__RESULTS(TPLVM__ENUM)
 #undef TPLVM__ENUM
-      TPLVM_RESULT_MIN = -85
+      TPLVM_RESULT_MIN = -86
 } tplvm_result;
 
 /* Text for a result code ("" with TPLVM_NO_STRINGS, "unknown result" for foreign values). */
@@ -494,6 +498,11 @@ TPLVM_DEF tplvm_result tplvm_syrk_lower(const tplvm_context *ctx, int n, int k, 
      WHITE   delta(x,x') / theta3              [ln theta3 (noise precision, as in the paper)]
      BIAS    b                                 [ln b]
      LINEAR  s x.x'                            [ln s]
+     RBF_ARD theta1 exp(-1/2 sum_c w_c (x_c - x'_c)^2)  [ln theta1, ln w_1 .. ln w_dims]
+             (automatic relevance determination: one inverse width per input dimension; at
+             most one such leaf in a kernel, whose inputs must have dims dimensions, else
+             TPLVM_ERR_KERNEL_DIMS. GPy's RBF(ARD=True) lengthscale l_c is w_c = 1/l_c^2;
+             GPmat's rbfard inverseWidth g and inputScales s_c give w_c = g s_c.)
    WHITE is non-zero only between a point and itself: on the diagonal of K(X,X), never in the
    cross kernel K(X,X*). The paper's kernel, RBF + WHITE (in either order), has its own loops
    for K(X,X) and the gradient contraction; any other tree goes through the general evaluator,
@@ -510,6 +519,7 @@ typedef enum tplvm_kernel_type {
   TPLVM_KERNEL_LINEAR,
   TPLVM_KERNEL_SUM,
   TPLVM_KERNEL_PRODUCT,
+  TPLVM_KERNEL_RBF_ARD, /* after the others: files store the type's value */
   TPLVM_KERNEL_TYPE_COUNT
 } tplvm_kernel_type;
 
@@ -517,6 +527,7 @@ typedef struct tplvm_kernel_node {
   tplvm_kernel_type type;
   int a, b;  /* children (SUM, PRODUCT), earlier node indices; -1 for leaves */
   int param; /* first index in log_params (leaves), -1 for binary nodes */
+  int dims;  /* RBF_ARD: its input dimensions, 1 .. TPLVM_KERNEL_MAX_PARAMS - 1; else 0 */
 } tplvm_kernel_node;
 
 typedef struct tplvm_kernel {
@@ -542,6 +553,9 @@ TPLVM_DEF tplvm_result tplvm_kernel_add_rbf(tplvm_kernel *k, tplvm_real variance
 TPLVM_DEF tplvm_result tplvm_kernel_add_white(tplvm_kernel *k, tplvm_real precision, int *node);
 TPLVM_DEF tplvm_result tplvm_kernel_add_bias(tplvm_kernel *k, tplvm_real variance, int *node);
 TPLVM_DEF tplvm_result tplvm_kernel_add_linear(tplvm_kernel *k, tplvm_real variance, int *node);
+/* RBF_ARD: variance and dims inverse widths (inv_widths, dims entries), each as a leaf value. */
+TPLVM_DEF tplvm_result tplvm_kernel_add_rbf_ard(tplvm_kernel *k, tplvm_real variance, int dims,
+                                                const tplvm_real *inv_widths, int *node);
 TPLVM_DEF tplvm_result tplvm_kernel_add_sum(tplvm_kernel *k, int a, int b, int *node);
 TPLVM_DEF tplvm_result tplvm_kernel_add_product(tplvm_kernel *k, int a, int b, int *node);
 /* Structure and parameter checks: TPLVM_ERR_INVALID_KERNEL (no node, a bad tree or parameter
@@ -4161,8 +4175,24 @@ TPLVM_DEF tplvm_result tplvm_syrk_lower(const tplvm_context *ctx, int n, int k, 
    (reverse mode), so no n x n x q temporary is ever formed.
    ============================================================================================ */
 
-static int tplvm__kernel_nparams(tplvm_kernel_type t) {
+static int tplvm__kernel_nparams(const tplvm_kernel_node *nd) {
+  tplvm_kernel_type t = nd->type;
+  if (t == TPLVM_KERNEL_RBF_ARD) return 1 + nd->dims;
   return t == TPLVM_KERNEL_RBF ? 2 : (t == TPLVM_KERNEL_SUM || t == TPLVM_KERNEL_PRODUCT ? 0 : 1);
+}
+
+/* The kernel's RBF_ARD leaf (-1: none). */
+static int tplvm__kernel_ard(const tplvm_kernel *k) {
+  int i;
+  for (i = 0; i < k->n_nodes; ++i)
+    if (k->node[i].type == TPLVM_KERNEL_RBF_ARD) return i;
+  return -1;
+}
+
+/* Whether a (valid) kernel takes inputs of q dimensions: its RBF_ARD leaf's, if any. */
+static int tplvm__kernel_dims_ok(const tplvm_kernel *k, int q) {
+  int t = tplvm__kernel_ard(k);
+  return t < 0 || k->node[t].dims == q;
 }
 
 TPLVM_DEF void tplvm_kernel_init(tplvm_kernel *k) {
@@ -4170,10 +4200,16 @@ TPLVM_DEF void tplvm_kernel_init(tplvm_kernel *k) {
 }
 
 static tplvm_result tplvm__kernel_add(tplvm_kernel *k, tplvm_kernel_type type, int a, int b,
-                                      const double *values, int *node) {
-  int np = tplvm__kernel_nparams(type), i, idx;
-  tplvm_kernel_node *nd;
+                                      int dims, const double *values, int *node) {
+  int np, i, idx;
+  tplvm_kernel_node *nd, probe;
   if (!k) return TPLVM_ERR_NULL_ARGUMENT;
+  probe.type = type;
+  probe.dims = dims;
+  np = tplvm__kernel_nparams(&probe);
+  if (type == TPLVM_KERNEL_RBF_ARD && k->n_nodes > 0 && k->n_nodes <= TPLVM_KERNEL_MAX_NODES &&
+      tplvm__kernel_ard(k) >= 0)
+    return TPLVM_ERR_INVALID_KERNEL; /* one per kernel */
   if (k->n_nodes < 0 || k->n_nodes > TPLVM_KERNEL_MAX_NODES || k->n_params < 0 ||
       k->n_params > TPLVM_KERNEL_MAX_PARAMS)
     return TPLVM_ERR_INVALID_KERNEL;
@@ -4196,6 +4232,7 @@ static tplvm_result tplvm__kernel_add(tplvm_kernel *k, tplvm_kernel_type type, i
   nd->a = np ? -1 : a;
   nd->b = np ? -1 : b;
   nd->param = np ? k->n_params : -1;
+  nd->dims = type == TPLVM_KERNEL_RBF_ARD ? dims : 0;
   for (i = 0; i < np; ++i) k->log_params[k->n_params + i] = log(values[i]);
   k->n_params += np;
   k->n_nodes++;
@@ -4208,22 +4245,31 @@ TPLVM_DEF tplvm_result tplvm_kernel_add_rbf(tplvm_kernel *k, tplvm_real variance
   double v[2];
   v[0] = variance;
   v[1] = inv_width;
-  return tplvm__kernel_add(k, TPLVM_KERNEL_RBF, -1, -1, v, node);
+  return tplvm__kernel_add(k, TPLVM_KERNEL_RBF, -1, -1, 0, v, node);
+}
+TPLVM_DEF tplvm_result tplvm_kernel_add_rbf_ard(tplvm_kernel *k, tplvm_real variance, int dims,
+                                                const tplvm_real *inv_widths, int *node) {
+  double v[TPLVM_KERNEL_MAX_PARAMS];
+  if (!k || !inv_widths) return TPLVM_ERR_NULL_ARGUMENT;
+  if (dims < 1 || dims >= TPLVM_KERNEL_MAX_PARAMS) return TPLVM_ERR_KERNEL_FULL;
+  v[0] = variance;
+  memcpy(v + 1, inv_widths, (size_t)dims * sizeof(double));
+  return tplvm__kernel_add(k, TPLVM_KERNEL_RBF_ARD, -1, -1, dims, v, node);
 }
 TPLVM_DEF tplvm_result tplvm_kernel_add_white(tplvm_kernel *k, tplvm_real precision, int *node) {
-  return tplvm__kernel_add(k, TPLVM_KERNEL_WHITE, -1, -1, &precision, node);
+  return tplvm__kernel_add(k, TPLVM_KERNEL_WHITE, -1, -1, 0, &precision, node);
 }
 TPLVM_DEF tplvm_result tplvm_kernel_add_bias(tplvm_kernel *k, tplvm_real variance, int *node) {
-  return tplvm__kernel_add(k, TPLVM_KERNEL_BIAS, -1, -1, &variance, node);
+  return tplvm__kernel_add(k, TPLVM_KERNEL_BIAS, -1, -1, 0, &variance, node);
 }
 TPLVM_DEF tplvm_result tplvm_kernel_add_linear(tplvm_kernel *k, tplvm_real variance, int *node) {
-  return tplvm__kernel_add(k, TPLVM_KERNEL_LINEAR, -1, -1, &variance, node);
+  return tplvm__kernel_add(k, TPLVM_KERNEL_LINEAR, -1, -1, 0, &variance, node);
 }
 TPLVM_DEF tplvm_result tplvm_kernel_add_sum(tplvm_kernel *k, int a, int b, int *node) {
-  return tplvm__kernel_add(k, TPLVM_KERNEL_SUM, a, b, NULL, node);
+  return tplvm__kernel_add(k, TPLVM_KERNEL_SUM, a, b, 0, NULL, node);
 }
 TPLVM_DEF tplvm_result tplvm_kernel_add_product(tplvm_kernel *k, int a, int b, int *node) {
-  return tplvm__kernel_add(k, TPLVM_KERNEL_PRODUCT, a, b, NULL, node);
+  return tplvm__kernel_add(k, TPLVM_KERNEL_PRODUCT, a, b, 0, NULL, node);
 }
 
 TPLVM_DEF tplvm_result tplvm_kernel_init_rbf_white(tplvm_kernel *k, tplvm_real theta1,
@@ -4252,7 +4298,11 @@ TPLVM_DEF tplvm_result tplvm_kernel_validate(const tplvm_kernel *k) {
     const tplvm_kernel_node *nd = &k->node[i];
     int want = 0;
     if ((int)nd->type < 0 || nd->type >= TPLVM_KERNEL_TYPE_COUNT) return TPLVM_ERR_INVALID_KERNEL;
-    want = tplvm__kernel_nparams(nd->type);
+    if (nd->type == TPLVM_KERNEL_RBF_ARD &&
+        (nd->dims < 1 || nd->dims >= TPLVM_KERNEL_MAX_PARAMS || tplvm__kernel_ard(k) != i))
+      return TPLVM_ERR_INVALID_KERNEL; /* in range, and the only one */
+    if (nd->type != TPLVM_KERNEL_RBF_ARD && nd->dims != 0) return TPLVM_ERR_INVALID_KERNEL;
+    want = tplvm__kernel_nparams(nd);
     if (want) {
       if (nd->param != np || nd->a != -1 || nd->b != -1) return TPLVM_ERR_INVALID_KERNEL;
       np += want;
@@ -4277,14 +4327,16 @@ typedef struct tplvm__kplan {
   double theta[TPLVM_KERNEL_MAX_PARAMS];
   int has_r2, has_dot;
   int rbfw, rbf_p, white_p; /* the kernel is RBF + WHITE: its parameters' first indices */
+  int ard_p;                /* the RBF_ARD leaf's first parameter, -1: none */
 } tplvm__kplan;
 
 static void tplvm__kernel_plan(const tplvm_kernel *k, tplvm__kplan *p) {
   int i;
   p->has_r2 = p->has_dot = 0;
   p->rbfw = 0;
-  p->rbf_p = p->white_p = -1;
+  p->rbf_p = p->white_p = p->ard_p = -1;
   for (i = 0; i < k->n_params; ++i) p->theta[i] = exp(k->log_params[i]);
+  if ((i = tplvm__kernel_ard(k)) >= 0) p->ard_p = k->node[i].param;
   for (i = 0; i < k->n_nodes; ++i) {
     if (k->node[i].type == TPLVM_KERNEL_RBF) p->has_r2 = 1;
     if (k->node[i].type == TPLVM_KERNEL_LINEAR) p->has_dot = 1;
@@ -4304,9 +4356,9 @@ static void tplvm__kernel_plan(const tplvm_kernel *k, tplvm__kplan *p) {
   }
 }
 
-/* Doubles of scratch per column for row evaluation: node values, adjoints, r2, dot, two
+/* Doubles of scratch per column for row evaluation: node values, adjoints, r2, dot, three
    coefficient rows. */
-static size_t tplvm__kernel_scratch(const tplvm_kernel *k) { return 2u * (size_t)k->n_nodes + 4u; }
+static size_t tplvm__kernel_scratch(const tplvm_kernel *k) { return 2u * (size_t)k->n_nodes + 5u; }
 
 /* One row of node values: point x_i against m columns. A WHITE node, and any product with
    one, is zero off the diagonal, so it is kept as a single value (bit t of diag_only, value
@@ -4319,6 +4371,9 @@ typedef struct tplvm__krow {
   double dval[TPLVM_KERNEL_MAX_NODES];
   const double *vp[TPLVM_KERNEL_MAX_NODES]; /* node t's values: its own row, or a child's row
                                                when a SUM adds nothing but a diagonal off m */
+  const double *xi, *yt; /* the row's point (coordinate c at xi[c xs]) and columns (yt[c ldt]) */
+  size_t xs, ldt;
+  int q;
 } tplvm__krow;
 
 /* Fill row->val for point xi (coordinate c at xi[c*xs]) against columns yt[c*ldt + j]. */
@@ -4327,6 +4382,11 @@ static void tplvm__kernel_row(const tplvm_kernel *k, const tplvm__kplan *p, int 
   int t, c, j, m = row->m, dg = row->diag >= 0 && row->diag < m ? row->diag : -1;
   double *TPLVM__RESTRICT r2 = row->r2, *TPLVM__RESTRICT dot = row->dot;
   row->diag_only = 0;
+  row->xi = xi;
+  row->xs = xs;
+  row->yt = yt;
+  row->ldt = ldt;
+  row->q = q;
   if (p->has_r2) { /* three coordinates per pass (latent spaces are mostly 2-3-D), then one */
     for (j = 0; j < m; ++j) r2[j] = 0.0;
     for (c = 0; c + 3 <= q; c += 3) {
@@ -4361,6 +4421,15 @@ static void tplvm__kernel_row(const tplvm_kernel *k, const tplvm__kplan *p, int 
     row->vp[t] = v;
     switch (nd->type) {
       case TPLVM_KERNEL_RBF: tplvm__exp_scaled(r2, -0.5 * th[1], th[0], v, m); break;
+      case TPLVM_KERNEL_RBF_ARD: /* its own weighted distances, then their exponentials */
+        for (j = 0; j < m; ++j) v[j] = 0.0;
+        for (c = 0; c < q; ++c) {
+          const double *TPLVM__RESTRICT tc = yt + (size_t)c * ldt;
+          double xc = xi[(size_t)c * xs], wc = th[1 + c];
+          for (j = 0; j < m; ++j) v[j] += wc * (xc - tc[j]) * (xc - tc[j]);
+        }
+        tplvm__exp_scaled(v, -0.5, th[0], v, m);
+        break;
       case TPLVM_KERNEL_WHITE:
         row->diag_only |= 1u << t;
         row->dval[t] = dg >= 0 ? 1.0 / th[0] : 0.0;
@@ -4473,11 +4542,12 @@ static void tplvm__kernel_sym(const tplvm_kernel *k, const tplvm__kplan *p, int 
    writes its children's into their own rows of adj (n_nodes x m), diagonal-only nodes need
    theirs at the diagonal only. Leaves leave per-column coefficients: the derivative of the
    weighted row with respect to the row's own point x_i is sum_j ca_j (x_i - x_j) + cb_j x_j
-   (ca from RBF leaves, cb from LINEAR ones). dtheta (optional) is added to. Returns
-   bit 0 when ca was written, bit 1 when cb was. */
+   (ca from RBF leaves, cb from LINEAR ones); the RBF_ARD leaf leaves cw, whose share in
+   dimension c is w_c cw_j (x_ic - x_jc) (tplvm__ca_dim). dtheta (optional) is added to.
+   Returns bit 0 when ca was written, bit 1 when cb was, bit 2 when cw was. */
 static int tplvm__kernel_row_reverse(const tplvm_kernel *k, const tplvm__kplan *p,
                                      const tplvm__krow *row, double *adj_root, double *adj,
-                                     double *ca, double *cb, double *dtheta) {
+                                     double *ca, double *cb, double *cw, double *dtheta) {
   int j, t, nn = k->n_nodes, m = row->m, dg = row->diag >= 0 && row->diag < m ? row->diag : -1;
   int has = 0;
   double *adjp[TPLVM_KERNEL_MAX_NODES], adiag[TPLVM_KERNEL_MAX_NODES];
@@ -4550,6 +4620,26 @@ static int tplvm__kernel_row_reverse(const tplvm_kernel *k, const tplvm__kplan *
           dtheta[nd->param + 1] += -0.5 * th[1] * s1;
         }
       } break;
+      case TPLVM_KERNEL_RBF_ARD: {
+        /* d/d ln theta1 = k, d/d ln w_c = -w_c/2 (x_c - x'_c)^2 k,
+           d/dx_ic = -w_c (x_ic - x_jc) k: cw_j = -a_j k_j */
+        const double *TPLVM__RESTRICT at = adjp[t];
+        int c;
+        for (j = 0; j < m; ++j) {
+          cw[j] = -at[j] * v[j];
+          s0 += at[j] * v[j];
+        }
+        has |= 4;
+        if (dtheta) {
+          dtheta[nd->param] += s0;
+          for (c = 0; c < row->q; ++c) {
+            const double *TPLVM__RESTRICT tc = row->yt + (size_t)c * row->ldt;
+            double xc = row->xi[(size_t)c * row->xs], sc = 0.0;
+            for (j = 0; j < m; ++j) sc -= cw[j] * (xc - tc[j]) * (xc - tc[j]);
+            dtheta[nd->param + 1 + c] += -0.5 * th[1 + c] * sc;
+          }
+        }
+      } break;
       case TPLVM_KERNEL_WHITE: /* d(1/theta3)/d ln theta3 = -1/theta3 */
         if (dtheta) dtheta[nd->param] -= adiag[t] * row->dval[t];
         break;
@@ -4576,6 +4666,21 @@ static int tplvm__kernel_row_reverse(const tplvm_kernel *k, const tplvm__kplan *
     }
   }
   return has;
+}
+
+/* The coefficients of dimension c after a reverse pass that returned has: ca (isotropic RBF
+   leaves) plus w_c cw (the RBF_ARD leaf), in tmp (m) when both or only cw; NULL: neither. */
+static const double *tplvm__ca_dim(const tplvm__kplan *p, int has, int c, int m, const double *ca,
+                                   const double *cw, double *tmp) {
+  double wc;
+  int j;
+  if (!(has & 4)) return (has & 1) ? ca : NULL;
+  wc = p->theta[p->ard_p + 1 + c];
+  if (has & 1)
+    for (j = 0; j < m; ++j) tmp[j] = ca[j] + wc * cw[j];
+  else
+    for (j = 0; j < m; ++j) tmp[j] = wc * cw[j];
+  return tmp;
 }
 
 /* The eight partial sums (lanes) of the loops below, added in a fixed order. */
@@ -4733,7 +4838,7 @@ static void tplvm__kernel_grad_sym(const tplvm_kernel *k, const tplvm__kplan *p,
                                    const double *xt, const double *g, size_t ldg, int lower_sym,
                                    double *dxt, double *dtheta, double *scr) {
   int i, j, c, nn = k->n_nodes;
-  double *adj, *ca, *cb;
+  double *adj, *ca, *cb, *cw;
   tplvm__krow row;
   if (p->rbfw) { /* the paper's kernel: its own loops, no node or adjoint rows */
     tplvm__rbfw_grad_sym(p, n, q, xt, g, ldg, lower_sym, dxt, dtheta, scr);
@@ -4742,6 +4847,7 @@ static void tplvm__kernel_grad_sym(const tplvm_kernel *k, const tplvm__kplan *p,
   adj = scr + (size_t)nn * n;
   ca = adj + (size_t)nn * n + 2u * (size_t)n;
   cb = ca + n;
+  cw = cb + n;
   tplvm__krow_init(k, n, scr, &row);
   row.r2 = adj + (size_t)nn * n;
   row.dot = row.r2 + n;
@@ -4760,7 +4866,7 @@ static void tplvm__kernel_grad_sym(const tplvm_kernel *k, const tplvm__kplan *p,
       for (j = 0; j < i; ++j) root_adj[j] = gi[j] + g[(size_t)j * ldg + i];
     }
     root_adj[i] = gi[i];
-    has = tplvm__kernel_row_reverse(k, p, &row, root_adj, adj, ca, cb, dtheta);
+    has = tplvm__kernel_row_reverse(k, p, &row, root_adj, adj, ca, cb, cw, dtheta);
     if (!dxt) continue;
     /* x_i gets sum_j ca_j (x_i - x_j) + cb_j x_j (j < i); x_j gets the mirror image;
        the diagonal linear term gives 2 cb_i x_i. */
@@ -4768,7 +4874,8 @@ static void tplvm__kernel_grad_sym(const tplvm_kernel *k, const tplvm__kplan *p,
       const double *TPLVM__RESTRICT tc = xt + (size_t)c * n;
       double *TPLVM__RESTRICT dc = dxt + (size_t)c * n;
       double xc = tc[i], sacc = 0.0;
-      if (has & 1) sacc = tplvm__pair_contract(i, ca, xc, tc, dc);
+      const double *cc = tplvm__ca_dim(p, has, c, i, ca, cw, row.r2);
+      if (cc) sacc = tplvm__pair_contract(i, cc, xc, tc, dc);
       if (has & 2) {
         for (j = 0; j < i; ++j) {
           sacc += cb[j] * tc[j];
@@ -4782,32 +4889,35 @@ static void tplvm__kernel_grad_sym(const tplvm_kernel *k, const tplvm__kplan *p,
 }
 
 /* Value row of k(x, x_j) over the m points yt (q x m) with its gradient contraction:
-   dx (q) = sum_j w_j d k(x, x_j) / dx. row must be initialised for m columns; adj, ca, cb are
-   n_nodes x m, m and m scratch. */
+   dx (q) = sum_j w_j d k(x, x_j) / dx. row must be initialised for m columns; adj, ca, cb, cw
+   are n_nodes x m, m, m and m scratch. */
 static void tplvm__kernel_cross_grad(const tplvm_kernel *k, const tplvm__kplan *p, int q,
                                      const double *x, const double *yt, tplvm__krow *row,
                                      const double *w, double *adj, double *ca, double *cb,
-                                     double *dx) {
+                                     double *cw, double *dx) {
   int m = row->m, j, c, has;
   double *root_adj = adj + (size_t)(k->n_nodes - 1) * m;
   memcpy(root_adj, w, (size_t)m * sizeof(double));
-  has = tplvm__kernel_row_reverse(k, p, row, root_adj, adj, ca, cb, NULL);
+  has = tplvm__kernel_row_reverse(k, p, row, root_adj, adj, ca, cb, cw, NULL);
   for (c = 0; c < q; ++c) {
     const double *tc = yt + (size_t)c * m;
-    double sacc = 0.0;
+    double sacc = 0.0, sw = 0.0;
     if (has & 1)
       for (j = 0; j < m; ++j) sacc += ca[j] * (x[c] - tc[j]);
     if (has & 2)
       for (j = 0; j < m; ++j) sacc += cb[j] * tc[j];
+    if (has & 4) {
+      for (j = 0; j < m; ++j) sw += cw[j] * (x[c] - tc[j]);
+      sacc += p->theta[p->ard_p + 1 + c] * sw;
+    }
     dx[c] = sacc;
   }
-  (void)yt;
 }
 
 /* d k(x, x) / dx for one point (q): twice the first-argument derivative (k is symmetric). */
 static void tplvm__kernel_self_grad(const tplvm_kernel *k, const tplvm__kplan *p, int q,
                                     const double *x, double *dx) {
-  double val[TPLVM_KERNEL_MAX_NODES], adj[TPLVM_KERNEL_MAX_NODES], r2, dot, ca, cb, one = 1.0;
+  double val[TPLVM_KERNEL_MAX_NODES], adj[TPLVM_KERNEL_MAX_NODES], r2, dot, ca, cb, cw, one = 1.0;
   int c, has;
   tplvm__krow row;
   row.val = val;
@@ -4817,7 +4927,8 @@ static void tplvm__kernel_self_grad(const tplvm_kernel *k, const tplvm__kplan *p
   row.diag = 0;
   tplvm__kernel_row(k, p, q, x, 1, x, 1, &row);
   adj[k->n_nodes - 1] = one;
-  has = tplvm__kernel_row_reverse(k, p, &row, &adj[k->n_nodes - 1], adj, &ca, &cb, NULL);
+  /* the RBF leaves' shares vanish at x - x = 0 */
+  has = tplvm__kernel_row_reverse(k, p, &row, &adj[k->n_nodes - 1], adj, &ca, &cb, &cw, NULL);
   for (c = 0; c < q; ++c) dx[c] = (has & 2) ? 2.0 * cb * x[c] : 0.0;
 }
 
@@ -4855,6 +4966,7 @@ TPLVM_DEF tplvm_result tplvm_kernel_matrix(const tplvm_context *ctx, const tplvm
   tplvm_result r;
   if ((r = tplvm_kernel_validate(k)) < 0) return TPLVM__FAIL(ctx, r, "kernel: invalid");
   if ((r = tplvm__check_points(ctx, n, q, x, ldx, "kernel_matrix: x")) < 0) return r;
+  if (!tplvm__kernel_dims_ok(k, q)) return TPLVM__FAIL(ctx, TPLVM_ERR_KERNEL_DIMS, "kernel: dims");
   if ((r = tplvm__check_rect(ctx, n, n, kmat, ldk, "kernel_matrix: kmat")) < 0) return r;
   scr = (double *)tplvm__alloc(ctx, ((size_t)q + tplvm__kernel_scratch(k)) * n * sizeof(double));
   if (!scr) return TPLVM__FAIL(ctx, TPLVM_ERR_OUT_OF_MEMORY, "kernel: scratch");
@@ -4874,6 +4986,7 @@ TPLVM_DEF tplvm_result tplvm_kernel_cross(const tplvm_context *ctx, const tplvm_
   tplvm_result r;
   if ((r = tplvm_kernel_validate(k)) < 0) return TPLVM__FAIL(ctx, r, "kernel: invalid");
   if ((r = tplvm__check_points(ctx, n, q, x, ldx, "kernel_cross: x")) < 0) return r;
+  if (!tplvm__kernel_dims_ok(k, q)) return TPLVM__FAIL(ctx, TPLVM_ERR_KERNEL_DIMS, "kernel: dims");
   if ((r = tplvm__check_points(ctx, m, q, xs, ldxs, "kernel_cross: xs")) < 0) return r;
   if ((r = tplvm__check_rect(ctx, n, m, kmat, ldk, "kernel_cross: kmat")) < 0) return r;
   scr = (double *)tplvm__alloc(ctx, ((size_t)q + tplvm__kernel_scratch(k)) * m * sizeof(double));
@@ -4908,6 +5021,7 @@ TPLVM_DEF tplvm_result tplvm_kernel_diag(const tplvm_kernel *k, int n, int q, co
   tplvm_result r;
   if ((r = tplvm_kernel_validate(k)) < 0) return r;
   if ((r = tplvm__check_points(NULL, n, q, x, ldx, "kernel_diag: x")) < 0) return r;
+  if (!tplvm__kernel_dims_ok(k, q)) return TPLVM_ERR_KERNEL_DIMS;
   if (!d) return TPLVM_ERR_NULL_ARGUMENT;
   tplvm__kernel_plan(k, &plan);
   tplvm__kernel_diag(k, &plan, n, q, x, ldx, include_white, d);
@@ -4923,6 +5037,7 @@ TPLVM_DEF tplvm_result tplvm_kernel_gradient(const tplvm_context *ctx, const tpl
   tplvm_result r;
   if ((r = tplvm_kernel_validate(k)) < 0) return TPLVM__FAIL(ctx, r, "kernel: invalid");
   if ((r = tplvm__check_points(ctx, n, q, x, ldx, "kernel_gradient: x")) < 0) return r;
+  if (!tplvm__kernel_dims_ok(k, q)) return TPLVM__FAIL(ctx, TPLVM_ERR_KERNEL_DIMS, "kernel: dims");
   if ((r = tplvm__check_rect(ctx, n, n, g, ldg, "kernel_gradient: g")) < 0) return r;
   if (dx && lddx < (size_t)q) return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_STRIDE, "kernel: lddx");
   if (!tplvm__all_finite_2d(g, n, n, ldg))
@@ -4956,6 +5071,8 @@ static void tplvm__io_kernel(tplvm__io *io, tplvm_kernel *k) {
     tplvm__io_int(io, &k->node[i].a, -1, TPLVM_KERNEL_MAX_NODES - 1);
     tplvm__io_int(io, &k->node[i].b, -1, TPLVM_KERNEL_MAX_NODES - 1);
     tplvm__io_int(io, &k->node[i].param, -1, TPLVM_KERNEL_MAX_PARAMS - 1);
+    if (k->node[i].type == TPLVM_KERNEL_RBF_ARD) /* only this type has it: older files load */
+      tplvm__io_int(io, &k->node[i].dims, 1, TPLVM_KERNEL_MAX_PARAMS - 1);
   }
   tplvm__io_f64s(io, k->log_params, (size_t)k->n_params, 1);
   if (io->reading && io->err == TPLVM_OK && tplvm_kernel_validate(k) != TPLVM_OK)
@@ -6049,7 +6166,7 @@ static tplvm_result tplvm__kernel_split_white(const tplvm_kernel *k, tplvm_kerne
     o->a = nd->param < 0 ? idx[nd->a] : -1;
     o->b = nd->param < 0 ? idx[nd->b] : -1;
     o->param = nd->param < 0 ? -1 : kf->n_params;
-    for (i = 0; nd->param >= 0 && i < tplvm__kernel_nparams(nd->type); ++i) {
+    for (i = 0; nd->param >= 0 && i < tplvm__kernel_nparams(nd); ++i) {
       map[kf->n_params] = nd->param + i;
       kf->log_params[kf->n_params++] = k->log_params[nd->param + i];
     }
@@ -6181,7 +6298,7 @@ static void tplvm__sparse_grad(tplvm_gplvm *m, tplvm__sgp *g, const tplvm_kernel
   double gs2 = 0.0, dthf[TPLVM_KERNEL_MAX_PARAMS], dtk[TPLVM_KERNEL_MAX_PARAMS];
   const int fitc = g->type == TPLVM_SPARSE_FITC, vfe = g->type == TPLVM_SPARSE_VFE;
   tplvm__krow row;
-  double *adj, *ca, *cb;
+  double *adj, *ca, *cb, *cw;
   (void)k;
   /* R = Lambda^-1 (Y - V^T gamma) */
   memcpy(w->r, g->y, nn * dw * sizeof(double));
@@ -6260,6 +6377,7 @@ static void tplvm__sparse_grad(tplvm_gplvm *m, tplvm__sgp *g, const tplvm_kernel
   row.dot = row.r2 + nn;
   ca = row.dot + nn;
   cb = ca + nn;
+  cw = cb + nn;
   row.m = n;
   row.diag = -1;
   for (j = 0; j < mz; ++j) {
@@ -6268,11 +6386,12 @@ static void tplvm__sparse_grad(tplvm_gplvm *m, tplvm__sgp *g, const tplvm_kernel
     int has;
     for (i = 0; i < n; ++i) root_adj[i] = wt * hj[i];
     tplvm__kernel_row(&g->kf, &g->plan, q, zj, 1, g->xt, nn, &row);
-    has = tplvm__kernel_row_reverse(&g->kf, &g->plan, &row, root_adj, adj, ca, cb, dthf);
+    has = tplvm__kernel_row_reverse(&g->kf, &g->plan, &row, root_adj, adj, ca, cb, cw, dthf);
     for (c = 0; c < q; ++c) {
-      const double *xc = g->xt + (size_t)c * nn;
+      const double *xc = g->xt + (size_t)c * nn,
+                   *cc = tplvm__ca_dim(&g->plan, has, c, n, ca, cw, row.r2);
       double *dc = dxt + (size_t)c * nn, sacc = 0.0;
-      if (has & 1) sacc = tplvm__pair_contract(n, ca, zj[c], xc, dc);
+      if (cc) sacc = tplvm__pair_contract(n, cc, zj[c], xc, dc);
       if (has & 2)
         for (i = 0; i < n; ++i) {
           sacc += cb[i] * xc[i];
@@ -6290,7 +6409,7 @@ static void tplvm__sparse_grad(tplvm_gplvm *m, tplvm__sgp *g, const tplvm_kernel
   /* diag K_ff (FITC through Lambda, VFE through its trace term) */
   if (fitc || vfe)
     for (i = 0; i < n; ++i) {
-      double val[TPLVM_KERNEL_MAX_NODES], ad[TPLVM_KERNEL_MAX_NODES], r2, dot, a1, b1;
+      double val[TPLVM_KERNEL_MAX_NODES], ad[TPLVM_KERNEL_MAX_NODES], r2, dot, a1, b1, w1;
       const double *xi = g->x + (size_t)i * q;
       tplvm__krow one;
       int has;
@@ -6302,7 +6421,7 @@ static void tplvm__sparse_grad(tplvm_gplvm *m, tplvm__sgp *g, const tplvm_kernel
       tplvm__kernel_row(&g->kf, &g->plan, q, xi, 1, xi, 1, &one);
       ad[g->kf.n_nodes - 1] = wt * (fitc ? w->glam[i] : 0.5 * dw / g->s2);
       has = tplvm__kernel_row_reverse(&g->kf, &g->plan, &one, &ad[g->kf.n_nodes - 1], ad, &a1, &b1,
-                                      dthf);
+                                      &w1, dthf);
       if (has & 2)
         for (c = 0; c < q; ++c) dxt[(size_t)c * nn + i] += 2.0 * b1 * xi[c];
     }
@@ -6831,6 +6950,8 @@ static tplvm_result tplvm__dyn_validate(const tplvm_context *ctx, const tplvm_gp
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_FLOOR, "gpdm: noise_floor not finite");
   if (dd->kernel && (r = tplvm_kernel_validate(dd->kernel)) < 0)
     return TPLVM__FAIL(ctx, r, "gpdm: invalid dynamics kernel");
+  if (dd->kernel && !tplvm__kernel_dims_ok(dd->kernel, desc->q))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_KERNEL_DIMS, "gpdm: dynamics kernel's RBF_ARD dims != q");
   return TPLVM_OK;
 }
 
@@ -7103,6 +7224,8 @@ static tplvm_result tplvm__gplvm_validate(const tplvm_context *ctx, const tplvm_
     return TPLVM__FAIL(ctx, TPLVM_ERR_NOT_FINITE, "gplvm: x_init has NaN or Inf");
   if (desc->kernel && (r = tplvm_kernel_validate(desc->kernel)) < 0)
     return TPLVM__FAIL(ctx, r, "gplvm: invalid kernel");
+  if (desc->kernel && !tplvm__kernel_dims_ok(desc->kernel, desc->q))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_KERNEL_DIMS, "gplvm: kernel's RBF_ARD dims != q");
   if ((r = tplvm__resolve_backend(ctx, desc->n, backend)) < 0)
     return TPLVM__FAIL(ctx, r, "gplvm: backend not available");
   if ((r = tplvm__dyn_validate(ctx, desc)) < 0) return r;
@@ -7141,7 +7264,7 @@ static size_t tplvm__gplvm_layout(tplvm_gplvm *m, const tplvm__gshape *s, double
   m->x = tplvm__take(&c, n * q);
   m->xt = tplvm__take(&c, q * n);
   m->dxt = tplvm__take(&c, q * n);
-  m->kscr = tplvm__take(&c, (2u * TPLVM_KERNEL_MAX_NODES + 4u) * n);
+  m->kscr = tplvm__take(&c, (2u * TPLVM_KERNEL_MAX_NODES + 5u) * n);
   m->gbuf = tplvm__take(&c, n * q + (size_t)TPLVM_KERNEL_MAX_PARAMS * (1 + TPLVM_MAX_ACTIVITIES) +
                                 (s->sp_m + s->nact * s->sp_dm) * q + 64);
   m->post_xt = tplvm__take(&c, n * q);
@@ -7657,6 +7780,17 @@ static void tplvm__sum_kernel(tplvm__sb *sb, const tplvm_kernel *k, int t, int i
       tplvm__sb_g(sb, exp(lp[1]), 6);
       tplvm__sb_put(sb, ")");
       break;
+    case TPLVM_KERNEL_RBF_ARD: {
+      int c;
+      tplvm__sb_put(sb, "RBF_ARD(variance ");
+      tplvm__sb_g(sb, exp(lp[0]), 6);
+      tplvm__sb_put(sb, ", inverse widths");
+      for (c = 0; c < nd->dims; ++c) {
+        tplvm__sb_put(sb, " ");
+        tplvm__sb_g(sb, exp(lp[1 + c]), 6);
+      }
+      tplvm__sb_put(sb, ")");
+    } break;
     case TPLVM_KERNEL_WHITE:
       tplvm__sb_put(sb, "WHITE(noise variance ");
       tplvm__sb_g(sb, exp(-lp[0]), 6);
@@ -8418,7 +8552,7 @@ TPLVM_DEF tplvm_real tplvm_rng_normal(tplvm_rng *rng) { /* Box-Muller, one of th
 
 /* Doubles of scratch for one-point dynamics predictions. */
 static size_t tplvm__dyn_scratch(const tplvm_gplvm *m) {
-  return (2u * TPLVM_KERNEL_MAX_NODES + 6u) * (size_t)m->n;
+  return (2u * TPLVM_KERNEL_MAX_NODES + 7u) * (size_t)m->n;
 }
 
 /* Activity a's predictive mean (q) and variance at x, from the stored posterior. */
@@ -8595,8 +8729,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_simulate(const tplvm_gplvm *m, const tplvm_re
 typedef struct tplvm__inf {
   const tplvm_gplvm *m;
   int T, act;
-  const double *y;                      /* T x d normalised, NaN = missing */
-  double *row_val, *adj, *ca, *cb, *dx; /* scratch for one row */
+  const double *y;                           /* T x d normalised, NaN = missing */
+  double *row_val, *adj, *ca, *cb, *cw, *dx; /* scratch for one row */
   /* every frame at once: kernel rows (T x n), solves (n x T), weights (T x n), means then
      their adjoints and the gradients in the targets (T x max(d, q) each), and per frame
      k(x,x), s^2, dL/ds^2 */
@@ -8697,7 +8831,7 @@ static double tplvm__gp_nll_batch(tplvm__inf *in, const tplvm_kernel *k, const t
     row.diag = -1;
     tplvm__kernel_row(k, p, q, xq, 1, xt, (size_t)m, &row);
     tplvm__kernel_cross_grad(k, p, q, xq, xt, &row, in->bw + (size_t)t * m, in->adj, in->ca, in->cb,
-                             in->dx);
+                             in->cw, in->dx);
     tplvm__kernel_self_grad(k, p, q, xq, sdp);
     for (c = 0; c < q; ++c)
       gx[(size_t)t * q + c] += in->dx[c] + gs2[t] * sdp[c] - (add_x ? gz[(size_t)t * dw + c] : 0.0);
@@ -8753,7 +8887,7 @@ static int tplvm__inf_sparse(const tplvm_gplvm *m) {
 /* Scratch doubles of a tplvm__inf for model m and T frames, as tplvm__inf_carve lays them out. */
 static size_t tplvm__inf_scratch(const tplvm_gplvm *m, int T) {
   size_t n = (size_t)m->n, w = (size_t)TPLVM__MAX(m->d, m->q);
-  return (2u * TPLVM_KERNEL_MAX_NODES + 4u) * n + 2u * m->q + 64u +
+  return (2u * TPLVM_KERNEL_MAX_NODES + 5u) * n + 2u * m->q + 64u +
          (tplvm__inf_sparse(m) ? 4u : 3u) * (size_t)T * n + 2u * (size_t)T * w + 3u * (size_t)T +
          tplvm__la_work_size((int)tplvm__inf_dim(m, T));
 }
@@ -8768,6 +8902,8 @@ static void tplvm__inf_carve(tplvm__inf *in, double *p, int T) {
   in->ca = p;
   p += n;
   in->cb = p;
+  p += n;
+  in->cw = p;
   p += n;
   in->dx = p;
   p += 2u * m->q + 64u;
@@ -12305,7 +12441,7 @@ static void tplvm__rt_io_core(tplvm__io *io, void *obj) {
   tplvm_runtime *rt = (tplvm_runtime *)obj;
   int a, sn;
   size_t np;
-  tplvm__io_int(io, &rt->n, 2, 1 << 24);
+  tplvm__io_int(io, &rt->n, 1, 1 << 24); /* 1: a sparse model's single inducing input */
   tplvm__io_int(io, &rt->d, 1, 1 << 20);
   tplvm__io_int(io, &rt->q, 1, TPLVM_MAX_LATENT);
   tplvm__io_int(io, &rt->n_act, 1, TPLVM_MAX_ACTIVITIES);
@@ -12314,6 +12450,10 @@ static void tplvm__rt_io_core(tplvm__io *io, void *obj) {
   if (io->err != TPLVM_OK) return;
   tplvm__io_kernel(io, &rt->kernel);
   for (a = 0; a < rt->n_act; ++a) tplvm__io_kernel(io, &rt->dkern[a]);
+  if (io->reading && io->err == TPLVM_OK) /* an RBF_ARD leaf must take the latent points */
+    for (a = -1; a < rt->n_act; ++a)
+      if (!tplvm__kernel_dims_ok(a < 0 ? &rt->kernel : &rt->dkern[a], rt->q))
+        tplvm__io_bad(io, TPLVM_ERR_CORRUPT);
   tplvm__io_int(io, &rt->act_off[0], 0, 0);
   for (a = 1; a <= rt->n_act && io->err == TPLVM_OK; ++a) /* pairs, or inducing inputs */
     tplvm__io_int(io, &rt->act_off[a], rt->act_off[a - 1], TPLVM__RT_MAX_BASIS);
