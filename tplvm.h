@@ -3827,12 +3827,53 @@ static void tplvm__chol_inverse(int n, double *a, size_t lda, const tplvm__la *l
 /* ------------------------------------------------------------------ */
 /* L X = B (trans=0) or L^T X = B (trans=1); L n x n lower, B n x m.
    work: tplvm__la_work_size(max(n, m)) doubles. */
+typedef struct tplvm__trsm_job {
+  const tplvm__ws *ws;
+  int trans, n, bounds[65];
+  const double *l;
+  size_t ldl, ldb;
+  double *b;
+} tplvm__trsm_job;
+
+static void tplvm__trsm_task(void *arg, int t) {
+  const tplvm__trsm_job *J = (const tplvm__trsm_job *)arg;
+  int c0 = J->bounds[t], cols = J->bounds[t + 1] - c0;
+  tplvm__ws own;
+  if (cols <= 0) return;
+  own = t == 0
+            ? *J->ws
+            : tplvm__ws_init(J->ws->peers + (size_t)(t - 1) * J->ws->wsz, J->ws->dim, J->ws->plain);
+  own.par = NULL;
+  tplvm__tri(&own, 0, J->trans, 1, J->n, cols, J->l, J->ldl, J->b + c0, J->ldb);
+}
+
+/* Solve L X = B or L^T X = B in place (B n x m). With a parallel hook and enough work, the
+   columns of B are split across the tasks in blocks of 64: columns are independent, and each
+   is computed as the serial code computes it. */
 static void tplvm__trsm_lower(int n, int m, const double *l, size_t ldl, double *b, size_t ldb,
                               int trans, const tplvm__la *la) {
   tplvm__ws ws;
+  tplvm__trsm_job J;
+  int T, t;
   if (n <= 0 || m <= 0) return;
   ws = tplvm__ws_la(la, TPLVM__MAX(n, m));
-  tplvm__tri(&ws, 0, trans ? 1 : 0, 1, n, m, l, ldl, b, ldb);
+  T = ws.par ? TPLVM__MIN(TPLVM__MIN(ws.nws, ws.par->n_threads), 64) : 1;
+  if (T > m / 64) T = m / 64;
+  if (T < 2 || (double)n * n * m < TPLVM__PAR_MIN_WORK || m < 4 * n) {
+    tplvm__tri(&ws, 0, trans ? 1 : 0, 1, n, m, l, ldl, b, ldb);
+    return;
+  }
+  J.bounds[0] = 0;
+  for (t = 1; t < T; ++t) J.bounds[t] = (int)((double)m * t / T) / 64 * 64;
+  J.bounds[T] = m;
+  J.ws = &ws;
+  J.trans = trans ? 1 : 0;
+  J.n = n;
+  J.l = l;
+  J.ldl = ldl;
+  J.b = b;
+  J.ldb = ldb;
+  ws.par->run(tplvm__trsm_task, &J, T, ws.par->user_data);
 }
 
 /* C = alpha op(A) op(B) + beta C; op(A) m x k, op(B) k x n.
@@ -5983,6 +6024,9 @@ static void tplvm__jacobi_eig(int m, double *a, double *v, double *w) {
 #define TPLVM__MIX_MAX 64
 #define TPLVM__MIX_PACKED (TPLVM__MIX_MAX * (TPLVM__MIX_MAX + 1) / 2)
 
+/* Columns per block of a sparse term's M x N passes (tplvm__sp_pass). */
+#define TPLVM__SP_BLOCK 1024
+
 /* The sparse terms' workspace, for n inputs, mx inducing inputs and dw outputs at most. */
 typedef struct tplvm__spw {
   double *u, *h, *t;         /* mx x n each: K_uf then V = L_uu^-1 K_uf; H_U; scratch */
@@ -5992,6 +6036,7 @@ typedef struct tplvm__spw {
   double *lam, *kff, *glam;  /* n each: Lambda, diag K_ff (then v_i A^-1 v_i), dL/dLambda */
   double *isq;               /* n: Lambda^-1/2 */
   double *zt, *dzt, *gz;     /* q x mx each; gz: a fixed Z's unused gradient (mx x q) */
+  double *part;              /* per column block: its share in Z (mx x q) and in k_f's params */
 } tplvm__spw;
 
 struct tplvm_gplvm {
@@ -6194,6 +6239,8 @@ static size_t tplvm__spw_layout(tplvm__spw *w, tplvm__carve *c, size_t n, size_t
   w->zt = tplvm__take(c, q * mx);
   w->dzt = tplvm__take(c, q * mx);
   w->gz = tplvm__take(c, q * mx);
+  w->part = tplvm__take(
+      c, (n + TPLVM__SP_BLOCK - 1) / TPLVM__SP_BLOCK * (mx * q + TPLVM_KERNEL_MAX_PARAMS));
   return c->at - at;
 }
 
@@ -6208,18 +6255,156 @@ typedef struct tplvm__sgp {
   double s2, eps, trace; /* noise variance, K_uu's jitter, tr(K_ff - Q_ff) */
 } tplvm__sgp;
 
+/* The M x N passes of a term run over fixed blocks of TPLVM__SP_BLOCK columns, as tasks of the
+   model's parallel hook when it has one: a column's values never depend on the blocks, and
+   what sums over columns (the K_uf contraction's shares in Z and the hyperparameters) is
+   summed per block, then over the blocks in order, so every thread count gives the same bits. */
+enum {
+  TPLVM__SP_KUF,   /* u = K_uf */
+  TPLVM__SP_COLSQ, /* out[i] = sum_j src_ji^2 */
+  TPLVM__SP_SCALE, /* h_ji = u_ji isq_i */
+  TPLVM__SP_COPY,  /* h = u */
+  TPLVM__SP_FITC,  /* t_ji = u_ji glam_i */
+  TPLVM__SP_HU,    /* h_ji = dw h_ji / lambda_i (- 2 t_ji) (- dw / s^2 u_ji) */
+  TPLVM__SP_GRAD   /* the K_uf contraction */
+};
+
+typedef struct tplvm__sp_job {
+  tplvm_gplvm *m;
+  tplvm__sgp *g;
+  tplvm__spw *w;
+  int phase;
+  double wt;
+  const double *src;
+  double *out, *dxt;
+} tplvm__sp_job;
+
+static void tplvm__sp_task(void *arg, int b) {
+  const tplvm__sp_job *J = (const tplvm__sp_job *)arg;
+  tplvm__sgp *g = J->g;
+  tplvm__spw *w = J->w;
+  int n = g->n, mz = g->mz, q = g->q, i0 = b * TPLVM__SP_BLOCK, nc, i, j, c, nf = g->kf.n_nodes;
+  size_t nn = (size_t)n;
+  nc = n - i0 < TPLVM__SP_BLOCK ? n - i0 : TPLVM__SP_BLOCK;
+  switch (J->phase) {
+    case TPLVM__SP_KUF: { /* z_j against the block's x_i; scratch: the block's share of kscr */
+      tplvm__krow row;
+      double *scr = J->m->kscr + tplvm__kernel_scratch(&g->kf) * (size_t)i0;
+      tplvm__krow_init(&g->kf, nc, scr, &row);
+      row.m = nc;
+      row.diag = -1;
+      for (j = 0; j < mz; ++j) {
+        tplvm__kernel_row(&g->kf, &g->plan, q, g->z + (size_t)j * q, 1, g->xt + i0, nn, &row);
+        memcpy(w->u + (size_t)j * nn + i0, tplvm__krow_root(&g->kf, &row),
+               (size_t)nc * sizeof(double));
+      }
+    } break;
+    case TPLVM__SP_COLSQ:
+      for (i = 0; i < nc; ++i) J->out[i0 + i] = 0.0;
+      for (j = 0; j < mz; ++j) {
+        const double *sj = J->src + (size_t)j * nn + i0;
+        double *o = J->out + i0;
+        for (i = 0; i < nc; ++i) o[i] += sj[i] * sj[i];
+      }
+      break;
+    case TPLVM__SP_SCALE:
+      for (j = 0; j < mz; ++j) {
+        const double *vj = w->u + (size_t)j * nn + i0, *is = w->isq + i0;
+        double *hj = w->h + (size_t)j * nn + i0;
+        for (i = 0; i < nc; ++i) hj[i] = vj[i] * is[i];
+      }
+      break;
+    case TPLVM__SP_COPY:
+      for (j = 0; j < mz; ++j)
+        memcpy(w->h + (size_t)j * nn + i0, w->u + (size_t)j * nn + i0, (size_t)nc * sizeof(double));
+      break;
+    case TPLVM__SP_FITC:
+      for (j = 0; j < mz; ++j) {
+        const double *vj = w->u + (size_t)j * nn + i0, *gl = w->glam + i0;
+        double *tj = w->t + (size_t)j * nn + i0;
+        for (i = 0; i < nc; ++i) tj[i] = vj[i] * gl[i];
+      }
+      break;
+    case TPLVM__SP_HU: {
+      const int fitc = g->type == TPLVM_SPARSE_FITC, vfe = g->type == TPLVM_SPARSE_VFE;
+      for (j = 0; j < mz; ++j) {
+        double *hj = w->h + (size_t)j * nn + i0;
+        const double *vj = w->u + (size_t)j * nn + i0, *tj = w->t + (size_t)j * nn + i0,
+                     *lam = w->lam + i0;
+        for (i = 0; i < nc; ++i) hj[i] *= g->dw / lam[i];
+        if (fitc)
+          for (i = 0; i < nc; ++i) hj[i] -= 2.0 * tj[i];
+        if (vfe)
+          for (i = 0; i < nc; ++i) hj[i] -= g->dw / g->s2 * vj[i];
+      }
+    } break;
+    default: { /* K_uf's contraction: dxt in the block, the block's partials of dz and theta */
+      tplvm__krow row;
+      double *scr = J->m->kscr + tplvm__kernel_scratch(&g->kf) * (size_t)i0, *adj, *ca, *cb, *cw;
+      double *part = w->part + (size_t)b * ((size_t)mz * q + TPLVM_KERNEL_MAX_PARAMS);
+      double *dthf = part + (size_t)mz * q;
+      tplvm__krow_init(&g->kf, nc, scr, &row);
+      adj = scr + (size_t)nf * nc;
+      row.r2 = adj + (size_t)nf * nc;
+      row.dot = row.r2 + nc;
+      ca = row.dot + nc;
+      cb = ca + nc;
+      cw = cb + nc;
+      row.m = nc;
+      row.diag = -1;
+      memset(dthf, 0, TPLVM_KERNEL_MAX_PARAMS * sizeof(double));
+      for (j = 0; j < mz; ++j) {
+        const double *zj = g->z + (size_t)j * q, *hj = w->h + (size_t)j * nn + i0;
+        double *root_adj = adj + (size_t)(nf - 1) * nc;
+        int has;
+        for (i = 0; i < nc; ++i) root_adj[i] = J->wt * hj[i];
+        tplvm__kernel_row(&g->kf, &g->plan, q, zj, 1, g->xt + i0, nn, &row);
+        has = tplvm__kernel_row_reverse(&g->kf, &g->plan, &row, root_adj, adj, ca, cb, cw, dthf);
+        for (c = 0; c < q; ++c) {
+          const double *xc = g->xt + (size_t)c * nn + i0,
+                       *cc = tplvm__ca_dim(&g->plan, has, c, nc, ca, cw, row.r2);
+          double *dc = J->dxt + (size_t)c * nn + i0, sacc = 0.0;
+          if (cc) sacc = tplvm__pair_contract(nc, cc, zj[c], xc, dc);
+          if (has & 2)
+            for (i = 0; i < nc; ++i) {
+              sacc += cb[i] * xc[i];
+              dc[i] += cb[i] * zj[c];
+            }
+          part[(size_t)j * q + c] = sacc;
+        }
+      }
+    } break;
+  }
+}
+
+/* One pass over the blocks of a term's columns. */
+static void tplvm__sp_pass(tplvm__sp_job *J, int phase) {
+  int nb = (J->g->n + TPLVM__SP_BLOCK - 1) / TPLVM__SP_BLOCK, b;
+  const tplvm_parallel *par = J->m->la.par;
+  J->phase = phase;
+  if (par && par->run && nb > 1) {
+    par->run(tplvm__sp_task, J, nb, par->user_data);
+    return;
+  }
+  for (b = 0; b < nb; ++b) tplvm__sp_task(J, b);
+}
+
 /* Factors and value of a term: L_uu, V, Lambda, L_A and gamma into w; returns the term,
    dw/2 ln|C| + 1/2 tr(C^-1 Y Y^T) (+ dw/(2 s^2) tr(K_ff - Q_ff) for VFE), in *val. */
 static tplvm_result tplvm__sparse_core(tplvm_gplvm *m, tplvm__sgp *g, const tplvm_kernel *k,
                                        tplvm__spw *w, double *val) {
-  int n = g->n, q = g->q, mz = g->mz, dw = g->dw, i, j, c;
+  int n = g->n, q = g->q, mz = g->mz, dw = g->dw, i, c;
   size_t nn = (size_t)n;
   double md = 0.0, logdet = 0.0, yly = 0.0, quad = 0.0;
   tplvm__kplan full;
+  tplvm__sp_job J;
   tplvm__kernel_split_white(k, &g->kf, g->map, &g->wp); /* the form is checked at create */
   tplvm__kernel_plan(&g->kf, &g->plan);
   tplvm__kernel_plan(k, &full);
   g->s2 = 1.0 / full.theta[g->wp];
+  J.m = m;
+  J.g = g;
+  J.w = w;
   /* K_uu + eps I, eps = jitter x its mean diagonal; its factor */
   tplvm__transpose(mz, q, g->z, (size_t)q, w->zt, (size_t)mz);
   tplvm__kernel_cross_rows(&g->kf, &g->plan, mz, mz, q, g->z, (size_t)q, w->zt, w->lk, (size_t)mz,
@@ -6229,18 +6414,16 @@ static tplvm_result tplvm__sparse_core(tplvm_gplvm *m, tplvm__sgp *g, const tplv
   for (i = 0; i < mz; ++i) w->lk[(size_t)i * mz + i] += g->eps;
   if (tplvm__la_chol(&m->la, mz, w->lk, (size_t)mz)) return TPLVM_ERR_NOT_PD;
   /* V = L_uu^-1 K_uf */
-  tplvm__kernel_cross_rows(&g->kf, &g->plan, mz, n, q, g->z, (size_t)q, g->xt, w->u, nn, m->kscr);
+  tplvm__sp_pass(&J, TPLVM__SP_KUF);
   tplvm__la_trsm(&m->la, 0, mz, n, w->lk, (size_t)mz, w->u, nn);
   /* Lambda: s^2, plus diag(K_ff - Q_ff) for FITC; Q_ff's diagonal is |v_i|^2 */
   g->trace = 0.0;
   for (i = 0; i < n; ++i) w->lam[i] = g->s2;
   if (g->type != TPLVM_SPARSE_DTC) {
     tplvm__kernel_diag(&g->kf, &g->plan, n, q, g->x, (size_t)q, 0, w->kff);
-    for (i = 0; i < n; ++i) w->glam[i] = 0.0;
-    for (j = 0; j < mz; ++j) {
-      const double *vj = w->u + (size_t)j * nn;
-      for (i = 0; i < n; ++i) w->glam[i] += vj[i] * vj[i];
-    }
+    J.src = w->u;
+    J.out = w->glam;
+    tplvm__sp_pass(&J, TPLVM__SP_COLSQ);
     for (i = 0; i < n; ++i) {
       double dif = w->kff[i] - w->glam[i];
       if (g->type == TPLVM_SPARSE_FITC)
@@ -6254,11 +6437,7 @@ static tplvm_result tplvm__sparse_core(tplvm_gplvm *m, tplvm__sgp *g, const tplv
     w->isq[i] = 1.0 / sqrt(w->lam[i]);
     logdet += log(w->lam[i]);
   }
-  for (j = 0; j < mz; ++j) {
-    const double *vj = w->u + (size_t)j * nn;
-    double *hj = w->h + (size_t)j * nn;
-    for (i = 0; i < n; ++i) hj[i] = vj[i] * w->isq[i];
-  }
+  tplvm__sp_pass(&J, TPLVM__SP_SCALE);
   tplvm__la_syrk(&m->la, mz, n, 1.0, w->h, nn, 0.0, w->la, (size_t)mz);
   for (i = 0; i < mz; ++i) {
     w->la[(size_t)i * mz + i] += 1.0;
@@ -6293,13 +6472,18 @@ static tplvm_result tplvm__sparse_core(tplvm_gplvm *m, tplvm__sgp *g, const tplv
    brackets above); VFE adds its trace term's; both end in s^2 and the WHITE's parameter. */
 static void tplvm__sparse_grad(tplvm_gplvm *m, tplvm__sgp *g, const tplvm_kernel *k, tplvm__spw *w,
                                double wt, double *dxt, double *dz, double *dy, double *dth) {
-  int n = g->n, q = g->q, mz = g->mz, dw = g->dw, i, j, c, nf = g->kf.n_params;
-  size_t nn = (size_t)n, mm2 = (size_t)mz * mz;
+  int n = g->n, q = g->q, mz = g->mz, dw = g->dw, i, j, c, b, nf = g->kf.n_params;
+  int nb = (n + TPLVM__SP_BLOCK - 1) / TPLVM__SP_BLOCK;
+  size_t nn = (size_t)n, mm2 = (size_t)mz * mz, pst = (size_t)mz * q + TPLVM_KERNEL_MAX_PARAMS;
   double gs2 = 0.0, dthf[TPLVM_KERNEL_MAX_PARAMS], dtk[TPLVM_KERNEL_MAX_PARAMS];
   const int fitc = g->type == TPLVM_SPARSE_FITC, vfe = g->type == TPLVM_SPARSE_VFE;
-  tplvm__krow row;
-  double *adj, *ca, *cb, *cw;
+  tplvm__sp_job J;
   (void)k;
+  J.m = m;
+  J.g = g;
+  J.w = w;
+  J.wt = wt;
+  J.dxt = dxt;
   /* R = Lambda^-1 (Y - V^T gamma) */
   memcpy(w->r, g->y, nn * dw * sizeof(double));
   tplvm__la_gemm(&m->la, 1, 0, n, dw, mz, -1.0, w->u, nn, w->gam, (size_t)dw, 1.0, w->r,
@@ -6307,13 +6491,11 @@ static void tplvm__sparse_grad(tplvm_gplvm *m, tplvm__sgp *g, const tplvm_kernel
   for (i = 0; i < n; ++i)
     for (c = 0; c < dw; ++c) w->r[(size_t)i * dw + c] /= w->lam[i];
   /* h = L_A^-1 V: v_i^T A^-1 v_i = |h_i|^2 (into kff), then h = A^-1 V */
-  memcpy(w->h, w->u, (size_t)mz * nn * sizeof(double));
+  tplvm__sp_pass(&J, TPLVM__SP_COPY);
   tplvm__la_trsm(&m->la, 0, mz, n, w->la, (size_t)mz, w->h, nn);
-  for (i = 0; i < n; ++i) w->kff[i] = 0.0;
-  for (j = 0; j < mz; ++j) {
-    const double *hj = w->h + (size_t)j * nn;
-    for (i = 0; i < n; ++i) w->kff[i] += hj[i] * hj[i];
-  }
+  J.src = w->h;
+  J.out = w->kff;
+  tplvm__sp_pass(&J, TPLVM__SP_COLSQ);
   tplvm__la_trsm(&m->la, 1, mz, n, w->la, (size_t)mz, w->h, nn);
   for (i = 0; i < n; ++i) {
     double rr = 0.0, il = 1.0 / w->lam[i];
@@ -6333,23 +6515,11 @@ static void tplvm__sparse_grad(tplvm_gplvm *m, tplvm__sgp *g, const tplvm_kernel
   tplvm__la_gemm(&m->la, 0, 1, mz, mz, dw, 0.5, w->gam, (size_t)dw, w->gam, (size_t)dw, 1.0, w->ai,
                  (size_t)mz);
   if (fitc) { /* t = V diag(g_lam); H_K += t V^T */
-    for (j = 0; j < mz; ++j) {
-      const double *vj = w->u + (size_t)j * nn;
-      double *tj = w->t + (size_t)j * nn;
-      for (i = 0; i < n; ++i) tj[i] = vj[i] * w->glam[i];
-    }
+    tplvm__sp_pass(&J, TPLVM__SP_FITC);
     tplvm__la_gemm(&m->la, 0, 1, mz, mz, n, 1.0, w->t, nn, w->u, nn, 1.0, w->ai, (size_t)mz);
   }
   /* H_U (in h) = dw A^-1 V Lambda^-1 - gamma R^T (- 2 t FITC, - dw/s^2 V VFE) */
-  for (j = 0; j < mz; ++j) {
-    double *hj = w->h + (size_t)j * nn;
-    const double *vj = w->u + (size_t)j * nn, *tj = w->t + (size_t)j * nn;
-    for (i = 0; i < n; ++i) hj[i] *= dw / w->lam[i];
-    if (fitc)
-      for (i = 0; i < n; ++i) hj[i] -= 2.0 * tj[i];
-    if (vfe)
-      for (i = 0; i < n; ++i) hj[i] -= dw / g->s2 * vj[i];
-  }
+  tplvm__sp_pass(&J, TPLVM__SP_HU);
   tplvm__la_gemm(&m->la, 0, 1, mz, n, dw, -1.0, w->gam, (size_t)dw, w->r, (size_t)dw, 1.0, w->h,
                  nn);
   /* G_U = L^-T H_U (times wt); G_K = L^-T H_K L^-1, symmetrised, plus the jitter's share */
@@ -6369,36 +6539,14 @@ static void tplvm__sparse_grad(tplvm_gplvm *m, tplvm__sgp *g, const tplvm_kernel
   /* the noise: dL/ds^2, and d s^2 / d ln theta = -s^2 */
   if (vfe) gs2 -= 0.5 * dw * g->trace / (g->s2 * g->s2);
   dth[g->wp] += -wt * g->s2 * gs2;
-  /* contractions with the kernel: K_uf row by row (z_j against every x_i) */
+  /* contractions with the kernel: K_uf by column blocks, their partials summed in order */
+  tplvm__sp_pass(&J, TPLVM__SP_GRAD);
   memset(dthf, 0, sizeof dthf);
-  tplvm__krow_init(&g->kf, n, m->kscr, &row);
-  adj = m->kscr + (size_t)g->kf.n_nodes * nn;
-  row.r2 = adj + (size_t)g->kf.n_nodes * nn;
-  row.dot = row.r2 + nn;
-  ca = row.dot + nn;
-  cb = ca + nn;
-  cw = cb + nn;
-  row.m = n;
-  row.diag = -1;
-  for (j = 0; j < mz; ++j) {
-    const double *zj = g->z + (size_t)j * q;
-    double *root_adj = adj + (size_t)(g->kf.n_nodes - 1) * nn, *hj = w->h + (size_t)j * nn;
-    int has;
-    for (i = 0; i < n; ++i) root_adj[i] = wt * hj[i];
-    tplvm__kernel_row(&g->kf, &g->plan, q, zj, 1, g->xt, nn, &row);
-    has = tplvm__kernel_row_reverse(&g->kf, &g->plan, &row, root_adj, adj, ca, cb, cw, dthf);
-    for (c = 0; c < q; ++c) {
-      const double *xc = g->xt + (size_t)c * nn,
-                   *cc = tplvm__ca_dim(&g->plan, has, c, n, ca, cw, row.r2);
-      double *dc = dxt + (size_t)c * nn, sacc = 0.0;
-      if (cc) sacc = tplvm__pair_contract(n, cc, zj[c], xc, dc);
-      if (has & 2)
-        for (i = 0; i < n; ++i) {
-          sacc += cb[i] * xc[i];
-          dc[i] += cb[i] * zj[c];
-        }
-      dz[(size_t)j * q + c] = sacc;
-    }
+  memset(dz, 0, (size_t)mz * q * sizeof(double));
+  for (b = 0; b < nb; ++b) {
+    const double *part = w->part + (size_t)b * pst;
+    for (i = 0; i < mz * q; ++i) dz[i] += part[i];
+    for (i = 0; i < nf; ++i) dthf[i] += part[(size_t)mz * q + i];
   }
   /* K_uu */
   tplvm__kernel_grad_sym(&g->kf, &g->plan, mz, q, w->zt, w->ai, (size_t)mz, 1, w->dzt, dtk,
@@ -8741,8 +8889,16 @@ typedef struct tplvm__inf {
   tplvm__kplan pplan, dplan;
 } tplvm__inf;
 
+/* The most basis points any GP of the model predicts from: the pose GP's (N, or its inducing
+   inputs) and each activity's (pairs, or inducing inputs). Sizes the inference's rows. */
+static int tplvm__inf_basis(const tplvm_gplvm *m) {
+  int a, b = m->pb_n;
+  for (a = 0; a < m->n_act; ++a) b = TPLVM__MAX(b, m->db_off[a + 1] - m->db_off[a]);
+  return b;
+}
+
 static void tplvm__inf_row(const tplvm__inf *in, tplvm__krow *row) {
-  int n = in->m->n;
+  int n = tplvm__inf_basis(in->m);
   row->val = in->row_val;
   row->r2 = in->row_val + (size_t)TPLVM_KERNEL_MAX_NODES * n;
   row->dot = row->r2 + n;
@@ -8876,7 +9032,7 @@ static double tplvm__dyn_nll(tplvm__inf *in, const double *xs, int T, double *g)
 
 /* The largest matrix dimension of the batch's products. */
 static size_t tplvm__inf_dim(const tplvm_gplvm *m, int T) {
-  return (size_t)TPLVM__MAX(TPLVM__MAX(m->n, T), TPLVM__MAX(m->d, m->q));
+  return (size_t)TPLVM__MAX(TPLVM__MAX(tplvm__inf_basis(m), T), TPLVM__MAX(m->d, m->q));
 }
 
 /* Whether a GP of the model is sparse: its predictive variance needs a second solve. */
@@ -8886,7 +9042,7 @@ static int tplvm__inf_sparse(const tplvm_gplvm *m) {
 
 /* Scratch doubles of a tplvm__inf for model m and T frames, as tplvm__inf_carve lays them out. */
 static size_t tplvm__inf_scratch(const tplvm_gplvm *m, int T) {
-  size_t n = (size_t)m->n, w = (size_t)TPLVM__MAX(m->d, m->q);
+  size_t n = (size_t)tplvm__inf_basis(m), w = (size_t)TPLVM__MAX(m->d, m->q);
   return (2u * TPLVM_KERNEL_MAX_NODES + 5u) * n + 2u * m->q + 64u +
          (tplvm__inf_sparse(m) ? 4u : 3u) * (size_t)T * n + 2u * (size_t)T * w + 3u * (size_t)T +
          tplvm__la_work_size((int)tplvm__inf_dim(m, T));
@@ -8894,7 +9050,7 @@ static size_t tplvm__inf_scratch(const tplvm_gplvm *m, int T) {
 
 static void tplvm__inf_carve(tplvm__inf *in, double *p, int T) {
   const tplvm_gplvm *m = in->m;
-  size_t n = (size_t)m->n, w = (size_t)TPLVM__MAX(m->d, m->q);
+  size_t n = (size_t)tplvm__inf_basis(m), w = (size_t)TPLVM__MAX(m->d, m->q);
   in->row_val = p;
   p += (TPLVM_KERNEL_MAX_NODES + 2u) * n;
   in->adj = p;

@@ -103,6 +103,92 @@ static void test_linalg_bitwise(void **state) {
   free(a); free(b); free(g); free(ref); free(got);
 }
 
+/* Triangular solves with many more right-hand sides than rows (a sparse model's L_uu^-1 K_uf):
+   split by columns, bitwise the serial result for 2, 3 and 5 threads, and split for real. */
+static void test_trsm_wide_bitwise(void **state) {
+  static const tplvm_backend BE[2] = {TPLVM_BACKEND_BUILTIN, TPLVM_BACKEND_PLAINC};
+  static const int TH[3] = {2, 3, 5};
+  enum { N = 67, M = 1000 };
+  test_rng r = {0x51deull};
+  double *a = dalloc((size_t)N * N), *b = dalloc((size_t)N * M), *ref = dalloc(2u * N * M),
+         *got = dalloc(2u * N * M);
+  int bi, ti, tr;
+  long jobs = 0;
+  (void)state;
+  spd(&r, N, a);
+  random_fill(&r, b, (size_t)N * M);
+  assert_int_equal(tplvm_chol_factor(NULL, N, a, (size_t)N, NULL), TPLVM_OK);
+  for (bi = 0; bi < 2; ++bi)
+    for (ti = -1; ti < 3; ++ti) {
+      counted cnt;
+      tplvm_context c = par_ctx(BE[bi], &cnt, ti < 0 ? 1 : TH[ti]);
+      double *o = ti < 0 ? ref : got;
+      for (tr = 0; tr < 2; ++tr) {
+        memcpy(o + (size_t)tr * N * M, b, (size_t)N * M * sizeof(double));
+        assert_int_equal(tplvm_trsm_lower(&c, tr, N, M, a, (size_t)N, o + (size_t)tr * N * M,
+                                          (size_t)M), TPLVM_OK);
+      }
+      if (ti >= 0) {
+        assert_true(cnt.jobs >= 2); /* both solves went through the hook */
+        assert_memory_equal(got, ref, 2u * N * M * sizeof(double));
+        jobs = cnt.jobs;
+        tplvm_pthreads_destroy(&cnt.pool);
+      }
+    }
+  printf("  trsm, %d x %d right-hand sides: split by columns, bitwise equal for 2, 3, 5 threads "
+         "(%ld jobs at 5)\n", N, M, jobs);
+  free(a); free(b); free(ref); free(got);
+}
+
+/* A sparse GPDM's objective and gradient (FITC, pose and dynamics sparse) with T threads. */
+static void sparse_run(int T, const double *y, int n, int d, double *out, int *np) {
+  counted cnt;
+  tplvm_context c = par_ctx(TPLVM_BACKEND_BUILTIN, &cnt, T);
+  tplvm_gplvm_desc desc;
+  tplvm_gplvm *m = NULL;
+  int len[2] = {n / 2, n - n / 2}, act[2] = {0, 1};
+  double *p;
+  memset(&desc, 0, sizeof desc);
+  desc.n = n; desc.d = d; desc.q = 3; desc.y = y; desc.ldy = (size_t)d;
+  desc.dynamics.n_sequences = 2;
+  desc.dynamics.seq_length = len;
+  desc.dynamics.seq_activity = act;
+  desc.dynamics.n_activities = 2;
+  desc.sparse.type = TPLVM_SPARSE_FITC;
+  desc.sparse.m = 40;
+  desc.sparse.dyn_m = 20;
+  assert_int_equal(tplvm_gplvm_create(&c, &desc, &m), TPLVM_OK);
+  *np = tplvm_gplvm_num_params(m);
+  p = dalloc((size_t)*np);
+  assert_int_equal(tplvm_gplvm_get_params(m, p), TPLVM_OK);
+  assert_int_equal(tplvm_gplvm_objective(m, p, out, out + 1), TPLVM_OK);
+  if (T > 1) assert_true(cnt.jobs > 0);
+  tplvm_gplvm_destroy(m);
+  if (T > 1) tplvm_pthreads_destroy(&cnt.pool);
+  free(p);
+}
+
+static void test_sparse_bitwise(void **state) {
+  enum { N = 1200, D = 8 };
+  static const int TH[3] = {2, 3, 5};
+  test_rng r = {0x5a12ull};
+  double *y = dalloc((size_t)N * D), *ref = dalloc(8192), *got = dalloc(8192);
+  int i, j, np = 0, np2 = 0;
+  (void)state;
+  for (i = 0; i < N; ++i)
+    for (j = 0; j < D; ++j) y[i * D + j] = sin(0.05 * i * (1 + j % 3) + j) + 0.05 * test_normal(&r);
+  sparse_run(1, y, N, D, ref, &np);
+  assert_true(1 + np <= 8192);
+  for (i = 0; i < 3; ++i) {
+    sparse_run(TH[i], y, N, D, got, &np2);
+    assert_int_equal(np2, np);
+    assert_memory_equal(got, ref, (size_t)(1 + np) * sizeof(double));
+  }
+  printf("  sparse GPDM (FITC, N = %d, M = 40, 20 per activity): objective and gradient bitwise "
+         "equal for 2, 3, 5 threads\n", N);
+  free(y); free(ref); free(got);
+}
+
 /* A GP-LVM's objective and gradient, then 5 iterations of its fit, with T threads. */
 static void model_run(int T, const double *y, int n, int d, double *out, int np, long *jobs) {
   counted cnt;
@@ -166,6 +252,8 @@ int tplvm_test_parallel(void) {
   const struct CMUnitTest tests[] = {
     cmocka_unit_test(test_linalg_bitwise),
     cmocka_unit_test(test_model_bitwise),
+    cmocka_unit_test(test_trsm_wide_bitwise),
+    cmocka_unit_test(test_sparse_bitwise),
     cmocka_unit_test(test_pool_errors),
   };
   return cmocka_run_group_tests_name("parallel", tests, NULL, NULL);
