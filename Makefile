@@ -11,6 +11,10 @@
 #                        (demo-animate-cmu: trained on CMU walks and a jump from $(DATA))
 #   make demo-gpdm       the GPDM part alone (demo-gpdm-cmu: on CMU subject 35)
 #   make demo-gplvm      the 2-D GP-LVM example (make demo-oil: on the oil-flow data)
+#   make demo-scale      a sparse (FITC) GPDM on 20,000 procedural frames against the exact
+#                        GPDM on a 2,000-frame subsample, then both on CMU subject 35 from
+#                        $(DATA) when it is there (about 8 min; SCALE_ARGS="--iters 50"
+#                        for a quick run); not part of make demo or make test
 #   make test            cmocka suite, built-in linear algebra and OpenBLAS legs (installs
 #                        libcmocka-dev and libopenblas-dev through apt-get when missing)
 #                        and, when chromium is installed, make check-report
@@ -49,7 +53,7 @@ EXAMPLES := $(patsubst examples/%.c,$(BUILD)/%,$(wildcard examples/*.c))
 
 .PHONY: all test test-builtin test-openblas deps deps-openblas compile-matrix sanitize valgrind \
         bench examples demo demo-programs demo-topology demo-topology-cmu demo-animate demo-animate-cmu demo-gpdm demo-gpdm-cmu \
-        demo-gplvm demo-oil check-report check-report-optional fuzz-bvh fuzz-asf fuzz-runtime fuzz-model fuzz-all check-blender tsan clean
+        demo-gplvm demo-oil demo-scale check-report check-report-optional fuzz-bvh fuzz-asf fuzz-runtime fuzz-model fuzz-all check-blender tsan clean
 
 all: examples
 
@@ -167,6 +171,21 @@ demo-gplvm: $(BUILD)/gplvm_fit
 
 demo-oil: $(BUILD)/gplvm_fit
 	./$(BUILD)/gplvm_fit --oil --n 1000 --out $(OUT) --data $(DATA)
+
+# scale_demo runs its fits on a two-thread pool (TPLVM_PTHREADS): -pthread. Its measures go
+# to $(OUT)/scale_demo.measures.tsv, and the report page is rewritten with them beside those
+# of the other examples found in $(OUT).
+SCALE_ARGS ?=
+REPORT_NAMES := topology_fig2 gpdm_walk_run animate_walk topology_fig2_cmu gpdm_walk_run_cmu \
+  animate_walk_cmu scale_demo
+
+$(BUILD)/scale_demo: examples/scale_demo.c tplvm.h examples/gait.h examples/report.h | $(BUILD)
+	@$(if $(V),:,echo "CC $@: $(ex_what)")
+	$(EX_Q)$(CC) -std=c99 $(WARN) $(CFLAGS) -I. -Iexamples $< -o $@ -lm -pthread
+
+demo-scale: $(BUILD)/scale_demo $(BUILD)/report_page
+	./$(BUILD)/scale_demo --out $(OUT) --data $(DATA) $(SCALE_ARGS)
+	./$(BUILD)/report_page --out $(OUT) $(REPORT_NAMES)
 
 # ---- the report page in headless Chromium ------------------------------------------------
 # The three figure programs at REPORT_OPT (the fits are not under test here: they run with
