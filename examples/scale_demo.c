@@ -379,7 +379,8 @@ static int load_cmu(const char *dir, int stride, cmu_set *cs) {
     int j = 0;
     for (i = 0; i < CMU_NTEST; ++i)
       if (tl[i * 2 + (k ? 0 : 1)] > 0.5 && j++ % stride == 0)
-        memcpy(cs->held[k] + (size_t)cs->T[k]++ * DMAX, tst + (size_t)i * DMAX, sizeof(double) * DMAX);
+        memcpy(cs->held[k] + (size_t)cs->T[k]++ * DMAX, tst + (size_t)i * DMAX,
+               sizeof(double) * DMAX);
     cmu_root_differences(cs->held[k], cs->T[k], DMAX);
   }
   free(all);
@@ -455,7 +456,8 @@ static int run_library(const tplvm_context *ctx, int iters, tplvm_sparse_type ty
       goto done;
   memset(&fd, 0, sizeof fd);
   fd.up = TPLVM_UP_Z; /* gait.h's world: x forward, y left, z up */
-  if ((r = tplvm_features_create(ctx, &fd, NSEQ, (const tplvm_motion *const *)seq, &fe)) != TPLVM_OK) {
+  r = tplvm_features_create(ctx, &fd, NSEQ, (const tplvm_motion *const *)seq, &fe);
+  if (r != TPLVM_OK) {
     fprintf(stderr, "scale_demo: features: %s\n", tplvm_result_string(r));
     goto done;
   }
@@ -569,7 +571,8 @@ done:
 /* CMU subject 35: both models on the same frames. 1: done or skipped, 0: failed. */
 static int run_cmu(const tplvm_context *ctx, const char *data, int stride, int iters,
                    tplvm_sparse_type type, report_files *rf) {
-  static const int cmu_cols[7] = {13, 14, 15, 16, 17, 18, 19}; /* rfemur 3, rtibia, rfoot 2, rtoes */
+  /* the right leg: rfemur 3, rtibia, rfoot 2, rtoes (channel_names.txt) */
+  static const int cmu_cols[7] = {13, 14, 15, 16, 17, 18, 19};
   double unit[DMAX], ec_s[2][3], ec_e[2][3], ec_nn[3], ratio[2];
   tplvm_gplvm_desc desc;
   tplvm_gplvm *sparse = NULL, *exact = NULL;
