@@ -5,12 +5,14 @@ int tplvm_test_infer_cmu(void); /* tests/test_infer_cmu.c */
 int tplvm_test_numtext(void); /* tests/test_numtext.c */
 int tplvm_test_plot(void); /* tests/test_plot.c: examples/plot.h */
 int tplvm_test_sparse(void); /* tests/test_sparse.c */
+int tplvm_test_ard(void); /* tests/test_ard.c: the RBF_ARD kernel leaf */
 
 int main(void) {
   int failed = 0;
   failed += tplvm_test_linalg();
   failed += tplvm_test_parallel();
   failed += tplvm_test_kernels();
+  failed += tplvm_test_ard();
   failed += tplvm_test_optim();
   failed += tplvm_test_gplvm();
   failed += tplvm_test_errors();

@@ -65,6 +65,11 @@ static inline double ref_knode(const tplvm_kernel *k, const double *lp, int t, i
     case TPLVM_KERNEL_LINEAR:
       for (c = 0; c < q; ++c) s += a[c] * b[c];
       return exp(lp[nd->param]) * s;
+    case TPLVM_KERNEL_RBF_ARD: /* theta1 exp(-1/2 sum_c w_c (a_c - b_c)^2), one w per dim */
+      if (nd->dims != q) fail_msg("RBF_ARD leaf of %d dims on %d-D points", nd->dims, q);
+      for (c = 0; c < nd->dims; ++c)
+        s += exp(lp[nd->param + 1 + c]) * (a[c] - b[c]) * (a[c] - b[c]);
+      return exp(lp[nd->param]) * exp(-0.5 * s);
     case TPLVM_KERNEL_SUM:
       return ref_knode(k, lp, nd->a, q, a, b, same) + ref_knode(k, lp, nd->b, q, a, b, same);
     case TPLVM_KERNEL_PRODUCT:
