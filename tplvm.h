@@ -6211,6 +6211,7 @@ static tplvm_result tplvm__kernel_split_white(const tplvm_kernel *k, tplvm_kerne
     o->a = nd->param < 0 ? idx[nd->a] : -1;
     o->b = nd->param < 0 ? idx[nd->b] : -1;
     o->param = nd->param < 0 ? -1 : kf->n_params;
+    o->dims = nd->dims;
     for (i = 0; nd->param >= 0 && i < tplvm__kernel_nparams(nd); ++i) {
       map[kf->n_params] = nd->param + i;
       kf->log_params[kf->n_params++] = k->log_params[nd->param + i];

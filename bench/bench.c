@@ -1,5 +1,6 @@
 /* tplvm microbenchmarks: kernel matrix, kernel gradient contraction, Cholesky, SPD inverse and
-   the full GP-LVM objective + gradient, for N in {100, 250, 500, 1000, 2000}, D = 62, Q = 3;
+   the full GP-LVM objective + gradient, for N in {100, 250, 500, 1000, 2000, 4000, 8000}
+   (the plain-C kernels up to 2000), D = 62, Q = 3;
    the per-frame runtime step, for one character and for a crowd of 1000 characters on one
    runtime; the inference objective (value and gradient) of 40 frames together against 40
    one-frame objectives; the sparse (FITC, M = 200) objective + gradient at N = 20000 on one and
@@ -10,7 +11,7 @@
    inputs. Each line:
      bench case=<name> impl=<builtin|builtin-plainc|openblas|default> threads=<t> n=<N> ms=<median> gflops=<g or ->
    followed by the ratios the targets are stated in. Build: make bench (needs OpenBLAS).
-   Optional arguments: the sizes to run (default all five). The first line names the OpenBLAS
+   Optional arguments: the sizes to run (default all seven). The first line names the OpenBLAS
    kernel compared against (unset OPENBLAS_CORETYPE for the machine's native one). */
 #define _POSIX_C_SOURCE 199309L
 #define TPLVM_IMPLEMENTATION
@@ -119,6 +120,7 @@ typedef struct impl {
 /* results kept for the ratio summary: [impl][case][size] */
 enum { C_CHOL, C_INV, C_GRAD, C_COUNT };
 static double result[6][C_COUNT][8];
+static double dgemm_floor[8]; /* per n: n^3 / (OpenBLAS dgemm rate at its default threads), ms */
 static tplvm_parallel pool2; /* two threads for the built-in code */
 static double paired[8][6]; /* per n: openblas-1t, openblas-default, builtin vs openblas-1t,
                                default backend vs builtin, builtin 2t vs 1t, 2t vs openblas 2t */
@@ -129,6 +131,8 @@ static double paired[8][6]; /* per n: openblas-1t, openblas-default, builtin vs 
    median over the rounds. A slow spell of a shared machine then hits both sides of a ratio
    instead of one case's whole block. */
 #define PAIR_ROUNDS 15
+/* interleaved pairs at size n: 15, and fewer where one round takes seconds */
+static int pair_rounds(int n) { return n >= 8000 ? 3 : n >= 4000 ? 5 : PAIR_ROUNDS; }
 static int cmp_double(const void *a, const void *b);
 
 /* An allocator that counts the bytes live and their peak (8 bytes of header per block). */
@@ -190,7 +194,7 @@ static int pair_ratios(int n, const double *k, double *a, const double *x, const
   np = tplvm_gplvm_num_params(mo);
   if (!(p = (double *)malloc(sizeof(double) * np * 2))) goto done;
   tplvm_gplvm_get_params(mo, p);
-  for (r = 0; r < PAIR_ROUNDS; ++r) {
+  for (r = 0; r < pair_rounds(n); ++r) {
     double tc1, to1, tb, tcd, tod, td, t2;
     openblas_set_num_threads(1);
     tc1 = time_chol_inverse(&co, n, k, a);
@@ -209,8 +213,8 @@ static int pair_ratios(int n, const double *k, double *a, const double *x, const
     rr[5][r] = t2 / tod;
   }
   for (c = 0; c < 6; ++c) {
-    qsort(rr[c], PAIR_ROUNDS, sizeof(double), cmp_double);
-    out[c] = rr[c][PAIR_ROUNDS / 2];
+    qsort(rr[c], pair_rounds(n), sizeof(double), cmp_double);
+    out[c] = rr[c][pair_rounds(n) / 2];
   }
   ok = 1;
 done:
@@ -224,7 +228,7 @@ done:
 }
 
 int main(int argc, char **argv) {
-  int sizes[8] = {100, 250, 500, 1000, 2000}, ns = 5, si, ii, i, j;
+  int sizes[8] = {100, 250, 500, 1000, 2000, 4000, 8000}, ns = 7, si, ii, i, j;
   impl impls[6];
   int nimpl = 6, def_threads;
   unsigned long long seed = 42;
@@ -296,6 +300,7 @@ int main(int argc, char **argv) {
     for (ii = 0; ii < nimpl; ++ii) {
       const impl *im = &impls[ii];
       tplvm_gplvm_desc desc;
+      if (ii == 1 && n >= 4000) continue; /* the plain-C reference: minutes there, no news */
       tplvm_gplvm *model = NULL;
       double *p, f;
       int np;
@@ -353,6 +358,22 @@ int main(int argc, char **argv) {
       tplvm_gplvm_destroy(model);
     }
     if (!pair_ratios(n, k, a, x, y, def_threads, paired[si])) return 1;
+    { /* the floor of the targets: n^3 flops at OpenBLAS's dgemm rate on its default threads,
+         i.e. half the time of one n x n x n product */
+      tplvm_context co;
+      double tg[3];
+      memset(&co, 0, sizeof co);
+      co.backend = TPLVM_BACKEND_OPENBLAS;
+      openblas_set_num_threads(def_threads);
+      for (r = 0; r < 3; ++r) {
+        double t0 = now_ms();
+        tplvm_gemm(&co, 0, 0, n, n, n, 1.0, k, (size_t)n, g, (size_t)n, 0.0, a, (size_t)n);
+        tg[r] = now_ms() - t0;
+      }
+      qsort(tg, 3, sizeof tg[0], cmp_double);
+      dgemm_floor[si] = 0.5 * tg[1];
+      openblas_set_num_threads(1);
+    }
     free(x); free(y); free(k); free(a); free(l); free(g); free(dx);
   }
 
@@ -637,24 +658,31 @@ int main(int argc, char **argv) {
     printf("# n=%d default backend (built-in below n = %d) objective time / builtin: %.2f "
            "(medians of separate blocks), %.2f (median of %d interleaved pairs)\n", sizes[si],
            TPLVM_OPENBLAS_MIN_N, result[4][C_GRAD][si] / result[0][C_GRAD][si], paired[si][3],
-           PAIR_ROUNDS);
+           pair_rounds(sizes[si]));
   for (si = 0; si < ns; ++si) /* the built-in code on two threads (interleaved pairs) */
     printf("# n=%d builtin objective, 2 threads / 1 thread: %.2f; 2 threads / openblas-%dt "
-           "objective: %.2f (median of %d interleaved pairs)\n", sizes[si], paired[si][4],
-           def_threads, paired[si][5], PAIR_ROUNDS);
+           "objective: %.2f (median of %d interleaved pairs); 2 threads / the dgemm floor "
+           "(n^3 flops at openblas-%dt's dgemm rate, %.1f ms): %.2f\n", sizes[si], paired[si][4],
+           def_threads, paired[si][5], pair_rounds(sizes[si]), def_threads, dgemm_floor[si],
+           result[5][C_GRAD][si] / dgemm_floor[si]);
   for (si = 0; si < ns; ++si) {
     double ob1c = result[2][C_CHOL][si], ob1i = result[2][C_INV][si];
     double obdc = result[3][C_CHOL][si], obdi = result[3][C_INV][si];
     if (sizes[si] < 500) continue;
-    printf("# n=%d chol: builtin/openblas-1t speed %.2f, plainc %.2f | inverse: builtin %.2f, "
-           "plainc %.2f\n", sizes[si], ob1c / result[0][C_CHOL][si], ob1c / result[1][C_CHOL][si],
-           ob1i / result[0][C_INV][si], ob1i / result[1][C_INV][si]);
+    if (result[1][C_CHOL][si] > 0.0)
+      printf("# n=%d chol: builtin/openblas-1t speed %.2f, plainc %.2f | inverse: builtin %.2f, "
+             "plainc %.2f\n", sizes[si], ob1c / result[0][C_CHOL][si],
+             ob1c / result[1][C_CHOL][si], ob1i / result[0][C_INV][si],
+             ob1i / result[1][C_INV][si]);
+    else
+      printf("# n=%d chol: builtin/openblas-1t speed %.2f | inverse: builtin %.2f\n", sizes[si],
+             ob1c / result[0][C_CHOL][si], ob1i / result[0][C_INV][si]);
     printf("# n=%d gplvm_grad time / (openblas dpotrf+dpotri time): openblas-1t %.2f, "
            "openblas-%dt %.2f, builtin objective / openblas-1t dpotrf+dpotri %.2f\n", sizes[si],
            result[2][C_GRAD][si] / (ob1c + ob1i), def_threads,
            result[3][C_GRAD][si] / (obdc + obdi), result[0][C_GRAD][si] / (ob1c + ob1i));
     printf("# n=%d the same, median of %d interleaved pairs: openblas-1t %.2f, openblas-%dt %.2f, "
-           "builtin objective / openblas-1t objective %.2f\n", sizes[si], PAIR_ROUNDS,
+           "builtin objective / openblas-1t objective %.2f\n", sizes[si], pair_rounds(sizes[si]),
            paired[si][0], def_threads, paired[si][1], paired[si][2]);
   }
   tplvm_pthreads_destroy(&pool2);

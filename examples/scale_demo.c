@@ -673,6 +673,7 @@ int main(int argc, char **argv) {
   report_files rf;
   tplvm_result r;
 
+  setvbuf(stdout, NULL, _IOLBF, 0); /* progress lines show through a pipe or a log file too */
   if (!data || !*data) data = "../shared/data";
   for (i = 1; i < argc; ++i) {
     if (!strcmp(argv[i], "--out") && i + 1 < argc) out = argv[++i];
