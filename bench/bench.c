@@ -549,6 +549,26 @@ int main(int argc, char **argv) {
     }
     printf("# sparse_grad n=%d m=%d: 2 threads / 1 thread %.2f\n", SN, SM,
            ts[1][SR / 2] / ts[0][SR / 2]);
+    { /* a fit of 1000 L-BFGS iterations (no early stop) on two threads, from the start above */
+      tplvm_lbfgs_param prm;
+      tplvm_lbfgs_info rep;
+      double t0;
+      memset(&sc, 0, sizeof sc);
+      sc.backend = TPLVM_BACKEND_BUILTIN;
+      sc.parallel = pool2;
+      if (tplvm_gplvm_create(&sc, &de, &sm) != TPLVM_OK) return 1;
+      tplvm_lbfgs_param_init(&prm);
+      prm.max_iterations = 1000;
+      prm.epsilon = 0.0;
+      prm.past = 0;
+      t0 = now_ms();
+      if (tplvm_gplvm_fit(sm, &prm, NULL, NULL, &rep) < 0) return 1;
+      printf("bench case=sparse_fit impl=builtin threads=2 n=%d m=%d ms=%.1f gflops=-\n", SN, SM,
+             now_ms() - t0);
+      printf("# sparse_fit: %d iterations, %d evaluations (FITC, pose GP only)\n", rep.iterations,
+             rep.evaluations);
+      tplvm_gplvm_destroy(sm);
+    }
     { /* the runtime of a sparse GPDM: steps on the inducing inputs alone */
       tplvm_runtime *srt;
       tplvm_runtime_state *st;
