@@ -4760,15 +4760,15 @@ static double tplvm__pair_contract(int m, const double *TPLVM__RESTRICT a, doubl
 /* g symmetric (lower triangle read), dxt given, q <= 4: one pass over each row, everything in
    registers. */
 static void tplvm__rbfw_rows_fused(const tplvm__kplan *p, int n, int q, const double *xt,
-                                   const double *g, size_t ldg, double *dxt, double *s0, double *s1,
-                                   double *sdiag) {
+                                   const double *g, size_t ldg, int i0, int i1, double *dxt,
+                                   double *s0, double *s1, double *sdiag) {
   const double th2 = p->theta[p->rbf_p + 1];
   const __m512d vh = _mm512_set1_pd(-0.5 * th2), v1 = _mm512_set1_pd(p->theta[p->rbf_p]);
   const __m512d m2 = _mm512_set1_pd(-2.0 * th2), two = _mm512_set1_pd(2.0);
   __m512d a0 = _mm512_setzero_pd(), a1 = a0;
   double lane[8];
   int i, j0, c;
-  for (i = 0; i < n; ++i) {
+  for (i = i0; i < i1; ++i) { /* rows i0 .. i1 - 1 */
     const double *gi = g + (size_t)i * ldg;
     __m512d xi[4], acc[4];
     for (c = 0; c < q; ++c) {
@@ -4860,7 +4860,7 @@ static void tplvm__rbfw_grad_sym(const tplvm__kplan *p, int n, int q, const doub
   if (dxt) memset(dxt, 0, (size_t)q * n * sizeof(double));
 #ifdef TPLVM__SIMD_AVX512
   if (lower_sym && dxt && q <= 4)
-    tplvm__rbfw_rows_fused(p, n, q, xt, g, ldg, dxt, s0, s1, &sdiag);
+    tplvm__rbfw_rows_fused(p, n, q, xt, g, ldg, 0, n, dxt, s0, s1, &sdiag);
   else
 #endif
     tplvm__rbfw_rows_blocked(p, n, q, xt, g, ldg, lower_sym, dxt, s0, s1, &sdiag, scr);
@@ -7672,18 +7672,127 @@ TPLVM_DEF tplvm_result tplvm_gplvm_set_params(tplvm_gplvm *m, const tplvm_real *
   return TPLVM_OK;
 }
 
+/* The paper's kernel (RBF + WHITE) on the model's hook: K(X,X)'s rows split by equal work
+   (rows are independent: any split gives the same bits), and, with AVX-512 and q <= 4, the
+   gradient contraction over TPLVM__GRAD_CHUNKS fixed chunks of rows, each into its own
+   partial dX and sums in m->kscr, added up in chunk order (so every thread count, one
+   included, gives the same bits). */
+#define TPLVM__GRAD_CHUNKS 8
+typedef struct tplvm__rbfw_job {
+  const tplvm__kplan *p;
+  int n, q, bounds[TPLVM__GRAD_CHUNKS + 1];
+  const double *xt, *g;
+  double *kmat, *part;
+  size_t ld, pst;
+} tplvm__rbfw_job;
+
+static void tplvm__rbfw_kernel_task(void *arg, int t) {
+  const tplvm__rbfw_job *J = (const tplvm__rbfw_job *)arg;
+  int i;
+  for (i = J->bounds[t]; i < J->bounds[t + 1]; ++i)
+    tplvm__rbfw_row(J->p, J->n, J->q, J->xt, i, J->kmat + (size_t)i * J->ld);
+}
+
+/* Equal-work bounds of T chunks of the lower triangle's n rows. */
+static void tplvm__tri_bounds(int n, int T, int *bounds) {
+  int t;
+  bounds[0] = 0;
+  for (t = 1; t < T; ++t) {
+    int r = (int)(n * sqrt((double)t / T));
+    bounds[t] = r < bounds[t - 1] ? bounds[t - 1] : r;
+  }
+  bounds[T] = n;
+}
+
+static void tplvm__pose_kernel(tplvm_gplvm *m, const tplvm_kernel *k, const tplvm__kplan *plan) {
+  const tplvm_parallel *par = m->la.par;
+  int T = par && par->run ? TPLVM__MIN(TPLVM__MIN(m->la.nws, par->n_threads), 64) : 1;
+  tplvm__rbfw_job J;
+  if (!plan->rbfw || T < 2 || 64.0 * m->n * m->n * m->q < TPLVM__PAR_MIN_WORK) { /* an exp ~ 64 */
+    tplvm__kernel_sym(k, plan, m->n, m->q, m->xt, m->w, (size_t)m->n, 0, m->kscr);
+    return;
+  }
+  if (T > TPLVM__GRAD_CHUNKS) T = TPLVM__GRAD_CHUNKS;
+  J.p = plan;
+  J.n = m->n;
+  J.q = m->q;
+  J.xt = m->xt;
+  J.kmat = m->w;
+  J.ld = (size_t)m->n;
+  tplvm__tri_bounds(m->n, T, J.bounds);
+  par->run(tplvm__rbfw_kernel_task, &J, T, par->user_data);
+}
+
+#ifdef TPLVM__SIMD_AVX512
+static void tplvm__rbfw_grad_task(void *arg, int t) {
+  const tplvm__rbfw_job *J = (const tplvm__rbfw_job *)arg;
+  double *dxt = J->part + (size_t)t * J->pst, *s0 = dxt + (size_t)J->q * J->n, *s1 = s0 + 8;
+  memset(dxt, 0, J->pst * sizeof(double));
+  tplvm__rbfw_rows_fused(J->p, J->n, J->q, J->xt, J->g, J->ld, J->bounds[t], J->bounds[t + 1], dxt,
+                         s0, s1, s1 + 8);
+}
+#endif
+
+/* The gradient contraction of the pose term's dL/dK (lower triangle in m->w) into m->dxt and
+   gth: the paper's kernel by chunks of rows (above) where it can, else tplvm__kernel_grad_sym. */
+static void tplvm__pose_grad(tplvm_gplvm *m, const tplvm_kernel *k, const tplvm__kplan *plan,
+                             double *gth) {
+#ifdef TPLVM__SIMD_AVX512
+  int n = m->n, q = m->q, t, i, c;
+  size_t pst = (size_t)q * n + 17u;
+  if (plan->rbfw && q <= 4 && n >= 64 &&
+      TPLVM__GRAD_CHUNKS * pst <= (2u * TPLVM_KERNEL_MAX_NODES + 5u) * (size_t)n) { /* kscr */
+    const tplvm_parallel *par = m->la.par;
+    double s0[8], s1[8], sdiag = 0.0, th1 = plan->theta[plan->rbf_p],
+                         th2 = plan->theta[plan->rbf_p + 1];
+    tplvm__rbfw_job J;
+    J.p = plan;
+    J.n = n;
+    J.q = q;
+    J.xt = m->xt;
+    J.g = m->w;
+    J.ld = (size_t)n;
+    J.part = m->kscr;
+    J.pst = pst;
+    tplvm__tri_bounds(n, TPLVM__GRAD_CHUNKS, J.bounds);
+    if (par && par->run && m->la.nws > 1)
+      par->run(tplvm__rbfw_grad_task, &J, TPLVM__GRAD_CHUNKS, par->user_data);
+    else
+      for (t = 0; t < TPLVM__GRAD_CHUNKS; ++t) tplvm__rbfw_grad_task(&J, t);
+    memset(m->dxt, 0, (size_t)q * n * sizeof(double));
+    memset(s0, 0, sizeof s0);
+    memset(s1, 0, sizeof s1);
+    for (t = 0; t < TPLVM__GRAD_CHUNKS; ++t) { /* in chunk order */
+      const double *pd = m->kscr + (size_t)t * pst, *p0 = pd + (size_t)q * n, *p1 = p0 + 8;
+      for (c = 0; c < q * n; ++c) m->dxt[c] += pd[c];
+      for (i = 0; i < 8; ++i) {
+        s0[i] += p0[i];
+        s1[i] += p1[i];
+      }
+      sdiag += p1[8];
+    }
+    memset(gth, 0, 3 * sizeof(double));
+    gth[plan->rbf_p] = tplvm__lanes_sum(s0) + th1 * sdiag;    /* d / d ln theta1 */
+    gth[plan->rbf_p + 1] = -0.5 * th2 * tplvm__lanes_sum(s1); /* d / d ln theta2 */
+    gth[plan->white_p] = -sdiag / plan->theta[plan->white_p]; /* d (1/theta3) / d ln theta3 */
+    return;
+  }
+#endif
+  tplvm__kernel_grad_sym(k, plan, m->n, m->q, m->xt, m->w, (size_t)m->n, 1, m->dxt, gth, m->kscr);
+}
+
 /* The pose term of Eq. 1, D/2 ln|K| + 1/2 tr(K^-1 Y Y^T), with kernel k at the latent points
    whose transpose is in m->xt, into *val; with gth, its gradient: in X into m->dxt (q x n) and
    in the log hyperparameters into gth. */
 static tplvm_result tplvm__exact_pose(tplvm_gplvm *m, const tplvm_kernel *k, double *val,
                                       double *gth) {
-  int n = m->n, d = m->d, q = m->q, i;
+  int n = m->n, d = m->d, i;
   size_t nn = (size_t)n;
   double logdet, tr = 0.0;
   tplvm__kplan plan;
   tplvm__kernel_plan(k, &plan);
   /* Eq. 1: K = K_Y(X, X), lower triangle, factor in place */
-  tplvm__kernel_sym(k, &plan, n, q, m->xt, m->w, nn, 0, m->kscr);
+  tplvm__pose_kernel(m, k, &plan);
   if (tplvm__la_chol(&m->la, n, m->w, nn)) return TPLVM_ERR_NOT_PD;
   logdet = tplvm__logdet_factor(n, m->w, nn);
   if (gth) { /* K^-1 is needed anyway: alpha = K^-1 Y by one product, tr = sum Y .* alpha */
@@ -7699,7 +7808,7 @@ static tplvm_result tplvm__exact_pose(tplvm_gplvm *m, const tplvm_kernel *k, dou
   if (!gth || *val != *val || fabs(*val) > DBL_MAX) return TPLVM_OK;
   /* dL/dK = 1/2 (D K^-1 - K^-1 Y Y^T K^-1), lower triangle, by one rank-d update */
   tplvm__la_syrk(&m->la, n, d, -0.5, m->alpha, (size_t)d, 0.5 * d, m->w, nn);
-  tplvm__kernel_grad_sym(k, &plan, n, q, m->xt, m->w, nn, 1, m->dxt, gth, m->kscr);
+  tplvm__pose_grad(m, k, &plan, gth);
   return TPLVM_OK;
 }
 
