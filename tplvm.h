@@ -115,7 +115,8 @@
             width per input dimension) wherever kernels go; tplvm_kernel_node gains dims, and
             TPLVM_ERR_KERNEL_DIMS when its dimensions are not its inputs'.
             The names of 0.9.0 that forwarded for one version are gone (TPLVM_NO_DEPRECATED
-            with them).
+            with them). Back-constraints by n x s matrices (tplvm_gplvm_desc.bc_cols), O(N s)
+            for large N; TPLVM_ERR_INVALID_BC_COLS.
      0.10.0 One naming rule (NAMES): tplvm_bvh_load, tplvm_asf_load, tplvm_amc_load and
             tplvm_bvh_save for the memory forms, out-structs in _info (tplvm_lbfgs_info,
             tplvm_infer_info, tplvm_animate_info, tplvm_gradient_info, tplvm_parse_info); the
@@ -324,13 +325,15 @@ typedef double tplvm_real;
   X(TPLVM_ERR_SPARSE_KERNEL, -83, \
     "sparse: the kernel must be a white-free kernel plus one WHITE leaf, at its root") \
   X(TPLVM_ERR_INVALID_JITTER, -84, "sparse: the jitter must be finite") \
-  X(TPLVM_ERR_KERNEL_DIMS, -85, "an RBF_ARD leaf's dimensions differ from its inputs'")
+  X(TPLVM_ERR_KERNEL_DIMS, -85, "an RBF_ARD leaf's dimensions differ from its inputs'") \
+  X(TPLVM_ERR_INVALID_BC_COLS, -86, \
+    "bc: bc_cols outside [0, n], or given with a learnt phase or without bc_k")
 
 typedef enum tplvm_result {
 #define TPLVM__ENUM(name, value, text) name = value,
   TPLVM__RESULTS(TPLVM__ENUM)
 #undef TPLVM__ENUM
-      TPLVM_RESULT_MIN = -86
+      TPLVM_RESULT_MIN = -87
 } tplvm_result;
 
 /* Text for a result code ("" with TPLVM_NO_STRINGS, "unknown result" for foreign values). */
@@ -889,6 +892,7 @@ typedef struct tplvm_gplvm_desc {
   int ll_k;                      /* neighbours per point, 1 <= ll_k < n, when the prior is used */
   tplvm_real ll_sigma2;          /* sigma^2 of the LL prior; > 0 and finite when it is used */
   const tplvm_real *const *bc_k; /* q n x n or NULL; NULL: none (NOTES: back-constraints) */
+  int bc_cols;              /* 0: bc_k's matrices are n x n; else 1..n, each n x bc_cols (NOTES) */
   const int *bc_phase;      /* q TPLVM_PHASE_*; NULL: no learnable phase (NOTES: learnable phase) */
   const tplvm_real *phase;  /* with bc_phase: the n starting phases, radians, finite */
   int n_phase;              /* with bc_phase: the entries in phase, must be n */
@@ -1643,6 +1647,12 @@ TPLVM_DEF tplvm_result tplvm_runtime_pose(const tplvm_runtime *rt, tplvm_runtime
      Refused: a matrix that is not symmetric (TPLVM_ERR_NOT_SYMMETRIC, beyond 1e-12 of its
      largest entry, as the gradient uses K_c = K_c^T) or not finite (TPLVM_ERR_NOT_FINITE); a
      bc_k of NULL entries only, without a phase dimension (TPLVM_ERR_NO_DIMENSION).
+     Cost: each dimension's matrix is N x N, and O(N^2) per evaluation. For large N (a sparse
+     model), bc_cols = s makes every bc_k matrix n x s, the kernel against s chosen frames:
+     x_ic = sum_m<s k_c(i, m) a_cm + a_c0, O(N s) memory and time; the latent block's entries
+     (i >= s, c) of such a dimension are unused (gradient 0), and a_c starts at the ridge least
+     squares (K_c^T K_c + eps I) a_c = K_c^T (x_c - a_c0). Not with a learnt phase (its
+     kernels are n x n; TPLVM_ERR_INVALID_BC_COLS, also outside [0, n] or without bc_k).
 
    learnable phase (tplvm_gplvm_desc.bc_phase, phase, n_phase, phase_gamma)
      Beyond the paper, whose footnote 4 leaves it open. bc_phase is an array of q entries,
@@ -6089,7 +6099,8 @@ struct tplvm_gplvm {
   double *ll_r;         /* n residuals */
   /* back-constraints (n_bc == 0: none) */
   int n_bc;
-  double *bc_k;                             /* per back-constrained dimension, n x n, in order */
+  double *bc_k;                             /* per back-constrained dimension, n x bc_s, in order */
+  int bc_s;                                 /* columns of each: n, or the description's bc_cols */
   int bc_slot[TPLVM_MAX_LATENT];            /* dimension c -> its slot in bc_k, -1: free */
   double *bc_x;                             /* n x q latent positions from the parameters */
   double *u;                                /* packed parameters of the latent block + biases
@@ -6963,10 +6974,10 @@ static void tplvm__bc_latent(const tplvm_gplvm *m, const double *u, const double
       for (i = 0; i < n; ++i) x[(size_t)i * q + c] = u[(size_t)i * q + c];
       continue;
     }
-    for (i = 0; i < n; ++i) {
-      const double *ki = m->bc_k + ((size_t)sl * n + i) * n;
+    for (i = 0; i < n; ++i) { /* x_ic = sum_m<s K_c[i][m] a_mc + a_c0 */
+      const double *ki = m->bc_k + ((size_t)sl * n + i) * m->bc_s;
       double sacc = bias[sl];
-      for (j = 0; j < n; ++j) sacc += ki[j] * u[(size_t)j * q + c];
+      for (j = 0; j < m->bc_s; ++j) sacc += ki[j] * u[(size_t)j * q + c];
       x[(size_t)i * q + c] = sacc;
     }
   }
@@ -7018,9 +7029,10 @@ static void tplvm__ph_grad(const tplvm_gplvm *m, const double *p, const double *
 }
 
 /* Chain rule in place: g (latent block, n x q) holds dL/dX; back-constrained columns become
-   dL/da_c = K_c dL/dx_c (K_c symmetric), gb[slot] = dL/da_c0 = sum_i dL/dx_ic. */
+   dL/da_c = K_c^T dL/dx_c (= K_c dL/dx_c for a symmetric square K_c; rows past bc_s of a
+   rectangular one are unused, gradient 0), gb[slot] = dL/da_c0 = sum_i dL/dx_ic. */
 static void tplvm__bc_chain(const tplvm_gplvm *m, double *g, double *gb, double *tmp) {
-  int c, i, n = m->n, q = m->q;
+  int c, i, j, n = m->n, q = m->q, s = m->bc_s;
   for (c = 0; c < q; ++c) {
     int sl = m->bc_slot[c];
     double sb = 0.0;
@@ -7029,23 +7041,66 @@ static void tplvm__bc_chain(const tplvm_gplvm *m, double *g, double *gb, double 
       tmp[i] = g[(size_t)i * q + c];
       sb += tmp[i];
     }
-    for (i = 0; i < n; ++i)
-      g[(size_t)i * q + c] = tplvm__dot(n, m->bc_k + ((size_t)sl * n + i) * n, tmp);
+    if (s == n) {
+      for (i = 0; i < n; ++i)
+        g[(size_t)i * q + c] = tplvm__dot(n, m->bc_k + ((size_t)sl * n + i) * n, tmp);
+    } else {
+      for (j = 0; j < n; ++j) g[(size_t)j * q + c] = 0.0;
+      for (i = 0; i < n; ++i) {
+        const double *ki = m->bc_k + ((size_t)sl * n + i) * s;
+        for (j = 0; j < s; ++j) g[(size_t)j * q + c] += ki[j] * tmp[i];
+      }
+    }
     gb[sl] = sb;
   }
 }
 
+/* A rectangular K_c's start (n x s, s < n): the ridge least squares (K^T K + eps I) a =
+   K^T (x_c - a_c0), eps = 1e-2 mean diag of K^T K; the unused rows of a are 0. */
+static tplvm_result tplvm__bc_init_rect(tplvm_gplvm *m, int c, int sl, double mu) {
+  int i, j, k, n = m->n, q = m->q, s = m->bc_s;
+  const double *kc = m->bc_k + (size_t)sl * n * s;
+  double md = 0.0;
+  for (j = 0; j < s; ++j) /* lower triangle of K^T K */
+    for (k = 0; k <= j; ++k) {
+      double acc = 0.0;
+      for (i = 0; i < n; ++i) acc += kc[(size_t)i * s + j] * kc[(size_t)i * s + k];
+      m->w[(size_t)j * s + k] = acc;
+    }
+  for (j = 0; j < s; ++j) md += m->w[(size_t)j * s + j];
+  md = md > 0.0 ? md / s : 1.0;
+  for (j = 0; j < s; ++j) m->w[(size_t)j * s + j] += 1e-2 * md;
+  if (tplvm__chol_escalate(&m->la, s, m->w, m->post_l) < 0.0)
+    return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_PD, "bc: K^T K of a rectangular matrix not PD");
+  for (j = 0; j < s; ++j) {
+    double acc = 0.0;
+    for (i = 0; i < n; ++i) acc += kc[(size_t)i * s + j] * (m->x[(size_t)i * q + c] - mu);
+    m->alpha[j] = acc;
+  }
+  tplvm__la_trsm(&m->la, 0, s, 1, m->post_l, (size_t)s, m->alpha, 1);
+  tplvm__la_trsm(&m->la, 1, s, 1, m->post_l, (size_t)s, m->alpha, 1);
+  for (i = 0; i < n; ++i) m->u[(size_t)i * q + c] = i < s ? m->alpha[i] : 0.0;
+  return TPLVM_OK;
+}
+
 /* Starting constraints: a_c0 the column mean and a_c the least-squares fit
    (K_c + eps I) a_c = x_c - a_c0 to the starting latent column (ridge eps = 1e-2 mean
-   diag, so that a stays moderate when K_c is nearly singular). */
+   diag, so that a stays moderate when K_c is nearly singular); rectangular K_c: above. */
 static tplvm_result tplvm__bc_init(tplvm_gplvm *m) {
   int c, i, n = m->n, q = m->q;
   double *bias = m->u + (size_t)n * q;
+  tplvm_result r;
   for (c = 0; c < q; ++c) {
     int sl = m->bc_slot[c];
     double mu = 0.0, md = 0.0;
     for (i = 0; i < n; ++i) m->u[(size_t)i * q + c] = m->x[(size_t)i * q + c];
     if (sl < 0) continue;
+    if (m->bc_s < n) {
+      for (i = 0; i < n; ++i) mu += m->x[(size_t)i * q + c];
+      bias[sl] = mu /= n;
+      if ((r = tplvm__bc_init_rect(m, c, sl, mu)) < 0) return r;
+      continue;
+    }
     for (i = 0; i < n; ++i) {
       mu += m->x[(size_t)i * q + c];
       md += m->bc_k[((size_t)sl * n + i) * n + i];
@@ -7200,6 +7255,7 @@ typedef struct tplvm__gshape {
   size_t n, d, q, nbc, nph, ll_k, nact; /* nbc: back-constrained dimensions; nph: n or 0 */
   int dyn;
   size_t sp_m, sp_dm; /* inducing inputs of the pose GP, of each activity (0: exact) */
+  size_t bc_s;        /* columns of the back-constraint matrices (n when square) */
 } tplvm__gshape;
 
 /* The sparse description: its fields, and the kernels' form (a white-free part + WHITE). */
@@ -7281,18 +7337,21 @@ static void tplvm__sparse_start(tplvm_gplvm *m, const tplvm_gplvm_desc *desc) {
 /* Back-constraint kernels given as matrices: finite and symmetric; counts them into *nbc. */
 static tplvm_result tplvm__bc_validate(const tplvm_context *ctx, const tplvm_gplvm_desc *desc,
                                        size_t *nbc, size_t *nph) {
-  size_t n = (size_t)desc->n, a, b;
+  size_t n = (size_t)desc->n, a, b, sc = desc->bc_cols > 0 ? (size_t)desc->bc_cols : n;
   int i;
   *nbc = *nph = 0;
+  if (desc->bc_cols < 0 || desc->bc_cols > desc->n || (desc->bc_cols && !desc->bc_k) ||
+      (desc->bc_cols && desc->bc_cols < desc->n && desc->bc_phase))
+    return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_BC_COLS, "bc: bc_cols");
   if (desc->bc_k) {
     for (i = 0; i < desc->q; ++i) {
       const double *kc = desc->bc_k[i];
       double big = 0.0;
       if (!kc) continue;
-      if (!tplvm__all_finite(kc, n * n))
+      if (!tplvm__all_finite(kc, n * sc))
         return TPLVM__FAILI(ctx, TPLVM_ERR_NOT_FINITE, "bc: bc_k of dimension", i);
-      for (a = 0; a < n * n; ++a) big = fabs(kc[a]) > big ? fabs(kc[a]) : big;
-      for (a = 0; a < n; ++a)
+      for (a = 0; a < n * sc; ++a) big = fabs(kc[a]) > big ? fabs(kc[a]) : big;
+      for (a = 0; a < n && sc == n; ++a) /* a square matrix must be symmetric */
         for (b = 0; b < a; ++b)
           if (fabs(kc[a * n + b] - kc[b * n + a]) > 1e-12 * big)
             return TPLVM__FAILI(ctx, TPLVM_ERR_NOT_SYMMETRIC,
@@ -7361,8 +7420,8 @@ static tplvm_result tplvm__gplvm_validate(const tplvm_context *ctx, const tplvm_
   if ((r = tplvm__sparse_validate(ctx, desc, s)) < 0) return r;
   if (!tplvm__size_ok(s->n, ldy, 1) || !tplvm__size_ok(s->n, s->d, 4) ||
       !tplvm__size_ok(s->n, TPLVM__MAX(s->sp_m, s->sp_dm), 8) ||
-      ((!s->sp_m || (desc->dynamics.n_sequences > 0 && !s->sp_dm) || desc->bc_k ||
-        desc->bc_phase) &&
+      ((!s->sp_m || (desc->dynamics.n_sequences > 0 && !s->sp_dm) ||
+        (desc->bc_k && !(desc->bc_cols > 0 && desc->bc_cols < desc->n)) || desc->bc_phase) &&
        !tplvm__size_ok(s->n, s->n, 3))) /* the N x N matrices the exact parts need */
     return TPLVM__FAIL(ctx, TPLVM_ERR_INVALID_SIZE, "gplvm: too large");
   if (!tplvm__all_finite_2d(desc->y, desc->n, desc->d, ldy))
@@ -7380,6 +7439,7 @@ static tplvm_result tplvm__gplvm_validate(const tplvm_context *ctx, const tplvm_
   if ((r = tplvm__dyn_validate(ctx, desc)) < 0) return r;
   if ((r = tplvm__ll_validate(ctx, desc)) < 0) return r;
   if ((r = tplvm__bc_validate(ctx, desc, &s->nbc, &s->nph)) < 0) return r;
+  s->bc_s = desc->bc_cols > 0 ? (size_t)desc->bc_cols : s->n;
   s->dyn = desc->dynamics.n_sequences > 0;
   s->nact = s->dyn ? (size_t)(desc->dynamics.n_activities ? desc->dynamics.n_activities : 1) : 0;
   s->ll_k = desc->ll_nbr ? (size_t)desc->ll_k : 0;
@@ -7396,8 +7456,10 @@ static size_t tplvm__gplvm_layout(tplvm_gplvm *m, const tplvm__gshape *s, double
   m->la.nws = tplvm__ctx_nws(&m->ctx); /* one workspace per task of the context's hook */
   m->la.par = m->la.nws > 1 ? &m->ctx.parallel : NULL;
   m->la.work = tplvm__take64(&c, (size_t)m->la.nws * tplvm__la_work_size(m->la.dim));
-  if (!s->sp_m || s->nbc) m->w = tplvm__take(&c, n * n); /* K; scratch of the constraints' fit */
-  m->post_l = tplvm__take(&c, s->sp_m && !s->nbc ? s->sp_m * s->sp_m : n * n);
+  /* K, or the constraints' fit (bc_s x bc_s); the posterior's factor, or L_uu */
+  if (!s->sp_m || s->nbc) m->w = tplvm__take(&c, !s->sp_m ? n * n : s->bc_s * s->bc_s);
+  m->post_l = tplvm__take(
+      &c, !s->sp_m ? n * n : TPLVM__MAX(s->sp_m * s->sp_m, s->nbc ? s->bc_s * s->bc_s : 0u));
   if (s->sp_m) m->post_la = tplvm__take(&c, s->sp_m * s->sp_m);
   if (s->sp_m || s->sp_dm) {
     size_t mx = TPLVM__MAX(s->sp_m, s->sp_dm);
@@ -7418,7 +7480,7 @@ static size_t tplvm__gplvm_layout(tplvm_gplvm *m, const tplvm__gshape *s, double
                                 (s->sp_m + s->nact * s->sp_dm) * q + 64);
   m->post_xt = tplvm__take(&c, n * q);
   if (s->nbc) {
-    m->bc_k = tplvm__take(&c, s->nbc * n * n);
+    m->bc_k = tplvm__take(&c, s->nbc * n * s->bc_s);
     m->bc_x = tplvm__take(&c, n * q);
     m->u = tplvm__take(&c, n * q + s->nbc + s->nph);
   }
@@ -7449,12 +7511,14 @@ static void tplvm__bc_setup(tplvm_gplvm *m, const tplvm_gplvm_desc *desc, const 
   size_t n = s->n;
   int i, slot = 0;
   m->n_bc = (int)s->nbc;
+  m->bc_s = (int)s->bc_s;
   for (i = 0; i < desc->q; ++i) {
     int fixed = desc->bc_k && desc->bc_k[i], ph = desc->bc_phase && desc->bc_phase[i];
     m->bc_slot[i] = fixed || ph ? slot++ : -1;
     m->bc_phase[i] = (unsigned char)(ph ? desc->bc_phase[i] : 0);
     if (fixed)
-      memcpy(m->bc_k + (size_t)m->bc_slot[i] * n * n, desc->bc_k[i], n * n * sizeof(double));
+      memcpy(m->bc_k + (size_t)m->bc_slot[i] * n * s->bc_s, desc->bc_k[i],
+             n * s->bc_s * sizeof(double));
   }
   if (s->nph) {
     m->n_ph = (int)s->nph;
@@ -8164,6 +8228,7 @@ static void tplvm__summary_text(const tplvm_gplvm *m, tplvm__sb *sb) {
       tplvm__sb_put(sb, "; the phase learnt, gamma ");
       tplvm__sb_g(sb, m->ph_gamma, 6);
     }
+    if (m->bc_s < m->n) tplvm__sum_line(sb, "; matrices of ", m->bc_s, " columns");
     tplvm__sb_put(sb, "\n");
   }
 }
@@ -8289,7 +8354,8 @@ TPLVM_DEF tplvm_result tplvm_gplvm_predict(const tplvm_gplvm *m, int count, cons
            prior flag (i32; version 1: on)
      LLPR  K, 1/sigma^2, per latent dimension a flag, then its neighbours and weights
      BCON  per latent dimension its kind (free, kernel matrix, cos or sin phase), the phase
-           gamma, then each kernel matrix (n x n)
+           gamma, from version 3 the matrices' columns s (i32), then each kernel matrix (n x s;
+           before version 3, n x n); version 3 is written for sparse models and s < n
      SPRS  (version 3, written only for sparse models) type, m, dyn_m, fix_inducing, the
            jitter in use (f64, 0: none), the pose GP's inducing inputs (m x q), then the count
            of the activities' inducing inputs and those (count x q)
@@ -8323,7 +8389,8 @@ typedef struct tplvm__mimg {
   int n_bcm;    /* dimensions back-constrained by a kernel matrix */
   unsigned char bc_kind[TPLVM_MAX_LATENT]; /* 0 free, 1 matrix, 1 + TPLVM_PHASE_COS/SIN */
   double ph_gamma;
-  double *bc_k;                            /* n_bcm x n x n */
+  double *bc_k;                            /* n_bcm x n x bc_s */
+  int bc_s;                                /* their columns (version 3; before: n) */
   int sp_type, sp_m, sp_dm, sp_fix, sp_nd; /* sparse: sp_nd the activities' inducing inputs */
   double sp_jit;
   double *sp_z, *sp_dz; /* sp_m x q, sp_nd x q */
@@ -8388,9 +8455,11 @@ static void tplvm__md_io_bc(tplvm__io *io, void *obj) {
   int c;
   tplvm__io_small(io, g->bc_kind, (size_t)g->q, 1 + TPLVM_PHASE_SIN);
   tplvm__io_real(io, &g->ph_gamma, 0.0, DBL_MAX);
+  if (io->reading) g->bc_s = g->n;
+  if (g->version >= 3) tplvm__io_int(io, &g->bc_s, 1, g->n);
   if (io->err != TPLVM_OK) return;
   for (g->n_bcm = 0, c = 0; c < g->q; ++c) g->n_bcm += g->bc_kind[c] == 1;
-  tplvm__io_f64s(io, g->bc_k, (size_t)g->n_bcm * g->n * g->n, 1);
+  tplvm__io_f64s(io, g->bc_k, (size_t)g->n_bcm * g->n * g->bc_s, 1);
 }
 
 static void tplvm__md_io_sparse(tplvm__io *io, void *obj) {
@@ -8449,8 +8518,9 @@ static void tplvm__md_image(const tplvm_gplvm *m, tplvm__mimg *g, double *params
                                     : m->bc_phase[c]  ? 1 + m->bc_phase[c]
                                                       : 1);
   g->ph_gamma = m->ph_gamma;
+  g->bc_s = m->n_bc ? m->bc_s : m->n;
+  g->version = m->sp_type || g->bc_s < m->n ? TPLVM__MD_VERSION : 2u; /* what needs 3 */
   if (m->sp_type) {
-    g->version = TPLVM__MD_VERSION; /* only sparse models need version 3 */
     g->sp_type = m->sp_type;
     g->sp_m = m->sp_m;
     g->sp_dm = 0;
@@ -8460,8 +8530,6 @@ static void tplvm__md_image(const tplvm_gplvm *m, tplvm__mimg *g, double *params
     g->sp_z = m->z;
     g->sp_nd = m->n_act ? m->dz_off[m->n_act] : 0;
     g->sp_dz = m->dz;
-  } else {
-    g->version = 2u;
   }
 }
 
@@ -8488,10 +8556,11 @@ static void tplvm__md_put_ll(tplvm__io *io, void *obj) {
 static void tplvm__md_put_bc(tplvm__io *io, void *obj) {
   tplvm__md_src *s = (tplvm__md_src *)obj;
   const tplvm_gplvm *m = s->m;
-  size_t nn = (size_t)m->n * m->n;
+  size_t nn = (size_t)m->n * m->bc_s;
   int c;
   tplvm__io_small(io, s->g.bc_kind, (size_t)m->q, 1 + TPLVM_PHASE_SIN);
   tplvm__io_real(io, &s->g.ph_gamma, 0.0, DBL_MAX);
+  if (s->g.version >= 3) tplvm__io_int(io, &s->g.bc_s, 1, m->n);
   for (c = 0; c < m->q; ++c)
     if (s->g.bc_kind[c] == 1) tplvm__io_f64s(io, m->bc_k + (size_t)m->bc_slot[c] * nn, nn, 1);
 }
@@ -8548,7 +8617,7 @@ static size_t tplvm__md_layout(tplvm__mimg *g, double *base) {
   g->scale = tplvm__take(&c, d);
   g->params = tplvm__take(&c, (size_t)g->np);
   g->ll_w = tplvm__take(&c, nk);
-  g->bc_k = tplvm__take(&c, (size_t)g->n_bcm * n * n);
+  g->bc_k = tplvm__take(&c, (size_t)g->n_bcm * n * (size_t)g->bc_s);
   g->sp_z = tplvm__take(&c, (size_t)g->sp_m * g->q);
   g->sp_dz = tplvm__take(&c, (size_t)g->sp_nd * g->q);
   g->seq_len = tplvm__take_ints(&c, (size_t)g->n_seq);
@@ -8616,11 +8685,12 @@ static tplvm_result tplvm__md_build(const tplvm_context *ctx, const tplvm__mimg 
     desc.ll_sigma2 = 1.0 / g->ll_inv_s2;
   }
   for (c = 0; c < g->q; ++c) {
-    bck[c] = g->bc_kind[c] == 1 ? g->bc_k + (size_t)kb++ * n * n : NULL;
+    bck[c] = g->bc_kind[c] == 1 ? g->bc_k + (size_t)kb++ * n * (size_t)g->bc_s : NULL;
     phase[c] = g->bc_kind[c] > 1 ? g->bc_kind[c] - 1 : TPLVM_PHASE_NONE;
     any_phase |= phase[c];
   }
   if (kb) desc.bc_k = bck;
+  if (kb && g->bc_s < g->n) desc.bc_cols = g->bc_s;
   if (any_phase) { /* the phases are the packed vector's last n entries */
     if ((size_t)g->np < n * (size_t)g->q + n) return TPLVM_ERR_CORRUPT;
     desc.bc_phase = phase;
@@ -8713,6 +8783,7 @@ TPLVM_DEF tplvm_result tplvm_gplvm_file_info(const void *buf, size_t size, tplvm
     }
   s.sp_m = have[4] ? (size_t)g.sp_m : 0;
   s.sp_dm = have[4] ? (size_t)g.sp_dm : 0;
+  s.bc_s = have[3] ? (size_t)g.bc_s : s.n;
   info->n = g.n;
   info->d = g.d;
   info->q = g.q;

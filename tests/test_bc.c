@@ -951,6 +951,157 @@ static void test_alloc_sweep(void **state) {
     }
 }
 
+/* Back-constraints by rectangular n x s matrices (bc_cols): the kernel against s chosen frames,
+   for large N. Checked: finite differences (exact and sparse models), bc_cols = n equal to the
+   square form bit for bit, x = K a + a0 from the packed parameters, a save and load, the
+   errors, and that a sparse model with them forms no N x N block. */
+static void test_rect_columns(void **state) {
+  enum { N = 40, D = 5, S = 9 };
+  double y[N * D], kr[N * S], ksq[N * N], lat[N * 2];
+  const double *bck[2];
+  test_rng r = {0xbc5ull};
+  int i, j, c, t, np;
+  (void)state;
+  for (i = 0; i < N; ++i)
+    for (j = 0; j < D; ++j) y[i * D + j] = sin(0.2 * i * (j + 1)) + 0.1 * test_normal(&r);
+  for (i = 0; i < N; ++i)
+    for (j = 0; j < N; ++j) {
+      double r2 = 0.0;
+      for (c = 0; c < D; ++c) r2 += (y[i * D + c] - y[j * D + c]) * (y[i * D + c] - y[j * D + c]);
+      ksq[i * N + j] = exp(-0.5 * r2);
+    }
+  for (i = 0; i < N; ++i) /* the columns of frames 0, 4, 8, ... */
+    for (j = 0; j < S; ++j) kr[i * S + j] = ksq[i * N + j * 4];
+  bck[0] = kr;
+  bck[1] = NULL;
+  for (t = 0; t <= 3; ++t) {
+    tplvm_gplvm_desc de;
+    tplvm_gplvm *m = NULL, *m2 = NULL;
+    tplvm_gradient_info gi;
+    double *p, *g, *g2, f, f2, worst = 0.0;
+    unsigned char *buf;
+    size_t sz;
+    memset(&de, 0, sizeof de);
+    de.n = N; de.d = D; de.q = 2; de.y = y; de.bc_k = bck; de.bc_cols = S;
+    if (t) {
+      de.sparse.type = (tplvm_sparse_type)t;
+      de.sparse.m = 8;
+    }
+    assert_int_equal(tplvm_gplvm_create(NULL, &de, &m), TPLVM_OK);
+    np = tplvm_gplvm_num_params(m);
+    assert_int_equal(np, N * 2 + 3 + 1 + (t ? 8 * 2 : 0));
+    p = dalloc((size_t)np); g = dalloc((size_t)np); g2 = dalloc((size_t)np);
+    assert_int_equal(tplvm_gplvm_get_params(m, p), TPLVM_OK);
+    for (i = S * 2; i < N * 2; i += 2) assert_true(p[i] == 0.0); /* unused rows start at 0 */
+    for (i = 0; i < np; ++i) p[i] += 0.03 * test_normal(&r);
+    assert_int_equal(tplvm_check_gradient(NULL, model_eval, m, np, p, 1e-5, 1e-6, &gi), TPLVM_OK);
+    assert_true(gi.max_error < 1e-6);
+    assert_int_equal(tplvm_gplvm_objective(m, p, &f, g), TPLVM_OK);
+    for (i = S * 2; i < N * 2; i += 2) assert_true(g[i] == 0.0); /* and carry no gradient */
+    assert_int_equal(tplvm_gplvm_set_params(m, p), TPLVM_OK);
+    assert_int_equal(tplvm_gplvm_latent(m, lat, 2), TPLVM_OK);
+    for (i = 0; i < N; ++i) { /* x_i0 = sum_m<S K[i][m] a_m + a_0 */
+      double x = p[np - 1];
+      for (j = 0; j < S; ++j) x += kr[i * S + j] * p[j * 2];
+      worst = fabs(x - lat[i * 2]) > worst ? fabs(x - lat[i * 2]) : worst;
+      assert_true(lat[i * 2 + 1] == p[i * 2 + 1]);
+    }
+    assert_true(worst < 1e-12);
+    buf = test_model_saved(m, &sz);
+    assert_int_equal(tplvm_gplvm_load(NULL, buf, sz, &m2), TPLVM_OK);
+    assert_int_equal(tplvm_gplvm_objective(m2, p, &f2, g2), TPLVM_OK);
+    assert_true(f2 == f);
+    assert_memory_equal(g, g2, (size_t)np * sizeof(double));
+    printf("  bc_cols = %d of %d (%s): gradient max_error %.1e, x = K a + a0 to %.0e, saved "
+           "(%zu bytes) and loaded bitwise\n", S, N,
+           t == 0 ? "exact" : t == 1 ? "DTC" : t == 2 ? "FITC" : "VFE", gi.max_error, worst, sz);
+    free(buf); free(p); free(g); free(g2);
+    tplvm_gplvm_destroy(m2);
+    tplvm_gplvm_destroy(m);
+  }
+  { /* bc_cols = n is the square form; the errors */
+    tplvm_gplvm_desc de;
+    tplvm_gplvm *ma = NULL, *mb = NULL;
+    double fa, fb, *p;
+    int ph[2] = {TPLVM_PHASE_COS, TPLVM_PHASE_NONE};
+    double phase[N];
+    const double *bsq[2];
+    bsq[0] = ksq;
+    bsq[1] = NULL;
+    memset(&de, 0, sizeof de);
+    de.n = N; de.d = D; de.q = 2; de.y = y; de.bc_k = bsq;
+    assert_int_equal(tplvm_gplvm_create(NULL, &de, &ma), TPLVM_OK);
+    de.bc_cols = N;
+    assert_int_equal(tplvm_gplvm_create(NULL, &de, &mb), TPLVM_OK);
+    np = tplvm_gplvm_num_params(ma);
+    p = dalloc((size_t)np);
+    tplvm_gplvm_get_params(ma, p);
+    assert_int_equal(tplvm_gplvm_objective(ma, p, &fa, NULL), TPLVM_OK);
+    assert_int_equal(tplvm_gplvm_objective(mb, p, &fb, NULL), TPLVM_OK);
+    assert_true(fa == fb);
+    free(p);
+    tplvm_gplvm_destroy(ma);
+    tplvm_gplvm_destroy(mb);
+    de.bc_k = bck;
+    de.bc_cols = -1;
+    EXPECT_CREATE(&de, TPLVM_ERR_INVALID_BC_COLS);
+    de.bc_cols = N + 1;
+    EXPECT_CREATE(&de, TPLVM_ERR_INVALID_BC_COLS);
+    de.bc_cols = S;
+    de.bc_k = NULL;
+    EXPECT_CREATE(&de, TPLVM_ERR_INVALID_BC_COLS);
+    for (i = 0; i < N; ++i) phase[i] = 0.3 * i;
+    de.bc_k = NULL;
+    de.bc_phase = ph;
+    de.phase = phase;
+    de.n_phase = N;
+    de.phase_gamma = 1.0;
+    EXPECT_CREATE(&de, TPLVM_ERR_INVALID_BC_COLS); /* no bc_k */
+    bck[0] = NULL;
+    bck[1] = kr;
+    de.bc_k = bck;
+    EXPECT_CREATE(&de, TPLVM_ERR_INVALID_BC_COLS); /* with a learnt phase */
+    bck[0] = kr;
+    bck[1] = NULL;
+  }
+  { /* a sparse model back-constrained on 64 of 3000 frames: no N x N block allocated */
+    enum { BN = 3000, BS = 64 };
+    double *yb = dalloc((size_t)BN * 4), *kb = dalloc((size_t)BN * BS);
+    const double *kk[2];
+    test_alloc al;
+    tplvm_context ctx = test_context(&al, TPLVM_BACKEND_DEFAULT);
+    tplvm_gplvm_desc de;
+    tplvm_gplvm *m = NULL;
+    double *p, f;
+    for (i = 0; i < BN; ++i)
+      for (j = 0; j < 4; ++j) yb[i * 4 + j] = sin(0.01 * i * (j + 1)) + 0.05 * test_normal(&r);
+    for (i = 0; i < BN; ++i)
+      for (j = 0; j < BS; ++j) {
+        double r2 = 0.0;
+        for (c = 0; c < 4; ++c) {
+          double e = yb[i * 4 + c] - yb[(j * (BN / BS)) * 4 + c];
+          r2 += e * e;
+        }
+        kb[i * BS + j] = exp(-0.5 * r2);
+      }
+    kk[0] = kb;
+    kk[1] = NULL;
+    memset(&de, 0, sizeof de);
+    de.n = BN; de.d = 4; de.q = 2; de.y = yb; de.bc_k = kk; de.bc_cols = BS;
+    de.sparse.type = TPLVM_SPARSE_FITC;
+    de.sparse.m = 30;
+    assert_int_equal(tplvm_gplvm_create(&ctx, &de, &m), TPLVM_OK);
+    p = dalloc((size_t)tplvm_gplvm_num_params(m));
+    tplvm_gplvm_get_params(m, p);
+    assert_int_equal(tplvm_gplvm_objective(m, p, &f, p), TPLVM_OK);
+    printf("  sparse FITC, N = %d back-constrained on %d columns: %.1f MB live (one N x N "
+           "matrix: %.0f MB)\n", BN, BS, (double)al.bytes / 1e6, 8e-6 * BN * BN);
+    assert_true((double)al.bytes < 0.25 * 8.0 * BN * BN);
+    free(p); free(yb); free(kb);
+    tplvm_gplvm_destroy(m);
+  }
+}
+
 int tplvm_test_bc(void) {
   const struct CMUnitTest tests[] = {
     cmocka_unit_test(test_mapping),
@@ -960,6 +1111,7 @@ int tplvm_test_bc(void) {
     cmocka_unit_test(test_transition_gate),
     cmocka_unit_test(test_topology),
     cmocka_unit_test(test_errors),
+    cmocka_unit_test(test_rect_columns),
     cmocka_unit_test(test_alloc_sweep),
   };
   return cmocka_run_group_tests_name("bc", tests, NULL, NULL);
