@@ -865,7 +865,8 @@ typedef struct tplvm_sparse_desc {
   const tplvm_real *z;    /* m x q starting inputs (ld q), finite; NULL: latent points evenly
                              spaced in row order */
   int dyn_m;              /* each activity's dynamics GP: min(dyn_m, its pairs) inducing
-                             inputs, evenly spaced pair inputs; 0: exact dynamics; <= n */
+                             inputs, evenly spaced pair inputs; 0: exact dynamics (N x N: at
+                             large N set it with m); <= n */
   int fix_inducing;       /* 1: every Z stays where it starts (out of the packed vector); 0 */
   tplvm_real jitter;      /* on K_uu's diagonal, times its mean diagonal: 0: 1e-6; < 0: none */
 } tplvm_sparse_desc;
@@ -974,8 +975,10 @@ typedef struct tplvm_model_info {
   unsigned version;                       /* of the file */
   size_t load_bytes;                      /* tplvm_gplvm_load's peak; SIZE_MAX: would not fit */
 } tplvm_model_info;
-/* What a model file (buf, size bytes) holds into info (out), checked as tplvm_gplvm_load
-   checks the file (same codes), without allocating; no context (errors not logged). */
+/* What a model file (buf, size bytes) holds into info (out): its header, sections, sizes and
+   values checked as tplvm_gplvm_load reads them (same codes), without allocating; the checks
+   tplvm_gplvm_create then makes of the model it describes are load's alone (a file can pass
+   here and load as TPLVM_ERR_CORRUPT). No context (errors not logged). */
 TPLVM_DEF tplvm_result tplvm_gplvm_file_info(const void *buf, size_t size, tplvm_model_info *info);
 TPLVM_DEF tplvm_result tplvm_gplvm_load(const tplvm_context *ctx, const void *buf, size_t size,
                                         tplvm_gplvm **out);
