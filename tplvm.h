@@ -3693,6 +3693,55 @@ static void tplvm__tri(const tplvm__ws *ws, int side, int trans, int solve, int 
   }
 }
 
+typedef struct tplvm__tri_job {
+  const tplvm__ws *ws;
+  int side, trans, solve, nt, bounds[65];
+  const double *t;
+  size_t ldt, ldx;
+  double *x;
+} tplvm__tri_job;
+
+static void tplvm__tri_task(void *arg, int k) {
+  const tplvm__tri_job *J = (const tplvm__tri_job *)arg;
+  int r0 = J->bounds[k], cnt = J->bounds[k + 1] - r0;
+  tplvm__ws own;
+  if (cnt <= 0) return;
+  own = k == 0
+            ? *J->ws
+            : tplvm__ws_init(J->ws->peers + (size_t)(k - 1) * J->ws->wsz, J->ws->dim, J->ws->plain);
+  own.par = NULL;
+  tplvm__tri(&own, J->side, J->trans, J->solve, J->nt, cnt, J->t, J->ldt,
+             J->side == 0 ? J->x + r0 : J->x + (size_t)r0 * J->ldx, J->ldx);
+}
+
+/* tplvm__tri split across the tasks of ws's parallel hook when the work is large: X's columns
+   (side 0) in blocks of 64, or its rows (side 1) in blocks of 96, a multiple of every MR.
+   Columns, and rows, are independent, and each is computed as the serial code computes it. */
+static void tplvm__tri_par(const tplvm__ws *ws, int side, int trans, int solve, int nt, int m,
+                           const double *t, size_t ldt, double *x, size_t ldx) {
+  tplvm__tri_job J;
+  int T = ws->par ? TPLVM__MIN(TPLVM__MIN(ws->nws, ws->par->n_threads), 64) : 1, k,
+      blk = side == 0 ? 64 : 96;
+  if (T > m / blk) T = m / blk;
+  if (T < 2 || (double)nt * nt * m < TPLVM__PAR_MIN_WORK) {
+    tplvm__tri(ws, side, trans, solve, nt, m, t, ldt, x, ldx);
+    return;
+  }
+  J.bounds[0] = 0;
+  for (k = 1; k < T; ++k) J.bounds[k] = (int)((double)m * k / T) / blk * blk;
+  J.bounds[T] = m;
+  J.ws = ws;
+  J.side = side;
+  J.trans = trans;
+  J.solve = solve;
+  J.nt = nt;
+  J.t = t;
+  J.ldt = ldt;
+  J.x = x;
+  J.ldx = ldx;
+  ws->par->run(tplvm__tri_task, &J, T, ws->par->user_data);
+}
+
 /* ------------------------------------------------------------------ */
 /* Cholesky                                                            */
 /* ------------------------------------------------------------------ */
@@ -3723,7 +3772,7 @@ static int tplvm__chol_rec(const tplvm__ws *ws, int n, double *a, size_t lda) {
   info = tplvm__chol_rec(ws, n1, a, lda);
   if (info) return info;
   /* A21 <- A21 L11^{-T} */
-  tplvm__tri(ws, 1, 1, 1, n1, n2, a, lda, a21, lda);
+  tplvm__tri_par(ws, 1, 1, 1, n1, n2, a, lda, a21, lda);
   /* A22 <- A22 - A21 A21^T (lower) */
   tplvm__gemm_core(ws, 0, 1, n2, n2, n1, -1.0, a21, lda, a21, lda, 1.0, a22, lda, 1);
   info = tplvm__chol_rec(ws, n2, a22, lda);
@@ -3767,8 +3816,8 @@ static void tplvm__trtri_rec(const tplvm__ws *ws, int n, double *a, size_t lda) 
   a22 = a21 + n1;
   tplvm__trtri_rec(ws, n1, a, lda);
   /* A21 <- -L22^{-1} A21 W11 */
-  tplvm__tri(ws, 1, 0, 0, n1, n2, a, lda, a21, lda);
-  tplvm__tri(ws, 0, 0, 1, n2, n1, a22, lda, a21, lda);
+  tplvm__tri_par(ws, 1, 0, 0, n1, n2, a, lda, a21, lda);
+  tplvm__tri_par(ws, 0, 0, 1, n2, n1, a22, lda, a21, lda);
   for (i = 0; i < n2; ++i) {
     double *r = a21 + (size_t)i * lda;
     for (j = 0; j < n1; ++j) r[j] = -r[j];
@@ -3807,7 +3856,7 @@ static void tplvm__lauum_rec(const tplvm__ws *ws, int n, double *a, size_t lda) 
   /* A11 += A21^T A21 (lower) */
   tplvm__gemm_core(ws, 1, 0, n1, n1, n2, 1.0, a21, lda, a21, lda, 1.0, a, lda, 1);
   /* A21 <- W22^T A21 */
-  tplvm__tri(ws, 0, 1, 0, n2, n1, a22, lda, a21, lda);
+  tplvm__tri_par(ws, 0, 1, 0, n2, n1, a22, lda, a21, lda);
   tplvm__lauum_rec(ws, n2, a22, lda);
 }
 
