@@ -116,7 +116,11 @@
             TPLVM_ERR_KERNEL_DIMS when its dimensions are not its inputs'.
             The names of 0.9.0 that forwarded for one version are gone (TPLVM_NO_DEPRECATED
             with them). Back-constraints by n x s matrices (tplvm_gplvm_desc.bc_cols), O(N s)
-            for large N; TPLVM_ERR_INVALID_BC_COLS.
+            for large N; TPLVM_ERR_INVALID_BC_COLS. More work through the parallel hook, bitwise
+            the same for any thread count: triangular solves and the Cholesky's and SPD
+            inverse's updates (split by columns or rows), the sparse terms' passes (fixed
+            column blocks), the paper's kernel's K(X,X) rows and gradient contraction (fixed
+            chunks of rows: its gradient's rounding differs from 0.10.0's).
      0.10.0 One naming rule (NAMES): tplvm_bvh_load, tplvm_asf_load, tplvm_amc_load and
             tplvm_bvh_save for the memory forms, out-structs in _info (tplvm_lbfgs_info,
             tplvm_infer_info, tplvm_animate_info, tplvm_gradient_info, tplvm_parse_info); the
