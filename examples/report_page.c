@@ -6,7 +6,8 @@
 
    NAME: an example's report files DIR/NAME.figures.tsv (file, title, caption per line) and
    DIR/NAME.measures.tsv (label, value per line), written through examples/report.h; without
-   names: topology_fig2, gpdm_walk_run, animate_walk and their _cmu runs, those present. A
+   names: topology_fig2, gpdm_walk_run, animate_walk, their _cmu runs and scale_demo (make
+   demo-scale), those present. A
    script at the end of the page marks, once the page has loaded, whether every image decoded
    (naturalWidth > 0): the element #image-check gets data-status="ok" or "fail" and
    data-images, the count; tests/check_report.sh reads it back from headless Chromium. */
@@ -44,7 +45,8 @@ static const char *heading(const char *name) {
       {"animate_walk", "Animation from constraints (Figs. 5-6)"},
       {"topology_fig2_cmu", "Topology and transitions on CMU motion capture"},
       {"gpdm_walk_run_cmu", "A GPDM of CMU walks and jogs"},
-      {"animate_walk_cmu", "Animation from constraints on CMU motion capture"}};
+      {"animate_walk_cmu", "Animation from constraints on CMU motion capture"},
+      {"scale_demo", "Sparse GPDMs at scale: 20,000 frames, and CMU subject 35 (make demo-scale)"}};
   size_t i;
   for (i = 0; i < sizeof h / sizeof h[0]; ++i)
     if (!strcmp(h[i].name, name)) return h[i].text;
@@ -53,7 +55,8 @@ static const char *heading(const char *name) {
 
 int main(int argc, char **argv) {
   static const char *defaults[] = {"topology_fig2",     "gpdm_walk_run",     "animate_walk",
-                                   "topology_fig2_cmu", "gpdm_walk_run_cmu", "animate_walk_cmu"};
+                                   "topology_fig2_cmu", "gpdm_walk_run_cmu", "animate_walk_cmu",
+                                   "scale_demo"};
   const char *out = "out", *names[64];
   int nn = 0, i, nfig = 0, nmeas = 0, nsec = 0;
   char path[1024], line[8192];
