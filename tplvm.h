@@ -3460,6 +3460,15 @@ static void tplvm__gemm_rows(const tplvm__ws *ws, int ta, int tb, int m, int n, 
 #define TPLVM__PAR_MIN_WORK 3e7
 #endif
 
+/* Task k's workspace in a split job: ws itself for task 0, its k-th peer slice else; serial
+   inside (no nested split). */
+static tplvm__ws tplvm__ws_task(const tplvm__ws *ws, int k) {
+  tplvm__ws own =
+      k == 0 ? *ws : tplvm__ws_init(ws->peers + (size_t)(k - 1) * ws->wsz, ws->dim, ws->plain);
+  own.par = NULL;
+  return own;
+}
+
 typedef struct tplvm__gemm_job {
   const tplvm__ws *ws;
   int ta, tb, n, k, lower, bounds[65];
@@ -3471,16 +3480,10 @@ typedef struct tplvm__gemm_job {
 
 static void tplvm__gemm_task(void *arg, int t) {
   const tplvm__gemm_job *J = (const tplvm__gemm_job *)arg;
-  const tplvm__ws *ws = J->ws;
   int r0 = J->bounds[t], rows = J->bounds[t + 1] - r0;
   tplvm__ws own;
   if (rows <= 0) return;
-  if (t == 0) {
-    own = *ws;
-  } else { /* this task's slice of the workspace */
-    own = tplvm__ws_init(ws->peers + (size_t)(t - 1) * ws->wsz, ws->dim, ws->plain);
-  }
-  own.par = NULL;
+  own = tplvm__ws_task(J->ws, t);
   tplvm__gemm_rows(&own, J->ta, J->tb, rows, J->n, J->k, J->alpha,
                    J->ta ? J->a + r0 : J->a + (size_t)r0 * J->lda, J->lda, J->b, J->ldb, J->beta,
                    J->c + (size_t)r0 * J->ldc, J->ldc, J->lower, r0);
@@ -3710,10 +3713,7 @@ static void tplvm__tri_task(void *arg, int k) {
   int r0 = J->bounds[k], cnt = J->bounds[k + 1] - r0;
   tplvm__ws own;
   if (cnt <= 0) return;
-  own = k == 0
-            ? *J->ws
-            : tplvm__ws_init(J->ws->peers + (size_t)(k - 1) * J->ws->wsz, J->ws->dim, J->ws->plain);
-  own.par = NULL;
+  own = tplvm__ws_task(J->ws, k);
   tplvm__tri(&own, J->side, J->trans, J->solve, J->nt, cnt, J->t, J->ldt,
              J->side == 0 ? J->x + r0 : J->x + (size_t)r0 * J->ldx, J->ldx);
 }
@@ -3891,55 +3891,15 @@ static void tplvm__chol_inverse(int n, double *a, size_t lda, const tplvm__la *l
 /* ------------------------------------------------------------------ */
 /* public BLAS-like entry points                                       */
 /* ------------------------------------------------------------------ */
-/* L X = B (trans=0) or L^T X = B (trans=1); L n x n lower, B n x m.
+/* L X = B (trans=0) or L^T X = B (trans=1) in place; L n x n lower, B n x m; X's columns
+   split across the tasks of a parallel hook when the work is large (tplvm__tri_par).
    work: tplvm__la_work_size(max(n, m)) doubles. */
-typedef struct tplvm__trsm_job {
-  const tplvm__ws *ws;
-  int trans, n, bounds[65];
-  const double *l;
-  size_t ldl, ldb;
-  double *b;
-} tplvm__trsm_job;
-
-static void tplvm__trsm_task(void *arg, int t) {
-  const tplvm__trsm_job *J = (const tplvm__trsm_job *)arg;
-  int c0 = J->bounds[t], cols = J->bounds[t + 1] - c0;
-  tplvm__ws own;
-  if (cols <= 0) return;
-  own = t == 0
-            ? *J->ws
-            : tplvm__ws_init(J->ws->peers + (size_t)(t - 1) * J->ws->wsz, J->ws->dim, J->ws->plain);
-  own.par = NULL;
-  tplvm__tri(&own, 0, J->trans, 1, J->n, cols, J->l, J->ldl, J->b + c0, J->ldb);
-}
-
-/* Solve L X = B or L^T X = B in place (B n x m). With a parallel hook and enough work, the
-   columns of B are split across the tasks in blocks of 64: columns are independent, and each
-   is computed as the serial code computes it. */
 static void tplvm__trsm_lower(int n, int m, const double *l, size_t ldl, double *b, size_t ldb,
                               int trans, const tplvm__la *la) {
   tplvm__ws ws;
-  tplvm__trsm_job J;
-  int T, t;
   if (n <= 0 || m <= 0) return;
   ws = tplvm__ws_la(la, TPLVM__MAX(n, m));
-  T = ws.par ? TPLVM__MIN(TPLVM__MIN(ws.nws, ws.par->n_threads), 64) : 1;
-  if (T > m / 64) T = m / 64;
-  if (T < 2 || (double)n * n * m < TPLVM__PAR_MIN_WORK || m < 4 * n) {
-    tplvm__tri(&ws, 0, trans ? 1 : 0, 1, n, m, l, ldl, b, ldb);
-    return;
-  }
-  J.bounds[0] = 0;
-  for (t = 1; t < T; ++t) J.bounds[t] = (int)((double)m * t / T) / 64 * 64;
-  J.bounds[T] = m;
-  J.ws = &ws;
-  J.trans = trans ? 1 : 0;
-  J.n = n;
-  J.l = l;
-  J.ldl = ldl;
-  J.b = b;
-  J.ldb = ldb;
-  ws.par->run(tplvm__trsm_task, &J, T, ws.par->user_data);
+  tplvm__tri_par(&ws, 0, trans ? 1 : 0, 1, n, m, l, ldl, b, ldb);
 }
 
 /* C = alpha op(A) op(B) + beta C; op(A) m x k, op(B) k x n.
@@ -4917,10 +4877,20 @@ static void tplvm__rbfw_rows_blocked(const tplvm__kplan *p, int n, int q, const 
   }
 }
 
+/* RBF + WHITE's parameter gradient from the contraction's lanes s0 = sum w k, s1 = sum w k r^2
+   and sdiag = sum g_ii, into dtheta (its 3 entries overwritten). */
+static void tplvm__rbfw_dtheta(const tplvm__kplan *p, const double *s0, const double *s1,
+                               double sdiag, double *dtheta) {
+  const double th1 = p->theta[p->rbf_p], th2 = p->theta[p->rbf_p + 1];
+  memset(dtheta, 0, 3 * sizeof(double));
+  dtheta[p->rbf_p] = tplvm__lanes_sum(s0) + th1 * sdiag;    /* d / d ln theta1: sum w k */
+  dtheta[p->rbf_p + 1] = -0.5 * th2 * tplvm__lanes_sum(s1); /* d / d ln theta2 */
+  dtheta[p->white_p] = -sdiag / p->theta[p->white_p];       /* d (1/theta3) / d ln theta3 */
+}
+
 static void tplvm__rbfw_grad_sym(const tplvm__kplan *p, int n, int q, const double *xt,
                                  const double *g, size_t ldg, int lower_sym, double *dxt,
                                  double *dtheta, double *scr) {
-  const double th1 = p->theta[p->rbf_p], th2 = p->theta[p->rbf_p + 1];
   double s0[8] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0}, s1[8], sdiag = 0.0;
   memcpy(s1, s0, sizeof s1);
   if (dxt) memset(dxt, 0, (size_t)q * n * sizeof(double));
@@ -4930,11 +4900,7 @@ static void tplvm__rbfw_grad_sym(const tplvm__kplan *p, int n, int q, const doub
   else
 #endif
     tplvm__rbfw_rows_blocked(p, n, q, xt, g, ldg, lower_sym, dxt, s0, s1, &sdiag, scr);
-  if (!dtheta) return;
-  memset(dtheta, 0, 3 * sizeof(double));
-  dtheta[p->rbf_p] = tplvm__lanes_sum(s0) + th1 * sdiag;    /* d / d ln theta1: sum w k */
-  dtheta[p->rbf_p + 1] = -0.5 * th2 * tplvm__lanes_sum(s1); /* d / d ln theta2 */
-  dtheta[p->white_p] = -sdiag / p->theta[p->white_p];       /* d (1/theta3) / d ln theta3 */
+  if (dtheta) tplvm__rbfw_dtheta(p, s0, s1, sdiag, dtheta);
 }
 
 /* Gradient contractions for K(X,X) with weights from g: w_ij = g_ij + g_ji (j < i), g_ii.
@@ -6323,6 +6289,32 @@ typedef struct tplvm__sgp {
   double s2, eps, trace; /* noise variance, K_uu's jitter, tr(K_ff - Q_ff) */
 } tplvm__sgp;
 
+/* The pose term's GP: latent points x (m->xt their transpose), the data, inducing inputs z. */
+static void tplvm__sgp_pose(const tplvm_gplvm *m, const double *x, const double *z, tplvm__sgp *g) {
+  g->type = m->sp_type;
+  g->n = m->n;
+  g->q = m->q;
+  g->mz = m->sp_m;
+  g->dw = m->d;
+  g->x = x;
+  g->xt = m->xt;
+  g->y = m->y;
+  g->z = z;
+}
+
+/* An activity's GP: its na pairs gathered in m->zin, zt, zout, mz inducing inputs z. */
+static void tplvm__sgp_dyn(const tplvm_gplvm *m, int na, int mz, const double *z, tplvm__sgp *g) {
+  g->type = m->sp_type;
+  g->n = na;
+  g->q = m->q;
+  g->mz = mz;
+  g->dw = m->q;
+  g->x = m->zin;
+  g->xt = m->zt;
+  g->y = m->zout;
+  g->z = z;
+}
+
 /* The M x N passes of a term run over fixed blocks of TPLVM__SP_BLOCK columns, as tasks of the
    model's parallel hook when it has one: a column's values never depend on the blocks, and
    what sums over columns (the K_uf contraction's shares in Z and the hyperparameters) is
@@ -6538,15 +6530,14 @@ static tplvm_result tplvm__sparse_core(tplvm_gplvm *m, tplvm__sgp *g, const tplv
      dL/dlambda_i = g_lam,i = 1/2 [dw (1/lambda_i - v_i^T A^-1 v_i / lambda_i^2) - |r_i|^2]
    FITC's lambda_i = s^2 + k_ii - |v_i|^2 carries g_lam to K_ff, K_uf and K_uu (the terms in
    brackets above); VFE adds its trace term's; both end in s^2 and the WHITE's parameter. */
-static void tplvm__sparse_grad(tplvm_gplvm *m, tplvm__sgp *g, const tplvm_kernel *k, tplvm__spw *w,
-                               double wt, double *dxt, double *dz, double *dy, double *dth) {
+static void tplvm__sparse_grad(tplvm_gplvm *m, tplvm__sgp *g, tplvm__spw *w, double wt, double *dxt,
+                               double *dz, double *dy, double *dth) {
   int n = g->n, q = g->q, mz = g->mz, dw = g->dw, i, j, c, b, nf = g->kf.n_params;
   int nb = (n + TPLVM__SP_BLOCK - 1) / TPLVM__SP_BLOCK;
   size_t nn = (size_t)n, mm2 = (size_t)mz * mz, pst = (size_t)mz * q + TPLVM_KERNEL_MAX_PARAMS;
   double gs2 = 0.0, dthf[TPLVM_KERNEL_MAX_PARAMS], dtk[TPLVM_KERNEL_MAX_PARAMS];
   const int fitc = g->type == TPLVM_SPARSE_FITC, vfe = g->type == TPLVM_SPARSE_VFE;
   tplvm__sp_job J;
-  (void)k;
   J.m = m;
   J.g = g;
   J.w = w;
@@ -6789,21 +6780,13 @@ static tplvm_result tplvm__dyn_sparse(tplvm_gplvm *m, int a, int na, const doubl
   double tv, w = m->dyn_w;
   tplvm__sgp sg;
   tplvm_result res;
-  sg.type = m->sp_type;
-  sg.n = na;
-  sg.q = q;
-  sg.mz = m->dz_m[a];
-  sg.dw = q;
-  sg.x = m->zin;
-  sg.xt = m->zt;
-  sg.y = m->zout;
-  sg.z = z;
+  tplvm__sgp_dyn(m, na, m->dz_m[a], z, &sg);
   if ((res = tplvm__sparse_core(m, &sg, &dk[a], &m->spw, &tv)) < 0) return res;
   *f += w * tv; /* Eq. 2's activity term, weighted by D/Q when balanced */
   if (!gx) return TPLVM_OK;
   memset(m->dxt, 0, (size_t)q * na * sizeof(double));
   memset(m->dyn_gth, 0, sizeof m->dyn_gth);
-  tplvm__sparse_grad(m, &sg, &dk[a], &m->spw, w, m->dxt, gz, m->za, m->dyn_gth);
+  tplvm__sparse_grad(m, &sg, &m->spw, w, m->dxt, gz, m->za, m->dyn_gth);
   for (r = 0; r < na; ++r) { /* inputs x_t, outputs x_t+1 (or x_t+1 - x_t) */
     double *g0 = gx + (size_t)m->pair_in[off + r] * q, *g1 = g0 + q;
     for (c = 0; c < q; ++c) {
@@ -6915,15 +6898,7 @@ static tplvm_result tplvm__dyn_posterior(tplvm_gplvm *m, const double *x, const 
       tplvm__sgp sg;
       double v;
       const double *z = p ? tplvm__dzp(m, p, a) : m->dz + (size_t)m->dz_off[a] * q;
-      sg.type = m->sp_type;
-      sg.n = na;
-      sg.q = q;
-      sg.mz = nb;
-      sg.dw = q;
-      sg.x = m->zin;
-      sg.xt = m->zt;
-      sg.y = m->zout;
-      sg.z = z;
+      tplvm__sgp_dyn(m, na, nb, z, &sg);
       if (tplvm__sparse_core(m, &sg, &dk[a], &m->spw, &v) < 0)
         return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_PD, "gpdm: sparse dynamics not PD");
       tplvm__sparse_keep(m, &sg, &m->spw, l, (double *)(void *)l2, za);
@@ -7275,15 +7250,7 @@ static tplvm_result tplvm__gplvm_posterior(tplvm_gplvm *m, const double *x, cons
     tplvm__sgp sg;
     double v;
     const double *z = p ? tplvm__zp(m, p) : m->z;
-    sg.type = m->sp_type;
-    sg.n = n;
-    sg.q = m->q;
-    sg.mz = m->sp_m;
-    sg.dw = m->d;
-    sg.x = x;
-    sg.xt = m->xt;
-    sg.y = m->y;
-    sg.z = z;
+    tplvm__sgp_pose(m, x, z, &sg);
     if (tplvm__sparse_core(m, &sg, k, &m->spw, &v) < 0)
       return TPLVM__FAIL(&m->ctx, TPLVM_ERR_NOT_PD, "gplvm: sparse posterior not PD");
     tplvm__sparse_keep(m, &sg, &m->spw, m->post_l, m->post_la, m->post_alpha);
@@ -7863,8 +7830,7 @@ static void tplvm__pose_grad(tplvm_gplvm *m, const tplvm_kernel *k, const tplvm_
   if (plan->rbfw && q <= 4 && n >= 64 &&
       TPLVM__GRAD_CHUNKS * pst <= (2u * TPLVM_KERNEL_MAX_NODES + 5u) * (size_t)n) { /* kscr */
     const tplvm_parallel *par = m->la.par;
-    double s0[8], s1[8], sdiag = 0.0, th1 = plan->theta[plan->rbf_p],
-                         th2 = plan->theta[plan->rbf_p + 1];
+    double s0[8], s1[8], sdiag = 0.0;
     tplvm__rbfw_job J;
     J.p = plan;
     J.n = n;
@@ -7891,10 +7857,7 @@ static void tplvm__pose_grad(tplvm_gplvm *m, const tplvm_kernel *k, const tplvm_
       }
       sdiag += p1[8];
     }
-    memset(gth, 0, 3 * sizeof(double));
-    gth[plan->rbf_p] = tplvm__lanes_sum(s0) + th1 * sdiag;    /* d / d ln theta1 */
-    gth[plan->rbf_p + 1] = -0.5 * th2 * tplvm__lanes_sum(s1); /* d / d ln theta2 */
-    gth[plan->white_p] = -sdiag / plan->theta[plan->white_p]; /* d (1/theta3) / d ln theta3 */
+    tplvm__rbfw_dtheta(plan, s0, s1, sdiag, gth);
     return;
   }
 #endif
@@ -7938,20 +7901,12 @@ static tplvm_result tplvm__sparse_pose(tplvm_gplvm *m, const tplvm_kernel *k, co
                                        const double *z, double *val, double *gth, double *gz) {
   tplvm__sgp sg;
   tplvm_result r;
-  sg.type = m->sp_type;
-  sg.n = m->n;
-  sg.q = m->q;
-  sg.mz = m->sp_m;
-  sg.dw = m->d;
-  sg.x = x;
-  sg.xt = m->xt;
-  sg.y = m->y;
-  sg.z = z;
+  tplvm__sgp_pose(m, x, z, &sg);
   if ((r = tplvm__sparse_core(m, &sg, k, &m->spw, val)) < 0) return r;
   if (!gth || *val != *val || fabs(*val) > DBL_MAX) return TPLVM_OK;
   memset(m->dxt, 0, (size_t)m->q * m->n * sizeof(double));
   memset(gth, 0, (size_t)k->n_params * sizeof(double));
-  tplvm__sparse_grad(m, &sg, k, &m->spw, 1.0, m->dxt, gz, NULL, gth);
+  tplvm__sparse_grad(m, &sg, &m->spw, 1.0, m->dxt, gz, NULL, gth);
   return TPLVM_OK;
 }
 

@@ -125,6 +125,32 @@ static inline int test_fail_each_alloc(tplvm_backend backend, long max_k, test_s
 
 /* The saved bytes of a runtime or a model, in a block of exactly their size (the caller frees
    it); a save that fails fails the test. */
+/* Little-endian fields of the library's binary files, and their u64 FNV-1a checksum redone
+   after a crafted change (the file's last 8 bytes hold it). */
+static inline unsigned test_rd32(const unsigned char *p) {
+  return (unsigned)p[0] | (unsigned)p[1] << 8 | (unsigned)p[2] << 16 | (unsigned)p[3] << 24;
+}
+static inline unsigned long long test_rd64(const unsigned char *p) {
+  unsigned long long v = 0;
+  int i;
+  for (i = 7; i >= 0; --i) v = v << 8 | p[i];
+  return v;
+}
+static inline void test_wr32(unsigned char *p, unsigned v) {
+  int i;
+  for (i = 0; i < 4; ++i) p[i] = (unsigned char)(v >> (8 * i));
+}
+static inline void test_wr64(unsigned char *p, unsigned long long v) {
+  int i;
+  for (i = 0; i < 8; ++i) p[i] = (unsigned char)(v >> (8 * i));
+}
+static inline void test_reseal(unsigned char *b, size_t size) {
+  unsigned long long h = 0xCBF29CE484222325ull;
+  size_t i;
+  for (i = 0; i < size - 8; ++i) h = (h ^ b[i]) * 0x100000001B3ull;
+  test_wr64(b + size - 8, h);
+}
+
 static inline unsigned char *test_runtime_saved(const tplvm_runtime *rt, size_t *size) {
   unsigned char *b;
   assert_int_equal(tplvm_runtime_save(rt, NULL, 0, size), TPLVM_OK);

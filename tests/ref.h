@@ -264,6 +264,26 @@ static inline double ref_sparse_predict(const tplvm_kernel *k, int type, int n, 
   return var;
 }
 
+/* An exact GP term, weight [d/2 ln|K| + 1/2 tr(K^-1 Y Y^T)], K = k(x, x) with its white
+   noise, by ref_k and ref_chol. */
+static inline double ref_exact_term(const tplvm_kernel *k, int n, int q, const double *x, int d,
+                             const double *y, double weight) {
+  double *kk = dalloc((size_t)n * n), *v = dalloc((size_t)n), logdet = 0.0, tr = 0.0;
+  int i, j, c;
+  for (i = 0; i < n; ++i)
+    for (j = 0; j < n; ++j) kk[i * n + j] = ref_k(k, q, x + i * q, x + j * q, i == j);
+  assert_int_equal(ref_chol(n, kk), 0);
+  for (i = 0; i < n; ++i) logdet += 2.0 * log(kk[i * n + i]);
+  for (c = 0; c < d; ++c) {
+    for (i = 0; i < n; ++i) v[i] = y[i * d + c];
+    ref_forward(n, kk, v);
+    for (i = 0; i < n; ++i) tr += v[i] * v[i];
+  }
+  free(kk);
+  free(v);
+  return weight * (0.5 * d * logdet + 0.5 * tr);
+}
+
 /* 3 x 3 rotations: row-major, column vectors, degrees */
 static inline void ref_rot3(int axis, double deg, double *r) { /* about x (0), y (1), z (2) */
   double c = cos(deg * 3.14159265358979323846 / 180.0), s = sin(deg * 3.14159265358979323846 / 180.0);

@@ -601,24 +601,6 @@ static tplvm_gplvm *ard_create(const tplvm_context *ctx, const ard_setup *s) {
   return m;
 }
 
-/* weight [d/2 ln|K| + 1/2 tr(K^-1 Y Y^T)], K = k(x, x) with its white noise */
-static double ref_exact_term(const tplvm_kernel *k, int n, int q, const double *x, int d,
-                             const double *y, double weight) {
-  double *kk = dalloc((size_t)n * n), *v = dalloc((size_t)n), logdet = 0.0, tr = 0.0;
-  int i, j, c;
-  for (i = 0; i < n; ++i)
-    for (j = 0; j < n; ++j) kk[i * n + j] = ref_k(k, q, x + i * q, x + j * q, i == j);
-  assert_int_equal(ref_chol(n, kk), 0);
-  for (i = 0; i < n; ++i) logdet += 2.0 * log(kk[i * n + i]);
-  for (c = 0; c < d; ++c) {
-    for (i = 0; i < n; ++i) v[i] = y[i * d + c];
-    ref_forward(n, kk, v);
-    for (i = 0; i < n; ++i) tr += v[i] * v[i];
-  }
-  free(kk);
-  free(v);
-  return weight * (0.5 * d * logdet + 0.5 * tr);
-}
 
 /* the pair inputs (frame indices) of activity a */
 static int pairs_of(int a, int *in) {
@@ -958,30 +940,6 @@ static void test_ard_relevance(void **state) {
 
 /* ---- f. files and the summary --------------------------------------------------------------- */
 
-static void wr32(unsigned char *p, unsigned v) {
-  int i;
-  for (i = 0; i < 4; ++i) p[i] = (unsigned char)(v >> (8 * i));
-}
-static unsigned rd32(const unsigned char *p) {
-  return (unsigned)p[0] | (unsigned)p[1] << 8 | (unsigned)p[2] << 16 | (unsigned)p[3] << 24;
-}
-static unsigned long long rd64(const unsigned char *p) {
-  unsigned long long v = 0;
-  int i;
-  for (i = 7; i >= 0; --i) v = v << 8 | p[i];
-  return v;
-}
-static void wr64(unsigned char *p, unsigned long long v) {
-  int i;
-  for (i = 0; i < 8; ++i) p[i] = (unsigned char)(v >> (8 * i));
-}
-/* the u64 FNV-1a checksum of every byte before it, recomputed after a crafted change */
-static void reseal(unsigned char *b, size_t size) {
-  unsigned long long h = 0xCBF29CE484222325ull;
-  size_t i;
-  for (i = 0; i < size - 8; ++i) h = (h ^ b[i]) * 0x100000001B3ull;
-  wr64(b + size - 8, h);
-}
 
 /* A kernel as files store it (the header's runtime format): u32 nodes, u32 parameters, per
    node u32 type, a, b, param (-1 as all ones) and, for RBF_ARD only, u32 dims; then the f64
@@ -995,15 +953,15 @@ static void parse_kernel(const unsigned char *b, size_t size, size_t at, fkern *
   unsigned i;
   f->at = at;
   assert_true(at + 8 <= size);
-  f->nn = rd32(b + at);
-  f->np = rd32(b + at + 4);
+  f->nn = test_rd32(b + at);
+  f->np = test_rd32(b + at + 4);
   assert_true(f->nn >= 1 && f->nn <= TPLVM_KERNEL_MAX_NODES && f->np <= TPLVM_KERNEL_MAX_PARAMS);
   at += 8;
   f->ard = -1;
   for (i = 0; i < f->nn; ++i) {
     f->node[i] = at;
     assert_true(at + 16 <= size);
-    if (rd32(b + at) == (unsigned)TPLVM_KERNEL_RBF_ARD) {
+    if (test_rd32(b + at) == (unsigned)TPLVM_KERNEL_RBF_ARD) {
       f->ard = (int)i;
       at += 4;
     }
@@ -1029,48 +987,48 @@ static size_t patch_kernel_at(const unsigned char *b, size_t size, size_t sec, s
   unsigned ap, dims, t;
   parse_kernel(b, size, kat, &f);
   assert_true(f.ard >= 0);
-  ap = rd32(b + f.node[f.ard] + 12);
-  dims = rd32(b + f.node[f.ard] + 16);
+  ap = test_rd32(b + f.node[f.ard] + 12);
+  dims = test_rd32(b + f.node[f.ard] + 16);
   cut = f.params + 8 * ((size_t)ap + dims); /* just after the last ln w */
   o = balloc(nsize);
   if (delta < 0) {
     memcpy(o, b, cut - 8);
     memcpy(o + cut - 8, b + cut, size - cut);
   } else if (delta == 0) {
-    unsigned long long v = rd64(b + cut - 8);
+    unsigned long long v = test_rd64(b + cut - 8);
     double lw;
     memcpy(o, b, size);
     memcpy(&lw, &v, 8);
     lw += 0.25;
     memcpy(&v, &lw, 8);
-    wr64(o + cut - 8, v);
+    test_wr64(o + cut - 8, v);
   } else {
     memcpy(o, b, cut);
     memset(o + cut, 0, 8); /* ln w = 0 */
     memcpy(o + cut + 8, b + cut, size - cut);
   }
-  wr32(o + f.at + 4, f.np + (unsigned)delta);
-  wr32(o + f.node[f.ard] + 16, dims + (unsigned)delta);
+  test_wr32(o + f.at + 4, f.np + (unsigned)delta);
+  test_wr32(o + f.node[f.ard] + 16, dims + (unsigned)delta);
   for (t = 0; t < f.nn; ++t) { /* later leaves' parameters move with the width */
-    unsigned pt = rd32(b + f.node[t] + 12);
-    if (pt != 0xFFFFFFFFu && pt > ap) wr32(o + f.node[t] + 12, pt + (unsigned)delta);
+    unsigned pt = test_rd32(b + f.node[t] + 12);
+    if (pt != 0xFFFFFFFFu && pt > ap) test_wr32(o + f.node[t] + 12, pt + (unsigned)delta);
   }
-  wr64(o + sec + 4, rd64(b + sec + 4) + (unsigned long long)(long long)(8 * delta));
-  reseal(o, nsize);
+  test_wr64(o + sec + 4, test_rd64(b + sec + 4) + (unsigned long long)(long long)(8 * delta));
+  test_reseal(o, nsize);
   /* the kernel the patched bytes describe, for the check that it is valid on its own */
   tplvm_kernel_init(kout);
   kout->n_nodes = (int)f.nn;
   kout->n_params = (int)(f.np + (unsigned)delta);
   for (t = 0; t < f.nn; ++t) {
     const unsigned char *nd = o + f.node[t];
-    kout->node[t].type = (tplvm_kernel_type)rd32(nd);
-    kout->node[t].a = file_int(rd32(nd + 4));
-    kout->node[t].b = file_int(rd32(nd + 8));
-    kout->node[t].param = file_int(rd32(nd + 12));
-    if (kout->node[t].type == TPLVM_KERNEL_RBF_ARD) kout->node[t].dims = (int)rd32(nd + 16);
+    kout->node[t].type = (tplvm_kernel_type)test_rd32(nd);
+    kout->node[t].a = file_int(test_rd32(nd + 4));
+    kout->node[t].b = file_int(test_rd32(nd + 8));
+    kout->node[t].param = file_int(test_rd32(nd + 12));
+    if (kout->node[t].type == TPLVM_KERNEL_RBF_ARD) kout->node[t].dims = (int)test_rd32(nd + 16);
   }
   for (i = 0; i < (size_t)kout->n_params; ++i) {
-    unsigned long long v = rd64(o + f.params + 8 * i);
+    unsigned long long v = test_rd64(o + f.params + 8 * i);
     memcpy(&kout->log_params[i], &v, 8);
   }
   *out = o;
@@ -1086,9 +1044,9 @@ static size_t patch_runtime_ard(const unsigned char *b, size_t size, int which, 
   fkern f;
   int k;
   assert_memory_equal(b, "TPLVMRT\0", 8);
-  assert_int_equal(rd32(b + 8), 2);
+  assert_int_equal(test_rd32(b + 8), 2);
   assert_memory_equal(b + 12, "CORE", 4);
-  assert_true(which <= (int)rd32(b + 24 + 12));
+  assert_true(which <= (int)test_rd32(b + 24 + 12));
   for (at = 24 + 20, k = 0; k < which; ++k) {
     parse_kernel(b, size, at, &f);
     at = f.end;
@@ -1109,11 +1067,11 @@ static size_t patch_model_dyn_ard(const unsigned char *b, size_t size, int delta
   memcpy(cur, b, size);
   while (at + 12 <= size - 8) {
     if (!memcmp(b + at, "DYNM", 4)) sec = at;
-    at += 12 + (size_t)rd64(b + at + 4);
+    at += 12 + (size_t)test_rd64(b + at + 4);
   }
   assert_true(sec > 0 && at == size - 8);
-  nseq = rd32(b + sec + 12);
-  nact = rd32(b + sec + 16);
+  nseq = test_rd32(b + sec + 12);
+  nact = test_rd32(b + sec + 16);
   kat = sec + 12 + 20 + 8 * (size_t)nseq;
   for (a = 0; a < nact; ++a) {
     nsize = patch_kernel_at(cur, nsize, sec, kat, delta, &next, kout);
@@ -1277,7 +1235,7 @@ static void test_ard_files(void **state) {
   {
     unsigned char *same = balloc(size);
     memcpy(same, b, size);
-    reseal(same, size); /* the control: resealing alone changes nothing */
+    test_reseal(same, size); /* the control: resealing alone changes nothing */
     assert_memory_equal(same, b, size);
     free(same);
   }

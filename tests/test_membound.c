@@ -790,15 +790,6 @@ static void test_runtime_files(void **state) {
 
 /* ---- crafted files: the rows of a saved file repeated, the checksum redone -------------------- */
 
-static unsigned rd32(const unsigned char *p) {
-  return (unsigned)p[0] | (unsigned)p[1] << 8 | (unsigned)p[2] << 16 | (unsigned)p[3] << 24;
-}
-static unsigned long long rd64(const unsigned char *p) {
-  unsigned long long v = 0;
-  int i;
-  for (i = 7; i >= 0; --i) v = v << 8 | p[i];
-  return v;
-}
 static void put(sbuf *b, const void *p, size_t n) {
   if (b->n + n > b->cap) {
     b->cap = (b->n + n) * 2;
@@ -832,25 +823,25 @@ static void seal(sbuf *b) {
   put64(b, h);
 }
 /* a kernel record's length at p */
-static size_t kernel_len(const unsigned char *p) { return 8 + 16 * (size_t)rd32(p) + 8 * (size_t)rd32(p + 4); }
+static size_t kernel_len(const unsigned char *p) { return 8 + 16 * (size_t)test_rd32(p) + 8 * (size_t)test_rd32(p + 4); }
 
 /* A runtime file with N r times its rows: X, K^-1 Y and each activity's pairs repeated; the
    mixture subsets, start states and the rest as saved. */
 static unsigned char *grow_runtime(const unsigned char *f, size_t size, unsigned r, size_t *out) {
   sbuf b, core;
-  size_t at = 24, clen = (size_t)rd64(f + 16), o, end = 24 + clen;
+  size_t at = 24, clen = (size_t)test_rd64(f + 16), o, end = 24 + clen;
   unsigned n, d, q, na, a, off[TPLVM_MAX_ACTIVITIES + 1];
-  assert_true(rd32(f + 12) == rd32((const unsigned char *)"CORE"));
+  assert_true(test_rd32(f + 12) == test_rd32((const unsigned char *)"CORE"));
   memset(&b, 0, sizeof b);
   memset(&core, 0, sizeof core);
-  n = rd32(f + at); d = rd32(f + at + 4); q = rd32(f + at + 8); na = rd32(f + at + 12);
+  n = test_rd32(f + at); d = test_rd32(f + at + 4); q = test_rd32(f + at + 8); na = test_rd32(f + at + 12);
   put32(&core, n * r);
   put(&core, f + at + 4, 16);
   o = at + 20;
   for (a = 0; a <= na; ++a) o += kernel_len(f + o);
   put(&core, f + at + 20, o - (at + 20));
   for (a = 0; a <= na; ++a, o += 4) {
-    off[a] = rd32(f + o);
+    off[a] = test_rd32(f + o);
     put32(&core, off[a] * r);
   }
   put(&core, f + o, 16 * (size_t)d); /* mean, scale */
@@ -882,13 +873,13 @@ static unsigned char *grow_model(const unsigned char *f, unsigned big_n, size_t 
   unsigned n, d, q, np;
   memset(&b, 0, sizeof b);
   memset(&body, 0, sizeof body);
-  assert_true(rd32(f + 12) == rd32((const unsigned char *)"MODL"));
-  n = rd32(f + at); d = rd32(f + at + 4); q = rd32(f + at + 8);
+  assert_true(test_rd32(f + 12) == test_rd32((const unsigned char *)"MODL"));
+  n = test_rd32(f + at); d = test_rd32(f + at + 4); q = test_rd32(f + at + 8);
   put32(&body, big_n);
   put(&body, f + at + 4, 28);
   o = at + 32 + kernel_len(f + at + 32);
   put(&body, f + at + 32, o - (at + 32));
-  np = rd32(f + o);
+  np = test_rd32(f + o);
   put32(&body, np - n * q + big_n * q);
   o += 4;
   for (k = 0; k < big_n; ++k) put(&body, f + o + 8 * (k % n) * d, 8 * (size_t)d); /* Y */

@@ -159,33 +159,16 @@ typedef struct rt_layout {
   unsigned char *kind; /* B_* of every byte */
 } rt_layout;
 
-static unsigned rd32(const unsigned char *p) {
-  return (unsigned)p[0] | (unsigned)p[1] << 8 | (unsigned)p[2] << 16 | (unsigned)p[3] << 24;
-}
-static unsigned long long rd64(const unsigned char *p) {
-  unsigned long long v = 0;
-  int i;
-  for (i = 7; i >= 0; --i) v = v << 8 | p[i];
-  return v;
-}
 static double rdf(const unsigned char *p) {
-  unsigned long long b = rd64(p);
+  unsigned long long b = test_rd64(p);
   double v;
   memcpy(&v, &b, 8);
   return v;
 }
-static void wr32(unsigned char *p, unsigned v) {
-  int i;
-  for (i = 0; i < 4; ++i) p[i] = (unsigned char)(v >> (8 * i));
-}
-static void wr64(unsigned char *p, unsigned long long v) {
-  int i;
-  for (i = 0; i < 8; ++i) p[i] = (unsigned char)(v >> (8 * i));
-}
 static void wrf(unsigned char *p, double v) {
   unsigned long long b;
   memcpy(&b, &v, 8);
-  wr64(p, b);
+  test_wr64(p, b);
 }
 #define FNV_BASIS 0xCBF29CE484222325ull
 static unsigned long long fnv1a_more(unsigned long long h, const unsigned char *p, size_t n) {
@@ -196,30 +179,27 @@ static unsigned long long fnv1a_more(unsigned long long h, const unsigned char *
 static unsigned long long fnv1a(const unsigned char *p, size_t n) {
   return fnv1a_more(FNV_BASIS, p, n);
 }
-/* a crafted change keeps a valid checksum */
-static void reseal(unsigned char *b, size_t size) { wr64(b + size - 8, fnv1a(b, size - 8)); }
 
 static void mark(rt_layout *L, size_t at, size_t len, int kind) {
   size_t i;
   assert_true(at + len <= L->size);
   for (i = 0; i < len; ++i) L->kind[at + i] = (unsigned char)kind;
 }
-
 static void parse_core(const unsigned char *b, rt_layout *L, size_t at, size_t end) {
   size_t np, base = at;
   unsigned k, a;
   assert_true(at + 20 <= end);
   mark(L, at, 16, B_DIMS);
   mark(L, at + 16, 4, B_FLAG); /* differences: a flag, 0 or 1 */
-  L->n = rd32(b + at); L->d = rd32(b + at + 4); L->q = rd32(b + at + 8);
-  L->na = rd32(b + at + 12); L->diff = rd32(b + at + 16);
+  L->n = test_rd32(b + at); L->d = test_rd32(b + at + 4); L->q = test_rd32(b + at + 8);
+  L->na = test_rd32(b + at + 12); L->diff = test_rd32(b + at + 16);
   assert_true(L->na >= 1 && L->na <= MAXA);
   at = base + 20;
   for (k = 0; k <= L->na; ++k) {
     unsigned nn, npar;
     assert_true(at + 8 <= end);
     L->kern[k] = at;
-    nn = rd32(b + at); npar = rd32(b + at + 4);
+    nn = test_rd32(b + at); npar = test_rd32(b + at + 4);
     assert_true(nn >= 1 && nn <= TPLVM_KERNEL_MAX_NODES && npar <= TPLVM_KERNEL_MAX_PARAMS);
     mark(L, at, 8 + 16 * (size_t)nn, B_KSTRUCT);
     at += 8 + 16 * (size_t)nn;
@@ -228,7 +208,7 @@ static void parse_core(const unsigned char *b, rt_layout *L, size_t at, size_t e
   }
   L->offsets = at;
   mark(L, at, 4 * ((size_t)L->na + 1), B_OFFSETS);
-  for (a = 0; a <= L->na; ++a) L->act_off[a] = rd32(b + at + 4 * a);
+  for (a = 0; a <= L->na; ++a) L->act_off[a] = test_rd32(b + at + 4 * a);
   at += 4 * ((size_t)L->na + 1);
   np = L->act_off[L->na];
   L->mean = at; at += 8 * (size_t)L->d;
@@ -242,7 +222,7 @@ static void parse_core(const unsigned char *b, rt_layout *L, size_t at, size_t e
     size_t s;
     L->subn[a] = at;
     mark(L, at, 4, B_SUBN);
-    L->sn[a] = s = rd32(b + at);
+    L->sn[a] = s = test_rd32(b + at);
     at += 4;
     L->subx[a] = at;
     L->subl[a] = at + 8 * s * L->q;
@@ -255,7 +235,7 @@ static void parse_core(const unsigned char *b, rt_layout *L, size_t at, size_t e
 static void parse_strt(const unsigned char *b, rt_layout *L, size_t at, size_t end) {
   assert_true(at + 4 <= end);
   mark(L, at, 4, B_SCOUNT);
-  L->n_seq = rd32(b + at);
+  L->n_seq = test_rd32(b + at);
   L->sact = at + 4;
   mark(L, L->sact, 4 * (size_t)L->n_seq, B_SACT);
   L->sx0 = L->sact + 4 * (size_t)L->n_seq;
@@ -272,7 +252,7 @@ static void parse_meta(const unsigned char *b, rt_layout *L, size_t at, size_t e
   for (a = 0; a < L->na; ++a) {
     assert_true(at + 4 <= end);
     mark(L, at, 4, B_NAMELEN);
-    L->namelen[a] = rd32(b + at);
+    L->namelen[a] = test_rd32(b + at);
     L->name[a] = at + 4;
     assert_true(L->namelen[a] < TPLVM_NAME_MAX);
     mark(L, at + 4, L->namelen[a], B_NAME);
@@ -295,7 +275,7 @@ static void parse(const unsigned char *b, size_t size, rt_layout *L) {
   mark(L, 8, 4, B_VERSION);
   L->checksum = size - 8;
   mark(L, L->checksum, 8, B_CHECKSUM);
-  L->version = rd32(b + 8);
+  L->version = test_rd32(b + 8);
   if (L->version == 1) {
     L->has[S_CORE] = 1;
     L->body[S_CORE] = 12;
@@ -311,7 +291,7 @@ static void parse(const unsigned char *b, size_t size, rt_layout *L) {
     for (k = 0; k < S_COUNT && memcmp(b + at, SEC_TAG[k], 4); ++k) {}
     assert_true(k < S_COUNT);  /* the writer makes no other section */
     assert_true(k >= expect);  /* in the writer's order, each once */
-    len = rd64(b + at + 4);
+    len = test_rd64(b + at + 4);
     assert_true(len <= size - 8 - (at + 12));
     mark(L, at, 4, B_TAG);
     mark(L, at + 4, 8, B_SECLEN);
@@ -502,14 +482,14 @@ static int test_points(const fixture *F, double **out) {
 
 static void check_kernel_record(const unsigned char *b, size_t at, const tplvm_kernel *k) {
   int i;
-  assert_int_equal(rd32(b + at), (unsigned)k->n_nodes);
-  assert_int_equal(rd32(b + at + 4), (unsigned)k->n_params);
+  assert_int_equal(test_rd32(b + at), (unsigned)k->n_nodes);
+  assert_int_equal(test_rd32(b + at + 4), (unsigned)k->n_params);
   for (i = 0; i < k->n_nodes; ++i) {
     const unsigned char *p = b + at + 8 + 16 * i;
-    assert_int_equal(rd32(p), (unsigned)k->node[i].type);
-    assert_int_equal(rd32(p + 4), k->node[i].a < 0 ? 0xFFFFFFFFu : (unsigned)k->node[i].a);
-    assert_int_equal(rd32(p + 8), k->node[i].b < 0 ? 0xFFFFFFFFu : (unsigned)k->node[i].b);
-    assert_int_equal(rd32(p + 12), k->node[i].param < 0 ? 0xFFFFFFFFu : (unsigned)k->node[i].param);
+    assert_int_equal(test_rd32(p), (unsigned)k->node[i].type);
+    assert_int_equal(test_rd32(p + 4), k->node[i].a < 0 ? 0xFFFFFFFFu : (unsigned)k->node[i].a);
+    assert_int_equal(test_rd32(p + 8), k->node[i].b < 0 ? 0xFFFFFFFFu : (unsigned)k->node[i].b);
+    assert_int_equal(test_rd32(p + 12), k->node[i].param < 0 ? 0xFFFFFFFFu : (unsigned)k->node[i].param);
   }
   for (i = 0; i < k->n_params; ++i) {
     double v = rdf(b + at + 8 + 16 * (size_t)k->n_nodes + 8 * i);
@@ -526,7 +506,7 @@ static double check_starts(const unsigned char *b, const rt_layout *L, const dou
   int s, a, c, row = 0;
   assert_int_equal(L->n_seq, (unsigned)nseq);
   for (s = 0; s < nseq; row += len[s], ++s) {
-    assert_int_equal(rd32(b + L->sact + 4 * (size_t)s), (unsigned)act[s]);
+    assert_int_equal(test_rd32(b + L->sact + 4 * (size_t)s), (unsigned)act[s]);
     for (c = 0; c < q; ++c) {
       double v = rdf(b + L->sx0 + 8 * ((size_t)s * q + c));
       assert_memory_equal(&v, &x[(size_t)row * q + c], 8);
@@ -552,7 +532,7 @@ static void test_format(void **state) {
   tplvm_runtime_info info;
   (void)state;
   assert_memory_equal(b, "TPLVMRT\0", 8);
-  assert_int_equal(rd32(b + 8), 2);
+  assert_int_equal(test_rd32(b + 8), 2);
   /* sections: CORE right after the header, its body at 24, then STRT and META, nothing else */
   assert_memory_equal(b + 12, "CORE", 4);
   assert_int_equal(L->body[S_CORE], 24);
@@ -647,7 +627,7 @@ static void test_format(void **state) {
   /* STRT: each sequence's first latent point and activity, each activity's mean */
   worst_mean = check_starts(b, L, F->x, Q, NSEQ, F->len, F->act, F->rmax);
   /* META: no frame time and no names were given */
-  assert_true(rd64(b + L->ftime) == 0); /* +0.0 */
+  assert_true(test_rd64(b + L->ftime) == 0); /* +0.0 */
   for (a = 0; a < NACT; ++a) assert_int_equal(L->namelen[a], 0);
   /* what the runtime says about itself */
   assert_int_equal(tplvm_runtime_query(F->rt, &info), TPLVM_OK);
@@ -676,7 +656,7 @@ static void test_format(void **state) {
   CHECK_LE(worst_da, 1e-6, "K_a^-1 Z_a");
   CHECK_LE(worst_id, 1e-6, "stored inverse factor of the subset");
   CHECK_LE(worst_mean, 1e-14, "stored activity means");
-  assert_true(rd64(b + L->checksum) == fnv1a(b, F->size - 8));
+  assert_true(test_rd64(b + L->checksum) == fnv1a(b, F->size - 8));
 }
 
 /* ---- 2. the step against the model and the reference --------------------------------- */
@@ -810,7 +790,7 @@ static void test_other_model(void **state) {
   fill(x0, Q, -3.0);
   assert_int_equal(tplvm_runtime_start_state(rt, 2, 0, x0), TPLVM_ERR_INVALID_SEQUENCE);
   assert_true(all_equal(x0, Q, -3.0));
-  assert_true(rd64(b + L.checksum) == fnv1a(b, size - 8));
+  assert_true(test_rd64(b + L.checksum) == fnv1a(b, size - 8));
   assert_int_equal(tplvm_runtime_load(NULL, b, size, &rt2), TPLVM_OK);
   assert_int_equal(tplvm_runtime_save(rt2, b2, size, &s2), TPLVM_OK);
   assert_int_equal(s2, size);
@@ -1075,18 +1055,18 @@ static unsigned char *build_file(unsigned version, const piece *p, int n, size_t
   for (i = 0; i < n; ++i) total += (p[i].tag ? 12 : 0) + p[i].len;
   b = balloc(total);
   memcpy(b, "TPLVMRT\0", 8);
-  wr32(b + 8, version);
+  test_wr32(b + 8, version);
   for (i = 0; i < n; ++i) {
     if (p[i].tag) {
       memcpy(b + at, p[i].tag, 4);
-      wr64(b + at + 4, p[i].declared ? p[i].declared : (unsigned long long)p[i].len);
+      test_wr64(b + at + 4, p[i].declared ? p[i].declared : (unsigned long long)p[i].len);
       at += 12;
     }
     if (p[i].len) memcpy(b + at, p[i].body, p[i].len);
     at += p[i].len;
   }
   assert_true(at + 8 == total);
-  reseal(b, total);
+  test_reseal(b, total);
   *size = total;
   return b;
 }
@@ -1244,16 +1224,16 @@ static void test_version1(void **state) {
   v1[L1.alpha + 3] ^= 0x20;
   assert_int_equal(load_bad(v1, size), TPLVM_ERR_CHECKSUM);
   v1[L1.alpha + 3] ^= 0x20;
-  wr32(v1 + 12, 1);
-  reseal(v1, size);
+  test_wr32(v1 + 12, 1);
+  test_reseal(v1, size);
   assert_int_equal(load_bad(v1, size), TPLVM_ERR_CORRUPT); /* n = 1 */
-  wr32(v1 + 12, L->n);
-  reseal(v1, size);
+  test_wr32(v1 + 12, L->n);
+  test_reseal(v1, size);
   {
     unsigned char *big = balloc(size + 1);
     memcpy(big, v1, size - 8);
     big[size - 8] = 0;
-    reseal(big, size + 1);
+    test_reseal(big, size + 1);
     assert_int_equal(load_bad(big, size + 1), TPLVM_ERR_CORRUPT); /* a byte after the body */
     free(big);
   }
@@ -1264,8 +1244,8 @@ static void test_version1(void **state) {
   assert_int_equal(L2.len[S_CORE], L1.len[S_CORE]);
   assert_memory_equal(b2 + L2.body[S_CORE], v1 + 12, L1.len[S_CORE]);
   assert_int_equal(L2.n_seq, 0);
-  for (i = 0; i < NACT * Q; ++i) assert_true(rd64(b2 + L2.amean + 8 * (size_t)i) == 0);
-  assert_true(rd64(b2 + L2.ftime) == 0);
+  for (i = 0; i < NACT * Q; ++i) assert_true(test_rd64(b2 + L2.amean + 8 * (size_t)i) == 0);
+  assert_true(test_rd64(b2 + L2.ftime) == 0);
   printf("  version 1 (%lu bytes, the CORE body of the %lu-byte file): loads, no start states,"
          " steps and 100 advances bit-identical to version 2; saved again: %lu bytes\n",
          (unsigned long)size, (unsigned long)F->size, (unsigned long)s2);
@@ -1381,7 +1361,7 @@ static void test_sections(void **state) {
   for (i = 1; i < 12; ++i) {
     unsigned char hdr[12];
     memcpy(hdr, "XTRA", 4);
-    wr64(hdr + 4, 0);
+    test_wr64(hdr + 4, 0);
     p[3] = raw_piece(NULL, hdr, (size_t)i);
     b = build_file(2, p, 4, &size);
     assert_int_equal(load_bad(b, size), TPLVM_ERR_TRUNCATED);
@@ -1526,7 +1506,7 @@ static void truncations(const unsigned char *b, size_t size, const rt_layout *L,
     tplvm_result r;
     if (!try_cut[len]) continue;
     memcpy(at, b, len);
-    wr64(at + len, h);
+    test_wr64(at + len, h);
     if (L->version == 2)
       for (k = 0; k < S_COUNT; ++k) {
         if (L->has[k] && L->body[k] + L->len[k] <= len)
@@ -1617,7 +1597,7 @@ static void flip_check(const unsigned char *b, size_t size, const rt_layout *L, 
   if (res >= 0) fail_msg("flip at %lu (%s) by 0x%02x loaded", (unsigned long)at, kind_name(k), x);
   if (k == B_MAGIC && res != TPLVM_ERR_BAD_MAGIC) fail_msg("magic flip gave %d", (int)res);
   if (k == B_VERSION) {
-    unsigned v = rd32(b + 8) ^ ((unsigned)x << (8 * (at - 8)));
+    unsigned v = test_rd32(b + 8) ^ ((unsigned)x << (8 * (at - 8)));
     if (res != (v == 1 ? TPLVM_ERR_CHECKSUM : TPLVM_ERR_BAD_VERSION))
       fail_msg("version flip to %u gave %s", v, tplvm_result_string(res));
   }
@@ -1643,7 +1623,7 @@ static tplvm_result resealed_flip(unsigned char *work, size_t size, const rt_lay
   tplvm_result r;
   int k;
   work[at] ^= x;
-  reseal(work, size);
+  test_reseal(work, size);
   if (L->kind[at] == B_TAG) {
     for (k = 0; k < S_COUNT && !(L->has[k] && at >= L->sec[k] && at < L->sec[k] + 4); ++k) {}
     assert_true(k < S_COUNT);
@@ -1684,7 +1664,7 @@ static tplvm_result resealed_flip(unsigned char *work, size_t size, const rt_lay
     assert_int_equal(al.live, 0);
   }
   work[at] ^= x;
-  reseal(work, size);
+  test_reseal(work, size);
   return r;
 }
 
@@ -1779,7 +1759,7 @@ static void expect_crafted(const unsigned char *b, size_t size, tplvm_result wan
   do {                                                          \
     memcpy(b, F->buf, F->size);                                 \
     stmt;                                                       \
-    reseal(b, F->size);                                         \
+    test_reseal(b, F->size);                                         \
     expect_crafted(b, F->size, (want), (what), __LINE__);       \
   } while (0)
 
@@ -1794,7 +1774,7 @@ static unsigned char *meta_body(double ft, const char *const *names, const unsig
   p = balloc(*len);
   wrf(p, ft);
   for (a = 0; a < NACT; ++a) {
-    wr32(p + at, lens[a]);
+    test_wr32(p + at, lens[a]);
     memcpy(p + at + 4, names[a], lens[a]);
     at += 4 + lens[a];
   }
@@ -1806,20 +1786,20 @@ static void test_crafted(void **state) {
   const rt_layout *L = &F->lay;
   unsigned char *b = balloc(F->size);
   size_t k0 = L->kern[1], c = L->body[S_CORE]; /* the walk's dynamics kernel record; CORE */
-  unsigned nn0 = rd32(F->buf + k0), np0 = rd32(F->buf + k0 + 4);
+  unsigned nn0 = test_rd32(F->buf + k0), np0 = test_rd32(F->buf + k0 + 4);
   (void)state;
   /* control: a reseal of the unchanged bytes loads */
   memcpy(b, F->buf, F->size);
-  reseal(b, F->size);
+  test_reseal(b, F->size);
   {
     tplvm_runtime *rt = NULL;
     assert_int_equal(tplvm_runtime_load(NULL, b, F->size, &rt), TPLVM_OK);
     tplvm_runtime_destroy(rt);
   }
-  CRAFT(wr32(b + 8, 3), TPLVM_ERR_BAD_VERSION, "version 3");
-  CRAFT(wr32(b + 8, 0), TPLVM_ERR_BAD_VERSION, "version 0");
-  CRAFT(wr32(b + 8, 0xFFFFFFFFu), TPLVM_ERR_BAD_VERSION, "version 2^32 - 1");
-  CRAFT(wr32(b + 8, 1), TPLVM_ERR_CORRUPT, "version 1 with a version-2 body");
+  CRAFT(test_wr32(b + 8, 3), TPLVM_ERR_BAD_VERSION, "version 3");
+  CRAFT(test_wr32(b + 8, 0), TPLVM_ERR_BAD_VERSION, "version 0");
+  CRAFT(test_wr32(b + 8, 0xFFFFFFFFu), TPLVM_ERR_BAD_VERSION, "version 2^32 - 1");
+  CRAFT(test_wr32(b + 8, 1), TPLVM_ERR_CORRUPT, "version 1 with a version-2 body");
   CRAFT(wrf(b + L->alpha + 8 * 17, NAN), TPLVM_ERR_CORRUPT, "NaN in K^-1 Y");
   CRAFT(wrf(b + L->mean + 8 * 3, INFINITY), TPLVM_ERR_CORRUPT, "Inf in the mean");
   CRAFT(wrf(b + L->x + 8 * 5, -INFINITY), TPLVM_ERR_CORRUPT, "-Inf in X");
@@ -1828,30 +1808,30 @@ static void test_crafted(void **state) {
   CRAFT(wrf(b + L->scale + 8 * 4, 0.0), TPLVM_ERR_CORRUPT, "zero scale");
   CRAFT(wrf(b + L->scale, -1.0), TPLVM_ERR_CORRUPT, "negative scale");
   CRAFT(wrf(b + k0 + 8 + 16 * nn0, NAN), TPLVM_ERR_CORRUPT, "NaN kernel parameter");
-  CRAFT(wr32(b + k0 + 8, 99), TPLVM_ERR_CORRUPT, "kernel node type 99");
-  CRAFT(wr32(b + k0 + 8 + 12, np0), TPLVM_ERR_CORRUPT, "kernel parameter index out of range");
-  CRAFT(wr32(b + k0 + 8 + 16 * (nn0 - 1) + 4, nn0 - 1), TPLVM_ERR_CORRUPT, "kernel root its own child");
-  CRAFT(wr32(b + c, 1), TPLVM_ERR_CORRUPT, "n = 1");
-  CRAFT(wr32(b + c + 4, 0), TPLVM_ERR_CORRUPT, "d = 0");
-  CRAFT(wr32(b + c + 8, 0), TPLVM_ERR_CORRUPT, "q = 0");
-  CRAFT(wr32(b + c + 8, D + 1), TPLVM_ERR_CORRUPT, "q > d");
-  CRAFT(wr32(b + c + 8, TPLVM_MAX_LATENT + 1), TPLVM_ERR_CORRUPT, "q > TPLVM_MAX_LATENT");
-  CRAFT(wr32(b + c + 12, 0), TPLVM_ERR_CORRUPT, "no activity");
-  CRAFT(wr32(b + c + 12, TPLVM_MAX_ACTIVITIES + 1), TPLVM_ERR_CORRUPT, "too many activities");
-  CRAFT(wr32(b + c + 16, 2), TPLVM_ERR_CORRUPT, "differences = 2");
-  CRAFT(wr32(b + L->offsets, 1), TPLVM_ERR_CORRUPT, "first offset 1");
-  CRAFT(wr32(b + L->offsets + 4, L->act_off[2] + 1), TPLVM_ERR_CORRUPT, "decreasing offsets");
-  CRAFT(wr32(b + L->offsets + 8, L->n), TPLVM_ERR_CORRUPT, "n pairs of n frames");
-  CRAFT(wr32(b + L->subn[0], MIXMAX + 1), TPLVM_ERR_CORRUPT, "subset of 65");
-  CRAFT(wr32(b + L->subn[1], 0), TPLVM_ERR_CORRUPT, "empty subset of an activity with pairs");
-  CRAFT(wr32(b + L->subn[1], L->act_off[2] - L->act_off[1] + 1), TPLVM_ERR_CORRUPT,
+  CRAFT(test_wr32(b + k0 + 8, 99), TPLVM_ERR_CORRUPT, "kernel node type 99");
+  CRAFT(test_wr32(b + k0 + 8 + 12, np0), TPLVM_ERR_CORRUPT, "kernel parameter index out of range");
+  CRAFT(test_wr32(b + k0 + 8 + 16 * (nn0 - 1) + 4, nn0 - 1), TPLVM_ERR_CORRUPT, "kernel root its own child");
+  CRAFT(test_wr32(b + c, 1), TPLVM_ERR_CORRUPT, "n = 1");
+  CRAFT(test_wr32(b + c + 4, 0), TPLVM_ERR_CORRUPT, "d = 0");
+  CRAFT(test_wr32(b + c + 8, 0), TPLVM_ERR_CORRUPT, "q = 0");
+  CRAFT(test_wr32(b + c + 8, D + 1), TPLVM_ERR_CORRUPT, "q > d");
+  CRAFT(test_wr32(b + c + 8, TPLVM_MAX_LATENT + 1), TPLVM_ERR_CORRUPT, "q > TPLVM_MAX_LATENT");
+  CRAFT(test_wr32(b + c + 12, 0), TPLVM_ERR_CORRUPT, "no activity");
+  CRAFT(test_wr32(b + c + 12, TPLVM_MAX_ACTIVITIES + 1), TPLVM_ERR_CORRUPT, "too many activities");
+  CRAFT(test_wr32(b + c + 16, 2), TPLVM_ERR_CORRUPT, "differences = 2");
+  CRAFT(test_wr32(b + L->offsets, 1), TPLVM_ERR_CORRUPT, "first offset 1");
+  CRAFT(test_wr32(b + L->offsets + 4, L->act_off[2] + 1), TPLVM_ERR_CORRUPT, "decreasing offsets");
+  CRAFT(test_wr32(b + L->offsets + 8, L->n), TPLVM_ERR_CORRUPT, "n pairs of n frames");
+  CRAFT(test_wr32(b + L->subn[0], MIXMAX + 1), TPLVM_ERR_CORRUPT, "subset of 65");
+  CRAFT(test_wr32(b + L->subn[1], 0), TPLVM_ERR_CORRUPT, "empty subset of an activity with pairs");
+  CRAFT(test_wr32(b + L->subn[1], L->act_off[2] - L->act_off[1] + 1), TPLVM_ERR_CORRUPT,
         "subset larger than the activity");
   /* start states */
-  CRAFT(wr32(b + L->body[S_STRT], 0), TPLVM_ERR_CORRUPT, "0 sequences (with their bytes there)");
-  CRAFT(wr32(b + L->body[S_STRT], L->n / 2 + 1), TPLVM_ERR_CORRUPT, "more sequences than n / 2");
-  CRAFT(wr32(b + L->body[S_STRT], 0x80000000u), TPLVM_ERR_CORRUPT, "-2^31 sequences");
-  CRAFT(wr32(b + L->sact + 4, NACT), TPLVM_ERR_CORRUPT, "a sequence of activity M");
-  CRAFT(wr32(b + L->sact, 0xFFFFFFFFu), TPLVM_ERR_CORRUPT, "a sequence of activity -1");
+  CRAFT(test_wr32(b + L->body[S_STRT], 0), TPLVM_ERR_CORRUPT, "0 sequences (with their bytes there)");
+  CRAFT(test_wr32(b + L->body[S_STRT], L->n / 2 + 1), TPLVM_ERR_CORRUPT, "more sequences than n / 2");
+  CRAFT(test_wr32(b + L->body[S_STRT], 0x80000000u), TPLVM_ERR_CORRUPT, "-2^31 sequences");
+  CRAFT(test_wr32(b + L->sact + 4, NACT), TPLVM_ERR_CORRUPT, "a sequence of activity M");
+  CRAFT(test_wr32(b + L->sact, 0xFFFFFFFFu), TPLVM_ERR_CORRUPT, "a sequence of activity -1");
   CRAFT(wrf(b + L->sx0 + 8 * 4, NAN), TPLVM_ERR_CORRUPT, "NaN in a start point");
   CRAFT(wrf(b + L->sx0, INFINITY), TPLVM_ERR_CORRUPT, "Inf in a start point");
   CRAFT(wrf(b + L->amean + 8 * (NACT * Q - 1), -INFINITY), TPLVM_ERR_CORRUPT, "-Inf in a mean");
@@ -1861,8 +1841,8 @@ static void test_crafted(void **state) {
   CRAFT(wrf(b + L->ftime, 3600.5), TPLVM_ERR_CORRUPT, "frame time above an hour");
   CRAFT(wrf(b + L->ftime, NAN), TPLVM_ERR_CORRUPT, "frame time NaN");
   CRAFT(wrf(b + L->ftime, INFINITY), TPLVM_ERR_CORRUPT, "frame time Inf");
-  CRAFT(wr32(b + L->name[0] - 4, TPLVM_NAME_MAX), TPLVM_ERR_CORRUPT, "name of 32 bytes");
-  CRAFT(wr32(b + L->name[0] - 4, 0xFFFFFFFFu), TPLVM_ERR_CORRUPT, "name of 2^32 - 1 bytes");
+  CRAFT(test_wr32(b + L->name[0] - 4, TPLVM_NAME_MAX), TPLVM_ERR_CORRUPT, "name of 32 bytes");
+  CRAFT(test_wr32(b + L->name[0] - 4, 0xFFFFFFFFu), TPLVM_ERR_CORRUPT, "name of 2^32 - 1 bytes");
   {
     static const char *const ok_names[NACT] = {"a 31-character activity name...", "run"};
     static const char *const nul_names[NACT] = {"wa\0k", "run"};
@@ -1916,19 +1896,19 @@ static void test_crafted(void **state) {
     tplvm_context ctx = test_context(&al, TPLVM_BACKEND_DEFAULT);
     tplvm_runtime *out = SENTINEL_RT;
     memcpy(b, F->buf, F->size);
-    wr32(b + c, 1u << 24);
-    reseal(b, F->size);
+    test_wr32(b + c, 1u << 24);
+    test_reseal(b, F->size);
     assert_int_equal(tplvm_runtime_load(&ctx, b, F->size, &out), TPLVM_ERR_TRUNCATED);
     assert_true(out == SENTINEL_RT);
     assert_int_equal(al.calls, 0);
     memcpy(b, F->buf, F->size);
-    wr32(b + c + 4, 1u << 20);
-    reseal(b, F->size);
+    test_wr32(b + c + 4, 1u << 20);
+    test_reseal(b, F->size);
     assert_int_equal(tplvm_runtime_load(&ctx, b, F->size, &out), TPLVM_ERR_TRUNCATED);
     assert_int_equal(al.calls, 0);
     memcpy(b, F->buf, F->size);
-    wr32(b + L->body[S_STRT], L->n / 2);
-    reseal(b, F->size);
+    test_wr32(b + L->body[S_STRT], L->n / 2);
+    test_reseal(b, F->size);
     assert_int_equal(tplvm_runtime_load(&ctx, b, F->size, &out), TPLVM_ERR_TRUNCATED);
     assert_int_equal(al.calls, 0);
   }
@@ -1971,7 +1951,7 @@ static void test_foreign(void **state) {
     assert_true(res < 0);
     memcpy(big + F->size, F->buf, extra[j]);
     assert_true(load_bad(big, F->size + extra[j]) < 0);
-    reseal(big, F->size + extra[j]);
+    test_reseal(big, F->size + extra[j]);
     assert_true(load_bad(big, F->size + extra[j]) < 0);
     if (j == 0) printf("  one trailing byte: %s\n", tplvm_result_string(res));
   }
@@ -2586,8 +2566,8 @@ static void test_latent_limit(void **state) {
   desc.q = QL + 1;
   assert_int_equal(tplvm_gplvm_create(NULL, &desc, &m65), TPLVM_ERR_INVALID_LATENT_DIM);
   assert_true(m65 == (tplvm_gplvm *)(void *)&sentinel_object);
-  wr32(b + L.body[S_CORE] + 8, QL + 1);
-  reseal(b, size);
+  test_wr32(b + L.body[S_CORE] + 8, QL + 1);
+  test_reseal(b, size);
   assert_int_equal(load_bad(b, size), TPLVM_ERR_CORRUPT);
   free(ma);
   free(mb);
@@ -2786,7 +2766,7 @@ static void test_skeleton_runtime(void **state) {
   assert_int_equal(tplvm_features_save(G->fe, fb, fs, &fs), TPLVM_OK);
   assert_memory_equal(fb, "TPLVMFT\0", 8);
   assert_memory_equal(fb + 12, "FEAT", 4);
-  assert_true(rd64(fb + 16) == L->len[S_FEAT] && fs == 24 + L->len[S_FEAT] + 8);
+  assert_true(test_rd64(fb + 16) == L->len[S_FEAT] && fs == 24 + L->len[S_FEAT] + 8);
   assert_memory_equal(fb + 24, G->buf + L->body[S_FEAT], L->len[S_FEAT]);
   free(fb);
   {
@@ -3209,7 +3189,7 @@ static void test_skeleton_files(void **state) {
     if (at >= L->sec[S_SKEL] && at < L->body[S_SKEL]) continue; /* SKEL's header: above */
     while (!x) x = (unsigned char)(test_uniform(&r) * 256);
     fw[at] ^= x;
-    reseal(fw, G->size);
+    test_reseal(fw, G->size);
     res = tplvm_runtime_load(NULL, fw, G->size, &rt);
     if (res == TPLVM_OK) {
       size_t s2;
@@ -3246,7 +3226,7 @@ static void test_skeleton_files(void **state) {
     }
     fw[at] ^= x;
   }
-  reseal(fw, G->size);
+  test_reseal(fw, G->size);
   assert_memory_equal(fw, G->buf, G->size);
   free(fw);
   printf("  skeleton runtime file (%lu bytes): a skeleton without or before its mapping, doubled"
@@ -3281,11 +3261,11 @@ static void test_feature_root_channels(void **state) {
       fw[kind + cch] = 3;
       ch_of[0] = cch;
     } else {
-      ch_of[1] = (int)rd32(fw + feat + 28 + 12); /* pos_at[1] := pos_at[0] */
+      ch_of[1] = (int)test_rd32(fw + feat + 28 + 12); /* pos_at[1] := pos_at[0] */
       assert_int_equal(fw[kind + ch_of[1]], 3);
-      wr32(fw + feat + 28 + 12, rd32(fw + feat + 28));
+      test_wr32(fw + feat + 28 + 12, test_rd32(fw + feat + 28));
     }
-    reseal(fw, G->size);
+    test_reseal(fw, G->size);
     res[k] = tplvm_runtime_load(NULL, fw, G->size, &rt);
     if (res[k] == TPLVM_OK) {
       size_t ss = tplvm_runtime_state_size(rt);
@@ -3328,7 +3308,7 @@ static void test_channel_overflow(void **state) {
   (void)state;
   memcpy(fw, G->buf, G->size);
   for (i = 0; i < G->d; ++i) wrf(fw + sc + 8 * (size_t)i, DBL_MAX);
-  reseal(fw, G->size);
+  test_reseal(fw, G->size);
   rt = load_good(fw, G->size);
   ss = tplvm_runtime_state_size(rt);
   mem = balloc(ss);

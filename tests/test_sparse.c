@@ -65,24 +65,6 @@ static tplvm_real model_eval(void *user, const tplvm_real *x, tplvm_real *g, int
 
 /* ---- independent pieces: exact GP terms, pairs, the normalised data ------------------------ */
 
-/* weight [d/2 ln|K| + 1/2 tr(K^-1 Y Y^T)], K = k(x, x) with its white noise (tests/ref.h) */
-static double ref_exact_term(const tplvm_kernel *k, int n, int q, const double *x, int d,
-                             const double *y, double weight) {
-  double *kk = dalloc((size_t)n * n), *v = dalloc((size_t)n), logdet = 0.0, tr = 0.0;
-  int i, j, c;
-  for (i = 0; i < n; ++i)
-    for (j = 0; j < n; ++j) kk[i * n + j] = ref_k(k, q, x + i * q, x + j * q, i == j);
-  assert_int_equal(ref_chol(n, kk), 0);
-  for (i = 0; i < n; ++i) logdet += 2.0 * log(kk[i * n + i]);
-  for (c = 0; c < d; ++c) {
-    for (i = 0; i < n; ++i) v[i] = y[i * d + c];
-    ref_forward(n, kk, v);
-    for (i = 0; i < n; ++i) tr += v[i] * v[i];
-  }
-  free(kk);
-  free(v);
-  return weight * (0.5 * d * logdet + 0.5 * tr);
-}
 
 /* The pair inputs (frame indices) of activity a, sequences of len[] in row order with
    activities act[], into in[]; returns their number. */
